@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -189,10 +190,14 @@ def test_failing_fmu_keeps_the_record_and_says_so(tmp_path):
     cfg = dataclasses.replace(cosim.loop_config(sc), plant_parameters={"step_tol": 0.0})
     res = cosim.run_scenario(sc, tmp_path, cfg=cfg)
     failed = res.summary["failed"]
-    assert "softpcc_plant_1seg3d" in failed and "doStep failed at t = 0" in failed
+    assert "softpcc_plant_1seg3d" in failed and "residual" in failed
+    t_fail = float(re.search(r"doStep failed at t = (\S+) s", failed).group(1))
+    assert t_fail < 0.1  # the first step that moves cannot meet a zero tolerance
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["failed"] == failed
-    assert len((tmp_path / "results.csv").read_text().splitlines()) == 3  # header, units, t = 0
+    rows = (tmp_path / "results.csv").read_text().splitlines()[2:]  # after header, units
+    assert len(rows) == res.summary["steps"]
+    assert float(rows[-1].split(",")[0]) == pytest.approx(t_fail)  # recorded up to the failure
 
 
 def test_divergence_is_detected():

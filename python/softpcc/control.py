@@ -121,12 +121,19 @@ def _pseudo_inverse_pressures(robot: Robot, H, tau):
 def feedforward_function(robot: Robot, dyn, terms: tuple) -> ca.Function:
     """Feedforward generalised forces and pressures of one reference point.
 
+    The inertial, Coriolis and gravity terms come from one evaluation of
+    :func:`softpcc.dynamics.inverse_dynamics` (``M a + C v + G`` without
+    forming ``M``; a term left out is a zero rate, a zero acceleration or
+    zero gravity there), followed by common-subexpression elimination.
+
     Returns
     -------
     casadi.Function
         ``(q_r, qd_r, qdd_r, p) -> (u_ff, tau_ff)``; ``u_ff = H^+ tau_ff``
         (not limited: limits apply to the total command).
     """
+    from .dynamics import inverse_dynamics
+
     n = dyn.n
     q, qd, qdd = (ca.SX.sym(nm, n) for nm in ("q_r", "qd_r", "qdd_r"))
     p = ca.SX.sym("p", len(dyn.p0))
@@ -134,16 +141,19 @@ def feedforward_function(robot: Robot, dyn, terms: tuple) -> ca.Function:
     tau = ca.SX.zeros(n)
     if "K" in terms:
         tau += call_named(dyn.K, **kw)
-    if "G" in terms:
+    if "M" in terms or "C" in terms:
+        # gravity is the last parameter (dynamics.param_vars)
+        p_id = p if "G" in terms else ca.vertcat(p[:-1], 0)
+        zero = ca.SX.zeros(n)
+        ID = inverse_dynamics(robot, dyn.quadrature, dyn.sym)
+        tau += ID(q, qd if "C" in terms else zero, qdd if "M" in terms else zero, p_id)
+    elif "G" in terms:
         tau += call_named(dyn.G, **kw)
-    if "M" in terms:
-        tau += ca.mtimes(call_named(dyn.M, **kw), qdd)
-    if "C" in terms:
-        tau += call_named(dyn.Cqd, **kw)
     if "D" in terms:
         tau += call_named(dyn.D, **kw)
     u = _pseudo_inverse_pressures(robot, call_named(dyn.H, **kw), tau)
-    return ca.Function("feedforward", [q, qd, qdd, p], [u, tau],
+    out = ca.cse(ca.vertcat(u, tau))
+    return ca.Function("feedforward", [q, qd, qdd, p], [out[:dyn.nu], out[dyn.nu:]],
                        ["q_r", "qd_r", "qdd_r", "p"], ["u_ff", "tau_ff"])
 
 
@@ -220,5 +230,6 @@ def control_function(robot: Robot, dyn) -> ca.Function:
     us = [limit_pressures(u[3 * i:3 * i + 3], robot.p_min, robot.p_max)
           for i in range(robot.n_segments)]
     names = ["q", "qd", "q_d", "qd_d", "u_ff", "kp", "kv", "p"]
+    out = ca.cse(ca.vertcat(*us, tau))
     return ca.Function("controller", [q, qd, q_d, qd_d, u_ff, kp, kv, p],
-                       [ca.vertcat(*us), tau], names, ["u", "tau"])
+                       [out[:dyn.nu], out[dyn.nu:]], names, ["u", "tau"])

@@ -154,19 +154,24 @@ def loop_step_function(robot: Robot, dyn) -> ca.Function:
     F = filter_function(robot)
     C = control_function(robot, dyn)
     n = dyn.n
-    f_in = [ca.MX.sym(F.name_in(i), F.size_in(i)) for i in range(F.n_in())]
-    q_true, qd_true = ca.MX.sym("q_true", n), ca.MX.sym("qd_true", n)
-    use_true = ca.MX.sym("use_true")
+    # SX throughout: the filter and the law are inlined into one expression
+    # graph, so common subexpressions are shared across both
+    f_in = [ca.SX.sym(F.name_in(i), F.size_in(i)) for i in range(F.n_in())]
+    q_true, qd_true = ca.SX.sym("q_true", n), ca.SX.sym("qd_true", n)
+    use_true = ca.SX.sym("use_true")
     # the reference row (q_d, qd_d, u_ff) is one input: one copy per period
-    ref = ca.MX.sym("ref", 2 * n + dyn.nu)
-    c_in = [ca.MX.sym(C.name_in(i), C.size_in(i)) for i in range(5, C.n_in())]
+    ref = ca.SX.sym("ref", 2 * n + dyn.nu)
+    c_in = [ca.SX.sym(C.name_in(i), C.size_in(i)) for i in range(5, C.n_in())]
     x_next = F(*f_in)
     q_hat = ca.if_else(use_true > 0.5, q_true, x_next[:n])
     qd_hat = ca.if_else(use_true > 0.5, qd_true, x_next[n:2 * n])
     u = C(q_hat, qd_hat, ref[:n], ref[n:2 * n], ref[2 * n:], *c_in)[0]
+    nx = x_next.numel()
+    out = ca.cse(ca.vertcat(x_next, u, q_hat))
     ins = f_in + [q_true, qd_true, use_true, ref] + c_in
-    return ca.Function("loop_step", ins, [x_next, u, q_hat], [v.name() for v in ins],
-                       ["x_next", "u", "q_hat"])
+    names = list(F.name_in()) + ["q_true", "qd_true", "use_true", "ref"] + list(C.name_in())[5:]
+    return ca.Function("loop_step", ins, [out[:nx], out[nx:nx + dyn.nu], out[nx + dyn.nu:]],
+                       names, ["x_next", "u", "q_hat"])
 
 
 # ---------------------------------------------------------------------------
@@ -333,19 +338,28 @@ def simulate(robot: Robot, reference: Reference, cfg: LoopConfig, fmus: dict,
                     for k, inst in zip(("plant", "regulator", "imu", "camera"),
                                        (plant, reg, imu, cam))}
 
-        # signal groups (value references resolved once)
+        # signal groups (value references resolved once).  Every recorded
+        # signal lives in one per-step frame -- the FMU outputs are read into
+        # it, the loop step writes its outputs into it -- so recording a step
+        # is one row copy; a sensor's slots keep its last (held) output.
         y_names = (["q." + s for s in snames] + ["tip.x", "tip.y", "tip.z"] + R_names
                    + ["tip.wx", "tip.wy", "tip.wz"] + end_names)
-        y_sig = plant.signals(y_names)
-        u_sig = plant.signals(unames)
         nch = 3 * N
+        sizes = {"y": len(y_names), "p": nch, "u": nch, "imu": 3, "cam": 4 * N, "q_hat": n}
+        at, o = {}, 0
+        for key, size in sizes.items():
+            at[key] = slice(o, o + size)
+            o += size
+        frame = np.full(o, np.nan)
+        y_sig = plant.signals(y_names, out=frame[at["y"]])
+        u_sig = plant.signals(unames)
         reg_in = reg.signals([f"p_cmd[{i + 1}]" for i in range(nch)])
-        reg_out = reg.signals([f"p[{i + 1}]" for i in range(nch)])
+        reg_out = reg.signals([f"p[{i + 1}]" for i in range(nch)], out=frame[at["p"]])
         imu_in = imu.signals([f"R[{i + 1}]" for i in range(9)] + [f"omega[{i + 1}]" for i in range(3)])
-        imu_out = imu.signals(["roll", "pitch", "yaw"])
+        imu_out = imu.signals(["roll", "pitch", "yaw"], out=frame[at["imu"]])
         cam_in = cam.signals([f"marker[{i}].{c}" for i in range(1, N + 1) for c in "xyz"])
         cam_out = cam.signals([f"meas[{i}].{c}" for i in range(1, N + 1) for c in "xyz"]
-                              + [f"visible[{i}]" for i in range(1, N + 1)])
+                              + [f"visible[{i}]" for i in range(1, N + 1)], out=frame[at["cam"]])
         o_q, o_tip, o_R, o_w, o_end = 0, 2 * n, 2 * n + 3, 2 * n + 12, 2 * n + 15
 
         u_ff = feedforward_pressures(robot, dyn, cfg.controller, reference.q, reference.qd,
@@ -364,6 +378,8 @@ def simulate(robot: Robot, reference: Reference, cfg: LoopConfig, fmus: dict,
         S["kp"][:] = np.broadcast_to(cfg.controller.kp, (n,))
         S["kv"][:] = np.broadcast_to(cfg.controller.kv, (n,))
         S["p"][:] = p_model
+        step_fn.bind_output(1, frame[at["u"]])
+        step_fn.bind_output(2, frame[at["q_hat"]])
         x_next, u, q_hat = step_fn.outputs
 
         # Sensor timing.  A sampled output changes at its sample instants
@@ -404,13 +420,8 @@ def simulate(robot: Robot, reference: Reference, cfg: LoopConfig, fmus: dict,
         imu_due = due(imu_events).tolist()
         cam_due = (due(cam_capture) | due(cam_deliver)).tolist()
 
-        # recorder: the raw blocks of every step, assembled into columns after the loop
-        rec_y = np.full((K, y_sig.n), np.nan)
-        rec_p = np.full((K, nch), np.nan)
-        rec_u = np.full((K, nch), np.nan)
-        rec_imu = np.full((K, 3), np.nan)
-        rec_cam = np.full((K, cam_out.n), np.nan)
-        rec_qh = np.full((K, n), np.nan)
+        # recorder: the frame of every step, split into columns after the loop
+        rec = np.full((K, frame.size), np.nan)
         ref_q = reference.q
         ref_qd = reference.qd if cfg.controller.use_reference_rates else np.zeros_like(ref_q)
         bar = _Progress(K - 1, progress)
@@ -472,14 +483,7 @@ def simulate(robot: Robot, reference: Reference, cfg: LoopConfig, fmus: dict,
             in_x[:] = x_next
             in_dt[0] = h
             c3 = clock()
-            rec_y[k] = y
-            rec_p[k] = p_del
-            rec_u[k] = u
-            if read_imu:  # sensor outputs change only when stepped:
-                rec_imu[k] = ang      # recorded then, forward-filled after the loop
-            if read_cam:
-                rec_cam[k] = cm
-            rec_qh[k] = q_hat
+            rec[k] = frame
             k_done = k + 1
             c4 = clock()
             t_get += c1 - c0
@@ -528,21 +532,17 @@ def simulate(robot: Robot, reference: Reference, cfg: LoopConfig, fmus: dict,
             inst.free()
     wall = time.perf_counter() - wall0
     kd = k_done
-    for rec in (rec_imu, rec_cam):  # held sensor outputs: fill the steps between samples
-        rows = np.where(np.isfinite(rec[:kd, 0]), np.arange(kd), 0)
-        np.maximum.accumulate(rows, out=rows)
-        rec[:kd] = rec[rows]
-    y = rec_y[:kd]
+    y = rec[:kd, at["y"]]
     signals = {
         "x_d": reference.p[:kd, 0], "y_d": reference.p[:kd, 1], "z_d": reference.p[:kd, 2],
         "x": y[:, o_tip], "y": y[:, o_tip + 1], "z": y[:, o_tip + 2],
     }
     signals["err"] = np.linalg.norm(y[:, o_tip:o_tip + 3] - reference.p[:kd], axis=1)
     blocks = [("q_d.", snames[:n], reference.q[:kd]), ("q.", snames[:n], y[:, o_q:o_q + n]),
-              ("q_hat.", snames[:n], rec_qh[:kd]), ("qd.", snames[n:], y[:, o_q + n:o_q + 2 * n]),
-              ("u_cmd.", unames, rec_u[:kd]), ("p.", unames, rec_p[:kd]),
-              ("imu.", ["roll", "pitch", "yaw"], rec_imu[:kd]),
-              ("cam.", end_names + [f"visible{i}" for i in range(1, N + 1)], rec_cam[:kd])]
+              ("q_hat.", snames[:n], rec[:kd, at["q_hat"]]), ("qd.", snames[n:], y[:, o_q + n:o_q + 2 * n]),
+              ("u_cmd.", unames, rec[:kd, at["u"]]), ("p.", unames, rec[:kd, at["p"]]),
+              ("imu.", ["roll", "pitch", "yaw"], rec[:kd, at["imu"]]),
+              ("cam.", end_names + [f"visible{i}" for i in range(1, N + 1)], rec[:kd, at["cam"]])]
     for prefix, names, arr in blocks:
         for j, nm in enumerate(names):
             signals[prefix + nm] = arr[:, j]

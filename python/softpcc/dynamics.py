@@ -633,6 +633,13 @@ def implicit_midpoint(robot: Robot, n_newton: int = 3, quadrature: int = 5,
     R v_m - H u)`` (``= M(q_m)(v1 - v0) - h (H u - C v_m - G - K - R v_m)``)
     is evaluated by :func:`inverse_dynamics`, never forming ``M^-1``.
 
+    The step is an MX graph over three SX functions -- the residual, the
+    Newton matrix's QR factorisation, the Newton update -- so generated code
+    holds one copy of the residual, called once per iteration and once at
+    the end, instead of ``n_newton + 1`` inlined copies: the same operations
+    (bit-identical results) in about a third of the machine code, which
+    matters when the plant shares the caches with the rest of a master loop.
+
     Parameters
     ----------
     n_newton : int
@@ -645,7 +652,7 @@ def implicit_midpoint(robot: Robot, n_newton: int = 3, quadrature: int = 5,
         "once": the exact CasADi Jacobian of ``r`` at the first iterate, reused.
         "each": the exact Jacobian at every iterate (full Newton).
     cse : bool
-        Apply CasADi common-subexpression elimination to the result.
+        Apply CasADi common-subexpression elimination to the SX functions.
 
     The ``residual`` output is ``max(|q1 - q0 - h v_m|_inf, h |r_i / M_ii|_inf)``
     at the result (``M`` at the first iterate): both in units of q; the second
@@ -660,41 +667,44 @@ def implicit_midpoint(robot: Robot, n_newton: int = 3, quadrature: int = 5,
     n = n_dof(robot)
     q0, v0, u, p = S.q, S.qd, S.u, S.p
     h = ca.SX.sym("h")
-    x = ca.vertcat(q0, v0)
+    v1 = ca.SX.sym("v1", n)
+    tidy = ca.cse if cse else (lambda e: e)
     KD = ca.Function("KD", [q0, v0, u, p], [S.K + S.D - S.H @ u])
-    Mf = ca.Function("Mf", [q0, p], [S.M, ca.jacobian(S.K, q0)])
-    Rdiag = ca.jacobian(S.D, v0)
+    qm, vm = q0 + h / 4 * (v0 + v1), (v0 + v1) / 2
+    r = h * (ID(qm, vm, (v1 - v0) / h, p) + KD(qm, vm, u, p))
+    resid = ca.Function("resid", [v1, q0, v0, u, p, h], [tidy(r)])
+    if jacobian == "modified":
+        Mf = ca.Function("Mf", [q0, p], [S.M, ca.jacobian(S.K, q0)])
+        M0, Kq0 = Mf(q0 + h / 2 * v0, p)
+        Jk = M0 + h / 2 * ca.jacobian(S.D, v0) + h * h / 4 * Kq0
+    else:
+        M0 = ca.Function("Mf", [q0, p], [S.M])(q0 + h / 2 * v0, p)
+        Jk = ca.jacobian(r, v1)
+    Qf, Rf = ca.qr(Jk)
+    factor = ca.Function("factor", [v1, q0, v0, u, p, h],
+                         [tidy(ca.vertcat(ca.vec(Qf), ca.vec(Rf), ca.diag(M0)))])
+    rk, Qs, Rs = ca.SX.sym("r", n), ca.SX.sym("Q", n, n), ca.SX.sym("R", n, n)
+    # R upper triangular: back substitution
+    update = ca.Function("update", [v1, rk, Qs, Rs], [v1 - ca.solve(Rs, Qs.T @ rk)])
 
-    def resid(v1):
-        qm = q0 + h / 4 * (v0 + v1)
-        vm = (v0 + v1) / 2
-        return h * (ID(qm, vm, (v1 - v0) / h, p) + KD(qm, vm, u, p))
-
-    v1s = ca.SX.sym("v1", n)
-    exact = ca.Function("Jr", [v1s, q0, v0, u, p, h], [ca.jacobian(resid(v1s), v1s)])
-    qm0 = q0 + h / 2 * v0
-    M0, Kq0 = Mf(qm0, p)
-    vk = v0
-    Qf = Rf = None
+    x_ = ca.MX.sym("x", 2 * n)
+    u_, p_, h_ = ca.MX.sym("u", u.numel()), ca.MX.sym("p", p.numel()), ca.MX.sym("h")
+    q0_, v0_ = x_[:n], x_[n:]
+    vk = v0_
+    F = None
     for it in range(n_newton):
-        rk = resid(vk)
-        if Qf is None or jacobian == "each":
-            if jacobian == "modified":
-                Jk = M0 + h / 2 * Rdiag + h * h / 4 * Kq0
-            else:
-                Jk = exact(vk, q0, v0, u, p, h)
-            Qf, Rf = ca.qr(Jk)
-        vk = vk - ca.solve(Rf, Qf.T @ rk)  # R upper triangular: back substitution
-    v_1 = vk
-    q_1 = q0 + h / 2 * (v0 + v_1)
-    r_end = resid(v_1)
-    r_q = q_1 - q0 - h * (v0 + v_1) / 2
-    resid_norm = ca.fmax(ca.mmax(ca.fabs(r_q)), ca.mmax(ca.fabs(h * r_end / ca.diag(M0))))
-    outs = [ca.vertcat(q_1, v_1), resid_norm]
-    if cse:
-        allo = ca.cse(ca.vertcat(*outs))
-        outs = [allo[:2 * n], allo[2 * n]]
-    return ca.Function("step", [x, u, p, h], outs,
+        if F is None or jacobian == "each":
+            F = factor(vk, q0_, v0_, u_, p_, h_)
+            Q_ = ca.reshape(F[:n * n], n, n)
+            R_ = ca.reshape(F[n * n:2 * n * n], n, n)
+            if it == 0:
+                M0_diag = F[2 * n * n:]
+        vk = update(vk, resid(vk, q0_, v0_, u_, p_, h_), Q_, R_)
+    q_1 = q0_ + h_ / 2 * (v0_ + vk)
+    r_end = resid(vk, q0_, v0_, u_, p_, h_)
+    r_q = q_1 - q0_ - h_ * (v0_ + vk) / 2
+    resid_norm = ca.fmax(ca.mmax(ca.fabs(r_q)), ca.mmax(ca.fabs(h_ * r_end / M0_diag)))
+    return ca.Function("step", [x_, u_, p_, h_], [ca.vertcat(q_1, vk), resid_norm],
                        ["x", "u", "p", "h"], ["x_next", "residual"])
 
 

@@ -63,10 +63,15 @@ def _cleanup():
 class Signals:
     """A group of FMU variables read or written together (preallocated buffers)."""
 
-    def __init__(self, vrs, fmi_version: int):
+    def __init__(self, vrs, fmi_version: int, out: np.ndarray | None = None):
         n = len(vrs)
         self.n = n
-        self.values = np.zeros(max(n, 1))
+        if out is None:
+            self.values = np.zeros(max(n, 1))
+        else:  # a caller's buffer (e.g. a slice of the master's per-step record)
+            if out.dtype != np.float64 or out.shape != (n,) or not out.flags.c_contiguous:
+                raise ValueError(f"Signals buffer must be a contiguous float64 array of {n}")
+            self.values = out
         vr_type = c_uint
         self._vr = (vr_type * max(n, 1))(*vrs)
         self.vr_ptr = ctypes.addressof(self._vr)
@@ -169,9 +174,9 @@ class Instance:
         except KeyError:
             raise SoftPCCError(f"{self.path.name}: no variable named {name!r}") from None
 
-    def signals(self, names) -> Signals:
-        """A preallocated group of variables."""
-        return Signals([self.vr(n) for n in names], self.fmi_version)
+    def signals(self, names, out: np.ndarray | None = None) -> Signals:
+        """A preallocated group of variables (values in ``out`` if given)."""
+        return Signals([self.vr(n) for n in names], self.fmi_version, out)
 
     def set_by_name(self, values: dict) -> None:
         """Set variables by name (slow path, for parameters)."""
@@ -219,17 +224,28 @@ class Instance:
             self._fail("doStep", st, t)
 
     # --- bound calls for the master's hot loop -----------------------------
+    # The bound callables call fresh function pointers that declare no
+    # argument types, on arguments converted to ctypes objects once: ctypes
+    # then skips per-call conversion, about half the cost of a call
+    # (BENCHMARKS.md).  The prototypes of the slow paths above stay as they are.
+    def _bare(self, name: str):
+        f = self.fmu.dll[name]  # __getitem__: a new pointer, not FMPy's typed one
+        f.restype = c_int
+        return f
+
     def bind_read(self, sig: Signals):
         """A zero-argument callable that reads ``sig`` and returns the FMI status."""
+        args = [c_void_p(self._h), c_void_p(sig.vr_ptr), c_size_t(sig.n), c_void_p(sig.val_ptr)]
         if self.fmi_version == 2:
-            return functools.partial(self._get, self._h, sig.vr_ptr, sig.n, sig.val_ptr)
-        return functools.partial(self._get3, self._h, sig.vr_ptr, sig.n, sig.val_ptr, sig.n)
+            return functools.partial(self._bare("fmi2GetReal"), *args)
+        return functools.partial(self._bare("fmi3GetFloat64"), *args, c_size_t(sig.n))
 
     def bind_write(self, sig: Signals):
         """A zero-argument callable that writes ``sig`` and returns the FMI status."""
+        args = [c_void_p(self._h), c_void_p(sig.vr_ptr), c_size_t(sig.n), c_void_p(sig.val_ptr)]
         if self.fmi_version == 2:
-            return functools.partial(self._set, self._h, sig.vr_ptr, sig.n, sig.val_ptr)
-        return functools.partial(self._set3, self._h, sig.vr_ptr, sig.n, sig.val_ptr, sig.n)
+            return functools.partial(self._bare("fmi2SetReal"), *args)
+        return functools.partial(self._bare("fmi3SetFloat64"), *args, c_size_t(sig.n))
 
     def bind_step(self):
         """A callable ``(t, h) -> status`` advancing the instance."""
@@ -238,12 +254,25 @@ class Instance:
                 self.me.advance(t, h)
                 return 0
             return step
+        hd, ct, ch = c_void_p(self._h), c_double(0.0), c_double(0.0)
         if self.fmi_version == 2:
-            f, hd = self._step, self._h
-            return lambda t, h: f(hd, t, h, 1)
-        f, hd, a = self._step3, self._h, ctypes.addressof(self._flags)
-        last = ctypes.addressof(self._last)
-        return lambda t, h: f(hd, t, h, True, a, a + 1, a + 2, last)
+            f, one = self._bare("fmi2DoStep"), c_int(1)
+
+            def step(t, h):
+                ct.value = t
+                ch.value = h
+                return f(hd, ct, ch, one)
+            return step
+        f, yes = self._bare("fmi3DoStep"), c_bool(True)
+        a = ctypes.addressof(self._flags)
+        flags = (c_void_p(a), c_void_p(a + 1), c_void_p(a + 2),
+                 c_void_p(ctypes.addressof(self._last)))
+
+        def step3(t, h):
+            ct.value = t
+            ch.value = h
+            return f(hd, ct, ch, yes, *flags)
+        return step3
 
     def check(self, what: str, status: int, t: float | None = None) -> None:
         """Raise :class:`SoftPCCError` with the FMU's last message if ``status`` is an error."""

@@ -11,6 +11,7 @@ one ctypes call on preallocated buffers (about a microsecond).
 from __future__ import annotations
 
 import ctypes
+import functools
 import hashlib
 import os
 import shutil
@@ -140,12 +141,15 @@ class NativeFunction:
         dp = ctypes.POINTER(ctypes.c_double)
         self._arg = (dp * n_arg)(*[b.ctypes.data_as(dp) for b in self.inputs])
         self._res = (dp * n_res)(*[b.ctypes.data_as(dp) for b in self.outputs])
-        self._fn = getattr(lib, self.name)
-        self._fn.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p,
-                             ctypes.c_void_p, ctypes.c_int]
-        self._fn.restype = ctypes.c_int
-        self._ptrs = (ctypes.addressof(self._arg), ctypes.addressof(self._res),
-                      ctypes.addressof(self._iw), self._w.ctypes.data)
+        # no declared argument types, arguments converted once: ctypes skips
+        # per-call conversion (about half the cost of a call)
+        fn = lib[self.name]
+        fn.restype = ctypes.c_int
+        self._call = functools.partial(
+            fn, *(ctypes.c_void_p(a) for a in (ctypes.addressof(self._arg),
+                                               ctypes.addressof(self._res),
+                                               ctypes.addressof(self._iw), self._w.ctypes.data)),
+            ctypes.c_int(0))
 
     def __call__(self, *args) -> list[np.ndarray]:
         """Evaluate; returns the flat (column-major) output buffers."""
@@ -156,9 +160,17 @@ class NativeFunction:
 
     def run(self) -> None:
         """Evaluate with whatever is in :attr:`inputs` (fastest path)."""
-        a, r, iw, w = self._ptrs
-        if self._fn(a, r, iw, w, 0):
+        if self._call():
             raise SoftPCCError(f"native function {self.name} failed")
+
+    def bind_output(self, i: int, buffer: np.ndarray) -> None:
+        """Write output ``i`` into ``buffer`` (contiguous float64 of its size) from now on."""
+        if (buffer.dtype != np.float64 or buffer.shape != self.outputs[i].shape
+                or not buffer.flags.c_contiguous):
+            raise ValueError(f"{self.name}: output {i} needs a contiguous float64 buffer of "
+                             f"{self.outputs[i].size}")
+        self.outputs[i] = buffer
+        self._res[i] = buffer.ctypes.data_as(ctypes.POINTER(ctypes.c_double))
 
     def output_matrix(self, i: int) -> np.ndarray:
         """Output ``i`` reshaped to its matrix shape (a copy)."""
