@@ -19,7 +19,6 @@ LAYOUTS = [(n, planar) for n in (1, 2, 3, 4) for planar in (False, True)]
 
 def rand_q(robot, rng, scale=1.0):
     """Random configuration inside the IK box (strain +-10 %, |theta| <~ 140 deg)."""
-    k = 2 if robot.planar else 3
     q = []
     for seg in robot.segments:
         eps = rng.uniform(seg.strain_min, seg.strain_max) * scale

@@ -6,9 +6,6 @@ A missing or broken importer skips its tests with the reason (never faked).
 
 from __future__ import annotations
 
-import dataclasses
-import os
-import tempfile
 import zipfile
 from pathlib import Path
 

@@ -1,10 +1,8 @@
 """Parameter studies on a Dask LocalCluster (softpcc.study)."""
 import csv
 import json
-import time
 from pathlib import Path
 
-import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 

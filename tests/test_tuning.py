@@ -112,32 +112,35 @@ def test_tuned_toml_keeps_everything_else(tmp_path):
     assert sc.controller.kp == (1.0, 2.0, 3.0) and sc.controller.kv == (0.5, 0.5, 0.5)
 
 
-@pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason=(
-    "open finding (issue 5): the plant is heavily overdamped and the 1 Hz circle lies above "
-    "the bandwidth the 120 ms delay allows, so the spec-meeting pole design adds error "
-    "(27.1 vs 24.5 mm on 3 s of E1 with the paper's controller)"))
-def test_tuned_gains_improve_cosimulated_error():
-    """Proof in co-simulation (3 s E1, paper controller: K+G feedforward, no delay compensation)."""
-    from softpcc import tuning as tu
-    from softpcc.cosim import loop_config, run_scenario
-    from softpcc.scenario import load_scenario
+def test_tuned_gains_improve_cosimulated_error_on_e1(tmp_path):
+    """Proof in co-simulation on 3 s of E1 with the paper's controller (K + G feedforward,
+    q'_d = 0, no delay compensation) and the paper's gains kv = 0.16, kp = 0: the performance
+    design lowers the RMS tip error on the nominal plant and on the plant with mass, a1, a4
+    +20 %, and meets every margin of the specification on both."""
+    import json
 
-    sc = load_scenario(E1_PAPER, overrides={"duration": 3.0})
-    cfg = loop_config(sc)
-    lm = tu.loop_model_of(cfg)
-    ops = tu.scenario_operating_points(sc, 5, cfg)
-    d = tu.design(ops, lm, method="pole")
-    ov = {"duration": 3.0, "controller.kp": d.kp.tolist(), "controller.kv": d.kv.tolist()}
-    tuned = run_scenario(load_scenario(E1_PAPER, overrides=ov)).summary["rms_error_m"]
-    paper = run_scenario(sc).summary["rms_error_m"]
-    assert tuned < paper
+    from softpcc import tuning as tu
+
+    spec = tu.Spec()
+    r = tu.tune_scenario(E1_PAPER, tmp_path, spec=spec, method="performance", n_points=7,
+                         cosim_duration=3.0, quiet=True)
+    g = json.loads((tmp_path / "gains.json").read_text())
+    assert g["paper"]["kp"] == [0.0] * 3 and g["paper"]["kv"] == [0.16] * 3
+    cs = g["cosim"]
+    for plant in ("nominal", "mismatched"):
+        assert cs["paper"][plant]["failed"] is None and cs["tuned"][plant]["failed"] is None
+        assert cs["tuned"][plant]["rms_error_m"] < 0.97 * cs["paper"][plant]["rms_error_m"]
+        m = g["margins"]["tuned"][plant]
+        assert m["stable"] and m["disk_alpha"] >= spec.disk_alpha_min
+        assert float(m["gm_db"]) >= spec.gm_min_db and float(m["pm_deg"]) >= spec.pm_min_deg
+        assert m["zeta_min"] >= spec.zeta_min
+    assert g["tuned"]["meets_spec"]
+    assert r.kv.max() > 0.16  # the improvement comes from feedback the paper's gains lack
 
 
 S3 = ROOT / "scenarios" / "s3_circle_4seg_tip30_closed_loop.toml"
 
 
-@pytest.mark.slow
 def test_performance_design_beats_scenario_gains_on_mismatched_s3(tmp_path):
     """S3 (4 planar segments), 8 s: the disk-margin-constrained performance design beats the
     scenario's kp = 0, kv = 0.16 in co-simulation on the plant with mass, a1, a4 of every

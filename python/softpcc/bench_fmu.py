@@ -23,7 +23,8 @@ orchestrator's default; FMI 3.0 runs the same C code).
 * ``fmpy_doStep_us`` / ``fmpy_derivatives_us``: the same calls through FMPy's
   object API (``FMU2Slave.doStep``, ``FMU2Model.setContinuousStates`` +
   ``getDerivatives``) in the same process, with the ratio to the raw call.
-* ``call_overhead_us``: a raw ``fmi2GetReal`` of zero variables from the same
+* ``call_overhead_us``: a bound ``fmi2GetReal`` of zero variables
+  (:meth:`Instance.bind_read`, the master loop's call path) from the same
   loop, i.e. what the Python loop and ctypes add to every figure above.
 
 Targets (issue 3): one-segment plant ``doStep`` <= 20 us, four-segment <= 100 us.
@@ -31,7 +32,6 @@ Targets (issue 3): one-segment plant ``doStep`` <= 20 us, four-segment <= 100 us
 
 from __future__ import annotations
 
-import ctypes
 import os
 import statistics
 import subprocess
@@ -54,7 +54,6 @@ TARGETS_US = {1: 20.0, 4: 100.0}
 
 _SET_X = CFUNCTYPE(c_int, c_void_p, c_void_p, c_size_t)
 _GET_DX = CFUNCTYPE(c_int, c_void_p, c_void_p, c_size_t)
-_GET_REAL = CFUNCTYPE(c_int, c_void_p, c_void_p, c_size_t, c_void_p)
 
 
 def machine() -> dict:
@@ -128,16 +127,8 @@ def _bench_cs(path: Path, start: dict, calls: int, repeats: int, h: float,
         inst = Instance(path, f"bench{r}", "cs", parameters=start)
         try:
             raw.append(_time_loop(inst.bind_step(), calls, h))
-            get = _raw(inst.fmu.dll, "fmi2GetReal" if inst.fmi_version == 2 else "fmi3GetFloat64",
-                       _GET_REAL if inst.fmi_version == 2 else
-                       CFUNCTYPE(c_int, c_void_p, c_void_p, c_size_t, c_void_p, c_size_t))
-            buf = (c_double * 1)()
-            vr = (ctypes.c_uint * 1)(0)
-            if inst.fmi_version == 2:
-                args = (inst._h, ctypes.addressof(vr), 0, ctypes.addressof(buf))
-            else:
-                args = (inst._h, ctypes.addressof(vr), 0, ctypes.addressof(buf), 0)
-            ovh.append(_time_loop(lambda t, hh: get(*args), calls, h))
+            get = inst.bind_read(inst.signals([]))  # the master loop's call path
+            ovh.append(_time_loop(lambda t, hh: get(), calls, h))
         finally:
             inst.free()
         inst = Instance(path, f"bench_fmpy{r}", "cs", parameters=start)

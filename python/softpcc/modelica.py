@@ -411,7 +411,7 @@ closed forms of <code>SoftPCC.Plant</code>. Parameters default to <code>softpcc.
 </html>"));
 end Plant;"""
     controller = _controller_text(robot, Q, Qd, call, comps, pdecl, units, n, N, pl)
-    text = [f"within SoftPCC.Robots;",
+    text = ["within SoftPCC.Robots;",
             f"package {layout}",
             f"  \"Generated model of the default {N}-segment {kind} robot (plant, controller, dynamics functions)\"",
             "", _indent(plant), "", _indent(controller), ""]

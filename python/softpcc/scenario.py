@@ -500,7 +500,7 @@ class _Section:
         if isinstance(v, bool) or not isinstance(v, (int, float)) or (integer and not isinstance(v, int)):
             raise self.error(key, f"must be {what}" + (f" {rng}" if rng else ""), v)
         if not integer and not math.isfinite(v) and not (allow_inf and v == math.inf):
-            raise self.error(key, f"must be a finite number" + (f" {rng}" if rng else ""), v)
+            raise self.error(key, "must be a finite number" + (f" {rng}" if rng else ""), v)
         x = v if integer else to_si(float(v), scale)
         if (ge is not None and not x >= ge) or (gt is not None and not x > gt) or \
                 (le is not None and not x <= le) or (lt is not None and not x < lt):
@@ -571,7 +571,7 @@ class _Section:
             raise self.error(k, f"must be a list of {n} numbers{per}")
         try:
             x = self.number(k, **kw)
-        except ScenarioError as e:
+        except ScenarioError:
             if isinstance(v, (int, float)) and not isinstance(v, bool):
                 raise
             raise self.error(k, f"must be a number or a list of {n} numbers{per}") from None

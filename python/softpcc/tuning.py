@@ -282,10 +282,16 @@ def _freq_grid(lm: LoopModel, n: int = 500) -> np.ndarray:
 
 
 def _plant_frf(op: OperatingPoint, w: np.ndarray) -> np.ndarray:
-    """(len(w), 2n, nu) response of (q, qd) to du."""
+    """(len(w), 2n, nu) response of (q, qd) to du (kept on ``op`` for the last grid)."""
+    key = (w.size, float(w[0]), float(w[-1]), op.A.tobytes(), op.B.tobytes())
+    hit = getattr(op, "_frf", None)
+    if hit is not None and hit[0] == key:
+        return hit[1]
     n2 = op.A.shape[0]
-    I = np.eye(n2)
-    return np.stack([np.linalg.solve(1j * wk * I - op.A, op.B) for wk in w])
+    P = np.linalg.solve(1j * w[:, None, None] * np.eye(n2)[None] - op.A[None],
+                        np.broadcast_to(op.B, (w.size, *op.B.shape)))
+    op._frf = (key, P)
+    return P
 
 
 def loop_frf(op: OperatingPoint, lm: LoopModel, kp, kv, w: np.ndarray):
@@ -355,7 +361,7 @@ def disk_margin(L: np.ndarray) -> dict:
     """Balanced MIMO disk margin from the input loop response (W, m, m)."""
     m = L.shape[1]
     S = np.linalg.inv(np.eye(m)[None] + L)
-    peak = max(float(np.linalg.norm(Sk - 0.5 * np.eye(m), 2)) for Sk in S)
+    peak = float(np.max(np.linalg.svd(S - 0.5 * np.eye(m)[None], compute_uv=False)[:, 0]))
     alpha = 1.0 / peak if peak > 0 else math.inf
     if alpha >= 2:
         return {"alpha": alpha, "gm_db": math.inf, "pm_deg": 90.0}
