@@ -2,7 +2,8 @@
 
     .venv/bin/python benchmarks/bench_study.py [--runs 64] [--duration 2] [--workers 2]
 
-Prints JSON: wall times, runs/s, and the speed-up of the cluster over serial.
+Prints JSON: wall times, the median and slowest single run in each mode, and the
+speed-up of the cluster over serial.
 """
 import argparse
 import json
@@ -13,6 +14,12 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+
+
+def run_times(rows):
+    """Median and slowest wall time of one run (the slowest: a process's first, cold run)."""
+    w = sorted(r["run_wall_s"] for r in rows)
+    return {"median": w[len(w) // 2], "max": w[-1]}
 
 
 def main(argv=None):
@@ -35,10 +42,12 @@ def main(argv=None):
         r = run_study(st, Path(d) / "serial", scheduler="serial")
         out["serial_s"] = time.perf_counter() - t
         out["serial_failed"] = r.summary["failed"]
+        out["serial_run_s"] = run_times(r.rows)
         t = time.perf_counter()
         r = run_study(st, Path(d) / "cluster", workers=a.workers)
         out["cluster_s"] = time.perf_counter() - t
         out["cluster_failed"] = r.summary["failed"]
+        out["cluster_run_s"] = run_times(r.rows)
     out["speedup"] = out["serial_s"] / out["cluster_s"]
     print(json.dumps(out, indent=2))
     return 0

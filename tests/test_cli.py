@@ -33,6 +33,8 @@ BAD_INPUTS = {
     "unreadable_csv": ('[trajectory]\nkind = "csv"\nfile = "nope.csv"\n',
                        '[trajectory] file = "nope.csv": cannot read CSV'),
     "invalid_toml": ("[trajectory\n", "invalid TOML"),
+    "bad_tuning": (GOOD + "[tuning]\nmethod = \"hinf\"\n",
+                   '[tuning] method = "hinf": must be one of "performance", "pole", "lqr"'),
 }
 
 
@@ -375,3 +377,19 @@ def test_closed_loop_plots_write_pngs(tmp_path):
     U = np.tile(np.sin(t)[:, None], (1, 6)) * 1e4
     assert plots.plot_pressures(t, U, 0.9 * U, tmp_path / "c.png", limits=(-6e4, 6e4)).exists()
     assert plots.plot_states(t, U[:, :3], U[:, :3], tmp_path / "d.png", estimated=U[:, :3]).exists()
+
+
+def test_tune_takes_method_and_spec_from_the_command_line(tmp_path, capsys):
+    """``--set tuning.*`` reaches the design: pole placement at the asked damping, no co-simulation."""
+    out = tmp_path / "tune"
+    rc = cli.main(["tune", str(ROOT / "scenarios" / "e1_circle.toml"), "--out", str(out),
+                   "--set", "duration=1.0", "--set", 'tuning.method="pole"',
+                   "--set", "tuning.zeta_design=0.8", "--set", "tuning.points=3",
+                   "--set", "tuning.cosim=false"])
+    assert rc == 0, capsys.readouterr().err
+    g = json.loads((out / "gains.json").read_text())
+    assert g["method"] == "pole" and g["spec"]["zeta_design"] == 0.8
+    assert len(g["operating_points_t"]) == 3 and "cosim" not in g
+    # the placed dominant pair has the asked damping at every operating point
+    zetas = [p["zeta_min_dominant"] for p in g["tuned"]["per_point"]]
+    assert min(zetas) == pytest.approx(0.8, abs=0.08)

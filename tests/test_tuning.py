@@ -144,7 +144,8 @@ S3 = ROOT / "scenarios" / "s3_circle_4seg_tip30_closed_loop.toml"
 def test_performance_design_beats_scenario_gains_on_mismatched_s3(tmp_path):
     """S3 (4 planar segments), 8 s: the disk-margin-constrained performance design beats the
     scenario's kp = 0, kv = 0.16 in co-simulation on the plant with mass, a1, a4 of every
-    segment +20 %, with disk margin >= spec on the nominal and the mismatched plant."""
+    segment +20 %, with disk margin >= spec on the nominal and the mismatched plant; the
+    paper's kp = 80, kv = 3 are unstable."""
     import json
 
     from softpcc import tuning as tu
@@ -162,3 +163,14 @@ def test_performance_design_beats_scenario_gains_on_mismatched_s3(tmp_path):
         assert g["margins"]["tuned"][plant]["stable"]
     assert np.any(r.kp > 0)
     assert {"tuned.toml", "gains.json", "bode.png", "step.png"} <= set(r.files)
+    # the paper's S3 gains kp = 80, kv = 3: unstable in the linear analysis (with the
+    # regulator delay and the sensors) and divergent in co-simulation
+    from softpcc.cosim import loop_config, run_scenario
+    from softpcc.scenario import load_scenario
+
+    sc = load_scenario(S3, overrides={"duration": 8.0, "controller.kp": 80.0, "controller.kv": 3.0})
+    cfg = loop_config(sc)
+    ops = tu.scenario_operating_points(sc, 5, cfg)
+    paper = tu.analyse(ops, tu.loop_model_of(cfg), np.full(8, 80.0), np.full(8, 3.0), spec)
+    assert not paper["worst"]["stable"]
+    assert "diverged" in (run_scenario(sc).summary["failed"] or "")

@@ -111,6 +111,15 @@ top level
 ``[outputs]``
     ``figures`` (bool) [true], ``record`` ("all" or a list of signal names)
     ["all"], ``record_every`` (int >= 1) [1].
+``[tuning]`` (``softpcc tune``; :class:`softpcc.tuning.Spec` has the meanings)
+    ``method`` = "performance" | "pole" | "lqr" ["performance"],
+    ``zeta_min`` [0.5], ``pm_min_deg`` [45], ``gm_min_db`` [6],
+    ``bandwidth_max`` (rad/s > 0) [1 / (4 delay)], ``zeta_design`` [0.7],
+    ``disk_alpha_min`` [0.75], ``zeta_floor`` [0.25], ``mismatch`` (relative
+    plant error of the robustness cases, in [0, 0.9]) [0.2], ``points``
+    (operating points, int >= 1) [7], ``pade_order`` (int in [1, 10]) [3],
+    ``design_duration`` / ``cosim_duration`` (s > 0) [the scenario's
+    duration], ``cosim`` (bool: prove the gains in co-simulation) [true].
 """
 
 from __future__ import annotations
@@ -323,6 +332,26 @@ class SimulationSpec:
 
 
 @dataclass(frozen=True)
+class TuningSpec:
+    """``[tuning]``: design method and specification of ``softpcc tune`` (SI, deg, dB)."""
+
+    method: str = "performance"
+    zeta_min: float = 0.5
+    pm_min_deg: float = 45.0
+    gm_min_db: float = 6.0
+    bandwidth_max: float | None = None
+    zeta_design: float = 0.7
+    disk_alpha_min: float = 0.75
+    zeta_floor: float = 0.25
+    mismatch: float = 0.2
+    points: int = 7
+    pade_order: int = 3
+    design_duration: float | None = None
+    cosim_duration: float | None = None
+    cosim: bool = True
+
+
+@dataclass(frozen=True)
 class OutputsSpec:
     """``[outputs]``: what a run writes."""
 
@@ -352,6 +381,7 @@ class Scenario:
     estimator: EstimatorSpec
     simulation: SimulationSpec
     outputs: OutputsSpec
+    tuning: TuningSpec = field(default_factory=TuningSpec)
     path: Path | None = None
     raw: Mapping[str, Any] = field(default_factory=dict, repr=False, compare=False)
     _robot: Robot | None = field(default=None, repr=False, compare=False)
@@ -413,6 +443,17 @@ class Scenario:
                                                "tip_direction", "priority", "weight")}
         return {k: v for k, v in d.items() if v is not None}
 
+    def with_overrides(self, overrides: Mapping[str, Any]) -> "Scenario":
+        """The same scenario (its data after any earlier overrides) with more overrides.
+
+        ``overrides`` as for :func:`load_scenario`, e.g. ``{"duration": 3.0}``.
+        """
+        file = str(self.path) if self.path is not None else "<scenario>"
+        base = self.path.resolve().parent if self.path is not None else None
+        data = _apply_overrides(file, dict(self.raw), overrides)
+        return scenario_from_dict(data, file=file, base_dir=base, path=self.path,
+                                  default_name=self.name)
+
     def to_dict(self) -> dict:
         """The resolved settings (SI) as plain data, e.g. for ``summary.json``."""
         def conv(v):
@@ -426,7 +467,7 @@ class Scenario:
         out = {"name": self.name, "description": self.description, "duration": self.duration,
                "file": None if self.path is None else str(self.path)}
         for f in ("robot_spec", "trajectory", "ik", "controller", "regulator", "sensors",
-                  "estimator", "simulation", "outputs"):
+                  "estimator", "simulation", "outputs", "tuning"):
             out[f.replace("_spec", "")] = conv(asdict(getattr(self, f)))
         out["robot"]["segment_overrides"] = [dict(ov) for ov in self.robot_spec.segment_overrides]
         out["robot"]["segment_parameters"] = [
@@ -586,7 +627,8 @@ RUN_OUT = 1.0
 """How far [s] a closed-loop trajectory's default end lies past the run's end."""
 
 _TOP_KEYS = ("name", "description", "duration", "units", "robot", "trajectory", "ik",
-             "controller", "regulator", "sensors", "estimator", "simulation", "outputs")
+             "controller", "regulator", "sensors", "estimator", "simulation", "outputs",
+             "tuning")
 _SEGMENT_FIELDS = tuple(f.name for f in fields(Segment))
 _ROBOT_KEYS = ("segments", "planar", "base", "gravity", "p_min", "p_max") + _SEGMENT_FIELDS
 
@@ -879,6 +921,26 @@ def _parse_simulation(file: str, data: Any, rate_hz: float, n_q: int) -> Simulat
         lead_in=s.number("lead_in", 1.0, ge=0.0, le=1e3, unit="s"))
 
 
+def _parse_tuning(file: str, data: Any) -> TuningSpec:
+    s = _Section(file, "[tuning]", data, tuple(f.name for f in fields(TuningSpec)))
+    d = TuningSpec()
+    return TuningSpec(
+        method=s.string("method", d.method, ("performance", "pole", "lqr")),
+        zeta_min=s.number("zeta_min", d.zeta_min, ge=0.0, le=1.0),
+        pm_min_deg=s.number("pm_min_deg", d.pm_min_deg, ge=0.0, lt=90.0),
+        gm_min_db=s.number("gm_min_db", d.gm_min_db, ge=0.0, le=60.0),
+        bandwidth_max=s.number("bandwidth_max", None, gt=0.0, unit="rad/s"),
+        zeta_design=s.number("zeta_design", d.zeta_design, gt=0.0, le=2.0),
+        disk_alpha_min=s.number("disk_alpha_min", d.disk_alpha_min, gt=0.0, lt=2.0),
+        zeta_floor=s.number("zeta_floor", d.zeta_floor, ge=0.0, le=1.0),
+        mismatch=s.number("mismatch", d.mismatch, ge=0.0, le=0.9),
+        points=s.number("points", d.points, integer=True, ge=1, le=100),
+        pade_order=s.number("pade_order", d.pade_order, integer=True, ge=1, le=10),
+        design_duration=s.number("design_duration", None, gt=0.0, unit="s"),
+        cosim_duration=s.number("cosim_duration", None, gt=0.0, unit="s"),
+        cosim=s.boolean("cosim", d.cosim))
+
+
 def _parse_outputs(file: str, data: Any) -> OutputsSpec:
     s = _Section(file, "[outputs]", data, ("figures", "record", "record_every"))
     record: str | tuple[str, ...] = "all"
@@ -941,9 +1003,11 @@ def scenario_from_dict(data: Mapping[str, Any], *, file: str | os.PathLike = "<s
     sensors = _parse_sensors(file, top.data.get("sensors", {}), units, sim.seed)
     est = _parse_estimator(file, top.data.get("estimator", {}))
     outs = _parse_outputs(file, top.data.get("outputs", {}))
+    tuning = _parse_tuning(file, top.data.get("tuning", {}))
     return Scenario(name=name, description=description, duration=duration, units=units,
                     robot_spec=rspec, trajectory=tspec, ik=ik, controller=ctrl, regulator=reg,
-                    sensors=sensors, estimator=est, simulation=sim, outputs=outs, path=path,
+                    sensors=sensors, estimator=est, simulation=sim, outputs=outs,
+                    tuning=tuning, path=path,
                     raw=dict(data), _robot=robot, _reference=ref)
 
 

@@ -234,9 +234,14 @@ def _client(scheduler, workers: int):
 
     if scheduler:
         return Client(scheduler), None
-    cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                           dashboard_address=None, env={"OMP_NUM_THREADS": "1",
-                                                        "OPENBLAS_NUM_THREADS": "1"})
+    import dask
+
+    # the workers' statistical profiler samples every thread's stack every
+    # 10 ms, which taxes a Python-heavy master loop (about 5 % per run here)
+    with dask.config.set({"distributed.worker.profile.enabled": False}):
+        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                               dashboard_address=None, env={"OMP_NUM_THREADS": "1",
+                                                            "OPENBLAS_NUM_THREADS": "1"})
     return Client(cluster), cluster
 
 
@@ -329,7 +334,9 @@ def run_study(study, out_dir, scheduler: str | None = None, workers: int = 2,
                "failed": sum(1 for r in rows if r.get("error")), "wall_time_s": wall,
                "scheduler": scheduler or f"LocalCluster({workers} processes)", "workers": n_workers,
                "parameters": st.parameters}
-    (out / "study.json").write_text(json.dumps(summary, indent=2), encoding="utf-8")
+    from .results import atomic_write_text
+
+    atomic_write_text(out / "study.json", json.dumps(summary, indent=2))
     files.append("study.json")
     return StudyResult(rows, summary, files)
 
@@ -337,7 +344,9 @@ def run_study(study, out_dir, scheduler: str | None = None, workers: int = 2,
 def _write_table(out: Path, st: Study, rows: list) -> list:
     params = st.parameters
     cols = ["index", "key"] + params + list(st.metrics) + ["error"]
-    with open(out / "results.csv", "w", newline="", encoding="utf-8") as fh:
+    from .results import atomic_open
+
+    with atomic_open(out / "results.csv", "w", newline="", encoding="utf-8") as fh:
         w = csv.writer(fh)
         w.writerow(cols)
         for r in sorted(rows, key=lambda r: r["index"]):

@@ -1034,13 +1034,17 @@ def write_tuned_toml(src: Path, dst: Path, kp, kv) -> None:
                 out.append(f"{key} = {fmt(val)}   # tuned by softpcc tune\n")
     if not any(re.match(r"\s*\[controller\]", ln) for ln in lines):
         out.append(f"\n[controller]\nkp = {fmt(kp)}\nkv = {fmt(kv)}\n")
-    Path(dst).write_text("".join(out), encoding="utf-8")
+    from .results import atomic_write_text
+
+    atomic_write_text(dst, "".join(out))
 
 
 def _figures(ops, lm, gains: dict, out: Path) -> list:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
+    from .results import save_figure
 
     files = []
     op = ops[len(ops) // 2]
@@ -1061,8 +1065,7 @@ def _figures(ops, lm, gains: dict, out: Path) -> list:
         axes[0, j].legend(fontsize=7)
         axes[0, j].set_ylim(-80, 40)
     fig.tight_layout()
-    fig.savefig(out / "bode.png", dpi=110)
-    plt.close(fig)
+    save_figure(fig, out / "bode.png", dpi=110)
     files.append("bode.png")
     fig, axes = plt.subplots(1, len(gains), figsize=(6 * len(gains), 4), squeeze=False, sharey=True)
     for j, (label, (kp, kv)) in enumerate(gains.items()):
@@ -1081,8 +1084,7 @@ def _figures(ops, lm, gains: dict, out: Path) -> list:
         axes[0, j].set_xlabel("t [s]")
         axes[0, j].set_ylim(-0.5, 2.0)
     fig.tight_layout()
-    fig.savefig(out / "step.png", dpi=110)
-    plt.close(fig)
+    save_figure(fig, out / "step.png", dpi=110)
     files.append("step.png")
     return files
 
@@ -1119,12 +1121,16 @@ def _margins(worst: dict) -> dict:
                                   "gm_state_db", "pm_state_deg", "zeta_min", "bandwidth", "stable")}
 
 
-def tune_scenario(scenario, out_dir, spec: Spec | None = None, method: str = "performance",
-                  n_points: int = 7, pade_order: int = 3, estimator_delay: float | None = None,
-                  cosim: bool = True, cosim_duration: float | None = None, quiet: bool = False,
-                  mismatch: float = 0.2, design_duration: float | None = None,
+def tune_scenario(scenario, out_dir, spec: Spec | None = None, method: str | None = None,
+                  n_points: int | None = None, pade_order: int | None = None,
+                  estimator_delay: float | None = None, cosim: bool | None = None,
+                  cosim_duration: float | None = None, quiet: bool = False,
+                  mismatch: float | None = None, design_duration: float | None = None,
                   maxiter: int = 40) -> TuneResult:
     """Design gains for a closed-loop scenario and prove them in co-simulation.
+
+    Every option left as None comes from the scenario's ``[tuning]`` section
+    (:class:`softpcc.scenario.TuningSpec`; its defaults are :class:`Spec`'s).
 
     ``method``: ``"performance"`` (default; :func:`design_performance`: the
     gains minimising the predicted tracking error on the nominal and the
@@ -1147,11 +1153,19 @@ def tune_scenario(scenario, out_dir, spec: Spec | None = None, method: str = "pe
     sc = scenario if hasattr(scenario, "robot") else load_scenario(scenario)
     if not sc.closed_loop:
         raise SoftPCCError(f"{sc.path}: tuning needs a closed-loop scenario (a duration)")
+    ts = sc.tuning
+    method = ts.method if method is None else method
     if method not in ("performance", "pole", "lqr"):
         raise SoftPCCError(f"design method {method!r} unknown; allowed: performance, pole, lqr")
+    spec = spec or Spec(**{f: getattr(ts, f) for f in Spec.__dataclass_fields__})
+    n_points = ts.points if n_points is None else n_points
+    pade_order = ts.pade_order if pade_order is None else pade_order
+    cosim = ts.cosim if cosim is None else cosim
+    cosim_duration = ts.cosim_duration if cosim_duration is None else cosim_duration
+    design_duration = ts.design_duration if design_duration is None else design_duration
+    mismatch = ts.mismatch if mismatch is None else mismatch
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    spec = spec or Spec()
     cfg = loop_config(sc)
     lm = loop_model_of(cfg, pade_order, estimator_delay)
     ops = scenario_operating_points(sc, n_points, cfg)
@@ -1161,7 +1175,7 @@ def tune_scenario(scenario, out_dir, spec: Spec | None = None, method: str = "pe
     paper = analyse(ops, lm, kp0, kv0, spec)
     if method == "performance":
         dd = design_duration or cosim_duration
-        sc_d = load_scenario(sc.path, overrides={"duration": dd}) if dd and sc.path else sc
+        sc_d = sc.with_overrides({"duration": dd}) if dd else sc
         cfg_d = loop_config(sc_d)
         cases = [("nominal", 1.0, {})]
         if mismatch:
@@ -1204,8 +1218,7 @@ def tune_scenario(scenario, out_dir, spec: Spec | None = None, method: str = "pe
     write_tuned_toml(sc.path, out / "tuned.toml", des.kp, des.kv)
     files.append("tuned.toml")
     if cosim:
-        sc_c = load_scenario(sc.path, overrides={"duration": cosim_duration}) \
-            if cosim_duration and sc.path else sc
+        sc_c = sc.with_overrides({"duration": cosim_duration}) if cosim_duration else sc
         cfg_c = loop_config(sc_c)
         plants = {"nominal": {}}
         if mis:
@@ -1223,7 +1236,9 @@ def tune_scenario(scenario, out_dir, spec: Spec | None = None, method: str = "pe
     table = _table(rows)
     result["table"] = table.splitlines()
     files += _figures(ops, lm, {"paper": (kp0, kv0), "tuned": (des.kp, des.kv)}, out)
-    (out / "gains.json").write_text(json.dumps(_jsonable(result), indent=2), encoding="utf-8")
+    from .results import atomic_write_text
+
+    atomic_write_text(out / "gains.json", json.dumps(_jsonable(result), indent=2))
     files.append("gains.json")
     if not quiet:
         print(f"tuned gains ({method}): kp = {np.round(des.kp, 4).tolist()}, kv = {np.round(des.kv, 4).tolist()}")
