@@ -70,3 +70,29 @@ def test_sweep_cli(tmp_path):
     assert main(["sweep", str(f), "--out", str(tmp_path / "o"), "--scheduler", "serial", "--quiet"]) == 0
     assert (tmp_path / "o" / "results.csv").is_file()
     assert json.loads((tmp_path / "o" / "study.json").read_text())["runs"] == 1
+
+
+def test_study_declared_on_the_command_line(tmp_path, capsys):
+    """``softpcc sweep --scenario ... --grid ... --sample ...``: the runs the flags ask for."""
+    from softpcc import cli
+
+    out = tmp_path / "cli"
+    rc = cli.main(["sweep", "--scenario", str(ROOT / "scenarios" / "e1_circle.toml"),
+                   "--grid", "regulator.delay=0.08,0.12", "--sample", "plant_scale.mass=normal:1:0.05",
+                   "--samples", "2", "--seed", "3", "--set", "duration=0.3",
+                   "--scheduler", "serial", "--quiet", "--out", str(out)])
+    assert rc == 0, capsys.readouterr().err
+    rows = list(csv.DictReader((out / "results.csv").open()))
+    assert [float(r["regulator.delay"]) for r in rows] == [0.08, 0.08, 0.12, 0.12]
+    masses = [float(r["plant_scale.mass"]) for r in rows]
+    assert len(set(masses)) == 4 and all(0.8 < m < 1.2 for m in masses)
+    assert all(r["error"] == "" and float(r["sim_time_s"]) == 0.3 for r in rows)
+    # bad flags: one line, exit 2, nothing written
+    for bad in (["--grid", "regulator.delay"], ["--sample", "plant_scale.mass=gauss:1:2"]):
+        rc = cli.main(["sweep", "--scenario", str(ROOT / "scenarios" / "e1_circle.toml"), *bad,
+                       "--out", str(tmp_path / "bad")])
+        err = capsys.readouterr().err
+        assert rc == 2 and err.count("\n") == 1 and bad[1] in err
+        assert not (tmp_path / "bad").exists()
+    rc = cli.main(["sweep", "--grid", "a=1", "--out", str(tmp_path / "bad")])
+    assert rc == 2 and "needs a scenario" in capsys.readouterr().err

@@ -7,7 +7,7 @@ returns a results object; the function does the work and writes the files:
 ``softpcc ik SCENARIO --out DIR``             :func:`softpcc.ik.run_ik_scenario` ``(scenario, out_dir)``
 ``softpcc run SCENARIO --out DIR [--quiet]``  :func:`softpcc.cosim.run_scenario` ``(scenario, out_dir, progress=...)``
 ``softpcc tune SCENARIO --out DIR``           :func:`softpcc.tuning.tune_scenario` ``(scenario, out_dir)``
-``softpcc sweep STUDY --out DIR``             :func:`softpcc.study.run_study` ``(study, out_dir, scheduler=..., workers=...)``
+``softpcc sweep [STUDY] --out DIR``           :func:`softpcc.study.run_study` ``(study, out_dir, scheduler=...)``
 ``softpcc build-fmus [SCENARIO...] [--out]``  :func:`softpcc.fmu_build.build_all` ``(robots, out_dir, fmi_versions)``
 ``softpcc bench {ik,fmu,cosim} [--json]``     ``softpcc.bench_<kind>.run()`` (or ``softpcc.benchmarks.bench_<kind>()``) -> dict
 ``softpcc check SCENARIO...``                 :func:`softpcc.scenario.load_scenario` only
@@ -98,6 +98,51 @@ def parse_set(items: Sequence[str] | None) -> dict[str, Any]:
         except tomllib.TOMLDecodeError:
             value = text.strip()
         out[key] = value
+    return out
+
+
+def parse_grid(items: Sequence[str] | None) -> dict[str, list]:
+    """``["regulator.delay=0.08,0.12"]`` -> ``{"regulator.delay": [0.08, 0.12]}`` (TOML values)."""
+    out: dict[str, list] = {}
+    for item in items or ():
+        key, sep, text = item.partition("=")
+        key = key.strip()
+        vals = [v.strip() for v in text.split(",")] if sep else []
+        if not key or not vals or not all(vals):
+            raise SoftPCCError(f"--grid {item!r}: expected KEY=V1,V2,..., "
+                               "e.g. --grid regulator.delay=0.08,0.12")
+        out[key] = [parse_set([f"v={v}"])["v"] for v in vals]
+    return out
+
+
+_DISTS = {"uniform": ("low", "high"), "normal": ("mean", "std"), "lognormal": ("median", "sigma")}
+
+
+def parse_samples(items: Sequence[str] | None) -> dict[str, dict]:
+    """``["plant_scale.mass=normal:1:0.1"]`` -> ``{"plant_scale.mass": {"dist": "normal", ...}}``."""
+    out: dict[str, dict] = {}
+    for item in items or ():
+        key, sep, text = item.partition("=")
+        dist, _, rest = text.partition(":")
+        key, dist = key.strip(), dist.strip()
+        hint = ("expected KEY=DIST:A:B with DIST uniform:LOW:HIGH, normal:MEAN:STD, "
+                "lognormal:MEDIAN:SIGMA or choice:V1,V2,...")
+        if not sep or not key:
+            raise SoftPCCError(f"--sample {item!r}: {hint}")
+        if dist == "choice":
+            vals = [v.strip() for v in rest.split(",") if v.strip()]
+            if not vals:
+                raise SoftPCCError(f"--sample {item!r}: {hint}")
+            out[key] = {"dist": "choice", "values": [parse_set([f"v={v}"])["v"] for v in vals]}
+            continue
+        parts = rest.split(":")
+        if dist not in _DISTS or len(parts) != 2:
+            raise SoftPCCError(f"--sample {item!r}: {hint}")
+        try:
+            a, b = (float(x) for x in parts)
+        except ValueError:
+            raise SoftPCCError(f"--sample {item!r}: {hint}") from None
+        out[key] = {"dist": dist, _DISTS[dist][0]: a, _DISTS[dist][1]: b}
     return out
 
 
@@ -229,7 +274,12 @@ def cmd_tune(args) -> int:
 def cmd_sweep(args) -> int:
     """``softpcc sweep``: a parameter study on Dask (resumes finished runs found in DIR)."""
     fn = _resolve("softpcc.study", "run_study", "sweep")
-    res = fn(args.study, args.out, scheduler=args.scheduler, workers=args.workers,
+    from .study import study_from_options
+
+    st = study_from_options(args.study, scenario=args.scenario, grid=parse_grid(args.grid),
+                            sample=parse_samples(args.sample), samples=args.samples,
+                            seed=args.seed, base=parse_set(args.set))
+    res = fn(st, args.out, scheduler=args.scheduler, workers=args.workers,
              retry_failed=args.retry_failed, quiet=args.quiet)
     s = res.summary
     print(f"softpcc sweep: {s['runs']} runs ({s['executed']} executed, {s['resumed']} resumed, "
@@ -336,8 +386,23 @@ def build_parser() -> argparse.ArgumentParser:
     scen(sp)
     sp.set_defaults(func=cmd_tune)
 
-    sp = sub.add_parser("sweep", help="parameter study (grid / Monte Carlo) of co-simulations on Dask")
-    sp.add_argument("study", metavar="STUDY", help="study TOML file")
+    sp = sub.add_parser("sweep", help="parameter study (grid / Monte Carlo) of co-simulations on Dask",
+                        description="A study from a TOML file, from the command line, or both: "
+                                    "softpcc sweep --scenario scenarios/e1_circle.toml "
+                                    "--grid regulator.delay=0.08,0.12,0.16 "
+                                    "--sample plant_scale.mass=normal:1:0.1 --samples 8 --out DIR")
+    sp.add_argument("study", metavar="STUDY", nargs="?", default=None,
+                    help="study TOML file (optional with --scenario)")
+    sp.add_argument("--scenario", metavar="FILE", default=None, help="closed-loop scenario to vary")
+    sp.add_argument("--grid", metavar="KEY=V1,V2,...", action="append", default=[],
+                    help="grid values of a parameter (repeatable; full factorial)")
+    sp.add_argument("--sample", metavar="KEY=DIST:A:B", action="append", default=[],
+                    help="Monte-Carlo parameter: uniform:LOW:HIGH, normal:MEAN:STD, "
+                         "lognormal:MEDIAN:SIGMA or choice:V1,V2,... (repeatable)")
+    sp.add_argument("--samples", type=int, default=None, help="Monte-Carlo samples per grid point")
+    sp.add_argument("--seed", type=int, default=None, help="Monte-Carlo seed")
+    sp.add_argument("--set", metavar="KEY=VALUE", action="append", default=[],
+                    help="override applied to every run, e.g. duration=3 (repeatable)")
     sp.add_argument("--out", metavar="DIR", required=True, help="output directory (resumed if present)")
     sp.add_argument("--scheduler", metavar="ADDRESS", default=None,
                     help="existing Dask scheduler, e.g. tcp://host:8786, or 'serial' "

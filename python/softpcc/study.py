@@ -150,6 +150,61 @@ def load_study(path) -> Study:
     return study_from_dict(data, p.resolve().parent, p)
 
 
+def study_from_options(study_file=None, scenario=None, grid: dict | None = None,
+                       sample: dict | None = None, samples: int | None = None,
+                       seed: int | None = None, base: dict | None = None,
+                       name: str | None = None) -> Study:
+    """A study declared in code or on the command line, optionally on top of a study file.
+
+    Parameters
+    ----------
+    study_file : path, optional
+        A study TOML file to start from (its ``scenario``, ``[base]``,
+        ``[grid]`` and ``[monte_carlo]``); the other options add to or
+        replace its entries.
+    scenario : path, optional
+        The closed-loop scenario (required without ``study_file``).
+    grid : dict, optional
+        ``{"regulator.delay": [0.08, 0.12]}``: grid values per parameter.
+    sample : dict, optional
+        ``{"plant_scale.mass": {"dist": "normal", "mean": 1.0, "std": 0.1}}``.
+    samples, seed : int, optional
+        Monte-Carlo samples per grid point and the generator's seed.
+    base : dict, optional
+        Overrides applied to every run (``{"duration": 3.0}``).
+    """
+    data: dict = {}
+    base_dir = Path.cwd()
+    path = None
+    if study_file is not None:
+        path = Path(study_file)
+        try:
+            data = tomllib.loads(path.read_text(encoding="utf-8"))
+        except OSError as e:
+            raise SoftPCCError(f"{path}: cannot read study: {e.strerror or e}") from None
+        except tomllib.TOMLDecodeError as e:
+            raise SoftPCCError(f"{path}: invalid TOML: {e}") from None
+        base_dir = path.resolve().parent
+    if scenario is not None:
+        data["scenario"] = str(Path(scenario).resolve())
+    if name is not None:
+        data["name"] = name
+    data["base"] = {**data.get("base", {}), **(base or {})}
+    data["grid"] = {**data.get("grid", {}), **(grid or {})}
+    mc = dict(data.get("monte_carlo", {}))
+    mc["parameters"] = {**mc.get("parameters", {}), **(sample or {})}
+    if samples is not None:
+        if samples < 1:
+            raise SoftPCCError(f"samples = {samples}: must be >= 1")
+        mc["samples"] = samples
+    if seed is not None:
+        mc["seed"] = seed
+    data["monte_carlo"] = mc
+    if "scenario" not in data:
+        raise SoftPCCError("a study needs a scenario: give a study file or --scenario FILE")
+    return study_from_dict(data, base_dir, path)
+
+
 def run_key(scenario_text: str, base: dict, params: dict) -> str:
     """Hash of a run: scenario file content, base overrides and the run's parameters."""
     blob = json.dumps({"scenario": hashlib.sha256(scenario_text.encode()).hexdigest(),
