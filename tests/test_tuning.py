@@ -174,3 +174,33 @@ def test_performance_design_beats_scenario_gains_on_mismatched_s3(tmp_path):
     paper = tu.analyse(ops, tu.loop_model_of(cfg), np.full(8, 80.0), np.full(8, 3.0), spec)
     assert not paper["worst"]["stable"]
     assert "diverged" in (run_scenario(sc).summary["failed"] or "")
+
+
+def test_refinement_picks_the_best_robust_candidate_and_its_figures_reproduce():
+    """refine_in_cosim on 1 s of E1 (paper controller): the chosen step minimises the cost
+    over the robust candidates, and re-running the chosen gains reproduces its errors."""
+    import dataclasses
+
+    from softpcc import tuning as tu
+    from softpcc.cosim import loop_config, run_scenario
+    from softpcc.scenario import load_scenario
+
+    sc = load_scenario(E1_PAPER, overrides={"duration": 1.0})
+    cfg = loop_config(sc)
+    lm = tu.loop_model_of(cfg)
+    ops = tu.scenario_operating_points(sc, 3, cfg)
+    robot = sc.robot()
+    cases = [("nominal", 1.0, {}), ("+20%", 1.0, tu.mismatch_parameters(robot, 0.2))]
+    given = (np.zeros(3), np.full(3, 0.16))
+    designed = (np.array([2000.0, 60.0, 60.0]), np.array([20.0, 300.0, 300.0]))
+    ref = tu.refine_in_cosim(sc, cfg, given, designed, cases, [ops], lm, tu.Spec())
+    costs = ref["cost_m"]
+    assert costs[-1] is not None  # the design itself is always tried
+    i = ref["steps"].index(ref["chosen"])
+    assert costs[i] == min(c for c in costs if c is not None)
+    s = ref["chosen"]
+    assert np.allclose(ref["kp"], given[0] + s * (designed[0] - given[0]))
+    for label, _w, pars in cases:
+        c = dataclasses.replace(cfg, controller=dataclasses.replace(
+            cfg.controller, kp=np.array(ref["kp"]), kv=np.array(ref["kv"])), plant_parameters=pars)
+        assert run_scenario(sc, cfg=c).summary["rms_error_m"] == ref["rms_m"][i][label]

@@ -119,7 +119,9 @@ top level
     plant error of the robustness cases, in [0, 0.9]) [0.2], ``points``
     (operating points, int >= 1) [7], ``pade_order`` (int in [1, 10]) [3],
     ``design_duration`` / ``cosim_duration`` (s > 0) [the scenario's
-    duration], ``cosim`` (bool: prove the gains in co-simulation) [true].
+    duration], ``cosim`` (bool: prove the gains in co-simulation) [true],
+    ``refine`` (bool: pick how far to go towards the design by co-simulation,
+    :func:`softpcc.tuning.refine_in_cosim`) [true].
 """
 
 from __future__ import annotations
@@ -349,6 +351,7 @@ class TuningSpec:
     design_duration: float | None = None
     cosim_duration: float | None = None
     cosim: bool = True
+    refine: bool = True
 
 
 @dataclass(frozen=True)
@@ -938,7 +941,8 @@ def _parse_tuning(file: str, data: Any) -> TuningSpec:
         pade_order=s.number("pade_order", d.pade_order, integer=True, ge=1, le=10),
         design_duration=s.number("design_duration", None, gt=0.0, unit="s"),
         cosim_duration=s.number("cosim_duration", None, gt=0.0, unit="s"),
-        cosim=s.boolean("cosim", d.cosim))
+        cosim=s.boolean("cosim", d.cosim),
+        refine=s.boolean("refine", d.refine))
 
 
 def _parse_outputs(file: str, data: Any) -> OutputsSpec:

@@ -1091,15 +1091,15 @@ def _figures(ops, lm, gains: dict, out: Path) -> list:
 
 def _table(rows: dict) -> str:
     keys = ["stable", "zeta_min", "pm_deg", "gm_db", "pm_state_deg", "disk_alpha", "disk_pm_deg",
-            "bandwidth", "peak_S", "rms_error_m", "rms_mismatch_m"]
-    head = f"{'metric':<16}" + "".join(f"{k:>16}" for k in rows)
+            "bandwidth", "peak_S", "rms_error_m", "rms_mismatch_m", "rms_mismatch_minus_m"]
+    head = f"{'metric':<22}" + "".join(f"{k:>16}" for k in rows)
     lines = [head, "-" * len(head)]
     for key in keys:
         cells = []
         for r in rows.values():
             v = r.get(key, "")
             cells.append(f"{v:>16.4g}" if isinstance(v, float) else f"{str(v):>16}")
-        lines.append(f"{key:<16}" + "".join(cells))
+        lines.append(f"{key:<22}" + "".join(cells))
     return "\n".join(lines)
 
 
@@ -1116,6 +1116,57 @@ def _cosim_summary(sc, cfg, kp, kv, plant_parameters=None) -> dict:
     return {k: s[k] for k in ("rms_error_m", "max_error_m", "failed", "saturated_fraction")}
 
 
+REFINE_STEPS = (0.0, 0.25, 0.5, 0.75, 1.0)
+"""Fractions of the way from the scenario's gains to the designed ones tried by :func:`refine_in_cosim`."""
+
+
+def refine_in_cosim(sc, cfg, given, designed, cases, ops_list, lm: LoopModel, spec: Spec,
+                    steps=REFINE_STEPS) -> dict:
+    """Pick, by co-simulation, how far to go from the given gains towards the designed ones.
+
+    The linear design predicts the tracking error; the FMUs in closed loop
+    measure it.  Candidates ``g(s) = g_given + s (g_designed - g_given)``
+    for ``s`` in ``steps`` are kept when the loop is stable with a disk
+    margin of at least ``min(spec.disk_alpha_min, alpha(s = 1))`` on every
+    plant of ``ops_list`` (model and mismatched); each is co-simulated on
+    every plant of ``cases`` (``(label, weight, plant_parameters)``), and the
+    one with the smallest weighted RMS of the RMS tip errors wins (a failed
+    run counts as infinite).
+
+    Returns
+    -------
+    dict
+        ``steps``, ``cost_m`` (None where a candidate was not robust
+        enough), ``rms_m`` (per case), ``chosen`` (the winning ``s``) and
+        its ``kp``, ``kv``.
+    """
+    (kp0, kv0), (kp1, kv1) = [(np.asarray(a, float), np.asarray(b, float)) for a, b in (given, designed)]
+
+    def alpha(kp, kv):
+        worst = [analyse(o, lm, kp, kv, spec)["worst"] for o in ops_list]
+        return min(w["disk_alpha"] if w["stable"] else -math.inf for w in worst)
+
+    floor = min(spec.disk_alpha_min, alpha(kp1, kv1))
+    costs, rms = [], []
+    for s_ in steps:
+        kp, kv = kp0 + s_ * (kp1 - kp0), kv0 + s_ * (kv1 - kv0)
+        if s_ != 1.0 and not alpha(kp, kv) >= floor:
+            costs.append(None)
+            rms.append(None)
+            continue
+        per = {}
+        for label, _w, pars in cases:
+            r = _cosim_summary(sc, cfg, kp, kv, pars)
+            per[label] = math.inf if r["failed"] else r["rms_error_m"]
+        wsum = sum(w for _, w, _ in cases)
+        costs.append(math.sqrt(sum(w * per[lb] ** 2 for lb, w, _ in cases) / wsum))
+        rms.append(per)
+    best = min((c, -s_) for c, s_ in zip(costs, steps) if c is not None)
+    s_best = -best[1]
+    return {"steps": list(steps), "cost_m": costs, "rms_m": rms, "chosen": s_best,
+            "kp": (kp0 + s_best * (kp1 - kp0)).tolist(), "kv": (kv0 + s_best * (kv1 - kv0)).tolist()}
+
+
 def _margins(worst: dict) -> dict:
     return {k: worst[k] for k in ("disk_alpha", "disk_gm_db", "disk_pm_deg", "gm_db", "pm_deg",
                                   "gm_state_db", "pm_state_deg", "zeta_min", "bandwidth", "stable")}
@@ -1126,7 +1177,7 @@ def tune_scenario(scenario, out_dir, spec: Spec | None = None, method: str | Non
                   estimator_delay: float | None = None, cosim: bool | None = None,
                   cosim_duration: float | None = None, quiet: bool = False,
                   mismatch: float | None = None, design_duration: float | None = None,
-                  maxiter: int = 40) -> TuneResult:
+                  maxiter: int = 40, refine: bool | None = None) -> TuneResult:
     """Design gains for a closed-loop scenario and prove them in co-simulation.
 
     Every option left as None comes from the scenario's ``[tuning]`` section
@@ -1139,11 +1190,18 @@ def tune_scenario(scenario, out_dir, spec: Spec | None = None, method: str | Non
     design's error model is calibrated on ``design_duration`` seconds of the
     scenario (default ``cosim_duration``, else the whole scenario).
 
+    With ``refine`` the design is then checked in co-simulation
+    (:func:`refine_in_cosim`): of the gains on the line from the scenario's
+    to the designed ones that keep the loop's robustness, the one with the
+    smallest co-simulated error over the design plants is returned -- the
+    scenario's own gains if nothing on that line does better.
+
     Writes into ``out_dir``: ``gains.json`` (paper vs tuned gains, the
     specification table, worst-case margins on the nominal and the
     mismatched plant, damping, bandwidth, and the co-simulated RMS tracking
-    errors on the nominal plant and on the plant with mass, a1, a4 of every
-    segment scaled by ``1 + mismatch`` when ``cosim``), ``bode.png``,
+    errors on the nominal plant and on the plants with mass, a1, a4 of every
+    segment scaled by ``1 + mismatch`` ("mismatched") and ``1 - mismatch``
+    ("mismatched_minus") when ``cosim``), ``bode.png``,
     ``step.png`` and ``tuned.toml`` (the scenario with the tuned gains).
     "paper" gains are the scenario's ``[controller]`` gains.
     """
@@ -1164,6 +1222,7 @@ def tune_scenario(scenario, out_dir, spec: Spec | None = None, method: str | Non
     cosim_duration = ts.cosim_duration if cosim_duration is None else cosim_duration
     design_duration = ts.design_duration if design_duration is None else design_duration
     mismatch = ts.mismatch if mismatch is None else mismatch
+    refine = ts.refine if refine is None else refine
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     cfg = loop_config(sc)
@@ -1173,22 +1232,38 @@ def tune_scenario(scenario, out_dir, spec: Spec | None = None, method: str | Non
     kp0, kv0 = np.array(cfg.controller.kp, float), np.array(cfg.controller.kv, float)
     mis = mismatch_parameters(robot, mismatch) if mismatch else {}
     paper = analyse(ops, lm, kp0, kv0, spec)
+    dd = design_duration or cosim_duration
+    sc_d = sc.with_overrides({"duration": dd}) if dd else sc
+    cfg_d = loop_config(sc_d)
+    cases = [("nominal", 1.0, {})]
+    if mismatch:
+        cases += [(f"+{100 * mismatch:g}%", 1.0, mis),
+                  (f"-{100 * mismatch:g}%", 1.0, mismatch_parameters(robot, -mismatch))]
+    em = None
     if method == "performance":
-        dd = design_duration or cosim_duration
-        sc_d = sc.with_overrides({"duration": dd}) if dd else sc
-        cfg_d = loop_config(sc_d)
-        cases = [("nominal", 1.0, {})]
-        if mismatch:
-            cases += [(f"+{100 * mismatch:g}%", 1.0, mis),
-                      (f"-{100 * mismatch:g}%", 1.0, mismatch_parameters(robot, -mismatch))]
         em = error_model(sc_d, cfg_d, ops, lm, cases=cases)
         des = design_performance(em, spec, robot=robot, maxiter=maxiter)
     else:
         des = design(ops, lm, spec, method)
-    tuned = des.analysis
     ops_mis = _mixed_points(ops, operating_points(robot, [op.q0 for op in ops],
                                                   p=_param_vector(robot, mis),
                                                   times=[op.t for op in ops])) if mis else None
+    refinement = None
+    if refine:
+        refinement = refine_in_cosim(sc_d, cfg_d, (kp0, kv0), (des.kp, des.kv), cases,
+                                     [ops] + ([ops_mis] if ops_mis is not None else []), lm, spec)
+        if refinement["chosen"] != 1.0:
+            import dataclasses
+
+            an = analyse(ops, lm, refinement["kp"], refinement["kv"], spec)
+            for key in ("zeta_plant", "zeta_required"):
+                if key in des.analysis:
+                    an[key] = des.analysis[key]
+            if em is not None:
+                an["predicted_rms_m"] = predict_errors(em, refinement["kp"], refinement["kv"])
+            des = dataclasses.replace(des, kp=np.asarray(refinement["kp"], float),
+                                      kv=np.asarray(refinement["kv"], float), analysis=an)
+    tuned = des.analysis
     margins = {"paper": {"nominal": _margins(paper["worst"])},
                "tuned": {"nominal": _margins(tuned["worst"])}}
     if ops_mis is not None:
@@ -1208,6 +1283,8 @@ def tune_scenario(scenario, out_dir, spec: Spec | None = None, method: str | Non
                   "per_point": [{k: v for k, v in p.items() if k != "poles"} for p in tuned["points"]]},
         "margins": margins,
     }
+    if refinement is not None:
+        result["refinement"] = {k: v for k, v in refinement.items() if k not in ("kp", "kv")}
     if method == "performance":
         for key in ("zeta_plant", "zeta_required", "meets_design_spec", "search_optimum"):
             result["tuned"][key] = tuned.get(key)
@@ -1223,6 +1300,7 @@ def tune_scenario(scenario, out_dir, spec: Spec | None = None, method: str | Non
         plants = {"nominal": {}}
         if mis:
             plants["mismatched"] = mis
+            plants["mismatched_minus"] = mismatch_parameters(robot, -mismatch)
         cs = {"duration_s": sc_c.duration}
         for label, (kp, kv) in (("paper", (kp0, kv0)), ("tuned", (des.kp, des.kv))):
             cs[label] = {pl: _cosim_summary(sc_c, cfg_c, kp, kv, pp) for pl, pp in plants.items()}
@@ -1233,6 +1311,7 @@ def tune_scenario(scenario, out_dir, spec: Spec | None = None, method: str | Non
             rows[label]["rms_error_m"] = cs[label]["nominal"]["rms_error_m"]
             if mis:
                 rows[label]["rms_mismatch_m"] = cs[label]["mismatched"]["rms_error_m"]
+                rows[label]["rms_mismatch_minus_m"] = cs[label]["mismatched_minus"]["rms_error_m"]
     table = _table(rows)
     result["table"] = table.splitlines()
     files += _figures(ops, lm, {"paper": (kp0, kv0), "tuned": (des.kp, des.kv)}, out)
