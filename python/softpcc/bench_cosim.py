@@ -21,8 +21,14 @@ CASES = (
     ("E3", "e3_spiral_hanging_closed_loop.toml", 30.0, 50.0),
     ("E4", "e4_saddle_hanging_closed_loop.toml", 31.41592653589793, 50.0),
     ("S3", "s3_circle_4seg_tip30_closed_loop.toml", 20.0, 30.0),
+    ("E1-online", "e1_circle.toml", 60.0, None),
+    ("S3-online", "s3_circle_4seg_tip30_closed_loop.toml", 20.0, None),
 )
-"""(case, scenario file, simulated seconds, target real-time factor)."""
+"""(case, scenario file, simulated seconds, target real-time factor or None).
+
+The ``-online`` cases run the IK and the feedforward inside the loop
+(``[ik] online = true``, :mod:`softpcc.online`): same results, bit for bit.
+"""
 
 
 def run(cases=None, repeats: int = 2) -> dict:
@@ -43,7 +49,10 @@ def run(cases=None, repeats: int = 2) -> dict:
     for name, file, duration, target in CASES:
         if cases and name not in cases:
             continue
-        sc = load_scenario(root / file, overrides={"duration": duration})
+        over = {"duration": duration}
+        if name.endswith("-online"):
+            over["ik.online"] = True
+        sc = load_scenario(root / file, overrides=over)
         cfg = cosim.loop_config(sc)
         cosim.run_scenario(sc, None, cfg=dataclasses.replace(cfg, duration=1.0))  # build + warm up
         best = None

@@ -74,7 +74,8 @@ def ik_to_q(robot: Robot, X: np.ndarray) -> np.ndarray:
 def _smoothstep(s):
     """Quintic blend 0 -> 1 with zero first and second derivatives at both ends."""
     s = np.clip(s, 0.0, 1.0)
-    return s**3 * (10.0 - 15.0 * s + 6.0 * s * s)
+    # products, not a power: the same bits for any array length (no SIMD pow)
+    return s * s * s * (10.0 - 15.0 * s + 6.0 * s * s)
 
 
 def build_reference(robot: Robot, targets_at, h: float, n_steps: int, ik_options,
@@ -308,6 +309,9 @@ def simulate(robot: Robot, reference: Reference, cfg: LoopConfig, fmus: dict,
     pnames = [v.name for v in dyn_mod.param_vars(robot)]
     snames = dyn_mod.state_names(robot)
     plant_pars = dict(zip(pnames, p_model))
+    online = getattr(reference, "fill", None)  # softpcc.online.OnlineReference
+    if online is not None:
+        online(0)  # the points the first step needs (the start state among them)
     plant_pars.update(zip(snames[:n], reference.q[0]))  # start where the reference starts
     plant_pars.update(cfg.plant_parameters)
     unames = dyn_mod.input_names(robot)
@@ -362,8 +366,9 @@ def simulate(robot: Robot, reference: Reference, cfg: LoopConfig, fmus: dict,
                               + [f"visible[{i}]" for i in range(1, N + 1)], out=frame[at["cam"]])
         o_q, o_tip, o_R, o_w, o_end = 0, 2 * n, 2 * n + 3, 2 * n + 12, 2 * n + 15
 
-        u_ff = feedforward_pressures(robot, dyn, cfg.controller, reference.q, reference.qd,
-                                     reference.qdd, h, p_model)
+        if online is None:
+            u_ff = feedforward_pressures(robot, dyn, cfg.controller, reference.q, reference.qd,
+                                         reference.qdd, h, p_model)
         if cfg.estimator not in ("kalman", "direct", "true"):
             raise SoftPCCError(f"estimator {cfg.estimator!r} unknown; allowed: kalman, direct, true")
         # "direct": the sensors' reconstruction as it comes (unbounded process noise)
@@ -422,8 +427,6 @@ def simulate(robot: Robot, reference: Reference, cfg: LoopConfig, fmus: dict,
 
         # recorder: the frame of every step, split into columns after the loop
         rec = np.full((K, frame.size), np.nan)
-        ref_q = reference.q
-        ref_qd = reference.qd if cfg.controller.use_reference_rates else np.zeros_like(ref_q)
         bar = _Progress(K - 1, progress)
         failed = None
         k_done = 0
@@ -443,12 +446,15 @@ def simulate(robot: Robot, reference: Reference, cfg: LoopConfig, fmus: dict,
         in_new_cam, in_new_imu, in_dt = S["new_cam"], S["new_imu"], S["dt"]
         in_q_true, in_qd_true = S["q_true"], S["qd_true"]
         in_ref = S["ref"]
-        ref_rows = np.hstack([ref_q, ref_qd, u_ff])
+        if online is None:
+            ref_q = reference.q
+            ref_qd = reference.qd if cfg.controller.use_reference_rates else np.zeros_like(ref_q)
+            ref_rows = np.hstack([ref_q, ref_qd, u_ff])
         use_true = cfg.estimator == "true"
         clock = time.perf_counter
         # wall time per part of the period: FMU get, loop-step inputs, loop step,
         # record, FMU set + doStep (Python floats: cheaper than numpy in the loop)
-        t_get = t_in = t_law = t_rec = t_fmu = 0.0
+        t_get = t_in = t_law = t_rec = t_fmu = t_ref = 0.0
         t_setup = clock() - wall0
         t_imu = t_cam = 0.0  # where the multi-rate sensor FMUs stand
         read_imu = read_cam = True
@@ -477,7 +483,16 @@ def simulate(robot: Robot, reference: Reference, cfg: LoopConfig, fmus: dict,
             if use_true:
                 in_q_true[:] = y[sl_q]
                 in_qd_true[:] = y[sl_qd]
-            in_ref[:] = ref_rows[k]
+            if online is None:
+                in_ref[:] = ref_rows[k]
+            else:  # the IK and feedforward of the points this step needs, now
+                c_r = clock()
+                try:
+                    in_ref[:] = online(k)
+                except SoftPCCError as exc:
+                    failed = str(exc)
+                    break
+                t_ref += clock() - c_r
             c2 = clock()
             step_fn.run()
             in_x[:] = x_next
@@ -532,6 +547,8 @@ def simulate(robot: Robot, reference: Reference, cfg: LoopConfig, fmus: dict,
             inst.free()
     wall = time.perf_counter() - wall0
     kd = k_done
+    if hasattr(reference, "finish"):
+        reference.finish(kd)
     y = rec[:kd, at["y"]]
     signals = {
         "x_d": reference.p[:kd, 0], "y_d": reference.p[:kd, 1], "z_d": reference.p[:kd, 2],
@@ -552,7 +569,7 @@ def simulate(robot: Robot, reference: Reference, cfg: LoopConfig, fmus: dict,
     summary = _summary(tt, signals["err"], cfg, wall, fmu_info, failed, signals, robot)
     loop = wall - t_setup
     summary["time_split_s"] = {
-        "setup": t_setup, "fmu_get": t_get, "loop_inputs": t_in,
+        "setup": t_setup, "fmu_get": t_get, "loop_inputs": t_in - t_ref, "reference_online": t_ref,
         "estimator_and_controller": t_law, "recording": t_rec, "fmu_set_and_step": t_fmu,
         "master_overhead": max(loop - (t_get + t_in + t_law + t_rec + t_fmu), 0.0)}
     if divergent(summary, robot):
@@ -717,6 +734,26 @@ def scenario_reference(sc, cfg: LoopConfig | None = None) -> Reference:
                            hold=sc.regulator.delay)
 
 
+def scenario_online_reference(sc, cfg: LoopConfig | None = None):
+    """The reference of :func:`scenario_reference`, computed during the run instead.
+
+    Returns a :class:`softpcc.online.OnlineReference` (``[ik] online = true``):
+    same grid, start, hold and lead-in, same numbers; the IK and the
+    feedforward of each point are computed when the loop needs them.
+    """
+    from .ik import IKOptions
+    from .online import OnlineReference
+
+    cfg = cfg or loop_config(sc)
+    h = cfg.step
+    K = int(round(cfg.duration / h)) + 1 + int(np.ceil(cfg.controller.preview / h)) + 2
+    robot = sc.robot()
+    return OnlineReference(robot, dyn_mod.dynamics(robot), cfg.controller, sc.targets_at, h, K,
+                           IKOptions(**sc.ik_kwargs()), rates=cfg.controller.use_reference_rates,
+                           q0=sc.simulation.q0 or None, lead_in=sc.simulation.lead_in,
+                           hold=sc.regulator.delay)
+
+
 def run_scenario(scenario, out_dir=None, progress: bool = False, quiet: bool = True,
                  fmus: dict | None = None, cfg: LoopConfig | None = None) -> CosimResult:
     """Run a closed-loop scenario, and write its results if ``out_dir`` is given.
@@ -747,18 +784,28 @@ def run_scenario(scenario, out_dir=None, progress: bool = False, quiet: bool = T
     cfg = cfg or loop_config(sc)
     fm = fmus or fmus_for(robot, fmi_version=cfg.fmi_version)
     t_ik = time.perf_counter()
-    ref = scenario_reference(sc, cfg)
+    if sc.ik.online:
+        try:
+            ref = scenario_online_reference(sc, cfg)
+        except ValueError as exc:
+            raise SoftPCCError(f"{sc.path}: [ik]: {exc}") from None
+    else:
+        ref = scenario_reference(sc, cfg)
     t_ik = time.perf_counter() - t_ik
-    bad = ref.ik.unreachable
-    if len(bad):
-        raise SoftPCCError(
-            f"{sc.path}: [trajectory]: {len(bad)} of {len(ref.t)} points are out of the robot's "
-            f"reach (first at t = {ref.t[bad[0]]:.4g} s, IK residual up to "
-            f"{float(ref.ik.err.max()):.3g} m)")
+    if not sc.ik.online:
+        bad = ref.ik.unreachable
+        if len(bad):
+            raise SoftPCCError(
+                f"{sc.path}: [trajectory]: {len(bad)} of {len(ref.t)} points are out of the "
+                f"robot's reach (first at t = {ref.t[bad[0]]:.4g} s, IK residual up to "
+                f"{float(ref.ik.err.max()):.3g} m)")
     res = simulate(robot, ref, cfg, fm, progress=progress)
+    # online: the IK ran inside the loop (its time is the split's "reference_online")
+    res.summary["ik_online"] = bool(sc.ik.online)
     res.summary["ik_time_s"] = t_ik
-    res.summary["ik_unreachable_points"] = int(len(ref.ik.unreachable))
-    res.summary["ik_solver"] = ref.ik.solver
+    res.summary["ik_unreachable_points"] = int(len(ref.unreachable if sc.ik.online
+                                                   else ref.ik.unreachable))
+    res.summary["ik_solver"] = ref.solver if sc.ik.online else ref.ik.solver
     res.summary["scenario"] = sc.name
     if out_dir is not None:
         write_outputs(res, Path(out_dir), robot, figures=sc.outputs.figures)

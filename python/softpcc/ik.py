@@ -524,7 +524,7 @@ class FastSolver:
             step = _point_function(it, self.n, iters, "ik_step", itp)
             first = _point_function(it, self.n, iters0, "ik_first", itp)
             traj = step.mapaccum("ik_chunk", chunk)
-            src = generate_c([first, traj], name, {"with_header": False})[name + ".c"]
+            src = generate_c([first, step, traj], name, {"with_header": False})[name + ".c"]
             c_file = cache_dir() / (name + ".c")
             c_file.write_text(src)
             build_shared_library(c_file, so)
@@ -533,6 +533,18 @@ class FastSolver:
         self.traj = ca.external("ik_chunk", str(so))
         self.build_time_s = time.perf_counter() - t0
         self.solver_name = "softpcc-gn (generated C)"
+
+    def point_calls(self):
+        """``(first, step)`` as :class:`~softpcc.native.NativeFunction` s of this library.
+
+        One warm-started point per call, with the iterations of ``ik_first``
+        (``max_iter``) or of one trajectory point (``iter_per_point``): the
+        same compiled code as :func:`solve_trajectory`'s, for the IK computed
+        during a closed-loop run (:mod:`softpcc.online`).
+        """
+        from .native import NativeFunction
+
+        return NativeFunction.load(self.library, "ik_first"), NativeFunction.load(self.library, "ik_step")
 
 
 @lru_cache(maxsize=32)

@@ -293,10 +293,24 @@ class Kinematics:
         return self.robot.n_ik * self.robot.n_segments
 
     def tip(self, X) -> np.ndarray:
-        """Tip positions for configurations ``X`` (P, n) -> (P, 3) [m]."""
+        """Tip positions for configurations ``X`` (P, n) -> (P, 3) [m].
+
+        Many configurations are evaluated by compiled code, ``_TIP_CHUNK`` at
+        a time (the trajectory IK checks every point of a run with this).
+        """
         X = np.atleast_2d(np.asarray(X, float))
-        out = self.fk.map(X.shape[0])(X.T)[0]
-        return np.asarray(out).T
+        P = X.shape[0]
+        if P < _TIP_CHUNK:
+            return np.asarray(self.fk.map(P)(X.T)[0]).T
+        f = _native_tip(self)
+        out = np.empty((P, 3))
+        for a in range(0, P, _TIP_CHUNK):
+            m = min(_TIP_CHUNK, P - a)
+            blk = X[a:a + m]
+            if m < _TIP_CHUNK:  # the last chunk padded with its last row
+                blk = np.concatenate([blk, np.repeat(blk[-1:], _TIP_CHUNK - m, axis=0)])
+            out[a:a + m] = f(blk.T)[0].reshape(_TIP_CHUNK, 3)[:m]
+        return out
 
     def pose(self, x) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Tip position (3,), tip rotation (3, 3) and segment ends (N, 3) of one configuration."""
@@ -310,6 +324,18 @@ class Kinematics:
     def tip_jacobian(self, x) -> np.ndarray:
         """Tip Jacobian dp/dx (3, n) at one configuration."""
         return np.asarray(self.jac(np.asarray(x, float))[1])
+
+
+_TIP_CHUNK = 256
+
+
+@lru_cache(maxsize=64)
+def _native_tip(k: Kinematics):
+    from .native import NativeFunction
+
+    x = ca.SX.sym("x", k.n)
+    tip = ca.Function("tip_" + k.model, [x], [k.fk(x)[0]])
+    return NativeFunction(tip.map(_TIP_CHUNK))
 
 
 @lru_cache(maxsize=64)

@@ -115,14 +115,30 @@ class NativeFunction:
     """
 
     def __init__(self, fun: ca.Function, flags: tuple[str, ...] = ("-O2",)):
-        self.name = "spcc_" + fun.name()
+        name = "spcc_" + fun.name()
         key = (id(fun), flags)
         hit = _LIBRARIES.get(key)
         if hit is None or hit[0] is not fun:
-            f = densified(fun, self.name)
-            hit = (fun, f, _compile(f, self.name, flags))
+            f = densified(fun, name)
+            hit = (fun, f, _compile(f, name, flags))
             _LIBRARIES[key] = hit  # keeps ``fun`` alive, so its id stays unique
         _, f, so = hit
+        self._bind(f, so, name)
+
+    @classmethod
+    def load(cls, library: Path, name: str) -> "NativeFunction":
+        """A function of an already built CasADi library (dense inputs and outputs)."""
+        f = ca.external(name, str(library))
+        dense = all(f.nnz_in(i) == f.numel_in(i) for i in range(f.n_in())) and \
+            all(f.nnz_out(i) == f.numel_out(i) for i in range(f.n_out()))
+        if not dense:
+            raise SoftPCCError(f"{library}: {name} has sparse inputs or outputs")
+        self = cls.__new__(cls)
+        self._bind(f, Path(library), name)
+        return self
+
+    def _bind(self, f: ca.Function, so: Path, name: str) -> None:
+        self.name = name
         self.function = f
         self.library = so
         lib = ctypes.CDLL(str(so))

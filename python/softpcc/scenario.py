@@ -80,7 +80,9 @@ top level
     "lexicographic" | "equal" ["lexicographic"], ``weight`` (> 0, m/rad:
     the tip error's weight at equal priority) [solver default],
     ``model`` = "polygon" | "arc" ["polygon"], ``online`` (bool) [false:
-    the IK of the whole path is computed before the run].
+    the IK of the whole path is computed before the run; true: during the
+    run, point by point, just ahead of the loop (:mod:`softpcc.online`; the
+    same results, bit for bit; the fast solver only)].
 ``[controller]``
     ``kp`` (1/s^2 >= 0) [0], ``kv`` (1/s >= 0) [0] — scalar or a list of nq,
     ``rate_hz`` (> 0) [250], ``feedforward`` (list of "K", "G", "M", "C",
