@@ -637,7 +637,7 @@ def implicit_midpoint(robot: Robot, n_newton: int = 3, quadrature: int = 5,
     Newton matrix's QR factorisation, the Newton update -- so generated code
     holds one copy of the residual, called once per iteration and once at
     the end, instead of ``n_newton + 1`` inlined copies: the same operations
-    (bit-identical results) in about a third of the machine code, which
+    (results equal to rounding) in about two thirds of the machine code, which
     matters when the plant shares the caches with the rest of a master loop.
 
     Parameters

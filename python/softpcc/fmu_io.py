@@ -226,7 +226,7 @@ class Instance:
     # --- bound calls for the master's hot loop -----------------------------
     # The bound callables call fresh function pointers that declare no
     # argument types, on arguments converted to ctypes objects once: ctypes
-    # then skips per-call conversion, about half the cost of a call
+    # then skips per-call conversion, about a third of the cost of a call
     # (BENCHMARKS.md).  The prototypes of the slow paths above stay as they are.
     def _bare(self, name: str):
         f = self.fmu.dll[name]  # __getitem__: a new pointer, not FMPy's typed one

@@ -158,7 +158,7 @@ class NativeFunction:
         self._arg = (dp * n_arg)(*[b.ctypes.data_as(dp) for b in self.inputs])
         self._res = (dp * n_res)(*[b.ctypes.data_as(dp) for b in self.outputs])
         # no declared argument types, arguments converted once: ctypes skips
-        # per-call conversion (about half the cost of a call)
+        # per-call conversion (about a third of the cost of a call)
         fn = lib[self.name]
         fn.restype = ctypes.c_int
         self._call = functools.partial(

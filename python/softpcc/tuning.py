@@ -1202,8 +1202,10 @@ def tune_scenario(scenario, out_dir, spec: Spec | None = None, method: str | Non
     errors on the nominal plant and on the plants with mass, a1, a4 of every
     segment scaled by ``1 + mismatch`` ("mismatched") and ``1 - mismatch``
     ("mismatched_minus") when ``cosim``), ``bode.png``,
-    ``step.png`` and ``tuned.toml`` (the scenario with the tuned gains).
-    "paper" gains are the scenario's ``[controller]`` gains.
+    ``step.png`` and ``tuned.toml`` (the scenario with the tuned gains);
+    with ``refine``, ``gains.json`` has the candidates' co-simulated errors
+    under ``"refinement"``.  "paper" gains are the scenario's ``[controller]``
+    gains.
     """
     from .cosim import loop_config
     from .scenario import load_scenario
