@@ -138,16 +138,19 @@ def study_from_dict(data: dict, base_dir: Path = Path("."), path: Path | None = 
                  path=path)
 
 
-def load_study(path) -> Study:
-    """Read a study TOML file."""
-    p = Path(path)
+def _read_study(p: Path) -> dict:
     try:
-        data = tomllib.loads(p.read_text(encoding="utf-8"))
+        return tomllib.loads(p.read_text(encoding="utf-8"))
     except OSError as e:
         raise SoftPCCError(f"{p}: cannot read study: {e.strerror or e}") from None
     except tomllib.TOMLDecodeError as e:
         raise SoftPCCError(f"{p}: invalid TOML: {e}") from None
-    return study_from_dict(data, p.resolve().parent, p)
+
+
+def load_study(path) -> Study:
+    """Read a study TOML file."""
+    p = Path(path)
+    return study_from_dict(_read_study(p), p.resolve().parent, p)
 
 
 def study_from_options(study_file=None, scenario=None, grid: dict | None = None,
@@ -178,12 +181,7 @@ def study_from_options(study_file=None, scenario=None, grid: dict | None = None,
     path = None
     if study_file is not None:
         path = Path(study_file)
-        try:
-            data = tomllib.loads(path.read_text(encoding="utf-8"))
-        except OSError as e:
-            raise SoftPCCError(f"{path}: cannot read study: {e.strerror or e}") from None
-        except tomllib.TOMLDecodeError as e:
-            raise SoftPCCError(f"{path}: invalid TOML: {e}") from None
+        data = _read_study(path)
         base_dir = path.resolve().parent
     if scenario is not None:
         data["scenario"] = str(Path(scenario).resolve())

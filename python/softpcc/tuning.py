@@ -65,6 +65,7 @@ import control as ct
 import numpy as np
 
 from .errors import SoftPCCError
+from .scenario import TuningSpec
 
 
 # ---------------------------------------------------------------------------
@@ -89,13 +90,14 @@ class Spec:
         damping to ``zeta_floor``, robustness being carried by the disk margin.
     """
 
-    zeta_min: float = 0.5
-    pm_min_deg: float = 45.0
-    gm_min_db: float = 6.0
-    bandwidth_max: float | None = None
-    zeta_design: float = 0.7
-    disk_alpha_min: float = 0.75
-    zeta_floor: float = 0.25
+    # the numbers live in one place: the scenario's [tuning] section defaults
+    zeta_min: float = TuningSpec.zeta_min
+    pm_min_deg: float = TuningSpec.pm_min_deg
+    gm_min_db: float = TuningSpec.gm_min_db
+    bandwidth_max: float | None = TuningSpec.bandwidth_max
+    zeta_design: float = TuningSpec.zeta_design
+    disk_alpha_min: float = TuningSpec.disk_alpha_min
+    zeta_floor: float = TuningSpec.zeta_floor
 
 
 @dataclass
