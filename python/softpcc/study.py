@@ -290,7 +290,7 @@ def _client(scheduler, workers: int):
     import dask
 
     # the workers' statistical profiler samples every thread's stack every
-    # 10 ms, which taxes a Python-heavy master loop (about 5 % per run here)
+    # 10 ms, which taxes a Python-heavy master loop
     with dask.config.set({"distributed.worker.profile.enabled": False}):
         cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
                                dashboard_address=None, env={"OMP_NUM_THREADS": "1",
