@@ -251,7 +251,15 @@ def run_one(task: dict) -> dict:
                 for nm in targets:
                     pp[nm] = pp.get(nm, nominal[nm]) * f
             cfg.plant_parameters = pp
-        res = run_scenario(sc, cfg=cfg)
+        # the driver's FMUs, if they are this run's (a run that changes the
+        # robot builds or finds its own): spares each worker building the
+        # symbolic plant model just to look its FMUs up in the cache
+        pre = task.get("fmus")
+        fm = None
+        if pre and pre["robot"] == repr(sc.robot()) and pre["fmi_version"] == cfg.fmi_version \
+                and all(Path(v).is_file() for v in pre["paths"].values()):
+            fm = {k: Path(v) for k, v in pre["paths"].items()}
+        res = run_scenario(sc, cfg=cfg, fmus=fm)
         row["metrics"] = {k: res.summary.get(k) for k in task["metrics"]}
         if res.summary.get("failed"):
             row["error"] = str(res.summary["failed"])
@@ -260,6 +268,11 @@ def run_one(task: dict) -> dict:
         row["traceback"] = traceback.format_exc(limit=6)
     row["run_wall_s"] = time.perf_counter() - t0
     return row
+
+
+def run_batch(tasks: list) -> list:
+    """Several study runs one after the other (one Dask task); never raises."""
+    return [run_one(t) for t in tasks]
 
 
 @dataclass
@@ -272,14 +285,20 @@ class StudyResult:
     error: str | None = None
 
 
-def _prepare_fmus(scenario: Path, base: dict) -> None:
-    """Build the FMUs once on the driver so local workers only load them from the cache."""
+def _prepare_fmus(scenario: Path, base: dict) -> dict:
+    """Build the FMUs once on the driver, for the local workers to load.
+
+    Returns the robot they are for (its repr), the FMI version and the paths.
+    """
     from .cosim import fmus_for, loop_config
     from .scenario import load_scenario
 
     over, _, _ = _split(base)
     sc = load_scenario(scenario, overrides=over)
-    fmus_for(sc.robot(), fmi_version=loop_config(sc).fmi_version)
+    v = loop_config(sc).fmi_version
+    paths = fmus_for(sc.robot(), fmi_version=v)
+    return {"robot": repr(sc.robot()), "fmi_version": v,
+            "paths": {k: str(p) for k, p in paths.items()}}
 
 
 def _client(scheduler, workers: int):
@@ -353,26 +372,38 @@ def run_study(study, out_dir, scheduler: str | None = None, workers: int = 2,
             for t in todo:
                 save(run_one(t))
         else:
-            if not scheduler:
-                try:
-                    _prepare_fmus(st.scenario, st.base)
-                except Exception:  # the runs will report it
-                    pass
+            import concurrent.futures
+
             from dask.distributed import as_completed
 
-            client, cluster = _client(scheduler, workers)
+            # the cluster starts (worker processes spawning and importing) while
+            # this process builds or finds the FMUs
+            with concurrent.futures.ThreadPoolExecutor(1) as ex:
+                starting = ex.submit(_client, scheduler, workers)
+                if not scheduler:
+                    try:
+                        pre = _prepare_fmus(st.scenario, st.base)
+                        todo = [{**t, "fmus": pre} for t in todo]
+                    except Exception:  # the runs will report it
+                        pass
+                client, cluster = starting.result()
             try:
                 n_workers = len(client.scheduler_info().get("workers", {})) or workers
-                futs = client.map(run_one, todo, pure=False)
+                # a few runs per task: fewer scheduler round trips on the driver,
+                # which shares the machine with the workers; about eight tasks
+                # per worker still balance the load
+                per = max(1, min(8, len(todo) // (8 * max(n_workers, 1))))
+                batches = [todo[i:i + per] for i in range(0, len(todo), per)]
+                futs = client.map(run_batch, batches, pure=False)
                 for fut in as_completed(futs):
                     try:
-                        row = fut.result()
+                        rows_ = fut.result()
                     except Exception as e:  # worker died: record, go on
-                        i = futs.index(fut)
-                        row = {"key": todo[i]["key"], "index": todo[i]["index"],
-                               "params": todo[i]["params"], "metrics": {},
-                               "error": f"{type(e).__name__}: {e}"}
-                    save(row)
+                        rows_ = [{"key": t["key"], "index": t["index"], "params": t["params"],
+                                  "metrics": {}, "error": f"{type(e).__name__}: {e}"}
+                                 for t in batches[futs.index(fut)]]
+                    for row in rows_:
+                        save(row)
             finally:
                 client.close()
                 if cluster is not None:
