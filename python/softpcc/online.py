@@ -58,8 +58,9 @@ class OnlineReference:
         Reference rates and accelerations by central differences (else zero).
     q0, lead_in, hold
         As :func:`softpcc.cosim.build_reference`.
-    p : array, optional
-        Model parameters of the feedforward (default the robot's).
+    params : array, optional
+        Model parameters of the feedforward (default the robot's); not to be
+        confused with the attribute ``p``, the desired tip positions.
     block : int
         Steps whose rows are made at once (the differences are evaluated on
         whole slices; the IK still runs point by point): 25 = 0.1 s at 250 Hz.
@@ -73,7 +74,7 @@ class OnlineReference:
 
     def __init__(self, robot: Robot, dyn, controller: ControllerConfig, targets_at, h: float,
                  n_steps: int, ik_options, rates: bool = True, q0=None, lead_in: float = 0.0,
-                 hold: float = 0.0, p=None, block: int = 25):
+                 hold: float = 0.0, params=None, block: int = 25):
         from .ik import _check_task, _task_params, _x0, fast_solver, robot_params
 
         if ik_options.solver != "fast":
@@ -117,7 +118,7 @@ class OnlineReference:
         for f in (self._first, self._step):
             f.inputs[2][:] = par
         self._ff = NativeFunction(feedforward_function(robot, dyn, tuple(controller.terms)))
-        self._ff.inputs[3][:] = dyn.p0 if p is None else np.asarray(p, float)
+        self._ff.inputs[3][:] = dyn.p0 if params is None else np.asarray(params, float)
         if not controller.use_reference_rates:
             self._ff.inputs[1][:] = 0.0
             self._ff.inputs[2][:] = 0.0
