@@ -9,20 +9,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from softpcc import cli, results
+from softpcc import cli
+from softpcc.outputs import results
 from softpcc.errors import ScenarioError, SoftPCCError
+from helpers import MINIMAL_SCENARIO, ROOT
 
-ROOT = Path(__file__).resolve().parents[1]
 
-GOOD = """
-[trajectory]
-kind = "expr"
-t_end = 1.0
-points = 5
-x = "0.01*cos(t)"
-y = "0.01*sin(t)"
-z = 0.06
-"""
+GOOD = MINIMAL_SCENARIO
 
 BAD_INPUTS = {
     "out_of_range": (GOOD + "[controller]\nkv = -1\n", "[controller] kv = -1: must be >= 0"),
@@ -197,8 +190,8 @@ def test_partial_failure_result_is_kept_and_exits_1(tmp_path, capsys, monkeypatc
 def test_missing_module_is_one_line(tmp_path, capsys, good):
     with pytest.raises(cli._Unavailable, match="module softpcc.nonexistent is missing"):
         cli._resolve("softpcc.nonexistent", "f", "x")
-    with pytest.raises(cli._Unavailable, match="softpcc.results.nope is missing"):
-        cli._resolve("softpcc.results", "nope", "x")
+    with pytest.raises(cli._Unavailable, match="softpcc.outputs.results.nope is missing"):
+        cli._resolve("softpcc.outputs.results", "nope", "x")
 
 
 def test_build_fmus_passes_closed_loop_robots(tmp_path, capsys, monkeypatch):
@@ -344,9 +337,9 @@ def _arc_backbone(L, th, ph, k=10):
 
 
 def test_plot_ik_writes_png_3d_and_planar(tmp_path):
-    from softpcc import plots
-    from softpcc import trajectories as T
-    from softpcc.robot import make_robot
+    from softpcc.outputs import plots
+    from softpcc.model import trajectories as T
+    from softpcc.model.robot import make_robot
 
     _, P = T.s1_flower(points=60)
     L, th, ph = T.single_segment_reach(P)
@@ -369,7 +362,7 @@ def test_plot_ik_writes_png_3d_and_planar(tmp_path):
 
 
 def test_closed_loop_plots_write_pngs(tmp_path):
-    from softpcc import plots
+    from softpcc.outputs import plots
     t = np.linspace(0, 1, 50)
     P = np.stack([0.02 * np.cos(6 * t), 0.02 * np.sin(6 * t), 0.06 + 0 * t], axis=1)
     assert plots.plot_tracking(t, P, P + 1e-4, tmp_path / "a.png").exists()

@@ -3,21 +3,19 @@
 from __future__ import annotations
 
 import dataclasses
-import shutil
 import zipfile
-from pathlib import Path
 
 import numpy as np
 import pytest
 from fmpy import simulate_fmu
 from fmpy.validation import validate_fmu
 
-from softpcc import controller_fmu as cf
-from softpcc import cosim
-from softpcc import dynamics as dyn_mod
+from softpcc.export import controller_fmu as cf
+from softpcc.loop import master as cosim
+from softpcc.model import dynamics as dyn_mod
 from softpcc.scenario import load_scenario
+from helpers import ROOT, compile_from_sources
 
-ROOT = Path(__file__).resolve().parents[1]
 E1 = ROOT / "scenarios" / "e1_circle.toml"
 DURATION = 1.0
 
@@ -114,7 +112,7 @@ def test_missing_table_is_an_instantiation_error(setup, tmp_path):
 
 @pytest.mark.parametrize("version", [2, 3])
 def test_fmu_loop_equals_python_master_cs(setup, version):
-    """Co-simulation: the FMU-only loop reproduces softpcc.cosim.simulate bit for bit."""
+    """Co-simulation: the FMU-only loop reproduces softpcc.loop.master.simulate bit for bit."""
     robot, cfg, ref, fm = setup["robot"], setup["cfg"], setup["ref"], setup["fmus"][version]
     cfg = dataclasses.replace(cfg, fmi_version=version, interface="cs")
     res = cosim.simulate(robot, ref, cfg, fm)
@@ -139,27 +137,8 @@ def test_fmu_loop_equals_python_master_me(setup):
 @pytest.mark.parametrize("version", [2, 3])
 def test_compile_from_sources(setup, tmp_path, version):
     """sources/ alone (the files the FMU lists) compile with plain gcc to the same numbers."""
-    import subprocess
-    import xml.etree.ElementTree as ET
-
-    from fmpy import extract
-
     src_fmu = setup["fmus"][version]["controller"]
-    d = Path(extract(str(src_fmu), unzipdir=str(tmp_path / "x")))
-    shutil.rmtree(d / "binaries")
-    src = d / "sources"
-    if version == 3:
-        bd = ET.parse(src / "buildDescription.xml").getroot()
-        files = [f.get("name") for f in bd.iter("SourceFile")]
-        ident = bd.find("BuildConfiguration").get("modelIdentifier")
-    else:
-        cs = ET.parse(d / "modelDescription.xml").getroot().find("CoSimulation")
-        files = [f.get("name") for f in cs.iter("File")]
-        ident = cs.get("modelIdentifier")
-    lib = d / "binaries" / ("linux64" if version == 2 else "x86_64-linux") / f"{ident}.so"
-    lib.parent.mkdir(parents=True)
-    subprocess.run(["gcc", "-O2", "-shared", "-fPIC", "-I.", "-o", str(lib), *files, "-lm"],
-                   cwd=src, check=True, capture_output=True, timeout=120)
+    d = compile_from_sources(src_fmu, version, tmp_path)
     kw = dict(stop_time=0.05, step_size=4e-3, output_interval=4e-3, output=["p_cmd[1]"],
               start_values={"q.seg1.kx": 2.0})
     a = simulate_fmu(str(src_fmu), **kw)

@@ -12,14 +12,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from softpcc import cosim, dynamics
+from softpcc.loop import master as cosim
+from softpcc.model import dynamics
 from softpcc.errors import SoftPCCError
-from softpcc.estimation import StateEstimator
-from softpcc.kinematics import kinematics
-from softpcc.robot import make_robot
+from softpcc.loop.estimation import StateEstimator
+from softpcc.model.kinematics import kinematics
+from softpcc.model.robot import make_robot
 from softpcc.scenario import load_scenario
+from helpers import ROOT
 
-ROOT = Path(__file__).resolve().parents[1]
 E1 = ROOT / "scenarios" / "e1_circle.toml"
 S3 = ROOT / "scenarios" / "s3_circle_4seg_tip30_closed_loop.toml"
 

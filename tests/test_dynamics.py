@@ -1,4 +1,4 @@
-"""Physics tests of softpcc.dynamics (REFERENCE §5; issue 3, "Tests that can fail")."""
+"""Physics tests of softpcc.model.dynamics (REFERENCE §5; issue 3, "Tests that can fail")."""
 
 from __future__ import annotations
 
@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from softpcc import dynamics as dy
-from softpcc import kinematics as kin
-from softpcc.fmi_model import SymbolicModel
-from softpcc.robot import make_robot
+from softpcc.model import dynamics as dy
+from softpcc.model import kinematics as kin
+from softpcc.model.symbolic import SymbolicModel
+from softpcc.model.robot import make_robot
 
 LAYOUTS = [(n, planar) for n in (1, 2, 3, 4) for planar in (False, True)]
 

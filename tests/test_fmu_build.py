@@ -1,9 +1,7 @@
-"""Tests of softpcc.fmu_build: structure, validity and numerics of the FMUs."""
+"""Tests of softpcc.fmi.build: structure, validity and numerics of the FMUs."""
 
 from __future__ import annotations
 
-import shutil
-import subprocess
 import sys
 import time
 import xml.etree.ElementTree as ET
@@ -12,18 +10,18 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from fmpy import extract, read_model_description, simulate_fmu
+from fmpy import read_model_description, simulate_fmu
 from fmpy.validation import validate_fmu
 from scipy.integrate import solve_ivp
 
 sys.path.insert(0, str(Path(__file__).parent))
 from toy_model import built_fmu, pendulum_model  # noqa: E402
 
-from softpcc import fmu_build  # noqa: E402
+from softpcc.fmi import build as fmu_build  # noqa: E402
+from helpers import PLATFORM, compile_from_sources  # noqa: E402
 
 KINDS = [("plant", 1), ("regulator", 3), ("imu", 1), ("camera", 2)]
 ALL = [(k, n, v) for k, n in KINDS for v in (2, 3)]
-PLATFORM = {2: "linux64", 3: "x86_64-linux"}
 
 
 @pytest.mark.parametrize("kind,n,version", ALL)
@@ -132,33 +130,12 @@ def test_plant_inputs_and_parameters():
     np.testing.assert_allclose(r["angle"], sol.y[0], atol=2e-5)
 
 
-def _compile_from_sources(fmu: Path, version: int, workdir: Path) -> Path:
-    """Unzip, delete the binary and compile sources/ alone with gcc."""
-    d = Path(extract(str(fmu), unzipdir=str(workdir / "x")))
-    shutil.rmtree(d / "binaries")
-    src = d / "sources"
-    if version == 3:
-        bd = ET.parse(src / "buildDescription.xml").getroot()
-        files = [f.get("name") for f in bd.iter("SourceFile")]
-        ident = bd.find("BuildConfiguration").get("modelIdentifier")
-    else:
-        md = ET.parse(d / "modelDescription.xml").getroot()
-        cs = md.find("CoSimulation")
-        files = [f.get("name") for f in cs.iter("File")]
-        ident = cs.get("modelIdentifier")
-    lib = d / "binaries" / PLATFORM[version] / f"{ident}.so"
-    lib.parent.mkdir(parents=True)
-    subprocess.run(["gcc", "-O2", "-shared", "-fPIC", "-I.", "-o", str(lib), *files, "-lm"],
-                   cwd=src, check=True, capture_output=True, timeout=120)
-    return d
-
-
 @pytest.mark.parametrize("kind,n,version", [("plant", 1, 2), ("plant", 1, 3),
                                             ("regulator", 2, 3), ("imu", 1, 2),
                                             ("camera", 1, 3)])
 def test_compile_from_sources_gives_identical_numbers(kind, n, version, tmp_path):
     fmu = built_fmu(kind, version, n)
-    d = _compile_from_sources(fmu, version, tmp_path)
+    d = compile_from_sources(fmu, version, tmp_path)
     start = {"p_cmd[1]": 1e4} if kind == "regulator" else {}
     for ft in ("CoSimulation", "ModelExchange"):
         a = _sim(fmu, ft, stop=0.5, start_values=start)
@@ -224,8 +201,8 @@ def test_unit_parser():
 
 
 def test_build_all_with_real_plant(tmp_path):
-    """build_all on a one-segment robot (softpcc.dynamics.plant_model)."""
-    from softpcc.robot import make_robot
+    """build_all on a one-segment robot (softpcc.model.dynamics.plant_model)."""
+    from softpcc.model.robot import make_robot
 
     paths = fmu_build.build_all([make_robot(1)], tmp_path, fmi_versions=(2,))
     names = sorted(p.name for p in paths)

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from softpcc import ik
-from softpcc import kinematics as kin
-from softpcc.robot import make_robot
+from softpcc.model import kinematics as kin
+from softpcc.model.robot import make_robot
 
 RNG = np.random.default_rng(7)
 
@@ -261,7 +261,7 @@ def test_compiled_solver_cache_on_disk(tmp_path, monkeypatch):
 
 @pytest.mark.slow
 def test_benchmark_targets():
-    from softpcc import bench_ik
+    from softpcc.bench import ik as bench_ik
     out = bench_ik.run(cases=["S1 m=10", "S2", "S3 tip=30deg"], baseline_points=20, repeats=3)
     c = {e["case"]: e for e in out["cases"]}
     s1 = c["S1 m=10"]["solvers"]["softpcc"]

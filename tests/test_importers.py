@@ -12,11 +12,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from softpcc import cosim
-from softpcc import dynamics as dyn_mod
+from softpcc.loop import master as cosim
+from softpcc.model import dynamics as dyn_mod
 from softpcc.scenario import load_scenario
+from helpers import ROOT
 
-ROOT = Path(__file__).resolve().parents[1]
 E1 = ROOT / "scenarios" / "e1_circle.toml"
 
 
@@ -85,7 +85,7 @@ U_POINTS = [np.array([0.0, 0.0, 0.0]), np.array([2e4, 0.0, 0.0]),
 
 def test_casadi_imports_plant_me(e1):
     """CasADi evaluates the plant FMU's derivatives at the start state for several inputs,
-    equal to FMPy's and to softpcc.dynamics' (CasADi's own model of the plant)."""
+    equal to FMPy's and to softpcc.model.dynamics' (CasADi's own model of the plant)."""
     ca, dae = _casadi_dae(Path(e1["fmus"]["plant"]), e1["out"])
     robot = e1["robot"]
     assert dae.x() == dyn_mod.state_names(robot)
@@ -172,7 +172,7 @@ def _vrs(fmu):
 
 def _fmpy_plant_regulator(e1, cmd, n_steps, h):
     """The same open loop (constant command -> regulator -> plant, Jacobi) with FMPy."""
-    from softpcc.fmu_io import Instance
+    from softpcc.fmi.instance import Instance
 
     robot, cfg = e1["robot"], e1["cfg"]
     dyn = dyn_mod.dynamics(robot)
@@ -233,7 +233,7 @@ def test_libcosim_runs_the_ssp(e1, tmp_path):
     """libcosim loads the exported SSP (FMUs, connections, parameter bindings) and its tip
     matches run_scenario within the SSP tolerance of tests/test_ssp.py."""
     CosimExecution, CosimObserver, _ = _libcosim()
-    from softpcc import ssp
+    from softpcc.export import ssp
 
     sc, cfg = e1["sc"], e1["cfg"]
     path = ssp.export_ssp(sc, tmp_path / "e1.ssp", fmu_dir=e1["out"])

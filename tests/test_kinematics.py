@@ -5,9 +5,9 @@ import math
 import numpy as np
 import pytest
 
-from softpcc import kinematics as kin
+from softpcc.model import kinematics as kin
 from softpcc import ik
-from softpcc.robot import make_robot
+from softpcc.model.robot import make_robot
 
 RNG = np.random.default_rng(1234)
 THETAS = np.array([0.0, 1e-12, 1e-9, 1e-6, 1e-4, 3e-3, 9.99e-3, 1.001e-2, 0.05, 0.3, 1.0, 2.0, 2.4])

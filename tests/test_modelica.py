@@ -14,8 +14,8 @@ import pytest
 
 rumoca = pytest.importorskip("rumoca", reason="rumoca is not installed (pip install rumoca)")
 
-from softpcc import modelica as mo  # noqa: E402
-from softpcc.robot import make_robot  # noqa: E402
+from softpcc.export import modelica as mo  # noqa: E402
+from softpcc.model.robot import make_robot  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -25,7 +25,7 @@ def sess():
 
 @pytest.fixture(scope="module")
 def fmus():
-    from softpcc.cosim import fmus_for
+    from softpcc.loop.master import fmus_for
 
     return fmus_for(make_robot(1))
 
@@ -43,7 +43,7 @@ def _balanced(name, sess):
 @pytest.mark.parametrize("layout", ["Seg1Spatial", "Seg2Planar"])
 def test_generated_robot_package_is_up_to_date(layout):
     path = mo.PACKAGE / "Robots" / f"{layout}.mo"
-    assert path.read_text() == mo.robot_package(layout), "regenerate: softpcc.modelica.write_all()"
+    assert path.read_text() == mo.robot_package(layout), "regenerate: softpcc.export.modelica.write_all()"
 
 
 def test_generated_example_is_up_to_date():

@@ -1,14 +1,13 @@
-"""IK computed during the run (softpcc.online): the same run as offline, bit for bit."""
-from pathlib import Path
+"""IK computed during the run (softpcc.loop.online): the same run as offline, bit for bit."""
 
 import numpy as np
 import pytest
 
-from softpcc import cosim
+from softpcc.loop import master as cosim
 from softpcc.errors import SoftPCCError
 from softpcc.scenario import load_scenario
+from helpers import ROOT
 
-ROOT = Path(__file__).resolve().parents[1]
 SC = ROOT / "scenarios"
 
 
@@ -32,10 +31,10 @@ def test_online_ik_reproduces_the_offline_run(file, duration):
 def test_online_reference_rows_equal_the_offline_reference():
     """Row by row, block size 1 and 7: the online reference's q_d, qd_d and u_ff are the
     offline build_reference + feedforward_pressures numbers."""
-    from softpcc import dynamics
-    from softpcc.control import feedforward_pressures
+    from softpcc.model import dynamics
+    from softpcc.loop.control import feedforward_pressures
     from softpcc.ik import IKOptions
-    from softpcc.online import OnlineReference
+    from softpcc.loop.online import OnlineReference
 
     sc = load_scenario(SC / "e1_circle.toml", overrides={"duration": 1.5})
     cfg = cosim.loop_config(sc)

@@ -10,7 +10,7 @@ Three robots, each as an FMI 2.0 and an FMI 3.0 FMU built once per session
   so the tests that need a stable rest pose or bounded undamped motion set the
   FMU parameter ``gravity = 0`` (a robot moving in a horizontal plane).
 
-The reference is the CasADi model itself (``softpcc.dynamics``) integrated by
+The reference is the CasADi model itself (``softpcc.model.dynamics``) integrated by
 SciPy (LSODA with the exact CasADi Jacobian, rtol 1e-10, atol 1e-13; its
 own error is below 1e-9 of each state's range).  Errors are stated per state
 as ``max_t |x_fmu - x_ref| / max_t |x_ref|`` ("of the state's range").
@@ -32,10 +32,10 @@ from fmpy import extract, read_model_description, simulate_fmu
 from fmpy.validation import validate_fmu
 from scipy.integrate import solve_ivp
 
-from softpcc import dynamics as dy
-from softpcc.fmu_build import build_plant_fmu
-from softpcc.fmu_io import Instance
-from softpcc.robot import make_robot
+from softpcc.model import dynamics as dy
+from softpcc.fmi.build import build_plant_fmu
+from softpcc.fmi.instance import Instance
+from softpcc.model.robot import make_robot
 
 ROBOTS = {
     "1seg3d": make_robot(1),

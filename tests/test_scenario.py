@@ -1,28 +1,19 @@
 """Scenario schema: every shipped scenario loads; every class of bad input is a one-line error."""
 
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-from softpcc import trajectories as T
+from softpcc.model import trajectories as T
 from softpcc.errors import ScenarioError
-from softpcc.robot import Robot
+from softpcc.model.robot import Robot
 from softpcc.scenario import Scenario, load_scenario, scenario_from_dict
+from helpers import MINIMAL_SCENARIO, ROOT
 
-ROOT = Path(__file__).resolve().parents[1]
 SCENARIOS = sorted((ROOT / "scenarios").glob("*.toml"))
 
-MINIMAL = """
-[trajectory]
-kind = "expr"
-t_end = 1.0
-points = 5
-x = "0.01*cos(t)"
-y = "0.01*sin(t)"
-z = 0.06
-"""
+MINIMAL = MINIMAL_SCENARIO
 
 
 def write(tmp_path, text, name="s.toml"):

@@ -3,7 +3,7 @@
 Tolerance.  FMPy's master (fmpy.ssp.simulation.simulate_ssp) is Jacobi-type
 and starts every connector at 0: the controller's command reaches the
 regulator one communication step (4 ms) later in the feedback path than in
-softpcc.cosim.simulate, and the regulator sees 0 instead of the first
+softpcc.loop.master.simulate, and the regulator sees 0 instead of the first
 command during the first step.  On E1 (1.5 s, 250 Hz, tip moving ~38 mm)
 the tip then differs from run_scenario's by at most 3.1e-5 m (rms 4.5e-6 m);
 the test asserts max <= 1e-4 m and rms <= 2e-5 m.
@@ -12,16 +12,16 @@ the test asserts max <= 1e-4 m and rms <= 2e-5 m.
 from __future__ import annotations
 
 import zipfile
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-from softpcc import cosim, ssp
+from softpcc.loop import master as cosim
+from softpcc.export import ssp
 from softpcc.cli import main
 from softpcc.scenario import load_scenario
+from helpers import ROOT
 
-ROOT = Path(__file__).resolve().parents[1]
 E1 = ROOT / "scenarios" / "e1_circle.toml"
 DURATION = 1.5
 TOL_MAX, TOL_RMS = 1e-4, 2e-5

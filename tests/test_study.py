@@ -1,10 +1,8 @@
-"""Parameter studies on a Dask LocalCluster (softpcc.study)."""
+"""Parameter studies on a Dask LocalCluster (softpcc.design.study)."""
 import csv
 import json
-from pathlib import Path
+from helpers import ROOT
 
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def _study(tmp_path):
@@ -22,7 +20,7 @@ duration = 0.3
 
 
 def test_study_parsing_grid_and_monte_carlo(tmp_path):
-    from softpcc.study import study_from_dict
+    from softpcc.design.study import study_from_dict
 
     st = study_from_dict({"scenario": "x.toml", "grid": {"a.b": [1, 2], "c": [3, 4, 5]},
                           "monte_carlo": {"samples": 3, "seed": 4,
@@ -37,7 +35,7 @@ def test_study_parsing_grid_and_monte_carlo(tmp_path):
 
 
 def test_tiny_study_on_local_cluster_records_failure_and_resumes(tmp_path):
-    from softpcc.study import run_study
+    from softpcc.design.study import run_study
 
     f = _study(tmp_path)
     # 3 grid runs + 1 plant-only mismatch run with an unknown parameter (fails too)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.optimize import least_squares
 
-from softpcc import trajectories as T
+from softpcc.model import trajectories as T
 from softpcc.errors import ScenarioError
 
 

@@ -1,19 +1,18 @@
-"""Tuning: linearisation, Padé, pole placement, co-simulated improvement (softpcc.tuning)."""
+"""Tuning: linearisation, Padé, pole placement, co-simulated improvement (softpcc.design.tuning)."""
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import ROOT
 
-ROOT = Path(__file__).resolve().parents[1]
 E1 = ROOT / "scenarios" / "e1_circle.toml"
 E1_PAPER = ROOT / "scenarios" / "e1_circle_paper_controller.toml"
 
 
 @pytest.fixture(scope="module")
 def e1():
-    from softpcc import tuning as tu
-    from softpcc.cosim import loop_config
+    from softpcc.design import tuning as tu
+    from softpcc.loop.master import loop_config
     from softpcc.scenario import load_scenario
 
     sc = load_scenario(E1, overrides={"duration": 1.0})
@@ -24,7 +23,7 @@ def e1():
 
 
 def test_linearisation_matches_finite_differences(e1):
-    from softpcc.dynamics import dynamics
+    from softpcc.model.dynamics import dynamics
 
     sc, _, _, ops = e1
     dyn = dynamics(sc.robot())
@@ -48,7 +47,7 @@ def test_linearisation_matches_finite_differences(e1):
 
 @pytest.mark.parametrize("order", [1, 3, 5])
 def test_pade_phase_matches_delay_at_low_frequency(order):
-    from softpcc.tuning import delay_model
+    from softpcc.design.tuning import delay_model
 
     T = 0.12
     D = delay_model(T, order)
@@ -60,7 +59,7 @@ def test_pade_phase_matches_delay_at_low_frequency(order):
 
 
 def test_designed_poles_land_where_asked(e1):
-    from softpcc import tuning as tu
+    from softpcc.design import tuning as tu
 
     _, _, lm, ops = e1
     op = ops[1]
@@ -76,7 +75,7 @@ def test_designed_poles_land_where_asked(e1):
 
 
 def test_analysis_of_given_gains(e1):
-    from softpcc import tuning as tu
+    from softpcc.design import tuning as tu
 
     _, cfg, lm, ops = e1
     an = tu.analyse(ops, lm, cfg.controller.kp, cfg.controller.kv)
@@ -89,7 +88,7 @@ def test_analysis_of_given_gains(e1):
 
 
 def test_design_meets_spec_at_every_operating_point(e1):
-    from softpcc import tuning as tu
+    from softpcc.design import tuning as tu
 
     _, _, lm, ops = e1
     d = tu.design(ops, lm, method="pole", iters=2, n_scan=8)
@@ -101,7 +100,7 @@ def test_design_meets_spec_at_every_operating_point(e1):
 
 def test_tuned_toml_keeps_everything_else(tmp_path):
     from softpcc.scenario import load_scenario
-    from softpcc.tuning import write_tuned_toml
+    from softpcc.design.tuning import write_tuned_toml
 
     dst = tmp_path / "tuned.toml"
     write_tuned_toml(E1, dst, [1.0, 2.0, 3.0], [0.5, 0.5, 0.5])
@@ -119,7 +118,7 @@ def test_tuned_gains_improve_cosimulated_error_on_e1(tmp_path):
     +20 %, and meets every margin of the specification on both."""
     import json
 
-    from softpcc import tuning as tu
+    from softpcc.design import tuning as tu
 
     spec = tu.Spec()
     r = tu.tune_scenario(E1_PAPER, tmp_path, spec=spec, method="performance", n_points=7,
@@ -148,7 +147,7 @@ def test_performance_design_beats_scenario_gains_on_mismatched_s3(tmp_path):
     paper's kp = 80, kv = 3 are unstable."""
     import json
 
-    from softpcc import tuning as tu
+    from softpcc.design import tuning as tu
 
     spec = tu.Spec()
     r = tu.tune_scenario(S3, tmp_path, spec=spec, method="performance", n_points=5,
@@ -165,7 +164,7 @@ def test_performance_design_beats_scenario_gains_on_mismatched_s3(tmp_path):
     assert {"tuned.toml", "gains.json", "bode.png", "step.png"} <= set(r.files)
     # the paper's S3 gains kp = 80, kv = 3: unstable in the linear analysis (with the
     # regulator delay and the sensors) and divergent in co-simulation
-    from softpcc.cosim import loop_config, run_scenario
+    from softpcc.loop.master import loop_config, run_scenario
     from softpcc.scenario import load_scenario
 
     sc = load_scenario(S3, overrides={"duration": 8.0, "controller.kp": 80.0, "controller.kv": 3.0})
@@ -181,8 +180,8 @@ def test_refinement_picks_the_best_robust_candidate_and_its_figures_reproduce():
     over the robust candidates, and re-running the chosen gains reproduces its errors."""
     import dataclasses
 
-    from softpcc import tuning as tu
-    from softpcc.cosim import loop_config, run_scenario
+    from softpcc.design import tuning as tu
+    from softpcc.loop.master import loop_config, run_scenario
     from softpcc.scenario import load_scenario
 
     sc = load_scenario(E1_PAPER, overrides={"duration": 1.0})

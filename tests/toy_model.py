@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import casadi as ca
 
-from softpcc.fmi_model import SymbolicModel, Var
+from softpcc.model.symbolic import SymbolicModel, Var
 
 
 def pendulum_model(name: str = "toy_pendulum", newton_iterations: int = 4,
@@ -79,7 +79,7 @@ def built_fmu(kind: str, fmi_version: int, n: int = 1) -> Path:
 
     kind is "plant" (the toy pendulum), "regulator", "imu" or "camera".
     """
-    from softpcc import fmu_build
+    from softpcc.fmi import build as fmu_build
 
     if kind == "plant":
         return fmu_build.build_plant_fmu(pendulum_model(), _OUT, fmi_version)

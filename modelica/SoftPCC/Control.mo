@@ -1,6 +1,6 @@
 within SoftPCC;
 package Control "Pressure allocation and reference tables for the controllers"
-  function limitPressures "Limit three bellow pressures, keeping the bending direction (softpcc.control.limit_pressures)"
+  function limitPressures "Limit three bellow pressures, keeping the bending direction (softpcc.loop.control.limit_pressures)"
     input SoftPCC.Types.Pressure u[3] "unlimited pressures";
     input SoftPCC.Types.Pressure p_min "lowest deliverable pressure";
     input SoftPCC.Types.Pressure p_max "highest deliverable pressure";
@@ -98,7 +98,7 @@ package Control "Pressure allocation and reference tables for the controllers"
       end for;
     end if;
   end interpolate;
-  annotation(Documentation(info = "<html><p>The allocation of <code>softpcc.control</code>:
+  annotation(Documentation(info = "<html><p>The allocation of <code>softpcc.loop.control</code>:
 u = H_i^+ tau_i per segment (minimum norm; H_i is square for spatial segments), the common part
 clipped to the pressure range and the differential part scaled until all three bellows fit.
 The controllers themselves are generated per robot in <code>Robots</code>.</p></html>"));

@@ -44,7 +44,7 @@ package Plant "Hand-written parts of the PCC dynamics: stiffness, damping, press
         K[k*(i - 1) + 3] := kb*L0[i]^2*ky;
       end if;
     end for;
-    annotation(Documentation(info = "<html><p>Closed form of <code>softpcc.dynamics</code>:
+    annotation(Documentation(info = "<html><p>Closed form of <code>softpcc.model.dynamics</code>:
 K_eps = k_e(eps) eps, K_kx = k_b(beta) L0^2 kx, K_ky = k_b(beta) L0^2 ky with
 k_e(eps) = a1 + a2 (tanh^2(a3 eps) - 1), k_b(beta) = a4 + a5 (tanh^2(a6 beta) - 1),
 beta = L0 |kappa|.</p></html>"));
@@ -99,7 +99,7 @@ beta = L0 |kappa|.</p></html>"));
     end for;
     annotation(Documentation(info = "<html><p>Virtual work of three bellows at
 gamma_j = (j - 1) 2 pi/3: rows [a_e a_e a_e], [-a_k cos gamma_j], [a_k sin gamma_j]
-per segment, a_e = A L0, a_k = A L0 r_b (softpcc.dynamics).</p></html>"));
+per segment, a_e = A L0, a_k = A L0 r_b (softpcc.model.dynamics).</p></html>"));
   end inputMatrix;
   annotation(Documentation(info = "<html><p>The parts of the plant equations that read
 better by hand than generated. The plant models themselves are in <code>Robots</code>.</p></html>"));

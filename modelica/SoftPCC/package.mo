@@ -8,8 +8,8 @@ Soft Robotics 2023):</p>
 <ul>
 <li><code>Robots</code>: extensible PCC plants (one spatial segment, two- and four-segment planar
 robots) and their model-based controllers. Their mass matrix, Coriolis and gravity forces and
-kinematics are generated from the CasADi model (<code>softpcc.dynamics</code>) by
-<code>softpcc.modelica</code>; stiffness, damping and the pressure map are the hand-written
+kinematics are generated from the CasADi model (<code>softpcc.model.dynamics</code>) by
+<code>softpcc.export.modelica</code>; stiffness, damping and the pressure map are the hand-written
 functions of <code>Plant</code>.</li>
 <li><code>Regulator</code>: pressure regulators (saturation, sampled transport delay, rate limit,
 first-order lag), as the regulator FMU.</li>

@@ -1,7 +1,7 @@
 """softpcc: co-simulation of multi-segment extensible soft pneumatic robots.
 
-The robot's equations live once, symbolically, in :mod:`softpcc.kinematics`
-and :mod:`softpcc.dynamics` (CasADi); the IK, the controller, the
+The robot's equations live once, symbolically, in :mod:`softpcc.model.kinematics`
+and :mod:`softpcc.model.dynamics` (CasADi); the IK, the controller, the
 linearisation and the generated FMUs all derive from them.
 """
 

@@ -5,13 +5,13 @@ returns a results object; the function does the work and writes the files:
 
 ============================================  =====================================================
 ``softpcc ik SCENARIO --out DIR``             :func:`softpcc.ik.run_ik_scenario` ``(scenario, out_dir)``
-``softpcc run SCENARIO --out DIR [--quiet]``  :func:`softpcc.cosim.run_scenario` ``(scenario, out_dir, progress=...)``
-``softpcc tune SCENARIO --out DIR``           :func:`softpcc.tuning.tune_scenario` ``(scenario, out_dir)``
-``softpcc sweep [STUDY] --out DIR``           :func:`softpcc.study.run_study` ``(study, out_dir, scheduler=...)``
-``softpcc build-fmus [SCENARIO...] [--out]``  :func:`softpcc.fmu_build.build_all` ``(robots, out_dir, fmi_versions)``
-``softpcc bench {ik,fmu,cosim} [--json]``     ``softpcc.bench_<kind>.run()`` (or ``softpcc.benchmarks.bench_<kind>()``) -> dict
+``softpcc run SCENARIO --out DIR [--quiet]``  :func:`softpcc.loop.master.run_scenario` ``(scenario, out_dir, progress=...)``
+``softpcc tune SCENARIO --out DIR``           :func:`softpcc.design.tuning.tune_scenario` ``(scenario, out_dir)``
+``softpcc sweep [STUDY] --out DIR``           :func:`softpcc.design.study.run_study` ``(study, out_dir, scheduler=...)``
+``softpcc build-fmus [SCENARIO...] [--out]``  :func:`softpcc.fmi.build.build_all` ``(robots, out_dir, fmi_versions)``
+``softpcc bench KIND [--json] [options]``    ``softpcc.bench.<kind>.run(**options)`` -> dict (KIND: ik, fmu, cosim, study)
 ``softpcc check SCENARIO...``                 :func:`softpcc.scenario.load_scenario` only
-``softpcc export-ssp SCENARIO --out FILE``    :func:`softpcc.ssp.export_ssp` ``(scenario, path)``
+``softpcc export-ssp SCENARIO --out FILE``    :func:`softpcc.export.ssp.export_ssp` ``(scenario, path)``
 ============================================  =====================================================
 
 Scenario options ``--set section.key=VALUE`` (VALUE in TOML syntax, e.g.
@@ -43,9 +43,9 @@ import tomllib
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
-from . import __version__
-from .errors import SoftPCCError
-from .results import StagedOutput, to_jsonable
+from softpcc import __version__
+from softpcc.errors import SoftPCCError
+from softpcc.outputs.results import StagedOutput, to_jsonable
 
 __all__ = ["main", "build_parser", "parse_set"]
 
@@ -147,7 +147,7 @@ def parse_samples(items: Sequence[str] | None) -> dict[str, dict]:
 
 
 def _load(args) -> Any:
-    from .scenario import load_scenario
+    from softpcc.scenario import load_scenario
     return load_scenario(args.scenario, overrides=parse_set(getattr(args, "set", None)))
 
 
@@ -228,7 +228,7 @@ def _staged(cmd: str, out: str, fn: Callable[..., Any], scenario: Any, *,
 
 def cmd_check(args) -> int:
     """Validate scenario files; print one line per file."""
-    from .scenario import load_scenario
+    from softpcc.scenario import load_scenario
     overrides = parse_set(args.set)
     for f in args.scenarios:
         sc = load_scenario(f, overrides=overrides)
@@ -258,7 +258,7 @@ def cmd_run(args) -> int:
         raise SoftPCCError(f"{args.scenario}: duration: missing (required for 'softpcc run': "
                            f"a closed-loop scenario has a duration in s; use 'softpcc ik' "
                            f"for a kinematic one)")
-    fn = _resolve("softpcc.cosim", "run_scenario", "run")
+    fn = _resolve("softpcc.loop.master", "run_scenario", "run")
     progress = not args.quiet and sys.stderr.isatty()
     return _staged("run", args.out, fn, sc, report_quiet=args.quiet, progress=progress,
                    quiet=args.quiet)
@@ -267,14 +267,14 @@ def cmd_run(args) -> int:
 def cmd_tune(args) -> int:
     """``softpcc tune``: controller design for a scenario."""
     sc = _load(args)
-    fn = _resolve("softpcc.tuning", "tune_scenario", "tune")
+    fn = _resolve("softpcc.design.tuning", "tune_scenario", "tune")
     return _staged("tune", args.out, fn, sc)
 
 
 def cmd_sweep(args) -> int:
     """``softpcc sweep``: a parameter study on Dask (resumes finished runs found in DIR)."""
-    fn = _resolve("softpcc.study", "run_study", "sweep")
-    from .study import study_from_options
+    fn = _resolve("softpcc.design.study", "run_study", "sweep")
+    from softpcc.design.study import study_from_options
 
     st = study_from_options(args.study, scenario=args.scenario, grid=parse_grid(args.grid),
                             sample=parse_samples(args.sample), samples=args.samples,
@@ -289,8 +289,8 @@ def cmd_sweep(args) -> int:
 
 def cmd_build_fmus(args) -> int:
     """``softpcc build-fmus``: build the FMUs of the given (or all closed-loop) scenarios."""
-    from .scenario import load_scenario
-    fn = _resolve("softpcc.fmu_build", "build_all", "build-fmus")
+    from softpcc.scenario import load_scenario
+    fn = _resolve("softpcc.fmi.build", "build_all", "build-fmus")
     files = list(args.scenarios)
     if not files:
         files = sorted(str(p) for p in Path("scenarios").glob("*.toml"))
@@ -317,22 +317,59 @@ def cmd_export_ssp(args) -> int:
     if not sc.closed_loop:
         raise SoftPCCError(f"{args.scenario}: duration: missing (export-ssp needs a closed-loop "
                            f"scenario)")
-    fn = _resolve("softpcc.ssp", "export_ssp", "export-ssp")
+    fn = _resolve("softpcc.export.ssp", "export_ssp", "export-ssp")
     path = fn(sc, args.out)
     print(f"softpcc export-ssp: {path}")
     return EXIT_OK
 
 
+# options of `softpcc bench`, each passed to the kinds whose run() takes it
+_BENCH_FLAGS = {
+    "--cases": dict(default=None, help="ik, cosim: comma-separated subset of the cases"),
+    "--repeats": dict(type=int, default=None, help="ik, fmu, cosim: repeats (median reported)"),
+    "--points": dict(type=int, default=None, help="ik: targets per case (default all)"),
+    "--baseline-points": dict(default=None, help="ik: points each baseline solves, or 'all' (default 100)"),
+    "--with-scaling": dict(action="store_true", help="ik: also the segments/m scaling study"),
+    "--calls": dict(type=int, default=None, help="fmu: calls per repeat (default 2000)"),
+    "--step": dict(type=float, default=None, help="fmu: communication step [s] (default 0.004)"),
+    "--segments": dict(default=None, help="fmu: robot sizes, e.g. 1,2,3,4"),
+    "--fmi": dict(type=int, choices=(2, 3), default=None, help="fmu: FMI version (default 2)"),
+    "--runs": dict(type=int, default=None, help="study: number of runs (default 64)"),
+    "--duration": dict(type=float, default=None, help="study: simulated time per run [s] (default 2)"),
+    "--workers": dict(type=int, default=None, help="study: Dask workers (default 2)"),
+}
+
+
+def _bench_options(args) -> dict:
+    """The ``softpcc bench`` flags given on the command line, as ``run()`` keyword arguments."""
+    def csv(s):
+        return [c.strip() for c in s.split(",") if c.strip()]
+    conv = {"cases": csv, "segments": lambda s: tuple(int(c) for c in csv(s)),
+            "baseline_points": lambda s: None if s == "all" else int(s), "fmi": None}
+    out = {}
+    for flag in _BENCH_FLAGS:
+        key = flag[2:].replace("-", "_")
+        v = getattr(args, key)
+        if v is None or v is False:
+            continue
+        if key == "fmi":
+            out["fmi_version"] = v
+        else:
+            out[key] = conv[key](v) if key in conv else v
+    kind = args.kind
+    allowed = set(inspect.signature(_resolve(f"softpcc.bench.{kind}", "run", f"bench {kind}")).parameters)
+    bad = sorted(k for k in out if k not in allowed)
+    if bad:
+        raise SoftPCCError(f"bench {kind}: option(s) {', '.join(bad)} not taken; "
+                           f"allowed: {', '.join(sorted(allowed))}")
+    return out
+
+
+
 def cmd_bench(args) -> int:
     """``softpcc bench``: run a benchmark, print its JSON (``--json``) or a summary."""
-    try:
-        fn = _resolve(f"softpcc.bench_{args.kind}", "run", f"bench {args.kind}")
-    except _Unavailable as first:
-        try:
-            fn = _resolve("softpcc.benchmarks", f"bench_{args.kind}", f"bench {args.kind}")
-        except _Unavailable:
-            raise first from None
-    result = to_jsonable(fn())
+    fn = _resolve(f"softpcc.bench.{args.kind}", "run", f"bench {args.kind}")
+    result = to_jsonable(fn(**_bench_options(args)))
     if args.json:
         print(json.dumps(result, indent=2))
         return EXIT_OK
@@ -421,9 +458,11 @@ def build_parser() -> argparse.ArgumentParser:
                     help="FMI version (repeatable; default both)")
     sp.set_defaults(func=cmd_build_fmus)
 
-    sp = sub.add_parser("bench", help="benchmarks: ik, fmu or cosim")
-    sp.add_argument("kind", choices=("ik", "fmu", "cosim"))
+    sp = sub.add_parser("bench", help="benchmarks: ik, fmu, cosim or study (figures in BENCHMARKS.md)")
+    sp.add_argument("kind", choices=("ik", "fmu", "cosim", "study"))
     sp.add_argument("--json", action="store_true", help="print the full JSON")
+    for flag, kw in _BENCH_FLAGS.items():
+        sp.add_argument(flag, **kw)
     sp.set_defaults(func=cmd_bench)
 
     sp = sub.add_parser("export-ssp", help="the closed loop (plant, regulator, controller FMUs) "

@@ -6,7 +6,7 @@ Find per-segment ``(dL, theta_x, theta_y)`` (planar: ``(dL, theta)``) that
 minimise the tip position error ``||p_d - FK(x)||`` subject to the bounds
 ``dL_min <= dL <= dL_max`` (a box) and ``|theta| <= theta_max`` (a *disc* on
 the bending vector ``(theta_x, theta_y)``).  The geometry is
-:func:`softpcc.kinematics.chain`, the one symbolic source.  Optionally a
+:func:`softpcc.model.kinematics.chain`, the one symbolic source.  Optionally a
 secondary task: a tip angle ``sum_i theta_i = theta_d`` (planar, Eq. 3) or a
 tip direction ``R_tip[:, 2] = d`` (spatial), either
 
@@ -64,9 +64,9 @@ from typing import Literal, Optional
 import casadi as ca
 import numpy as np
 
-from . import kinematics as kin
-from .robot import Robot
-from .native import build_shared_library, generate_c
+from softpcc.model import kinematics as kin
+from softpcc.model.robot import Robot
+from softpcc.native import build_shared_library, generate_c
 
 __all__ = ["IKOptions", "IKResult", "solve_point", "solve_trajectory", "fast_solver",
            "tip_task_error", "cache_dir"]
@@ -165,7 +165,7 @@ class IKResult:
         Configurations (stacked per-segment IK variables).
     table : dict of ndarray (P, N)
         ``L``, ``theta``, ``phi``, ``theta_x``, ``theta_y`` per segment
-        (:func:`softpcc.kinematics.config_table`).
+        (:func:`softpcc.model.kinematics.config_table`).
     tip : ndarray (P, 3)
         Tip positions reached [m].
     err : ndarray (P,)
@@ -307,7 +307,7 @@ _CODE_VERSION = hashlib.sha256(Path(__file__).read_bytes()).hexdigest()[:12]
 
 def cache_dir() -> Path:
     """``$SOFTPCC_CACHE/ik_cache`` or ``<repo>/build/ik_cache``."""
-    from .native import cache_dir as native_cache_dir
+    from softpcc.native import cache_dir as native_cache_dir
 
     return native_cache_dir("ik_cache")
 
@@ -540,9 +540,9 @@ class FastSolver:
         One warm-started point per call, with the iterations of ``ik_first``
         (``max_iter``) or of one trajectory point (``iter_per_point``): the
         same compiled code as :func:`solve_trajectory`'s, for the IK computed
-        during a closed-loop run (:mod:`softpcc.online`).
+        during a closed-loop run (:mod:`softpcc.loop.online`).
         """
-        from .native import NativeFunction
+        from softpcc.native import NativeFunction
 
         return NativeFunction.load(self.library, "ik_first"), NativeFunction.load(self.library, "ik_step")
 
@@ -554,7 +554,7 @@ def _fast_solver_cached(layout_robot: Robot, model, task, priority, iters, iters
 
 def _layout_robot(robot: Robot) -> Robot:
     """A canonical robot with only the layout of ``robot`` (so the cache ignores the numbers)."""
-    from .robot import Segment
+    from softpcc.model.robot import Segment
     return Robot(segments=(Segment(),) * robot.n_segments, planar=robot.planar, base=robot.base)
 
 
@@ -813,8 +813,8 @@ def run_ik_scenario(scenario, out_dir=None) -> IKRun:
     -------
     IKRun
     """
-    from .kinematics import kinematics
-    from .scenario import load_scenario
+    from softpcc.model.kinematics import kinematics
+    from softpcc.scenario import load_scenario
 
     sc = scenario if hasattr(scenario, "robot") else load_scenario(scenario)
     robot = sc.robot()
@@ -848,7 +848,7 @@ def run_ik_scenario(scenario, out_dir=None) -> IKRun:
 def write_ik_outputs(run: IKRun, robot: Robot, out: Path, kin, figures: bool = True,
                      title: str | None = None) -> None:
     """``ik.csv`` (a row per point, SI), ``summary.json`` and the IK figure."""
-    from .results import write_csv, write_json
+    from softpcc.outputs.results import write_csv, write_json
 
     res = run.result
     cols = {"t": run.t, "x_d": run.targets[:, 0], "y_d": run.targets[:, 1], "z_d": run.targets[:, 2]}
@@ -867,7 +867,7 @@ def write_ik_outputs(run: IKRun, robot: Robot, out: Path, kin, figures: bool = T
     out.mkdir(parents=True, exist_ok=True)
     write_csv(out / "ik.csv", cols, units)
     if figures:
-        from .plots import plot_ik
+        from softpcc.outputs.plots import plot_ik
 
         plot_ik(robot, run.targets, res.table, lambda i: kin.points(res.x[i]), out / "ik.png",
                 t=run.t, errors=res.err, reached=res.tip, title=title)

@@ -22,13 +22,14 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from .errors import SoftPCCError
+from softpcc.paths import REPO_ROOT
+from softpcc.errors import SoftPCCError
 
 
 def cache_dir(name: str = "native") -> Path:
     """Directory of compiled artefacts: ``$SOFTPCC_CACHE/<name>`` or ``<repo>/build/<name>``."""
     env = os.environ.get("SOFTPCC_CACHE")
-    root = Path(env) if env else Path(__file__).resolve().parents[2] / "build"
+    root = Path(env) if env else REPO_ROOT / "build"
     d = root / name
     d.mkdir(parents=True, exist_ok=True)
     return d

@@ -1,0 +1,383 @@
+"""The scenario-level entry point :func:`tune_scenario`: design, prove in co-simulation, write the report."""
+
+from __future__ import annotations
+
+import json
+import re
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import control as ct
+import numpy as np
+
+from softpcc.errors import SoftPCCError
+from softpcc.design.tuning.gains import Design, design
+from softpcc.design.tuning.linear import (LoopModel, Spec, _freq_grid, _jsonable, _loop_at_a_time,
+                                         analyse, loop_frf, loop_model_of, loop_models,
+                                         operating_points, scenario_operating_points)
+from softpcc.design.tuning.performance import (_mixed_points, _param_vector, design_performance,
+                                              error_model, mismatch_parameters, predict_errors)
+from softpcc.design.tuning.refine import _cosim_summary, refine_in_cosim
+
+
+# ---------------------------------------------------------------------------
+# the scenario-level entry point
+# ---------------------------------------------------------------------------
+@dataclass
+class TuneResult:
+    """Result of :func:`tune_scenario`."""
+
+    kp: np.ndarray
+    kv: np.ndarray
+    paper: dict
+    tuned: dict
+    summary: dict
+    files: list
+    error: str | None = None
+
+
+def write_tuned_toml(src: Path, dst: Path, kp, kv) -> None:
+    """Copy a scenario file with ``[controller]`` kp/kv replaced (everything else verbatim)."""
+    text = Path(src).read_text(encoding="utf-8")
+
+    def fmt(v):
+        v = np.asarray(v, float)
+        if np.allclose(v, v[0]):
+            return f"{v[0]:.6g}"
+        return "[" + ", ".join(f"{x:.6g}" for x in v) + "]"
+
+    lines = text.splitlines(keepends=True)
+    out, in_ctrl, seen = [], False, set()
+    for ln in lines:
+        m = re.match(r"\s*\[([^\]]+)\]", ln)
+        if m:
+            if in_ctrl:
+                for key, val in (("kp", kp), ("kv", kv)):
+                    if key not in seen:
+                        out.append(f"{key} = {fmt(val)}   # tuned by softpcc tune\n")
+                        seen.add(key)
+            in_ctrl = m.group(1).strip() == "controller"
+        elif in_ctrl:
+            body = ln.rstrip("\r\n")
+            nl = ln[len(body):]
+            km = re.match(r"(\s*)(kp|kv)(\s*=\s*)([^#]*?)\s*(#.*)?$", body)
+            if km:
+                key = km.group(2)
+                val = kp if key == "kp" else kv
+                ln = f"{km.group(1)}{key}{km.group(3)}{fmt(val)}   # tuned by softpcc tune (was {km.group(4).strip()})" + nl
+                seen.add(key)
+        out.append(ln)
+    if in_ctrl:
+        for key, val in (("kp", kp), ("kv", kv)):
+            if key not in seen:
+                out.append(f"{key} = {fmt(val)}   # tuned by softpcc tune\n")
+    if not any(re.match(r"\s*\[controller\]", ln) for ln in lines):
+        out.append(f"\n[controller]\nkp = {fmt(kp)}\nkv = {fmt(kv)}\n")
+    from softpcc.outputs.results import atomic_write_text
+
+    atomic_write_text(dst, "".join(out))
+
+
+def _figures(ops, lm, gains: dict, out: Path) -> list:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from softpcc.outputs.results import save_figure
+
+    files = []
+    op = ops[len(ops) // 2]
+    w = _freq_grid(lm, 600)
+    fig, axes = plt.subplots(2, len(gains), figsize=(6 * len(gains), 6), squeeze=False, sharex=True)
+    for j, (label, (kp, kv)) in enumerate(gains.items()):
+        _, L_st = loop_frf(op, lm, kp, kv, w)
+        La = _loop_at_a_time(L_st)
+        for i in range(op.n):
+            axes[0, j].semilogx(w, 20 * np.log10(np.abs(La[:, i]) + 1e-300), label=f"state {i + 1}")
+            axes[1, j].semilogx(w, np.degrees(np.unwrap(np.angle(La[:, i]))))
+        axes[0, j].axhline(0, color="k", lw=0.5)
+        axes[1, j].axhline(-180, color="k", lw=0.5)
+        axes[0, j].set_title(f"{label}: loop at a time (per state), exact delays")
+        axes[0, j].set_ylabel("|L| [dB]")
+        axes[1, j].set_ylabel("phase [deg]")
+        axes[1, j].set_xlabel("w [rad/s]")
+        axes[0, j].legend(fontsize=7)
+        axes[0, j].set_ylim(-80, 40)
+    fig.tight_layout()
+    save_figure(fig, out / "bode.png", dpi=110)
+    files.append("bode.png")
+    fig, axes = plt.subplots(1, len(gains), figsize=(6 * len(gains), 4), squeeze=False, sharey=True)
+    for j, (label, (kp, kv)) in enumerate(gains.items()):
+        for op_k in ops:
+            T = loop_models(op_k, lm, kp, kv, per_segment=False).closed_loop
+            t = np.linspace(0, 3.0, 600)
+            try:
+                resp = ct.step_response(T, t)
+                y = np.asarray(resp.outputs)  # (n_out, n_in, t)
+                for i in range(op.n):
+                    axes[0, j].plot(t, y[i, i], lw=0.8, color=f"C{i}")
+            except Exception:  # pragma: no cover - plotting must not stop a design
+                pass
+        axes[0, j].axhline(1, color="k", lw=0.5)
+        axes[0, j].set_title(f"{label}: step of q_d,i -> q_i (all operating points)")
+        axes[0, j].set_xlabel("t [s]")
+        axes[0, j].set_ylim(-0.5, 2.0)
+    fig.tight_layout()
+    save_figure(fig, out / "step.png", dpi=110)
+    files.append("step.png")
+    return files
+
+
+def _table(rows: dict) -> str:
+    keys = ["stable", "zeta_min", "pm_deg", "gm_db", "pm_state_deg", "disk_alpha", "disk_pm_deg",
+            "bandwidth", "peak_S", "rms_error_m", "rms_mismatch_m", "rms_mismatch_minus_m"]
+    head = f"{'metric':<22}" + "".join(f"{k:>16}" for k in rows)
+    lines = [head, "-" * len(head)]
+    for key in keys:
+        cells = []
+        for r in rows.values():
+            v = r.get(key, "")
+            cells.append(f"{v:>16.4g}" if isinstance(v, float) else f"{str(v):>16}")
+        lines.append(f"{key:<22}" + "".join(cells))
+    return "\n".join(lines)
+
+
+
+def _margins(worst: dict) -> dict:
+    return {k: worst[k] for k in ("disk_alpha", "disk_gm_db", "disk_pm_deg", "gm_db", "pm_deg",
+                                  "gm_state_db", "pm_state_deg", "zeta_min", "bandwidth", "stable")}
+
+
+def tune_scenario(scenario, out_dir, spec: Spec | None = None, method: str | None = None,
+                  n_points: int | None = None, pade_order: int | None = None,
+                  estimator_delay: float | None = None, cosim: bool | None = None,
+                  cosim_duration: float | None = None, quiet: bool = False,
+                  mismatch: float | None = None, design_duration: float | None = None,
+                  maxiter: int = 40, refine: bool | None = None) -> TuneResult:
+    """Design gains for a closed-loop scenario and prove them in co-simulation.
+
+    Every option left as None comes from the scenario's ``[tuning]`` section
+    (:class:`softpcc.scenario.TuningSpec`; its defaults are :class:`Spec`'s).
+
+    ``method``: ``"performance"`` (default; :func:`design_performance`: the
+    gains minimising the predicted tracking error on the nominal and the
+    +-``mismatch`` plants, disk margin at least ``spec.disk_alpha_min`` on
+    each), ``"pole"`` or ``"lqr"`` (:func:`design`).  The performance
+    design's error model is calibrated on ``design_duration`` seconds of the
+    scenario (default ``cosim_duration``, else the whole scenario).
+
+    With ``refine`` the design is then checked in co-simulation
+    (:func:`refine_in_cosim`): of the gains on the line from the scenario's
+    to the designed ones that keep the loop's robustness, the one with the
+    smallest co-simulated error over the design plants is returned -- the
+    scenario's own gains if nothing on that line does better.
+
+    Writes into ``out_dir``: ``gains.json`` (paper vs tuned gains, the
+    specification table, worst-case margins on the nominal and the
+    mismatched plant, damping, bandwidth, and the co-simulated RMS tracking
+    errors on the nominal plant and on the plants with mass, a1, a4 of every
+    segment scaled by ``1 + mismatch`` ("mismatched") and ``1 - mismatch``
+    ("mismatched_minus") when ``cosim``), ``bode.png``,
+    ``step.png`` and ``tuned.toml`` (the scenario with the tuned gains);
+    with ``refine``, ``gains.json`` has the candidates' co-simulated errors
+    under ``"refinement"``.  "paper" gains are the scenario's ``[controller]``
+    gains.
+    """
+    from softpcc.scenario import load_scenario
+
+    sc = scenario if hasattr(scenario, "robot") else load_scenario(scenario)
+    if not sc.closed_loop:
+        raise SoftPCCError(f"{sc.path}: tuning needs a closed-loop scenario (a duration)")
+    o = _options(sc, spec, method, n_points, pade_order, estimator_delay, cosim, cosim_duration,
+                 mismatch, design_duration, maxiter, refine)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    d = _design_gains(sc, o)
+    result, rows = _report(sc, o, d)
+    files = []
+    write_tuned_toml(sc.path, out / "tuned.toml", d.des.kp, d.des.kv)
+    files.append("tuned.toml")
+    if o.cosim:
+        result["cosim"] = _prove_in_cosim(sc, o, d, rows)
+    table = _table(rows)
+    result["table"] = table.splitlines()
+    files += _figures(d.ops, d.lm, {"paper": (d.kp0, d.kv0), "tuned": (d.des.kp, d.des.kv)}, out)
+    from softpcc.outputs.results import atomic_write_text
+
+    atomic_write_text(out / "gains.json", json.dumps(_jsonable(result), indent=2))
+    files.append("gains.json")
+    if not quiet:
+        print(f"tuned gains ({o.method}): kp = {np.round(d.des.kp, 4).tolist()}, "
+              f"kv = {np.round(d.des.kv, 4).tolist()}")
+        print(table)
+    tuned_cs = result.get("cosim", {}).get("tuned", {})
+    return TuneResult(d.des.kp, d.des.kv, result["paper"], result["tuned"],
+                      {"rms_error_m": tuned_cs.get("nominal", {}).get("rms_error_m"),
+                       "rms_mismatch_m": tuned_cs.get("mismatched", {}).get("rms_error_m")},
+                      files)
+
+
+@dataclass
+class _Options:
+    """:func:`tune_scenario`'s options, those left as None taken from the scenario's ``[tuning]``."""
+
+    spec: Spec
+    method: str
+    n_points: int
+    pade_order: int
+    estimator_delay: float | None
+    cosim: bool
+    cosim_duration: float | None
+    mismatch: float
+    design_duration: float | None
+    maxiter: int
+    refine: bool
+
+
+def _options(sc, spec, method, n_points, pade_order, estimator_delay, cosim, cosim_duration,
+             mismatch, design_duration, maxiter, refine) -> _Options:
+    ts = sc.tuning
+
+    def pick(given, key):
+        return getattr(ts, key) if given is None else given
+
+    method = pick(method, "method")
+    if method not in ("performance", "pole", "lqr"):
+        raise SoftPCCError(f"design method {method!r} unknown; allowed: performance, pole, lqr")
+    spec = spec or Spec(**{f: getattr(ts, f) for f in Spec.__dataclass_fields__})
+    return _Options(spec, method, pick(n_points, "points"), pick(pade_order, "pade_order"),
+                    estimator_delay, pick(cosim, "cosim"), pick(cosim_duration, "cosim_duration"),
+                    pick(mismatch, "mismatch"), pick(design_duration, "design_duration"), maxiter,
+                    pick(refine, "refine"))
+
+
+@dataclass
+class _Designed:
+    """The loop model, its operating points, the scenario's gains and the design."""
+
+    cfg: object
+    lm: LoopModel
+    ops: list
+    ops_mis: list | None
+    mis: dict
+    kp0: np.ndarray
+    kv0: np.ndarray
+    paper: dict
+    des: Design
+    em: object
+    refinement: dict | None
+
+
+def _design_cases(robot, mismatch: float, mis: dict) -> list:
+    """The design plants ``(label, weight, plant_parameters)``: nominal and +-mismatch."""
+    cases = [("nominal", 1.0, {})]
+    if mismatch:
+        cases += [(f"+{100 * mismatch:g}%", 1.0, mis),
+                  (f"-{100 * mismatch:g}%", 1.0, mismatch_parameters(robot, -mismatch))]
+    return cases
+
+
+def _design_gains(sc, o: _Options) -> _Designed:
+    """Linearise, design by ``o.method``, then (``o.refine``) refine in co-simulation."""
+    from softpcc.loop.config import loop_config
+
+    cfg = loop_config(sc)
+    lm = loop_model_of(cfg, o.pade_order, o.estimator_delay)
+    ops = scenario_operating_points(sc, o.n_points, cfg)
+    robot = sc.robot()
+    kp0, kv0 = np.array(cfg.controller.kp, float), np.array(cfg.controller.kv, float)
+    mis = mismatch_parameters(robot, o.mismatch) if o.mismatch else {}
+    paper = analyse(ops, lm, kp0, kv0, o.spec)
+    dd = o.design_duration or o.cosim_duration
+    sc_d = sc.with_overrides({"duration": dd}) if dd else sc
+    cfg_d = loop_config(sc_d)
+    cases = _design_cases(robot, o.mismatch, mis)
+    em = None
+    if o.method == "performance":
+        em = error_model(sc_d, cfg_d, ops, lm, cases=cases)
+        des = design_performance(em, o.spec, robot=robot, maxiter=o.maxiter)
+    else:
+        des = design(ops, lm, o.spec, o.method)
+    ops_mis = _mixed_points(ops, operating_points(robot, [op.q0 for op in ops],
+                                                  p=_param_vector(robot, mis),
+                                                  times=[op.t for op in ops])) if mis else None
+    refinement = None
+    if o.refine:
+        refinement = refine_in_cosim(sc_d, cfg_d, (kp0, kv0), (des.kp, des.kv), cases,
+                                     [ops] + ([ops_mis] if ops_mis is not None else []), lm, o.spec)
+        if refinement["chosen"] != 1.0:
+            des = _refined_design(des, refinement, ops, lm, o.spec, em)
+    return _Designed(cfg, lm, ops, ops_mis, mis, kp0, kv0, paper, des, em, refinement)
+
+
+def _refined_design(des: Design, refinement: dict, ops, lm, spec: Spec, em) -> Design:
+    """The design moved to the refinement's chosen gains, re-analysed."""
+    import dataclasses
+
+    an = analyse(ops, lm, refinement["kp"], refinement["kv"], spec)
+    for key in ("zeta_plant", "zeta_required"):
+        if key in des.analysis:
+            an[key] = des.analysis[key]
+    if em is not None:
+        an["predicted_rms_m"] = predict_errors(em, refinement["kp"], refinement["kv"])
+    return dataclasses.replace(des, kp=np.asarray(refinement["kp"], float),
+                               kv=np.asarray(refinement["kv"], float), analysis=an)
+
+
+def _report(sc, o: _Options, d: _Designed) -> tuple[dict, dict]:
+    """``gains.json``'s content, and the rows of the printed table."""
+    des, tuned, paper = d.des, d.des.analysis, d.paper
+    margins = {"paper": {"nominal": _margins(paper["worst"])},
+               "tuned": {"nominal": _margins(tuned["worst"])}}
+    if d.ops_mis is not None:
+        margins["paper"]["mismatched"] = _margins(analyse(d.ops_mis, d.lm, d.kp0, d.kv0, o.spec)["worst"])
+        margins["tuned"]["mismatched"] = _margins(analyse(d.ops_mis, d.lm, des.kp, des.kv, o.spec)["worst"])
+    rows = {"paper": dict(paper["worst"]), "tuned": dict(tuned["worst"])}
+    result = {
+        "scenario": sc.name, "file": str(sc.path) if sc.path else None, "method": o.method,
+        "design_parameter": {des.parameter_name: des.parameter},
+        "spec": {**asdict(o.spec), "bandwidth_max": tuned["bandwidth_max"]},
+        "loop_model": asdict(d.lm), "operating_points_t": [op.t for op in d.ops],
+        "mismatch": {"scale": o.mismatch, "plant_parameters": d.mis},
+        "paper": {"kp": d.kp0.tolist(), "kv": d.kv0.tolist(), "worst": paper["worst"],
+                  "checks": paper["checks"], "meets_spec": paper["meets_spec"]},
+        "tuned": {"kp": des.kp.tolist(), "kv": des.kv.tolist(), "worst": tuned["worst"],
+                  "checks": tuned["checks"], "meets_spec": tuned["meets_spec"],
+                  "per_point": [{k: v for k, v in p.items() if k != "poles"} for p in tuned["points"]]},
+        "margins": margins,
+    }
+    if d.refinement is not None:
+        result["refinement"] = {k: v for k, v in d.refinement.items() if k not in ("kp", "kv")}
+    if o.method == "performance":
+        for key in ("zeta_plant", "zeta_required", "meets_design_spec", "search_optimum"):
+            result["tuned"][key] = tuned.get(key)
+        result["tuned"]["predicted_rms_m"] = tuned.get("predicted_rms_m")
+        result["tuned"]["predicted_rms_zero_feedback_m"] = tuned.get("predicted_rms_zero_feedback_m")
+        result["paper"]["predicted_rms_m"] = predict_errors(d.em, d.kp0, d.kv0)
+    return result, rows
+
+
+def _prove_in_cosim(sc, o: _Options, d: _Designed, rows: dict) -> dict:
+    """Co-simulated RMS errors of the scenario's and the tuned gains on the design plants.
+
+    Also adds them to the table ``rows``.
+    """
+    from softpcc.loop.config import loop_config
+
+    sc_c = sc.with_overrides({"duration": o.cosim_duration}) if o.cosim_duration else sc
+    cfg_c = loop_config(sc_c)
+    plants = {"nominal": {}}
+    if d.mis:
+        plants["mismatched"] = d.mis
+        plants["mismatched_minus"] = mismatch_parameters(sc.robot(), -o.mismatch)
+    cs = {"duration_s": sc_c.duration}
+    for label, (kp, kv) in (("paper", (d.kp0, d.kv0)), ("tuned", (d.des.kp, d.des.kv))):
+        cs[label] = {pl: _cosim_summary(sc_c, cfg_c, kp, kv, pp) for pl, pp in plants.items()}
+    cs["improvement"] = {pl: 1.0 - cs["tuned"][pl]["rms_error_m"] / cs["paper"][pl]["rms_error_m"]
+                         for pl in plants}
+    for label in ("paper", "tuned"):
+        rows[label]["rms_error_m"] = cs[label]["nominal"]["rms_error_m"]
+        if d.mis:
+            rows[label]["rms_mismatch_m"] = cs[label]["mismatched"]["rms_error_m"]
+            rows[label]["rms_mismatch_minus_m"] = cs[label]["mismatched_minus"]["rms_error_m"]
+    return cs

@@ -1,0 +1,328 @@
+"""The controller as an FMU: feedforward + PD law, pressure allocation, IK reference table.
+
+The closed loop of :mod:`softpcc.loop.master` with ``estimator = "true"`` runs with
+FMUs only when the controller is one too.  The controller FMU built here
+
+* evaluates :func:`softpcc.loop.control.control_function` -- the same CasADi
+  function the Python master compiles, generated to C once more
+  (``controller_casadi.c``), so there is one source of the law;
+* reads the IK reference as a time table, ``resources/reference.csv``
+  (columns ``t, q_d[1..n], qd_d[1..n], u_ff[1..3N]`` on the control grid;
+  ``u_ff`` is :func:`softpcc.loop.control.feedforward_pressures`, already previewed
+  and lag-compensated), held between rows and after the last;
+* is sampled at ``sample_rate`` (time events at ``k / sample_rate``, outputs
+  held between samples): at a sample instant ``t_k`` the command is the law
+  of the reference at ``t_k`` and of the inputs ``q.<state>`` (the plant's
+  outputs of the same names) set at ``t_k``; see ``fmus/models/controller/model.c``.
+
+Variables (all Float64):
+
+====================  ==========  ==============================================
+name                  causality   meaning
+====================  ==========  ==============================================
+``q.seg1.eps`` ...    input       plant state q and q' (names of the plant's outputs)
+``p_cmd[i]``          output      commanded bellow pressure [Pa] (to the regulator)
+``q_d.seg1.eps`` ...  output      reference state at the last sample
+``u_ff[i]``, ``tau[i]`` local     feedforward pressure, wanted generalised force
+``sample_rate``       parameter   control rate [Hz] (fixed)
+``kp[i]``, ``kv[i]``  parameter   PD gains [1/s2], [1/s] (tunable)
+``model.<name>``      parameter   the model the controller believes in (tunable;
+                                  names of the plant's parameters)
+``p_min``, ``p_max``  constant    pressure limits of the allocation [Pa]
+====================  ==========  ==============================================
+
+Entry points: :func:`build_controller_fmu` (any robot, gains and table) and
+:func:`build_scenario_controller_fmu` (a closed-loop scenario: the table its
+Python run would use).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from softpcc.model import dynamics as dyn_mod
+from softpcc.fmi.build import _V, _build, _constant, _identifier, _new_spec, _param, _Spec
+
+__all__ = ["ReferenceTable", "reference_table", "scenario_reference", "build_controller_fmu",
+           "build_scenario_controller_fmu", "controller_law"]
+
+
+@dataclass(frozen=True)
+class ReferenceTable:
+    """The controller's time table (rows on the control grid).
+
+    Attributes
+    ----------
+    t : (K,) [s]
+    q_d, qd_d : (K, n) reference state and rate (``qd_d`` zero in the paper's law)
+    u_ff : (K, 3N) feedforward pressures [Pa] to apply at ``t``
+    """
+
+    t: np.ndarray
+    q_d: np.ndarray
+    qd_d: np.ndarray
+    u_ff: np.ndarray
+
+    def to_csv(self, q_names, u_names) -> bytes:
+        """The table as ``resources/reference.csv`` (17 significant digits: exact round trip)."""
+        head = ["t"] + [f"q_d.{s}" for s in q_names] + [f"qd_d.{s}" for s in q_names] \
+            + [f"u_ff.{s}" for s in u_names]
+        lines = ["# softpcc controller reference: t [s], q_d, qd_d (state units), u_ff [Pa]; "
+                 "held between rows and after the last",
+                 ",".join(head)]
+        data = np.column_stack([self.t, self.q_d, self.qd_d, self.u_ff])
+        lines += [",".join(f"{x:.17g}" for x in row) for row in data]
+        return ("\n".join(lines) + "\n").encode()
+
+
+def controller_law(robot, dyn, config=None):
+    """The feedback law of :func:`softpcc.loop.control.control_function` (``config`` unused)."""
+    from softpcc.loop.control import control_function
+
+    return control_function(robot, dyn)
+
+
+def scenario_reference(sc, cfg=None):
+    """The IK reference a closed-loop run of ``sc`` uses (:func:`softpcc.loop.master.scenario_reference`)."""
+    from softpcc.loop.master import scenario_reference as reference
+
+    return reference(sc, cfg)
+
+
+def reference_table(robot, config, reference, h: float, p=None) -> ReferenceTable:
+    """The table of a :class:`~softpcc.loop.reference.Reference` for a controller configuration.
+
+    ``u_ff`` is :func:`softpcc.loop.control.feedforward_pressures` of the reference
+    (what the Python master applies), ``qd_d`` the reference rate when
+    ``config.use_reference_rates``, else zero.
+    """
+    from softpcc.loop.control import feedforward_pressures
+
+    dyn = dyn_mod.dynamics(robot)
+    p = dyn.p0 if p is None else np.asarray(p, float)
+    u_ff = feedforward_pressures(robot, dyn, config, reference.q, reference.qd, reference.qdd, h, p)
+    qd = reference.qd if config.use_reference_rates else np.zeros_like(reference.q)
+    K = reference.q.shape[0]
+    return ReferenceTable(np.arange(K) * h, np.asarray(reference.q, float).copy(),
+                          np.asarray(qd, float).copy(), np.asarray(u_ff, float).copy())
+
+
+def _controller_spec(robot, config, table: ReferenceTable, p, identifier: str) -> _Spec:
+    from softpcc.native import densified, generate_c
+
+    dyn = dyn_mod.dynamics(robot)
+    n, nu = dyn.n, dyn.nu
+    snames = dyn_mod.state_names(robot)
+    unames = dyn_mod.input_names(robot)
+    units = {"eps": ("1", "1/s"), "kx": ("1/m", "1/(m.s)"), "ky": ("1/m", "1/(m.s)")}
+    pvars = dyn_mod.param_vars(robot)
+    if table.q_d.shape[1] != n or table.qd_d.shape[1] != n or table.u_ff.shape[1] != nu:
+        raise ValueError(f"reference table has {table.q_d.shape[1]}/{table.qd_d.shape[1]}/"
+                         f"{table.u_ff.shape[1]} columns, the robot needs {n}/{n}/{nu}")
+    if not np.all(np.diff(table.t) > 0):
+        raise ValueError("reference table: times must increase")
+
+    s = _new_spec("controller", identifier,
+                  f"softpcc model-based controller ({robot.n_segments} segment(s)): feedforward "
+                  f"{'+'.join(config.terms)} + PD, pressure allocation within "
+                  f"[{robot.p_min:g}, {robot.p_max:g}] Pa, IK reference table "
+                  f"resources/reference.csv ({len(table.t)} rows), sampled at "
+                  f"{config.rate_hz:g} Hz")
+    m = s.macros
+    m.update(N_Q=n, N_U=nu)
+    _constant(s, "p_min", "Lowest pressure of the allocation [Pa]", robot.p_min)
+    _constant(s, "p_max", "Highest pressure of the allocation [Pa]", robot.p_max)
+    m["VR_RATE"] = _param(s, "sample_rate", "Hz", "Control rate (time events at k/sample_rate)",
+                          config.rate_hz, 1e-3, 1e6, tunable=False)
+    kp = np.broadcast_to(np.asarray(config.kp, float), (n,))
+    kv = np.broadcast_to(np.asarray(config.kv, float), (n,))
+    vkp = [_param(s, f"kp[{i + 1}]", "1/s2", f"Proportional gain of {snames[i]} (times M(q))",
+                  kp[i], 0.0, 1e12) for i in range(n)]
+    vkv = [_param(s, f"kv[{i + 1}]", "1/s", f"Derivative gain of {snames[i]} (times M(q))",
+                  kv[i], 0.0, 1e12) for i in range(n)]
+    vp = [_param(s, "model." + v.name, v.unit, "Controller model: " + v.description, p[j],
+                 v.min, v.max) for j, v in enumerate(pvars)]
+    m.update(VR_KP=vkp[0], VR_KV=vkv[0], VR_P0=vp[0])
+
+    def unit_of(name, rate):
+        return units[name.split(".")[-1].replace("_dot", "")][int(rate)]
+
+    vq = [s.add(_V("q." + snames[i], unit_of(snames[i], False), f"Plant state {snames[i]}",
+                   "input", "continuous", None, 0.0)) for i in range(n)]
+    vqd = [s.add(_V("q." + snames[n + i], unit_of(snames[i], True), f"Plant state {snames[n + i]}",
+                    "input", "continuous", None, 0.0)) for i in range(n)]
+    vu = [s.add(_V(f"p_cmd[{i + 1}]", "Pa", f"Commanded pressure of {unames[i]} (held between "
+                   "samples)", "output", "discrete", "calculated")) for i in range(nu)]
+    vref = [s.add(_V("q_d." + snames[i], unit_of(snames[i], False), f"Reference {snames[i]} at "
+                     "the last sample", "output", "discrete", "calculated")) for i in range(n)]
+    vff = [s.add(_V(f"u_ff[{i + 1}]", "Pa", f"Feedforward pressure of {unames[i]} at the last "
+                    "sample", "local", "discrete", "calculated")) for i in range(nu)]
+    vtau = [s.add(_V(f"tau[{i + 1}]", "", f"Wanted generalised force of {snames[i]} (before "
+                     "limits; units of the model's generalised coordinates)", "local", "discrete",
+                     "calculated")) for i in range(n)]
+    m.update(VR_Q=vq[0], VR_QD=vqd[0], VR_U=vu[0], VR_QREF=vref[0], VR_UFF=vff[0], VR_TAU=vtau[0])
+    for v in vu:
+        s.output_deps[v] = (vq + vqd, "discrete")
+    for v in vref:
+        s.output_deps[v] = ([], "")
+
+    # the law, generated from the CasADi function the Python master compiles
+    fun = densified(controller_law(robot, dyn, config), f"{identifier}_law")
+    m["CTRL_LAW"] = f"{identifier}_law"                      # type: ignore[assignment]
+    m["CTRL_SZ_ARG"], m["CTRL_SZ_RES"] = fun.sz_arg(), fun.sz_res()
+    m["CTRL_SZ_IW"], m["CTRL_SZ_W"] = fun.sz_iw(), fun.sz_w()
+    s.extra_sources.update(generate_c([fun], "controller_casadi",
+                                      {"with_header": True, "prefix": f"{identifier}_casadi_"}))
+    s.extra_c = ("controller_casadi.c",)
+    s.resources["reference.csv"] = table.to_csv(snames[:n], unames)
+    s.key_material = fun.serialize().encode() + s.resources["reference.csv"]
+    s.stop_time = float(table.t[-1])
+    s.step_size = 1.0 / config.rate_hz
+    return s
+
+
+def build_controller_fmu(robot, config, table: ReferenceTable, out_dir, fmi_version: int = 2,
+                         p=None, name: str = "softpcc_controller", cache: bool = True) -> Path:
+    """Build a controller FMU (FMI 2 or 3, model exchange and co-simulation).
+
+    Parameters
+    ----------
+    robot : softpcc.model.robot.Robot
+    config : softpcc.loop.control.ControllerConfig
+        Gains (start values of ``kp[i]``, ``kv[i]``) and rate (``sample_rate``).
+    table : ReferenceTable
+        The reference; written to ``resources/reference.csv``.
+    out_dir : path-like
+    fmi_version : {2, 3}
+    p : array, optional
+        The controller's model parameters (start values of ``model.*``;
+        default the robot's).
+    name : str
+        File stem without the version suffix.
+    cache : bool
+
+    Returns
+    -------
+    Path
+        ``out_dir/<name>_fmi<version>.fmu`` (model identifier = file stem).
+    """
+    dyn = dyn_mod.dynamics(robot)
+    p = dyn.p0 if p is None else np.asarray(p, float)
+    ident = _identifier(f"{name}_fmi{fmi_version}")
+    return _build(_controller_spec(robot, config, table, p, ident), out_dir, fmi_version, cache)
+
+
+def build_scenario_controller_fmu(scenario, out_dir, fmi_version: int = 2, cfg=None,
+                                  reference=None, name: str | None = None) -> Path:
+    """The controller FMU of a closed-loop scenario (its IK reference and gains).
+
+    Parameters
+    ----------
+    scenario : softpcc.scenario.Scenario or path
+    out_dir : path-like
+    fmi_version : {2, 3}
+    cfg : softpcc.loop.config.LoopConfig, optional
+        Default :func:`softpcc.loop.config.loop_config` of the scenario.
+    reference : softpcc.loop.reference.Reference, optional
+        Default :func:`scenario_reference` (the IK solved here).
+    name : str, optional
+        File stem; default ``softpcc_controller_<scenario file stem>``.
+    """
+    from softpcc.loop.config import loop_config
+    from softpcc.scenario import load_scenario
+
+    sc = scenario if hasattr(scenario, "robot") else load_scenario(scenario)
+    cfg = cfg or loop_config(sc)
+    robot = sc.robot()
+    ref = reference if reference is not None else scenario_reference(sc, cfg)
+    table = reference_table(robot, cfg.controller, ref, cfg.step)
+    stem = Path(str(sc.path)).stem if getattr(sc, "path", None) else "scenario"
+    return build_controller_fmu(robot, cfg.controller, table, out_dir, fmi_version,
+                                name=name or _identifier(f"softpcc_controller_{stem}"))
+
+
+def simulate_fmu_loop(robot, cfg, fmus: dict, duration: float | None = None,
+                      q_start=None) -> dict:
+    """Plant, regulator and controller FMUs in the data flow of :func:`softpcc.loop.master.simulate`.
+
+    Per step ``[t_k, t_k + h]``: read the plant's outputs at ``t_k``; set them
+    as the controller's inputs and read its command (the sample at ``t_k``);
+    regulator <- command, plant <- delivered pressures (the regulator's output
+    at ``t_k``); ``doStep`` plant, regulator and controller.  With
+    ``cfg.estimator = "true"`` this is the Python master with its controller
+    replaced by the FMU, so the two agree to rounding.
+
+    Parameters
+    ----------
+    robot : Robot
+    cfg : softpcc.loop.config.LoopConfig
+        Step, regulator parameters, plant overrides, interface ("cs"/"me").
+    fmus : dict
+        Paths of ``"plant"``, ``"regulator"``, ``"controller"``.
+    duration : float, optional
+        Default ``cfg.duration``.
+    q_start : array (n,), optional
+        Initial q of the plant (start values of its states; the Python master
+        starts where the reference starts, ``reference.q[0]``); default straight.
+
+    Returns
+    -------
+    dict
+        ``t`` (K,), ``tip`` (K, 3), ``q`` (K, 2n), ``u_cmd`` (K, 3N), ``p`` (K, 3N).
+    """
+    from softpcc.fmi.instance import Instance
+
+    dyn = dyn_mod.dynamics(robot)
+    n, nu = dyn.n, dyn.nu
+    h = cfg.step
+    K = int(round((cfg.duration if duration is None else duration) / h)) + 1
+    snames = dyn_mod.state_names(robot)
+    pnames = [v.name for v in dyn_mod.param_vars(robot)]
+    plant_pars = dict(zip(pnames, dyn.p0))
+    if q_start is not None:
+        plant_pars.update(zip(snames[:n], np.asarray(q_start, float)))
+    plant_pars.update(cfg.plant_parameters)
+    itf = cfg.interface
+    opened = []
+    try:
+        plant = Instance(fmus["plant"], "plant", itf, plant_pars)
+        opened.append(plant)
+        reg = Instance(fmus["regulator"], "regulator", itf,
+                       {"p_min": robot.p_min, "p_max": robot.p_max, **cfg.regulator})
+        opened.append(reg)
+        ctrl = Instance(fmus["controller"], "controller", itf)
+        opened.append(ctrl)
+        y = plant.signals(["q." + s for s in snames] + ["tip.x", "tip.y", "tip.z"])
+        u_in = plant.signals(dyn_mod.input_names(robot))
+        c_in = ctrl.signals(["q." + s for s in snames])
+        c_out = ctrl.signals([f"p_cmd[{i + 1}]" for i in range(nu)])
+        r_in = reg.signals([f"p_cmd[{i + 1}]" for i in range(nu)])
+        r_out = reg.signals([f"p[{i + 1}]" for i in range(nu)])
+        rec = {"q": np.full((K, 2 * n), np.nan), "tip": np.full((K, 3), np.nan),
+               "u_cmd": np.full((K, nu), np.nan), "p": np.full((K, nu), np.nan)}
+        for k in range(K):
+            t = k * h
+            plant.read(y)
+            reg.read(r_out)
+            c_in.values[:2 * n] = y.values[:2 * n]
+            ctrl.write(c_in)
+            ctrl.read(c_out)
+            rec["q"][k] = y.values[:2 * n]
+            rec["tip"][k] = y.values[2 * n:2 * n + 3]
+            rec["u_cmd"][k] = c_out.values[:nu]
+            rec["p"][k] = r_out.values[:nu]
+            if k == K - 1:
+                break
+            r_in.values[:nu] = c_out.values[:nu]
+            u_in.values[:nu] = r_out.values[:nu]
+            reg.write(r_in)
+            plant.write(u_in)
+            for inst in (plant, reg, ctrl):
+                inst.do_step(t, h)
+    finally:
+        for inst in opened:
+            inst.free()
+    return {"t": np.arange(K) * h, **rec}

@@ -1,0 +1,319 @@
+"""The closed loop as an SSP 1.0 package: plant, regulator and controller FMUs.
+
+:func:`export_ssp` writes ``FILE.ssp``, a zip with
+
+* ``SystemStructure.ssd`` -- one system ``loop`` with three FMI 2.0
+  co-simulation components (``plant``, ``regulator``, ``controller``), their
+  connectors (with units) and connections::
+
+      controller.p_cmd[i] -> regulator.p_cmd[i]
+      regulator.p[i]      -> plant.seg<s>.p<j>
+      plant.q.<state>     -> controller.q.<state>      (estimator "true")
+
+  plus ``DefaultExperiment`` (start 0, stop = the scenario's duration) and
+  the communication step as annotations (``org.softpcc`` and OMSimulator's
+  ``org.openmodelica`` FixedStepMaster);
+* ``resources/plant.fmu``, ``resources/regulator.fmu``,
+  ``resources/controller.fmu`` (the controller carries the scenario's IK
+  reference in its own ``resources/reference.csv``);
+* ``resources/<component>.ssv`` -- the scenario's parameter values, bound to
+  each component by an ``ssd:ParameterBinding`` (names of the FMU's
+  variables): the plant's model parameters and initial state, the
+  regulator's delay, lag, limits, the controller's gains, rate and model.
+
+:func:`simulate_ssp` runs the package with FMPy's SSP master
+(``fmpy.ssp.simulation.simulate_ssp``), applying the parameter bindings
+(FMPy reads them but leaves applying them to the caller).  FMPy's master is
+Jacobi-type: every FMU is stepped with the others' outputs of the step
+start, so the command reaches the regulator one communication step later
+than in :func:`softpcc.loop.master.simulate` (where the controller reads the plant
+and writes the regulator within the step); the tip trajectories agree
+within the tolerance stated in ``tests/test_ssp.py``.
+"""
+
+from __future__ import annotations
+
+import shutil
+import tempfile
+import zipfile
+from pathlib import Path
+from xml.sax.saxutils import quoteattr
+
+import numpy as np
+
+from softpcc.model import dynamics as dyn_mod
+
+__all__ = ["export_ssp", "simulate_ssp", "ssp_parameters"]
+
+_NS = {
+    "ssd": "http://ssp-standard.org/SSP1/SystemStructureDescription",
+    "ssc": "http://ssp-standard.org/SSP1/SystemStructureCommon",
+    "ssv": "http://ssp-standard.org/SSP1/SystemStructureParameterValues",
+}
+_FMU_TYPE = "application/x-fmu-sharedlibrary"
+_ZIP_DATE = (1980, 1, 1, 0, 0, 0)
+
+
+def _num(x: float) -> str:
+    return repr(float(x))
+
+
+def _ssv(name: str, values: dict, units: dict) -> str:
+    lines = ['<?xml version="1.0" encoding="UTF-8"?>',
+             f'<ssv:ParameterSet xmlns:ssv="{_NS["ssv"]}" version="1.0" name={quoteattr(name)}>',
+             "  <ssv:Parameters>"]
+    for k, v in values.items():
+        u = f" unit={quoteattr(units[k])}" if units.get(k) else ""
+        lines.append(f"    <ssv:Parameter name={quoteattr(k)}><ssv:Real value=\"{_num(v)}\"{u}/>"
+                     "</ssv:Parameter>")
+    lines += ["  </ssv:Parameters>", "</ssv:ParameterSet>"]
+    return "\n".join(lines) + "\n"
+
+
+def _fmu_variables(fmu: Path) -> dict:
+    from fmpy import read_model_description
+
+    md = read_model_description(str(fmu), validate=False)
+    return {v.name: v for v in md.modelVariables}
+
+
+def ssp_parameters(scenario, cfg=None, reference=None) -> dict:
+    """The parameter values of each component for a scenario: ``{component: {name: value}}``."""
+    from softpcc.loop.config import loop_config
+
+    sc = scenario
+    cfg = cfg or loop_config(sc)
+    robot = sc.robot()
+    dyn = dyn_mod.dynamics(robot)
+    n = dyn.n
+    snames = dyn_mod.state_names(robot)
+    plant = {v.name: float(x) for v, x in zip(dyn_mod.param_vars(robot), dyn.p0)}
+    if reference is not None:
+        plant.update({s: float(x) for s, x in zip(snames[:n], reference.q[0])})
+    plant.update({k: float(v) for k, v in cfg.plant_parameters.items()})
+    regulator = {"p_min": robot.p_min, "p_max": robot.p_max,
+                 **{k: float(v) for k, v in cfg.regulator.items()}}
+    c = cfg.controller
+    kp = np.broadcast_to(np.asarray(c.kp, float), (n,))
+    kv = np.broadcast_to(np.asarray(c.kv, float), (n,))
+    controller = {"sample_rate": float(c.rate_hz)}
+    controller.update({f"kp[{i + 1}]": float(kp[i]) for i in range(n)})
+    controller.update({f"kv[{i + 1}]": float(kv[i]) for i in range(n)})
+    controller.update({"model." + v.name: float(x)
+                       for v, x in zip(dyn_mod.param_vars(robot), dyn.p0)})
+    return {"plant": plant, "regulator": regulator, "controller": controller}
+
+
+def export_ssp(scenario, path, cfg=None, fmu_dir=None) -> Path:
+    """Write the closed loop of a scenario as an SSP 1.0 package.
+
+    Parameters
+    ----------
+    scenario : softpcc.scenario.Scenario or path
+        A closed-loop scenario; its estimator is taken as ``"true"`` (the
+        controller reads the plant's state), the FMUs are FMI 2.0
+        co-simulation (SSP 1.0).
+    path : path-like
+        The ``.ssp`` file to write (parent directories are created).
+    cfg : softpcc.loop.config.LoopConfig, optional
+        Default :func:`softpcc.loop.config.loop_config` of the scenario.
+    fmu_dir : path-like, optional
+        Where to build the FMUs (default a temporary directory; the build
+        cache makes a repeated export fast).
+
+    Returns
+    -------
+    Path
+        ``path``.
+    """
+    from softpcc.export.controller_fmu import build_scenario_controller_fmu, scenario_reference
+    from softpcc.loop.config import loop_config
+    from softpcc.loop.master import fmus_for
+    from softpcc.errors import SoftPCCError
+    from softpcc.scenario import load_scenario
+
+    sc = scenario if hasattr(scenario, "robot") else load_scenario(scenario)
+    if not sc.closed_loop:
+        raise SoftPCCError(f"{sc.path}: duration: missing (export-ssp needs a closed-loop scenario)")
+    cfg = cfg or loop_config(sc)
+    robot = sc.robot()
+    dyn = dyn_mod.dynamics(robot)
+    n, nu = dyn.n, dyn.nu
+    snames = dyn_mod.state_names(robot)
+    unames = dyn_mod.input_names(robot)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = None
+    if fmu_dir is None:
+        tmp = tempfile.mkdtemp(prefix="softpcc_ssp_")
+        fmu_dir = tmp
+    try:
+        ref = scenario_reference(sc, cfg)
+        fm = fmus_for(robot, Path(fmu_dir), fmi_version=2)
+        files = {"plant": Path(fm["plant"]), "regulator": Path(fm["regulator"]),
+                 "controller": build_scenario_controller_fmu(sc, fmu_dir, 2, cfg=cfg, reference=ref)}
+        params = ssp_parameters(sc, cfg, ref)
+        variables = {k: _fmu_variables(f) for k, f in files.items()}
+        for comp, vals in params.items():
+            missing = [k for k in vals if k not in variables[comp]]
+            if missing:
+                raise SoftPCCError(f"export-ssp: {comp} FMU has no variables {missing}")
+        ssd = _ssd(sc, cfg, variables, params, snames, unames, n, nu)
+        tmpf = path.with_suffix(path.suffix + ".tmp")
+        with zipfile.ZipFile(tmpf, "w", zipfile.ZIP_DEFLATED) as z:
+            def put(name, data):
+                info = zipfile.ZipInfo(name, date_time=_ZIP_DATE)
+                info.compress_type = zipfile.ZIP_DEFLATED
+                info.external_attr = 0o644 << 16
+                z.writestr(info, data)
+            put("SystemStructure.ssd", ssd)
+            for comp in ("plant", "regulator", "controller"):
+                put(f"resources/{comp}.fmu", files[comp].read_bytes())
+            for comp, vals in params.items():
+                units = {k: getattr(variables[comp][k], "unit", None) for k in vals}
+                put(f"resources/{comp}.ssv", _ssv(f"{comp} parameters", vals, units))
+        tmpf.replace(path)
+    finally:
+        if tmp:
+            shutil.rmtree(tmp, ignore_errors=True)
+    return path
+
+
+def _connector(name: str, kind: str, unit: str | None) -> str:
+    u = f" unit={quoteattr(unit)}" if unit else ""
+    return (f"          <ssd:Connector name={quoteattr(name)} kind=\"{kind}\">"
+            f"<ssc:Real{u}/></ssd:Connector>")
+
+
+def _ssd(sc, cfg, variables, params, snames, unames, n, nu) -> str:
+    h = cfg.step
+    conns = {
+        "plant": [(u, "input") for u in unames]
+                 + [("q." + s, "output") for s in snames]
+                 + [(f"tip.{c}", "output") for c in "xyz"],
+        "regulator": [(f"p_cmd[{i + 1}]", "input") for i in range(nu)]
+                     + [(f"p[{i + 1}]", "output") for i in range(nu)],
+        "controller": [("q." + s, "input") for s in snames]
+                      + [(f"p_cmd[{i + 1}]", "output") for i in range(nu)]
+                      + [("q_d." + s, "output") for s in snames[:n]],
+    }
+    descr = {"plant": "PCC soft robot (CasADi model, implicit midpoint)",
+             "regulator": "pressure regulators: delay, rate limit, lag, saturation",
+             "controller": "feedforward + PD, pressure allocation, IK reference table"}
+    out = ['<?xml version="1.0" encoding="UTF-8"?>',
+           f'<ssd:SystemStructureDescription xmlns:ssd="{_NS["ssd"]}" xmlns:ssc="{_NS["ssc"]}" '
+           f'xmlns:ssv="{_NS["ssv"]}" version="1.0" name={quoteattr(sc.name)} '
+           f'generationTool="softpcc.export.ssp">',
+           f'  <ssd:System name="loop" description={quoteattr("closed loop of " + sc.name + " (estimator true)")}>',
+           "    <ssd:Elements>"]
+    for comp in ("plant", "regulator", "controller"):
+        out.append(f'      <ssd:Component name="{comp}" type="{_FMU_TYPE}" '
+                   f'source="resources/{comp}.fmu" description={quoteattr(descr[comp])}>')
+        out.append("        <ssd:Connectors>")
+        for name, kind in conns[comp]:
+            out.append(_connector(name, kind, getattr(variables[comp][name], "unit", None)))
+        for name in params[comp]:
+            v = variables[comp][name]
+            if v.causality == "parameter":
+                out.append(_connector(name, "parameter", getattr(v, "unit", None)))
+        out.append("        </ssd:Connectors>")
+        out.append("        <ssd:ParameterBindings>")
+        out.append(f'          <ssd:ParameterBinding source="resources/{comp}.ssv"/>')
+        out.append("        </ssd:ParameterBindings>")
+        out.append("      </ssd:Component>")
+    out.append("    </ssd:Elements>")
+    out.append("    <ssd:Connections>")
+    lines = [("controller", f"p_cmd[{i + 1}]", "regulator", f"p_cmd[{i + 1}]") for i in range(nu)]
+    lines += [("regulator", f"p[{i + 1}]", "plant", unames[i]) for i in range(nu)]
+    lines += [("plant", "q." + s, "controller", "q." + s) for s in snames]
+    for a, ac, b, bc in lines:
+        out.append(f'      <ssd:Connection startElement="{a}" startConnector={quoteattr(ac)} '
+                   f'endElement="{b}" endConnector={quoteattr(bc)}/>')
+    out.append("    </ssd:Connections>")
+    out.append("    <ssd:Annotations>")
+    out.append('      <ssc:Annotation type="org.openmodelica">')
+    out.append('        <oms:Annotations xmlns:oms="https://raw.githubusercontent.com/OpenModelica/'
+               'OMSimulator/master/schema/oms.xsd">')
+    out.append("          <oms:SimulationInformation>")
+    out.append(f'            <oms:FixedStepMaster description="oms-ma" stepSize="{_num(h)}" '
+               'absoluteTolerance="1e-4" relativeTolerance="1e-4"/>')
+    out.append("          </oms:SimulationInformation>")
+    out.append("        </oms:Annotations>")
+    out.append("      </ssc:Annotation>")
+    out.append('      <ssc:Annotation type="org.softpcc">')
+    out.append(f'        <softpcc:Experiment xmlns:softpcc="urn:softpcc" stepSize="{_num(h)}" '
+               f'estimator="true" scenario={quoteattr(str(sc.path))}/>')
+    out.append("      </ssc:Annotation>")
+    out.append("    </ssd:Annotations>")
+    out.append("  </ssd:System>")
+    out.append(f'  <ssd:DefaultExperiment startTime="0" stopTime="{_num(cfg.duration)}"/>')
+    out.append("</ssd:SystemStructureDescription>")
+    return "\n".join(out) + "\n"
+
+
+def _step_size(ssp: Path) -> float | None:
+    import re
+
+    with zipfile.ZipFile(ssp) as z:
+        text = z.read("SystemStructure.ssd").decode()
+    m = re.search(r'<softpcc:Experiment[^>]*stepSize="([^"]+)"', text)
+    return float(m.group(1)) if m else None
+
+
+def _stop_time(ssp: Path) -> float | None:
+    import re
+
+    with zipfile.ZipFile(ssp) as z:
+        text = z.read("SystemStructure.ssd").decode()
+    m = re.search(r'<ssd:DefaultExperiment[^>]*stopTime="([^"]+)"', text)
+    return float(m.group(1)) if m else None
+
+
+def simulate_ssp(path, stop_time: float | None = None, step_size: float | None = None):
+    """Run an SSP with FMPy's SSP master, with its parameter bindings applied.
+
+    FMPy (``fmpy.ssp.simulation.simulate_ssp``) parses component-level
+    ``ParameterBinding``\\ s but applies only the ``parameter_set`` it is
+    given (names ``<component>.<variable>``); this passes them.  Its result
+    rows hold the connector values *after* the step starting at the row's
+    ``time``; the returned array's ``time`` is shifted by one step so that
+    each row is labelled with the time its values belong to, and a first row
+    at the start time is not available (FMPy does not record it).
+
+    Parameters
+    ----------
+    path : path-like
+    stop_time, step_size : float, optional
+        Default: the SSD's ``DefaultExperiment`` stop time and softpcc's
+        step-size annotation.
+
+    Returns
+    -------
+    numpy structured array
+        ``time`` and every connector as ``<component>.<connector>``.
+    """
+    from fmpy.ssp.simulation import simulate_ssp as fmpy_simulate_ssp
+    from fmpy.ssp.ssd import Parameter, ParameterSet, find_components, read_ssd
+
+    path = Path(path)
+    ssd = read_ssd(str(path))
+    ps = ParameterSet(name="bindings")
+    for comp in find_components(ssd.system):
+        for b in comp.parameterBindings:
+            prefix = b.prefix or ""
+            for pv in b.parameterValues:
+                for p in pv.parameters:
+                    q = Parameter(name=f"{comp.name}.{prefix}{p.name}")
+                    q.type, q.value = p.type, p.value
+                    q.unit = getattr(p, "unit", None)
+                    ps.parameters.append(q)
+    h = step_size or _step_size(path)
+    stop = stop_time if stop_time is not None else _stop_time(path)
+    if h is None or stop is None:
+        raise ValueError(f"{path}: give stop_time and step_size (no defaults in the SSD)")
+    # FMPy steps while time < stop_time with time += h: stop half a step early
+    # so that round-off does not add a step past the stop time
+    res = fmpy_simulate_ssp(str(path), stop_time=stop - 0.5 * h, step_size=h, parameter_set=ps)
+    res = res.copy()
+    res["time"] = res["time"] + h
+    return res

@@ -1,0 +1,106 @@
+"""What the loop is told besides the robot and the reference: :class:`LoopConfig`.
+
+:func:`loop_config` derives it from a closed-loop scenario (gains, the
+regulators', sensors' and estimator's settings, the feedforward's preview).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from softpcc.loop.control import ControllerConfig
+
+
+@dataclass
+class LoopConfig:
+    """Everything the loop needs besides the robot and the reference.
+
+    Parameters
+    ----------
+    duration : float
+        Simulated time [s].
+    step : float
+        Communication step = control period [s].
+    controller : ControllerConfig
+    regulator, imu, camera : dict
+        FMU parameters by name.
+    estimator : {"kalman", "true"}
+        Kalman filter on the sensor FMUs, or the plant's true state.
+    process_noise : float
+        Estimator process noise (see :class:`StateEstimator`).
+    camera_std, imu_std : float
+        Noise levels the estimator assumes [m], [rad].
+    fmi_version : {2, 3}
+    interface : {"cs", "me"}
+    plant_parameters : dict
+        Plant FMU parameter overrides (model mismatch), by name.
+    transient : float
+        Time after which the tracking error counts for ``rms_error_m`` [s].
+    multirate : bool
+        Step the sensor FMUs only over periods with one of their events
+        (same results, fewer calls); false steps every FMU every period.
+    """
+
+    duration: float
+    step: float
+    controller: ControllerConfig
+    regulator: dict = field(default_factory=dict)
+    imu: dict = field(default_factory=dict)
+    camera: dict = field(default_factory=dict)
+    estimator: str = "kalman"
+    process_noise: float = 50.0
+    camera_std: float = 2e-4
+    imu_std: float = 0.0035
+    fmi_version: int = 2
+    interface: str = "cs"
+    plant_parameters: dict = field(default_factory=dict)
+    transient: float = 1.0
+    multirate: bool = True
+
+
+
+def loop_config(sc) -> LoopConfig:
+    """The :class:`LoopConfig` of a closed-loop scenario."""
+    robot = sc.robot()
+    n = robot.n_ik * robot.n_segments
+    c = sc.controller
+    kp = np.broadcast_to(np.asarray(c.kp or (0.0,), float), (n,)) if len(c.kp) in (0, 1) \
+        else np.asarray(c.kp, float)
+    kv = np.broadcast_to(np.asarray(c.kv or (0.0,), float), (n,)) if len(c.kv) in (0, 1) \
+        else np.asarray(c.kv, float)
+    if not c.feedback:
+        kp, kv = np.zeros(n), np.zeros(n)
+    reg = sc.regulator
+    regulator = {"delay": reg.delay, "tau": reg.tau, "order": reg.order, "zeta": reg.zeta}
+    if reg.rate_limit is not None:
+        regulator["rate_limit"] = reg.rate_limit
+    if reg.sample_rate is not None:
+        regulator["sample_rate"] = reg.sample_rate
+    im, cm = sc.sensors.imu, sc.sensors.camera
+    imu = {"sample_rate": im.rate_hz, "noise_std": im.noise_std, "quant_step": im.quantisation,
+           "bias_roll": im.bias[0], "bias_pitch": im.bias[1], "bias_yaw": im.bias[2],
+           "seed": im.seed}
+    # camera on the robot's axis, 0.6 m from the base, looking at it
+    down = robot.base == "down"
+    camera = {"frame_rate": cm.rate_hz, "latency": cm.latency, "noise_std": cm.noise_std,
+              "seed": cm.seed, "fov_type": 1, "cone_half_angle": cm.fov / 2,
+              "cam_pos[3]": -0.6 if down else 0.6, "cam_axis[3]": 1.0 if down else -1.0}
+    comp = c.delay_compensation
+    lag = reg.tau if reg.order == 1 else 2.0 * reg.zeta * reg.tau
+    # the loop's dead time: the regulators' transport delay, plus one
+    # communication step (the command and the delivered pressure are each
+    # held over a step: half a step each) plus one sample of the regulators'
+    # delay line (measured optimum; tests/test_cosim.py)
+    dead = reg.delay + 1.0 / c.rate_hz + 1.0 / (reg.sample_rate or 1000.0)
+    ctrl = ControllerConfig(kp=kp, kv=kv, terms=tuple(c.feedforward),
+                            preview=dead if comp else 0.0, lag=lag if comp else 0.0,
+                            rate_hz=c.rate_hz,
+                            use_reference_rates=bool({"M", "C", "D"} & set(c.feedforward)))
+    return LoopConfig(duration=sc.duration, step=1.0 / c.rate_hz, controller=ctrl,
+                      regulator=regulator, imu=imu, camera=camera,
+                      estimator=sc.estimator.kind, process_noise=50.0 * sc.estimator.process_noise,
+                      camera_std=cm.noise_std, imu_std=im.noise_std,
+                      fmi_version=sc.simulation.fmi_version, interface=sc.simulation.interface,
+                      transient=reg.delay + sc.simulation.lead_in)

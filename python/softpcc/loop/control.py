@@ -1,0 +1,235 @@
+"""Model-based controller (REFERENCE §6) and pressure allocation.
+
+The control law, with the signs of Eq. (10) corrected::
+
+    tau = tau_ff(t + preview) + M(q) [kv (qd_d - qd) + kp (q_d - q)]
+
+    tau_ff = K(q_r) + G(q_r)                         (the paper's feedforward)
+             [+ M(q_r) qdd_r + C(q_r, qd_r) qd_r + D qd_r]   (optional terms)
+
+``q_d`` is the IK reference at the current time ``t`` and ``q_r`` the same
+reference at ``t + preview``.  The reference is known for the whole run, so
+the feedforward is computed once up front (:func:`feedforward_pressures`);
+with delay compensation it is previewed by the regulators' transport delay
+and passed through the inverse of their first-order lag
+(``u + tau_reg du/dt``), so the *delivered* pressure is the one wanted.
+Feedback cannot be previewed.  The paper uses ``qd_d = qdd_d = 0`` and the
+terms K and G.
+
+Pressures are ``u = H^+ tau`` per segment, then limited to the regulators'
+range while keeping each segment's bending direction: the common (strain)
+part is clipped first, then the differential (bending) part is scaled down
+until all three bellows fit.  The law has no integrator, so saturation cannot
+wind anything up.
+
+Everything is built from :mod:`softpcc.model.dynamics` (CasADi) and compiled to
+native code for the loop (:class:`softpcc.native.NativeFunction`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import casadi as ca
+import numpy as np
+
+from softpcc.model.robot import Robot
+
+FEEDFORWARD_TERMS = ("K", "G", "M", "C", "D")
+"""Model terms the feedforward may include; the paper uses K and G."""
+
+
+def call_named(fun: ca.Function, **kwargs):
+    """Call a CasADi function with the inputs it declares, by name."""
+    return fun.call({k: kwargs[k] for k in fun.name_in()})[fun.name_out(0)]
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """Gains and options of the model-based controller.
+
+    Parameters
+    ----------
+    kp, kv : array (n,)
+        Proportional [1/s^2] and derivative [1/s] gains per state (scaled by
+        ``M(q)``, so they are accelerations per unit error).
+    terms : tuple of str
+        Feedforward terms, of ``FEEDFORWARD_TERMS``, evaluated on the
+        (previewed) reference.
+    preview : float
+        Time by which the feedforward is previewed [s] (the regulators'
+        transport delay when compensating it).
+    lag : float
+        Time constant of the regulators' first-order lag that the
+        feedforward inverts [s] (0: none).
+    rate_hz : float
+        Control rate [Hz].
+    use_reference_rates : bool
+        If false (the paper), ``qd_d = qdd_d = 0`` in feedback and feedforward.
+    """
+
+    kp: np.ndarray
+    kv: np.ndarray
+    terms: tuple[str, ...] = ("K", "G")
+    preview: float = 0.0
+    lag: float = 0.0
+    rate_hz: float = 250.0
+    use_reference_rates: bool = False
+
+    def __post_init__(self):
+        bad = [t for t in self.terms if t not in FEEDFORWARD_TERMS]
+        if bad:
+            raise ValueError(f"controller terms {bad} unknown; allowed: {list(FEEDFORWARD_TERMS)}")
+        object.__setattr__(self, "kp", np.asarray(self.kp, float))
+        object.__setattr__(self, "kv", np.asarray(self.kv, float))
+        object.__setattr__(self, "terms", tuple(self.terms))
+
+
+def limit_pressures(u, p_min: float, p_max: float):
+    """Limit one segment's three bellow pressures, keeping its bending direction (symbolic).
+
+    The common part (the mean, which sets the strain) is clipped into
+    ``[p_min, p_max]``; the differential part (bending) is then scaled by the
+    largest factor in ``[0, 1]`` that keeps all three within the range.
+    """
+    common = ca.fmin(ca.fmax(ca.sum1(u) / 3.0, p_min), p_max)
+    diff = u - ca.sum1(u) / 3.0
+    s = 1.0
+    for j in range(3):
+        room_hi = (p_max - common) / ca.fmax(diff[j], 1e-300)
+        room_lo = (common - p_min) / ca.fmax(-diff[j], 1e-300)
+        s = ca.fmin(s, ca.if_else(diff[j] > 0, room_hi, ca.if_else(diff[j] < 0, room_lo, 1.0)))
+    return common + ca.fmax(s, 0.0) * diff
+
+
+def _segment_blocks(robot: Robot, H, tau):
+    k = robot.n_ik
+    return [(H[k * i:k * (i + 1), 3 * i:3 * (i + 1)], tau[k * i:k * (i + 1)])
+            for i in range(robot.n_segments)]
+
+
+def _pseudo_inverse_pressures(robot: Robot, H, tau):
+    """Unlimited pressures ``H^+ tau`` per segment (symbolic)."""
+    us = []
+    for Hi, ti in _segment_blocks(robot, H, tau):
+        us.append(ca.solve(Hi, ti) if not robot.planar else ca.mtimes(ca.pinv(Hi), ti))
+    return ca.vertcat(*us)
+
+
+@lru_cache(maxsize=32)
+def feedforward_function(robot: Robot, dyn, terms: tuple) -> ca.Function:
+    """Feedforward generalised forces and pressures of one reference point.
+
+    The inertial, Coriolis and gravity terms come from one evaluation of
+    :func:`softpcc.model.dynamics.inverse_dynamics` (``M a + C v + G`` without
+    forming ``M``; a term left out is a zero rate, a zero acceleration or
+    zero gravity there), followed by common-subexpression elimination.
+
+    Returns
+    -------
+    casadi.Function
+        ``(q_r, qd_r, qdd_r, p) -> (u_ff, tau_ff)``; ``u_ff = H^+ tau_ff``
+        (not limited: limits apply to the total command).
+    """
+    from softpcc.model.dynamics import inverse_dynamics
+
+    n = dyn.n
+    q, qd, qdd = (ca.SX.sym(nm, n) for nm in ("q_r", "qd_r", "qdd_r"))
+    p = ca.SX.sym("p", len(dyn.p0))
+    kw = dict(q=q, qd=qd, u=ca.SX.zeros(dyn.nu), p=p)
+    tau = ca.SX.zeros(n)
+    if "K" in terms:
+        tau += call_named(dyn.K, **kw)
+    if "M" in terms or "C" in terms:
+        # gravity is the last parameter (dynamics.param_vars)
+        p_id = p if "G" in terms else ca.vertcat(p[:-1], 0)
+        zero = ca.SX.zeros(n)
+        ID = inverse_dynamics(robot, dyn.quadrature, dyn.sym)
+        tau += ID(q, qd if "C" in terms else zero, qdd if "M" in terms else zero, p_id)
+    elif "G" in terms:
+        tau += call_named(dyn.G, **kw)
+    if "D" in terms:
+        tau += call_named(dyn.D, **kw)
+    u = _pseudo_inverse_pressures(robot, call_named(dyn.H, **kw), tau)
+    out = ca.cse(ca.vertcat(u, tau))
+    return ca.Function("feedforward", [q, qd, qdd, p], [out[:dyn.nu], out[dyn.nu:]],
+                       ["q_r", "qd_r", "qdd_r", "p"], ["u_ff", "tau_ff"])
+
+
+@lru_cache(maxsize=32)
+def _mapped(f: ca.Function, n: int) -> ca.Function:
+    return f.map(n)
+
+
+def feedforward_pressures(robot: Robot, dyn, config: ControllerConfig, q_ref, qd_ref, qdd_ref,
+                          h: float, p=None) -> np.ndarray:
+    """Feedforward pressure command on the whole control grid.
+
+    Parameters
+    ----------
+    q_ref, qd_ref, qdd_ref : arrays (K, n)
+        Reference on the grid ``k h``; it must extend ``preview`` past the
+        last step (the last point is held beyond it).
+    h : float
+        Control period [s].
+    p : array, optional
+        Model parameters (default the robot's).
+
+    Returns
+    -------
+    u_ff : array (K, 3N)
+        Command for step ``k``: the feedforward pressures of ``k h + preview``
+        plus ``lag`` times their rate (inverse of the regulators' lag).
+    """
+    p = dyn.p0 if p is None else np.asarray(p, float)
+    Kn = q_ref.shape[0]
+    if not config.use_reference_rates:
+        qd_ref, qdd_ref = np.zeros_like(q_ref), np.zeros_like(q_ref)
+    from softpcc.native import NativeFunction
+
+    chunk = 256  # one compiled map of fixed size serves any length (last chunk padded)
+    f = NativeFunction(_mapped(feedforward_function(robot, dyn, tuple(config.terms)), chunk))
+    f.inputs[3][:] = np.tile(p, chunk)
+    n_pad = -Kn % chunk
+    qs = [np.concatenate([a, np.repeat(a[-1:], n_pad, axis=0)]) for a in (q_ref, qd_ref, qdd_ref)]
+    u = np.empty((Kn + n_pad, dyn.nu))
+    for c in range(0, Kn + n_pad, chunk):
+        out = f(*(a[c:c + chunk].T for a in qs))[0]
+        u[c:c + chunk] = out.reshape(chunk, dyn.nu)
+    u = u[:Kn]
+    if config.lag > 0 and Kn > 2:
+        u = u + config.lag * np.gradient(u, h, axis=0)
+    # previewed by a fraction of steps too: linear interpolation on the grid
+    s = np.minimum(np.arange(Kn) + config.preview / h, Kn - 1)
+    i0 = np.minimum(np.floor(s).astype(int), Kn - 2) if Kn > 1 else np.zeros(Kn, int)
+    w = (s - i0)[:, None]
+    return (1.0 - w) * u[i0] + w * u[np.minimum(i0 + 1, Kn - 1)]
+
+
+@lru_cache(maxsize=32)
+def control_function(robot: Robot, dyn) -> ca.Function:
+    """The feedback law plus allocation as one CasADi function.
+
+    Returns
+    -------
+    casadi.Function
+        ``(q, qd, q_d, qd_d, u_ff, kp, kv, p) -> (u, tau)``: ``u`` the
+        commanded bellow pressures within the regulators' range [Pa],
+        ``tau`` the wanted generalised forces (before limits).
+    """
+    n = dyn.n
+    q, qd, q_d, qd_d, kp, kv = (ca.SX.sym(nm, n) for nm in ("q", "qd", "q_d", "qd_d", "kp", "kv"))
+    u_ff = ca.SX.sym("u_ff", dyn.nu)
+    p = ca.SX.sym("p", len(dyn.p0))
+    kw = dict(q=q, qd=qd, u=ca.SX.zeros(dyn.nu), p=p)
+    M = call_named(dyn.M, **kw)
+    H = call_named(dyn.H, **kw)
+    tau = ca.mtimes(M, kv * (qd_d - qd) + kp * (q_d - q)) + ca.mtimes(H, u_ff)
+    u = _pseudo_inverse_pressures(robot, H, tau)
+    us = [limit_pressures(u[3 * i:3 * i + 3], robot.p_min, robot.p_max)
+          for i in range(robot.n_segments)]
+    names = ["q", "qd", "q_d", "qd_d", "u_ff", "kp", "kv", "p"]
+    out = ca.cse(ca.vertcat(*us, tau))
+    return ca.Function("controller", [q, qd, q_d, qd_d, u_ff, kp, kv, p],
+                       [out[:dyn.nu], out[dyn.nu:]], names, ["u", "tau"])

@@ -1,0 +1,754 @@
+"""The master algorithm: closed-loop co-simulation of the FMUs (paper Fig. 2).
+
+trajectory -> IK (CasADi, once for the whole path) -> q_d(t) -> controller
+-> commanded pressures -> regulator FMU -> plant FMU -> IMU and camera FMUs
+-> state estimator -> controller.
+
+Data flow per communication step ``[t_k, t_k + h]`` (fixed, deterministic;
+Jacobi-type, every FMU sees the others' outputs at ``t_k``):
+
+1. read the outputs of all FMUs at ``t_k``;
+2. estimator: predict to ``t_k``; update with any new IMU sample or camera
+   frame (a sample is new when the sensor's output changed);
+3. controller: pressures from the estimate and the reference at ``t_k``
+   (feedforward at ``t_k + preview``);
+4. record every signal at ``t_k``;
+5. set inputs (regulator <- commanded pressures, plant <- delivered
+   pressures, IMU <- tip rotation and body rate, camera <- segment ends);
+6. ``doStep(t_k, h)`` on every FMU.
+
+The master knows nothing of the plant's equations beyond what
+:mod:`softpcc.model.dynamics` and :mod:`softpcc.model.kinematics` give it; the plant
+itself is only ever the FMU.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+
+from softpcc.paths import REPO_ROOT
+from softpcc.model import dynamics as dyn_mod
+from softpcc.loop.control import control_function, feedforward_pressures
+from softpcc.errors import SoftPCCError
+from softpcc.loop.estimation import filter_function, filter_inputs
+from softpcc.native import NativeFunction
+from softpcc.loop.config import LoopConfig, loop_config
+from softpcc.loop.reference import Reference, build_reference
+from softpcc.model.robot import Robot
+
+
+@lru_cache(maxsize=32)
+def loop_step_function(robot: Robot, dyn) -> ca.Function:
+    """One control period of the master's Python side as one CasADi function.
+
+    The estimator (:func:`softpcc.loop.estimation.filter_function`) followed by
+    the feedback law (:func:`softpcc.loop.control.control_function`), composed so
+    that the loop makes one native call per period; ``use_true = 1`` feeds
+    the plant's true state to the law instead of the estimate.
+
+    Returns
+    -------
+    casadi.Function
+        Inputs: those of the filter, then ``q_true, qd_true, use_true``,
+        ``ref = (q_d, qd_d, u_ff)`` and the law's ``kp, kv, p``; outputs
+        ``x_next`` (filter state),
+        ``u`` (commanded pressures) and ``q_hat``.
+    """
+    F = filter_function(robot)
+    C = control_function(robot, dyn)
+    n = dyn.n
+    # SX throughout: the filter and the law are inlined into one expression
+    # graph, so common subexpressions are shared across both
+    f_in = [ca.SX.sym(F.name_in(i), F.size_in(i)) for i in range(F.n_in())]
+    q_true, qd_true = ca.SX.sym("q_true", n), ca.SX.sym("qd_true", n)
+    use_true = ca.SX.sym("use_true")
+    # the reference row (q_d, qd_d, u_ff) is one input: one copy per period
+    ref = ca.SX.sym("ref", 2 * n + dyn.nu)
+    c_in = [ca.SX.sym(C.name_in(i), C.size_in(i)) for i in range(5, C.n_in())]
+    x_next = F(*f_in)
+    q_hat = ca.if_else(use_true > 0.5, q_true, x_next[:n])
+    qd_hat = ca.if_else(use_true > 0.5, qd_true, x_next[n:2 * n])
+    u = C(q_hat, qd_hat, ref[:n], ref[n:2 * n], ref[2 * n:], *c_in)[0]
+    nx = x_next.numel()
+    out = ca.cse(ca.vertcat(x_next, u, q_hat))
+    ins = f_in + [q_true, qd_true, use_true, ref] + c_in
+    names = list(F.name_in()) + ["q_true", "qd_true", "use_true", "ref"] + list(C.name_in())[5:]
+    return ca.Function("loop_step", ins, [out[:nx], out[nx:nx + dyn.nu], out[nx + dyn.nu:]],
+                       names, ["x_next", "u", "q_hat"])
+
+
+# ---------------------------------------------------------------------------
+# configuration and results
+# ---------------------------------------------------------------------------
+@dataclass
+class CosimResult:
+    """A closed-loop run: every signal on the control grid, and its summary.
+
+    Attributes
+    ----------
+    t : (K,) [s]
+    signals : dict name -> (K,) array
+    units : dict name -> unit string
+    summary : dict
+        The metrics written to ``summary.json``.
+    """
+
+    t: np.ndarray
+    signals: dict
+    units: dict
+    summary: dict
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        return self.signals[name]
+
+    def block(self, prefix: str) -> np.ndarray:
+        """All signals whose name starts with ``prefix`` as columns (K, m)."""
+        cols = [k for k in self.signals if k.startswith(prefix)]
+        return np.stack([self.signals[k] for k in cols], axis=1)
+
+
+class _Progress:
+    def __init__(self, total: int, enabled: bool):
+        self.total, self.enabled, self.last = total, enabled, -1
+
+    def __call__(self, k: int) -> None:
+        if not self.enabled:
+            return
+        pct = (100 * k) // max(self.total, 1)
+        if pct != self.last:
+            self.last = pct
+            bar = "#" * (pct // 4)
+            sys.stderr.write(f"\r  [{bar:<25}] {pct:3d}%")
+            sys.stderr.flush()
+            if k >= self.total:
+                sys.stderr.write("\n")
+
+
+# ---------------------------------------------------------------------------
+# the loop
+# ---------------------------------------------------------------------------
+def simulate(robot: Robot, reference: Reference, cfg: LoopConfig, fmus: dict,
+             progress: bool = False, logger=None) -> CosimResult:
+    """Run the closed loop.
+
+    Four named steps: open and wire the FMUs (:func:`_open_fmus`), build the
+    per-period native call (:func:`_loop_step`) and the sensors' event
+    schedule (:func:`_sensor_schedule`), run the loop (:func:`_run_loop`),
+    and turn the recorded frames into a result (:func:`_result`).
+
+    Parameters
+    ----------
+    robot : Robot
+        The robot the controller and estimator believe in (and the plant's
+        parameters, unless ``cfg.plant_parameters`` overrides them).
+    reference : Reference
+        On the grid ``k * cfg.step`` with at least ``K + preview`` points.
+    cfg : LoopConfig
+    fmus : dict
+        Paths of the ``"plant"``, ``"regulator"``, ``"imu"``, ``"camera"`` FMUs.
+    progress : bool
+        Print a progress bar on stderr.
+
+    Returns
+    -------
+    CosimResult
+        If a step fails part-way, the result holds everything up to the
+        failure and ``summary["failed"]`` says why.
+    """
+    h = cfg.step
+    K = int(round(cfg.duration / h)) + 1
+    n_pre = int(round(cfg.controller.preview / h))
+    if reference.q.shape[0] < K + n_pre:
+        raise SoftPCCError(f"reference has {reference.q.shape[0]} points, the run needs {K + n_pre}")
+    if cfg.estimator not in ("kalman", "direct", "true"):
+        raise SoftPCCError(f"estimator {cfg.estimator!r} unknown; allowed: kalman, direct, true")
+    dyn = dyn_mod.dynamics(robot)
+    online = getattr(reference, "fill", None)  # softpcc.loop.online.OnlineReference
+    if online is not None:
+        online(0)  # the points the first step needs (the start state among them)
+
+    wall0 = time.perf_counter()
+    opened: list = []
+    try:
+        w = _open_fmus(robot, dyn, reference, cfg, fmus, logger, opened)
+        step_fn, S = _loop_step(robot, dyn, reference, cfg, w)
+        sched = _sensor_schedule(cfg, K)
+        run = _run_loop(w, step_fn, S, sched, reference, cfg, K, progress, time.perf_counter() - wall0)
+    finally:
+        for inst in opened:
+            inst.free()
+    wall = time.perf_counter() - wall0
+    if hasattr(reference, "finish"):
+        reference.finish(run.k_done)
+    return _result(robot, reference, cfg, w, run, wall)
+
+
+@dataclass
+class _Wiring:
+    """The open FMUs, their bound signals and the per-step frame they read into.
+
+    Every recorded signal lives in one per-step ``frame`` -- the FMU outputs
+    are read into it, the loop step writes its outputs into it -- so
+    recording a step is one row copy; a sensor's slots keep its last (held)
+    output.  ``at`` maps a group (``y, p, u, imu, cam, q_hat``) to its slice
+    of the frame.
+    """
+
+    plant: object
+    reg: object
+    imu: object
+    cam: object
+    frame: np.ndarray
+    at: dict
+    y_sig: object
+    u_sig: object
+    reg_in: object
+    reg_out: object
+    imu_in: object
+    imu_out: object
+    cam_in: object
+    cam_out: object
+    snames: list
+    unames: list
+    end_names: list
+    fmu_info: dict
+
+
+def _open_fmus(robot: Robot, dyn, reference: Reference, cfg: LoopConfig, fmus: dict,
+               logger, opened: list) -> _Wiring:
+    """Instantiate the four FMUs (each appended to ``opened`` at once) and resolve their signals."""
+    from softpcc.fmi.instance import Instance
+
+    N, n = robot.n_segments, robot.n_ik * robot.n_segments
+    snames = dyn_mod.state_names(robot)
+    unames = dyn_mod.input_names(robot)
+    plant_pars = dict(zip([v.name for v in dyn_mod.param_vars(robot)], dyn.p0))
+    plant_pars.update(zip(snames[:n], reference.q[0]))  # start where the reference starts
+    plant_pars.update(cfg.plant_parameters)
+    itf = cfg.interface
+
+    def open_one(role, params):
+        inst = Instance(fmus[role], role, itf, params, logger=logger)
+        opened.append(inst)
+        return inst
+
+    plant = open_one("plant", plant_pars)
+    reg = open_one("regulator", {"p_min": robot.p_min, "p_max": robot.p_max, **cfg.regulator})
+    # the sensors start from the plant's initial pose (their inputs' start values)
+    R_names = [f"tip.R{a}{b}" for a in (1, 2, 3) for b in (1, 2, 3)]
+    end_names = [f"seg{i}.end.{c}" for i in range(1, N + 1) for c in "xyz"]
+    R0 = plant.get_by_name(R_names)
+    E0 = plant.get_by_name(end_names)
+    imu = open_one("imu", {**{f"R[{i + 1}]": v for i, v in enumerate(R0)}, **cfg.imu})
+    cam = open_one("camera", {**{f"marker[{i + 1}].{c}": E0[3 * i + j]
+                                 for i in range(N) for j, c in enumerate("xyz")}, **cfg.camera})
+    fmu_info = {k: {"file": str(inst.path), "fmi_version": inst.md.fmiVersion, "interface": itf}
+                for k, inst in zip(("plant", "regulator", "imu", "camera"), (plant, reg, imu, cam))}
+
+    y_names = (["q." + s for s in snames] + ["tip.x", "tip.y", "tip.z"] + R_names
+               + ["tip.wx", "tip.wy", "tip.wz"] + end_names)
+    nch = 3 * N
+    sizes = {"y": len(y_names), "p": nch, "u": nch, "imu": 3, "cam": 4 * N, "q_hat": n}
+    at, o = {}, 0
+    for key, size in sizes.items():
+        at[key] = slice(o, o + size)
+        o += size
+    frame = np.full(o, np.nan)
+    return _Wiring(
+        plant, reg, imu, cam, frame, at,
+        y_sig=plant.signals(y_names, out=frame[at["y"]]),
+        u_sig=plant.signals(unames),
+        reg_in=reg.signals([f"p_cmd[{i + 1}]" for i in range(nch)]),
+        reg_out=reg.signals([f"p[{i + 1}]" for i in range(nch)], out=frame[at["p"]]),
+        imu_in=imu.signals([f"R[{i + 1}]" for i in range(9)] + [f"omega[{i + 1}]" for i in range(3)]),
+        imu_out=imu.signals(["roll", "pitch", "yaw"], out=frame[at["imu"]]),
+        cam_in=cam.signals([f"marker[{i}].{c}" for i in range(1, N + 1) for c in "xyz"]),
+        cam_out=cam.signals([f"meas[{i}].{c}" for i in range(1, N + 1) for c in "xyz"]
+                            + [f"visible[{i}]" for i in range(1, N + 1)], out=frame[at["cam"]]),
+        snames=snames, unames=unames, end_names=end_names, fmu_info=fmu_info)
+
+
+def _loop_step(robot: Robot, dyn, reference: Reference, cfg: LoopConfig, w: _Wiring):
+    """The per-period native call (estimator + law) with its inputs set up.
+
+    Returns the :class:`NativeFunction` (its outputs ``u`` and ``q_hat``
+    bound into the frame) and its input buffers by name; with an offline
+    reference, ``S["ref_rows"]`` holds every period's ``(q_d, qd_d, u_ff)``.
+    """
+    n = robot.n_ik * robot.n_segments
+    h = cfg.step
+    # "direct": the sensors' reconstruction as it comes (unbounded process noise)
+    accel = cfg.process_noise if cfg.estimator == "kalman" else 1e9
+    step_fn = NativeFunction(loop_step_function(robot, dyn))
+    S = {step_fn.function.name_in(i): b for i, b in enumerate(step_fn.inputs)}
+    init = filter_inputs(robot, h, cfg.camera_std, cfg.imu_std, accel, q0=reference.q[0])
+    for name, value in init.items():
+        S[name][:] = value
+    S["dt"][:] = 0.0  # no prediction before the first sample
+    S["use_true"][:] = cfg.estimator == "true"
+    S["kp"][:] = np.broadcast_to(cfg.controller.kp, (n,))
+    S["kv"][:] = np.broadcast_to(cfg.controller.kv, (n,))
+    S["p"][:] = dyn.p0
+    step_fn.bind_output(1, w.frame[w.at["u"]])
+    step_fn.bind_output(2, w.frame[w.at["q_hat"]])
+    if getattr(reference, "fill", None) is None:
+        u_ff = feedforward_pressures(robot, dyn, cfg.controller, reference.q, reference.qd,
+                                     reference.qdd, h, dyn.p0)
+        ref_qd = reference.qd if cfg.controller.use_reference_rates else np.zeros_like(reference.q)
+        S = {**S, "ref_rows": np.hstack([reference.q, ref_qd, u_ff])}
+    return step_fn, S
+
+
+@dataclass
+class _Schedule:
+    """Per communication step: does a sensor sample arrive, must a sensor FMU be stepped."""
+
+    imu_new: list
+    cam_new: list
+    imu_due: list
+    cam_due: list
+
+
+def _sensor_schedule(cfg: LoopConfig, K: int) -> _Schedule:
+    """When the sensors' samples arrive and when their FMUs must be stepped.
+
+    A sampled output changes at its sample instants t = j / rate (camera:
+    captured at j / fps, delivered ``latency`` later); the estimator takes a
+    sample at the first step after it arrived.  Multi-rate stepping: a
+    sensor FMU is stepped only over communication steps that contain one of
+    its events, in one doStep from where it stands; its input at the event is
+    the value of the step start, as with stepping every period (bit-identical
+    results, checked by tests/test_cosim.py).
+    """
+    h = cfg.step
+    tk = np.arange(K) * h
+
+    def instants(rate, latency=0.0):
+        j = np.arange(0, int(np.ceil((tk[-1] + h) * rate)) + 2)
+        return j / rate + latency
+
+    def arrivals(events):
+        new = np.zeros(K, bool)
+        idx = np.searchsorted(tk, events - 1e-9)  # first step at or after each event
+        new[idx[idx < K]] = True
+        new[0] = True
+        return new
+
+    def due(events):
+        # an event in (t_k, t_k + h]: the FMU must be stepped over [t_k, t_k + h]
+        d = np.zeros(K, bool)
+        idx = np.searchsorted(tk + h, events - 1e-9)  # step whose end is at/after the event
+        ok = (idx < K) & (events > tk[np.minimum(idx, K - 1)] + 1e-9)
+        d[idx[ok]] = True
+        return d if cfg.multirate else np.ones(K, bool)
+
+    imu_rate = float(cfg.imu.get("sample_rate", 100.0))
+    fps = float(cfg.camera.get("frame_rate", 30.0))
+    lat = float(cfg.camera.get("latency", 1.0 / 30.0))
+    imu_events = instants(imu_rate)
+    cam_capture, cam_deliver = instants(fps), instants(fps, lat)
+    return _Schedule(arrivals(imu_events).tolist(), arrivals(cam_deliver).tolist(),
+                     due(imu_events).tolist(), (due(cam_capture) | due(cam_deliver)).tolist())
+
+
+@dataclass
+class _Run:
+    """What the loop recorded: the frames, how far it got, why it stopped, where time went."""
+
+    rec: np.ndarray
+    k_done: int
+    failed: str | None
+    time_split: dict
+
+
+def _run_loop(w: _Wiring, step_fn, S: dict, sched: _Schedule, reference: Reference,
+              cfg: LoopConfig, K: int, progress: bool, t_setup: float) -> _Run:
+    """The hot loop: read, estimate and control, record, write, step; K periods.
+
+    Everything it touches is bound to locals first: the loop makes no
+    Python-level FMU wrapper calls and no attribute look-ups it can avoid.
+    """
+    h = cfg.step
+    N = len(w.end_names) // 3
+    n = len(w.snames) // 2
+    online = getattr(reference, "fill", None)
+    plant, reg, imu, cam = w.plant, w.reg, w.imu, w.cam
+    frame = w.frame
+    x_next, u, q_hat = step_fn.outputs
+    rec = np.full((K, frame.size), np.nan)
+    bar = _Progress(K - 1, progress)
+    failed = None
+    k_done = 0
+    imu_new, cam_new, imu_due, cam_due = sched.imu_new, sched.cam_new, sched.imu_due, sched.cam_due
+    rd_plant, rd_reg = plant.bind_read(w.y_sig), reg.bind_read(w.reg_out)
+    rd_imu, rd_cam = imu.bind_read(w.imu_out), cam.bind_read(w.cam_out)
+    wr_reg, wr_plant = reg.bind_write(w.reg_in), plant.bind_write(w.u_sig)
+    wr_imu, wr_cam = imu.bind_write(w.imu_in), cam.bind_write(w.cam_in)
+    st_plant, st_reg = plant.bind_step(), reg.bind_step()
+    st_imu, st_cam = imu.bind_step(), cam.bind_step()
+    y, p_del, ang, cm = w.y_sig.values, w.reg_out.values, w.imu_out.values, w.cam_out.values
+    reg_v, u_v, imu_v, cam_v = w.reg_in.values, w.u_sig.values, w.imu_in.values, w.cam_in.values
+    o_q, o_R, o_w, o_end = 0, 2 * n + 3, 2 * n + 12, 2 * n + 15
+    sl_R, sl_w, sl_e = slice(o_R, o_R + 9), slice(o_w, o_w + 3), slice(o_end, o_end + 3 * N)
+    sl_q, sl_qd = slice(o_q, o_q + n), slice(o_q + n, o_q + 2 * n)
+    cam_m, cam_vis = cm[:3 * N], cm[3 * N:]
+    in_x, in_markers, in_visible, in_rpy = S["x"], S["markers"], S["visible"], S["rpy"]
+    in_new_cam, in_new_imu, in_dt = S["new_cam"], S["new_imu"], S["dt"]
+    in_q_true, in_qd_true = S["q_true"], S["qd_true"]
+    in_ref = S["ref"]
+    ref_rows = S.get("ref_rows")
+    use_true = cfg.estimator == "true"
+    clock = time.perf_counter
+    # wall time per part of the period: FMU get, loop-step inputs, loop step,
+    # record, FMU set + doStep (Python floats: cheaper than numpy in the loop)
+    t_get = t_in = t_law = t_rec = t_fmu = t_ref = 0.0
+    t_loop0 = clock()
+    t_imu = t_cam = 0.0  # where the multi-rate sensor FMUs stand
+    read_imu = read_cam = True
+
+    def fail(what, pairs, t):
+        for inst, st in pairs:
+            inst.check(what, st, t)
+
+    for k in range(K):
+        t = k * h
+        c0 = clock()
+        s1, s2 = rd_plant(), rd_reg()
+        s3 = rd_imu() if read_imu else 0
+        s4 = rd_cam() if read_cam else 0
+        if s1 > 1 or s2 > 1 or s3 > 1 or s4 > 1:
+            fail("get", ((plant, s1), (reg, s2), (imu, s3), (cam, s4)), t)
+        c1 = clock()
+        new_c = cam_new[k]
+        if new_c:
+            in_markers[:] = cam_m
+            in_visible[:] = cam_vis
+        in_new_cam[0] = new_c
+        if imu_new[k]:
+            in_rpy[:] = ang
+        in_new_imu[0] = imu_new[k]
+        if use_true:
+            in_q_true[:] = y[sl_q]
+            in_qd_true[:] = y[sl_qd]
+        if online is None:
+            in_ref[:] = ref_rows[k]
+        else:  # the IK and feedforward of the points this step needs, now
+            c_r = clock()
+            try:
+                in_ref[:] = online(k)
+            except SoftPCCError as exc:
+                failed = str(exc)
+                break
+            t_ref += clock() - c_r
+        c2 = clock()
+        step_fn.run()
+        in_x[:] = x_next
+        in_dt[0] = h
+        c3 = clock()
+        rec[k] = frame
+        k_done = k + 1
+        c4 = clock()
+        t_get += c1 - c0
+        t_in += c2 - c1
+        t_law += c3 - c2
+        t_rec += c4 - c3
+        if k == K - 1:
+            break
+        reg_v[:] = u
+        u_v[:] = p_del
+        try:
+            s1, s2 = wr_reg(), wr_plant()
+            if s1 > 1 or s2 > 1:
+                fail("set", ((reg, s1), (plant, s2)), t)
+            s1, s2 = st_plant(t, h), st_reg(t, h)
+            if s1 > 1 or s2 > 1:
+                fail("doStep", ((plant, s1), (reg, s2)), t)
+            read_imu, read_cam = imu_due[k], cam_due[k]
+            if read_imu:
+                imu_v[:9] = y[sl_R]
+                imu_v[9:12] = y[sl_w]  # world frame (the IMU's omega_frame = 1)
+                s1 = wr_imu()
+                s2 = st_imu(t_imu, t + h - t_imu)
+                if s1 > 1 or s2 > 1:
+                    fail("set/doStep", ((imu, s1), (imu, s2)), t)
+                t_imu = t + h
+            if read_cam:
+                cam_v[:] = y[sl_e]
+                s1 = wr_cam()
+                s2 = st_cam(t_cam, t + h - t_cam)
+                if s1 > 1 or s2 > 1:
+                    fail("set/doStep", ((cam, s1), (cam, s2)), t)
+                t_cam = t + h
+        except SoftPCCError as exc:
+            failed = str(exc)
+            break
+        t_fmu += clock() - c4
+        if k % 250 == 0:
+            if not np.isfinite(y).all():
+                failed = f"plant outputs are not finite at t = {t:.6g} s (the loop diverged)"
+                break
+            bar(k)
+    bar(K - 1)
+    loop = clock() - t_loop0
+    split = {"setup": t_setup, "fmu_get": t_get, "loop_inputs": t_in - t_ref,
+             "reference_online": t_ref, "estimator_and_controller": t_law, "recording": t_rec,
+             "fmu_set_and_step": t_fmu,
+             "master_overhead": max(loop - (t_get + t_in + t_law + t_rec + t_fmu), 0.0)}
+    return _Run(rec, k_done, failed, split)
+
+
+def _result(robot: Robot, reference: Reference, cfg: LoopConfig, w: _Wiring, run: _Run,
+            wall: float) -> CosimResult:
+    """The recorded frames as named signals with units, and the run's summary."""
+    kd, rec, at = run.k_done, run.rec, w.at
+    n = len(w.snames) // 2
+    N = len(w.end_names) // 3
+    o_q, o_tip = 0, 2 * n
+    snames, unames = w.snames, w.unames
+    y = rec[:kd, at["y"]]
+    signals = {
+        "x_d": reference.p[:kd, 0], "y_d": reference.p[:kd, 1], "z_d": reference.p[:kd, 2],
+        "x": y[:, o_tip], "y": y[:, o_tip + 1], "z": y[:, o_tip + 2],
+    }
+    signals["err"] = np.linalg.norm(y[:, o_tip:o_tip + 3] - reference.p[:kd], axis=1)
+    blocks = [("q_d.", snames[:n], reference.q[:kd]), ("q.", snames[:n], y[:, o_q:o_q + n]),
+              ("q_hat.", snames[:n], rec[:kd, at["q_hat"]]), ("qd.", snames[n:], y[:, o_q + n:o_q + 2 * n]),
+              ("u_cmd.", unames, rec[:kd, at["u"]]), ("p.", unames, rec[:kd, at["p"]]),
+              ("imu.", ["roll", "pitch", "yaw"], rec[:kd, at["imu"]]),
+              ("cam.", w.end_names + [f"visible{i}" for i in range(1, N + 1)], rec[:kd, at["cam"]])]
+    for prefix, names, arr in blocks:
+        for j, nm in enumerate(names):
+            signals[prefix + nm] = arr[:, j]
+    tt = np.arange(kd) * cfg.step
+    units = _units(list(signals))
+    summary = _summary(tt, signals["err"], cfg, wall, w.fmu_info, run.failed, signals, robot)
+    summary["time_split_s"] = run.time_split
+    if divergent(summary, robot):
+        summary["failed"] = summary["failed"] or (
+            f"the loop diverged: tip error {summary['max_error_m']:.3g} m, more than the "
+            f"robot's length {robot.total_length:.3g} m")
+    return CosimResult(tt, signals, units, summary)
+
+
+def divergent(summary: dict, robot: Robot) -> bool:
+    """True when the recorded error shows a divergent loop (error beyond the robot's length)."""
+    e = summary["max_error_m"]
+    return not math.isfinite(e) or e > robot.total_length
+
+
+def _units(cols) -> dict:
+    out = {}
+    for c in cols:
+        if c in ("x_d", "y_d", "z_d", "x", "y", "z", "err") or c.startswith("cam.seg"):
+            out[c] = "m"
+        elif c.startswith(("u_cmd.", "p.")):
+            out[c] = "Pa"
+        elif c.startswith("imu."):
+            out[c] = "rad"
+        elif c.startswith("cam.visible"):
+            out[c] = "1"
+        elif c.endswith(".eps"):
+            out[c] = "1"
+        elif c.endswith("_dot"):
+            out[c] = "1/s" if ".eps" in c else "1/(m.s)"
+        else:
+            out[c] = "1/m"
+    return out
+
+
+def _summary(t, err, cfg: LoopConfig, wall, fmus, failed, signals, robot) -> dict:
+    sim = float(t[-1]) if len(t) else 0.0
+    after = err[t >= min(cfg.transient, 0.5 * sim) - 1e-9] if len(t) else err
+    u = np.stack([v for k, v in signals.items() if k.startswith("u_cmd.")], axis=1) if len(t) else np.zeros((0, 1))
+    sat = float(np.mean((u <= robot.p_min + 1.0) | (u >= robot.p_max - 1.0))) if u.size else 0.0
+    return {
+        "rms_error_m": float(np.sqrt(np.mean(after**2))) if after.size else math.nan,
+        "rms_error_total_m": float(np.sqrt(np.mean(err**2))) if err.size else math.nan,
+        "max_error_m": float(np.max(after)) if after.size else math.nan,
+        "final_error_m": float(err[-1]) if err.size else math.nan,
+        "transient_s": float(min(cfg.transient, 0.5 * sim)),
+        "sim_time_s": sim,
+        "wall_time_s": wall,
+        "realtime_factor": sim / wall if wall > 0 else math.inf,
+        "steps": int(len(t)),
+        "saturated_fraction": sat,
+        "fmus": fmus,
+        "failed": failed,
+    }
+
+
+# ---------------------------------------------------------------------------
+# scenarios
+# ---------------------------------------------------------------------------
+def fmu_dir() -> Path:
+    """Where built FMUs land: ``$SOFTPCC_FMU_DIR`` or ``<repo>/fmus``."""
+    import os
+
+    env = os.environ.get("SOFTPCC_FMU_DIR")
+    return Path(env) if env else REPO_ROOT / "fmus"
+
+
+def fmus_for(robot: Robot, out_dir: Path | None = None, fmi_version: int = 2) -> dict:
+    """Build (or find in the build cache) the four FMUs a robot's loop needs.
+
+    Within a process the answer is remembered while the files exist (building
+    the plant's symbolic model and hashing it for the cache costs more than a
+    short run).
+
+    Returns
+    -------
+    dict
+        Paths of ``"plant"``, ``"regulator"``, ``"imu"``, ``"camera"``.
+    """
+    out = Path(out_dir) if out_dir else fmu_dir()
+    paths = _fmus_for(robot, str(out), fmi_version)
+    if not all(p.exists() for p in paths.values()):
+        _fmus_for.cache_clear()
+        paths = _fmus_for(robot, str(out), fmi_version)
+    return dict(paths)
+
+
+@lru_cache(maxsize=64)
+def _fmus_for(robot: Robot, out: str, fmi_version: int) -> dict:
+    from softpcc.fmi.build import build_component_fmu, build_plant_fmu
+
+    out = Path(out)
+    N = robot.n_segments
+    return {
+        "plant": build_plant_fmu(dyn_mod.plant_model(robot), out, fmi_version),
+        "regulator": build_component_fmu("regulator", 3 * N, out, fmi_version),
+        "imu": build_component_fmu("imu", 1, out, fmi_version),
+        "camera": build_component_fmu("camera", N, out, fmi_version),
+    }
+
+
+def scenario_reference(sc, cfg: LoopConfig | None = None) -> Reference:
+    """The IK reference of a closed-loop scenario on its control grid.
+
+    The grid covers the run plus the feedforward's preview; the reference
+    starts at the scenario's ``q0``, holds it for the regulator delay and
+    blends into the trajectory over ``lead_in`` (:func:`build_reference`).
+    """
+    from softpcc.ik import IKOptions
+
+    cfg = cfg or loop_config(sc)
+    h = cfg.step
+    K = int(round(cfg.duration / h)) + 1 + int(np.ceil(cfg.controller.preview / h)) + 2
+    return build_reference(sc.robot(), sc.targets_at, h, K, IKOptions(**sc.ik_kwargs()),
+                           rates=cfg.controller.use_reference_rates,
+                           q0=sc.simulation.q0 or None, lead_in=sc.simulation.lead_in,
+                           hold=sc.regulator.delay)
+
+
+def scenario_online_reference(sc, cfg: LoopConfig | None = None):
+    """The reference of :func:`scenario_reference`, computed during the run instead.
+
+    Returns a :class:`softpcc.loop.online.OnlineReference` (``[ik] online = true``):
+    same grid, start, hold and lead-in, same numbers; the IK and the
+    feedforward of each point are computed when the loop needs them.
+    """
+    from softpcc.ik import IKOptions
+    from softpcc.loop.online import OnlineReference
+
+    cfg = cfg or loop_config(sc)
+    h = cfg.step
+    K = int(round(cfg.duration / h)) + 1 + int(np.ceil(cfg.controller.preview / h)) + 2
+    robot = sc.robot()
+    return OnlineReference(robot, dyn_mod.dynamics(robot), cfg.controller, sc.targets_at, h, K,
+                           IKOptions(**sc.ik_kwargs()), rates=cfg.controller.use_reference_rates,
+                           q0=sc.simulation.q0 or None, lead_in=sc.simulation.lead_in,
+                           hold=sc.regulator.delay)
+
+
+def run_scenario(scenario, out_dir=None, progress: bool = False, quiet: bool = True,
+                 fmus: dict | None = None, cfg: LoopConfig | None = None) -> CosimResult:
+    """Run a closed-loop scenario, and write its results if ``out_dir`` is given.
+
+    Parameters
+    ----------
+    scenario : softpcc.scenario.Scenario or path
+    out_dir : path, optional
+        Writes ``results.csv`` (time and every signal, units in the header),
+        ``summary.json`` and the figures there.
+    progress : bool
+        Progress bar on stderr.
+    fmus : dict, optional
+        FMU paths (default: built for the scenario's robot).
+    cfg : LoopConfig, optional
+        Overrides the configuration derived from the scenario.
+
+    Returns
+    -------
+    CosimResult
+    """
+    from softpcc.scenario import load_scenario
+
+    sc = scenario if hasattr(scenario, "robot") else load_scenario(scenario)
+    if not sc.closed_loop:
+        raise SoftPCCError(f"{sc.path}: duration: missing (needed for a closed-loop run)")
+    robot = sc.robot()
+    cfg = cfg or loop_config(sc)
+    fm = fmus or fmus_for(robot, fmi_version=cfg.fmi_version)
+    t_ik = time.perf_counter()
+    if sc.ik.online:
+        try:
+            ref = scenario_online_reference(sc, cfg)
+        except ValueError as exc:
+            raise SoftPCCError(f"{sc.path}: [ik]: {exc}") from None
+    else:
+        ref = scenario_reference(sc, cfg)
+    t_ik = time.perf_counter() - t_ik
+    if not sc.ik.online:
+        bad = ref.ik.unreachable
+        if len(bad):
+            raise SoftPCCError(
+                f"{sc.path}: [trajectory]: {len(bad)} of {len(ref.t)} points are out of the "
+                f"robot's reach (first at t = {ref.t[bad[0]]:.4g} s, IK residual up to "
+                f"{float(ref.ik.err.max()):.3g} m)")
+    res = simulate(robot, ref, cfg, fm, progress=progress)
+    # online: the IK ran inside the loop (its time is the split's "reference_online")
+    res.summary["ik_online"] = bool(sc.ik.online)
+    res.summary["ik_time_s"] = t_ik
+    res.summary["ik_unreachable_points"] = int(len(ref.unreachable if sc.ik.online
+                                                   else ref.ik.unreachable))
+    res.summary["ik_solver"] = ref.solver if sc.ik.online else ref.ik.solver
+    res.summary["scenario"] = sc.name
+    if out_dir is not None:
+        write_outputs(res, Path(out_dir), robot, figures=sc.outputs.figures)
+    return res
+
+
+def write_outputs(res: CosimResult, out: Path, robot: Robot, figures: bool = True) -> None:
+    """``results.csv``, ``summary.json`` and figures of a run."""
+    from softpcc.outputs.results import write_csv, write_json
+
+    out.mkdir(parents=True, exist_ok=True)
+    cols = {"t": res.t, **res.signals}
+    units = {"t": "s", **res.units}
+    write_csv(out / "results.csv", cols, units)
+    if figures and len(res.t) > 1:
+        write_figures(res, out, robot)
+    write_json(out / "summary.json", res.summary)
+
+
+def write_figures(res: CosimResult, out: Path, robot: Robot) -> None:
+    """The paper-style figures (Figs. 5-8) of a run."""
+    from softpcc.outputs import plots
+
+    des = np.stack([res["x_d"], res["y_d"], res["z_d"]], axis=1)
+    act = np.stack([res["x"], res["y"], res["z"]], axis=1)
+    plots.plot_tracking(res.t, des, act, out / "tracking.png", title=res.summary.get("scenario"))
+    plots.plot_error(res.t, res["err"], out / "error.png", reference=des)
+    plots.plot_pressures(res.t, res.block("u_cmd."), res.block("p."), out / "pressures.png",
+                         limits=(robot.p_min, robot.p_max))
+    plots.plot_states(res.t, res.block("q_d."), res.block("q."), out / "states.png",
+                      estimated=res.block("q_hat."),
+                      labels=[k[2:] for k in res.signals if k.startswith("q.")])

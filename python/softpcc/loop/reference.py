@@ -1,0 +1,105 @@
+"""The reference the loop follows: the IK of the desired tip path on the control grid.
+
+:func:`build_reference` solves the IK of the whole run once (offline);
+:mod:`softpcc.loop.online` computes the same numbers during the run.
+Both start at the robot's initial state and blend into the path with
+:func:`smoothstep`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import numpy as np
+
+from softpcc.ik import solve_trajectory
+from softpcc.model.kinematics import kinematics
+from softpcc.model.robot import Robot
+
+
+@dataclass
+class Reference:
+    """The IK reference on the control grid.
+
+    Attributes
+    ----------
+    t : (K,) times [s] (``k h``, with extra points past the end for preview)
+    p : (K, 3) desired tip positions [m]
+    q, qd, qdd : (K, n) desired dynamic state, rate and acceleration
+    ik : softpcc.ik.IKResult
+    """
+
+    t: np.ndarray
+    p: np.ndarray
+    q: np.ndarray
+    qd: np.ndarray
+    qdd: np.ndarray
+    ik: object
+
+
+def ik_to_q(robot: Robot, X: np.ndarray) -> np.ndarray:
+    """IK configurations (P, n) to dynamic states (P, n): ``eps = dL/L0``, ``k = theta/L0``."""
+    L0 = np.repeat([s.L0 for s in robot.segments], robot.n_ik)
+    return np.asarray(X, float) / L0
+
+
+def smoothstep(s):
+    """Quintic blend 0 -> 1 with zero first and second derivatives at both ends."""
+    s = np.clip(s, 0.0, 1.0)
+    # products, not a power: the same bits for any array length (no SIMD pow)
+    return s * s * s * (10.0 - 15.0 * s + 6.0 * s * s)
+
+
+def build_reference(robot: Robot, targets_at, h: float, n_steps: int, ik_options,
+                    rates: bool = True, q0=None, lead_in: float = 0.0,
+                    hold: float = 0.0) -> Reference:
+    """Solve the IK once for the whole run on the control grid.
+
+    Parameters
+    ----------
+    robot : Robot
+    targets_at : callable
+        ``targets_at(t) -> (len(t), 3)`` desired tip positions [m], ``t``
+        measured from the trajectory's start.
+    h : float
+        Control period [s].
+    n_steps : int
+        Number of grid points (including any preview margin).
+    ik_options : softpcc.ik.IKOptions
+    rates : bool
+        If true, ``qd``/``qdd`` by central differences; else zero (the paper).
+    q0 : array (n,), optional
+        Initial state of the robot (default straight).
+    lead_in : float
+        Time [s] over which the reference blends (quintic, in configuration
+        space, so within the bounds) from ``q0`` into the moving trajectory:
+        ``x(t) = (1 - s(t)) x0 + s(t) x_ik(t)``; no step in position or rate.
+    hold : float
+        Time [s] the reference stays at ``q0`` before the blend starts (the
+        regulators' delay: no pressure can arrive earlier).
+    """
+    L0 = np.repeat([s.L0 for s in robot.segments], robot.n_ik)
+    n = L0.size
+    q0 = np.zeros(n) if q0 is None else np.asarray(q0, float)
+    t = np.arange(n_steps) * h
+    opts = dataclasses.replace(ik_options, x0=tuple(q0 * L0))
+    P = np.asarray(targets_at(t), float)
+    res = solve_trajectory(robot, P, opts)
+    X = res.x.copy()
+    n_lead = min(int(round((hold + lead_in) / h)), n_steps - 1)
+    if n_lead:
+        s = smoothstep((t[:n_lead] - hold) / max(lead_in, h))[:, None]
+        X[:n_lead] = (1.0 - s) * (q0 * L0) + s * X[:n_lead]
+        P = P.copy()
+        P[:n_lead] = kinematics(robot, ik_options.model).tip(X[:n_lead])
+    q = ik_to_q(robot, X)
+    if rates and n_steps > 2:
+        qd = np.gradient(q, h, axis=0)
+        qdd = np.gradient(qd, h, axis=0)
+    else:
+        qd = np.zeros_like(q)
+        qdd = np.zeros_like(q)
+    return Reference(t, P, q, qd, qdd, res)
+
+

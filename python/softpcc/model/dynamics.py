@@ -1,0 +1,788 @@
+"""Multi-segment extensible PCC dynamics (REFERENCE §5), symbolically in CasADi.
+
+Equations of motion::
+
+    M(q) q'' + C(q, q') q' + G(q) + K(q) + R q' = H u
+
+with, per segment, ``q = (eps, kx, ky)`` (planar: ``(eps, kx)``), the
+curvatures per unit **rest** length (see :mod:`softpcc.model.kinematics`).  All
+physical constants are a symbolic parameter vector ``p`` (layout
+:func:`param_vars`), so generated code (the FMUs) exposes them as tunable
+parameters; :func:`param_values` gives the robot's numbers.
+
+Geometry
+--------
+A material cross-section at rest arclength ``sigma in [0, L0]`` of segment
+``i`` sits at ``kinematics.segment_point((1+eps) L0, kx L0, ky L0, sigma/L0)``
+in the end frame of segment ``i-1``; frames are chained exactly as
+:func:`softpcc.model.kinematics.chain` does (exact arc), from
+``robot.base_rotation`` (up, or hanging along -Z).
+
+Inertia
+-------
+Mass per unit rest length ``mu = mass / L0`` (conserved under strain).  The
+cross-section is a solid disc of radius ``r``: rotational inertia per unit
+rest length ``mu diag(r^2/4, r^2/4, r^2/2)`` in the section frame.  Kinetic
+energy ``T = 1/2 sum_i int (mu |v|^2 + w^T I w) dsigma`` with ``v`` the
+world velocity of the backbone point and ``w`` the *body* angular velocity of
+the section frame (``[w]x = R^T R'``); hence
+``M = sum int (Jv^T mu Jv + Jw^T I Jw) dsigma``, integrated by Gauss-Legendre
+quadrature (``quadrature`` nodes per segment, default 5).
+
+Coriolis: Christoffel symbols, ``C = 1/2 (Mdot + d(M q')/dq - d(M q')/dq^T)``
+with ``Mdot = sum_k dM/dq_k q'_k``; the vector ``C q' = Mdot q' - dT/dq``
+is built directly (one forward and one reverse sweep).
+
+Potentials
+----------
+Gravity along world -Z with magnitude ``g`` (parameter):
+``V_g = sum int mu g z dsigma``, ``G = dV_g/dq``.
+Hyperelastic (REFERENCE §5, Eq. 6-7): ``U_e = int_0^eps k_e(s) s ds +
+int_0^beta k_b(s) s ds``, ``k(x) = c0 + c1 (tanh^2(c2 x) - 1)``, bending angle
+``beta = L0 |k|``.  Closed form ``int_0^x k(s) s ds = c0 x^2/2 - c1 (x tanh(c2
+x)/c2 - log cosh(c2 x)/c2^2)``.  ``K`` is written explicitly so it is regular
+at ``k = 0``: ``K_eps = k_e(eps) eps``, ``K_kx = k_b(beta) L0^2 kx`` (same for ky).
+
+Pressure map (Eq. 9 as corrected, derived by virtual work)
+--------------------------------------------------------
+A bellow whose axis is at angle ``psi`` on the cross-section, offset ``r_b``
+from the backbone, has the length
+``l = L0 (1 + eps - r_b (kx cos psi + ky sin psi))`` (exact for PCC: the
+tangent of the offset curve is ``Phi (U + Gamma x r)``, ``Gamma x r`` is along
+the section normal).  The virtual work of pressure ``p_j`` on bellow area ``A``
+is ``p_j A dl``, so column ``j`` of ``H`` is ``A L0 (1, -r_b cos psi_j,
+-r_b sin psi_j)``.  With ``psi_j = -gamma_j``, ``gamma_j = (j-1) 2 pi / 3``,
+this is REFERENCE Eq. (9): rows ``[a_e a_e a_e]``, ``[-a_k cos gamma_j]``,
+``[a_k sin gamma_j]``, ``a_e = A L0``, ``a_k = A L0 r_b``.  So bellow 1 lies on
+the +X side of the section (pressurising it bends the segment towards -X),
+bellow 2 at -120 deg, bellow 3 at +120 deg.  Planar robots drop the ky row
+(H is 2x3 per segment; bellow 1 in the bending plane).
+``tests/test_dynamics.py`` checks H against finite differences of the bellow
+lengths measured on the kinematic backbone.
+
+Integrator of the plant model
+-----------------------------
+:func:`plant_model` provides ``step(x, u, p, h)``: one implicit-midpoint step
+(symplectic, A-stable) of ``x = (q, v)``::
+
+    q1 - q0 - h v_m = 0
+    M(q_m)(v1 - v0) - h (H u - C(q_m, v_m) v_m - G(q_m) - K(q_m) - R v_m) = 0
+
+with ``q_m = (q0+q1)/2``, ``v_m = (v0+v1)/2``.  The first equation is
+eliminated exactly (``q_m = q0 + h/4 (v0 + v1)``), the second is solved for
+``v1`` by a fixed number of Newton iterations written out in SX, with the
+exact Jacobian from CasADi and a symbolic QR solve (``casadi.solve`` on SX:
+plain arithmetic, so it code-generates).  No ``M^-1`` is formed.
+"""
+
+from __future__ import annotations
+
+import math
+from functools import lru_cache
+from typing import NamedTuple
+
+import casadi as ca
+import numpy as np
+
+from softpcc.model import kinematics as kin
+from softpcc.errors import SoftPCCError
+from softpcc.model.symbolic import SymbolicModel, Var
+from softpcc.model.robot import Robot
+
+# ---------------------------------------------------------------------------
+# parameters
+# ---------------------------------------------------------------------------
+_SEG_PARAMS = (
+    # name, unit, description, min, max
+    ("L0", "m", "rest length", 1e-3, 1.0),
+    ("mass", "kg", "mass (uniform over the rest length)", 1e-6, 10.0),
+    ("radius", "m", "cross-section radius (solid-disc rotational inertia)", 0.0, 0.5),
+    ("bellow_area", "m2", "effective area of one bellow", 1e-9, 1e-2),
+    ("bellow_offset", "m", "distance of the bellow axes from the backbone", 0.0, 0.5),
+    ("a1", "J", "elongation stiffness k_e = a1 + a2 (tanh^2(a3 eps) - 1)", 0.0, 1e6),
+    ("a2", "J", "elongation stiffening term", -1e6, 1e6),
+    ("a3", "1", "elongation tanh shape", -1e4, 1e4),
+    ("a4", "J/rad2", "bending stiffness k_b = a4 + a5 (tanh^2(a6 beta) - 1)", 0.0, 1e3),
+    ("a5", "J/rad2", "bending stiffening term", -1e3, 1e3),
+    ("a6", "1/rad", "bending tanh shape", -1e4, 1e4),
+    ("damping_strain", "J.s", "Rayleigh damping on the strain rate", 0.0, 1e3),
+    ("damping_curvature", "J.m2.s", "Rayleigh damping on each curvature rate", 0.0, 1e3),
+)
+N_SEG_PARAMS = len(_SEG_PARAMS)
+_SEG_INDEX = {name: k for k, (name, *_rest) in enumerate(_SEG_PARAMS)}
+
+
+def param_vars(robot: Robot) -> tuple[Var, ...]:
+    """The parameter vector ``p``: 13 per segment (``seg<i>.<name>``), then ``gravity``.
+
+    Start values are the robot's numbers; ``min``/``max`` are sanity ranges.
+    (Stiffness must also be positive at rest, ``a1 > a2`` and ``a4 > a5``
+    for the default sign of ``a2, a5``; that coupling is not a box range.)
+    """
+    out = []
+    for i, seg in enumerate(robot.segments, 1):
+        for name, unit, desc, lo, hi in _SEG_PARAMS:
+            out.append(Var(f"seg{i}.{name}", unit, f"segment {i} {desc}",
+                           float(getattr(seg, name)), lo, hi))
+    out.append(Var("gravity", "m/s2", "gravity magnitude along world -Z",
+                   float(robot.gravity), 0.0, 100.0))
+    return tuple(out)
+
+
+def param_values(robot: Robot) -> np.ndarray:
+    """Numeric parameter vector of a robot (layout of :func:`param_vars`)."""
+    return np.array([v.start for v in param_vars(robot)], float)
+
+
+def param_index(robot: Robot, name: str) -> int:
+    """Index of parameter ``name`` (e.g. ``"seg2.mass"``, ``"gravity"``) in ``p``."""
+    names = [v.name for v in param_vars(robot)]
+    try:
+        return names.index(name)
+    except ValueError:
+        raise SoftPCCError(f"unknown parameter {name!r}; known: {', '.join(names)}") from None
+
+
+def _seg_par(p, i: int) -> dict:
+    base = N_SEG_PARAMS * i
+    return {name: p[base + k] for name, k in _SEG_INDEX.items()}
+
+
+def _gravity_par(p, n_seg: int):
+    return p[N_SEG_PARAMS * n_seg]
+
+
+# ---------------------------------------------------------------------------
+# elastic potential helpers (symbolic)
+# ---------------------------------------------------------------------------
+def _tanh_k(x, c0, c1, c2):
+    """Stiffness ``c0 + c1 (tanh^2(c2 x) - 1)`` (= c0 - c1 sech^2)."""
+    t = ca.tanh(c2 * x)
+    return c0 + c1 * (t * t - 1)
+
+
+def _logcosh(y):
+    """``log cosh y`` without overflow."""
+    a = ca.fabs(y)
+    return a + ca.log1p(ca.exp(-2 * a)) - math.log(2.0)
+
+
+def _tanh_energy(x, c0, c1, c2):
+    """``int_0^x (c0 + c1 (tanh^2(c2 s) - 1)) s ds`` in closed form, regular at ``c2 = 0``."""
+    y = c2 * x
+    small = y * y < 1e-6
+    c2s = ca.if_else(small, 1.0, c2)
+    direct = x * ca.tanh(y) / c2s - _logcosh(y) / (c2s * c2s)
+    y2 = y * y
+    series = x * x * (0.5 - y2 / 4 + y2 * y2 / 9)
+    g = ca.if_else(small, series, direct)  # = int_0^x sech^2(c2 s) s ds
+    return c0 * x * x / 2 - c1 * g
+
+
+def _sqrt_reg(t2):
+    """``sqrt(t2)`` whose unused branch at 0 keeps derivatives finite (for energies only)."""
+    return ca.sqrt(ca.if_else(t2 > 0, t2, 1.0)) * ca.if_else(t2 > 0, 1.0, 0.0)
+
+
+def _vee(S):
+    return ca.vertcat(S[2, 1], S[0, 2], S[1, 0])
+
+
+def _quat_from_R(R):
+    """Unit quaternion (w, x, y, z) of a rotation matrix, Shepperd's method, w >= 0."""
+    r00, r11, r22 = R[0, 0], R[1, 1], R[2, 2]
+    tr = r00 + r11 + r22
+    tiny = 1e-300
+
+    def s_of(a):
+        return 2 * ca.sqrt(ca.fmax(a, tiny))
+
+    s0 = s_of(1 + tr)
+    q0 = ca.vertcat(s0 / 4, (R[2, 1] - R[1, 2]) / s0, (R[0, 2] - R[2, 0]) / s0, (R[1, 0] - R[0, 1]) / s0)
+    s1 = s_of(1 + r00 - r11 - r22)
+    q1 = ca.vertcat((R[2, 1] - R[1, 2]) / s1, s1 / 4, (R[0, 1] + R[1, 0]) / s1, (R[0, 2] + R[2, 0]) / s1)
+    s2 = s_of(1 + r11 - r00 - r22)
+    q2 = ca.vertcat((R[0, 2] - R[2, 0]) / s2, (R[0, 1] + R[1, 0]) / s2, s2 / 4, (R[1, 2] + R[2, 1]) / s2)
+    s3 = s_of(1 + r22 - r00 - r11)
+    q3 = ca.vertcat((R[1, 0] - R[0, 1]) / s3, (R[0, 2] + R[2, 0]) / s3, (R[1, 2] + R[2, 1]) / s3, s3 / 4)
+    big = ca.fmax(ca.fmax(r00, r11), r22)
+    q = ca.if_else(tr >= big, q0,
+                   ca.if_else(r00 >= ca.fmax(r11, r22), q1,
+                              ca.if_else(r11 >= r22, q2, q3)))
+    return ca.if_else(q[0] < 0, -q, q)
+
+
+def _rpy_from_R(R):
+    """Roll-pitch-yaw, ZYX convention (R = Rz(yaw) Ry(pitch) Rx(roll))."""
+    roll = ca.atan2(R[2, 1], R[2, 2])
+    pitch = ca.atan2(-R[2, 0], ca.sqrt(R[0, 0] ** 2 + R[1, 0] ** 2))
+    yaw = ca.atan2(R[1, 0], R[0, 0])
+    return ca.vertcat(roll, pitch, yaw)
+
+
+# ---------------------------------------------------------------------------
+# the symbolic model
+# ---------------------------------------------------------------------------
+def gauss_legendre(order: int) -> tuple[np.ndarray, np.ndarray]:
+    """Nodes in [0, 1] and weights (summing to 1) of Gauss-Legendre quadrature."""
+    if order < 1:
+        raise SoftPCCError(f"quadrature order must be >= 1, got {order!r}")
+    x, w = np.polynomial.legendre.leggauss(order)
+    return (x + 1) / 2, w / 2
+
+
+class Symbols(NamedTuple):
+    """Symbolic variables and expressions of a robot's dynamics (SX)."""
+
+    q: ca.SX
+    qd: ca.SX
+    u: ca.SX
+    p: ca.SX
+    M: ca.SX
+    Cqd: ca.SX
+    G: ca.SX
+    K: ca.SX
+    D: ca.SX
+    H: ca.SX
+    T: ca.SX
+    Vg: ca.SX
+    Ve: ca.SX
+    ends: list  # [(p, R)] per segment end, world frame
+    pts: list  # quadrature points (p_world, R_world, weight*L0, mu, inertia diag)
+
+
+def _split_q(robot: Robot, q):
+    k = 2 if robot.planar else 3
+    out = []
+    for i in range(robot.n_segments):
+        eps, kx = q[k * i], q[k * i + 1]
+        ky = q[k * i + 2] if k == 3 else ca.SX(0)
+        out.append((eps, kx, ky))
+    return out
+
+
+def n_dof(robot: Robot) -> int:
+    """Number of generalised coordinates (2 or 3 per segment)."""
+    return (2 if robot.planar else 3) * robot.n_segments
+
+
+def build_symbols(robot: Robot, quadrature: int = 5) -> Symbols:
+    """Build the SX expressions of M, C q', G, K, D, H, T, V (see module docstring)."""
+    n = n_dof(robot)
+    N = robot.n_segments
+    q = ca.SX.sym("q", n)
+    qd = ca.SX.sym("qd", n)
+    u = ca.SX.sym("u", 3 * N)
+    p = ca.SX.sym("p", N_SEG_PARAMS * N + 1)
+    g = _gravity_par(p, N)
+    nodes, weights = gauss_legendre(quadrature)
+
+    pb = ca.SX.zeros(3)
+    Rb = ca.SX(ca.DM(robot.base_rotation))
+    pts = []  # (world position, world rotation, weight * mu, inertia diag)
+    Ve = ca.SX(0)
+    K = []
+    D = []
+    H = ca.SX.zeros(n, 3 * N)
+    ends = []
+    k = 2 if robot.planar else 3
+    for i, (eps, kx, ky) in enumerate(_split_q(robot, q)):
+        sp = _seg_par(p, i)
+        L0 = sp["L0"]
+        mu = sp["mass"] / L0
+        r = sp["radius"]
+        inertia = ca.vertcat(r * r / 4, r * r / 4, r * r / 2) * mu
+        L = (1 + eps) * L0
+        tx, ty = kx * L0, ky * L0
+        for s, w in zip(nodes, weights):
+            lp, lR = kin.segment_point(L, tx, ty, float(s), None)
+            pts.append((pb + Rb @ lp, Rb @ lR, float(w) * L0, mu, inertia))
+        lp, lR = kin.segment_transform(L, tx, ty, None)
+        pb = pb + Rb @ lp
+        Rb = Rb @ lR
+        ends.append((pb, Rb))
+        # elastic
+        t2 = kx * kx + ky * ky
+        beta2 = L0 * L0 * t2
+        beta = _sqrt_reg(beta2)
+        kb = _tanh_k(beta, sp["a4"], sp["a5"], sp["a6"])
+        ke = _tanh_k(eps, sp["a1"], sp["a2"], sp["a3"])
+        Ve = Ve + _tanh_energy(eps, sp["a1"], sp["a2"], sp["a3"]) \
+            + _tanh_energy(beta, sp["a4"], sp["a5"], sp["a6"])
+        K += [ke * eps, kb * L0 * L0 * kx] + ([kb * L0 * L0 * ky] if k == 3 else [])
+        D += [sp["damping_strain"] * qd[k * i]] + \
+             [sp["damping_curvature"] * qd[k * i + j] for j in range(1, k)]
+        ae = sp["bellow_area"] * L0
+        ak = ae * sp["bellow_offset"]
+        for j in range(3):
+            gam = j * 2 * math.pi / 3
+            H[k * i, 3 * i + j] = ae
+            H[k * i + 1, 3 * i + j] = -ak * math.cos(gam)
+            if k == 3:
+                H[k * i + 2, 3 * i + j] = ak * math.sin(gam)
+    # one Jacobian sweep over all quadrature points (shared chain terms computed once)
+    P = ca.vertcat(*[pt[0] for pt in pts])
+    Rv = ca.vertcat(*[ca.vec(pt[1]) for pt in pts])
+    JP = ca.jacobian(P, q)
+    JR = ca.jacobian(Rv, q)
+    M = ca.SX.zeros(n, n)
+    Vg = ca.SX(0)
+    G = ca.SX.zeros(n)
+    Jvs, Jws = [], []
+    for m, (pw, Rw, wl, mu, inertia) in enumerate(pts):
+        Jv = JP[3 * m:3 * m + 3, :]
+        dR = JR[9 * m:9 * m + 9, :]
+        # body angular velocity Jacobian: column j = vee(R^T dR/dq_j)
+        # vec is column-major: dR[3*c + r, j] = d R[r, c] / dq_j
+        c0, c1, c2 = Rw[:, 0], Rw[:, 1], Rw[:, 2]
+        Jw = ca.vertcat(c2.T @ dR[3:6, :], c0.T @ dR[6:9, :], c1.T @ dR[0:3, :])
+        Jvs.append(Jv)
+        Jws.append(Jw)
+        M = M + wl * (mu * (Jv.T @ Jv) + Jw.T @ (ca.repmat(inertia, 1, n) * Jw))
+        Vg = Vg + wl * mu * g * pw[2]
+        G = G + (wl * mu * g) * Jv[2, :].T
+    M = 0.5 * (M + M.T)
+    Mqd = M @ qd
+    T = 0.5 * ca.dot(qd, Mqd)
+    # Coriolis/centrifugal vector from the velocity-product accelerations:
+    # C q' = sum w (mu Jv^T (dJv q') q' + Jw^T (I (dJw q') q' + w x I w))
+    V = ca.vertcat(*[Jv @ qd for Jv in Jvs])
+    W = ca.vertcat(*[Jw @ qd for Jw in Jws])
+    A = ca.jtimes(V, q, qd)
+    Al = ca.jtimes(W, q, qd)
+    Cqd = ca.SX.zeros(n)
+    for m, (pw, Rw, wl, mu, inertia) in enumerate(pts):
+        a = A[3 * m:3 * m + 3]
+        om = W[3 * m:3 * m + 3]
+        al = Al[3 * m:3 * m + 3]
+        Iw = inertia * om
+        Cqd = Cqd + wl * (mu * (Jvs[m].T @ a) + Jws[m].T @ (inertia * al + ca.cross(om, Iw)))
+    return Symbols(q, qd, u, p, M, Cqd, G, ca.vertcat(*K), ca.vertcat(*D), H, T, Vg, Ve, ends, pts)
+
+
+class HoldingPressures(NamedTuple):
+    """Result of :meth:`Dynamics.holding_pressures`."""
+
+    u: np.ndarray
+    """Minimum-norm bellow pressures [Pa] with ``H u = G + K``."""
+    within_range: bool
+    """Whether all pressures lie in ``[p_min, p_max]``."""
+    residual: float
+    """``|H u - G - K|_inf`` (non-zero only if H cannot produce G + K, e.g. planar out-of-plane)."""
+
+
+class Dynamics:
+    """Compiled dynamics of one robot (use :func:`dynamics` to get a cached instance).
+
+    CasADi functions (inputs always named and in the order q, qd, u, p,
+    each function taking only those it uses):
+
+    ``M(q,p)``, ``C(q,qd,p)`` (matrix), ``Cqd(q,qd,p)`` (the vector C q'),
+    ``G(q,p)``, ``K(q,p)``, ``D(qd,p)``, ``H(p)``, ``T(q,qd,p)`` (kinetic),
+    ``V(q,p)`` (gravity + elastic), ``Vg(q,p)``, ``Ve(q,p)``,
+    ``energy(q,qd,p)``, ``qdd(q,qd,u,p)`` (forward dynamics, linear solve
+    with M, no inverse), ``ode(x,u,p)`` with ``x = (q, qd)``.
+    """
+
+    def __init__(self, robot: Robot, quadrature: int = 5):
+        self.robot = robot
+        self.quadrature = quadrature
+        self.n = n_dof(robot)
+        self.nu = 3 * robot.n_segments
+        self.p0 = param_values(robot)
+        S = build_symbols(robot, quadrature)
+        self.sym = S
+        q, qd, u, p = S.q, S.qd, S.u, S.p
+        n = self.n
+        Mqd = S.M @ qd
+        J = ca.jacobian(Mqd, q)
+        Mdot = J  # placeholder, replaced below
+        Mdot = ca.reshape(ca.jacobian(ca.vec(S.M), q) @ qd, n, n)
+        Cmat = 0.5 * (Mdot + J - J.T)
+        rhs = S.H @ u - S.Cqd - S.G - S.K - S.D
+        acc = ca.solve(S.M, rhs)
+        V = S.Vg + S.Ve
+        F = ca.Function
+        self.M = F("M", [q, p], [S.M], ["q", "p"], ["M"])
+        self.C = F("C", [q, qd, p], [Cmat], ["q", "qd", "p"], ["C"])
+        self.Cqd = F("Cqd", [q, qd, p], [S.Cqd], ["q", "qd", "p"], ["Cqd"])
+        self.G = F("G", [q, p], [S.G], ["q", "p"], ["G"])
+        self.K = F("K", [q, p], [S.K], ["q", "p"], ["K"])
+        self.D = F("D", [qd, p], [S.D], ["qd", "p"], ["D"])
+        self.H = F("H", [p], [S.H], ["p"], ["H"])
+        self.T = F("T", [q, qd, p], [S.T], ["q", "qd", "p"], ["T"])
+        self.V = F("V", [q, p], [V], ["q", "p"], ["V"])
+        self.Vg = F("Vg", [q, p], [S.Vg], ["q", "p"], ["Vg"])
+        self.Ve = F("Ve", [q, p], [S.Ve], ["q", "p"], ["Ve"])
+        self.energy = F("energy", [q, qd, p], [S.T + V], ["q", "qd", "p"], ["E"])
+        self.qdd = F("qdd", [q, qd, u, p], [acc], ["q", "qd", "u", "p"], ["qdd"])
+        x = ca.vertcat(q, qd)
+        self.ode = F("ode", [x, u, p], [ca.vertcat(qd, acc)], ["x", "u", "p"], ["xdot"])
+        self._static = F("static", [q, u, p], [S.G + S.K - S.H @ u,
+                                               ca.jacobian(S.G + S.K, q)],
+                         ["q", "u", "p"], ["F", "dF"])
+        self._lin = F("lin", [x, u, p], [ca.jacobian(ca.vertcat(qd, acc), x),
+                                        ca.jacobian(ca.vertcat(qd, acc), u)],
+                      ["x", "u", "p"], ["A", "B"])
+        ends = ca.horzcat(*[e[0] for e in S.ends])
+        self.fk = F("fk", [q, p], [S.ends[-1][0], S.ends[-1][1], ends],
+                    ["q", "p"], ["p_tip", "R_tip", "ends"])
+
+    # ---- numpy helpers ---------------------------------------------------
+    def _p(self, p):
+        return self.p0 if p is None else np.asarray(p, float)
+
+    def mass_matrix(self, q, p=None) -> np.ndarray:
+        """M(q) (n, n)."""
+        return np.asarray(self.M(q, self._p(p)))
+
+    def coriolis_matrix(self, q, qd, p=None) -> np.ndarray:
+        """C(q, q') (n, n) (Christoffel symbols)."""
+        return np.asarray(self.C(q, qd, self._p(p)))
+
+    def coriolis(self, q, qd, p=None) -> np.ndarray:
+        """The vector C(q, q') q' (n,)."""
+        return np.asarray(self.Cqd(q, qd, self._p(p))).ravel()
+
+    def gravity(self, q, p=None) -> np.ndarray:
+        """G(q) = dV_g/dq (n,)."""
+        return np.asarray(self.G(q, self._p(p))).ravel()
+
+    def stiffness(self, q, p=None) -> np.ndarray:
+        """K(q) = dU_e/dq (n,)."""
+        return np.asarray(self.K(q, self._p(p))).ravel()
+
+    def damping(self, qd, p=None) -> np.ndarray:
+        """D = R q' (n,)."""
+        return np.asarray(self.D(qd, self._p(p))).ravel()
+
+    def input_matrix(self, p=None) -> np.ndarray:
+        """H (n, 3N): tau = H u, u the bellow pressures [Pa]."""
+        return np.asarray(self.H(self._p(p)))
+
+    def kinetic_energy(self, q, qd, p=None) -> float:
+        return float(self.T(q, qd, self._p(p)))
+
+    def potential_energy(self, q, p=None) -> float:
+        """Gravity + elastic potential [J]."""
+        return float(self.V(q, self._p(p)))
+
+    def total_energy(self, q, qd, p=None) -> float:
+        return float(self.energy(q, qd, self._p(p)))
+
+    def acceleration(self, q, qd, u, p=None) -> np.ndarray:
+        """Forward dynamics q'' (n,)."""
+        return np.asarray(self.qdd(q, qd, u, self._p(p))).ravel()
+
+    def tip(self, q, p=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Tip position (3,), tip rotation (3,3), segment ends (N,3) on the exact arc."""
+        pt, R, E = self.fk(q, self._p(p))
+        return np.asarray(pt).ravel(), np.asarray(R), np.asarray(E).T
+
+    # ---- statics, linearisation ----------------------------------------
+    def equilibrium(self, u, p=None, q0=None, tol: float = 1e-10, max_iter: int = 100,
+                    continuation: int = 8) -> np.ndarray:
+        """Static configuration with ``G(q) + K(q) = H u``.
+
+        Damped Newton (exact CasADi Jacobian), followed from the straight pose
+        (or ``q0``) along ``lam u``, ``lam = 1/continuation .. 1``, so that the
+        branch connected to the unloaded pose is found even where gravity
+        makes the upright robot's statics non-unique.  Raises
+        :class:`SoftPCCError` if no equilibrium is found.
+        """
+        p = self._p(p)
+        u = np.asarray(u, float)
+        q = np.zeros(self.n) if q0 is None else np.array(q0, float)
+        steps = max(1, int(continuation))
+        for lams in (np.linspace(1.0 / steps, 1.0, steps), np.linspace(0.02, 1.0, 50)):
+            qk = q.copy()
+            for lam in lams:
+                ok, qk = self._newton(qk, lam * u, p, tol, max_iter)
+                if not ok:
+                    break
+            if ok:
+                return qk
+        raise SoftPCCError("static equilibrium not found for the given pressures "
+                           "(the robot may buckle or the pressures are out of reach)")
+
+    def _newton(self, q, u, p, tol, max_iter):
+        scale = np.maximum(np.abs(self.input_matrix(p)).max(axis=1), 1e-30) * 1e3  # residual scale ~ 1 kPa
+        for _ in range(max_iter):
+            F, dF = self._static(q, u, p)
+            F = np.asarray(F).ravel()
+            dF = np.asarray(dF)
+            f0 = np.max(np.abs(F) / scale)
+            if f0 < tol:
+                return True, q
+            try:
+                dq = -np.linalg.solve(dF, F)
+            except np.linalg.LinAlgError:
+                return False, q
+            t = 1.0
+            while t > 1e-4:
+                qn = q + t * dq
+                Fn = np.asarray(self._static(qn, u, p)[0]).ravel()
+                if np.all(np.isfinite(Fn)) and np.max(np.abs(Fn) / scale) < (1 - 1e-4 * t) * f0:
+                    break
+                t /= 2
+            else:
+                return False, q
+            q = qn
+        F = np.asarray(self._static(q, u, p)[0]).ravel()
+        return bool(np.max(np.abs(F) / scale) < 1e3 * tol), q
+
+    def holding_pressures(self, q, p=None) -> HoldingPressures:
+        """Minimum-norm pressures ``u = H^+ (G(q) + K(q))`` that hold ``q`` statically."""
+        p = self._p(p)
+        H = self.input_matrix(p)
+        tau = self.gravity(q, p) + self.stiffness(q, p)
+        u = np.linalg.pinv(H) @ tau
+        inside = bool(np.all(u >= self.robot.p_min) and np.all(u <= self.robot.p_max))
+        res = float(np.max(np.abs(H @ u - tau)))
+        return HoldingPressures(u, inside, res)
+
+    def linearise(self, q0, qd0, u0, p=None) -> tuple[np.ndarray, np.ndarray]:
+        """``A = df/dx``, ``B = df/du`` of ``x' = f(x, u)``, ``x = (q, q')`` at a point."""
+        x0 = np.concatenate([np.asarray(q0, float), np.asarray(qd0, float)])
+        A, B = self._lin(x0, np.asarray(u0, float), self._p(p))
+        return np.asarray(A), np.asarray(B)
+
+
+@lru_cache(maxsize=32)
+def dynamics(robot: Robot, quadrature: int = 5) -> Dynamics:
+    """The (cached) :class:`Dynamics` of a robot."""
+    return Dynamics(robot, quadrature)
+
+
+# ---------------------------------------------------------------------------
+# the plant model for the FMU builder
+# ---------------------------------------------------------------------------
+_COMP = ("eps", "kx", "ky")
+_COMP_UNIT = {"eps": ("1", "1/s"), "kx": ("1/m", "1/(m.s)"), "ky": ("1/m", "1/(m.s)")}
+_COMP_DESC = {"eps": "strain (L - L0)/L0", "kx": "curvature x per rest length (theta_x/L0)",
+              "ky": "curvature y per rest length (theta_y/L0)"}
+
+
+def state_names(robot: Robot) -> list[str]:
+    """``seg<i>.eps, seg<i>.kx[, seg<i>.ky]`` for q, then the same with ``_dot`` for q'."""
+    comps = _COMP[:2] if robot.planar else _COMP
+    qn = [f"seg{i}.{c}" for i in range(1, robot.n_segments + 1) for c in comps]
+    return qn + [f"{s}_dot" for s in qn]
+
+
+def input_names(robot: Robot) -> list[str]:
+    """``seg<i>.p1 .. seg<i>.p3`` (bellow gauge pressures, Pa)."""
+    return [f"seg{i}.p{j}" for i in range(1, robot.n_segments + 1) for j in (1, 2, 3)]
+
+
+def inverse_dynamics(robot: Robot, quadrature: int = 5, S: Symbols | None = None) -> ca.Function:
+    """``ID(q, v, a, p) -> M(q) a + C(q, v) v + G(q)`` without forming M (SX).
+
+    Point accelerations and section angular accelerations come from forward
+    directional derivatives, the projection ``sum Jv^T f + Jw^T tau`` from one
+    reverse sweep (the virtual work of frozen forces): the cost is a few
+    evaluations of the backbone, independent of the number of coordinates.
+    """
+    S = S or build_symbols(robot, quadrature)
+    q, p = S.q, S.p
+    n = n_dof(robot)
+    v = ca.SX.sym("v", n)
+    a = ca.SX.sym("a", n)
+    g = _gravity_par(p, robot.n_segments)
+    npt = len(S.pts)
+    P = ca.vertcat(*[pt[0] for pt in S.pts])
+    Rv = ca.vertcat(*[ca.vec(pt[1]) for pt in S.pts])
+    Pd = ca.jtimes(P, q, v)
+    Pdd = ca.jtimes(Pd, q, v) + ca.jtimes(P, q, a)
+    Rd = ca.jtimes(Rv, q, v)
+    Ra = ca.jtimes(Rv, q, a)
+
+    def vee_rt(m, dR):  # vee(R_m^T dR_m), dR stacked vec (column-major)
+        R = S.pts[m][1]
+        d = dR[9 * m:9 * m + 9]
+        return ca.vertcat(ca.dot(R[:, 2], d[3:6]), ca.dot(R[:, 0], d[6:9]), ca.dot(R[:, 1], d[0:3]))
+
+    Om = ca.vertcat(*[vee_rt(m, Rd) for m in range(npt)])
+    Al = ca.jtimes(Om, q, v) + ca.vertcat(*[vee_rt(m, Ra) for m in range(npt)])
+    F, Tq = [], []
+    ez = ca.DM([0, 0, 1])
+    for m, (pw, Rw, wl, mu, inertia) in enumerate(S.pts):
+        om = Om[3 * m:3 * m + 3]
+        F.append(wl * mu * (Pdd[3 * m:3 * m + 3] + g * ez))
+        Tq.append(wl * (inertia * Al[3 * m:3 * m + 3] + ca.cross(om, inertia * om)))
+    # virtual work of frozen forces/torques: gradient gives sum Jv^T f + Jw^T tau
+    Fs = ca.SX.sym("F", 3 * npt)
+    Ts = ca.SX.sym("T", 3 * npt)
+    Rb = ca.SX.sym("Rbar", 9 * npt)
+    s = ca.dot(Fs, P)
+    for m in range(npt):
+        Rbar = ca.reshape(Rb[9 * m:9 * m + 9], 3, 3)
+        R = S.pts[m][1]
+        Wm = Rbar.T @ R
+        s = s + ca.dot(Ts[3 * m:3 * m + 3], ca.vertcat(Wm[2, 1], Wm[0, 2], Wm[1, 0]))
+    proj = ca.Function("proj", [q, p, Fs, Ts, Rb], [ca.gradient(s, q)])
+    Q = proj(q, p, ca.vertcat(*F), ca.vertcat(*Tq), Rv)
+    return ca.Function("ID", [q, v, a, p], [Q], ["q", "v", "a", "p"], ["tau"])
+
+
+def implicit_midpoint(robot: Robot, n_newton: int = 3, quadrature: int = 5,
+                      jacobian: str = "modified", cse: bool = True) -> ca.Function:
+    """``step(x, u, p, h) -> (x_next, residual)``: one implicit-midpoint step (module docstring).
+
+    The momentum residual ``r(v1) = h (ID(q_m, v_m, (v1 - v0)/h) + K(q_m) +
+    R v_m - H u)`` (``= M(q_m)(v1 - v0) - h (H u - C v_m - G - K - R v_m)``)
+    is evaluated by :func:`inverse_dynamics`, never forming ``M^-1``.
+
+    The step is an MX graph over three SX functions -- the residual, the
+    Newton matrix's QR factorisation, the Newton update -- so generated code
+    holds one copy of the residual, called once per iteration and once at
+    the end, instead of ``n_newton + 1`` inlined copies: the same operations
+    (results equal to rounding) in about two thirds of the machine code, which
+    matters when the plant shares the caches with the rest of a master loop.
+
+    Parameters
+    ----------
+    n_newton : int
+        Newton iterations (fixed, unrolled); start from ``v1 = v0``.
+    jacobian : {"modified", "once", "each"}
+        Newton matrix.  "modified" (default): CasADi's ``M(q_m) + h/2 R +
+        h^2/4 dK/dq`` at the first iterate, i.e. the exact Jacobian without
+        the (small, O(h |v| |dM/dq| / |M|) and O(h^2 g |d2z/dq2| / |M|))
+        Coriolis and gravity-stiffness terms; factorised once (QR) and reused.
+        "once": the exact CasADi Jacobian of ``r`` at the first iterate, reused.
+        "each": the exact Jacobian at every iterate (full Newton).
+    cse : bool
+        Apply CasADi common-subexpression elimination to the SX functions.
+
+    The ``residual`` output is ``max(|q1 - q0 - h v_m|_inf, h |r_i / M_ii|_inf)``
+    at the result (``M`` at the first iterate): both in units of q; the second
+    is the position error the remaining momentum residual would cause.
+    """
+    if n_newton < 1:
+        raise SoftPCCError(f"n_newton must be >= 1, got {n_newton!r}")
+    if jacobian not in ("modified", "once", "each"):
+        raise SoftPCCError(f"jacobian must be 'modified', 'once' or 'each', got {jacobian!r}")
+    S = build_symbols(robot, quadrature)
+    ID = inverse_dynamics(robot, quadrature, S)
+    n = n_dof(robot)
+    q0, v0, u, p = S.q, S.qd, S.u, S.p
+    h = ca.SX.sym("h")
+    v1 = ca.SX.sym("v1", n)
+    tidy = ca.cse if cse else (lambda e: e)
+    KD = ca.Function("KD", [q0, v0, u, p], [S.K + S.D - S.H @ u])
+    qm, vm = q0 + h / 4 * (v0 + v1), (v0 + v1) / 2
+    r = h * (ID(qm, vm, (v1 - v0) / h, p) + KD(qm, vm, u, p))
+    resid = ca.Function("resid", [v1, q0, v0, u, p, h], [tidy(r)])
+    if jacobian == "modified":
+        Mf = ca.Function("Mf", [q0, p], [S.M, ca.jacobian(S.K, q0)])
+        M0, Kq0 = Mf(q0 + h / 2 * v0, p)
+        Jk = M0 + h / 2 * ca.jacobian(S.D, v0) + h * h / 4 * Kq0
+    else:
+        M0 = ca.Function("Mf", [q0, p], [S.M])(q0 + h / 2 * v0, p)
+        Jk = ca.jacobian(r, v1)
+    Qf, Rf = ca.qr(Jk)
+    factor = ca.Function("factor", [v1, q0, v0, u, p, h],
+                         [tidy(ca.vertcat(ca.vec(Qf), ca.vec(Rf), ca.diag(M0)))])
+    rk, Qs, Rs = ca.SX.sym("r", n), ca.SX.sym("Q", n, n), ca.SX.sym("R", n, n)
+    # R upper triangular: back substitution
+    update = ca.Function("update", [v1, rk, Qs, Rs], [v1 - ca.solve(Rs, Qs.T @ rk)])
+
+    x_ = ca.MX.sym("x", 2 * n)
+    u_, p_, h_ = ca.MX.sym("u", u.numel()), ca.MX.sym("p", p.numel()), ca.MX.sym("h")
+    q0_, v0_ = x_[:n], x_[n:]
+    vk = v0_
+    F = None
+    for it in range(n_newton):
+        if F is None or jacobian == "each":
+            F = factor(vk, q0_, v0_, u_, p_, h_)
+            Q_ = ca.reshape(F[:n * n], n, n)
+            R_ = ca.reshape(F[n * n:2 * n * n], n, n)
+            if it == 0:
+                M0_diag = F[2 * n * n:]
+        vk = update(vk, resid(vk, q0_, v0_, u_, p_, h_), Q_, R_)
+    q_1 = q0_ + h_ / 2 * (v0_ + vk)
+    r_end = resid(vk, q0_, v0_, u_, p_, h_)
+    r_q = q_1 - q0_ - h_ * (v0_ + vk) / 2
+    resid_norm = ca.fmax(ca.mmax(ca.fabs(r_q)), ca.mmax(ca.fabs(h_ * r_end / M0_diag)))
+    return ca.Function("step", [x_, u_, p_, h_], [ca.vertcat(q_1, vk), resid_norm],
+                       ["x", "u", "p", "h"], ["x_next", "residual"])
+
+
+def plant_model(robot: Robot, n_newton: int = 3, quadrature: int = 5,
+                default_step: float = 4e-3, jacobian: str = "modified") -> SymbolicModel:
+    """The PCC plant as a :class:`~softpcc.model.symbolic.SymbolicModel` (FMU builder contract).
+
+    States ``x = (q, q')`` named by :func:`state_names`; inputs the bellow
+    pressures (:func:`input_names`, Pa, 3 per segment also planar); parameters
+    :func:`param_vars`.  Outputs, in order:
+
+    * ``q.<state>`` for every state, positions and rates (copies of the states,
+      e.g. ``q.seg1.eps``, ``q.seg1.eps_dot``),
+    * ``tip.x, tip.y, tip.z`` [m] (exact arc),
+    * ``tip.R11 .. tip.R33`` rotation matrix row-major,
+    * ``tip.qw, tip.qx, tip.qy, tip.qz`` unit quaternion (w >= 0),
+    * ``tip.roll, tip.pitch, tip.yaw`` ZYX Euler angles [rad],
+    * ``tip.wx, tip.wy, tip.wz`` angular velocity in the world frame [rad/s],
+    * ``seg<i>.end.x/y/z`` every segment end (camera markers) [m].
+    """
+    dyn = dynamics(robot, quadrature)
+    S = dyn.sym
+    n = dyn.n
+    q, qd, u, p = S.q, S.qd, S.u, S.p
+    x = ca.vertcat(q, qd)
+    snames = state_names(robot)
+    comps = _COMP[:2] if robot.planar else _COMP
+    states = []
+    for dot in (False, True):
+        for i in range(1, robot.n_segments + 1):
+            for c in comps:
+                unit = _COMP_UNIT[c][int(dot)]
+                desc = _COMP_DESC[c] + (" rate" if dot else "") + f", segment {i}"
+                states.append(Var(f"seg{i}.{c}" + ("_dot" if dot else ""), unit, desc, 0.0))
+    inputs = tuple(Var(nm, "Pa", f"gauge pressure of bellow {nm[-1]} of segment {nm[3:nm.index('.')]}",
+                       0.0, robot.p_min, robot.p_max) for nm in input_names(robot))
+    params = param_vars(robot)
+    p_tip, R_tip = S.ends[-1]
+    Rdot = ca.reshape(ca.jtimes(ca.vec(R_tip), q, qd), 3, 3)
+    w_world = _vee(Rdot @ R_tip.T)
+    ends = ca.vertcat(*[e[0] for e in S.ends])
+    y = ca.vertcat(q, qd, p_tip, ca.vec(R_tip.T), _quat_from_R(R_tip), _rpy_from_R(R_tip),
+                   w_world, ends)
+    outs = [Var("q." + s, st.unit, "output of state " + s, 0.0) for s, st in zip(snames, states)]
+    outs += [Var(f"tip.{c}", "m", f"tip position {c} (world)", 0.0) for c in "xyz"]
+    outs += [Var(f"tip.R{a}{b}", "1", f"tip rotation matrix entry ({a},{b})", 0.0)
+             for a in (1, 2, 3) for b in (1, 2, 3)]
+    outs += [Var(f"tip.q{c}", "1", f"tip orientation quaternion {c} (w >= 0)", 0.0) for c in "wxyz"]
+    outs += [Var(f"tip.{c}", "rad", f"tip {c} (ZYX Euler angles)", 0.0)
+             for c in ("roll", "pitch", "yaw")]
+    outs += [Var(f"tip.w{c}", "rad/s", f"tip angular velocity {c} (world)", 0.0) for c in "xyz"]
+    outs += [Var(f"seg{i}.end.{c}", "m", f"end of segment {i}, {c} (world)", 0.0)
+             for i in range(1, robot.n_segments + 1) for c in "xyz"]
+    # start values of outputs at the straight rest pose
+    y0 = np.asarray(ca.Function("y0", [x, u, p], [y])(np.zeros(2 * n), np.zeros(3 * robot.n_segments),
+                                                        dyn.p0)).ravel()
+    outs = [Var(o.name, o.unit, o.description, float(v)) for o, v in zip(outs, y0)]
+    outs[:2 * n] = [Var(o.name, o.unit, o.description, 0.0) for o in outs[:2 * n]]
+    ode = ca.Function("ode", [x, u, p], [ca.vertcat(qd, ca.solve(S.M, S.H @ u - S.Cqd - S.G - S.K - S.D))],
+                      ["x", "u", "p"], ["xdot"])
+    output = ca.Function("output", [x, u, p], [y], ["x", "u", "p"], ["y"])
+    step = implicit_midpoint(robot, n_newton=n_newton, quadrature=quadrature, jacobian=jacobian)
+    return SymbolicModel(
+        name=f"softpcc_plant_{robot.layout}" + (f"_{robot.base}" if robot.base != "up" else ""),
+        description=(f"extensible PCC soft robot, {robot.n_segments} segment(s), "
+                     f"{'planar' if robot.planar else 'spatial'}, base {robot.base}"),
+        states=tuple(states), inputs=inputs, parameters=params, outputs=tuple(outs),
+        ode=ode, output=output, step=step, output_depends_on_input=False,
+        default_step=default_step,
+        meta={"n_newton": n_newton, "quadrature": quadrature, "jacobian": jacobian,
+              "integrator": "implicit midpoint, Newton (fixed iterations), SX QR solve",
+              "residual": "max(|q1-q0-h vm|, h |r_i/M_ii|), units of q; "
+                          "flag a failed step above ~1e-6",
+              "residual_tol": 1e-6,
+              # a step whose residual exceeds this is halved by the FMU: 1e-5 (units of
+              # q) lies well below the 4 ms midpoint step's own error, and above the
+              # worst residual of its 3 modified-Newton iterations in an undamped swing
+              # (3.4e-6; with 1e-6, 18 % of such steps were halved and energy decayed)
+              "step_tol": 1e-5,
+              "state_names": snames},
+    )

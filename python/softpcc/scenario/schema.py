@@ -1,0 +1,476 @@
+"""Scenario schema: what a scenario file may say, as frozen dataclasses in SI.
+
+A scenario names everything one run needs: the robot, the desired tip
+trajectory, the IK options, and, for a closed-loop co-simulation, the
+controller, regulators, sensors, estimator, simulation settings and outputs.
+:func:`load_scenario` reads and validates a file; every problem is a
+:class:`~softpcc.errors.ScenarioError` whose one-line message names the
+file, the key, its value and what is allowed::
+
+    scenarios/e1.toml: [controller] kv = -1: must be >= 0
+
+Unknown keys and sections are rejected with the list of allowed ones.
+
+Units
+-----
+``[units]`` declares the unit of the file's own lengths (``"m"`` or
+``"mm"``, default m) and angles (``"rad"`` or ``"deg"``, default rad).  They
+apply to exactly these keys, which are converted to SI on load:
+
+* lengths: ``[robot] L0, radius, bellow_offset`` (``bellow_area`` in length
+  squared), the trajectory coordinates (``x, y, z`` expressions and CSV
+  columns), ``[ik] tol``, ``[sensors.camera] noise_std``;
+* angles: ``[robot] theta_max``, ``[ik] tip_angle``,
+  ``[sensors.imu] noise_std, bias, quantisation``, ``[sensors.camera] fov``.
+
+Everything else is SI whatever ``[units]`` says: times in s, rates in Hz,
+pressures in Pa, mass in kg, gravity in m/s^2, stiffness and damping
+coefficients, controller gains (1/s^2, 1/s), the initial state ``q0``
+(strain, curvature in 1/m).  Trigonometric functions in expressions take
+radians.
+
+Schema (defaults in brackets; "n" is the number of segments, "nq" the
+number of dynamic states, 3 n spatial or 2 n planar)
+----------------------------------------------------------------------------
+top level
+    ``name`` (str) [file stem], ``description`` (str) [""],
+    ``duration`` (s > 0) — present for closed-loop runs, absent for IK only.
+``[units]``
+    ``length`` = "m" | "mm" ["m"], ``angle`` = "rad" | "deg" ["rad"].
+``[robot]``
+    ``segments`` (int >= 1) [1, or the length of a list below],
+    ``planar`` (bool) [false], ``base`` = "up" | "down" ["up"],
+    ``gravity`` (m/s^2 >= 0) [9.81], ``p_min`` (Pa < 0) [-60e3],
+    ``p_max`` (Pa > 0) [60e3], and any :class:`~softpcc.model.robot.Segment`
+    field as a scalar or a list of n: ``L0`` [0.0644 m], ``links`` [6],
+    ``strain_min`` [-0.1], ``strain_max`` [0.1], ``theta_max`` [140 deg],
+    ``mass``, ``radius``, ``bellow_area``, ``bellow_offset``, ``a1`` ..
+    ``a6``, ``damping_strain``, ``damping_curvature`` (defaults of
+    :func:`~softpcc.model.robot.default_segment`; stiffness not given is
+    calibrated from the bounds and ``p_max``).
+``[trajectory]``
+    ``kind`` = "expr" | "csv" | "paper" (required); ``time_scale`` (s per
+    unit of ``t``, > 0) [1: ``t`` is time in seconds].  A closed-loop run at
+    time ``tau`` follows the point at elapsed parameter ``tau/time_scale``
+    from the start (summed over pieces) and holds the last point after the
+    end.  ``t_start`` and ``t_end`` may be numbers or constant expressions
+    such as ``"-pi/2"``.
+
+    * expr: ``x``, ``y``, ``z`` (expressions in ``t`` or numbers, in the
+      length unit), ``t_start`` [0], ``t_end`` [required, or
+      ``t_start + (duration + 1 s)/time_scale`` for a closed-loop run], ``points``
+      (int >= 2) [1000], ``endpoint`` (bool) [true]; or instead an array
+      ``[[trajectory.pieces]]``, each piece with its own ``t_start``,
+      ``t_end``, ``points`` (all required), ``x, y, z`` and ``endpoint``.
+    * paper: ``name`` = "S1" | "S2" | "S3" | "E1" | "E3" | "E4"; optional
+      ``t_start``, ``t_end``, ``points`` (not for S2, which is fixed).  For
+      the time-based E1, E3, E4 in a closed-loop run ``t_end`` defaults to
+      ``t_start + (duration + 1 s)/time_scale`` (the trajectory runs on past
+      the end of the run, so the previewed feedforward never sees it stop).
+    * csv: ``file`` (path relative to the scenario), columns ``t,x,y,z``
+      named in a header line, lengths in the scenario's length unit.
+
+    A planar robot bends in the world X-Z plane: its trajectory must have
+    ``y = 0``.
+``[ik]``
+    ``solver`` = "fast" | "ipopt" | "slsqp" ["fast"], ``tol`` (length > 0)
+    [solver default], ``max_iter`` (int >= 1) [solver default],
+    ``tip_angle`` (planar only, angle) [none], ``tip_direction`` (spatial
+    only, 3 numbers, normalised on load) [none], ``priority`` =
+    "lexicographic" | "equal" ["lexicographic"], ``weight`` (> 0, m/rad:
+    the tip error's weight at equal priority) [solver default],
+    ``model`` = "polygon" | "arc" ["polygon"], ``online`` (bool) [false:
+    the IK of the whole path is computed before the run; true: during the
+    run, point by point, just ahead of the loop (:mod:`softpcc.loop.online`; the
+    same results, bit for bit; the fast solver only)].
+``[controller]``
+    ``kp`` (1/s^2 >= 0) [0], ``kv`` (1/s >= 0) [0] — scalar or a list of nq,
+    ``rate_hz`` (> 0) [250], ``feedforward`` (list of "K", "G", "M", "C",
+    "D") [["K", "G"]], ``delay_compensation`` (bool) [false],
+    ``feedback`` (bool) [true; false = open loop, feedforward only].
+``[regulator]``
+    ``delay`` (s >= 0) [0.12], ``tau`` (s >= 0) [0.03], ``order`` (1 | 2)
+    [1: first-order lag with time constant tau; 2: second-order with natural
+    frequency 1/tau and damping zeta], ``zeta`` (> 0) [0.7], ``rate_limit``
+    (Pa/s > 0) [none], ``sample_rate`` (Hz > 0) [none: continuous].
+``[sensors.imu]``
+    ``rate_hz`` [100], ``noise_std`` (angle >= 0) [0.2 deg], ``bias``
+    (angle, scalar or 3 for roll, pitch, yaw) [0], ``quantisation`` (angle
+    >= 0) [1/16 deg, the BNO055's Euler LSB], ``seed`` (int >= 0) [derived
+    from ``[simulation] seed``].
+``[sensors.camera]``
+    ``rate_hz`` [30], ``latency`` (s >= 0) [0.033], ``noise_std`` (length
+    >= 0) [0.2 mm], ``seed`` [derived], ``fov`` (angle in (0, 180) deg)
+    [70 deg].
+``[estimator]``
+    ``kind`` = "kalman" | "direct" | "true" ["kalman"; "direct": sensors
+    inverted without filtering; "true": the plant's state, no sensors],
+    ``process_noise`` (>= 0) [1.0].
+``[simulation]``
+    ``fmi_version`` = 2 | 3 [2], ``interface`` = "cs" | "me" ["cs"],
+    ``step`` (s > 0) [1/rate_hz], ``seed`` (int >= 0) [0], ``q0`` (list of
+    nq, SI) [zeros].
+``[outputs]``
+    ``figures`` (bool) [true], ``record`` ("all" or a list of signal names)
+    ["all"], ``record_every`` (int >= 1) [1].
+``[tuning]`` (``softpcc tune``; :class:`softpcc.design.tuning.Spec` has the meanings)
+    ``method`` = "performance" | "pole" | "lqr" ["performance"],
+    ``zeta_min`` [0.5], ``pm_min_deg`` [45], ``gm_min_db`` [6],
+    ``bandwidth_max`` (rad/s > 0) [1 / (4 delay)], ``zeta_design`` [0.7],
+    ``disk_alpha_min`` [0.75], ``zeta_floor`` [0.25], ``mismatch`` (relative
+    plant error of the robustness cases, in [0, 0.9]) [0.2], ``points``
+    (operating points, int >= 1) [7], ``pade_order`` (int in [1, 10]) [3],
+    ``design_duration`` / ``cosim_duration`` (s > 0) [the scenario's
+    duration], ``cosim`` (bool: prove the gains in co-simulation) [true],
+    ``refine`` (bool: pick how far to go towards the design by co-simulation,
+    :func:`softpcc.design.tuning.refine_in_cosim`) [true].
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any, Callable, Mapping
+
+import numpy as np
+
+from softpcc.model.robot import GRAVITY, Robot, Segment
+from softpcc.model.trajectories import ANGLE_UNITS, LENGTH_UNITS, Trajectory
+
+__all__ = [
+    "Scenario", "Units", "RobotSpec", "TrajectorySpec", "PieceSpec", "IKSpec",
+    "ControllerSpec", "RegulatorSpec", "IMUSpec", "CameraSpec", "SensorsSpec",
+    "EstimatorSpec", "SimulationSpec", "TuningSpec", "OutputsSpec", "FEEDFORWARD_TERMS",
+]
+
+FEEDFORWARD_TERMS = ("K", "G", "M", "C", "D")
+"""Terms of Eq. (10) the controller may feed forward (stiffness, gravity, inertia, Coriolis, damping)."""
+
+
+# --------------------------------------------------------------------------
+# Specs (all SI)
+# --------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Units:
+    """Units of the file's own numbers (see module docstring)."""
+
+    length: str = "m"
+    angle: str = "rad"
+
+    @property
+    def length_scale(self) -> float:
+        """Factor from the file's length unit to m."""
+        return LENGTH_UNITS[self.length]
+
+    @property
+    def angle_scale(self) -> float:
+        """Factor from the file's angle unit to rad."""
+        return ANGLE_UNITS[self.angle]
+
+
+@dataclass(frozen=True)
+class RobotSpec:
+    """``[robot]``: robot-level settings and per-segment overrides (SI).
+
+    ``segment_overrides[i]`` holds the :class:`~softpcc.model.robot.Segment`
+    fields given for segment ``i`` as sorted ``(name, value)`` pairs (use
+    ``dict(...)``); the rest are the defaults.
+    """
+
+    segments: int = 1
+    planar: bool = False
+    base: str = "up"
+    gravity: float = GRAVITY
+    p_min: float = -60e3
+    p_max: float = 60e3
+    segment_overrides: tuple[tuple[tuple[str, Any], ...], ...] = ((),)
+
+
+@dataclass(frozen=True)
+class PieceSpec:
+    """One expression piece (``x, y, z`` as written, in the file's length unit)."""
+
+    t_start: float
+    t_end: float
+    points: int
+    x: str | float
+    y: str | float
+    z: str | float
+    endpoint: bool = True
+
+
+@dataclass(frozen=True)
+class TrajectorySpec:
+    """``[trajectory]`` as validated.
+
+    Attributes
+    ----------
+    kind : {"expr", "csv", "paper"}
+    time_scale : float
+        Seconds per unit of the parameter ``t``.
+    pieces : tuple of PieceSpec
+        For kind "expr".
+    name : str or None
+        For kind "paper".
+    t_start, t_end : float or None; points : int or None
+        For kind "paper" (None: the trajectory's default).
+    file : Path or None
+        For kind "csv": the resolved path.
+    """
+
+    kind: str
+    time_scale: float = 1.0
+    pieces: tuple[PieceSpec, ...] = ()
+    name: str | None = None
+    t_start: float | None = None
+    t_end: float | None = None
+    points: int | None = None
+    file: Path | None = None
+
+
+@dataclass(frozen=True)
+class IKSpec:
+    """``[ik]``: solver options (tol in m, tip_angle in rad, tip_direction unit).
+
+    ``None`` means the solver's own default (:class:`softpcc.ik.IKOptions`).
+    """
+
+    solver: str = "fast"
+    tol: float | None = None
+    max_iter: int | None = None
+    tip_angle: float | None = None
+    tip_direction: tuple[float, float, float] | None = None
+    priority: str = "lexicographic"
+    weight: float | None = None
+    model: str = "polygon"
+    online: bool = False
+
+
+@dataclass(frozen=True)
+class ControllerSpec:
+    """``[controller]``: Eq. (10) gains per dynamic state (1/s^2, 1/s) and options."""
+
+    kp: tuple[float, ...] = ()
+    kv: tuple[float, ...] = ()
+    rate_hz: float = 250.0
+    feedforward: tuple[str, ...] = ("K", "G")
+    delay_compensation: bool = False
+    feedback: bool = True
+
+    @property
+    def period(self) -> float:
+        """Control period [s]."""
+        return 1.0 / self.rate_hz
+
+
+@dataclass(frozen=True)
+class RegulatorSpec:
+    """``[regulator]``: pressure regulator model (s, -, Pa/s, Hz)."""
+
+    delay: float = 0.12
+    tau: float = 0.03
+    order: int = 1
+    zeta: float = 0.7
+    rate_limit: float | None = None
+    sample_rate: float | None = None
+
+
+@dataclass(frozen=True)
+class IMUSpec:
+    """``[sensors.imu]``: tip IMU giving roll-pitch-yaw (rad)."""
+
+    rate_hz: float = 100.0
+    noise_std: float = math.radians(0.2)
+    bias: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    quantisation: float = math.radians(1.0 / 16.0)
+    seed: int = 1
+
+
+@dataclass(frozen=True)
+class CameraSpec:
+    """``[sensors.camera]``: marker camera giving backbone positions (s, m, rad)."""
+
+    rate_hz: float = 30.0
+    latency: float = 0.033
+    noise_std: float = 0.2e-3
+    seed: int = 2
+    fov: float = math.radians(70.0)
+
+
+@dataclass(frozen=True)
+class SensorsSpec:
+    """``[sensors]``: the IMU and the camera."""
+
+    imu: IMUSpec = field(default_factory=IMUSpec)
+    camera: CameraSpec = field(default_factory=CameraSpec)
+
+
+@dataclass(frozen=True)
+class EstimatorSpec:
+    """``[estimator]``: state reconstruction."""
+
+    kind: str = "kalman"
+    process_noise: float = 1.0
+
+
+@dataclass(frozen=True)
+class SimulationSpec:
+    """``[simulation]``: FMI version, interface, communication step (s), seed, q0 (SI)."""
+
+    fmi_version: int = 2
+    interface: str = "cs"
+    step: float = 1.0 / 250.0
+    seed: int = 0
+    q0: tuple[float, ...] = ()
+    lead_in: float = 1.0
+    """Closed loop: time over which the reference blends from q0 into the trajectory [s]."""
+
+
+@dataclass(frozen=True)
+class TuningSpec:
+    """``[tuning]``: design method and specification of ``softpcc tune`` (SI, deg, dB)."""
+
+    method: str = "performance"
+    zeta_min: float = 0.5
+    pm_min_deg: float = 45.0
+    gm_min_db: float = 6.0
+    bandwidth_max: float | None = None
+    zeta_design: float = 0.7
+    disk_alpha_min: float = 0.75
+    zeta_floor: float = 0.25
+    mismatch: float = 0.2
+    points: int = 7
+    pade_order: int = 3
+    design_duration: float | None = None
+    cosim_duration: float | None = None
+    cosim: bool = True
+    refine: bool = True
+
+
+@dataclass(frozen=True)
+class OutputsSpec:
+    """``[outputs]``: what a run writes."""
+
+    figures: bool = True
+    record: str | tuple[str, ...] = "all"
+    record_every: int = 1
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A validated scenario, all numbers in SI.
+
+    Use :func:`load_scenario` to build one.  ``duration`` is None for an
+    IK-only (kinematic) scenario.
+    """
+
+    name: str
+    description: str
+    duration: float | None
+    units: Units
+    robot_spec: RobotSpec
+    trajectory: TrajectorySpec
+    ik: IKSpec
+    controller: ControllerSpec
+    regulator: RegulatorSpec
+    sensors: SensorsSpec
+    estimator: EstimatorSpec
+    simulation: SimulationSpec
+    outputs: OutputsSpec
+    tuning: TuningSpec = field(default_factory=TuningSpec)
+    path: Path | None = None
+    raw: Mapping[str, Any] = field(default_factory=dict, repr=False, compare=False)
+    _robot: Robot | None = field(default=None, repr=False, compare=False)
+    _reference: Trajectory | None = field(default=None, repr=False, compare=False)
+    # the reader, so that with_overrides re-reads without the schema importing it
+    _reread: Callable[["Scenario", Mapping[str, Any]], "Scenario"] | None = field(
+        default=None, repr=False, compare=False)
+
+    @property
+    def closed_loop(self) -> bool:
+        """True when the scenario is a closed-loop run (it has a duration)."""
+        return self.duration is not None
+
+    @property
+    def n_q(self) -> int:
+        """Number of dynamic states: 3 per segment (eps, kx, ky), 2 planar (eps, kappa)."""
+        return self.robot_spec.segments * (2 if self.robot_spec.planar else 3)
+
+    def robot(self) -> Robot:
+        """The :class:`~softpcc.model.robot.Robot` (built by :func:`~softpcc.model.robot.make_robot`)."""
+        assert self._robot is not None
+        return self._robot
+
+    def reference(self) -> Trajectory:
+        """The desired tip trajectory as a :class:`~softpcc.model.trajectories.Trajectory` (m)."""
+        assert self._reference is not None
+        return self._reference
+
+    def targets(self) -> tuple[np.ndarray, np.ndarray]:
+        """Sampled desired tip positions.
+
+        Returns
+        -------
+        t : ndarray, shape (N,)
+            The trajectory parameter at each point (time in s for
+            time-based trajectories with ``time_scale = 1``).
+        P : ndarray, shape (N, 3)
+            Desired tip positions in the world frame [m].
+        """
+        ref = self.reference()
+        return ref.t.copy(), ref.P.copy()
+
+    def target_times(self) -> np.ndarray:
+        """Closed-loop time [s] at which each sample of :meth:`targets` is due."""
+        return self.reference().elapsed * self.trajectory.time_scale
+
+    def targets_at(self, time: np.ndarray | float) -> np.ndarray:
+        """Desired tip positions [m] at closed-loop times ``time`` [s], shape (len, 3).
+
+        Follows the trajectory from its start, ``time / time_scale`` of
+        parameter per second, holding its last point after the end.
+        """
+        return self.reference().at_elapsed(np.asarray(time, dtype=float) / self.trajectory.time_scale)
+
+    def ik_kwargs(self) -> dict:
+        """The ``[ik]`` options given (None ones left out), as keyword arguments.
+
+        For ``softpcc.ik.IKOptions(**scenario.ik_kwargs())``; ``online`` is
+        not included (it concerns the closed loop, not the solver).
+        """
+        d = {k: getattr(self.ik, k) for k in ("model", "solver", "tol", "max_iter", "tip_angle",
+                                               "tip_direction", "priority", "weight")}
+        return {k: v for k, v in d.items() if v is not None}
+
+    def with_overrides(self, overrides: Mapping[str, Any]) -> "Scenario":
+        """The same scenario (its data after any earlier overrides) with more overrides.
+
+        ``overrides`` as for :func:`~softpcc.scenario.load_scenario`, e.g.
+        ``{"duration": 3.0}``; the reader that built this scenario reads it again.
+        """
+        assert self._reread is not None, "a Scenario comes from softpcc.scenario.load_scenario"
+        return self._reread(self, overrides)
+
+    def to_dict(self) -> dict:
+        """The resolved settings (SI) as plain data, e.g. for ``summary.json``."""
+        def conv(v):
+            if isinstance(v, Path):
+                return str(v)
+            if isinstance(v, tuple):
+                return [conv(x) for x in v]
+            if isinstance(v, dict):
+                return {k: conv(x) for k, x in v.items()}
+            return v
+        out = {"name": self.name, "description": self.description, "duration": self.duration,
+               "file": None if self.path is None else str(self.path)}
+        for f in ("robot_spec", "trajectory", "ik", "controller", "regulator", "sensors",
+                  "estimator", "simulation", "outputs", "tuning"):
+            out[f.replace("_spec", "")] = conv(asdict(getattr(self, f)))
+        out["robot"]["segment_overrides"] = [dict(ov) for ov in self.robot_spec.segment_overrides]
+        out["robot"]["segment_parameters"] = [
+            {f.name: getattr(s, f.name) for f in fields(Segment)} for s in self.robot().segments]
+        return out
+
+
