@@ -45,6 +45,7 @@ from typing import Any, Callable, Sequence
 
 from softpcc import __version__
 from softpcc.errors import SoftPCCError
+from softpcc.outputs import progress
 from softpcc.outputs.results import StagedOutput, to_jsonable
 
 __all__ = ["main", "build_parser", "parse_set"]
@@ -259,9 +260,26 @@ def cmd_run(args) -> int:
                            f"a closed-loop scenario has a duration in s; use 'softpcc ik' "
                            f"for a kinematic one)")
     fn = _resolve("softpcc.loop.master", "run_scenario", "run")
-    progress = not args.quiet and sys.stderr.isatty()
-    return _staged("run", args.out, fn, sc, report_quiet=args.quiet, progress=progress,
+    return _staged("run", args.out, fn, sc, report_quiet=args.quiet, progress=not args.quiet,
                    quiet=args.quiet)
+
+
+def cmd_plot(args) -> int:
+    """``softpcc plot``: redraw a run's figures from its ``results.csv``."""
+    fn = _resolve("softpcc.outputs.plots", "replot_run", "plot")
+    with progress.step("writing figures"):
+        paths = fn(args.dir, fmt=args.format)
+    print(f"softpcc plot: {', '.join(str(p) for p in paths)}")
+    return EXIT_OK
+
+
+def cmd_animate(args) -> int:
+    """``softpcc animate``: the robot's backbone over a run, as GIF or MP4."""
+    fn = _resolve("softpcc.loop.replay", "animate_run", "animate")
+    with progress.step("writing the animation"):
+        path = fn(args.dir, frames=args.frames, fmt=args.format, fps=args.fps)
+    print(f"softpcc animate: {path}")
+    return EXIT_OK
 
 
 def cmd_tune(args) -> int:
@@ -416,7 +434,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     sp = sub.add_parser("run", help="closed-loop co-simulation: results.csv, summary.json, figures")
     scen(sp)
-    sp.add_argument("--quiet", action="store_true", help="no progress bar, no summary")
+    sp.add_argument("--quiet", action="store_true", help="no progress messages, no summary")
     sp.set_defaults(func=cmd_run)
 
     sp = sub.add_parser("tune", help="controller design (linearised loop, margins) for a scenario")
@@ -473,10 +491,34 @@ def build_parser() -> argparse.ArgumentParser:
                     help="override a scenario key, e.g. duration=2 (repeatable)")
     sp.set_defaults(func=cmd_export_ssp)
 
+    sp = sub.add_parser("plot", help="redraw a run's figures from its results.csv",
+                        description="Redraw the figures of a 'softpcc run' output directory "
+                                    "(tracking, error, pressures, states) from its results.csv "
+                                    "and summary.json, e.g. as PDF for a paper.")
+    sp.add_argument("dir", metavar="DIR", help="output directory of 'softpcc run'")
+    sp.add_argument("--format", choices=("png", "pdf", "svg"), default="png",
+                    help="figure format (default png)")
+    sp.set_defaults(func=cmd_plot)
+
+    sp = sub.add_parser("animate", help="animation of the robot's backbone over a run (GIF/MP4)",
+                        description="The robot's shape (from the recorded states), the desired "
+                                    "and the reached tip path over a 'softpcc run', written to "
+                                    "DIR/animation.gif (Pillow) or .mp4 (ffmpeg).")
+    sp.add_argument("dir", metavar="DIR", help="output directory of 'softpcc run'")
+    sp.add_argument("--frames", type=int, default=60, help="number of frames (default 60)")
+    sp.add_argument("--fps", type=float, default=15.0, help="frames per second (default 15)")
+    sp.add_argument("--format", choices=("gif", "mp4"), default="gif",
+                    help="gif (Pillow) or mp4 (needs ffmpeg on PATH); default gif")
+    sp.set_defaults(func=cmd_animate)
+
     sp = sub.add_parser("check", help="validate scenario files")
     sp.add_argument("scenarios", nargs="+", metavar="SCENARIO")
     sp.add_argument("--set", metavar="KEY=VALUE", action="append", default=[])
     sp.set_defaults(func=cmd_check)
+    for name, sp in sub.choices.items():
+        if not any("--quiet" in a.option_strings for a in sp._actions):
+            sp.add_argument("--quiet", action="store_true",
+                            help="no progress messages on stderr")
     return p
 
 
@@ -490,6 +532,7 @@ def _one_line(e: BaseException) -> str:
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``softpcc`` console script; returns the exit status."""
     args = build_parser().parse_args(argv)
+    progress.enable(not getattr(args, "quiet", False))
     try:
         return args.func(args)
     except SoftPCCError as e:

@@ -519,20 +519,29 @@ class FastSolver:
         so = cache_dir() / f"{name}.so"
         self.cached = so.exists()
         if not so.exists():
-            it = _iteration(robot, model, task, priority)
-            itp = _iteration(robot, model, "none", "-") if (task != "none" and priority == "lexicographic") else None
-            step = _point_function(it, self.n, iters, "ik_step", itp)
-            first = _point_function(it, self.n, iters0, "ik_first", itp)
-            traj = step.mapaccum("ik_chunk", chunk)
-            src = generate_c([first, step, traj], name, {"with_header": False})[name + ".c"]
-            c_file = cache_dir() / (name + ".c")
-            c_file.write_text(src)
-            build_shared_library(c_file, so)
+            from softpcc.outputs import progress
+
+            with progress.step(f"compiling the IK for {robot.n_segments} segment(s) "
+                               f"({'planar' if robot.planar else '3D'}, base {robot.base}; "
+                               f"cached for next time)"):
+                self._build(robot, model, task, priority, iters, iters0, chunk, name, so)
         self.library = so
         self.first = ca.external("ik_first", str(so))
         self.traj = ca.external("ik_chunk", str(so))
         self.build_time_s = time.perf_counter() - t0
         self.solver_name = "softpcc-gn (generated C)"
+
+    def _build(self, robot, model, task, priority, iters, iters0, chunk, name, so) -> None:
+        """Generate the solver's C and compile it into ``so``."""
+        it = _iteration(robot, model, task, priority)
+        itp = _iteration(robot, model, "none", "-") if (task != "none" and priority == "lexicographic") else None
+        step = _point_function(it, self.n, iters, "ik_step", itp)
+        first = _point_function(it, self.n, iters0, "ik_first", itp)
+        traj = step.mapaccum("ik_chunk", chunk)
+        src = generate_c([first, step, traj], name, {"with_header": False})[name + ".c"]
+        c_file = cache_dir() / (name + ".c")
+        c_file.write_text(src)
+        build_shared_library(c_file, so)
 
     def point_calls(self):
         """``(first, step)`` as :class:`~softpcc.native.NativeFunction` s of this library.

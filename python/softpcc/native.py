@@ -87,16 +87,70 @@ def generate_c(functions, basename: str, options: dict) -> dict[str, str]:
         return {p.name: p.read_text() for p in sorted(Path(tmp).iterdir())}
 
 
-def _compile(f: ca.Function, name: str, flags: tuple[str, ...]) -> Path:
-    """Generate C for ``f`` and build it, or find the library built from the same source."""
+DEFAULT_FLAGS = ("-O1",)
+"""gcc flags of generated functions.  -O1, not -O2: on CasADi's long straight-line
+code -O2 takes 3-7 times longer to compile (a 3-segment loop step: 7.7 s at -O1)
+for no measurable gain at run time (BENCHMARKS.md, "first run")."""
+
+
+def _library_for(f: ca.Function, name: str, flags: tuple[str, ...]) -> tuple[Path, str]:
+    """The cached library's path for ``f`` and the C source it is built from."""
     src = generate_c([f], name, {"with_header": False, "casadi_int": "long long"})[name + ".c"]
     key = hashlib.sha256((src + " ".join(flags) + ca.__version__).encode()).hexdigest()[:16]
-    so = cache_dir() / f"{name}_{key}.so"
+    return cache_dir() / f"{name}_{key}.so", src
+
+
+def _build_missing(so: Path, src: str, flags: tuple[str, ...]) -> Path:
+    """Build ``so`` from ``src`` unless it is in the cache (no CasADi: safe in a thread)."""
     if not so.exists():
-        c = cache_dir() / f"{name}_{key}.c"
+        from softpcc.outputs import progress
+
+        c = so.with_suffix(".c")
         c.write_text(src)
-        build_shared_library(c, so, flags)
+        with progress.step(f"compiling {so.name.rsplit('_', 1)[0]} "
+                           f"({len(src) // 1000} kB of C, gcc {' '.join(flags)})"):
+            build_shared_library(c, so, flags)
     return so
+
+
+def _compile(f: ca.Function, name: str, flags: tuple[str, ...]) -> Path:
+    """Generate C for ``f`` and build it, or find the library built from the same source."""
+    so, src = _library_for(f, name, flags)
+    return _build_missing(so, src, flags)
+
+
+def prebuild(functions, flags: tuple[str, ...] = DEFAULT_FLAGS) -> None:
+    """Compile several functions at once, gcc processes running in parallel.
+
+    The C code is generated here, one function after the other (CasADi is
+    not thread-safe); only the compilers run concurrently.  A later
+    ``NativeFunction(f)`` of one of these functions then loads the library
+    at once.
+
+    Parameters
+    ----------
+    functions : iterable of casadi.Function
+    flags : tuple of str
+        Compiler flags (those of the later :class:`NativeFunction`).
+    """
+    from concurrent.futures import ThreadPoolExecutor
+
+    jobs = []
+    for fun in functions:
+        key = (id(fun), flags)
+        hit = _LIBRARIES.get(key)
+        if hit is not None and hit[0] is fun:
+            continue
+        name = "spcc_" + fun.name()
+        f = densified(fun, name)
+        so, src = _library_for(f, name, flags)
+        jobs.append((key, fun, f, so, src))
+    if not jobs:
+        return
+    with ThreadPoolExecutor(max_workers=len(jobs)) as pool:
+        built = list(pool.map(lambda j: _build_missing(j[3], j[4], flags), jobs))
+    for (key, fun, f, _, _), so in zip(jobs, built):
+        _LIBRARIES[key] = (fun, f, so)
 
 
 class NativeFunction:
@@ -115,7 +169,7 @@ class NativeFunction:
     overwrites; copy them if they must live longer.
     """
 
-    def __init__(self, fun: ca.Function, flags: tuple[str, ...] = ("-O2",)):
+    def __init__(self, fun: ca.Function, flags: tuple[str, ...] = DEFAULT_FLAGS):
         name = "spcc_" + fun.name()
         key = (id(fun), flags)
         hit = _LIBRARIES.get(key)

@@ -44,6 +44,7 @@ from xml.sax.saxutils import quoteattr
 
 from softpcc.paths import REPO_ROOT
 from softpcc.model.symbolic import SymbolicModel
+from softpcc.outputs import progress
 
 __all__ = ["build_plant_fmu", "build_component_fmu", "build_all", "COMPONENT_KINDS",
            "fmu_sources_dir"]
@@ -62,7 +63,9 @@ _FMI_HEADERS = {
     3: ("fmi3Functions.h", "fmi3FunctionTypes.h", "fmi3PlatformTypes.h"),
 }
 _PLATFORM = {2: "linux64", 3: "x86_64-linux"}
-CFLAGS = ("-O2", "-std=c99", "-fPIC", "-shared", "-fvisibility=hidden", "-Wall",
+# -O1: the plant's generated C (2 MB for three segments) compiles in about half
+# the time of -O2 and runs as fast (BENCHMARKS.md, "first run")
+CFLAGS = ("-O1", "-std=c99", "-fPIC", "-shared", "-fvisibility=hidden", "-Wall",
           "-Wno-unused-function", "-Wno-unused-variable")
 _ZIP_DATE = (1980, 1, 1, 0, 0, 0)
 
@@ -739,6 +742,18 @@ def _build(spec: _Spec, out_dir: Path | str, fmi_version: int, cache: bool = Tru
         if not (fmu.is_file() and fmu.read_bytes() == cached.read_bytes()):
             shutil.copyfile(cached, fmu)
         return fmu
+    with progress.step(f"building FMU {spec.identifier} (C code and gcc; cached for next time)"):
+        _build_uncached(spec, fmu, fmi_version)
+    if cache:
+        _cache_dir().mkdir(parents=True, exist_ok=True)
+        tmpc = cached.with_suffix(f".{os.getpid()}.tmp")
+        shutil.copyfile(fmu, tmpc)
+        os.replace(tmpc, cached)
+    return fmu
+
+
+def _build_uncached(spec: _Spec, fmu: Path, fmi_version: int) -> None:
+    """Generate, compile and zip one FMU into ``fmu``."""
     with tempfile.TemporaryDirectory(prefix="softpcc_fmu_") as tmpd:
         tmp = Path(tmpd)
         gen = tmp / "gen"
@@ -761,12 +776,6 @@ def _build(spec: _Spec, out_dir: Path | str, fmi_version: int, cache: bool = Tru
         lib = tree / "binaries" / _PLATFORM[fmi_version] / f"{spec.identifier}.so"
         compile_sources(src, spec.identifier, _source_files(spec, fmi_version), lib)
         _write_zip(tree, fmu)
-    if cache:
-        _cache_dir().mkdir(parents=True, exist_ok=True)
-        tmpc = cached.with_suffix(f".{os.getpid()}.tmp")
-        shutil.copyfile(fmu, tmpc)
-        os.replace(tmpc, cached)
-    return fmu
 
 
 # --------------------------------------------------------------------------

@@ -162,6 +162,17 @@ def _mapped(f: ca.Function, n: int) -> ca.Function:
     return f.map(n)
 
 
+FF_CHUNK = 256
+"""Points per call of the compiled feedforward (one map of fixed size serves any
+length, the last chunk padded)."""
+
+
+def feedforward_map(robot: Robot, dyn, config: ControllerConfig) -> ca.Function:
+    """The feedforward of :data:`FF_CHUNK` points per call, as compiled by
+    :func:`feedforward_pressures` (for :func:`softpcc.native.prebuild`)."""
+    return _mapped(feedforward_function(robot, dyn, tuple(config.terms)), FF_CHUNK)
+
+
 def feedforward_pressures(robot: Robot, dyn, config: ControllerConfig, q_ref, qd_ref, qdd_ref,
                           h: float, p=None) -> np.ndarray:
     """Feedforward pressure command on the whole control grid.
@@ -188,8 +199,8 @@ def feedforward_pressures(robot: Robot, dyn, config: ControllerConfig, q_ref, qd
         qd_ref, qdd_ref = np.zeros_like(q_ref), np.zeros_like(q_ref)
     from softpcc.native import NativeFunction
 
-    chunk = 256  # one compiled map of fixed size serves any length (last chunk padded)
-    f = NativeFunction(_mapped(feedforward_function(robot, dyn, tuple(config.terms)), chunk))
+    chunk = FF_CHUNK
+    f = NativeFunction(feedforward_map(robot, dyn, config))
     f.inputs[3][:] = np.tile(p, chunk)
     n_pad = -Kn % chunk
     qs = [np.concatenate([a, np.repeat(a[-1:], n_pad, axis=0)]) for a in (q_ref, qd_ref, qdd_ref)]

@@ -43,6 +43,7 @@ from softpcc.native import NativeFunction
 from softpcc.loop.config import LoopConfig, loop_config
 from softpcc.loop.reference import Reference, build_reference
 from softpcc.model.robot import Robot
+from softpcc.outputs import progress as progress_mod
 
 
 @lru_cache(maxsize=32)
@@ -113,23 +114,6 @@ class CosimResult:
         """All signals whose name starts with ``prefix`` as columns (K, m)."""
         cols = [k for k in self.signals if k.startswith(prefix)]
         return np.stack([self.signals[k] for k in cols], axis=1)
-
-
-class _Progress:
-    def __init__(self, total: int, enabled: bool):
-        self.total, self.enabled, self.last = total, enabled, -1
-
-    def __call__(self, k: int) -> None:
-        if not self.enabled:
-            return
-        pct = (100 * k) // max(self.total, 1)
-        if pct != self.last:
-            self.last = pct
-            bar = "#" * (pct // 4)
-            sys.stderr.write(f"\r  [{bar:<25}] {pct:3d}%")
-            sys.stderr.flush()
-            if k >= self.total:
-                sys.stderr.write("\n")
 
 
 # ---------------------------------------------------------------------------
@@ -384,7 +368,7 @@ def _run_loop(w: _Wiring, step_fn, S: dict, sched: _Schedule, reference: Referen
     frame = w.frame
     x_next, u, q_hat = step_fn.outputs
     rec = np.full((K, frame.size), np.nan)
-    bar = _Progress(K - 1, progress)
+    bar = progress_mod.Bar(f"simulating {cfg.duration:g} s", K - 1) if progress else (lambda k: None)
     failed = None
     k_done = 0
     imu_new, cam_new, imu_due, cam_due = sched.imu_new, sched.cam_new, sched.imu_due, sched.cam_due
@@ -496,7 +480,8 @@ def _run_loop(w: _Wiring, step_fn, S: dict, sched: _Schedule, reference: Referen
                 failed = f"plant outputs are not finite at t = {t:.6g} s (the loop diverged)"
                 break
             bar(k)
-    bar(K - 1)
+    if progress:
+        bar.close()
     loop = clock() - t_loop0
     split = {"setup": t_setup, "fmu_get": t_get, "loop_inputs": t_in - t_ref,
              "reference_online": t_ref, "estimator_and_controller": t_law, "recording": t_rec,
@@ -672,6 +657,13 @@ def run_scenario(scenario, out_dir=None, progress: bool = False, quiet: bool = T
                  fmus: dict | None = None, cfg: LoopConfig | None = None) -> CosimResult:
     """Run a closed-loop scenario, and write its results if ``out_dir`` is given.
 
+    Four named steps, each timed in ``summary["process_split_s"]``: the FMUs
+    (``build``: found in the cache or built, in a forked process while this
+    one goes on), the IK reference (``ik``), the loop's compiled estimator,
+    law and feedforward (``setup``), the loop (``loop``) and the files
+    (``outputs``); ``startup`` is the process's time before this call
+    (interpreter, imports, reading the scenario).
+
     Parameters
     ----------
     scenario : softpcc.scenario.Scenario or path
@@ -679,7 +671,7 @@ def run_scenario(scenario, out_dir=None, progress: bool = False, quiet: bool = T
         Writes ``results.csv`` (time and every signal, units in the header),
         ``summary.json`` and the figures there.
     progress : bool
-        Progress bar on stderr.
+        Progress bar on stderr (when :func:`softpcc.outputs.progress.enable` is on).
     fmus : dict, optional
         FMU paths (default: built for the scenario's robot).
     cfg : LoopConfig, optional
@@ -691,64 +683,152 @@ def run_scenario(scenario, out_dir=None, progress: bool = False, quiet: bool = T
     """
     from softpcc.scenario import load_scenario
 
+    t_start = progress_mod.process_elapsed()
     sc = scenario if hasattr(scenario, "robot") else load_scenario(scenario)
     if not sc.closed_loop:
         raise SoftPCCError(f"{sc.path}: duration: missing (needed for a closed-loop run)")
     robot = sc.robot()
     cfg = cfg or loop_config(sc)
-    fm = fmus or fmus_for(robot, fmi_version=cfg.fmi_version)
-    t_ik = time.perf_counter()
-    if sc.ik.online:
-        try:
-            ref = scenario_online_reference(sc, cfg)
-        except ValueError as exc:
-            raise SoftPCCError(f"{sc.path}: [ik]: {exc}") from None
-    else:
-        ref = scenario_reference(sc, cfg)
-    t_ik = time.perf_counter() - t_ik
-    if not sc.ik.online:
-        bad = ref.ik.unreachable
-        if len(bad):
-            raise SoftPCCError(
-                f"{sc.path}: [trajectory]: {len(bad)} of {len(ref.t)} points are out of the "
-                f"robot's reach (first at t = {ref.t[bad[0]]:.4g} s, IK residual up to "
-                f"{float(ref.ik.err.max()):.3g} m)")
+    clock = time.perf_counter
+    c0 = clock()
+    pending = None if fmus else _fmus_in_background(robot, cfg.fmi_version)
+    c1 = clock()
+    ref = _reference(sc, cfg)
+    c2 = clock()
+    _prebuild_loop(robot, cfg, online=sc.ik.online)
+    c3 = clock()
+    fm = fmus or pending()
+    c4 = clock()
     res = simulate(robot, ref, cfg, fm, progress=progress)
+    c5 = clock()
     # online: the IK ran inside the loop (its time is the split's "reference_online")
     res.summary["ik_online"] = bool(sc.ik.online)
-    res.summary["ik_time_s"] = t_ik
+    res.summary["ik_time_s"] = c2 - c1
     res.summary["ik_unreachable_points"] = int(len(ref.unreachable if sc.ik.online
                                                    else ref.ik.unreachable))
     res.summary["ik_solver"] = ref.solver if sc.ik.online else ref.ik.solver
     res.summary["scenario"] = sc.name
+    res.summary.update(robot_summary(robot))
+    # the FMUs build alongside the IK and the loop set-up: "build" is the wait left
+    res.summary["process_split_s"] = {"startup": t_start, "build": (c1 - c0) + (c4 - c3),
+                                      "ik": c2 - c1, "setup": c3 - c2, "loop": c5 - c4}
     if out_dir is not None:
-        write_outputs(res, Path(out_dir), robot, figures=sc.outputs.figures)
+        write_outputs(res, Path(out_dir), robot, figures=sc.outputs.figures,
+                      animation=sc.outputs.animation and sc.outputs.animation_frames)
     return res
 
 
-def write_outputs(res: CosimResult, out: Path, robot: Robot, figures: bool = True) -> None:
-    """``results.csv``, ``summary.json`` and figures of a run."""
+def robot_summary(robot: Robot) -> dict:
+    """What ``summary.json`` keeps of the robot, enough for ``softpcc plot`` and ``animate``."""
+    import dataclasses
+
+    return {"planar": robot.planar, "pressure_range_pa": [robot.p_min, robot.p_max],
+            "robot": dataclasses.asdict(robot)}
+
+
+def _reference(sc, cfg: LoopConfig):
+    """The scenario's IK reference (offline, or online), unreachable points an error."""
+    if sc.ik.online:
+        try:
+            return scenario_online_reference(sc, cfg)
+        except ValueError as exc:
+            raise SoftPCCError(f"{sc.path}: [ik]: {exc}") from None
+    ref = scenario_reference(sc, cfg)
+    bad = ref.ik.unreachable
+    if len(bad):
+        raise SoftPCCError(
+            f"{sc.path}: [trajectory]: {len(bad)} of {len(ref.t)} points are out of the "
+            f"robot's reach (first at t = {ref.t[bad[0]]:.4g} s, IK residual up to "
+            f"{float(ref.ik.err.max()):.3g} m)")
+    return ref
+
+
+def _prebuild_loop(robot: Robot, cfg: LoopConfig, online: bool) -> None:
+    """Compile the loop step and the feedforward at once (their gcc runs in parallel)."""
+    from softpcc.loop.control import feedforward_map
+    from softpcc.native import prebuild
+
+    dyn = dyn_mod.dynamics(robot)
+    funcs = [loop_step_function(robot, dyn)]
+    if not online:
+        funcs.append(feedforward_map(robot, dyn, cfg.controller))
+    prebuild(funcs)
+
+
+def _fmus_in_background(robot: Robot, fmi_version: int):
+    """Start finding or building the robot's FMUs; returns a call that waits for their paths.
+
+    The build (symbolic model, C generation, gcc: tens of seconds for a new
+    robot) runs in a forked process while this one solves the IK and
+    compiles the loop; CasADi is not thread-safe, so a thread would not do.
+    Paths already known to this process, or a process that may not fork
+    (a daemon, e.g. a Dask worker, or one running other threads) take the
+    direct way.
+    """
+    import multiprocessing as mp
+
+    out = str(fmu_dir())
+    known = _KNOWN_FMUS.get((robot, out, fmi_version))
+    if known and all(Path(p).exists() for p in known.values()):
+        return lambda: dict(known)
+    import threading
+
+    # forking a process with other threads running (a Dask client, a test
+    # runner's helpers) could copy a held lock into the child: direct way then
+    if (mp.current_process().daemon or threading.active_count() > 1
+            or "fork" not in mp.get_all_start_methods()):
+        return lambda: fmus_for(robot, fmi_version=fmi_version)
+    from concurrent.futures import ProcessPoolExecutor
+
+    pool = ProcessPoolExecutor(1, mp_context=mp.get_context("fork"))
+    fut = pool.submit(fmus_for, robot, None, fmi_version)
+
+    def wait() -> dict:
+        try:
+            paths = fut.result()
+        finally:
+            pool.shutdown()
+        _KNOWN_FMUS[(robot, out, fmi_version)] = dict(paths)
+        return paths
+
+    return wait
+
+
+_KNOWN_FMUS: dict = {}
+"""FMU paths this process found or built: (robot, dir, fmi version) -> paths."""
+
+
+def write_outputs(res: CosimResult, out: Path, robot: Robot, figures: bool = True,
+                  animation: int = 0) -> None:
+    """``results.csv``, the figures (and an animation of ``animation`` frames), then ``summary.json``.
+
+    ``summary.json`` is written last so that its ``process_split_s["outputs"]``
+    and ``process_wall_time_s`` include the figures.
+    """
     from softpcc.outputs.results import write_csv, write_json
 
+    t0 = time.perf_counter()
     out.mkdir(parents=True, exist_ok=True)
     cols = {"t": res.t, **res.signals}
     units = {"t": "s", **res.units}
     write_csv(out / "results.csv", cols, units)
     if figures and len(res.t) > 1:
-        write_figures(res, out, robot)
+        with progress_mod.step("writing figures"):
+            write_figures(res, out, robot)
+    if animation and len(res.t) > 1:
+        from softpcc.loop.replay import animate_run
+
+        with progress_mod.step("writing the animation"):
+            animate_run(out, frames=int(animation), res=res, robot=robot)
+    split = res.summary.setdefault("process_split_s", {})
+    split["outputs"] = time.perf_counter() - t0
+    res.summary["process_wall_time_s"] = progress_mod.process_elapsed()
     write_json(out / "summary.json", res.summary)
 
 
-def write_figures(res: CosimResult, out: Path, robot: Robot) -> None:
-    """The paper-style figures (Figs. 5-8) of a run."""
+def write_figures(res: CosimResult, out: Path, robot: Robot, fmt: str = "png") -> list:
+    """The paper-style figures (Figs. 5-8) of a run (:func:`softpcc.outputs.plots.run_figures`)."""
     from softpcc.outputs import plots
 
-    des = np.stack([res["x_d"], res["y_d"], res["z_d"]], axis=1)
-    act = np.stack([res["x"], res["y"], res["z"]], axis=1)
-    plots.plot_tracking(res.t, des, act, out / "tracking.png", title=res.summary.get("scenario"))
-    plots.plot_error(res.t, res["err"], out / "error.png", reference=des)
-    plots.plot_pressures(res.t, res.block("u_cmd."), res.block("p."), out / "pressures.png",
-                         limits=(robot.p_min, robot.p_max))
-    plots.plot_states(res.t, res.block("q_d."), res.block("q."), out / "states.png",
-                      estimated=res.block("q_hat."),
-                      labels=[k[2:] for k in res.signals if k.startswith("q.")])
+    info = {**res.summary, "planar": robot.planar, "pressure_range_pa": [robot.p_min, robot.p_max]}
+    return plots.run_figures({"t": res.t, **res.signals}, {"t": "s", **res.units}, info, out, fmt)

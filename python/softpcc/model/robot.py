@@ -338,3 +338,11 @@ def make_robot(n_segments: int = 1, planar: bool = False, base: str = "up",
         segs = tuple(segment)
     return Robot(segments=segs, planar=planar, base=base, gravity=gravity,
                  p_min=p_min, p_max=p_max)
+
+
+def robot_from_dict(d: dict) -> Robot:
+    """The robot of ``dataclasses.asdict(robot)`` (as kept in a run's ``summary.json``)."""
+    names = {f.name for f in fields(Segment) if f.init}
+    segs = tuple(Segment(**{k: v for k, v in s.items() if k in names}) for s in d["segments"])
+    rest = {k: v for k, v in d.items() if k != "segments"}
+    return Robot(segments=segs, **rest)

@@ -21,15 +21,15 @@ from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 import matplotlib
+import numpy as np
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+from softpcc.outputs.results import save_figure
 
-from softpcc.outputs.results import save_figure  # noqa: E402
+# figures are built as matplotlib.figure.Figure, outside pyplot: no GUI
+# backend, no global figure registry, and pyplot's import (0.2-0.5 s) saved
 
 __all__ = ["plot_ik", "plot_tracking", "plot_error", "plot_pressures", "plot_states",
-           "config_arrays"]
+           "config_arrays", "run_figures", "replot_run", "state_label"]
 
 _MM = 1e3
 _DEG = 180.0 / np.pi
@@ -158,13 +158,15 @@ def plot_ik(robot: Any, targets: np.ndarray, configs: Any, fk_backbone: Any,
     poses = _backbones(fk_backbone, n, n_poses)
 
     rows = ["L", "theta"] + ([] if planar else ["phi"]) + (["err"] if errors is not None else [])
-    fig = plt.figure(figsize=(13, 2.0 + 1.6 * len(rows)))
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(13, 2.0 + 1.6 * len(rows)))
     gs = fig.add_gridspec(len(rows), 2, width_ratios=(1.15, 1.0), hspace=0.35, wspace=0.18)
     if planar:
         ax = fig.add_subplot(gs[:, 0])
     else:
         ax = fig.add_subplot(gs[:, 0], projection="3d")
-    cmap = plt.get_cmap("viridis")
+    cmap = matplotlib.colormaps["viridis"]
     allpts = [P]
     if planar:
         ax.plot(P[:, 0] * _MM, P[:, 2] * _MM, "k--", lw=1.2, label="desired path")
@@ -198,7 +200,7 @@ def plot_ik(robot: Any, targets: np.ndarray, configs: Any, fk_backbone: Any,
     ax.legend(loc="upper left", fontsize=7)
     ax.set_title("robot poses and desired path")
 
-    seg_colors = plt.get_cmap("tab10")
+    seg_colors = matplotlib.colormaps["tab10"]
     axes = []
     for r, name in enumerate(rows):
         a = fig.add_subplot(gs[r, 1], sharex=axes[0] if axes else None)
@@ -233,82 +235,121 @@ def plot_ik(robot: Any, targets: np.ndarray, configs: Any, fk_backbone: Any,
             a.set_ylabel("error [m]")
         a.grid(True, lw=0.3)
         if r < len(rows) - 1:
-            plt.setp(a.get_xticklabels(), visible=False)
+            a.tick_params(labelbottom=False)
     axes[-1].set_xlabel(xl)
     if title:
         fig.suptitle(title)
     return save_figure(fig, path_png, dpi=dpi)
 
 
+# ---------------------------------------------------------------------------
+# closed-loop figures
+# ---------------------------------------------------------------------------
+_DES = dict(color="k", ls="--", lw=1.1, zorder=3)   # desired: dashed, drawn on top
+_SIM = dict(color="tab:blue", lw=2.2, alpha=0.75, zorder=2)  # simulated: wide, beneath
+_EST = dict(color="tab:orange", lw=0.8, alpha=0.9, zorder=2.5)
+
+
+def _figure(w: float, h: float):
+    """A figure outside pyplot (cheaper, nothing global) with constrained layout (no overlaps)."""
+    from matplotlib.figure import Figure
+
+    return Figure(figsize=(w, h), layout="constrained")
+
+
+def _lead_in(ax, transient: float | None, label: bool = False) -> None:
+    """Shade the lead-in, which the error statistics leave out."""
+    if transient:
+        ax.axvspan(0.0, transient, color="0.85", zorder=0, lw=0,
+                   label="lead-in (not in RMS)" if label else None)
+
+
 def plot_tracking(t: np.ndarray, desired: np.ndarray, actual: np.ndarray,
                   path_png: str | os.PathLike, *, estimated: np.ndarray | None = None,
-                  title: str | None = None, dpi: int = 120) -> Path:
-    """Desired vs followed tip path, in 3D and top view (x-y), in mm.
+                  planar: bool = False, transient: float | None = None,
+                  title: str | None = None, dpi: int = 100) -> Path:
+    """Desired vs simulated tip path in mm, in the robot's plane(s).
 
     Parameters
     ----------
     t : ndarray (N,)
-        Time [s] (colours the followed path from start to end).
+        Time [s].
     desired, actual : ndarray (N, 3)
         Desired and simulated tip positions [m].
     estimated : ndarray (N, 3), optional
         Estimated tip positions [m].
+    planar : bool
+        A planar robot: its path is drawn in the bending plane x-z (world);
+        otherwise top view x-y and side view x-z.
+    transient : float, optional
+        Lead-in [s]: the simulated path during it is drawn grey.
     """
+    t = np.asarray(t, float)
     D = np.asarray(desired, float).reshape(-1, 3) * _MM
     A = np.asarray(actual, float).reshape(-1, 3) * _MM
-    fig = plt.figure(figsize=(12, 5.5))
-    ax3 = fig.add_subplot(1, 2, 1, projection="3d")
-    ax3.plot(*D.T, "k--", lw=1.2, label="desired")
-    ax3.plot(*A.T, color="tab:blue", lw=1.0, label="simulated")
-    if estimated is not None:
-        E = np.asarray(estimated, float).reshape(-1, 3) * _MM
-        ax3.plot(*E.T, color="tab:orange", lw=0.6, alpha=0.7, label="estimated")
-    ax3.scatter(*A[0], color="tab:green", label="start")
-    ax3.set_xlabel("x [mm]")
-    ax3.set_ylabel("y [mm]")
-    ax3.set_zlabel("z [mm]")
-    _equal_3d(ax3, np.vstack([D, A]))
-    ax3.legend(fontsize=8)
-    ax3.set_title("tip path")
-    ax = fig.add_subplot(1, 2, 2)
-    ax.plot(D[:, 0], D[:, 1], "k--", lw=1.2, label="desired")
-    sc = ax.scatter(A[:, 0], A[:, 1], c=np.asarray(t, float), s=2, cmap="viridis", label="simulated")
-    fig.colorbar(sc, ax=ax, label="t [s]")
-    ax.set_xlabel("x [mm]")
-    ax.set_ylabel("y [mm]")
-    ax.set_aspect("equal", adjustable="datalim")
-    ax.grid(True, lw=0.3)
-    ax.set_title("top view")
-    if title:
-        fig.suptitle(title)
+    E = None if estimated is None else np.asarray(estimated, float).reshape(-1, 3) * _MM
+    planes = [(0, 2)] if planar else [(0, 1), (0, 2)]
+    fig = _figure(5.5 * len(planes) + 0.5, 5.0)
+    axs = fig.subplots(1, len(planes), squeeze=False)[0]
+    lead = t < (transient or 0.0)
+    for ax, (a, b) in zip(axs, planes):
+        ax.plot(A[~lead, a], A[~lead, b], label="simulated", **_SIM)
+        if lead.any():
+            ax.plot(A[lead, a], A[lead, b], color="0.6", lw=1.2, zorder=2.2,
+                    label=f"simulated, lead-in (t < {transient:g} s)")
+        if E is not None:
+            ax.plot(E[:, a], E[:, b], label="estimated", **_EST)
+        ax.plot(D[:, a], D[:, b], label="desired", **_DES)
+        ax.plot(*A[0, [a, b]], "o", color="tab:green", ms=5, zorder=4, label="start")
+        ax.set_xlabel(f"{'xyz'[a]} [mm]")
+        ax.set_ylabel(f"{'xyz'[b]} [mm]")
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.grid(True, lw=0.3)
+        ax.set_title("bending plane (x–z)" if planar else
+                     ("top view (x–y)" if b == 1 else "side view (x–z)"))
+    h, lab = axs[0].get_legend_handles_labels()
+    fig.legend(h, lab, loc="outside lower center", ncol=len(h), fontsize=8, frameon=False)
+    fig.suptitle(f"Tip path — {title}" if title else "Tip path")
     return save_figure(fig, path_png, dpi=dpi)
 
 
 def plot_error(t: np.ndarray, error: np.ndarray, path_png: str | os.PathLike, *,
-               reference: np.ndarray | None = None, title: str | None = None, dpi: int = 120) -> Path:
-    """Tip error norm over time [mm]; with ``reference`` (N, 3) also as % of |p_d|."""
+               reference: np.ndarray | None = None, transient: float | None = None,
+               title: str | None = None, dpi: int = 100) -> Path:
+    """Tip position error over time [mm]; with ``reference`` (N, 3) also as % of |x_d|.
+
+    ``transient`` [s]: the lead-in, shaded; the RMS and maximum in the
+    legend are those after it (as in ``summary.json``).
+    """
     t = np.asarray(t, float)
     e = np.asarray(error, float).reshape(-1)
+    after = t >= min(transient or 0.0, 0.5 * t[-1]) - 1e-9 if t.size else np.ones(0, bool)
     nplots = 2 if reference is not None else 1
-    fig, axs = plt.subplots(nplots, 1, figsize=(10, 2.8 * nplots), sharex=True, squeeze=False)
-    axs[0, 0].plot(t, e * _MM, color="tab:red", lw=0.9)
-    axs[0, 0].set_ylabel("|p - p_d| [mm]")
-    axs[0, 0].grid(True, lw=0.3)
+    fig = _figure(10, 2.6 * nplots + 0.6)
+    axs = fig.subplots(nplots, 1, sharex=True, squeeze=False)[:, 0]
+    ea = e[after] if after.any() else e
+    rms, mx = (float(np.sqrt(np.mean(ea**2))), float(np.max(ea))) if ea.size else (np.nan, np.nan)
+    _lead_in(axs[0], transient, label=True)
+    axs[0].plot(t, e * _MM, color="tab:red", lw=0.9,
+                label=f"after lead-in: RMS {rms * _MM:.3g} mm, max {mx * _MM:.3g} mm")
+    axs[0].set_ylabel("‖x − x_d‖ [mm]")
+    axs[0].legend(fontsize=8, loc="upper right")
     if reference is not None:
         ref = np.linalg.norm(np.asarray(reference, float).reshape(-1, 3), axis=1)
-        axs[1, 0].plot(t, 100 * e / np.where(ref > 0, ref, np.nan), color="tab:purple", lw=0.9)
-        axs[1, 0].set_ylabel("error norm [% of |p_d|]")
-        axs[1, 0].grid(True, lw=0.3)
-    axs[-1, 0].set_xlabel("t [s]")
-    if title:
-        fig.suptitle(title)
+        _lead_in(axs[1], transient)
+        axs[1].plot(t, 100 * e / np.where(ref > 0, ref, np.nan), color="tab:purple", lw=0.9)
+        axs[1].set_ylabel("‖x − x_d‖ / ‖x_d‖ [%]")
+    for a in axs:
+        a.grid(True, lw=0.3)
+    axs[-1].set_xlabel("t [s]")
+    fig.suptitle(f"Tip position error — {title}" if title else "Tip position error")
     return save_figure(fig, path_png, dpi=dpi)
 
 
 def plot_pressures(t: np.ndarray, commanded: np.ndarray, delivered: np.ndarray,
                    path_png: str | os.PathLike, *, labels: Sequence[str] | None = None,
-                   limits: tuple[float, float] | None = None, title: str | None = None,
-                   dpi: int = 120) -> Path:
+                   limits: tuple[float, float] | None = None, transient: float | None = None,
+                   title: str | None = None, dpi: int = 100) -> Path:
     """Commanded vs delivered pressure per bellow [kPa], one panel per segment.
 
     Parameters
@@ -318,40 +359,53 @@ def plot_pressures(t: np.ndarray, commanded: np.ndarray, delivered: np.ndarray,
     commanded, delivered : ndarray (N, 3 * n_segments)
         Pressures [Pa], three bellows per segment.
     labels : sequence of str, optional
-        One per column (default ``seg{i} bellow{j}``).
+        One per bellow of a segment (default ``bellow 1..3``).
     limits : (p_min, p_max), optional
         Regulator range [Pa], drawn dotted.
+    transient : float, optional
+        Lead-in [s], shaded.
     """
+    from matplotlib.lines import Line2D
+
     t = np.asarray(t, float)
     U = np.atleast_2d(np.asarray(commanded, float))
     V = np.atleast_2d(np.asarray(delivered, float))
     nch = U.shape[1]
     nseg = max(1, (nch + 2) // 3)
-    labels = list(labels) if labels is not None else [f"seg{c // 3 + 1} bellow{c % 3 + 1}" for c in range(nch)]
-    fig, axs = plt.subplots(nseg, 1, figsize=(10, 2.4 * nseg + 0.6), sharex=True, squeeze=False)
-    colors = plt.get_cmap("tab10")
+    labels = list(labels) if labels is not None else [f"bellow {j + 1}" for j in range(3)]
+    fig = _figure(10, 2.2 * nseg + 1.2)
+    axs = fig.subplots(nseg, 1, sharex=True, squeeze=False)[:, 0]
+    cols = ["tab:blue", "tab:orange", "tab:green"]
     for c in range(nch):
-        a = axs[min(c // 3, nseg - 1), 0]
-        a.plot(t, U[:, c] / 1e3, "--", color=colors(c % 3), lw=0.8, label=f"{labels[c]} commanded")
-        a.plot(t, V[:, c] / 1e3, "-", color=colors(c % 3), lw=1.0, label=f"{labels[c]} delivered")
-    for s in range(nseg):
-        a = axs[s, 0]
+        a = axs[min(c // 3, nseg - 1)]
+        a.plot(t, V[:, c] / 1e3, "-", color=cols[c % 3], lw=1.6, alpha=0.8)
+        a.plot(t, U[:, c] / 1e3, "--", color=cols[c % 3], lw=0.9)
+    for s, a in enumerate(axs):
+        _lead_in(a, transient)
         if limits is not None:
             for b in limits:
                 a.axhline(b / 1e3, color="gray", ls=":", lw=0.8)
-        a.set_ylabel("p [kPa]")
+        a.set_ylabel(f"segment {s + 1}\np [kPa]")
         a.grid(True, lw=0.3)
-        a.legend(fontsize=6, ncol=3, loc="upper right")
-    axs[-1, 0].set_xlabel("t [s]")
-    if title:
-        fig.suptitle(title)
+    axs[-1].set_xlabel("t [s]")
+    handles = [Line2D([], [], color=cols[j], lw=1.6, label=labels[j]) for j in range(min(3, nch))]
+    handles += [Line2D([], [], color="k", lw=1.6, alpha=0.8, label="delivered (regulator output)"),
+                Line2D([], [], color="k", ls="--", lw=0.9, label="commanded")]
+    if limits is not None:
+        handles.append(Line2D([], [], color="gray", ls=":", lw=0.8, label="regulator range"))
+    if transient:
+        from matplotlib.patches import Patch
+        handles.append(Patch(color="0.85", label="lead-in"))
+    fig.legend(handles=handles, loc="outside lower center", ncol=len(handles), fontsize=8,
+               frameon=False)
+    fig.suptitle(f"Bellow pressures — {title}" if title else "Bellow pressures")
     return save_figure(fig, path_png, dpi=dpi)
 
 
 def plot_states(t: np.ndarray, desired: np.ndarray, simulated: np.ndarray,
                 path_png: str | os.PathLike, *, estimated: np.ndarray | None = None,
-                labels: Sequence[str] | None = None, title: str | None = None,
-                dpi: int = 120) -> Path:
+                labels: Sequence[str] | None = None, transient: float | None = None,
+                title: str | None = None, dpi: int = 100) -> Path:
     """State variables over time: desired, simulated and (optionally) estimated.
 
     Parameters
@@ -361,32 +415,120 @@ def plot_states(t: np.ndarray, desired: np.ndarray, simulated: np.ndarray,
     desired, simulated, estimated : ndarray (N, nq)
         States in SI (strain [-], curvatures [1/m]).
     labels : sequence of str, optional
-        One per state (default ``q1 .. q{nq}``), e.g. ``eps1 [-]``.
+        Axis label per state with its unit (default ``q1 .. q{nq}``), e.g.
+        ``"seg1.eps [1]"``.
+    transient : float, optional
+        Lead-in [s], shaded.
     """
     t = np.asarray(t, float)
     Qd = np.atleast_2d(np.asarray(desired, float))
     Qs = np.atleast_2d(np.asarray(simulated, float))
+    Qe = None if estimated is None else np.atleast_2d(np.asarray(estimated, float))
     nq = Qs.shape[1]
     labels = list(labels) if labels is not None else [f"q{i + 1}" for i in range(nq)]
     ncol = 3 if nq % 3 == 0 else 2 if nq % 2 == 0 else 1
     nrow = int(np.ceil(nq / ncol))
-    fig, axs = plt.subplots(nrow, ncol, figsize=(4.2 * ncol, 2.2 * nrow + 0.6), sharex=True,
-                            squeeze=False)
+    fig = _figure(4.4 * ncol, 2.0 * nrow + 1.0)
+    axs = fig.subplots(nrow, ncol, sharex=True, squeeze=False)
     for i in range(nq):
         a = axs[i // ncol, i % ncol]
-        a.plot(t, Qd[:, i], "k--", lw=1.0, label="desired")
-        a.plot(t, Qs[:, i], color="tab:blue", lw=1.0, label="simulated")
-        if estimated is not None:
-            a.plot(t, np.atleast_2d(np.asarray(estimated, float))[:, i], color="tab:orange",
-                   lw=0.7, alpha=0.8, label="estimated")
+        _lead_in(a, transient, label=i == 0)
+        a.plot(t, Qs[:, i], label="simulated", **_SIM)
+        if Qe is not None:
+            a.plot(t, Qe[:, i], label="estimated", **_EST)
+        a.plot(t, Qd[:, i], label="desired", **_DES)
         a.set_ylabel(labels[i])
         a.grid(True, lw=0.3)
-        if i == 0:
-            a.legend(fontsize=7)
     for j in range(nq, nrow * ncol):
         axs[j // ncol, j % ncol].set_visible(False)
     for a in axs[-1]:
         a.set_xlabel("t [s]")
-    if title:
-        fig.suptitle(title)
+    h, lab = axs[0, 0].get_legend_handles_labels()
+    fig.legend(h, lab, loc="outside lower center", ncol=len(h), fontsize=8, frameon=False)
+    fig.suptitle(f"States — {title}" if title else "States")
     return save_figure(fig, path_png, dpi=dpi)
+
+
+_STATE_SYMBOL = {"eps": "ε", "kx": "κx", "ky": "κy", "k": "κ"}
+_UNIT_TEXT = {"1": "–", "1/m": "1/m", "1/s": "1/s", "1/(m.s)": "1/(m·s)"}
+
+
+def state_label(name: str, unit: str) -> str:
+    """``"seg2.kx"``, ``"1/m"`` -> ``"κx, segment 2 [1/m]"``."""
+    seg, _, comp = name.partition(".")
+    sym = _STATE_SYMBOL.get(comp, comp)
+    where = f", segment {seg[3:]}" if seg.startswith("seg") else ""
+    return f"{sym}{where} [{_UNIT_TEXT.get(unit, unit)}]"
+
+
+RUN_FIGURES = ("tracking", "error", "pressures", "states")
+
+
+def run_figures(columns: Mapping[str, np.ndarray], units: Mapping[str, str], info: Mapping[str, Any],
+                out: str | os.PathLike, fmt: str = "png") -> list[Path]:
+    """The figures of a closed-loop run from its recorded columns (as in ``results.csv``).
+
+    Parameters
+    ----------
+    columns, units : mapping
+        The columns of ``results.csv`` (``t``, ``x_d``, ``x``, ``err``,
+        ``u_cmd.*``, ``p.*``, ``q_d.*``, ``q.*``, ``q_hat.*``) and their units.
+    info : mapping
+        From ``summary.json``: ``scenario`` (title), ``transient_s``,
+        ``planar`` and ``pressure_range_pa`` (each optional).
+    out : path-like
+        Directory; writes ``tracking``, ``error``, ``pressures`` and
+        ``states`` with the suffix ``fmt``.
+    fmt : {"png", "pdf", "svg"}
+
+    Returns
+    -------
+    list of Path
+    """
+    if fmt not in ("png", "pdf", "svg"):
+        raise ValueError(f"figure format {fmt!r}: allowed png, pdf, svg")
+    out = Path(out)
+    c = columns
+    t = np.asarray(c["t"], float)
+    block = lambda pre: np.stack([np.asarray(c[k], float) for k in c if k.startswith(pre)], axis=1)
+    des = np.stack([c["x_d"], c["y_d"], c["z_d"]], axis=1)
+    act = np.stack([c["x"], c["y"], c["z"]], axis=1)
+    kw = dict(title=info.get("scenario"), transient=info.get("transient_s"))
+    lim = info.get("pressure_range_pa")
+    snames = [k[2:] for k in c if k.startswith("q.")]
+    return [
+        plot_tracking(t, des, act, out / f"tracking.{fmt}", planar=bool(info.get("planar")), **kw),
+        plot_error(t, np.asarray(c["err"], float), out / f"error.{fmt}", reference=des, **kw),
+        plot_pressures(t, block("u_cmd."), block("p."), out / f"pressures.{fmt}",
+                       limits=tuple(lim) if lim else None, **kw),
+        plot_states(t, block("q_d."), block("q."), out / f"states.{fmt}", estimated=block("q_hat."),
+                    labels=[state_label(nm, units.get("q." + nm, "")) for nm in snames], **kw),
+    ]
+
+
+def replot_run(run_dir: str | os.PathLike, fmt: str = "png") -> list[Path]:
+    """Redraw a closed-loop run's figures from its ``results.csv`` and ``summary.json``.
+
+    What ``softpcc plot DIR [--format png|pdf|svg]`` does.
+
+    Raises
+    ------
+    SoftPCCError
+        ``run_dir`` has no ``results.csv`` of a closed-loop run.
+    """
+    import json
+
+    from softpcc.errors import SoftPCCError
+    from softpcc.outputs.results import read_csv
+
+    run_dir = Path(run_dir)
+    csv = run_dir / "results.csv"
+    if not csv.is_file():
+        raise SoftPCCError(f"{csv}: no such file (a directory written by 'softpcc run' holds it)")
+    cols, units = read_csv(csv)
+    missing = [k for k in ("t", "x_d", "x", "err") if k not in cols]
+    if missing:
+        raise SoftPCCError(f"{csv}: column(s) {', '.join(missing)} missing: not a closed-loop run")
+    summ = run_dir / "summary.json"
+    info = json.loads(summ.read_text()) if summ.is_file() else {}
+    return run_figures(cols, units, info, run_dir, fmt)

@@ -30,6 +30,7 @@ import io
 import json
 import math
 import os
+import sys
 import shutil
 import tempfile
 from pathlib import Path
@@ -261,10 +262,13 @@ def save_figure(fig: Any, path: str | os.PathLike, *, dpi: int = 120, close: boo
     fmt = path.suffix.lstrip(".").lower() or "png"
     try:
         buf = io.BytesIO()
-        fig.savefig(buf, format=fmt, dpi=dpi, bbox_inches="tight")
+        # a figure with a layout engine (constrained) is laid out already; a
+        # tight bounding box would draw it twice
+        tight = None if fig.get_layout_engine() is not None else "tight"
+        fig.savefig(buf, format=fmt, dpi=dpi, bbox_inches=tight)
         return atomic_write_bytes(path, buf.getvalue())
     finally:
-        if close:
+        if close and "matplotlib.pyplot" in sys.modules:  # figures made outside pyplot need no closing
             import matplotlib.pyplot as plt
             plt.close(fig)
 

@@ -495,7 +495,8 @@ def _parse_tuning(file: str, data: Any) -> TuningSpec:
 
 
 def _parse_outputs(file: str, data: Any) -> OutputsSpec:
-    s = _Section(file, "[outputs]", data, ("figures", "record", "record_every"))
+    s = _Section(file, "[outputs]", data, ("figures", "record", "record_every", "animation",
+                                           "animation_frames"))
     record: str | tuple[str, ...] = "all"
     if s.has("record"):
         v = s.data["record"]
@@ -506,7 +507,9 @@ def _parse_outputs(file: str, data: Any) -> OutputsSpec:
         else:
             raise s.error("record", 'must be "all" or a non-empty list of signal names')
     return OutputsSpec(figures=s.boolean("figures", True), record=record,
-                       record_every=s.number("record_every", 1, integer=True, ge=1))
+                       record_every=s.number("record_every", 1, integer=True, ge=1),
+                       animation=s.boolean("animation", False),
+                       animation_frames=s.number("animation_frames", 60, integer=True, ge=1))
 
 
 # --------------------------------------------------------------------------

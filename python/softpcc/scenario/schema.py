@@ -112,7 +112,9 @@ top level
     nq, SI) [zeros].
 ``[outputs]``
     ``figures`` (bool) [true], ``record`` ("all" or a list of signal names)
-    ["all"], ``record_every`` (int >= 1) [1].
+    ["all"], ``record_every`` (int >= 1) [1], ``animation`` (bool) [false]:
+    ``animation.gif`` of the robot's backbone (``softpcc animate``),
+    ``animation_frames`` (int >= 1) [60].
 ``[tuning]`` (``softpcc tune``; :class:`softpcc.design.tuning.Spec` has the meanings)
     ``method`` = "performance" | "pole" | "lqr" ["performance"],
     ``zeta_min`` [0.5], ``pm_min_deg`` [45], ``gm_min_db`` [6],
@@ -356,6 +358,8 @@ class OutputsSpec:
     figures: bool = True
     record: str | tuple[str, ...] = "all"
     record_every: int = 1
+    animation: bool = False
+    animation_frames: int = 60
 
 
 @dataclass(frozen=True)
