@@ -267,8 +267,7 @@ def cmd_run(args) -> int:
 def cmd_plot(args) -> int:
     """``softpcc plot``: redraw a run's figures from its ``results.csv``."""
     fn = _resolve("softpcc.outputs.plots", "replot_run", "plot")
-    with progress.step("writing figures"):
-        paths = fn(args.dir, fmt=args.format)
+    paths = fn(args.dir, fmt=args.format)
     print(f"softpcc plot: {', '.join(str(p) for p in paths)}")
     return EXIT_OK
 
@@ -276,8 +275,7 @@ def cmd_plot(args) -> int:
 def cmd_animate(args) -> int:
     """``softpcc animate``: the robot's backbone over a run, as GIF or MP4."""
     fn = _resolve("softpcc.loop.replay", "animate_run", "animate")
-    with progress.step("writing the animation"):
-        path = fn(args.dir, frames=args.frames, fmt=args.format, fps=args.fps)
+    path = fn(args.dir, frames=args.frames, fmt=args.format, fps=args.fps)
     print(f"softpcc animate: {path}")
     return EXIT_OK
 
@@ -302,6 +300,11 @@ def cmd_sweep(args) -> int:
     s = res.summary
     print(f"softpcc sweep: {s['runs']} runs ({s['executed']} executed, {s['resumed']} resumed, "
           f"{s['failed']} failed) in {s['wall_time_s']:.1f} s; results in {args.out}/results.csv")
+    if s["failed"]:
+        first = " ".join(str(s.get("first_error") or "?").split())
+        print(f"softpcc: error: {s['failed']} of {s['runs']} runs failed; the first: {first}",
+              file=sys.stderr)
+        return EXIT_FAILED
     return EXIT_OK
 
 

@@ -80,6 +80,8 @@ class Study:
     metrics: tuple = METRICS
     figures: bool = True
     path: Path | None = None
+    sources: dict = field(default_factory=dict)
+    """Where each parameter key was given: the study file, ``--grid``, ``--sample`` or ``--set``."""
 
     @property
     def parameters(self) -> list:
@@ -132,10 +134,15 @@ def study_from_dict(data: dict, base_dir: Path = Path("."), path: Path | None = 
     else:
         runs = points
     out = data.get("outputs", {})
+    where = str(path) if path else "study"
+    sources = {k: f"{where}: [base]" for k in base}
+    sources.update({k: f"{where}: [grid]" for k in grid})
+    sources.update({k: f"{where}: [monte_carlo.parameters]" for k in mc.get("parameters", {})})
+    sources.update(data.get("_sources", {}))
     return Study(name=str(data.get("name", path.stem if path else "study")), scenario=scen, base=base,
                  grid=grid, monte_carlo=mc, runs=runs,
                  metrics=tuple(out.get("metrics", METRICS)), figures=bool(out.get("figures", True)),
-                 path=path)
+                 path=path, sources=sources)
 
 
 def _read_study(p: Path) -> dict:
@@ -200,7 +207,93 @@ def study_from_options(study_file=None, scenario=None, grid: dict | None = None,
     data["monte_carlo"] = mc
     if "scenario" not in data:
         raise SoftPCCError("a study needs a scenario: give a study file or --scenario FILE")
+    data["_sources"] = {**{k: "--set" for k in base or {}}, **{k: "--grid" for k in grid or {}},
+                        **{k: "--sample" for k in sample or {}}}
     return study_from_dict(data, base_dir, path)
+
+
+def validate_study(st: Study) -> None:
+    """Check every run's overrides before anything runs.
+
+    Each distinct set of overrides is read as :func:`softpcc.run_one` will
+    (scenario keys through :func:`softpcc.scenario.load_scenario`, ``plant.*``
+    and ``plant_scale.*`` against the plant's parameters), so a typo or a bad
+    value stops the study at once.
+
+    Raises
+    ------
+    SoftPCCError
+        One line: where the key was given (study file or option), the run,
+        and the scenario's own message (file, key, value, allowed range).
+    """
+    from softpcc.scenario import load_scenario
+
+    seen = set()
+    for i, params in enumerate(st.runs):
+        merged = {**st.base, **params}
+        sig = json.dumps(merged, sort_keys=True, default=str)
+        if sig in seen:
+            continue
+        seen.add(sig)
+        over, plant, scale = _split_checked(merged, st)
+        try:
+            sc = load_scenario(st.scenario, overrides=over)
+            if not sc.closed_loop:
+                raise SoftPCCError(f"{st.scenario}: duration: missing (a study runs closed-loop "
+                                   f"scenarios)")
+            _plant_parameters(sc.robot(), {}, plant, scale)
+        except SoftPCCError as e:
+            key = _culprit(str(e), merged)
+            where = st.sources.get(key, "study") if key else "study"
+            shown = f"{key} = {merged[key]!r}: " if key and not str(e).startswith(key) else ""
+            raise SoftPCCError(f"{where}: run {i}: {shown}{' '.join(str(e).split())}") from None
+
+
+def _culprit(message: str, merged: dict) -> str | None:
+    """The override key a scenario error is about (its last dotted part named in the message)."""
+    for k in merged:
+        last = k.rsplit(".", 1)[-1]
+        if k in message or f" {last} = " in message or f"{last}:" in message:
+            return k
+    return None
+
+
+def _split_checked(params: dict, st: Study):
+    """:func:`_split`, with a non-numeric plant value reported as the key's own error."""
+    try:
+        return _split(params)
+    except (TypeError, ValueError):
+        for k, v in params.items():
+            if k.startswith(("plant.", "plant_scale.")):
+                try:
+                    float(v)
+                except (TypeError, ValueError):
+                    raise SoftPCCError(f"{st.sources.get(k, 'study')}: {k} = {v!r}: must be a "
+                                       f"number") from None
+        raise
+
+
+def _plant_parameters(robot, base: dict, plant: dict, scale: dict) -> dict:
+    """Plant-only parameter values: ``base`` with ``plant.*`` set and ``plant_scale.*`` applied."""
+    from softpcc.model import dynamics as dyn_mod
+
+    names = [v.name for v in dyn_mod.param_vars(robot)]
+    nominal = dict(zip(names, dyn_mod.param_values(robot)))
+    pp = dict(base)
+    for k, v in plant.items():
+        if k not in nominal:
+            raise SoftPCCError(f"plant.{k}: unknown plant parameter; known: {', '.join(names)}")
+        pp[k] = v
+    per_segment = sorted({nm.split(".", 1)[-1] for nm in names})
+    for k, f in scale.items():
+        targets = [k] if k in nominal else [nm for nm in names if nm.split(".", 1)[-1] == k]
+        if not targets:
+            raise SoftPCCError(f"plant_scale.{k}: unknown plant parameter; known: "
+                               f"{', '.join(per_segment)} (every segment) or one of "
+                               f"{', '.join(names)}")
+        for nm in targets:
+            pp[nm] = pp.get(nm, nominal[nm]) * f
+    return pp
 
 
 def run_key(scenario_text: str, base: dict, params: dict) -> str:
@@ -228,7 +321,6 @@ def run_one(task: dict) -> dict:
     row = {"key": task["key"], "index": task["index"], "params": task["params"], "error": None,
            "metrics": {}}
     try:
-        from softpcc.model import dynamics as dyn_mod
         from softpcc.loop.config import loop_config
         from softpcc.loop.master import run_scenario
         from softpcc.scenario import load_scenario
@@ -237,21 +329,7 @@ def run_one(task: dict) -> dict:
         sc = load_scenario(task["scenario"], overrides=over)
         cfg = loop_config(sc)
         if plant or scale:
-            robot = sc.robot()
-            names = [v.name for v in dyn_mod.param_vars(robot)]
-            nominal = dict(zip(names, dyn_mod.param_values(robot)))
-            pp = dict(cfg.plant_parameters)
-            for k, v in plant.items():
-                if k not in nominal:
-                    raise SoftPCCError(f"plant.{k}: unknown plant parameter; known: {', '.join(names)}")
-                pp[k] = v
-            for k, f in scale.items():
-                targets = [k] if k in nominal else [nm for nm in names if nm.split(".", 1)[-1] == k]
-                if not targets:
-                    raise SoftPCCError(f"plant_scale.{k}: unknown plant parameter")
-                for nm in targets:
-                    pp[nm] = pp.get(nm, nominal[nm]) * f
-            cfg.plant_parameters = pp
+            cfg.plant_parameters = _plant_parameters(sc.robot(), cfg.plant_parameters, plant, scale)
         # the driver's FMUs, if they are this run's (a run that changes the
         # robot builds or finds its own): spares each worker building the
         # symbolic plant model just to look its FMUs up in the cache
@@ -333,6 +411,7 @@ def run_study(study, out_dir, scheduler: str | None = None, workers: int = 2,
         Redo runs recorded with an error (default: keep them).
     """
     st = study if isinstance(study, Study) else load_study(study)
+    validate_study(st)
     out = Path(out_dir)
     runs_dir = out / "runs"
     runs_dir.mkdir(parents=True, exist_ok=True)
@@ -417,7 +496,10 @@ def run_study(study, out_dir, scheduler: str | None = None, workers: int = 2,
         files += _figures(out, st, rows)
     summary = {"name": st.name, "scenario": str(st.scenario), "runs": len(tasks),
                "executed": len(todo), "resumed": len(tasks) - len(todo),
-               "failed": sum(1 for r in rows if r.get("error")), "wall_time_s": wall,
+               "failed": sum(1 for r in rows if r.get("error")),
+               "first_error": next((r["error"] for r in sorted(rows, key=lambda r: r["index"])
+                                    if r.get("error")), None),
+               "wall_time_s": wall,
                "scheduler": scheduler or f"LocalCluster({workers} processes)", "workers": n_workers,
                "parameters": st.parameters}
     from softpcc.outputs.results import atomic_write_text
@@ -442,28 +524,56 @@ def _write_table(out: Path, st: Study, rows: list) -> list:
     return ["results.csv"]
 
 
+_METRIC_LABELS = {
+    "rms_error_m": ("RMS tip error after the lead-in", 1e3, "mm"),
+    "rms_error_total_m": ("RMS tip error, whole run", 1e3, "mm"),
+    "max_error_m": ("max tip error after the lead-in", 1e3, "mm"),
+    "final_error_m": ("final tip error", 1e3, "mm"),
+    "saturated_fraction": ("saturated share of commands", 100.0, "%"),
+    "realtime_factor": ("real-time factor", 1.0, "×"),
+}
+_PARAM_UNITS = {"delay": "s", "tau": "s", "latency": "s", "duration": "s", "transient": "s",
+                "rate_hz": "Hz", "kp": "1/s²", "kv": "1/s", "mass": "kg", "gravity": "m/s²",
+                "p_min": "Pa", "p_max": "Pa", "zeta": "–", "order": "–", "process_noise": "–"}
+
+
+def param_label(key: str) -> str:
+    """Axis label of a study parameter with its unit (scenario keys in the scenario's units)."""
+    if key.startswith("plant_scale."):
+        return f"{key} [× nominal]"
+    last = key.rsplit(".", 1)[-1]
+    if last in _PARAM_UNITS:
+        return f"{key} [{_PARAM_UNITS[last]}]"
+    return f"{key} [scenario units]" if key.startswith(("robot.", "sensors.")) else key
+
+
 def _figures(out: Path, st: Study, rows: list) -> list:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    """``error_vs_<param>.png`` and ``heatmap.png``; none without a successful run to show."""
+    from matplotlib.figure import Figure
 
     metric = "rms_error_m" if "rms_error_m" in st.metrics else st.metrics[0]
+    what, scale, unit = _METRIC_LABELS.get(metric, (metric, 1.0, ""))
+    ylabel = f"{what} [{unit}]" if unit else what
     ok = [r for r in rows if not r.get("error") and r["metrics"].get(metric) is not None]
+    if not ok:
+        return []
+    n_failed = len(rows) - len(ok)
+    note = f" ({n_failed} failed run(s) not shown)" if n_failed else ""
     files = []
     for p in st.parameters:
         xs = [r["params"].get(p) for r in ok]
         if not xs or not all(isinstance(x, (int, float)) for x in xs):
             continue
-        ys = [r["metrics"][metric] * 1e3 for r in ok]
-        fig, ax = plt.subplots(figsize=(5, 3.5))
+        ys = [r["metrics"][metric] * scale for r in ok]
+        fig = Figure(figsize=(5.5, 3.8), layout="constrained")
+        ax = fig.subplots()
         ax.plot(xs, ys, "o", ms=4)
-        ax.set_xlabel(p)
-        ax.set_ylabel(f"{metric} [mm]")
-        ax.set_title(st.name, fontsize=9)
-        fig.tight_layout()
+        ax.set_xlabel(param_label(p))
+        ax.set_ylabel(ylabel)
+        ax.grid(True, lw=0.3)
+        ax.set_title(st.name + note, fontsize=9)
         name = "error_vs_" + p.replace(".", "_") + ".png"
         fig.savefig(out / name, dpi=100)
-        plt.close(fig)
         files.append(name)
     gk = [k for k in st.grid if len(st.grid[k]) > 1]
     if len(gk) >= 2:
@@ -474,16 +584,17 @@ def _figures(out: Path, st: Study, rows: list) -> list:
             for j, y in enumerate(vb):
                 vals = [r["metrics"][metric] for r in ok if r["params"].get(a) == x and r["params"].get(b) == y]
                 if vals:
-                    Z[j, i] = np.mean(vals) * 1e3
-        fig, ax = plt.subplots(figsize=(5.5, 4))
-        im = ax.imshow(Z, origin="lower", aspect="auto", cmap="viridis")
-        ax.set_xticks(range(len(va)), [f"{x:g}" for x in va])
-        ax.set_yticks(range(len(vb)), [f"{y:g}" for y in vb])
-        ax.set_xlabel(a)
-        ax.set_ylabel(b)
-        fig.colorbar(im, ax=ax, label=f"{metric} [mm] (failed runs blank)")
-        fig.tight_layout()
-        fig.savefig(out / "heatmap.png", dpi=100)
-        plt.close(fig)
-        files.append("heatmap.png")
+                    Z[j, i] = np.mean(vals) * scale
+        if np.isfinite(Z).any():
+            fig = Figure(figsize=(6, 4.5), layout="constrained")
+            ax = fig.subplots()
+            im = ax.imshow(Z, origin="lower", aspect="auto", cmap="viridis")
+            ax.set_xticks(range(len(va)), [f"{x:g}" for x in va])
+            ax.set_yticks(range(len(vb)), [f"{y:g}" for y in vb])
+            ax.set_xlabel(param_label(a))
+            ax.set_ylabel(param_label(b))
+            ax.set_title(st.name + note, fontsize=9)
+            fig.colorbar(im, ax=ax, label=f"{ylabel}, mean" + (" (failed: blank)" if n_failed else ""))
+            fig.savefig(out / "heatmap.png", dpi=100)
+            files.append("heatmap.png")
     return files

@@ -818,8 +818,7 @@ def write_outputs(res: CosimResult, out: Path, robot: Robot, figures: bool = Tru
     if animation and len(res.t) > 1:
         from softpcc.loop.replay import animate_run
 
-        with progress_mod.step("writing the animation"):
-            animate_run(out, frames=int(animation), res=res, robot=robot)
+        animate_run(out, frames=int(animation), res=res, robot=robot)
     split = res.summary.setdefault("process_split_s", {})
     split["outputs"] = time.perf_counter() - t0
     res.summary["process_wall_time_s"] = progress_mod.process_elapsed()

@@ -117,12 +117,13 @@ def _render(times, B, D, A, planar: bool, title: str | None) -> list:
         ax.set_title("bending plane (x–z)" if planar else
                      ("top view (x–y)" if b == 1 else "side view (x–z)"))
         ax.plot(D[:, a], D[:, b], color="0.75", ls="--", lw=0.8, label="desired path")
-        des, = ax.plot([], [], "k--", lw=1.1, label="desired (so far)")
-        rea, = ax.plot([], [], color="tab:red", lw=1.2, label="reached tip")
+        rea, = ax.plot([], [], color="tab:red", lw=2.0, alpha=0.7, label="reached tip")
+        des, = ax.plot([], [], "k--", lw=1.0, label="desired (so far)")
         bb, = ax.plot([], [], "-o", color="tab:blue", lw=3.0, ms=2.5, label="backbone")
         ax.plot([0], [0], "ks", ms=6)
         lines.append((a, b, des, rea, bb))
-    axes[0][0].legend(fontsize=7, loc="upper left")
+    h, lab = axes[0][0].get_legend_handles_labels()
+    fig.legend(h, lab, loc="outside lower center", ncol=len(h), fontsize=7, frameon=False)
     head = fig.suptitle("")
     images = []
     for f, t in enumerate(times):

@@ -531,4 +531,7 @@ def replot_run(run_dir: str | os.PathLike, fmt: str = "png") -> list[Path]:
         raise SoftPCCError(f"{csv}: column(s) {', '.join(missing)} missing: not a closed-loop run")
     summ = run_dir / "summary.json"
     info = json.loads(summ.read_text()) if summ.is_file() else {}
-    return run_figures(cols, units, info, run_dir, fmt)
+    from softpcc.outputs import progress
+
+    with progress.step("writing figures"):
+        return run_figures(cols, units, info, run_dir, fmt)
