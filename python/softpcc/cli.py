@@ -387,6 +387,47 @@ def _bench_options(args) -> dict:
 
 
 
+def _cell(k: str, v: Any) -> str | None:
+    if isinstance(v, bool) or v is None:
+        return None if v is None else f"{k} = {v}"
+    if isinstance(v, float):
+        return f"{k} = {v:.4g}"
+    if isinstance(v, (int, str)):
+        return f"{k} = {v}"
+    return None
+
+
+def _flat(d: dict, prefix: str = "", depth: int = 2):
+    """``(dotted key, value)`` of a nested dict's non-dict entries, ``depth`` levels down."""
+    for k, v in d.items():
+        if isinstance(v, dict):
+            if depth > 0:
+                yield from _flat(v, f"{prefix}{k}.", depth - 1)
+        else:
+            yield f"{prefix}{k}", v
+
+
+def bench_lines(result: Any) -> list[str]:
+    """A benchmark's result as lines of text: one per case, its scalar figures.
+
+    Nested figures (per-solver tables, time splits) are shown with dotted
+    keys (``solvers.scipy.ms_per_point = ...``); ``--json`` prints everything.
+    """
+    if not isinstance(result, dict):
+        return [str(result)]
+    lines = []
+    for c in result.get("cases") or []:
+        if not isinstance(c, dict):
+            continue
+        cells = [x for k, v in _flat(c) if k != "case" for x in [_cell(k, v)] if x]
+        lines.append(f"{c.get('case', '?')}: " + ", ".join(cells))
+    met = result.get("targets_met")
+    if isinstance(met, dict) and met:
+        lines.append("targets met: " + ", ".join(f"{k} = {v}" for k, v in met.items()))
+    lines.append("(all figures, with the machine's description: --json)")
+    return lines
+
+
 def cmd_bench(args) -> int:
     """``softpcc bench``: run a benchmark, print its JSON (``--json``) or a summary."""
     fn = _resolve(f"softpcc.bench.{args.kind}", "run", f"bench {args.kind}")
@@ -394,21 +435,8 @@ def cmd_bench(args) -> int:
     if args.json:
         print(json.dumps(result, indent=2))
         return EXIT_OK
-    cases = result.get("cases") if isinstance(result, dict) else None
-    if isinstance(cases, list) and all(isinstance(c, dict) for c in cases):
-        for c in cases:
-            solvers = c.get("solvers", {})
-            cells = []
-            for name, st in solvers.items():
-                if isinstance(st, dict):
-                    ms = st.get("ms_per_point")
-                    err = st.get("mean_error_m")
-                    cells.append(f"{name}: " + (f"{ms:.4g} ms/pt" if isinstance(ms, (int, float)) else "?")
-                                 + (f", mean err {err:.2e} m" if isinstance(err, (int, float)) else ""))
-            extra = "" if cells else " " + json.dumps({k: v for k, v in c.items() if k != "case"})
-            print(f"{c.get('case', '?')}: " + "; ".join(cells) + extra)
-    else:
-        print(json.dumps(result, indent=2))
+    for line in bench_lines(result):
+        print(line)
     return EXIT_OK
 
 

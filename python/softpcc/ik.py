@@ -850,13 +850,17 @@ def run_ik_scenario(scenario, out_dir=None) -> IKRun:
     run = IKRun(res, t, P, summary)
     if out_dir is not None:
         write_ik_outputs(run, robot, Path(out_dir), kinematics(robot, opt.model),
-                         figures=sc.outputs.figures, title=sc.name)
+                         figures=sc.outputs.figures, title=sc.name, times=sc.target_times())
     return run
 
 
 def write_ik_outputs(run: IKRun, robot: Robot, out: Path, kin, figures: bool = True,
-                     title: str | None = None) -> None:
-    """``ik.csv`` (a row per point, SI), ``summary.json`` and the IK figure."""
+                     title: str | None = None, times=None) -> None:
+    """``ik.csv`` (a row per point, SI), ``summary.json`` and the IK figure.
+
+    ``times`` [s]: when each point is due (:meth:`Scenario.target_times`), the
+    figure's x-axis; without it, the path parameter ``t``.
+    """
     from softpcc.outputs.results import write_csv, write_json
 
     res = run.result
@@ -879,5 +883,6 @@ def write_ik_outputs(run: IKRun, robot: Robot, out: Path, kin, figures: bool = T
         from softpcc.outputs.plots import plot_ik
 
         plot_ik(robot, run.targets, res.table, lambda i: kin.points(res.x[i]), out / "ik.png",
-                t=run.t, errors=res.err, reached=res.tip, title=title)
+                t=run.t if times is None else times, errors=res.err, reached=res.tip,
+                title=title, t_label="t [s]" if times is not None else "path parameter t")
     write_json(out / "summary.json", run.summary)

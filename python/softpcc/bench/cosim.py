@@ -42,6 +42,7 @@ def run(cases=None, repeats: int = 2) -> dict:
         Timed runs per case (the fastest is reported).
     """
     from softpcc.loop import master as cosim
+    from softpcc.outputs import progress
     from softpcc.scenario import load_scenario
 
     root = REPO_ROOT / "scenarios"
@@ -52,6 +53,7 @@ def run(cases=None, repeats: int = 2) -> dict:
         over = {"duration": duration}
         if name.endswith("-online"):
             over["ik.online"] = True
+        progress.message(f"bench cosim: {name} ({repeats} timed runs of {duration:g} s)")
         sc = load_scenario(root / file, overrides=over)
         cfg = cosim.loop_config(sc)
         cosim.run_scenario(sc, None, cfg=dataclasses.replace(cfg, duration=1.0))  # build + warm up

@@ -44,6 +44,7 @@ import numpy as np
 
 from softpcc.model import dynamics as dy
 from softpcc.fmi.build import build_component_fmu, build_plant_fmu
+from softpcc.outputs import progress
 from softpcc.fmi.instance import Instance, _raw
 from softpcc.model.robot import make_robot
 
@@ -242,9 +243,13 @@ def run(step: float = 0.004, calls: int = 2000, repeats: int = 5,
     cases = []
     with tempfile.TemporaryDirectory(prefix="softpcc_bench_fmu_") as tmp:
         out = Path(out_dir) if out_dir else Path(tmp)
+        n_cases = 2 * len(segments) + 2 * len(segments) + 1
         for n in segments:
             for planar in (False, True):
                 robot = make_robot(n, planar=planar)
+                progress.message(f"bench fmu: case {len(cases) + 1} of {n_cases}, plant "
+                                 f"{robot.layout} (build if not cached, then {repeats} x {calls} "
+                                 f"doStep and derivative calls)")
                 path = build_plant_fmu(dy.plant_model(robot), out, fmi_version)
                 start = _plant_start(robot)
                 c = {"case": f"plant {robot.layout}", "fmu": path.stem, "kind": "plant",
@@ -255,6 +260,7 @@ def run(step: float = 0.004, calls: int = 2000, repeats: int = 5,
         comps = [("regulator", n, 3 * n) for n in segments] + \
                 [("camera", n, n) for n in segments] + [("imu", 1, 1)]
         for kind, n, ch in comps:
+            progress.message(f"bench fmu: case {len(cases) + 1} of {n_cases}, {kind} {ch}")
             path = build_component_fmu(kind, ch, out, fmi_version)
             c = {"case": f"{kind} {ch}", "fmu": path.stem, "kind": kind, "segments": n,
                  "channels": ch, "derivatives_us": None}

@@ -106,7 +106,7 @@ def _equal_3d(ax, pts: np.ndarray) -> None:
 def plot_ik(robot: Any, targets: np.ndarray, configs: Any, fk_backbone: Any,
             path_png: str | os.PathLike, *, t: np.ndarray | None = None,
             errors: np.ndarray | None = None, reached: np.ndarray | None = None,
-            n_poses: int = 6, title: str | None = None, t_label: str = "t",
+            n_poses: int = 6, title: str | None = None, t_label: str = "t [s]",
             dpi: int = 120) -> Path:
     """Figure of an IK run: poses along the path, configuration variables, error.
 
@@ -139,7 +139,8 @@ def plot_ik(robot: Any, targets: np.ndarray, configs: Any, fk_backbone: Any,
     title : str, optional
         Figure title.
     t_label : str
-        Label of the x-axis when ``t`` is given.
+        Label of the x-axis when ``t`` is given, with its unit, e.g. ``"t [s]"``
+        (the legend names each pose by the label's first word and its unit).
 
     Returns
     -------
@@ -154,7 +155,11 @@ def plot_ik(robot: Any, targets: np.ndarray, configs: Any, fk_backbone: Any,
     if L.shape[0] != n:
         raise ValueError(f"plot_ik: {L.shape[0]} configurations for {n} targets")
     x = np.arange(n) if t is None else np.asarray(t, float)
-    xl = "point" if t is None else t_label
+    xl = "point index" if t is None else t_label
+    sym, unit = (("point", "") if t is None else
+                 (t_label.split()[0], t_label[t_label.index("[") + 1:t_label.index("]")]
+                  if "[" in t_label and "]" in t_label else ""))
+    at = lambda v: f"pose at {sym} = {v:.3g}" + (f" {unit}" if unit else "")
     poses = _backbones(fk_backbone, n, n_poses)
 
     rows = ["L", "theta"] + ([] if planar else ["phi"]) + (["err"] if errors is not None else [])
@@ -176,7 +181,7 @@ def plot_ik(robot: Any, targets: np.ndarray, configs: Any, fk_backbone: Any,
         for k, (i, B) in enumerate(poses):
             c = cmap(k / max(len(poses) - 1, 1))
             ax.plot(B[:, 0] * _MM, B[:, 2] * _MM, "-o", color=c, ms=2.0, lw=2.0,
-                    label=f"pose at {xl} = {x[i]:.3g}")
+                    label=at(x[i]))
             allpts.append(B)
         ax.plot([0], [0], "ks", ms=6)
         ax.set_xlabel("x [mm]")
@@ -190,7 +195,7 @@ def plot_ik(robot: Any, targets: np.ndarray, configs: Any, fk_backbone: Any,
             ax.plot(*(R.T * _MM), color="tab:red", lw=0.7, label="reached")
         for k, (i, B) in enumerate(poses):
             c = cmap(k / max(len(poses) - 1, 1))
-            ax.plot(*(B.T * _MM), "-o", color=c, ms=1.5, lw=2.0, label=f"pose at {xl} = {x[i]:.3g}")
+            ax.plot(*(B.T * _MM), "-o", color=c, ms=1.5, lw=2.0, label=at(x[i]))
             allpts.append(B)
         ax.scatter([0], [0], [0], color="k", marker="s")
         ax.set_xlabel("x [mm]")
@@ -212,7 +217,8 @@ def plot_ik(robot: Any, targets: np.ndarray, configs: Any, fk_backbone: Any,
                 for b in (seg.L0 + seg.dL_min, seg.L0 + seg.dL_max):
                     a.axhline(b * _MM, color=seg_colors(s), ls=":", lw=0.8)
             a.set_ylabel("L [mm]")
-            a.legend(fontsize=7, ncol=min(nseg, 4), loc="best")
+            a.legend(fontsize=7, ncol=min(nseg, 4), loc="lower left", bbox_to_anchor=(0, 1.0),
+                     frameon=False, borderaxespad=0.1)
         elif name == "theta":
             for s in range(nseg):
                 a.plot(x, th[:, s] * _DEG, color=seg_colors(s))
@@ -232,7 +238,7 @@ def plot_ik(robot: Any, targets: np.ndarray, configs: Any, fk_backbone: Any,
             a.semilogy(x, np.where(e > 0, e, np.nan), color="k", lw=0.8)
             if pos.size == 0:
                 a.text(0.5, 0.5, "error = 0 everywhere", transform=a.transAxes, ha="center")
-            a.set_ylabel("error [m]")
+            a.set_ylabel("tip position\nerror [m]")
         a.grid(True, lw=0.3)
         if r < len(rows) - 1:
             a.tick_params(labelbottom=False)

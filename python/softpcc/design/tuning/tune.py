@@ -78,51 +78,73 @@ def write_tuned_toml(src: Path, dst: Path, kp, kv) -> None:
     atomic_write_text(dst, "".join(out))
 
 
-def _figures(ops, lm, gains: dict, out: Path) -> list:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+def _gain_text(kp, kv) -> str:
+    fmt = lambda v: ", ".join(f"{x:.3g}" for x in np.unique(np.round(np.atleast_1d(v), 12)))
+    return f"kp = {fmt(kp)}, kv = {fmt(kv)}"
+
+
+def _figures(ops, lm, gains: dict, out: Path, names: list | None = None) -> list:
+    """``bode.png`` (loop at a time per state, phase wrapped to ±180°) and ``step.png``."""
+    from matplotlib.figure import Figure
 
     from softpcc.outputs.results import save_figure
 
     files = []
     op = ops[len(ops) // 2]
+    names = list(names or [f"state {i + 1}" for i in range(op.n)])
     w = _freq_grid(lm, 600)
-    fig, axes = plt.subplots(2, len(gains), figsize=(6 * len(gains), 6), squeeze=False, sharex=True)
+    fig = Figure(figsize=(6 * len(gains), 6.4), layout="constrained")
+    axes = fig.subplots(2, len(gains), squeeze=False, sharex=True)
     for j, (label, (kp, kv)) in enumerate(gains.items()):
         _, L_st = loop_frf(op, lm, kp, kv, w)
         La = _loop_at_a_time(L_st)
         for i in range(op.n):
-            axes[0, j].semilogx(w, 20 * np.log10(np.abs(La[:, i]) + 1e-300), label=f"state {i + 1}")
-            axes[1, j].semilogx(w, np.degrees(np.unwrap(np.angle(La[:, i]))))
+            axes[0, j].semilogx(w, 20 * np.log10(np.abs(La[:, i]) + 1e-300), label=names[i],
+                                color=f"C{i % 10}")
+            # wrapped: the delays' phase falls without bound; the crossings of -180 deg matter
+            ph = np.degrees(np.angle(La[:, i]))
+            ph[np.abs(np.diff(ph, prepend=ph[0])) > 180] = np.nan  # no vertical jump lines
+            axes[1, j].semilogx(w, ph, color=f"C{i % 10}", lw=0.9)
         axes[0, j].axhline(0, color="k", lw=0.5)
-        axes[1, j].axhline(-180, color="k", lw=0.5)
-        axes[0, j].set_title(f"{label}: loop at a time (per state), exact delays")
+        for y in (-180, 180):
+            axes[1, j].axhline(y, color="k", lw=0.5)
+        axes[0, j].set_title(f"{label} ({_gain_text(kp, kv)})", fontsize=9)
         axes[0, j].set_ylabel("|L| [dB]")
-        axes[1, j].set_ylabel("phase [deg]")
-        axes[1, j].set_xlabel("w [rad/s]")
-        axes[0, j].legend(fontsize=7)
-        axes[0, j].set_ylim(-80, 40)
-    fig.tight_layout()
+        axes[1, j].set_ylabel("∠L [deg], wrapped")
+        axes[1, j].set_yticks(range(-180, 181, 90))
+        axes[1, j].set_xlabel("ω [rad/s]")
+        lo = min(20 * np.log10(np.abs(La).min() + 1e-300), -20.0)
+        axes[0, j].set_ylim(max(lo - 5.0, -200.0), 40)
+        for a in axes[:, j]:
+            a.grid(True, which="both", lw=0.3)
+    h, lab = axes[0, 0].get_legend_handles_labels()
+    fig.legend(h, lab, loc="outside lower center", ncol=min(len(h), 6), fontsize=8, frameon=False)
+    fig.suptitle("Loop transfer, one loop at a time (others closed), exact delays, middle "
+                 "operating point")
     save_figure(fig, out / "bode.png", dpi=110)
     files.append("bode.png")
-    fig, axes = plt.subplots(1, len(gains), figsize=(6 * len(gains), 4), squeeze=False, sharey=True)
+    fig = Figure(figsize=(6 * len(gains), 4.4), layout="constrained")
+    axes = fig.subplots(1, len(gains), squeeze=False, sharey=True)
+    t = np.linspace(0, 3.0, 600)
     for j, (label, (kp, kv)) in enumerate(gains.items()):
-        for op_k in ops:
+        for k, op_k in enumerate(ops):
             T = loop_models(op_k, lm, kp, kv, per_segment=False).closed_loop
-            t = np.linspace(0, 3.0, 600)
             try:
-                resp = ct.step_response(T, t)
-                y = np.asarray(resp.outputs)  # (n_out, n_in, t)
-                for i in range(op.n):
-                    axes[0, j].plot(t, y[i, i], lw=0.8, color=f"C{i}")
+                y = np.asarray(ct.step_response(T, t).outputs)  # (n_out, n_in, t)
             except Exception:  # pragma: no cover - plotting must not stop a design
-                pass
+                continue
+            for i in range(op.n):
+                axes[0, j].plot(t, y[i, i], lw=0.8, color=f"C{i % 10}",
+                                label=names[i] if k == 0 else None)
         axes[0, j].axhline(1, color="k", lw=0.5)
-        axes[0, j].set_title(f"{label}: step of q_d,i -> q_i (all operating points)")
+        axes[0, j].set_title(f"{label} ({_gain_text(kp, kv)})", fontsize=9)
         axes[0, j].set_xlabel("t [s]")
         axes[0, j].set_ylim(-0.5, 2.0)
-    fig.tight_layout()
+        axes[0, j].grid(True, lw=0.3)
+    axes[0, 0].set_ylabel("q_i / q_d,i (unit step) [–]")
+    h, lab = axes[0, 0].get_legend_handles_labels()
+    fig.legend(h, lab, loc="outside lower center", ncol=min(len(h), 6), fontsize=8, frameon=False)
+    fig.suptitle(f"Closed-loop step of each state's reference, at all {len(ops)} operating points")
     save_figure(fig, out / "step.png", dpi=110)
     files.append("step.png")
     return files
@@ -201,14 +223,26 @@ def tune_scenario(scenario, out_dir, spec: Spec | None = None, method: str | Non
         result["cosim"] = _prove_in_cosim(sc, o, d, rows)
     table = _table(rows)
     result["table"] = table.splitlines()
-    files += _figures(d.ops, d.lm, {"paper": (d.kp0, d.kv0), "tuned": (d.des.kp, d.des.kv)}, out)
+    from softpcc.model.dynamics import state_names
+
+    kept = np.allclose(d.des.kp, d.kp0) and np.allclose(d.des.kv, d.kv0)
+    result["kept_scenario_gains"] = bool(kept)
+    names = state_names(sc.robot())[:d.ops[0].n]
+    files += _figures(d.ops, d.lm, {"scenario's gains": (d.kp0, d.kv0),
+                                    f"{o.method} design" + (" = scenario's" if kept else ""):
+                                    (d.des.kp, d.des.kv)}, out, names)
     from softpcc.outputs.results import atomic_write_text
 
     atomic_write_text(out / "gains.json", json.dumps(_jsonable(result), indent=2))
     files.append("gains.json")
     if not quiet:
-        print(f"tuned gains ({o.method}): kp = {np.round(d.des.kp, 4).tolist()}, "
-              f"kv = {np.round(d.des.kv, 4).tolist()}")
+        if kept:
+            print(f"gains unchanged ({o.method}): no design did better than the scenario's "
+                  f"kp = {np.round(d.des.kp, 4).tolist()}, kv = {np.round(d.des.kv, 4).tolist()}"
+                  + (" in co-simulation (refine)" if o.refine else ""))
+        else:
+            print(f"tuned gains ({o.method}): kp = {np.round(d.des.kp, 4).tolist()}, "
+                  f"kv = {np.round(d.des.kv, 4).tolist()}")
         print(table)
     tuned_cs = result.get("cosim", {}).get("tuned", {})
     return TuneResult(d.des.kp, d.des.kv, result["paper"], result["tuned"],
