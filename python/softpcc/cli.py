@@ -468,7 +468,24 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--quiet", action="store_true", help="no progress messages, no summary")
     sp.set_defaults(func=cmd_run)
 
-    sp = sub.add_parser("tune", help="controller design (linearised loop, margins) for a scenario")
+    sp = sub.add_parser(
+        "tune", help="controller design (linearised loop, margins) for a scenario",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Design the feedback gains kp, kv of a closed-loop scenario on models "
+                    "linearised from the plant (python-control), check them in co-simulation, "
+                    "and write DIR/gains.json (scenario vs designed gains, margins, damping, "
+                    "bandwidth, co-simulated errors), DIR/bode.png, DIR/step.png and "
+                    "DIR/tuned.toml (the scenario with the designed gains).",
+        epilog="The method and specification come from the scenario's [tuning] section or "
+               "--set:\n"
+               "  --set tuning.method='\"pole\"'     performance (default) | pole | lqr\n"
+               "  --set tuning.zeta_min=0.6        damping >= 0.5 by default\n"
+               "  --set tuning.pm_min_deg=50       phase margin >= 45 deg\n"
+               "  --set tuning.gm_min_db=6         gain margin >= 6 dB\n"
+               "  --set tuning.cosim=false         skip the co-simulation proof\n"
+               "(all keys and defaults: softpcc.scenario.schema's docstring).  When no design "
+               "beats the scenario's gains in co-simulation, the scenario's are kept and "
+               "'gains unchanged' is printed.")
     scen(sp)
     sp.set_defaults(func=cmd_tune)
 
@@ -507,8 +524,20 @@ def build_parser() -> argparse.ArgumentParser:
                     help="FMI version (repeatable; default both)")
     sp.set_defaults(func=cmd_build_fmus)
 
-    sp = sub.add_parser("bench", help="benchmarks: ik, fmu, cosim or study (figures in BENCHMARKS.md)")
-    sp.add_argument("kind", choices=("ik", "fmu", "cosim", "study"))
+    sp = sub.add_parser(
+        "bench", help="benchmarks: ik, fmu, cosim or study (figures in BENCHMARKS.md)",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Run a benchmark and print one line per case (--json: everything, with "
+                    "the machine's description and load).  Each is softpcc.bench.KIND.run(...).",
+        epilog="kinds:\n"
+               "  ik     trajectory IK of S1/S2/S3: softpcc vs SciPy SLSQP vs CasADi+IPOPT\n"
+               "         (same points, same warm start; baselines on --baseline-points)\n"
+               "  fmu    doStep and derivative calls of the plant/regulator/IMU/camera FMUs,\n"
+               "         1-4 segments (builds the FMUs it lacks first: minutes when uncached)\n"
+               "  cosim  closed-loop real-time factors of E1, E3, E4, S3 (offline and online IK)\n"
+               "  study  a Dask parameter study against the same runs in series\n"
+               "options apply to the kinds listed in their help; others are refused.")
+    sp.add_argument("kind", choices=("ik", "fmu", "cosim", "study"), help="which benchmark")
     sp.add_argument("--json", action="store_true", help="print the full JSON")
     for flag, kw in _BENCH_FLAGS.items():
         sp.add_argument(flag, **kw)
@@ -542,9 +571,15 @@ def build_parser() -> argparse.ArgumentParser:
                     help="gif (Pillow) or mp4 (needs ffmpeg on PATH); default gif")
     sp.set_defaults(func=cmd_animate)
 
-    sp = sub.add_parser("check", help="validate scenario files")
-    sp.add_argument("scenarios", nargs="+", metavar="SCENARIO")
-    sp.add_argument("--set", metavar="KEY=VALUE", action="append", default=[])
+    sp = sub.add_parser(
+        "check", help="validate scenario files",
+        description="Read and validate scenario files without running them: every key, "
+                    "type, range and unit against softpcc.scenario.schema, the trajectory "
+                    "sampled.  One line per file: 'ok' with what the scenario is, or the "
+                    "first error (file, key, value, allowed range); exit status 2 on an error.")
+    sp.add_argument("scenarios", nargs="+", metavar="SCENARIO", help="scenario TOML files")
+    sp.add_argument("--set", metavar="KEY=VALUE", action="append", default=[],
+                    help="override a scenario key before checking (repeatable)")
     sp.set_defaults(func=cmd_check)
     for name, sp in sub.choices.items():
         if not any("--quiet" in a.option_strings for a in sp._actions):

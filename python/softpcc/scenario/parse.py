@@ -37,6 +37,17 @@ def _fmt_bound(v: float, scale: float, unit: str) -> str:
     return f"{s} {unit}" if unit else s
 
 
+def _quote_hint(v: Any, choices: Sequence[Any], key: str) -> str:
+    """A hint when TOML read a wanted string as a boolean or a number (``--set k=true``)."""
+    if isinstance(v, str) or not all(isinstance(c, str) for c in choices):
+        return ""
+    text = str(v).lower() if isinstance(v, bool) else str(v)
+    if text in choices:
+        return (f" (TOML read {text} as a {type(v).__name__}: quote it, "
+                f"--set {key}='\"{text}\"', or {key.rsplit('.', 1)[-1]} = \"{text}\" in the file)")
+    return f" (got a {type(v).__name__}; the choices are strings in quotes)"
+
+
 class _Section:
     """A TOML table being validated; rejects unknown keys on construction."""
 
@@ -125,6 +136,7 @@ class _Section:
         return v
 
     def string(self, k: str, default: Any = _REQUIRED, choices: Sequence[Any] | None = None) -> Any:
+        """The string ``k`` (one of ``choices``, if given)."""
         ch = None if choices is None else ", ".join(f'"{c}"' if isinstance(c, str) else str(c)
                                                     for c in choices)
         if k not in self.data:
@@ -134,7 +146,8 @@ class _Section:
         v = self.data[k]
         if choices is not None:
             if v not in choices or isinstance(v, bool) or type(v) is not type(choices[0]):
-                raise self.error(k, f"must be one of {ch}")
+                dotted = ".".join(x for x in (self.label.strip("[]"), k) if x)
+                raise self.error(k, f"must be one of {ch}" + _quote_hint(v, choices, dotted))
             return v
         if not isinstance(v, str):
             raise self.error(k, "must be a string")
