@@ -68,7 +68,7 @@ def test_readme_command_table_names_real_commands():
         assert cmd.split()[0] in sub, cmd
         if func.endswith("."):  # `softpcc.bench.<kind>.run`: every kind's run
             for kind in next(a for a in sub[cmd.split()[0]]._actions if a.dest == "kind").choices:
-                assert callable(importlib.import_module(f"{func}{kind}").run), kind
+                assert callable(importlib.import_module(f"{func}{kind.replace('-', '_')}").run), kind
             continue
         mod, _, name = func.rpartition(".")
         try:

@@ -37,27 +37,38 @@ def test_study_parsing_grid_and_monte_carlo(tmp_path):
 def test_tiny_study_on_local_cluster_records_failure_and_resumes(tmp_path):
     from softpcc.design.study import run_study
 
+    import pytest
+
+    from softpcc.errors import SoftPCCError
+
     f = _study(tmp_path)
-    # 3 grid runs + 1 plant-only mismatch run with an unknown parameter (fails too)
-    f.write_text(f.read_text() + '"plant.seg1.mass" = [0.0173]\n')
     out = tmp_path / "out"
+    # a scenario value out of range stops the study before any run
+    with pytest.raises(SoftPCCError, match=r"tiny.toml: \[grid\]: run 2: .*delay = -1.0: must be in"):
+        run_study(f, out, workers=2)
+    assert not out.exists()
+    # 2 x 2 grid runs; a plant-only mass of -1 kg passes the scenario checks and fails
+    # in the plant FMU: those 2 runs are recorded with their error
+    f.write_text(f.read_text().replace("[0.08, 0.12, -1.0]", "[0.08, 0.12]")
+                 + '"plant.seg1.mass" = [0.0173, -1.0]\n')
     res = run_study(f, out, workers=2)
-    assert res.summary["runs"] == 3 and res.summary["executed"] == 3
+    assert res.summary["runs"] == 4 and res.summary["executed"] == 4
     rows = list(csv.DictReader(open(out / "results.csv")))
-    assert len(rows) == 3
-    bad = [r for r in rows if r["regulator.delay"] == "-1.0"]
-    assert bad and bad[0]["error"]
+    assert len(rows) == 4
+    bad = [r for r in rows if r["plant.seg1.mass"] == "-1.0"]
+    assert len(bad) == 2 and all("seg1.mass" in r["error"] for r in bad)
+    assert res.summary["failed"] == 2 and "seg1.mass" in res.summary["first_error"]
     good = [r for r in rows if not r["error"]]
     assert len(good) == 2 and all(float(r["rms_error_m"]) > 0 for r in good)
     assert (out / "error_vs_regulator_delay.png").is_file()
-    # add one run; resume: only the new one is executed, the finished ones are not redone
+    # add one delay; resume: only its runs are executed, the finished ones are not redone
     stamps = {p.name: p.stat().st_mtime_ns for p in (out / "runs").glob("*.json")}
-    f.write_text(f.read_text().replace("[0.08, 0.12, -1.0]", "[0.08, 0.12, -1.0, 0.1]"))
+    f.write_text(f.read_text().replace("[0.08, 0.12]", "[0.08, 0.12, 0.1]"))
     res2 = run_study(f, out, scheduler="serial")
-    assert res2.summary["runs"] == 4 and res2.summary["executed"] == 1 and res2.summary["resumed"] == 3
+    assert res2.summary["runs"] == 6 and res2.summary["executed"] == 2 and res2.summary["resumed"] == 4
     for name, ns in stamps.items():
         assert (out / "runs" / name).stat().st_mtime_ns == ns
-    assert len(list(csv.DictReader(open(out / "results.csv")))) == 4
+    assert len(list(csv.DictReader(open(out / "results.csv")))) == 6
 
 
 def test_sweep_cli(tmp_path):

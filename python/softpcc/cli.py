@@ -347,7 +347,8 @@ def cmd_export_ssp(args) -> int:
 # options of `softpcc bench`, each passed to the kinds whose run() takes it
 _BENCH_FLAGS = {
     "--cases": dict(default=None, help="ik, cosim: comma-separated subset of the cases"),
-    "--repeats": dict(type=int, default=None, help="ik, fmu, cosim: repeats (median reported)"),
+    "--repeats": dict(type=int, default=None,
+                      help="ik, fmu, cosim, first-run: repeats (median reported)"),
     "--points": dict(type=int, default=None, help="ik: targets per case (default all)"),
     "--baseline-points": dict(default=None, help="ik: points each baseline solves, or 'all' (default 100)"),
     "--with-scaling": dict(action="store_true", help="ik: also the segments/m scaling study"),
@@ -378,7 +379,8 @@ def _bench_options(args) -> dict:
         else:
             out[key] = conv[key](v) if key in conv else v
     kind = args.kind
-    allowed = set(inspect.signature(_resolve(f"softpcc.bench.{kind}", "run", f"bench {kind}")).parameters)
+    allowed = set(inspect.signature(_resolve(f"softpcc.bench.{kind.replace('-', '_')}", "run",
+                                             f"bench {kind}")).parameters)
     bad = sorted(k for k in out if k not in allowed)
     if bad:
         raise SoftPCCError(f"bench {kind}: option(s) {', '.join(bad)} not taken; "
@@ -419,6 +421,14 @@ def bench_lines(result: Any) -> list[str]:
     for c in result.get("cases") or []:
         if not isinstance(c, dict):
             continue
+        if isinstance(c.get("solvers"), dict):  # bench ik: ms per point and error per solver
+            cells = [f"{name}: " + (f"{st['ms_per_point']:.4g} ms/pt"
+                                    if isinstance(st.get("ms_per_point"), (int, float)) else "?")
+                     + (f", mean err {st['mean_error_m']:.2e} m"
+                        if isinstance(st.get("mean_error_m"), (int, float)) else "")
+                     for name, st in c["solvers"].items() if isinstance(st, dict)]
+            lines.append(f"{c.get('case', '?')}: " + "; ".join(cells))
+            continue
         cells = [x for k, v in _flat(c) if k != "case" for x in [_cell(k, v)] if x]
         lines.append(f"{c.get('case', '?')}: " + ", ".join(cells))
     met = result.get("targets_met")
@@ -430,7 +440,7 @@ def bench_lines(result: Any) -> list[str]:
 
 def cmd_bench(args) -> int:
     """``softpcc bench``: run a benchmark, print its JSON (``--json``) or a summary."""
-    fn = _resolve(f"softpcc.bench.{args.kind}", "run", f"bench {args.kind}")
+    fn = _resolve(f"softpcc.bench.{args.kind.replace('-', '_')}", "run", f"bench {args.kind}")
     result = to_jsonable(fn(**_bench_options(args)))
     if args.json:
         print(json.dumps(result, indent=2))
@@ -536,8 +546,11 @@ def build_parser() -> argparse.ArgumentParser:
                "         1-4 segments (builds the FMUs it lacks first: minutes when uncached)\n"
                "  cosim  closed-loop real-time factors of E1, E3, E4, S3 (offline and online IK)\n"
                "  study  a Dask parameter study against the same runs in series\n"
+               "  first-run  whole 'softpcc run' commands: warm E1 and a cold 3-segment\n"
+               "         first run (empty caches), wall clock and CPU\n"
                "options apply to the kinds listed in their help; others are refused.")
-    sp.add_argument("kind", choices=("ik", "fmu", "cosim", "study"), help="which benchmark")
+    sp.add_argument("kind", choices=("ik", "fmu", "cosim", "study", "first-run"),
+                    help="which benchmark")
     sp.add_argument("--json", action="store_true", help="print the full JSON")
     for flag, kw in _BENCH_FLAGS.items():
         sp.add_argument(flag, **kw)

@@ -605,14 +605,19 @@ def fmus_for(robot: Robot, out_dir: Path | None = None, fmi_version: int = 2) ->
 def _fmus_for(robot: Robot, out: str, fmi_version: int) -> dict:
     from softpcc.fmi.build import build_component_fmu, build_plant_fmu
 
-    out = Path(out)
+    from concurrent.futures import ThreadPoolExecutor
+
+    out = Path(out).resolve()
     N = robot.n_segments
-    return {
-        "plant": build_plant_fmu(dyn_mod.plant_model(robot), out, fmi_version),
-        "regulator": build_component_fmu("regulator", 3 * N, out, fmi_version),
-        "imu": build_component_fmu("imu", 1, out, fmi_version),
-        "camera": build_component_fmu("camera", N, out, fmi_version),
-    }
+    comps = {"regulator": 3 * N, "imu": 1, "camera": N}
+    # the components (no CasADi, absolute paths) build in threads while this one
+    # builds the plant's symbolic model; the plant's C generation changes the
+    # working directory, so it starts only once they are done
+    with ThreadPoolExecutor(len(comps)) as pool:
+        futs = {k: pool.submit(build_component_fmu, k, n, out, fmi_version) for k, n in comps.items()}
+        model = dyn_mod.plant_model(robot)
+        paths = {k: f.result() for k, f in futs.items()}
+    return {"plant": build_plant_fmu(model, out, fmi_version), **paths}
 
 
 def scenario_reference(sc, cfg: LoopConfig | None = None) -> Reference:

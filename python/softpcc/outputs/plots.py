@@ -502,14 +502,58 @@ def run_figures(columns: Mapping[str, np.ndarray], units: Mapping[str, str], inf
     kw = dict(title=info.get("scenario"), transient=info.get("transient_s"))
     lim = info.get("pressure_range_pa")
     snames = [k[2:] for k in c if k.startswith("q.")]
-    return [
-        plot_tracking(t, des, act, out / f"tracking.{fmt}", planar=bool(info.get("planar")), **kw),
-        plot_error(t, np.asarray(c["err"], float), out / f"error.{fmt}", reference=des, **kw),
-        plot_pressures(t, block("u_cmd."), block("p."), out / f"pressures.{fmt}",
-                       limits=tuple(lim) if lim else None, **kw),
-        plot_states(t, block("q_d."), block("q."), out / f"states.{fmt}", estimated=block("q_hat."),
-                    labels=[state_label(nm, units.get("q." + nm, "")) for nm in snames], **kw),
+    jobs = [
+        lambda: plot_tracking(t, des, act, out / f"tracking.{fmt}", planar=bool(info.get("planar")),
+                              **kw),
+        lambda: plot_states(t, block("q_d."), block("q."), out / f"states.{fmt}",
+                            estimated=block("q_hat."),
+                            labels=[state_label(nm, units.get("q." + nm, "")) for nm in snames],
+                            **kw),
+        lambda: plot_error(t, np.asarray(c["err"], float), out / f"error.{fmt}", reference=des,
+                           **kw),
+        lambda: plot_pressures(t, block("u_cmd."), block("p."), out / f"pressures.{fmt}",
+                               limits=tuple(lim) if lim else None, **kw),
     ]
+    in_two_processes(jobs)
+    return [out / f"{name}.{fmt}" for name in RUN_FIGURES]
+
+
+def in_two_processes(jobs: list) -> list:
+    """Run the figure-writing callables, half of them in a forked child process.
+
+    Drawing is single-threaded Python: on two cores two processes halve the
+    time.  The child inherits everything already imported and built (no
+    pickling; each job writes its own file atomically) and reports only its
+    exit status; if it fails, or fork is not safe (Windows, other threads
+    running), this process draws everything itself.
+
+    Each job writes a file; return values are not collected.
+    """
+    import threading
+
+    half = len(jobs) // 2
+    if half == 0 or not hasattr(os, "fork") or threading.active_count() > 1:
+        for j in jobs:
+            j()
+        return
+    pid = os.fork()
+    if pid == 0:  # child: the second half, then leave without cleanup handlers
+        code = 0
+        try:
+            for j in jobs[half:]:
+                j()
+        except BaseException:  # noqa: BLE001 - the parent redraws what failed
+            code = 1
+        finally:
+            os._exit(code)
+    try:
+        for j in jobs[:half]:
+            j()
+    finally:
+        _, status = os.waitpid(pid, 0)
+    if os.waitstatus_to_exitcode(status) != 0:
+        for j in jobs[half:]:  # the child failed: redraw here, where its error is raised
+            j()
 
 
 def replot_run(run_dir: str | os.PathLike, fmt: str = "png") -> list[Path]:
