@@ -172,3 +172,32 @@ def test_animation_option_in_the_scenario_file(tmp_path):
     with Image.open(tmp_path / "animation.gif") as im:
         assert im.n_frames == 4
     assert not list(tmp_path.glob("*.png"))
+
+
+# --------------------------------------------------------------------------
+# smaller items
+# --------------------------------------------------------------------------
+def test_a_string_read_as_a_boolean_gets_a_hint(capsys):
+    rc = cli.main(["check", E1, "--set", "estimator.kind=true"])
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert "TOML read true as a bool" in err and """--set estimator.kind='"true"'""" in err
+    assert cli.main(["check", E1, "--set", """estimator.kind="true\""""]) == 0
+
+
+def test_bench_without_json_prints_lines_not_json():
+    lines = cli.bench_lines({"cases": [
+        {"case": "E1", "realtime_factor": 120.0, "us_per_step": {"fmu_get": 2.5},
+         "baseline": {"speedup": 1.22, "nested": {"deep": {"x": 1}}}}],
+        "targets_met": {"E1_ge_100x": True}})
+    assert lines[0] == "E1: realtime_factor = 120, us_per_step.fmu_get = 2.5, baseline.speedup = 1.22"
+    assert lines[1] == "targets met: E1_ge_100x = True"
+    assert not any(c in "".join(lines) for c in "{}")
+
+
+@pytest.mark.parametrize("command", ["check", "bench", "tune"])
+def test_help_says_what_the_command_does(command, capsys):
+    with pytest.raises(SystemExit):
+        cli.main([command, "--help"])
+    text = capsys.readouterr().out
+    assert len(text.split()) > 60
