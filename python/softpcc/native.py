@@ -29,7 +29,8 @@ from softpcc.errors import SoftPCCError
 def cache_dir(name: str = "native") -> Path:
     """Directory of compiled artefacts: ``$SOFTPCC_CACHE/<name>`` or ``<repo>/build/<name>``."""
     env = os.environ.get("SOFTPCC_CACHE")
-    root = Path(env) if env else REPO_ROOT / "build"
+    # absolute: compilers run in threads while code generation changes the working directory
+    root = Path(env).resolve() if env else REPO_ROOT / "build"
     d = root / name
     d.mkdir(parents=True, exist_ok=True)
     return d
@@ -55,7 +56,8 @@ def build_shared_library(c_source: Path, out: Path, flags: tuple[str, ...] = ("-
     fd, tmp = tempfile.mkstemp(suffix=".so", dir=out.parent)
     os.close(fd)
     cmd = [cc, *flags, "-fPIC", "-shared", str(c_source), "-o", tmp, "-lm"]
-    proc = subprocess.run(cmd, capture_output=True, text=True)
+    # cwd fixed: code generation in another thread may change the working directory
+    proc = subprocess.run(cmd, capture_output=True, text=True, cwd=out.parent)
     if proc.returncode != 0:
         os.unlink(tmp)
         first = (proc.stderr.strip().splitlines() or ["?"])[0]
@@ -119,19 +121,28 @@ def _compile(f: ca.Function, name: str, flags: tuple[str, ...]) -> Path:
     return _build_missing(so, src, flags)
 
 
-def prebuild(functions, flags: tuple[str, ...] = DEFAULT_FLAGS) -> None:
+def prebuild(functions, flags: tuple[str, ...] = DEFAULT_FLAGS, wait: bool = True):
     """Compile several functions at once, gcc processes running in parallel.
 
     The C code is generated here, one function after the other (CasADi is
-    not thread-safe); only the compilers run concurrently.  A later
-    ``NativeFunction(f)`` of one of these functions then loads the library
-    at once.
+    not thread-safe); only the compilers run concurrently, in threads.  A
+    later ``NativeFunction(f)`` of one of these functions then loads the
+    library at once.
 
     Parameters
     ----------
     functions : iterable of casadi.Function
     flags : tuple of str
         Compiler flags (those of the later :class:`NativeFunction`).
+    wait : bool
+        Return when the libraries are built; with False, at once, and the
+        call returned waits for them (meanwhile this thread may go on with
+        other CasADi work: the compilers touch no CasADi object).
+
+    Returns
+    -------
+    callable or None
+        With ``wait=False``: call it before using the functions.
     """
     from concurrent.futures import ThreadPoolExecutor
 
@@ -146,11 +157,21 @@ def prebuild(functions, flags: tuple[str, ...] = DEFAULT_FLAGS) -> None:
         so, src = _library_for(f, name, flags)
         jobs.append((key, fun, f, so, src))
     if not jobs:
-        return
-    with ThreadPoolExecutor(max_workers=len(jobs)) as pool:
-        built = list(pool.map(lambda j: _build_missing(j[3], j[4], flags), jobs))
-    for (key, fun, f, _, _), so in zip(jobs, built):
-        _LIBRARIES[key] = (fun, f, so)
+        return None if wait else (lambda: None)
+    pool = ThreadPoolExecutor(max_workers=len(jobs))
+    futs = [pool.submit(_build_missing, j[3], j[4], flags) for j in jobs]
+
+    def finish() -> None:
+        try:
+            for (key, fun, f, _, _), fut in zip(jobs, futs):
+                _LIBRARIES[key] = (fun, f, fut.result())
+        finally:
+            pool.shutdown()
+
+    if wait:
+        finish()
+        return None
+    return finish
 
 
 class NativeFunction:

@@ -698,25 +698,29 @@ def run_scenario(scenario, out_dir=None, progress: bool = False, quiet: bool = T
     c0 = clock()
     pending = None if fmus else _fmus_in_background(robot, cfg.fmi_version)
     c1 = clock()
-    ref = _reference(sc, cfg)
+    # the loop's functions compile (gcc in threads) while the IK is solved
+    compiled = _prebuild_loop(robot, cfg, online=sc.ik.online)
     c2 = clock()
-    _prebuild_loop(robot, cfg, online=sc.ik.online)
+    ref = _reference(sc, cfg)
     c3 = clock()
-    fm = fmus or pending()
+    compiled()
     c4 = clock()
-    res = simulate(robot, ref, cfg, fm, progress=progress)
+    fm = fmus or pending()
     c5 = clock()
+    res = simulate(robot, ref, cfg, fm, progress=progress)
+    c6 = clock()
     # online: the IK ran inside the loop (its time is the split's "reference_online")
     res.summary["ik_online"] = bool(sc.ik.online)
-    res.summary["ik_time_s"] = c2 - c1
+    res.summary["ik_time_s"] = c3 - c2
     res.summary["ik_unreachable_points"] = int(len(ref.unreachable if sc.ik.online
                                                    else ref.ik.unreachable))
     res.summary["ik_solver"] = ref.solver if sc.ik.online else ref.ik.solver
     res.summary["scenario"] = sc.name
     res.summary.update(robot_summary(robot))
     # the FMUs build alongside the IK and the loop set-up: "build" is the wait left
-    res.summary["process_split_s"] = {"startup": t_start, "build": (c1 - c0) + (c4 - c3),
-                                      "ik": c2 - c1, "setup": c3 - c2, "loop": c5 - c4}
+    res.summary["process_split_s"] = {"startup": t_start, "build": (c1 - c0) + (c5 - c4),
+                                      "ik": c3 - c2, "setup": (c2 - c1) + (c4 - c3),
+                                      "loop": c6 - c5}
     if out_dir is not None:
         write_outputs(res, Path(out_dir), robot, figures=sc.outputs.figures,
                       animation=sc.outputs.animation and sc.outputs.animation_frames)
@@ -748,8 +752,11 @@ def _reference(sc, cfg: LoopConfig):
     return ref
 
 
-def _prebuild_loop(robot: Robot, cfg: LoopConfig, online: bool) -> None:
-    """Compile the loop step and the feedforward at once (their gcc runs in parallel)."""
+def _prebuild_loop(robot: Robot, cfg: LoopConfig, online: bool):
+    """Start compiling the loop step and the feedforward (gcc in parallel, in threads).
+
+    Returns the call that waits for them (:func:`softpcc.native.prebuild`).
+    """
     from softpcc.loop.control import feedforward_map
     from softpcc.native import prebuild
 
@@ -757,7 +764,7 @@ def _prebuild_loop(robot: Robot, cfg: LoopConfig, online: bool) -> None:
     funcs = [loop_step_function(robot, dyn)]
     if not online:
         funcs.append(feedforward_map(robot, dyn, cfg.controller))
-    prebuild(funcs)
+    return prebuild(funcs, wait=False)
 
 
 def _fmus_in_background(robot: Robot, fmi_version: int):
