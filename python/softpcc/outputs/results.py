@@ -265,7 +265,9 @@ def save_figure(fig: Any, path: str | os.PathLike, *, dpi: int = 120, close: boo
         # a figure with a layout engine (constrained) is laid out already; a
         # tight bounding box would draw it twice
         tight = None if fig.get_layout_engine() is not None else "tight"
-        fig.savefig(buf, format=fmt, dpi=dpi, bbox_inches=tight)
+        # zlib level 1: a PNG a third larger, written in a fraction of the time
+        extra = {"pil_kwargs": {"compress_level": 1}} if fmt == "png" else {}
+        fig.savefig(buf, format=fmt, dpi=dpi, bbox_inches=tight, **extra)
         return atomic_write_bytes(path, buf.getvalue())
     finally:
         if close and "matplotlib.pyplot" in sys.modules:  # figures made outside pyplot need no closing
