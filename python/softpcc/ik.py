@@ -880,9 +880,11 @@ def write_ik_outputs(run: IKRun, robot: Robot, out: Path, kin, figures: bool = T
     out.mkdir(parents=True, exist_ok=True)
     write_csv(out / "ik.csv", cols, units)
     if figures:
+        from softpcc.outputs import progress
         from softpcc.outputs.plots import plot_ik
 
-        plot_ik(robot, run.targets, res.table, lambda i: kin.points(res.x[i]), out / "ik.png",
-                t=run.t if times is None else times, errors=res.err, reached=res.tip,
-                title=title, t_label="t [s]" if times is not None else "path parameter t")
+        with progress.step("writing figures"):
+            plot_ik(robot, run.targets, res.table, lambda i: kin.points(res.x[i]), out / "ik.png",
+                    t=run.t if times is None else times, errors=res.err, reached=res.tip,
+                    title=title, t_label="t [s]" if times is not None else "path parameter t")
     write_json(out / "summary.json", run.summary)

@@ -459,6 +459,11 @@ def run_study(study, out_dir, scheduler: str | None = None, workers: int = 2,
 
             # the cluster starts (worker processes spawning and importing) while
             # this process builds or finds the FMUs
+            from softpcc.outputs import progress
+
+            progress.message(f"sweep: {len(todo)} run(s) on "
+                             + (scheduler or f"a local Dask cluster of {workers} workers")
+                             + (" (starting; FMUs prepared meanwhile)" if not scheduler else ""))
             with concurrent.futures.ThreadPoolExecutor(1) as ex:
                 starting = ex.submit(_client, scheduler, workers)
                 if not scheduler:

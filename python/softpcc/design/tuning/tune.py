@@ -214,13 +214,19 @@ def tune_scenario(scenario, out_dir, spec: Spec | None = None, method: str | Non
                  mismatch, design_duration, maxiter, refine)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    d = _design_gains(sc, o)
-    result, rows = _report(sc, o, d)
+    from softpcc.outputs import progress
+
+    with progress.step(f"designing gains ({o.method}, models linearised at {o.n_points} "
+                       f"operating points)"):
+        d = _design_gains(sc, o)
+        result, rows = _report(sc, o, d)
     files = []
     write_tuned_toml(sc.path, out / "tuned.toml", d.des.kp, d.des.kv)
     files.append("tuned.toml")
     if o.cosim:
-        result["cosim"] = _prove_in_cosim(sc, o, d, rows)
+        with progress.step("co-simulating the scenario's and the designed gains (nominal and "
+                           "mismatched plants)"):
+            result["cosim"] = _prove_in_cosim(sc, o, d, rows)
     table = _table(rows)
     result["table"] = table.splitlines()
     from softpcc.model.dynamics import state_names
@@ -228,9 +234,10 @@ def tune_scenario(scenario, out_dir, spec: Spec | None = None, method: str | Non
     kept = np.allclose(d.des.kp, d.kp0) and np.allclose(d.des.kv, d.kv0)
     result["kept_scenario_gains"] = bool(kept)
     names = state_names(sc.robot())[:d.ops[0].n]
-    files += _figures(d.ops, d.lm, {"scenario's gains": (d.kp0, d.kv0),
-                                    f"{o.method} design" + (" = scenario's" if kept else ""):
-                                    (d.des.kp, d.des.kv)}, out, names)
+    with progress.step("writing figures"):
+        files += _figures(d.ops, d.lm, {"scenario's gains": (d.kp0, d.kv0),
+                                        f"{o.method} design" + (" = scenario's" if kept else ""):
+                                        (d.des.kp, d.des.kv)}, out, names)
     from softpcc.outputs.results import atomic_write_text
 
     atomic_write_text(out / "gains.json", json.dumps(_jsonable(result), indent=2))
