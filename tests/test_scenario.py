@@ -7,7 +7,8 @@ import pytest
 
 from softpcc.model import trajectories as T
 from softpcc.errors import ScenarioError
-from softpcc.model.robot import Robot
+from softpcc.model import dynamics
+from softpcc.model.robot import Robot, Segment
 from softpcc.scenario import Scenario, load_scenario, scenario_from_dict
 from helpers import MINIMAL_SCENARIO, ROOT
 
@@ -142,6 +143,37 @@ noise_std = 0.5
     assert sc.ik.tol == pytest.approx(1e-12)
     assert sc.sensors.camera.noise_std == pytest.approx(0.5e-3)
     np.testing.assert_allclose(sc.targets()[1][0], [0.02, 0.0, 0.06], rtol=0, atol=1e-17)
+
+
+def _length_fields() -> dict[str, float]:
+    """Segment fields that are lengths or areas, by the plant FMU's parameter units.
+
+    The units come from ``softpcc.model.dynamics.param_vars`` (the FMU's
+    declared parameter units), not from the scenario reader: a length field
+    the reader forgets to scale is caught.  Value: the SI factor of one mm
+    (``m``) or mm^2 (``m2``).
+    """
+    factors = {"m": 1e-3, "m2": 1e-6}
+    out = {}
+    for v in dynamics.param_vars(Robot(segments=(Segment(),))):
+        if v.name.startswith("seg1.") and v.unit in factors:
+            out[v.name.split(".", 1)[1]] = factors[v.unit]
+    return out
+
+
+@pytest.mark.parametrize("field", sorted(_length_fields()))
+def test_every_length_field_of_a_segment_converts_from_mm(tmp_path, field):
+    factor = _length_fields()[field]
+    default = getattr(Segment(), field)
+    given = 1.1 * default / factor           # 10 % off the default, in mm (or mm^2)
+    sc = load_scenario(write(tmp_path, f"[units]\nlength = \"mm\"\n[robot]\n{field} = {given!r}\n"
+                             + MINIMAL.replace("0.01*", "10*").replace("z = 0.06", "z = 60")))
+    assert getattr(sc.robot().segments[0], field) == pytest.approx(1.1 * default, rel=1e-12)
+
+
+def test_length_fields_include_every_known_length():
+    # guards the derivation above: an empty or shrunken table would test nothing
+    assert {"L0", "radius", "bellow_area", "bellow_offset"} <= set(_length_fields())
 
 
 def test_angle_unit_deg_converts_to_rad(tmp_path):
