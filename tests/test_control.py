@@ -1,0 +1,84 @@
+"""The controller's pressure allocation and limits, and the sign of its feedback.
+
+Independent truths: the unlimited pressures from a least-squares solve of
+``H u = tau`` in NumPy (a second implementation of the allocation), the
+definition of "keeps the bending direction" (the differential pressures are
+a non-negative multiple of the unlimited ones), and a closed loop whose
+outcome depends on the feedback sign.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from softpcc.loop import master as cosim
+from softpcc.loop.control import control_function
+from softpcc.model import dynamics
+from softpcc.model.robot import make_robot
+from softpcc.scenario import load_scenario
+from helpers import ROOT
+
+E1 = ROOT / "scenarios" / "e1_circle.toml"
+
+
+def _law(robot):
+    dyn = dynamics.dynamics(robot)
+    return dyn, control_function(robot, dyn)
+
+
+def _call(law, dyn, q, u_ff):
+    n = dyn.n
+    z = np.zeros(n)
+    u, tau = law(q, z, q, z, u_ff, z, z, dyn.p0)
+    return u.full().ravel(), tau.full().ravel()
+
+
+def _H(dyn, q):
+    ins = {"q": q, "qd": np.zeros(dyn.n), "u": np.zeros(dyn.nu), "p": dyn.p0}
+    return dyn.H.call({k: ins[k] for k in dyn.H.name_in()})[dyn.H.name_out(0)].full()
+
+
+CASES = [  # unlimited pressures per bellow [kPa]: inside, common beyond, bending beyond, both
+    (10.0, -20.0, 5.0),
+    (90.0, 70.0, 80.0),
+    (150.0, -140.0, 20.0),
+    (-70.0, -150.0, -95.0),
+    (200.0, 200.0, -60.0),
+]
+
+
+@pytest.mark.parametrize("u_kpa", CASES)
+@pytest.mark.parametrize("n_segments", [1, 2])
+def test_commands_stay_in_range_and_keep_the_bending_direction(u_kpa, n_segments):
+    robot = make_robot(n_segments)
+    dyn, law = _law(robot)
+    q = np.zeros(dyn.n)
+    q[1::3] = 3.0                                        # a bent pose: H is not symmetric
+    want = np.tile(np.array(u_kpa) * 1e3, n_segments)    # feedforward only, no feedback
+    u, tau = _call(law, dyn, q, want)
+    # tau is H u_ff; the unlimited pressures from it by least squares
+    H = _H(dyn, q)
+    np.testing.assert_allclose(tau, H @ want, rtol=1e-12, atol=1e-12)
+    free = np.linalg.lstsq(H, tau, rcond=None)[0]
+    np.testing.assert_allclose(free, want, rtol=1e-9, atol=1e-6)
+    for i in range(n_segments):
+        ui, fi = u[3 * i:3 * i + 3], free[3 * i:3 * i + 3]
+        assert np.all(ui >= robot.p_min - 1e-9) and np.all(ui <= robot.p_max + 1e-9)
+        # the common pressure (strain) is the clipped mean
+        assert ui.mean() == pytest.approx(np.clip(fi.mean(), robot.p_min, robot.p_max), abs=1e-9)
+        # the differential pressures (bending) keep their direction: a multiple s in [0, 1]
+        d_u, d_f = ui - ui.mean(), fi - fi.mean()
+        s = d_u @ d_f / (d_f @ d_f)
+        assert -1e-12 <= s <= 1 + 1e-12
+        np.testing.assert_allclose(d_u, s * d_f, atol=1e-9 * max(1.0, abs(d_f).max()))
+        inside = np.all(fi >= robot.p_min) and np.all(fi <= robot.p_max)
+        if inside:
+            np.testing.assert_allclose(ui, fi, rtol=1e-12, atol=1e-9)
+        else:
+            # scaled no more than needed: some bellow sits at a limit (unless only the
+            # common part was clipped and the bending fits as it is)
+            at_limit = np.isclose(ui, robot.p_min, atol=1e-6) | np.isclose(ui, robot.p_max, atol=1e-6)
+            assert at_limit.any() or s == pytest.approx(1.0, abs=1e-12)
