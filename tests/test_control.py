@@ -82,3 +82,34 @@ def test_commands_stay_in_range_and_keep_the_bending_direction(u_kpa, n_segments
             # common part was clipped and the bending fits as it is)
             at_limit = np.isclose(ui, robot.p_min, atol=1e-6) | np.isclose(ui, robot.p_max, atol=1e-6)
             assert at_limit.any() or s == pytest.approx(1.0, abs=1e-12)
+
+
+@pytest.fixture(scope="module")
+def mismatched_hold(tmp_path_factory):
+    """E1 holding a constant target with the paper's K + G feedforward computed on
+    a model 30 % softer than the plant (plant a1, a4 x 1.3): open loop the robot
+    stops short of the target by the mismatch."""
+    text = E1.read_text()
+    a, b = text.index("[trajectory]"), text.index("[ik]")
+    text = text[:a] + '[trajectory]\nkind = "expr"\nx = 15\ny = 5\nz = 60\n\n' + text[b:]
+    path = tmp_path_factory.mktemp("hold") / "hold.toml"
+    path.write_text(text)
+
+    def run(overrides):
+        sc = load_scenario(path, overrides={"duration": 4.0, "controller.feedforward": ["K", "G"],
+                                            **overrides})
+        seg = sc.robot().segments[0]
+        cfg = dataclasses.replace(cosim.loop_config(sc), plant_parameters={
+            "seg1.a1": 1.3 * seg.a1, "seg1.a4": 1.3 * seg.a4})
+        res = cosim.run_scenario(sc, None, cfg=cfg)
+        return res, float(np.mean(res["err"][res.t >= 3.0]))
+    return run
+
+
+def test_feedback_of_the_right_sign_pulls_the_tip_to_the_target(mismatched_hold):
+    _, e_open = mismatched_hold({"controller.feedback": False})
+    res, e_fb = mismatched_hold({"controller.kp": 3000.0, "controller.kv": 60.0})
+    assert res.summary["failed"] is None
+    assert e_open > 3e-3                    # the mismatch is visible: several mm short
+    # measured: 5.3 mm open loop, 2.1 mm with feedback (a flipped sign diverges)
+    assert e_fb < 0.5 * e_open
