@@ -53,6 +53,27 @@ def test_regulator_delay(ft, delay):
 
 
 @pytest.mark.parametrize("ft", TYPES)
+@pytest.mark.parametrize("delay, fs", [(0.1, 1000.0), (0.125, 1000.0), (0.12, 250.0),
+                                       (0.012, 250.0)])
+def test_regulator_delay_is_exact_in_samples(ft, delay, fs):
+    """The whole step response against the analytic one of a delay of exactly
+    D = delay * fs samples followed by the first-order lag: the command
+    sampled at the first sample after the step reaches the lag D samples
+    later.  One sample more or less moves the onset by 1/fs, an error of
+    p_to (1 - exp(-1 / (fs tau))) -- several per cent here."""
+    tau, p_to = 0.02, 1e4
+    r = _reg_step(ft, delay=delay, tau=tau, rate_limit=1e12, sample_rate=fs, p_to=p_to,
+                  stop=0.2 + delay + 0.1)
+    t, p = r["time"], r["p[1]"]
+    t_sample = math.ceil(T_STEP * fs) / fs              # the first sample after the step
+    t_on = t_sample + round(delay * fs) / fs
+    want = np.where(t > t_on, p_to * (1.0 - np.exp(-np.maximum(t - t_on, 0.0) / tau)), 0.0)
+    # co-simulation integrates the lag exactly; model exchange to fmpy's solver tolerance
+    tol = 1e-9 * p_to if ft == "CoSimulation" else 2e-3 * p_to
+    assert np.max(np.abs(p - want)) < tol
+
+
+@pytest.mark.parametrize("ft", TYPES)
 @pytest.mark.parametrize("tau", [0.01, 0.02, 0.05])
 def test_regulator_first_order_time_constant(ft, tau):
     r = _reg_step(ft, delay=0.0, tau=tau, rate_limit=1e12, stop=0.2 + 10 * tau)
