@@ -226,3 +226,48 @@ def test_cli_run_writes_results_with_units(tmp_path):
         assert key in s
     for fig in ("tracking.png", "error.png", "pressures.png", "states.png"):
         assert (out / fig).stat().st_size > 1000
+
+
+# ---------------------------------------------------------------- camera timing in the loop
+
+# frame rates and latencies whose capture and delivery instants never fall on
+# the 4 ms control grid within the run (so "the first step at or after" is
+# unambiguous): 31 Hz and 27 Hz frames, latencies below and above one frame
+CAMERA_TIMINGS = [(31.0, 0.0517), (31.0, 0.0131), (27.0, 0.0905)]
+
+
+@pytest.mark.parametrize("fps, latency", CAMERA_TIMINGS)
+def test_camera_frames_reach_the_loop_at_capture_plus_latency(fps, latency):
+    """Noise-free camera in the closed loop: the recorded measurement is, at every
+    control step, the marker position the plant reported at the step in which
+    the latest delivered frame was captured (the camera's input is held over a
+    step, Jacobi), a frame being delivered at the first step at or after its
+    capture + latency."""
+    duration = 0.9
+    _, res = run(E1, {"duration": duration, "sensors.camera.noise_std": 0.0,
+                      "sensors.camera.rate_hz": fps, "sensors.camera.latency": latency})
+    h = 1.0 / 250.0
+    meas, truth = res["cam.seg1.end.x"], res["x"]      # one segment: its end is the tip
+    captures = np.arange(1, int(duration * fps) + 1) / fps
+    deliveries = captures + latency
+    instants = np.concatenate([captures, deliveries])
+    assert np.all(np.abs(instants / h - np.round(instants / h)) > 1e-6)
+    k_deliver = np.ceil(deliveries / h).astype(int)    # first step at or after delivery
+    k_capture = np.ceil(captures / h).astype(int) - 1  # the step whose interval holds it
+    # the frame captured at t = 0 (the start pose) until the first delivery
+    want = np.full(len(res.t), truth[0])
+    for kd, kc in zip(k_deliver, k_capture):
+        want[kd:] = truth[kc]
+    np.testing.assert_array_equal(meas, want)
+    assert len(np.unique(want[k_deliver[k_deliver < len(want)]])) > 10  # the robot moves
+
+
+@pytest.mark.parametrize("fps, latency, imu_hz", [(31.0, 0.0517, 100.0), (27.0, 0.0905, 77.0),
+                                                  (50.0, 0.0, 250.0), (30.0, 0.2, 40.0)])
+def test_multirate_stepping_is_bit_identical_at_other_rates_and_latencies(fps, latency, imu_hz):
+    ov = {"duration": 1.0, "sensors.camera.rate_hz": fps, "sensors.camera.latency": latency,
+          "sensors.imu.rate_hz": imu_hz}
+    _, a = run(E1, ov)
+    _, b = run(E1, ov, multirate=False)
+    for name in a.signals:
+        np.testing.assert_array_equal(a[name], b[name], err_msg=name)
