@@ -41,7 +41,9 @@ functions are generated as C, compiled with gcc ``-O2`` into a shared
 library, loaded with :func:`casadi.external`, and cached on disk under
 ``build/ik_cache/`` (or ``$SOFTPCC_CACHE/ik_cache``) by a hash of the
 robot's layout (number of segments, planar, base), the options that shape
-the code, this file and the CasADi version.  Segment lengths, link counts
+the code, the source of this module and of every softpcc module it imports
+(``model.kinematics`` above all: the solver is generated from it), the
+compiler and its flags and the CasADi version.  Segment lengths, link counts
 and bounds are run-time parameters, so one library serves every ``m``.
 
 ``"ipopt"``: CasADi ``nlpsol`` with IPOPT, one call per point with the same
@@ -302,7 +304,7 @@ def _result(robot, opt, X, targets, solver, wall, iters, compile_time=0.0) -> IK
 # ---------------------------------------------------------------------------
 # the fast path: projected LM/Gauss-Newton as generated C
 # ---------------------------------------------------------------------------
-_CODE_VERSION = hashlib.sha256(Path(__file__).read_bytes()).hexdigest()[:12]
+_CFLAGS = ("-O2",)
 
 
 def cache_dir() -> Path:
@@ -310,6 +312,21 @@ def cache_dir() -> Path:
     from softpcc.native import cache_dir as native_cache_dir
 
     return native_cache_dir("ik_cache")
+
+
+def _cache_key(layout, model, task, priority, iters, iters0, chunk) -> str:
+    """Key of a compiled solver: everything it is generated and compiled from.
+
+    The solver is generated from ``softpcc.model.kinematics`` (and whatever
+    else this module imports), so the key holds the source of this module
+    and of every softpcc module it imports, transitively -- not the
+    generated C, whose generation is the slow part a cache hit saves.
+    """
+    from softpcc.native import compiler_id, source_fingerprint
+
+    src = repr((layout, model, task, priority, iters, iters0, chunk, _CFLAGS, ca.__version__,
+                compiler_id(), source_fingerprint(__name__)))
+    return hashlib.sha256(src.encode()).hexdigest()[:16]
 
 
 def _iteration(robot: Robot, model: str, task: str, priority: str, n_pass: int = 2) -> ca.Function:
@@ -512,9 +529,7 @@ class FastSolver:
         self.n = robot.n_ik * robot.n_segments
         self.chunk = chunk
         t0 = time.perf_counter()
-        key_src = repr((self.layout, model, task, priority, iters, iters0, chunk,
-                        ca.__version__, _CODE_VERSION))
-        key = hashlib.sha256(key_src.encode()).hexdigest()[:16]
+        key = _cache_key(self.layout, model, task, priority, iters, iters0, chunk)
         name = f"softpcc_ik_{key}"
         so = cache_dir() / f"{name}.so"
         self.cached = so.exists()
@@ -527,7 +542,7 @@ class FastSolver:
             src = generate_c([first, step, traj], name, {"with_header": False})[name + ".c"]
             c_file = cache_dir() / (name + ".c")
             c_file.write_text(src)
-            build_shared_library(c_file, so)
+            build_shared_library(c_file, so, _CFLAGS)
         self.library = so
         self.first = ca.external("ik_first", str(so))
         self.traj = ca.external("ik_chunk", str(so))

@@ -6,10 +6,27 @@ per-point IK.  :func:`compile_function` generates C with
 ``casadi.CodeGenerator``, builds it with gcc into a shared library cached by
 the hash of its source, and returns a :class:`NativeFunction` whose call is
 one ctypes call on preallocated buffers (about a microsecond).
+
+This module is also the one place that knows the build caches (all of them
+per checkout, under ``<repo>/build/`` unless redirected):
+
+========== ================================== ===================================
+folder     holds                              keyed by
+========== ================================== ===================================
+native     compiled CasADi functions          generated C, flags, compiler, CasADi
+ik_cache   the compiled IK solvers            source of ``softpcc.ik`` and all it
+                                              imports, options, compiler, CasADi
+fmu_cache  built FMUs (plant, components,     every file of the FMU, C layer,
+           controller)                        generator sources, compiler, CasADi
+========== ================================== ===================================
+
+``$SOFTPCC_CACHE`` moves the three folders, ``$SOFTPCC_FMU_CACHE`` the FMU
+cache alone; :func:`clear_caches` (``softpcc cache clear``) empties them.
 """
 
 from __future__ import annotations
 
+import ast
 import ctypes
 import functools
 import hashlib
@@ -26,13 +43,147 @@ from softpcc.paths import REPO_ROOT
 from softpcc.errors import SoftPCCError
 
 
-def cache_dir(name: str = "native") -> Path:
-    """Directory of compiled artefacts: ``$SOFTPCC_CACHE/<name>`` or ``<repo>/build/<name>``."""
+CACHE_NAMES = ("native", "ik_cache", "fmu_cache")
+"""The build caches, as folder names under :func:`cache_root`."""
+
+
+def cache_root() -> Path:
+    """``$SOFTPCC_CACHE`` or ``<repo>/build``: per checkout, so that no two share a cache."""
     env = os.environ.get("SOFTPCC_CACHE")
-    root = Path(env) if env else REPO_ROOT / "build"
-    d = root / name
+    return Path(env) if env else REPO_ROOT / "build"
+
+
+def cache_path(name: str) -> Path:
+    """Folder of one build cache (of :data:`CACHE_NAMES`), without creating it.
+
+    ``fmu_cache`` is ``$SOFTPCC_FMU_CACHE`` when that is set.
+    """
+    if name not in CACHE_NAMES:
+        raise ValueError(f"cache name must be one of {CACHE_NAMES}, got {name!r}")
+    env = os.environ.get("SOFTPCC_FMU_CACHE") if name == "fmu_cache" else None
+    return Path(env) if env else cache_root() / name
+
+
+def cache_dir(name: str = "native") -> Path:
+    """Folder of one build cache (see :func:`cache_path`), created if needed."""
+    d = cache_path(name)
     d.mkdir(parents=True, exist_ok=True)
     return d
+
+
+def clear_caches() -> list[Path]:
+    """Delete every file of the build caches (:data:`CACHE_NAMES`).
+
+    Returns
+    -------
+    list of Path
+        The files removed, sorted.  Libraries already loaded by this
+        process stay loaded (a fresh process rebuilds them).
+    """
+    removed = []
+    for name in CACHE_NAMES:
+        d = cache_path(name)
+        if d.is_dir():
+            removed += [p for p in d.rglob("*") if p.is_file() or p.is_symlink()]
+            shutil.rmtree(d)
+    return sorted(removed)
+
+
+def compiler() -> str:
+    """Path of the C compiler: ``$CC`` (default gcc), else ``cc``."""
+    cc = shutil.which(os.environ.get("CC", "gcc")) or shutil.which("cc")
+    if cc is None:
+        raise SoftPCCError("no C compiler found: install gcc (apt-get install gcc) or set CC")
+    return cc
+
+
+@functools.lru_cache(maxsize=8)
+def _compiler_version(path: str, mtime_ns: int) -> str:
+    proc = subprocess.run([path, "--version"], capture_output=True, text=True)
+    return (proc.stdout.strip().splitlines() or [""])[0]
+
+
+def compiler_id(cc: str | None = None) -> str:
+    """What identifies a compiler for a cache key: its resolved path and ``--version`` line.
+
+    Parameters
+    ----------
+    cc : str, optional
+        Compiler name or path (default :func:`compiler`).
+    """
+    path = shutil.which(cc) if cc else compiler()
+    if path is None:
+        raise SoftPCCError(f"C compiler {cc!r} not found")
+    real = os.path.realpath(path)
+    return f"{path} -> {real}: {_compiler_version(real, os.stat(real).st_mtime_ns)}"
+
+
+def _module_file(mod: str, root: Path) -> Path | None:
+    base = root.joinpath(*mod.split("."))
+    for f in (base.with_suffix(".py"), base / "__init__.py"):
+        if f.is_file():
+            return f
+    return None
+
+
+@functools.lru_cache(maxsize=512)
+def _softpcc_imports(path: str, mtime_ns: int, size: int, root: str) -> tuple[str, ...]:
+    """softpcc modules imported anywhere in a file (module level and in functions)."""
+    rootp = Path(root)
+    package = list(Path(path).relative_to(rootp).with_suffix("").parts[:-1])
+    out = set()
+    for node in ast.walk(ast.parse(Path(path).read_text(), path)):
+        if isinstance(node, ast.Import):
+            out.update(a.name for a in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            mod = node.module or ""
+            if node.level:
+                base = package[:len(package) - node.level + 1]
+                mod = ".".join(base + ([mod] if mod else []))
+            out.add(mod)
+            # "from softpcc.model import dynamics" imports softpcc.model.dynamics
+            out.update(f"{mod}.{a.name}" for a in node.names
+                       if _module_file(f"{mod}.{a.name}", rootp) is not None)
+    return tuple(sorted(m for m in out if m == "softpcc" or m.startswith("softpcc.")))
+
+
+def source_closure(*modules: str, root: Path | None = None) -> list[Path]:
+    """The files of ``modules`` and of every softpcc module they import, transitively.
+
+    Imports are read from the source with :mod:`ast` (nothing is imported),
+    inside functions too, so a lazily imported generator counts.
+
+    Parameters
+    ----------
+    *modules : str
+        Dotted names, e.g. ``"softpcc.ik"``.
+    root : Path, optional
+        Folder holding the ``softpcc`` package (default this checkout's ``python/``).
+    """
+    root = Path(root) if root else Path(__file__).resolve().parents[1]
+    todo, seen = list(modules), {}
+    while todo:
+        mod = todo.pop()
+        f = _module_file(mod, root)
+        if f is None or mod in seen:
+            continue
+        seen[mod] = f
+        st = f.stat()
+        todo += _softpcc_imports(str(f), st.st_mtime_ns, st.st_size, str(root))
+    return [seen[m] for m in sorted(seen)]
+
+
+def source_fingerprint(*modules: str, root: Path | None = None) -> str:
+    """SHA-256 of the source of ``modules`` and all they import (see :func:`source_closure`).
+
+    The cache key of an artefact generated by Python code: any change to a
+    module that feeds the symbolic model or the code generator changes it.
+    """
+    root = Path(root) if root else Path(__file__).resolve().parents[1]
+    h = hashlib.sha256()
+    for f in source_closure(*modules, root=root):
+        h.update(f.relative_to(root).as_posix().encode() + b"\0" + f.read_bytes() + b"\0")
+    return h.hexdigest()
 
 
 def densified(fun: ca.Function, name: str | None = None) -> ca.Function:
@@ -49,9 +200,7 @@ def densified(fun: ca.Function, name: str | None = None) -> ca.Function:
 
 def build_shared_library(c_source: Path, out: Path, flags: tuple[str, ...] = ("-O2",)) -> Path:
     """Compile one C file into a shared library (atomically: temp file, then rename)."""
-    cc = shutil.which(os.environ.get("CC", "gcc")) or shutil.which("cc")
-    if cc is None:
-        raise SoftPCCError("no C compiler found: install gcc (apt-get install gcc) or set CC")
+    cc = compiler()
     fd, tmp = tempfile.mkstemp(suffix=".so", dir=out.parent)
     os.close(fd)
     cmd = [cc, *flags, "-fPIC", "-shared", str(c_source), "-o", tmp, "-lm"]
@@ -90,7 +239,9 @@ def generate_c(functions, basename: str, options: dict) -> dict[str, str]:
 def _compile(f: ca.Function, name: str, flags: tuple[str, ...]) -> Path:
     """Generate C for ``f`` and build it, or find the library built from the same source."""
     src = generate_c([f], name, {"with_header": False, "casadi_int": "long long"})[name + ".c"]
-    key = hashlib.sha256((src + " ".join(flags) + ca.__version__).encode()).hexdigest()[:16]
+    # the generated C is the whole input (it holds the model); plus how it is compiled
+    key = hashlib.sha256("\0".join((src, " ".join(flags), compiler_id(), ca.__version__))
+                         .encode()).hexdigest()[:16]
     so = cache_dir() / f"{name}_{key}.so"
     if not so.exists():
         c = cache_dir() / f"{name}_{key}.c"

@@ -111,7 +111,7 @@ def reference_table(robot, config, reference, h: float, p=None) -> ReferenceTabl
 
 
 def _controller_spec(robot, config, table: ReferenceTable, p, identifier: str) -> _Spec:
-    from softpcc.native import densified, generate_c
+    from softpcc.native import densified, generate_c, source_fingerprint
 
     dyn = dyn_mod.dynamics(robot)
     n, nu = dyn.n, dyn.nu
@@ -178,7 +178,10 @@ def _controller_spec(robot, config, table: ReferenceTable, p, identifier: str) -
                                       {"with_header": True, "prefix": f"{identifier}_casadi_"}))
     s.extra_c = ("controller_casadi.c",)
     s.resources["reference.csv"] = table.to_csv(snames[:n], unames)
-    s.key_material = fun.serialize().encode() + s.resources["reference.csv"]
+    # the law by content; the code generating the spec (the law, the feedforward,
+    # this module) by source, like the plant's generator in fmi.build
+    s.key_material = (fun.serialize().encode() + s.resources["reference.csv"]
+                      + source_fingerprint(__name__).encode())
     s.stop_time = float(table.t[-1])
     s.step_size = 1.0 / config.rate_hz
     return s

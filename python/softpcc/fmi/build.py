@@ -21,9 +21,10 @@ list.
 
 Builds are reproducible (deterministic zip entry order and time stamps) and
 cached: the cache key is a hash of every input (sources, variables,
-serialized CasADi functions, compiler and flags), so a repeated build only
-copies the cached FMU.  The cache lives in ``$SOFTPCC_FMU_CACHE`` (default
-``~/.cache/softpcc/fmu``).
+serialized CasADi functions, the source of the generating Python modules,
+compiler and flags, CasADi's version), so a repeated build only copies the
+cached FMU.  The cache lives in the checkout's ``build/fmu_cache`` (or
+``$SOFTPCC_FMU_CACHE``; see :mod:`softpcc.native`).
 """
 
 from __future__ import annotations
@@ -686,8 +687,10 @@ def compile_sources(sources_dir: Path, identifier: str, c_files: Sequence[str],
 
 
 def _cache_dir() -> Path:
-    return Path(os.environ.get("SOFTPCC_FMU_CACHE",
-                               Path.home() / ".cache" / "softpcc" / "fmu"))
+    # per checkout (<repo>/build/fmu_cache), never shared with another's
+    from softpcc.native import cache_path
+
+    return cache_path("fmu_cache")
 
 
 def _read_tree(paths: Iterable[Path]) -> bytes:
@@ -703,8 +706,18 @@ def _layer_files(spec: _Spec, fmi_version: int) -> list[Path]:
 
 
 def _cache_key(spec: _Spec, fmi_version: int) -> str:
+    """Everything an FMU is built from: its files, the C layer, the code that
+    generates them (this module and what it imports, by source), the
+    compiler, its flags and CasADi (which writes the models' C)."""
+    import casadi as ca
+
+    from softpcc.native import compiler_id, source_fingerprint
+
     h = hashlib.sha256()
-    h.update(f"{BUILDER_VERSION}|{fmi_version}|{_gcc_version()}|{CFLAGS}|".encode())
+    h.update(f"{BUILDER_VERSION}|{fmi_version}|{compiler_id('gcc')}|{CFLAGS}|"
+             f"{ca.__version__}|{source_fingerprint(__name__)}|".encode())
+    for name in sorted(spec.extra_sources):
+        h.update(b"source\0" + name.encode() + b"\0" + spec.extra_sources[name].encode())
     h.update(_model_description(spec, fmi_version).encode())
     h.update(_config_h(spec, fmi_version).encode())
     h.update(_read_tree(_layer_files(spec, fmi_version)))
