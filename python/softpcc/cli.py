@@ -391,6 +391,21 @@ def cmd_bench(args) -> int:
     return EXIT_OK
 
 
+def cmd_cache(args) -> int:
+    """``softpcc cache {clear,dirs}``: empty the build caches, or print where they are."""
+    from softpcc import native
+
+    if args.action == "dirs":
+        for name in native.CACHE_NAMES:
+            print(f"{name}: {native.cache_path(name)}")
+        return EXIT_OK
+    removed = native.clear_caches()
+    for path in removed:
+        print(f"removed {path}")
+    print(f"softpcc cache clear: {len(removed)} files removed")
+    return EXIT_OK
+
+
 # --------------------------------------------------------------------------
 # parser and entry point
 # --------------------------------------------------------------------------
@@ -477,6 +492,11 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("scenarios", nargs="+", metavar="SCENARIO")
     sp.add_argument("--set", metavar="KEY=VALUE", action="append", default=[])
     sp.set_defaults(func=cmd_check)
+
+    sp = sub.add_parser("cache", help="the build caches (compiled functions, IK, FMUs): "
+                                      "clear them, or print their folders")
+    sp.add_argument("action", choices=("clear", "dirs"))
+    sp.set_defaults(func=cmd_cache)
     return p
 
 

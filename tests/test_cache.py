@@ -1,0 +1,152 @@
+"""The build caches: keyed by everything an artefact is generated from, per checkout, clearable.
+
+Independent truth: a changed input really changes what is used -- a copy of
+the package in a temporary checkout is edited (a module the IK solver is
+generated from, an FMU's C source, the compiler) and a fresh process must
+rebuild instead of reusing the old artefact.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import casadi as ca
+import pytest
+
+from softpcc import cli, native
+from softpcc.fmi import build as fmu_build
+from helpers import ROOT
+
+
+def copy_checkout(tmp_path: Path) -> Path:
+    """A copy of this checkout's ``python/`` and ``fmus/`` sources (a second checkout)."""
+    dst = tmp_path / "checkout"
+    shutil.copytree(ROOT / "python", dst / "python",
+                    ignore=shutil.ignore_patterns("__pycache__", "*.egg-info"))
+    shutil.copytree(ROOT / "fmus" / "src", dst / "fmus" / "src")
+    shutil.copytree(ROOT / "fmus" / "models", dst / "fmus" / "models")
+    return dst
+
+
+_IK_PROBE = """
+import json
+from softpcc import ik, native
+from softpcc.model.robot import make_robot
+s = ik.fast_solver(make_robot(1))
+print(json.dumps({"cached": s.cached, "library": str(s.library),
+                  "fmu_cache": str(native.cache_path("fmu_cache"))}))
+"""
+
+
+def ik_probe(checkout: Path, env_extra: dict) -> dict:
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("SOFTPCC_CACHE", "SOFTPCC_FMU_CACHE", "PYTHONPATH")}
+    env.update(PYTHONPATH=str(checkout / "python"), **env_extra)
+    out = subprocess.run([sys.executable, "-c", _IK_PROBE], env=env, capture_output=True,
+                         text=True, timeout=300, check=True).stdout
+    return json.loads(out.strip().splitlines()[-1])
+
+
+def test_ik_solver_is_rebuilt_when_the_kinematics_change(tmp_path):
+    checkout = copy_checkout(tmp_path)
+    env = {"SOFTPCC_CACHE": str(tmp_path / "cache")}
+    first = ik_probe(checkout, env)
+    again = ik_probe(checkout, env)
+    assert not first["cached"] and again["cached"] and again["library"] == first["library"]
+    kin = checkout / "python" / "softpcc" / "model" / "kinematics.py"
+    kin.write_text(kin.read_text() + "\n# a change to the geometry module\n")
+    changed = ik_probe(checkout, env)
+    assert not changed["cached"] and changed["library"] != first["library"]
+
+
+def test_caches_default_to_the_checkout(tmp_path):
+    """With no environment override every cache is under the checkout's own build/."""
+    checkout = copy_checkout(tmp_path)
+    probe = ik_probe(checkout, {})
+    assert Path(probe["library"]).parent == checkout / "build" / "ik_cache"
+    assert Path(probe["fmu_cache"]) == checkout / "build" / "fmu_cache"
+
+
+def test_source_fingerprint_follows_imports_inside_functions(tmp_path):
+    checkout = copy_checkout(tmp_path)
+    root = checkout / "python"
+    files = {p.relative_to(root).as_posix() for p in native.source_closure("softpcc.ik", root=root)}
+    assert {"softpcc/ik.py", "softpcc/model/kinematics.py", "softpcc/model/robot.py",
+            "softpcc/native.py"} <= files
+    # fmi.build imports the dynamics only inside build_all: still a dependency
+    build_files = {p.name for p in native.source_closure("softpcc.fmi.build", root=root)}
+    assert "dynamics.py" in build_files
+    before = native.source_fingerprint("softpcc.fmi.build", root=root)
+    dyn = root / "softpcc" / "model" / "dynamics.py"
+    dyn.write_text(dyn.read_text() + "\n# changed\n")
+    assert native.source_fingerprint("softpcc.fmi.build", root=root) != before
+
+
+def _fake_gcc(tmp_path: Path) -> Path:
+    """A different compiler: a wrapper script around gcc that reports another version."""
+    d = tmp_path / "bin"
+    d.mkdir()
+    gcc = d / "gcc"
+    real = shutil.which("gcc")
+    gcc.write_text(f'#!/bin/sh\nif [ "$1" = --version ]; then echo "fake-gcc 99.0"; exit 0; fi\n'
+                   f'exec {real} "$@"\n')
+    gcc.chmod(0o755)
+    return d
+
+
+def test_fmu_is_rebuilt_when_its_c_source_compiler_or_casadi_change(tmp_path, monkeypatch):
+    monkeypatch.setenv("SOFTPCC_FMU_CACHE", str(tmp_path / "cache"))
+    models = tmp_path / "models"
+    shutil.copytree(ROOT / "fmus" / "models", models)
+    monkeypatch.setattr(fmu_build, "_MODELS", models)
+    spec = fmu_build._regulator_spec(1, "regulator1_fmi2")
+    key0 = fmu_build._cache_key(spec, 2)
+    a = fmu_build.build_component_fmu("regulator", 1, tmp_path / "a", 2).read_bytes()
+    # the C source of the model
+    c = models / "regulator" / "model.c"
+    c.write_text(c.read_text() + "\n/* changed */\n")
+    key1 = fmu_build._cache_key(spec, 2)
+    b = fmu_build.build_component_fmu("regulator", 1, tmp_path / "b", 2).read_bytes()
+    assert key1 != key0 and a != b
+    assert len(list((tmp_path / "cache").glob("regulator1_fmi2-*.fmu"))) == 2
+    # the compiler
+    monkeypatch.setenv("PATH", f"{_fake_gcc(tmp_path)}{os.pathsep}{os.environ['PATH']}")
+    key2 = fmu_build._cache_key(spec, 2)
+    assert key2 != key1
+    # CasADi, which writes the models' C
+    monkeypatch.setattr(ca, "__version__", ca.__version__ + ".post1")
+    assert fmu_build._cache_key(spec, 2) != key2
+
+
+def test_native_function_is_rebuilt_for_another_compiler(tmp_path, monkeypatch):
+    monkeypatch.setenv("SOFTPCC_CACHE", str(tmp_path / "cache"))
+    x = ca.SX.sym("x", 2)
+    f = ca.Function("cache_probe", [x], [ca.sin(x) * 3.0])
+    lib0 = native.NativeFunction(f).library
+    monkeypatch.setenv("CC", str(_fake_gcc(tmp_path) / "gcc"))
+    g = native.NativeFunction(ca.Function("cache_probe", [x], [ca.sin(x) * 3.0]))
+    assert g.library != lib0 and g.library.exists()
+    assert g(ca.DM([0.5, 1.0]).full().ravel())[0] == pytest.approx(3.0 * ca.sin(ca.DM([0.5, 1.0])).full().ravel())
+
+
+def test_cache_clear_removes_every_cache_and_lists_it(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("SOFTPCC_CACHE", str(tmp_path / "cache"))
+    monkeypatch.delenv("SOFTPCC_FMU_CACHE", raising=False)
+    fmu_build.build_component_fmu("imu", 1, tmp_path / "out", 2)
+    x = ca.SX.sym("x")
+    native.NativeFunction(ca.Function("clear_probe", [x], [2 * x]))
+    files = sorted(p for p in (tmp_path / "cache").rglob("*") if p.is_file())
+    assert any(p.parent.name == "fmu_cache" for p in files)
+    assert any(p.parent.name == "native" for p in files)
+    assert cli.main(["cache", "clear"]) == 0
+    out = capsys.readouterr().out
+    for p in files:
+        assert f"removed {p}" in out
+    assert not any((tmp_path / "cache" / n).exists() for n in native.CACHE_NAMES)
+    assert cli.main(["cache", "dirs"]) == 0
+    assert f"fmu_cache: {tmp_path / 'cache' / 'fmu_cache'}" in capsys.readouterr().out
