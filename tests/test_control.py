@@ -113,3 +113,20 @@ def test_feedback_of_the_right_sign_pulls_the_tip_to_the_target(mismatched_hold)
     assert e_open > 3e-3                    # the mismatch is visible: several mm short
     # measured: 5.3 mm open loop, 2.1 mm with feedback (a flipped sign diverges)
     assert e_fb < 0.5 * e_open
+
+
+def test_a_saturating_run_commands_only_pressures_in_range():
+    """E1 with the pressure range cut to +-15 kPa (the stiffness kept as calibrated for
+    +-60 kPa): unlimited, the law asks for up to 21.6 kPa, so the run saturates, and
+    every command the controller sends (before the regulator's own clamp) is in range."""
+    seg = make_robot(1).segments[0]
+    stiffness = {f"robot.{k}": getattr(seg, k) for k in ("a1", "a2", "a4", "a5")}
+    lim = 15e3
+    sc = load_scenario(E1, overrides={"duration": 2.0, "robot.p_min": -lim, "robot.p_max": lim,
+                                      **stiffness})
+    res = cosim.run_scenario(sc, None)
+    u = res.block("u_cmd.")
+    assert u.shape[1] == 3 and np.all(np.isfinite(u))
+    assert np.all(u >= -lim - 1e-6) and np.all(u <= lim + 1e-6)
+    at_limit = np.isclose(np.abs(u), lim, rtol=0, atol=1e-3).any(axis=1)
+    assert at_limit.mean() > 0.3                          # it did saturate
