@@ -73,8 +73,8 @@ def test_law_equals_casadi_function(setup, version):
     start = {"q." + s: v for s, v in zip(snames, x)}
     r = simulate_fmu(str(setup["fmus"][version]["controller"]), stop_time=0.0, step_size=0.004,
                      output_interval=0.004, start_values=start, fmi_type="CoSimulation",
-                     output=[f"p_cmd[{i}]" for i in (1, 2, 3)])
-    got = np.array([r[f"p_cmd[{i}]"][0] for i in (1, 2, 3)])
+                     output=[f"seg1.p{i}_cmd" for i in (1, 2, 3)])
+    got = np.array([r[f"seg1.p{i}_cmd"][0] for i in (1, 2, 3)])
     want = _law_numpy(setup, x[:3], x[3:], 0)
     assert np.allclose(got, want, rtol=1e-12, atol=1e-9)
 
@@ -85,10 +85,10 @@ def test_sampled_and_held(setup, ft):
     robot, cfg = setup["robot"], setup["cfg"]
     tab = cf.reference_table(robot, cfg.controller, setup["ref"], cfg.step)
     r = simulate_fmu(str(setup["fmus"][2]["controller"]), stop_time=0.1, step_size=1e-3,
-                     output_interval=1e-3, fmi_type=ft, output=["q_d.seg1.kx", "p_cmd[1]"])
+                     output_interval=1e-3, fmi_type=ft, output=["q_d.seg1.kx", "seg1.p1_cmd"])
     grid = np.arange(101) * 1e-3
     idx = [np.nonzero(np.abs(r["time"] - t) < 1e-9)[0][-1] for t in grid]
-    kx, u1 = r["q_d.seg1.kx"][idx], r["p_cmd[1]"][idx]
+    kx, u1 = r["q_d.seg1.kx"][idx], r["seg1.p1_cmd"][idx]
     k = np.floor(grid * cfg.controller.rate_hz + 1e-9).astype(int)
     assert np.array_equal(kx, tab.q_d[k, 1])
     change = np.nonzero(np.diff(u1) != 0)[0] + 1
@@ -120,7 +120,7 @@ def test_fmu_loop_equals_python_master_cs(setup, version):
     tip = np.stack([res["x"], res["y"], res["z"]], axis=1)
     assert np.ptp(tip[:, 0]) > 5e-3                      # the robot moves
     assert np.array_equal(out["tip"], tip)
-    assert np.array_equal(out["u_cmd"], res.block("u_cmd."))
+    assert np.array_equal(out["u_cmd"], res.stack([u + "_cmd" for u in dyn_mod.input_names(robot)]))
 
 
 def test_fmu_loop_equals_python_master_me(setup):
@@ -131,7 +131,7 @@ def test_fmu_loop_equals_python_master_me(setup):
     out = cf.simulate_fmu_loop(robot, cfg, fm, q_start=ref.q[0])
     tip = np.stack([res["x"], res["y"], res["z"]], axis=1)
     assert np.abs(out["tip"] - tip).max() < 1e-12
-    assert np.abs(out["u_cmd"] - res.block("u_cmd.")).max() < 1e-6
+    assert np.abs(out["u_cmd"] - res.stack([u + "_cmd" for u in dyn_mod.input_names(robot)])).max() < 1e-6
 
 
 @pytest.mark.parametrize("version", [2, 3])
@@ -139,8 +139,8 @@ def test_compile_from_sources(setup, tmp_path, version):
     """sources/ alone (the files the FMU lists) compile with plain gcc to the same numbers."""
     src_fmu = setup["fmus"][version]["controller"]
     d = compile_from_sources(src_fmu, version, tmp_path)
-    kw = dict(stop_time=0.05, step_size=4e-3, output_interval=4e-3, output=["p_cmd[1]"],
+    kw = dict(stop_time=0.05, step_size=4e-3, output_interval=4e-3, output=["seg1.p1_cmd"],
               start_values={"q.seg1.kx": 2.0})
     a = simulate_fmu(str(src_fmu), **kw)
     b = simulate_fmu(str(d), **kw)
-    np.testing.assert_array_equal(a["p_cmd[1]"], b["p_cmd[1]"])
+    np.testing.assert_array_equal(a["seg1.p1_cmd"], b["seg1.p1_cmd"])

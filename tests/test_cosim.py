@@ -55,8 +55,9 @@ def test_e1_tracks_within_a_tenth_of_a_millimetre(e1_short):
     assert s["max_error_m"] < 2e-4
     # every signal recorded on the control grid
     assert len(res.t) == int(round(3.0 * 250)) + 1
-    for name in ("x", "err", "u_cmd.seg1.p1", "p.seg1.p3", "imu.roll", "cam.seg1.end.z",
-                 "q.seg1.kx", "q_hat.seg1.kx", "q_d.seg1.eps", "qd.seg1.ky_dot"):
+    for name in ("x", "err", "seg1.p1_cmd", "seg1.p3", "imu.roll", "cam.seg1.end.z",
+                 "cam.seg1.visible", "q.seg1.kx", "q_hat.seg1.kx", "q_d.seg1.eps",
+                 "q.seg1.ky_dot"):
         assert np.all(np.isfinite(res[name])), name
     assert set(s["fmus"]) == {"plant", "regulator", "imu", "camera"}
 
@@ -71,7 +72,7 @@ def test_delay_compensation_is_what_makes_e1_track(e1_short):
 
 def test_regulator_delay_is_visible_in_the_pressures(e1_short):
     sc, res = e1_short
-    u, p = res["u_cmd.seg1.p1"], res["p.seg1.p1"]
+    u, p = res["seg1.p1_cmd"], res["seg1.p1"]
     h = 1.0 / 250.0
     # delivered pressure best matches the command shifted by delay + lag
     lags = np.arange(20, 45)
@@ -121,9 +122,10 @@ def test_open_loop_settles_at_the_model_equilibrium(tmp_path):
     sc, res = run(path, ov)
     robot = sc.robot()
     dyn = dynamics.dynamics(robot)
-    u = res.block("u_cmd.")[-1]
+    unames = dynamics.input_names(robot)
+    u = res.stack([c + "_cmd" for c in unames])[-1]
     q_eq = dyn.equilibrium(u)
-    q_end = res.block("q.")[-1]
+    q_end = res.stack(["q." + s for s in dynamics.state_names(robot)[:dyn.n]])[-1]
     np.testing.assert_allclose(q_end, q_eq, rtol=1e-5, atol=1e-6)
     # the (exact-arc) plant misses the target of the m = 6 polygon IK by the
     # polygon-arc gap of the IK configuration, and by nothing else
@@ -131,7 +133,7 @@ def test_open_loop_settles_at_the_model_equilibrium(tmp_path):
     gap = np.linalg.norm(kinematics(robot, "arc").pose(x_ik)[0] - [0.015, -0.010, 0.058])
     assert 1e-6 < gap < 1e-4
     assert res["err"][-1] == pytest.approx(gap, rel=1e-3)
-    np.testing.assert_allclose(res.block("p.")[-1], u, rtol=1e-9, atol=1e-6)
+    np.testing.assert_allclose(res.stack(unames)[-1], u, rtol=1e-9, atol=1e-6)
 
 
 def test_s3_four_planar_segments_track_the_circle():
@@ -218,7 +220,7 @@ def test_cli_run_writes_results_with_units(tmp_path):
     head = (out / "results.csv").read_text().splitlines()[:2]
     cols, units = head[0].split(","), head[1].removeprefix("# units: ").split(",")
     unit = dict(zip(cols, units))
-    assert unit["t"] == "s" and unit["x"] == "m" and unit["u_cmd.seg1.p1"] == "Pa"
+    assert unit["t"] == "s" and unit["x"] == "m" and unit["seg1.p1_cmd"] == "Pa"
     assert unit["q.seg1.kx"] == "1/m" and unit["imu.roll"] == "rad"
     s = json.loads((out / "summary.json").read_text())
     for key in ("rms_error_m", "max_error_m", "final_error_m", "sim_time_s", "wall_time_s",

@@ -136,7 +136,7 @@ def test_plant_inputs_and_parameters():
 def test_compile_from_sources_gives_identical_numbers(kind, n, version, tmp_path):
     fmu = built_fmu(kind, version, n)
     d = compile_from_sources(fmu, version, tmp_path)
-    start = {"p_cmd[1]": 1e4} if kind == "regulator" else {}
+    start = {"seg1.p1_cmd": 1e4} if kind == "regulator" else {}
     for ft in ("CoSimulation", "ModelExchange"):
         a = _sim(fmu, ft, stop=0.5, start_values=start)
         b = simulate_fmu(str(d), fmi_type=ft, stop_time=0.5, output_interval=1e-3,

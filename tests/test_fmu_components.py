@@ -10,6 +10,8 @@ import numpy as np
 import pytest
 from fmpy import simulate_fmu
 
+from softpcc.model import dynamics as dyn
+
 sys.path.insert(0, str(Path(__file__).parent))
 from toy_model import built_fmu  # noqa: E402
 
@@ -38,7 +40,7 @@ T_STEP = 0.2005                    # between two 1 kHz samples: sampled at 0.201
 
 
 def _reg_step(ft="CoSimulation", version=2, p_to=1e4, stop=0.6, **params):
-    sig = _step_input(["p_cmd[1]"], T_STEP, [0.0], [p_to], stop)
+    sig = _step_input(["seg1.p1_cmd"], T_STEP, [0.0], [p_to], stop)
     return _sim(built_fmu("regulator", version, 1), ft, stop=stop, input=sig,
                 start_values=params)
 
@@ -47,7 +49,7 @@ def _reg_step(ft="CoSimulation", version=2, p_to=1e4, stop=0.6, **params):
 @pytest.mark.parametrize("delay", [0.1, 0.125, 0.15])
 def test_regulator_delay(ft, delay):
     r = _reg_step(ft, delay=delay)
-    onset = r["time"][np.argmax(r["p[1]"] > 1.0)]
+    onset = r["time"][np.argmax(r["seg1.p1"] > 1.0)]
     # the command is sampled at 0.201; the output moves one output step later
     assert onset - 0.201 == pytest.approx(delay + 1e-3, abs=1.5e-3)
 
@@ -56,7 +58,7 @@ def test_regulator_delay(ft, delay):
 @pytest.mark.parametrize("tau", [0.01, 0.02, 0.05])
 def test_regulator_first_order_time_constant(ft, tau):
     r = _reg_step(ft, delay=0.0, tau=tau, rate_limit=1e12, stop=0.2 + 10 * tau)
-    t, p = r["time"], r["p[1]"]
+    t, p = r["time"], r["seg1.p1"]
     t0 = 0.201                      # sample instant of the step
     sel = (t > t0 + 0.2 * tau) & (t < t0 + 3 * tau)
     est = -(t[sel] - t0) / np.log(1 - p[sel] / 1e4)
@@ -68,7 +70,7 @@ def test_regulator_first_order_time_constant(ft, tau):
 def test_regulator_second_order_overshoot(ft):
     zeta = 0.3
     r = _reg_step(ft, delay=0.0, order=2, tau=0.01, zeta=zeta, rate_limit=1e12, stop=0.5)
-    overshoot = r["p[1]"].max() / 1e4 - 1
+    overshoot = r["seg1.p1"].max() / 1e4 - 1
     assert overshoot == pytest.approx(math.exp(-math.pi * zeta / math.sqrt(1 - zeta ** 2)),
                                       rel=0.03)
 
@@ -76,48 +78,48 @@ def test_regulator_second_order_overshoot(ft):
 @pytest.mark.parametrize("ft", TYPES)
 def test_regulator_saturation(ft):
     hi = _reg_step(ft, p_to=1e5, stop=0.6)
-    assert hi["p[1]"][-1] == pytest.approx(60e3, rel=1e-4)
+    assert hi["seg1.p1"][-1] == pytest.approx(60e3, rel=1e-4)
     lo = _reg_step(ft, p_to=-1e5, stop=0.6)
-    assert lo["p[1]"][-1] == pytest.approx(-60e3, rel=1e-4)
+    assert lo["seg1.p1"][-1] == pytest.approx(-60e3, rel=1e-4)
     custom = _reg_step(ft, p_to=1e5, stop=0.6, p_min=-20e3, p_max=30e3)
-    assert custom["p[1]"][-1] == pytest.approx(30e3, rel=1e-4)
-    assert custom["p[1]"].max() <= 30e3 * (1 + 1e-9)
+    assert custom["seg1.p1"][-1] == pytest.approx(30e3, rel=1e-4)
+    assert custom["seg1.p1"].max() <= 30e3 * (1 + 1e-9)
 
 
 @pytest.mark.parametrize("ft", TYPES)
 @pytest.mark.parametrize("rate", [1e5, 4e5])
 def test_regulator_rate_limit(ft, rate):
     r = _reg_step(ft, delay=0.0, tau=1e-3, rate_limit=rate, p_to=40e3, stop=0.9)
-    t, p = r["time"], r["p[1]"]
+    t, p = r["time"], r["seg1.p1"]
     sel = (p > 0.25 * 40e3) & (p < 0.75 * 40e3)
     slope = np.polyfit(t[sel], p[sel], 1)[0]
     assert slope == pytest.approx(rate, rel=0.01)
 
 
 def test_regulator_defaults_and_channels_independent():
-    sig = _step_input(["p_cmd[1]", "p_cmd[2]", "p_cmd[3]"], T_STEP, [0, 0, 0],
+    sig = _step_input(["seg1.p1_cmd", "seg1.p2_cmd", "seg1.p3_cmd"], T_STEP, [0, 0, 0],
                       [1e4, -2e4, 0], 0.6)
     r = _sim(built_fmu("regulator", 3, 3), stop=0.6, input=sig)
-    assert r["p[1]"][-1] == pytest.approx(1e4, rel=1e-4)
-    assert r["p[2]"][-1] == pytest.approx(-2e4, rel=1e-4)
-    assert np.all(r["p[3]"] == 0)
+    assert r["seg1.p1"][-1] == pytest.approx(1e4, rel=1e-4)
+    assert r["seg1.p2"][-1] == pytest.approx(-2e4, rel=1e-4)
+    assert np.all(r["seg1.p3"] == 0)
     # default delay 0.125 s: nothing before 0.201 + 0.125
-    assert np.all(r["p[1]"][r["time"] < 0.326] == 0)
+    assert np.all(r["seg1.p1"][r["time"] < 0.326] == 0)
 
 
 def test_regulator_cs_me_fmi2_fmi3_agree():
     res = {(v, ft): _reg_step(ft, v, order=2, zeta=0.5, rate_limit=5e5, stop=0.5)
            for v in (2, 3) for ft in TYPES}
     for ft in TYPES:
-        np.testing.assert_array_equal(res[(2, ft)]["p[1]"], res[(3, ft)]["p[1]"])
-    np.testing.assert_allclose(res[(2, "CoSimulation")]["p[1]"],
-                               res[(2, "ModelExchange")]["p[1]"], atol=1e4 * 1e-3)
+        np.testing.assert_array_equal(res[(2, ft)]["seg1.p1"], res[(3, ft)]["seg1.p1"])
+    np.testing.assert_allclose(res[(2, "CoSimulation")]["seg1.p1"],
+                               res[(2, "ModelExchange")]["seg1.p1"], atol=1e4 * 1e-3)
 
 
 def test_regulator_starts_at_rest():
-    r = _sim(built_fmu("regulator", 2, 1), stop=0.3, start_values={"p[1]": 5e3,
-                                                                   "p_cmd[1]": 5e3})
-    np.testing.assert_allclose(r["p[1]"], 5e3, rtol=1e-12)
+    r = _sim(built_fmu("regulator", 2, 1), stop=0.3, start_values={"seg1.p1": 5e3,
+                                                                   "seg1.p1_cmd": 5e3})
+    np.testing.assert_allclose(r["seg1.p1"], 5e3, rtol=1e-12)
 
 
 # ---- IMU -----------------------------------------------------------------------
@@ -136,8 +138,8 @@ ANGLES = (0.1, -0.2, 0.3)
 
 def _imu(ft="CoSimulation", version=2, stop=20.0, dt=0.01, omega=(0, 0, 0), **params):
     R = _rot_zyx(*ANGLES).ravel()
-    start = {f"R[{k+1}]": float(R[k]) for k in range(9)}
-    start.update({f"omega[{k+1}]": float(omega[k]) for k in range(3)})
+    start = dict(zip(dyn.tip_rotation_names(), map(float, R)))
+    start.update(zip(dyn.tip_angular_velocity_names(), map(float, omega)))
     start.update(params)
     return _sim(built_fmu("imu", version), ft, stop=stop, dt=dt, start_values=start)
 
@@ -146,13 +148,13 @@ def test_imu_noise_bias_statistics():
     std = 0.02
     r = _imu(noise_std=std, quant_step=0.0, bias_pitch=0.05, stop=30.0)
     for name, true in zip(("roll", "pitch", "yaw"), ANGLES):
-        x = r[name][1:]
+        x = r["imu." + name][1:]
         n = len(x)
         bias = 0.05 if name == "pitch" else 0.0
         assert abs(x.mean() - true - bias) < 4 * std / math.sqrt(n)
         assert x.std() == pytest.approx(std, rel=4 / math.sqrt(2 * n) + 0.01)
     # samples are independent: lag-1 autocorrelation ~ 0
-    e = r["roll"] - ANGLES[0]
+    e = r["imu.roll"] - ANGLES[0]
     assert abs(np.corrcoef(e[:-1], e[1:])[0, 1]) < 0.1
 
 
@@ -160,13 +162,13 @@ def test_imu_noise_free_convention_and_quantisation():
     lsb = math.radians(1 / 16)
     r = _imu(noise_std=0.0, rate_noise_std=0.0, stop=0.1)
     for name, true in zip(("roll", "pitch", "yaw"), ANGLES):
-        x = r[name]
+        x = r["imu." + name]
         np.testing.assert_allclose(x / lsb, np.round(x / lsb), atol=1e-9)   # on the LSB grid
         assert np.all(np.abs(x - true) <= lsb / 2 + 1e-12)
         assert np.all(x != true)
     exact = _imu(noise_std=0.0, rate_noise_std=0.0, quant_step=0.0, stop=0.1)
     for name, true in zip(("roll", "pitch", "yaw"), ANGLES):
-        np.testing.assert_allclose(exact[name], true, atol=1e-12)
+        np.testing.assert_allclose(exact["imu." + name], true, atol=1e-12)
 
 
 @pytest.mark.parametrize("frame", [0, 1])
@@ -182,13 +184,13 @@ def test_imu_euler_rates(frame):
            q * math.cos(roll) - rr * math.sin(roll),
            (q * math.sin(roll) + rr * math.cos(roll)) / math.cos(pitch))
     for name, val in zip(("roll_rate", "pitch_rate", "yaw_rate"), ref):
-        np.testing.assert_allclose(r[name], val, atol=1e-12)
+        np.testing.assert_allclose(r["imu." + name], val, atol=1e-12)
 
 
 @pytest.mark.parametrize("ft", TYPES)
 def test_imu_zero_order_hold_at_sample_rate(ft):
     r = _imu(ft, stop=0.5, dt=1e-3, sample_rate=50.0)
-    x = r["roll"]
+    x = r["imu.roll"]
     changes = r["time"][1:][np.diff(x) != 0]
     # changes only at multiples of 1/50 s
     np.testing.assert_allclose(np.round(changes * 50), changes * 50, atol=1e-6)
@@ -200,15 +202,15 @@ def test_imu_seed_determinism():
     b = _imu(stop=2.0, seed=7)
     c = _imu(stop=2.0, seed=8)
     for name in ("roll", "pitch", "yaw", "roll_rate"):
-        np.testing.assert_array_equal(a[name], b[name])
-    assert np.any(a["roll"] != c["roll"])
+        np.testing.assert_array_equal(a["imu." + name], b["imu." + name])
+    assert np.any(a["imu.roll"] != c["imu.roll"])
 
 
 def test_imu_cs_me_fmi2_fmi3_identical():
     res = [_imu(ft, v, stop=1.0, dt=1e-3) for v in (2, 3) for ft in TYPES]
     for other in res[1:]:
         for name in ("roll", "pitch", "yaw", "yaw_rate"):
-            np.testing.assert_array_equal(res[0][name], other[name])
+            np.testing.assert_array_equal(res[0]["imu." + name], other["imu." + name])
 
 
 # ---- camera --------------------------------------------------------------------
@@ -216,7 +218,7 @@ def test_imu_cs_me_fmi2_fmi3_identical():
 def _cam(ft="CoSimulation", version=2, stop=20.0, dt=1 / 30, positions=((0.1, 0.2, 0.3),),
          sig=None, **params):
     n = len(positions)
-    start = {f"marker[{i+1}].{ax}": float(positions[i][j])
+    start = {f"seg{i+1}.end.{ax}": float(positions[i][j])
              for i in range(n) for j, ax in enumerate("xyz")}
     start.update(params)
     return _sim(built_fmu("camera", version, n), ft, stop=stop, dt=dt, start_values=start,
@@ -227,20 +229,20 @@ def test_camera_noise_statistics():
     std = 3e-4
     r = _cam(stop=40.0)
     for ax, true in zip("xyz", (0.1, 0.2, 0.3)):
-        x = r[f"meas[1].{ax}"][2:]
+        x = r[f"cam.seg1.end.{ax}"][2:]
         n = len(x)
         assert abs(x.mean() - true) < 4 * std / math.sqrt(n)
         assert x.std() == pytest.approx(std, rel=4 / math.sqrt(2 * n) + 0.01)
-    assert np.all(r["visible[1]"] == 1)
+    assert np.all(r["cam.seg1.visible"] == 1)
 
 
 @pytest.mark.parametrize("ft", TYPES)
 @pytest.mark.parametrize("latency", [0.0, 1 / 30, 0.1])
 def test_camera_latency_and_frame_rate(ft, latency):
-    sig = _step_input(["marker[1].x"], 0.51, [0.0], [0.2], 1.0)
+    sig = _step_input(["seg1.end.x"], 0.51, [0.0], [0.2], 1.0)
     r = _cam(ft, stop=1.0, dt=1e-3, positions=((0.0, 0.0, 0.0),), sig=sig,
              noise_std=0.0, latency=latency)
-    t, x = r["time"], r["meas[1].x"]
+    t, x = r["time"], r["cam.seg1.end.x"]
     first = t[np.argmax(x > 0.1)]
     capture = math.ceil(0.51 * 30) / 30            # first frame after the move
     assert first == pytest.approx(capture + latency, abs=1.5e-3)
@@ -251,22 +253,22 @@ def test_camera_latency_and_frame_rate(ft, latency):
 def test_camera_lost_marker_box_and_cone():
     # marker 2 leaves the box at t = 0.5: visible drops to 0, position held
     n = 2
-    sig = _step_input(["marker[2].x"], 0.5, [0.5], [2.0], 1.0)
+    sig = _step_input(["seg2.end.x"], 0.5, [0.5], [2.0], 1.0)
     r = _cam(stop=1.0, dt=1e-3, positions=((0.0, 0.0, 0.0), (0.5, 0.0, 0.0)), sig=sig,
              noise_std=0.0, latency=0.0)
     t = r["time"]
-    assert np.all(r["visible[1]"] == 1)
-    assert np.all(r["visible[2]"][t < 0.5] == 1)
-    assert np.all(r["visible[2]"][t > 0.54] == 0)
-    assert np.all(r["meas[2].x"] == 0.5)            # last seen position held
+    assert np.all(r["cam.seg1.visible"] == 1)
+    assert np.all(r["cam.seg2.visible"][t < 0.5] == 1)
+    assert np.all(r["cam.seg2.visible"][t > 0.54] == 0)
+    assert np.all(r["cam.seg2.end.x"] == 0.5)            # last seen position held
     assert n == 2
     # cone looking down from z = 0.5 with 35 deg half angle
     inside = _cam(stop=0.2, positions=((0.1, 0.0, 0.0),), fov_type=1)
     outside = _cam(stop=0.2, positions=((0.5, 0.0, 0.0),), fov_type=1)
     behind = _cam(stop=0.2, positions=((0.0, 0.0, 0.7),), fov_type=1)
-    assert np.all(inside["visible[1]"] == 1)
-    assert np.all(outside["visible[1]"] == 0)
-    assert np.all(behind["visible[1]"] == 0)
+    assert np.all(inside["cam.seg1.visible"] == 1)
+    assert np.all(outside["cam.seg1.visible"] == 0)
+    assert np.all(behind["cam.seg1.visible"] == 0)
 
 
 def test_camera_seed_determinism_and_versions():
@@ -274,6 +276,6 @@ def test_camera_seed_determinism_and_versions():
     b = _cam(stop=2.0, seed=3, version=3)
     c = _cam(stop=2.0, seed=4)
     d = _cam("ModelExchange", stop=2.0, seed=3)
-    np.testing.assert_array_equal(a["meas[1].x"], b["meas[1].x"])
-    np.testing.assert_array_equal(a["meas[1].x"], d["meas[1].x"])
-    assert np.any(a["meas[1].x"] != c["meas[1].x"])
+    np.testing.assert_array_equal(a["cam.seg1.end.x"], b["cam.seg1.end.x"])
+    np.testing.assert_array_equal(a["cam.seg1.end.x"], d["cam.seg1.end.x"])
+    assert np.any(a["cam.seg1.end.x"] != c["cam.seg1.end.x"])

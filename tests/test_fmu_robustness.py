@@ -97,11 +97,11 @@ def test_invalid_value_reference(kind, n, version):
 def test_non_finite_input_rejected(version, bad):
     fmu, vrs, log = _open("regulator", version, 2)
     _init(fmu, version)
-    _expect_error(log, _set, fmu, version, [vrs["p_cmd[1]"]], [bad])
+    _expect_error(log, _set, fmu, version, [vrs["seg1.p1_cmd"]], [bad])
     # the instance stays usable
-    _set(fmu, version, [vrs["p_cmd[1]"]], [1e4])
+    _set(fmu, version, [vrs["seg1.p1_cmd"]], [1e4])
     _step(fmu, 0.0, 0.5)
-    assert _get(fmu, version, [vrs["p[1]"]])[0] > 0
+    assert _get(fmu, version, [vrs["seg1.p1"]])[0] > 0
     fmu.terminate()
     fmu.freeInstance()
 

@@ -180,8 +180,8 @@ def _fmpy_plant_regulator(e1, cmd, n_steps, h):
                      dict(zip([v.name for v in dyn_mod.param_vars(robot)], dyn.p0)))
     reg = Instance(e1["fmus"]["regulator"], "regulator", "cs",
                    {"p_min": robot.p_min, "p_max": robot.p_max, **cfg.regulator,
-                    **{f"p_cmd[{i + 1}]": c for i, c in enumerate(cmd)}})
-    r_out = reg.signals([f"p[{i + 1}]" for i in range(3)])
+                    **{f"{u}_cmd": c for u, c in zip(dyn_mod.input_names(robot), cmd)}})
+    r_out = reg.signals(dyn_mod.input_names(robot))
     u_in = plant.signals(dyn_mod.input_names(robot))
     tip = plant.signals(["tip.x", "tip.y", "tip.z"])
     rows = []
@@ -213,10 +213,10 @@ def test_libcosim_plant_and_regulator(e1):
     ir = ex.add_local_slave(CosimLocalSlave(fmu_path=str(fr), instance_name="regulator"))
     for k, v in {"p_min": robot.p_min, "p_max": robot.p_max, **cfg.regulator}.items():
         ex.real_initial_value(ir, vr[k], float(v))
-    for i, c in enumerate(cmd):
-        ex.real_initial_value(ir, vr[f"p_cmd[{i + 1}]"], float(c))
-    for i, u in enumerate(dyn_mod.input_names(robot)):
-        ex.connect_real_variables(ir, vr[f"p[{i + 1}]"], ip, vp[u])
+    for u, c in zip(dyn_mod.input_names(robot), cmd):
+        ex.real_initial_value(ir, vr[u + "_cmd"], float(c))
+    for u in dyn_mod.input_names(robot):
+        ex.connect_real_variables(ir, vr[u], ip, vp[u])         # the same name on both
     obs = CosimObserver.create_last_value()
     ex.add_observer(obs)
     rows = []

@@ -143,7 +143,7 @@ def _plant_compare(model, start, u, sess, fmus, stop=1.0):
 
 def test_plant_free_response_matches_fmu(sess, fmus):
     errs = _plant_compare("SoftPCC.Tests.PlantFreeResponse1Seg",
-                          {"seg1.eps": 0.03, "seg1.kx": 8.0, "seg1.ky": -5.0}, (0.0, 0.0, 0.0),
+                          {"seg1.eps_start": 0.03, "seg1.kx_start": 8.0, "seg1.ky_start": -5.0}, (0.0, 0.0, 0.0),
                           sess, fmus)
     assert errs["q.seg1.kx"] < 1e-4  # measured 2.5e-6 1/m of 8 1/m
 

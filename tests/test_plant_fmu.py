@@ -33,7 +33,7 @@ from fmpy.validation import validate_fmu
 from scipy.integrate import solve_ivp
 
 from softpcc.model import dynamics as dy
-from softpcc.fmi.build import build_plant_fmu
+from softpcc.fmi.build import build_plant_fmu, start_parameter_name
 from softpcc.fmi.instance import Instance
 from softpcc.model.robot import make_robot
 
@@ -264,7 +264,7 @@ def _energy_run(plants, key, version=2, **extra):
         x0[k * i:k * i + 2] = eps, math.radians(thx) / seg.L0
         if k == 3:
             x0[k * i + 2] = math.radians(thy) / seg.L0
-    start.update(dict(zip(dy.state_names(robot), x0)))
+    start.update(dict(zip(map(start_parameter_name, dy.state_names(robot)), x0)))
     qn = _state_outputs(robot)
     r = _sim(plants[key, version], "CoSimulation", T, 4e-3, start, outputs=qn)
     X = _matrix(r, qn)

@@ -11,7 +11,7 @@ returns a results object; the function does the work and writes the files:
 ``softpcc build-fmus [SCENARIO...] [--out]``  :func:`softpcc.fmi.build.build_all` ``(robots, out_dir, fmi_versions)``
 ``softpcc bench KIND [--json] [options]``    ``softpcc.bench.<kind>.run(**options)`` -> dict (KIND: ik, fmu, cosim, study)
 ``softpcc check SCENARIO...``                 :func:`softpcc.scenario.load_scenario` only
-``softpcc export-ssp SCENARIO --out FILE``    :func:`softpcc.export.ssp.export_ssp` ``(scenario, path)``
+``softpcc export-ssp SCENARIO --out FILE``    :func:`softpcc.export.ssp.export_ssp` ``(scenario, path, whole_loop=)``
 ============================================  =====================================================
 
 Scenario options ``--set section.key=VALUE`` (VALUE in TOML syntax, e.g.
@@ -318,7 +318,7 @@ def cmd_export_ssp(args) -> int:
         raise SoftPCCError(f"{args.scenario}: duration: missing (export-ssp needs a closed-loop "
                            f"scenario)")
     fn = _resolve("softpcc.export.ssp", "export_ssp", "export-ssp")
-    path = fn(sc, args.out)
+    path = fn(sc, args.out, whole_loop=args.whole_loop)
     print(f"softpcc export-ssp: {path}")
     return EXIT_OK
 
@@ -469,6 +469,10 @@ def build_parser() -> argparse.ArgumentParser:
                                            "as an SSP 1.0 package")
     sp.add_argument("scenario", metavar="SCENARIO", help="scenario TOML file")
     sp.add_argument("--out", metavar="FILE.ssp", required=True, help="the .ssp file to write")
+    sp.add_argument("--whole-loop", action="store_true",
+                    help="the whole loop of 'softpcc run': also the IMU and camera FMUs, and "
+                         "the scenario's estimator in the controller FMU (default: plant, "
+                         "regulator and controller reading the plant's state)")
     sp.add_argument("--set", metavar="KEY=VALUE", action="append", default=[],
                     help="override a scenario key, e.g. duration=2 (repeatable)")
     sp.set_defaults(func=cmd_export_ssp)

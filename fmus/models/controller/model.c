@@ -23,6 +23,17 @@
  * evaluates the sample with the inputs of the step start; it is evaluated
  * again if new inputs are set at t_k before the next doStep.
  *
+ * With the estimator (CTRL_ESTIMATOR, softpcc.export.controller_fmu's option
+ * estimator=True) the generated function is softpcc.loop.master's
+ * loop_step_function instead: the Kalman filter of
+ * softpcc.loop.estimation.filter_function, then the same law,
+ *   (x, markers, visible, rpy, new_cam, new_imu, r, Q, dt, q_true, qd_true,
+ *    use_true, ref, kp, kv, p) -> (x_next, u, q_hat)
+ * with the filter state x kept here between samples.  The sensors' sample
+ * instants (IMU j / imu_rate, camera j / camera_rate + camera_latency) give
+ * the flags new_imu, new_cam of a sample as in the master: a measurement is
+ * new at the first sample at or after it arrives (and at the first sample).
+ *
  * The resources folder is found from the location of this shared library
  * (<fmu>/binaries/<platform>/<id>.so -> <fmu>/resources), so no FMI-layer
  * support for the resource location is needed.
@@ -58,6 +69,12 @@ typedef struct {
     double *res[CTRL_SZ_RES];
     casadi_int iw[CTRL_SZ_IW > 0 ? CTRL_SZ_IW : 1];
     double w[CTRL_SZ_W > 0 ? CTRL_SZ_W : 1];
+#ifdef CTRL_ESTIMATOR
+    double xin[N_XF];           /* filter state entering sample kx */
+    double xout[N_XF];          /* ... and leaving it */
+    long kx;                    /* the sample xin/xout belong to (-1: none yet) */
+    double flags[3];            /* new_cam, new_imu, dt of sample kx */
+#endif
 } CtrlData;
 
 #define CD ((CtrlData *)comp->data)
@@ -195,10 +212,50 @@ static const double *rowAt(ModelInstance *comp, double t) {
     return d->tab + lo * NCOL;
 }
 
+#ifdef CTRL_ESTIMATOR
+/* how many of the events j / rate + latency (j >= 0) have arrived by t */
+static double arrived(double t, double rate, double latency) {
+    const double x = t + 1e-9 - latency;     /* the master's tolerance */
+    return x < 0 ? 0 : floor(x * rate) + 1;
+}
+
+/* the filter (from its state before sample k) and the law at sample k */
+static Status estimateAndControl(ModelInstance *comp, long k, const double *row) {
+    CtrlData *d = CD;
+    if (k != d->kx) {                        /* a new sample: the last one's state is final */
+        if (d->kx >= 0) memcpy(d->xin, d->xout, sizeof(d->xin));
+        d->kx = k;
+    }
+    const double t = sampleTime(comp, k), tp = sampleTime(comp, k - 1);
+    const double cr = V(VR_CAM_RATE), cl = V(VR_CAM_LATENCY), ir = V(VR_IMU_RATE);
+    d->flags[0] = k == 0 || arrived(t, cr, cl) > arrived(tp, cr, cl);
+    d->flags[1] = k == 0 || arrived(t, ir, 0.0) > arrived(tp, ir, 0.0);
+    d->flags[2] = k == 0 ? 0.0 : 1.0 / V(VR_RATE);   /* no prediction before the first */
+    const double *args[16] = {d->xin, &comp->v[VR_MARKERS], &comp->v[VR_VISIBLE],
+                              &comp->v[VR_RPY], &d->flags[0], &d->flags[1], &comp->v[VR_R],
+                              &comp->v[VR_QN], &d->flags[2], &comp->v[VR_Q], &comp->v[VR_QD],
+                              &comp->v[VR_USE_TRUE], row + 1, &comp->v[VR_KP],
+                              &comp->v[VR_KV], &comp->v[VR_P0]};
+    for (int i = 0; i < 16; i++) d->arg[i] = args[i];
+    d->res[0] = d->xout;
+    d->res[1] = &comp->v[VR_U];
+    d->res[2] = &comp->v[VR_QHAT];
+    if (CTRL_LAW(d->arg, d->res, d->iw, d->w, 0)) {
+        logError(comp, "controller: evaluation of the estimator and law failed at t = %g.", TIME);
+        return ST_ERR;
+    }
+    return ST_OK;
+}
+#endif
+
 /* the command of sample k from the current inputs */
 static Status evaluate(ModelInstance *comp, long k) {
     CtrlData *d = CD;
     const double *row = rowAt(comp, sampleTime(comp, k));
+#ifdef CTRL_ESTIMATOR
+    Status st = estimateAndControl(comp, k, row);
+    if (st != ST_OK) return st;
+#else
     d->arg[0] = &comp->v[VR_Q];
     d->arg[1] = &comp->v[VR_QD];
     d->arg[2] = row + 1;
@@ -213,9 +270,11 @@ static Status evaluate(ModelInstance *comp, long k) {
         logError(comp, "controller: evaluation of the control law failed at t = %g.", TIME);
         return ST_ERR;
     }
+#endif
     for (int i = 0; i < N_U; i++) {
         if (!isfinite(V(VR_U + i))) {
-            logError(comp, "controller: command p_cmd[%d] is not finite at t = %g.", i + 1, TIME);
+            logError(comp, "controller: command %s is not finite at t = %g.", VARS[VR_U + i].name,
+                     TIME);
             return ST_ERR;
         }
     }
@@ -230,6 +289,10 @@ Status model_initialize(ModelInstance *comp) {
         return ST_ERR;
     }
     CD->k = 0;
+#ifdef CTRL_ESTIMATOR
+    memcpy(CD->xin, &comp->v[VR_XF0], sizeof(CD->xin));   /* the filter's initial state */
+    CD->kx = -1;
+#endif
     Status s = evaluate(comp, 0);                /* the sample at t0 */
     if (s != ST_OK) return s;
     CD->k = 1;

@@ -5,7 +5,8 @@
  * PLANT_ODE, PLANT_OUTPUT and PLANT_STEP, named in config.h with the FMU's
  * model identifier as prefix).  Variable layout (contiguous blocks of value
  * references, see config.h): parameters VR_P0.., inputs VR_U0.., outputs
- * VR_Y0.., states VR_X0.., derivatives VR_DX0.., plus the integrator
+ * VR_Y0.., states VR_X0.., derivatives VR_DX0.., initial states VR_XS0..
+ * (parameters, copied into the states at initialisation), plus the integrator
  * parameters VR_H_MAX (largest sub-step) and VR_STEP_TOL (residual bound).
  */
 #include <math.h>
@@ -78,6 +79,8 @@ Status model_calculateValues(ModelInstance *comp) {
 
 Status model_initialize(ModelInstance *comp) {
     comp->nextEventTimeDefined = false;
+    /* the states start at their parameters <state>_start (block VR_XS0..) */
+    memcpy(&comp->v[VR_X0], &comp->v[VR_XS0], NX * sizeof(double));
     if (!allFinite(&comp->v[VR_X0], NX)) {
         logError(comp, "plant: initial states are not finite.");
         return ST_ERR;

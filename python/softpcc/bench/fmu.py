@@ -108,15 +108,16 @@ def _plant_start(robot) -> dict:
 
 def _component_start(kind: str, n_seg: int) -> dict:
     if kind == "regulator":
-        return {f"p_cmd[{i}]": 10e3 * (1 + i % 3) for i in range(1, 3 * n_seg + 1)}
+        return {f"{u}_cmd": 10e3 * (1 + i % 3)
+                for i, u in enumerate(dy.bellow_names(3 * n_seg), start=1)}
     if kind == "camera":
-        return {f"marker[{i}].{c}": v for i in range(1, n_seg + 1)
-                for c, v in zip("xyz", (0.01 * i, -0.005 * i, 0.06 * i))}
+        ends = dy.segment_end_names(n_seg)
+        return {nm: (0.01, -0.005, 0.06)[k % 3] * (k // 3 + 1) for k, nm in enumerate(ends)}
     # IMU: a tilted orientation and a small rate
     c, s = np.cos(0.3), np.sin(0.3)
     R = [c, 0, s, 0, 1, 0, -s, 0, c]
-    out = {f"R[{k + 1}]": v for k, v in enumerate(R)}
-    out.update({"omega[1]": 0.1, "omega[2]": -0.2, "omega[3]": 0.05})
+    out = dict(zip(dy.tip_rotation_names(), R))
+    out.update(zip(dy.tip_angular_velocity_names(), (0.1, -0.2, 0.05)))
     return out
 
 

@@ -21,7 +21,7 @@ Variables (all Float64):
 name                  causality   meaning
 ====================  ==========  ==============================================
 ``q.seg1.eps`` ...    input       plant state q and q' (names of the plant's outputs)
-``p_cmd[i]``          output      commanded bellow pressure [Pa] (to the regulator)
+``seg1.p1_cmd`` ...   output      commanded bellow pressure [Pa] (to the regulator)
 ``q_d.seg1.eps`` ...  output      reference state at the last sample
 ``u_ff[i]``, ``tau[i]`` local     feedforward pressure, wanted generalised force
 ``sample_rate``       parameter   control rate [Hz] (fixed)
@@ -44,10 +44,12 @@ from pathlib import Path
 import numpy as np
 
 from softpcc.model import dynamics as dyn_mod
-from softpcc.fmi.build import _V, _build, _constant, _identifier, _new_spec, _param, _Spec
+from softpcc.fmi.build import (_V, _build, _constant, _identifier, _new_spec, _param, _Spec,
+                               start_parameter_name)
 
 __all__ = ["ReferenceTable", "reference_table", "scenario_reference", "build_controller_fmu",
-           "build_scenario_controller_fmu", "controller_law"]
+           "build_scenario_controller_fmu", "controller_law", "EstimatorSettings",
+           "estimator_settings"]
 
 
 @dataclass(frozen=True)
@@ -110,7 +112,101 @@ def reference_table(robot, config, reference, h: float, p=None) -> ReferenceTabl
                           np.asarray(qd, float).copy(), np.asarray(u_ff, float).copy())
 
 
-def _controller_spec(robot, config, table: ReferenceTable, p, identifier: str) -> _Spec:
+@dataclass(frozen=True)
+class EstimatorSettings:
+    """The estimator inside a controller FMU (the master's, :func:`softpcc.loop.master.simulate`).
+
+    Attributes
+    ----------
+    use_true : bool
+        Feed the law the measured state inputs ``q.*`` (estimator "true")
+        instead of the filter's estimate.
+    x0 : (5n,) initial filter state ``(q, qd, P00, P01, P11)``
+    r : (n + 1,) measurement variances (camera per coordinate, then IMU)
+    Q : (3n,) process noise per step
+    imu_rate, camera_rate : float [Hz]
+    camera_latency : float [s]
+    """
+
+    use_true: bool
+    x0: np.ndarray
+    r: np.ndarray
+    Q: np.ndarray
+    imu_rate: float
+    camera_rate: float
+    camera_latency: float
+
+
+def estimator_settings(robot, cfg, q0) -> EstimatorSettings:
+    """The :class:`EstimatorSettings` of a loop configuration starting at ``q0`` (the master's)."""
+    from softpcc.loop.master import filter_setup, sensor_rates
+
+    init = filter_setup(robot, cfg, q0)
+    imu_rate, fps, lat = sensor_rates(cfg)
+    return EstimatorSettings(cfg.estimator == "true", np.asarray(init["x"], float),
+                             np.asarray(init["r"], float), np.asarray(init["Q"], float),
+                             imu_rate, fps, lat)
+
+
+def _measured_at(robot, q) -> dict:
+    """What noise-free sensors measure at ``q``: the camera's ``cam.seg<i>.end.*`` (segment
+    ends, exact arc), ``cam.seg<i>.visible`` = 1, the IMU's ZYX ``imu.roll|pitch|yaw``."""
+    from softpcc.fmi.build import IMU_OUTPUTS, camera_output_names
+    from softpcc.model.kinematics import kinematics
+
+    x = np.asarray(q, float) * np.repeat([sg.L0 for sg in robot.segments], robot.n_ik)
+    _, R, ends = kinematics(robot, "arc").pose(x)
+    meas, vis = camera_output_names(robot.n_segments)
+    rpy = np.asarray(dyn_mod._rpy_from_R(R)).ravel()
+    return {**dict(zip(meas, ends.ravel())), **{v: 1.0 for v in vis},
+            **dict(zip(IMU_OUTPUTS[:3], rpy))}
+
+
+def _estimator_variables(s: _Spec, robot, est: EstimatorSettings, snames, unit_of) -> None:
+    """Inputs (the sensors' outputs, same names), parameters and outputs of the estimator."""
+    from softpcc.fmi.build import IMU_OUTPUTS, camera_output_names
+
+    n, N, m = len(snames) // 2, robot.n_segments, s.macros
+    m.update(CTRL_ESTIMATOR=1, N_XF=5 * n)
+    m["VR_USE_TRUE"] = _param(s, "estimator.use_true", "1", "1: the law uses the measured state "
+                              "inputs q.* (estimator true), 0: the filter's estimate",
+                              float(est.use_true), 0, 1, tunable=False)
+    m["VR_IMU_RATE"] = _param(s, "estimator.imu_rate", "Hz", "Sample rate of the IMU (its new "
+                              "samples)", est.imu_rate, 1e-3, 1e6, tunable=False)
+    m["VR_CAM_RATE"] = _param(s, "estimator.camera_rate", "Hz", "Frame rate of the camera",
+                              est.camera_rate, 1e-3, 1e6, tunable=False)
+    m["VR_CAM_LATENCY"] = _param(s, "estimator.camera_latency", "s", "Latency of the camera's "
+                                 "frames", est.camera_latency, 0.0, 10.0, tunable=False)
+    parts = [("P00", "variance of"), ("P01", "covariance of and rate of"), ("P11", "variance of rate of")]
+    x0 = [_param(s, f"estimator.x0[{i + 1}]", "", f"Initial filter state {i + 1}: "
+                 + (f"{snames[i]}" if i < 2 * n else f"{parts[i // n - 2][1]} {snames[i % n]}"),
+                 est.x0[i], tunable=False) for i in range(5 * n)]
+    r = [_param(s, f"estimator.r[{i + 1}]", "", "Measurement variance of " +
+                (f"the camera's {snames[i]}" if i < n else "the IMU's tip bending"), est.r[i],
+                0.0, 1e12, tunable=False) for i in range(n + 1)]
+    q = [_param(s, f"estimator.Q[{i + 1}]", "", f"Process noise per step, {('q-q', 'q-qd', 'qd-qd')[i // n]} "
+                f"of {snames[i % n]}", est.Q[i], 0.0, 1e12, tunable=False) for i in range(3 * n)]
+    meas, vis = camera_output_names(N)
+    # start values: the measurements at the filter's initial state (an importer may read
+    # the command before it sets the inputs; markers at 0 would make the estimate NaN)
+    start = _measured_at(robot, est.x0[:n])
+    vm = [s.add(_V(nm, "m", f"Measured marker position {nm[4:]} [m] (the camera's {nm})",
+                   "input", "continuous", None, start[nm])) for nm in meas]
+    vv = [s.add(_V(nm, "1", f"Visibility of marker {i + 1} [1] (the camera's {nm})", "input",
+                   "continuous", None, 1.0)) for i, nm in enumerate(vis)]
+    va = [s.add(_V(nm, "rad", f"Measured tip {nm[4:]} [rad] (the IMU's {nm})", "input",
+                   "continuous", None, start[nm])) for nm in IMU_OUTPUTS[:3]]
+    vh = [s.add(_V("q_hat." + snames[i], unit_of(snames[i], False), f"Estimated {snames[i]} "
+                   f"[{unit_of(snames[i], False)}] at the last sample (what the law used)",
+                   "output", "discrete", "calculated")) for i in range(n)]
+    m.update(VR_XF0=x0[0], VR_R=r[0], VR_QN=q[0], VR_MARKERS=vm[0], VR_VISIBLE=vv[0],
+             VR_RPY=va[0], VR_QHAT=vh[0])
+    for v in vh:
+        s.output_deps[v] = (vm + vv + va, "discrete")
+
+
+def _controller_spec(robot, config, table: ReferenceTable, p, identifier: str,
+                     estimator: EstimatorSettings | None = None) -> _Spec:
     from softpcc.native import densified, generate_c
 
     dyn = dyn_mod.dynamics(robot)
@@ -126,7 +222,10 @@ def _controller_spec(robot, config, table: ReferenceTable, p, identifier: str) -
         raise ValueError("reference table: times must increase")
 
     s = _new_spec("controller", identifier,
-                  f"softpcc model-based controller ({robot.n_segments} segment(s)): feedforward "
+                  f"softpcc model-based controller ({robot.n_segments} segment(s)): "
+                  + ("" if estimator is None else "Kalman estimator from IMU and camera, "
+                     + "then ")
+                  + "feedforward "
                   f"{'+'.join(config.terms)} + PD, pressure allocation within "
                   f"[{robot.p_min:g}, {robot.p_max:g}] Pa, IK reference table "
                   f"resources/reference.csv ({len(table.t)} rows), sampled at "
@@ -150,27 +249,44 @@ def _controller_spec(robot, config, table: ReferenceTable, p, identifier: str) -
     def unit_of(name, rate):
         return units[name.split(".")[-1].replace("_dot", "")][int(rate)]
 
-    vq = [s.add(_V("q." + snames[i], unit_of(snames[i], False), f"Plant state {snames[i]}",
+    def unit_txt(name, rate):
+        return f"[{unit_of(name, rate)}]"
+
+    vq = [s.add(_V("q." + snames[i], unit_of(snames[i], False), f"Measured state {snames[i]} "
+                   f"{unit_txt(snames[i], False)} (the plant's q.{snames[i]})",
                    "input", "continuous", None, 0.0)) for i in range(n)]
-    vqd = [s.add(_V("q." + snames[n + i], unit_of(snames[i], True), f"Plant state {snames[n + i]}",
-                    "input", "continuous", None, 0.0)) for i in range(n)]
-    vu = [s.add(_V(f"p_cmd[{i + 1}]", "Pa", f"Commanded pressure of {unames[i]} (held between "
-                   "samples)", "output", "discrete", "calculated")) for i in range(nu)]
-    vref = [s.add(_V("q_d." + snames[i], unit_of(snames[i], False), f"Reference {snames[i]} at "
-                     "the last sample", "output", "discrete", "calculated")) for i in range(n)]
-    vff = [s.add(_V(f"u_ff[{i + 1}]", "Pa", f"Feedforward pressure of {unames[i]} at the last "
-                    "sample", "local", "discrete", "calculated")) for i in range(nu)]
-    vtau = [s.add(_V(f"tau[{i + 1}]", "", f"Wanted generalised force of {snames[i]} (before "
-                     "limits; units of the model's generalised coordinates)", "local", "discrete",
+    vqd = [s.add(_V("q." + snames[n + i], unit_of(snames[i], True), f"Measured state "
+                    f"{snames[n + i]} {unit_txt(snames[i], True)} (the plant's "
+                    f"q.{snames[n + i]})", "input", "continuous", None, 0.0)) for i in range(n)]
+    vu = [s.add(_V(f"{u}_cmd", "Pa", f"Commanded gauge pressure of bellow {u} [Pa] (to the "
+                   "regulator; held between samples)", "output", "discrete", "calculated"))
+          for u in unames]
+    vref = [s.add(_V("q_d." + snames[i], unit_of(snames[i], False), f"Reference {snames[i]} "
+                     f"{unit_txt(snames[i], False)} at the last sample", "output", "discrete",
                      "calculated")) for i in range(n)]
-    m.update(VR_Q=vq[0], VR_QD=vqd[0], VR_U=vu[0], VR_QREF=vref[0], VR_UFF=vff[0], VR_TAU=vtau[0])
-    for v in vu:
-        s.output_deps[v] = (vq + vqd, "discrete")
+    vff = [s.add(_V(f"u_ff[{i + 1}]", "Pa", f"Feedforward pressure of {unames[i]} [Pa] at the "
+                    "last sample", "local", "discrete", "calculated")) for i in range(nu)]
+    m.update(VR_Q=vq[0], VR_QD=vqd[0], VR_U=vu[0], VR_QREF=vref[0], VR_UFF=vff[0])
+    if estimator is None:       # (the estimator's generated function returns no tau)
+        m["VR_TAU"] = [s.add(_V(f"tau[{i + 1}]", "", f"Wanted generalised force of {snames[i]} "
+                                "[-] (before limits; units of the model's generalised "
+                                "coordinates)", "local", "discrete", "calculated"))
+                       for i in range(n)][0]
     for v in vref:
         s.output_deps[v] = ([], "")
+    if estimator is not None:
+        _estimator_variables(s, robot, estimator, snames, unit_of)
+    for v in vu:
+        s.output_deps[v] = (vq + vqd + (s.output_deps[s.macros["VR_QHAT"]][0]
+                                        if estimator is not None else []), "discrete")
 
-    # the law, generated from the CasADi function the Python master compiles
-    fun = densified(controller_law(robot, dyn, config), f"{identifier}_law")
+    # the law (and estimator), generated from the CasADi function the Python master compiles
+    if estimator is None:
+        fun = densified(controller_law(robot, dyn, config), f"{identifier}_law")
+    else:
+        from softpcc.loop.master import loop_step_function
+
+        fun = densified(loop_step_function(robot, dyn), f"{identifier}_law")
     m["CTRL_LAW"] = f"{identifier}_law"                      # type: ignore[assignment]
     m["CTRL_SZ_ARG"], m["CTRL_SZ_RES"] = fun.sz_arg(), fun.sz_res()
     m["CTRL_SZ_IW"], m["CTRL_SZ_W"] = fun.sz_iw(), fun.sz_w()
@@ -185,7 +301,8 @@ def _controller_spec(robot, config, table: ReferenceTable, p, identifier: str) -
 
 
 def build_controller_fmu(robot, config, table: ReferenceTable, out_dir, fmi_version: int = 2,
-                         p=None, name: str = "softpcc_controller", cache: bool = True) -> Path:
+                         p=None, name: str = "softpcc_controller", cache: bool = True,
+                         estimator: EstimatorSettings | None = None) -> Path:
     """Build a controller FMU (FMI 2 or 3, model exchange and co-simulation).
 
     Parameters
@@ -203,6 +320,12 @@ def build_controller_fmu(robot, config, table: ReferenceTable, out_dir, fmi_vers
     name : str
         File stem without the version suffix.
     cache : bool
+    estimator : EstimatorSettings, optional
+        Put the master's estimator before the law (:func:`estimator_settings`):
+        the FMU then also takes the IMU's ``imu.roll|pitch|yaw`` and the camera's
+        ``cam.seg<i>.end.x|y|z``, ``cam.seg<i>.visible`` (the sensor FMUs' output
+        names) and outputs its estimate ``q_hat.<state>``; the generated function
+        is :func:`softpcc.loop.master.loop_step_function`, the master's own.
 
     Returns
     -------
@@ -212,11 +335,13 @@ def build_controller_fmu(robot, config, table: ReferenceTable, out_dir, fmi_vers
     dyn = dyn_mod.dynamics(robot)
     p = dyn.p0 if p is None else np.asarray(p, float)
     ident = _identifier(f"{name}_fmi{fmi_version}")
-    return _build(_controller_spec(robot, config, table, p, ident), out_dir, fmi_version, cache)
+    return _build(_controller_spec(robot, config, table, p, ident, estimator), out_dir,
+                  fmi_version, cache)
 
 
 def build_scenario_controller_fmu(scenario, out_dir, fmi_version: int = 2, cfg=None,
-                                  reference=None, name: str | None = None) -> Path:
+                                  reference=None, name: str | None = None,
+                                  estimator: bool = False) -> Path:
     """The controller FMU of a closed-loop scenario (its IK reference and gains).
 
     Parameters
@@ -229,7 +354,11 @@ def build_scenario_controller_fmu(scenario, out_dir, fmi_version: int = 2, cfg=N
     reference : softpcc.loop.reference.Reference, optional
         Default :func:`scenario_reference` (the IK solved here).
     name : str, optional
-        File stem; default ``softpcc_controller_<scenario file stem>``.
+        File stem; default ``softpcc_controller_<scenario file stem>`` (with the
+        estimator ``..._estimator``).
+    estimator : bool
+        Include the scenario's estimator (:func:`estimator_settings`; the
+        loop's whole controller side, as ``softpcc run`` runs it).
     """
     from softpcc.loop.config import loop_config
     from softpcc.scenario import load_scenario
@@ -240,8 +369,11 @@ def build_scenario_controller_fmu(scenario, out_dir, fmi_version: int = 2, cfg=N
     ref = reference if reference is not None else scenario_reference(sc, cfg)
     table = reference_table(robot, cfg.controller, ref, cfg.step)
     stem = Path(str(sc.path)).stem if getattr(sc, "path", None) else "scenario"
+    est = estimator_settings(robot, cfg, ref.q[0]) if estimator else None
+    stem += "_estimator" if estimator else ""
     return build_controller_fmu(robot, cfg.controller, table, out_dir, fmi_version,
-                                name=name or _identifier(f"softpcc_controller_{stem}"))
+                                name=name or _identifier(f"softpcc_controller_{stem}"),
+                                estimator=est)
 
 
 def simulate_fmu_loop(robot, cfg, fmus: dict, duration: float | None = None,
@@ -280,10 +412,11 @@ def simulate_fmu_loop(robot, cfg, fmus: dict, duration: float | None = None,
     h = cfg.step
     K = int(round((cfg.duration if duration is None else duration) / h)) + 1
     snames = dyn_mod.state_names(robot)
+    unames = dyn_mod.input_names(robot)
     pnames = [v.name for v in dyn_mod.param_vars(robot)]
     plant_pars = dict(zip(pnames, dyn.p0))
     if q_start is not None:
-        plant_pars.update(zip(snames[:n], np.asarray(q_start, float)))
+        plant_pars.update(zip(map(start_parameter_name, snames[:n]), np.asarray(q_start, float)))
     plant_pars.update(cfg.plant_parameters)
     itf = cfg.interface
     opened = []
@@ -296,11 +429,11 @@ def simulate_fmu_loop(robot, cfg, fmus: dict, duration: float | None = None,
         ctrl = Instance(fmus["controller"], "controller", itf)
         opened.append(ctrl)
         y = plant.signals(["q." + s for s in snames] + ["tip.x", "tip.y", "tip.z"])
-        u_in = plant.signals(dyn_mod.input_names(robot))
+        u_in = plant.signals(unames)
         c_in = ctrl.signals(["q." + s for s in snames])
-        c_out = ctrl.signals([f"p_cmd[{i + 1}]" for i in range(nu)])
-        r_in = reg.signals([f"p_cmd[{i + 1}]" for i in range(nu)])
-        r_out = reg.signals([f"p[{i + 1}]" for i in range(nu)])
+        c_out = ctrl.signals([u + "_cmd" for u in unames])
+        r_in = reg.signals([u + "_cmd" for u in unames])
+        r_out = reg.signals(unames)
         rec = {"q": np.full((K, 2 * n), np.nan), "tip": np.full((K, 3), np.nan),
                "u_cmd": np.full((K, nu), np.nan), "p": np.full((K, nu), np.nan)}
         for k in range(K):

@@ -1,4 +1,4 @@
-"""The closed loop as an SSP 1.0 package: plant, regulator and controller FMUs.
+"""The closed loop as an SSP 1.0 package: plant, regulator and controller FMUs (and sensors).
 
 :func:`export_ssp` writes ``FILE.ssp``, a zip with
 
@@ -6,9 +6,16 @@
   co-simulation components (``plant``, ``regulator``, ``controller``), their
   connectors (with units) and connections::
 
-      controller.p_cmd[i] -> regulator.p_cmd[i]
-      regulator.p[i]      -> plant.seg<s>.p<j>
-      plant.q.<state>     -> controller.q.<state>      (estimator "true")
+      controller.seg<s>.p<j>_cmd -> regulator.seg<s>.p<j>_cmd
+      regulator.seg<s>.p<j>      -> plant.seg<s>.p<j>
+      plant.q.<state>            -> controller.q.<state>      (estimator "true")
+
+  every connection joins two variables of the same name (``fmus/VARIABLES.md``);
+  with ``whole_loop=True`` five components, the whole loop ``softpcc run`` runs:
+  also the ``imu`` and the ``camera`` (plant ``tip.R*``, ``tip.w*`` -> IMU,
+  plant ``seg<i>.end.*`` -> camera, ``imu.*`` and ``cam.*`` -> controller), the
+  controller FMU carrying the scenario's estimator
+  (:func:`softpcc.loop.master.loop_connections`, all of them);
 
   plus ``DefaultExperiment`` (start 0, stop = the scenario's duration) and
   the communication step as annotations (``org.softpcc`` and OMSimulator's
@@ -41,9 +48,11 @@ from xml.sax.saxutils import quoteattr
 
 import numpy as np
 
+from softpcc.fmi.build import start_parameter_name
 from softpcc.model import dynamics as dyn_mod
 
-__all__ = ["export_ssp", "simulate_ssp", "ssp_parameters"]
+__all__ = ["export_ssp", "simulate_ssp", "ssp_parameters", "ssp_connections", "COMPONENTS",
+           "WHOLE_LOOP"]
 
 _NS = {
     "ssd": "http://ssp-standard.org/SSP1/SystemStructureDescription",
@@ -77,8 +86,14 @@ def _fmu_variables(fmu: Path) -> dict:
     return {v.name: v for v in md.modelVariables}
 
 
-def ssp_parameters(scenario, cfg=None, reference=None) -> dict:
-    """The parameter values of each component for a scenario: ``{component: {name: value}}``."""
+def ssp_parameters(scenario, cfg=None, reference=None, whole_loop: bool = False,
+                   plant_fmu=None) -> dict:
+    """The parameter values of each component for a scenario: ``{component: {name: value}}``.
+
+    With ``whole_loop`` also the IMU's and the camera's, with the start values of
+    their inputs at the plant's initial pose (as the master starts them), read
+    from ``plant_fmu`` initialised with the plant's values.
+    """
     from softpcc.loop.config import loop_config
 
     sc = scenario
@@ -89,7 +104,7 @@ def ssp_parameters(scenario, cfg=None, reference=None) -> dict:
     snames = dyn_mod.state_names(robot)
     plant = {v.name: float(x) for v, x in zip(dyn_mod.param_vars(robot), dyn.p0)}
     if reference is not None:
-        plant.update({s: float(x) for s, x in zip(snames[:n], reference.q[0])})
+        plant.update({start_parameter_name(s): float(x) for s, x in zip(snames[:n], reference.q[0])})
     plant.update({k: float(v) for k, v in cfg.plant_parameters.items()})
     regulator = {"p_min": robot.p_min, "p_max": robot.p_max,
                  **{k: float(v) for k, v in cfg.regulator.items()}}
@@ -101,18 +116,38 @@ def ssp_parameters(scenario, cfg=None, reference=None) -> dict:
     controller.update({f"kv[{i + 1}]": float(kv[i]) for i in range(n)})
     controller.update({"model." + v.name: float(x)
                        for v, x in zip(dyn_mod.param_vars(robot), dyn.p0)})
-    return {"plant": plant, "regulator": regulator, "controller": controller}
+    out = {"plant": plant, "regulator": regulator, "controller": controller}
+    if whole_loop:
+        pose = _initial_pose(robot, plant, plant_fmu)
+        out["imu"] = {**pose["imu"], **{k: float(v) for k, v in cfg.imu.items()}}
+        out["camera"] = {**pose["camera"], **{k: float(v) for k, v in cfg.camera.items()}}
+    return out
 
 
-def export_ssp(scenario, path, cfg=None, fmu_dir=None) -> Path:
+def _initial_pose(robot, plant: dict, plant_fmu) -> dict:
+    """Start values of the sensors' inputs: the plant's initial pose, as the master starts
+    them (read from the plant FMU initialised with the plant's values)."""
+    from softpcc.fmi.instance import Instance
+    from softpcc.loop.master import loop_connections
+
+    conns = loop_connections(robot)
+    names = {role: [b for _, _, dst, b in conns if dst == role] for role in ("imu", "camera")}
+    inst = Instance(plant_fmu, "plant", "cs", plant)
+    try:
+        return {role: dict(zip(nm, map(float, inst.get_by_name(nm)))) for role, nm in names.items()}
+    finally:
+        inst.free()
+
+
+def export_ssp(scenario, path, cfg=None, fmu_dir=None, whole_loop: bool = False) -> Path:
     """Write the closed loop of a scenario as an SSP 1.0 package.
 
     Parameters
     ----------
     scenario : softpcc.scenario.Scenario or path
-        A closed-loop scenario; its estimator is taken as ``"true"`` (the
-        controller reads the plant's state), the FMUs are FMI 2.0
-        co-simulation (SSP 1.0).
+        A closed-loop scenario; the FMUs are FMI 2.0 co-simulation (SSP 1.0).
+        Without ``whole_loop`` its estimator is taken as ``"true"`` (the
+        controller reads the plant's state).
     path : path-like
         The ``.ssp`` file to write (parent directories are created).
     cfg : softpcc.loop.config.LoopConfig, optional
@@ -120,6 +155,12 @@ def export_ssp(scenario, path, cfg=None, fmu_dir=None) -> Path:
     fmu_dir : path-like, optional
         Where to build the FMUs (default a temporary directory; the build
         cache makes a repeated export fast).
+    whole_loop : bool
+        The whole loop ``softpcc run`` runs: plant, regulator, IMU, camera and
+        the controller FMU with the scenario's estimator
+        (:func:`softpcc.export.controller_fmu.build_scenario_controller_fmu`
+        with ``estimator=True``), connected as
+        :func:`softpcc.loop.master.loop_connections`.
 
     Returns
     -------
@@ -138,9 +179,8 @@ def export_ssp(scenario, path, cfg=None, fmu_dir=None) -> Path:
     cfg = cfg or loop_config(sc)
     robot = sc.robot()
     dyn = dyn_mod.dynamics(robot)
-    n, nu = dyn.n, dyn.nu
+    n = dyn.n
     snames = dyn_mod.state_names(robot)
-    unames = dyn_mod.input_names(robot)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = None
@@ -149,16 +189,18 @@ def export_ssp(scenario, path, cfg=None, fmu_dir=None) -> Path:
         fmu_dir = tmp
     try:
         ref = scenario_reference(sc, cfg)
+        comps = WHOLE_LOOP if whole_loop else COMPONENTS
         fm = fmus_for(robot, Path(fmu_dir), fmi_version=2)
-        files = {"plant": Path(fm["plant"]), "regulator": Path(fm["regulator"]),
-                 "controller": build_scenario_controller_fmu(sc, fmu_dir, 2, cfg=cfg, reference=ref)}
-        params = ssp_parameters(sc, cfg, ref)
+        files = {c: Path(fm[c]) for c in comps if c != "controller"}
+        files["controller"] = build_scenario_controller_fmu(sc, fmu_dir, 2, cfg=cfg,
+                                                            reference=ref, estimator=whole_loop)
+        params = ssp_parameters(sc, cfg, ref, whole_loop, files["plant"])
         variables = {k: _fmu_variables(f) for k, f in files.items()}
         for comp, vals in params.items():
             missing = [k for k in vals if k not in variables[comp]]
             if missing:
                 raise SoftPCCError(f"export-ssp: {comp} FMU has no variables {missing}")
-        ssd = _ssd(sc, cfg, variables, params, snames, unames, n, nu)
+        ssd = _ssd(sc, cfg, variables, params, ssp_connections(robot, whole_loop), snames, n)
         tmpf = path.with_suffix(path.suffix + ".tmp")
         with zipfile.ZipFile(tmpf, "w", zipfile.ZIP_DEFLATED) as z:
             def put(name, data):
@@ -167,7 +209,7 @@ def export_ssp(scenario, path, cfg=None, fmu_dir=None) -> Path:
                 info.external_attr = 0o644 << 16
                 z.writestr(info, data)
             put("SystemStructure.ssd", ssd)
-            for comp in ("plant", "regulator", "controller"):
+            for comp in comps:
                 put(f"resources/{comp}.fmu", files[comp].read_bytes())
             for comp, vals in params.items():
                 units = {k: getattr(variables[comp][k], "unit", None) for k in vals}
@@ -185,28 +227,53 @@ def _connector(name: str, kind: str, unit: str | None) -> str:
             f"<ssc:Real{u}/></ssd:Connector>")
 
 
-def _ssd(sc, cfg, variables, params, snames, unames, n, nu) -> str:
+COMPONENTS = ("plant", "regulator", "controller")
+"""The components of the default SSP (the controller reads the plant's state)."""
+WHOLE_LOOP = ("plant", "regulator", "imu", "camera", "controller")
+"""The components of the whole loop (``export_ssp(..., whole_loop=True)``)."""
+
+
+def ssp_connections(robot, whole_loop: bool = False) -> list[tuple[str, str, str, str]]:
+    """The SSP's connections: those of :func:`softpcc.loop.master.loop_connections` among
+    its components (:data:`COMPONENTS` or :data:`WHOLE_LOOP`)."""
+    from softpcc.loop.master import loop_connections
+
+    comps = WHOLE_LOOP if whole_loop else COMPONENTS
+    return [c for c in loop_connections(robot) if c[0] in comps and c[2] in comps]
+
+
+def _connectors(connections, snames, n) -> dict:
+    """Each component's connectors ``(name, kind)``: its connected variables, plus the
+    outputs worth recording (the plant's tip, the controller's reference)."""
+    conns = {c: [] for c in WHOLE_LOOP if any(c in (a, b) for a, _, b, _ in connections)}
+    for a, ac, b, bc in connections:
+        conns[b].append((bc, "input"))
+        if (ac, "output") not in conns[a]:
+            conns[a].append((ac, "output"))
+    conns["plant"] += [(f"tip.{c}", "output") for c in "xyz"]
+    conns["controller"] += [("q_d." + s, "output") for s in snames[:n]]
+    if "imu" in conns:
+        conns["controller"] += [("q_hat." + s, "output") for s in snames[:n]]
+    return conns
+
+
+def _ssd(sc, cfg, variables, params, connections, snames, n) -> str:
     h = cfg.step
-    conns = {
-        "plant": [(u, "input") for u in unames]
-                 + [("q." + s, "output") for s in snames]
-                 + [(f"tip.{c}", "output") for c in "xyz"],
-        "regulator": [(f"p_cmd[{i + 1}]", "input") for i in range(nu)]
-                     + [(f"p[{i + 1}]", "output") for i in range(nu)],
-        "controller": [("q." + s, "input") for s in snames]
-                      + [(f"p_cmd[{i + 1}]", "output") for i in range(nu)]
-                      + [("q_d." + s, "output") for s in snames[:n]],
-    }
+    conns = _connectors(connections, snames, n)
     descr = {"plant": "PCC soft robot (CasADi model, implicit midpoint)",
              "regulator": "pressure regulators: delay, rate limit, lag, saturation",
-             "controller": "feedforward + PD, pressure allocation, IK reference table"}
+             "imu": "IMU at the tip: sampled, biased, noisy, quantised ZYX angles",
+             "camera": "camera tracking the segment ends: frame rate, latency, noise, FOV",
+             "controller": "feedforward + PD, pressure allocation, IK reference table"
+                           + (", Kalman estimator" if "imu" in conns else "")}
+    est = cfg.estimator if "imu" in conns else "true"
     out = ['<?xml version="1.0" encoding="UTF-8"?>',
            f'<ssd:SystemStructureDescription xmlns:ssd="{_NS["ssd"]}" xmlns:ssc="{_NS["ssc"]}" '
            f'xmlns:ssv="{_NS["ssv"]}" version="1.0" name={quoteattr(sc.name)} '
            f'generationTool="softpcc.export.ssp">',
-           f'  <ssd:System name="loop" description={quoteattr("closed loop of " + sc.name + " (estimator true)")}>',
+           f'  <ssd:System name="loop" description={quoteattr(f"closed loop of {sc.name} (estimator {est})")}>',
            "    <ssd:Elements>"]
-    for comp in ("plant", "regulator", "controller"):
+    for comp in conns:
         out.append(f'      <ssd:Component name="{comp}" type="{_FMU_TYPE}" '
                    f'source="resources/{comp}.fmu" description={quoteattr(descr[comp])}>')
         out.append("        <ssd:Connectors>")
@@ -223,10 +290,7 @@ def _ssd(sc, cfg, variables, params, snames, unames, n, nu) -> str:
         out.append("      </ssd:Component>")
     out.append("    </ssd:Elements>")
     out.append("    <ssd:Connections>")
-    lines = [("controller", f"p_cmd[{i + 1}]", "regulator", f"p_cmd[{i + 1}]") for i in range(nu)]
-    lines += [("regulator", f"p[{i + 1}]", "plant", unames[i]) for i in range(nu)]
-    lines += [("plant", "q." + s, "controller", "q." + s) for s in snames]
-    for a, ac, b, bc in lines:
+    for a, ac, b, bc in connections:
         out.append(f'      <ssd:Connection startElement="{a}" startConnector={quoteattr(ac)} '
                    f'endElement="{b}" endConnector={quoteattr(bc)}/>')
     out.append("    </ssd:Connections>")
@@ -242,7 +306,7 @@ def _ssd(sc, cfg, variables, params, snames, unames, n, nu) -> str:
     out.append("      </ssc:Annotation>")
     out.append('      <ssc:Annotation type="org.softpcc">')
     out.append(f'        <softpcc:Experiment xmlns:softpcc="urn:softpcc" stepSize="{_num(h)}" '
-               f'estimator="true" scenario={quoteattr(str(sc.path))}/>')
+               f'estimator="{est}" scenario={quoteattr(str(sc.path))}/>')
     out.append("      </ssc:Annotation>")
     out.append("    </ssd:Annotations>")
     out.append("  </ssd:System>")

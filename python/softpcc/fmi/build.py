@@ -28,6 +28,7 @@ copies the cached FMU.  The cache lives in ``$SOFTPCC_FMU_CACHE`` (default
 
 from __future__ import annotations
 
+import datetime
 import hashlib
 import math
 import os
@@ -43,12 +44,15 @@ from typing import Iterable, Sequence
 from xml.sax.saxutils import quoteattr
 
 from softpcc.paths import REPO_ROOT
+from softpcc.model import dynamics as dyn
 from softpcc.model.symbolic import SymbolicModel
 
 __all__ = ["build_plant_fmu", "build_component_fmu", "build_all", "COMPONENT_KINDS",
-           "fmu_sources_dir"]
+           "fmu_sources_dir", "generation_date", "start_parameter_name", "IMU_OUTPUTS",
+           "camera_output_names"]
 
-BUILDER_VERSION = "1"
+BUILDER_VERSION = "2"
+GENERATION_DATE = "2026-12-16T00:00:00Z"    # the date of BUILDER_VERSION (see generation_date)
 GENERATION_TOOL = "softpcc.fmi.build"
 COMPONENT_KINDS = ("regulator", "imu", "camera")
 
@@ -65,6 +69,25 @@ _PLATFORM = {2: "linux64", 3: "x86_64-linux"}
 CFLAGS = ("-O2", "-std=c99", "-fPIC", "-shared", "-fvisibility=hidden", "-Wall",
           "-Wno-unused-function", "-Wno-unused-variable")
 _ZIP_DATE = (1980, 1, 1, 0, 0, 0)
+
+
+def generation_date() -> str:
+    """The ``generationDateAndTime`` of every FMU built here (ISO 8601, UTC).
+
+    Builds are reproducible (same inputs, same bytes) and cached by their
+    inputs, so the date is not the wall clock's: it is ``$SOURCE_DATE_EPOCH``
+    when set (the reproducible-builds convention, e.g. a release's commit
+    time), else :data:`GENERATION_DATE`, the date of the builder's version
+    (:data:`BUILDER_VERSION`).
+    """
+    epoch = os.environ.get("SOURCE_DATE_EPOCH")
+    if epoch is None:
+        return GENERATION_DATE
+    try:
+        stamp = datetime.datetime.fromtimestamp(int(epoch), datetime.timezone.utc)
+    except (ValueError, OverflowError, OSError):
+        raise ValueError(f"SOURCE_DATE_EPOCH: {epoch!r} is not a Unix time in seconds") from None
+    return stamp.strftime("%Y-%m-%dT%H:%M:%SZ")
 
 
 def fmu_sources_dir() -> Path:
@@ -141,6 +164,24 @@ def _identifier(name: str) -> str:
 
 
 # ---- components ------------------------------------------------------------
+#
+# Naming: a signal has one name on every FMU that produces or consumes it --
+# the plant's (softpcc.model.dynamics): the regulator delivers seg<i>.p<j> to
+# the plant and takes seg<i>.p<j>_cmd from the controller; the IMU takes the
+# plant's tip.R11..R33, tip.wx..wz, the camera its seg<i>.end.x|y|z.  What a
+# sensor measures carries the sensor's prefix (imu.roll, cam.seg1.end.x), as
+# in results.csv.
+
+IMU_OUTPUTS = ("imu.roll", "imu.pitch", "imu.yaw",
+               "imu.roll_rate", "imu.pitch_rate", "imu.yaw_rate")
+"""The IMU FMU's outputs: measured ZYX angles [rad], then their rates [rad/s]."""
+
+
+def camera_output_names(n_markers: int) -> tuple[list[str], list[str]]:
+    """The camera FMU's outputs: ``cam.seg<i>.end.x|y|z`` [m] and ``cam.seg<i>.visible``."""
+    return (["cam." + nm for nm in dyn.segment_end_names(n_markers)],
+            [f"cam.seg{i}.visible" for i in range(1, n_markers + 1)])
+
 
 def _regulator_spec(n: int, identifier: str) -> _Spec:
     s = _new_spec("regulator", identifier,
@@ -163,18 +204,19 @@ def _regulator_spec(n: int, identifier: str) -> _Spec:
                           2e6, 1e-3, 1e12)
     m["VR_FS"] = _param(s, "sample_rate", "Hz", "Internal sample rate of the delay line",
                         1000.0, 1.0, 1e6, tunable=False)
-    vin = [s.add(_V(f"p_cmd[{i+1}]", "Pa", f"Commanded pressure of channel {i+1}", "input",
-                    "continuous", None, 0.0)) for i in range(n)]
-    vp = [s.add(_V(f"p[{i+1}]", "Pa", f"Delivered pressure of channel {i+1} (state; its "
-                   "start value is the pressure at rest before t0)", "output", "continuous",
-                   "exact", 0.0)) for i in range(n)]
-    vdp = [s.add(_V(f"dp[{i+1}]", "Pa/s", f"Rate of the delivered pressure of channel {i+1} "
-                    "(state of the 2nd-order lag)", "local", "continuous", "exact", 0.0))
-           for i in range(n)]
-    vderp = [s.add(_V(f"der(p[{i+1}])", "Pa/s", f"Derivative of p[{i+1}]", "local",
-                      "continuous", "calculated", derivative=vp[i])) for i in range(n)]
-    vderdp = [s.add(_V(f"der(dp[{i+1}])", "Pa/s2", f"Derivative of dp[{i+1}]", "local",
-                       "continuous", "calculated", derivative=vdp[i])) for i in range(n)]
+    chans = dyn.bellow_names(n)
+    vin = [s.add(_V(f"{c}_cmd", "Pa", f"Commanded gauge pressure of bellow {c} [Pa] (from the "
+                    "controller)", "input", "continuous", None, 0.0)) for c in chans]
+    vp = [s.add(_V(c, "Pa", f"Delivered gauge pressure of bellow {c} [Pa] (to the plant; a "
+                   "state, its start value is the pressure at rest before t0)", "output",
+                   "continuous", "exact", 0.0)) for c in chans]
+    vdp = [s.add(_V(f"{c}_rate", "Pa/s", f"Rate of the delivered pressure {c} [Pa/s] (state of "
+                    "the 2nd-order lag)", "local", "continuous", "exact", 0.0)) for c in chans]
+    vderp = [s.add(_V(f"der({c})", "Pa/s", f"Derivative of {c} [Pa/s]", "local",
+                      "continuous", "calculated", derivative=vp[i])) for i, c in enumerate(chans)]
+    vderdp = [s.add(_V(f"der({c}_rate)", "Pa/s2", f"Derivative of {c}_rate [Pa/s2]", "local",
+                       "continuous", "calculated", derivative=vdp[i]))
+              for i, c in enumerate(chans)]
     m.update(VR_P_CMD=vin[0], VR_P=vp[0], VR_DP=vdp[0], VR_DER_P=vderp[0], VR_DER_DP=vderdp[0])
     s.states = [(vp[i], vderp[i]) for i in range(n)] + [(vdp[i], vderdp[i]) for i in range(n)]
     for i in range(n):
@@ -209,15 +251,16 @@ def _imu_spec(identifier: str) -> _Spec:
     m["VR_OMEGA_FRAME"] = _param(s, "omega_frame", "1", "Frame of the input omega: 1 world "
                                  "(as the plant's tip.w*), 0 tip (gyroscope)", 1, 0, 1)
     eye = [1, 0, 0, 0, 1, 0, 0, 0, 1]
-    vr_ = [s.add(_V(f"R[{k+1}]", "1", f"Tip rotation matrix (world from tip), row-major "
-                    f"entry {k // 3 + 1},{k % 3 + 1}", "input", "continuous", None,
-                    float(eye[k]))) for k in range(9)]
-    vw = [s.add(_V(f"omega[{k+1}]", "rad/s", f"Tip angular velocity (frame: omega_frame), "
-                   f"component {'xyz'[k]}", "input", "continuous", None, 0.0)) for k in range(3)]
-    va = [s.add(_V(a, "rad", f"Measured {a} (ZYX: R = Rz(yaw) Ry(pitch) Rx(roll))", "output",
-                   "discrete", "calculated")) for a in ("roll", "pitch", "yaw")]
-    vrt = [s.add(_V(f"{a}_rate", "rad/s", f"Measured rate of {a}", "output", "discrete",
-                    "calculated")) for a in ("roll", "pitch", "yaw")]
+    vr_ = [s.add(_V(nm, "1", f"Tip rotation matrix (world from tip), row-major entry "
+                    f"({nm[-2]},{nm[-1]}) [1] (the plant's {nm})", "input", "continuous", None,
+                    float(eye[k]))) for k, nm in enumerate(dyn.tip_rotation_names())]
+    vw = [s.add(_V(nm, "rad/s", f"Tip angular velocity, {nm[-1]} [rad/s] (frame: omega_frame; "
+                   f"the plant's {nm} is world)", "input", "continuous", None, 0.0))
+          for nm in dyn.tip_angular_velocity_names()]
+    va = [s.add(_V(nm, "rad", f"Measured {nm[4:]} [rad] (ZYX: R = Rz(yaw) Ry(pitch) Rx(roll))",
+                   "output", "discrete", "calculated")) for nm in IMU_OUTPUTS[:3]]
+    vrt = [s.add(_V(nm, "rad/s", f"Measured rate of {nm[4:-5]} [rad/s]", "output", "discrete",
+                    "calculated")) for nm in IMU_OUTPUTS[3:]]
     m.update(VR_R=vr_[0], VR_OMEGA=vw[0], VR_ANGLES=va[0], VR_RATES=vrt[0])
     for v in va:
         s.output_deps[v] = (vr_, "discrete")
@@ -256,14 +299,17 @@ def _camera_spec(n: int, identifier: str) -> _Spec:
                                 2.0, 0.0, 1e3)
     m["VR_SEED"] = _param(s, "seed", "1", "Seed of the noise generator", 1, 0, 2.0 ** 53,
                           tunable=False)
-    vpos = [s.add(_V(f"marker[{i+1}].{ax}", "m", f"True position of marker {i+1}, {ax}",
-                     "input", "continuous", None, 0.0)) for i in range(n) for ax in "xyz"]
-    vmeas = [s.add(_V(f"meas[{i+1}].{ax}", "m", f"Measured position of marker {i+1}, {ax} "
+    ends = dyn.segment_end_names(n)
+    meas, vis = camera_output_names(n)
+    vpos = [s.add(_V(nm, "m", f"True position of marker {k // 3 + 1} (end of segment "
+                     f"{k // 3 + 1}), world {nm[-1]} [m] (the plant's {nm})", "input",
+                     "continuous", None, 0.0)) for k, nm in enumerate(ends)]
+    vmeas = [s.add(_V(nm, "m", f"Measured position of marker {k // 3 + 1}, world {nm[-1]} [m] "
                       "(held while lost)", "output", "discrete", "calculated"))
-             for i in range(n) for ax in "xyz"]
-    vvis = [s.add(_V(f"visible[{i+1}]", "1", f"1 if marker {i+1} was seen in the last "
-                     "delivered frame, else 0", "output", "discrete", "calculated"))
-            for i in range(n)]
+             for k, nm in enumerate(meas)]
+    vvis = [s.add(_V(nm, "1", f"1 if marker {i + 1} was seen in the last delivered frame, "
+                     "else 0 [1]", "output", "discrete", "calculated"))
+            for i, nm in enumerate(vis)]
     m.update(VR_POS=vpos[0], VR_MEAS=vmeas[0], VR_VISIBLE=vvis[0])
     for i in range(n):
         for j in range(3):
@@ -274,11 +320,20 @@ def _camera_spec(n: int, identifier: str) -> _Spec:
 
 # ---- plant -----------------------------------------------------------------
 
+def start_parameter_name(state: str) -> str:
+    """The plant FMU's parameter holding the initial value of ``state``: ``<state>_start``.
+
+    (The Modelica convention of ``y_start``; e.g. ``seg1.eps_start``.)
+    """
+    return f"{state}_start"
+
+
 def _plant_spec(model: SymbolicModel, identifier: str) -> _Spec:
     import casadi as ca
 
     s = _new_spec("plant", identifier, model.description)
     names = [v.name for v in (*model.states, *model.inputs, *model.parameters, *model.outputs)]
+    names += [start_parameter_name(v.name) for v in model.states]
     for reserved in ("time", "h_max", "step_tol"):
         if reserved in names:
             raise ValueError(f"{model.name}: variable name {reserved!r} is reserved")
@@ -296,17 +351,25 @@ def _plant_spec(model: SymbolicModel, identifier: str) -> _Spec:
                            "integrator", model.default_step, 1e-9, 10.0)
     m["VR_STEP_TOL"] = _param(s, "step_tol", "1", "Largest accepted residual of an implicit "
                               "step (then the step is halved, up to 4 times)", tol, 0.0, 1e10)
+    # initial states as parameters (importers and SSP tools set parameters, not locals):
+    # the FMU copies them into the states when it initialises (fmus/models/plant/model.c)
+    vxs = [_param(s, start_parameter_name(v.name), v.unit, f"Initial value of {v.name} "
+                  f"[{v.unit}] ({v.description})", v.start, v.min, v.max, tunable=False)
+           for v in model.states]
     vu = [s.add(_V(v.name, v.unit, v.description, "input", "continuous", None,
                    float(v.start), v.min, v.max)) for v in model.inputs]
     vy = [s.add(_V(v.name, v.unit, v.description, "output", "continuous", "calculated",
                    None, v.min, v.max)) for v in model.outputs]
-    vx = [s.add(_V(v.name, v.unit, v.description + " (continuous state)", "local",
-                   "continuous", "exact", float(v.start), v.min, v.max)) for v in model.states]
-    vdx = [s.add(_V(f"der({v.name})", _der_unit(v.unit), f"Derivative of {v.name}", "local",
-                    "continuous", "calculated", derivative=vx[i]))
+    vx = [s.add(_V(v.name, v.unit, f"{v.description} [{v.unit}] (continuous state; initial "
+                   f"value {start_parameter_name(v.name)})", "local", "continuous",
+                   "calculated", None, v.min, v.max)) for v in model.states]
+    vdx = [s.add(_V(f"der({v.name})", _der_unit(v.unit), f"Derivative of {v.name} "
+                    f"[{_der_unit(v.unit)}]", "local", "continuous", "calculated",
+                    derivative=vx[i]))
            for i, v in enumerate(model.states)]
     m.update(VR_P0=vp[0] if vp else m["VR_H_MAX"], VR_U0=vu[0] if vu else 0,
-             VR_Y0=vy[0] if vy else 0, VR_X0=vx[0] if vx else 0, VR_DX0=vdx[0] if vdx else 0)
+             VR_Y0=vy[0] if vy else 0, VR_X0=vx[0] if vx else 0, VR_DX0=vdx[0] if vdx else 0,
+             VR_XS0=vxs[0] if vxs else 0)
     if vp and vp[-1] + 1 != m["VR_H_MAX"]:
         raise AssertionError("parameter block is not contiguous")
     s.states = list(zip(vx, vdx))
@@ -467,6 +530,21 @@ def _guid(spec: _Spec, fmi_version: int) -> str:
     return "{" + str(uuid.UUID(bytes=h.digest()[:16])) + "}"
 
 
+def _index(vr: int) -> int:
+    """FMI 2 index (1-based position in ModelVariables) of the variable with reference ``vr``.
+
+    FMI 2 FMUs list no ``time`` variable: the standard (section 2.2.7) makes an
+    independent variable ``time`` [s] implicit when none is given, and FMI
+    Library logs "Start attribute is required for this causality, variability
+    and initial combination" for an explicit one (it forbids nothing else).
+    ``time`` is value reference 0 (:func:`_new_spec`), so the index of every
+    other variable equals its value reference.
+    """
+    if vr < 1:
+        raise ValueError("time (value reference 0) has no index in an FMI 2 description")
+    return vr
+
+
 def _source_files(spec: _Spec, fmi_version: int) -> list[str]:
     return [f"fmi{fmi_version}Functions.c", *_COMMON_SOURCES, "model.c", *spec.extra_c]
 
@@ -479,8 +557,9 @@ def _model_description(spec: _Spec, fmi_version: int) -> str:
     if fmi_version == 2:
         out.append(f'<fmiModelDescription fmiVersion="2.0" modelName={quoteattr(ident)} '
                    f'guid="{guid}" description={quoteattr(spec.description)} '
-                   f'generationTool="{GENERATION_TOOL}" variableNamingConvention="structured" '
-                   f'numberOfEventIndicators="0">')
+                   f'generationTool="{GENERATION_TOOL}" '
+                   f'generationDateAndTime="{generation_date()}" '
+                   f'variableNamingConvention="structured" numberOfEventIndicators="0">')
         files = "".join(f'\n      <File name="{f}"/>' for f in _source_files(spec, 2))
         common = ('canNotUseMemoryManagementFunctions="true" canGetAndSetFMUstate="false" '
                   'canSerializeFMUstate="false" providesDirectionalDerivative="false" '
@@ -495,7 +574,9 @@ def _model_description(spec: _Spec, fmi_version: int) -> str:
     else:
         out.append(f'<fmiModelDescription fmiVersion="3.0" modelName={quoteattr(ident)} '
                    f'instantiationToken="{guid}" description={quoteattr(spec.description)} '
-                   f'generationTool="{GENERATION_TOOL}" variableNamingConvention="structured">')
+                   f'generationTool="{GENERATION_TOOL}" '
+                   f'generationDateAndTime="{generation_date()}" '
+                   f'variableNamingConvention="structured">')
         out.append(f'  <ModelExchange modelIdentifier="{ident}" '
                    f'needsCompletedIntegratorStep="false" canGetAndSetFMUState="false" '
                    f'canSerializeFMUState="false" providesDirectionalDerivatives="false"/>')
@@ -512,6 +593,8 @@ def _model_description(spec: _Spec, fmi_version: int) -> str:
                f'stepSize="{_num(spec.step_size)}"/>')
     out.append("  <ModelVariables>")
     for v in spec.variables:
+        if fmi_version == 2 and v.causality == "independent":
+            continue        # implicit in FMI 2 (see _index)
         attrs = (f'name={quoteattr(v.name)} valueReference="{v.vr}" '
                  f'description={quoteattr(v.description)} causality="{v.causality}" '
                  f'variability="{v.variability}"')
@@ -520,7 +603,7 @@ def _model_description(spec: _Spec, fmi_version: int) -> str:
         tattrs = ""
         if v.derivative is not None:
             # FMI 2: 1-based index of the state; FMI 3: its value reference
-            tattrs += f' derivative="{v.derivative + 1 if fmi_version == 2 else v.derivative}"'
+            tattrs += f' derivative="{_index(v.derivative) if fmi_version == 2 else v.derivative}"'
         if v.unit:
             tattrs += f' unit={quoteattr(v.unit)}'
         if v.min is not None:
@@ -530,7 +613,7 @@ def _model_description(spec: _Spec, fmi_version: int) -> str:
         if v.start is not None and v.initial != "calculated":
             tattrs += f' start="{_num(v.start)}"'
         if fmi_version == 2:
-            out.append(f"    <!-- index {v.vr + 1} -->")
+            out.append(f"    <!-- index {_index(v.vr)} -->")
             out.append(f"    <ScalarVariable {attrs}>\n      <Real{tattrs}/>\n"
                        f"    </ScalarVariable>")
         else:
@@ -542,7 +625,7 @@ def _model_description(spec: _Spec, fmi_version: int) -> str:
 
 
 def _model_structure(spec: _Spec, fmi_version: int) -> str:
-    ref = (lambda vr: vr + 1) if fmi_version == 2 else (lambda vr: vr)
+    ref = (lambda vr: _index(vr)) if fmi_version == 2 else (lambda vr: vr)
 
     def dep_attrs(known: Sequence[int], kind: str) -> str:
         s = f' dependencies="{" ".join(str(ref(k)) for k in known)}"'
@@ -809,12 +892,16 @@ def build_component_fmu(kind: str, n_channels: int, out_dir: Path | str,
     Parameters
     ----------
     kind : {"regulator", "imu", "camera"}
-        ``"regulator"``: ``n_channels`` pressure regulators (inputs
-        ``p_cmd[i]``, outputs ``p[i]`` [Pa]).  ``"imu"``: one BNO055-like IMU
-        (``n_channels`` must be 1; inputs ``R[1..9]``, ``omega[1..3]``,
-        outputs ``roll``, ``pitch``, ``yaw`` [rad] and their ``*_rate``).
-        ``"camera"``: tracking of ``n_channels`` markers (inputs
-        ``marker[i].x|y|z``, outputs ``meas[i].x|y|z`` [m], ``visible[i]``).
+        Variables are named as the plant's signals they carry (see
+        ``fmus/VARIABLES.md``).  ``"regulator"``: ``n_channels`` pressure
+        regulators (inputs ``seg<i>.p<j>_cmd``, outputs ``seg<i>.p<j>`` [Pa],
+        channel k is bellow ``k % 3 + 1`` of segment ``k // 3 + 1``).
+        ``"imu"``: one BNO055-like IMU (``n_channels`` must be 1; inputs
+        ``tip.R11 .. tip.R33``, ``tip.wx|wy|wz``, outputs :data:`IMU_OUTPUTS`
+        ``imu.roll|pitch|yaw`` [rad] and their ``*_rate``).  ``"camera"``:
+        tracking of ``n_channels`` markers, the segment ends (inputs
+        ``seg<i>.end.x|y|z``, outputs ``cam.seg<i>.end.x|y|z`` [m],
+        ``cam.seg<i>.visible``).
     n_channels : int
         Number of channels (regulator) or markers (camera), >= 1.
     out_dir : path-like
@@ -868,12 +955,10 @@ def build_all(robots: Sequence, out_dir: Path | str,
     list of Path
         The FMUs, in build order, without duplicates.
     """
-    from softpcc.model import dynamics  # imported lazily: written independently of this module
-
     paths: list[Path] = []
     for v in fmi_versions:
         for robot in robots:
-            paths.append(build_plant_fmu(dynamics.plant_model(robot), out_dir, v))
+            paths.append(build_plant_fmu(dyn.plant_model(robot), out_dir, v))
             paths.append(build_component_fmu("regulator", 3 * robot.n_segments, out_dir, v))
             paths.append(build_component_fmu("camera", robot.n_segments, out_dir, v))
         paths.append(build_component_fmu("imu", 1, out_dir, v))

@@ -25,6 +25,7 @@ itself is only ever the FMU.
 from __future__ import annotations
 
 import math
+import re
 import sys
 import time
 from dataclasses import dataclass
@@ -35,6 +36,7 @@ import casadi as ca
 import numpy as np
 
 from softpcc.paths import REPO_ROOT
+from softpcc.fmi import build as fmi_build
 from softpcc.model import dynamics as dyn_mod
 from softpcc.loop.control import control_function, feedforward_pressures
 from softpcc.errors import SoftPCCError
@@ -113,6 +115,10 @@ class CosimResult:
         """All signals whose name starts with ``prefix`` as columns (K, m)."""
         cols = [k for k in self.signals if k.startswith(prefix)]
         return np.stack([self.signals[k] for k in cols], axis=1)
+
+    def stack(self, names) -> np.ndarray:
+        """The named signals as columns (K, len(names))."""
+        return np.stack([self.signals[k] for k in names], axis=1)
 
 
 class _Progress:
@@ -222,6 +228,39 @@ class _Wiring:
     fmu_info: dict
 
 
+def loop_connections(robot: Robot) -> list[tuple[str, str, str, str]]:
+    """The loop's connections: ``(source, variable, destination, variable)``, every one by name.
+
+    Roles: the FMUs ``plant``, ``regulator``, ``imu``, ``camera`` and the
+    ``controller`` (estimator + law; compiled in the master, or the controller
+    FMU of :mod:`softpcc.export.controller_fmu` in an SSP).  Both ends of a
+    connection carry the same name (``fmus/VARIABLES.md``): the plant's, or the
+    sensor's measurement / the command.  :func:`_open_fmus` wires the FMUs from
+    this list, :mod:`softpcc.export.ssp` writes it as the SSP's connections.
+    """
+    N = robot.n_segments
+    snames = dyn_mod.state_names(robot)
+    unames = dyn_mod.input_names(robot)
+    cam_meas, cam_vis = fmi_build.camera_output_names(N)
+    out = [("controller", u + "_cmd", "regulator", u + "_cmd") for u in unames]
+    out += [("regulator", u, "plant", u) for u in unames]
+    out += [("plant", nm, "imu", nm) for nm in dyn_mod.tip_rotation_names()
+            + dyn_mod.tip_angular_velocity_names()]
+    out += [("plant", nm, "camera", nm) for nm in dyn_mod.segment_end_names(N)]
+    out += [("plant", "q." + s, "controller", "q." + s) for s in snames]
+    out += [("imu", nm, "controller", nm) for nm in fmi_build.IMU_OUTPUTS[:3]]
+    out += [("camera", nm, "controller", nm) for nm in cam_meas + cam_vis]
+    return out
+
+
+def _inputs_of(conns, role: str) -> list[str]:
+    return [b for _, _, dst, b in conns if dst == role]
+
+
+def _outputs_of(conns, role: str, to: str) -> list[str]:
+    return [a for src, a, dst, _ in conns if src == role and dst == to]
+
+
 def _open_fmus(robot: Robot, dyn, reference: Reference, cfg: LoopConfig, fmus: dict,
                logger, opened: list) -> _Wiring:
     """Instantiate the four FMUs (each appended to ``opened`` at once) and resolve their signals."""
@@ -231,7 +270,8 @@ def _open_fmus(robot: Robot, dyn, reference: Reference, cfg: LoopConfig, fmus: d
     snames = dyn_mod.state_names(robot)
     unames = dyn_mod.input_names(robot)
     plant_pars = dict(zip([v.name for v in dyn_mod.param_vars(robot)], dyn.p0))
-    plant_pars.update(zip(snames[:n], reference.q[0]))  # start where the reference starts
+    # start where the reference starts
+    plant_pars.update(zip(map(fmi_build.start_parameter_name, snames[:n]), reference.q[0]))
     plant_pars.update(cfg.plant_parameters)
     itf = cfg.interface
 
@@ -242,19 +282,20 @@ def _open_fmus(robot: Robot, dyn, reference: Reference, cfg: LoopConfig, fmus: d
 
     plant = open_one("plant", plant_pars)
     reg = open_one("regulator", {"p_min": robot.p_min, "p_max": robot.p_max, **cfg.regulator})
-    # the sensors start from the plant's initial pose (their inputs' start values)
-    R_names = [f"tip.R{a}{b}" for a in (1, 2, 3) for b in (1, 2, 3)]
-    end_names = [f"seg{i}.end.{c}" for i in range(1, N + 1) for c in "xyz"]
-    R0 = plant.get_by_name(R_names)
-    E0 = plant.get_by_name(end_names)
-    imu = open_one("imu", {**{f"R[{i + 1}]": v for i, v in enumerate(R0)}, **cfg.imu})
-    cam = open_one("camera", {**{f"marker[{i + 1}].{c}": E0[3 * i + j]
-                                 for i in range(N) for j, c in enumerate("xyz")}, **cfg.camera})
+    # wired by loop_connections (both ends of the same name); the sensors start from the
+    # plant's initial pose (their inputs' start values)
+    conns = loop_connections(robot)
+    imu_in, cam_in = _inputs_of(conns, "imu"), _inputs_of(conns, "camera")
+    imu = open_one("imu", {**dict(zip(imu_in, plant.get_by_name(imu_in))), **cfg.imu})
+    cam = open_one("camera", {**dict(zip(cam_in, plant.get_by_name(cam_in))), **cfg.camera})
     fmu_info = {k: {"file": str(inst.path), "fmi_version": inst.md.fmiVersion, "interface": itf}
                 for k, inst in zip(("plant", "regulator", "imu", "camera"), (plant, reg, imu, cam))}
 
-    y_names = (["q." + s for s in snames] + ["tip.x", "tip.y", "tip.z"] + R_names
-               + ["tip.wx", "tip.wy", "tip.wz"] + end_names)
+    # the plant's outputs the loop reads, in the order the frame keeps them
+    y_names = (_outputs_of(conns, "plant", "controller") + ["tip.x", "tip.y", "tip.z"]
+               + imu_in + cam_in)
+    if y_names[:2 * n] != ["q." + s for s in snames]:
+        raise AssertionError("loop_connections: the controller reads q and q' first")
     nch = 3 * N
     sizes = {"y": len(y_names), "p": nch, "u": nch, "imu": 3, "cam": 4 * N, "q_hat": n}
     at, o = {}, 0
@@ -265,15 +306,14 @@ def _open_fmus(robot: Robot, dyn, reference: Reference, cfg: LoopConfig, fmus: d
     return _Wiring(
         plant, reg, imu, cam, frame, at,
         y_sig=plant.signals(y_names, out=frame[at["y"]]),
-        u_sig=plant.signals(unames),
-        reg_in=reg.signals([f"p_cmd[{i + 1}]" for i in range(nch)]),
-        reg_out=reg.signals([f"p[{i + 1}]" for i in range(nch)], out=frame[at["p"]]),
-        imu_in=imu.signals([f"R[{i + 1}]" for i in range(9)] + [f"omega[{i + 1}]" for i in range(3)]),
-        imu_out=imu.signals(["roll", "pitch", "yaw"], out=frame[at["imu"]]),
-        cam_in=cam.signals([f"marker[{i}].{c}" for i in range(1, N + 1) for c in "xyz"]),
-        cam_out=cam.signals([f"meas[{i}].{c}" for i in range(1, N + 1) for c in "xyz"]
-                            + [f"visible[{i}]" for i in range(1, N + 1)], out=frame[at["cam"]]),
-        snames=snames, unames=unames, end_names=end_names, fmu_info=fmu_info)
+        u_sig=plant.signals(_inputs_of(conns, "plant")),
+        reg_in=reg.signals(_inputs_of(conns, "regulator")),
+        reg_out=reg.signals(_outputs_of(conns, "regulator", "plant"), out=frame[at["p"]]),
+        imu_in=imu.signals(imu_in),
+        imu_out=imu.signals(_outputs_of(conns, "imu", "controller"), out=frame[at["imu"]]),
+        cam_in=cam.signals(cam_in),
+        cam_out=cam.signals(_outputs_of(conns, "camera", "controller"), out=frame[at["cam"]]),
+        snames=snames, unames=unames, end_names=cam_in, fmu_info=fmu_info)
 
 
 def _loop_step(robot: Robot, dyn, reference: Reference, cfg: LoopConfig, w: _Wiring):
@@ -285,11 +325,9 @@ def _loop_step(robot: Robot, dyn, reference: Reference, cfg: LoopConfig, w: _Wir
     """
     n = robot.n_ik * robot.n_segments
     h = cfg.step
-    # "direct": the sensors' reconstruction as it comes (unbounded process noise)
-    accel = cfg.process_noise if cfg.estimator == "kalman" else 1e9
     step_fn = NativeFunction(loop_step_function(robot, dyn))
     S = {step_fn.function.name_in(i): b for i, b in enumerate(step_fn.inputs)}
-    init = filter_inputs(robot, h, cfg.camera_std, cfg.imu_std, accel, q0=reference.q[0])
+    init = filter_setup(robot, cfg, reference.q[0])
     for name, value in init.items():
         S[name][:] = value
     S["dt"][:] = 0.0  # no prediction before the first sample
@@ -305,6 +343,20 @@ def _loop_step(robot: Robot, dyn, reference: Reference, cfg: LoopConfig, w: _Wir
         ref_qd = reference.qd if cfg.controller.use_reference_rates else np.zeros_like(reference.q)
         S = {**S, "ref_rows": np.hstack([reference.q, ref_qd, u_ff])}
     return step_fn, S
+
+
+def filter_setup(robot: Robot, cfg: LoopConfig, q0) -> dict:
+    """The estimator's initial state and noise inputs for a loop starting at ``q0``
+    (:func:`softpcc.loop.estimation.filter_inputs` with the loop's step and noise levels)."""
+    # "direct": the sensors' reconstruction as it comes (unbounded process noise)
+    accel = cfg.process_noise if cfg.estimator == "kalman" else 1e9
+    return filter_inputs(robot, cfg.step, cfg.camera_std, cfg.imu_std, accel, q0=q0)
+
+
+def sensor_rates(cfg: LoopConfig) -> tuple[float, float, float]:
+    """The IMU's sample rate [Hz], the camera's frame rate [Hz] and latency [s] of a loop."""
+    return (float(cfg.imu.get("sample_rate", 100.0)), float(cfg.camera.get("frame_rate", 30.0)),
+            float(cfg.camera.get("latency", 1.0 / 30.0)))
 
 
 @dataclass
@@ -350,9 +402,7 @@ def _sensor_schedule(cfg: LoopConfig, K: int) -> _Schedule:
         d[idx[ok]] = True
         return d if cfg.multirate else np.ones(K, bool)
 
-    imu_rate = float(cfg.imu.get("sample_rate", 100.0))
-    fps = float(cfg.camera.get("frame_rate", 30.0))
-    lat = float(cfg.camera.get("latency", 1.0 / 30.0))
+    imu_rate, fps, lat = sensor_rates(cfg)
     imu_events = instants(imu_rate)
     cam_capture, cam_deliver = instants(fps), instants(fps, lat)
     return _Schedule(arrivals(imu_events).tolist(), arrivals(cam_deliver).tolist(),
@@ -519,14 +569,18 @@ def _result(robot: Robot, reference: Reference, cfg: LoopConfig, w: _Wiring, run
         "x": y[:, o_tip], "y": y[:, o_tip + 1], "z": y[:, o_tip + 2],
     }
     signals["err"] = np.linalg.norm(y[:, o_tip:o_tip + 3] - reference.p[:kd], axis=1)
-    blocks = [("q_d.", snames[:n], reference.q[:kd]), ("q.", snames[:n], y[:, o_q:o_q + n]),
-              ("q_hat.", snames[:n], rec[:kd, at["q_hat"]]), ("qd.", snames[n:], y[:, o_q + n:o_q + 2 * n]),
-              ("u_cmd.", unames, rec[:kd, at["u"]]), ("p.", unames, rec[:kd, at["p"]]),
-              ("imu.", ["roll", "pitch", "yaw"], rec[:kd, at["imu"]]),
-              ("cam.", w.end_names + [f"visible{i}" for i in range(1, N + 1)], rec[:kd, at["cam"]])]
-    for prefix, names, arr in blocks:
+    # columns carry the names of the FMU variables they record (fmus/VARIABLES.md)
+    cam_meas, cam_vis = fmi_build.camera_output_names(N)
+    blocks = [(["q_d." + s for s in snames[:n]], reference.q[:kd]),
+              (["q." + s for s in snames[:n]], y[:, o_q:o_q + n]),
+              (["q_hat." + s for s in snames[:n]], rec[:kd, at["q_hat"]]),
+              (["q." + s for s in snames[n:]], y[:, o_q + n:o_q + 2 * n]),
+              ([u + "_cmd" for u in unames], rec[:kd, at["u"]]), (unames, rec[:kd, at["p"]]),
+              (list(fmi_build.IMU_OUTPUTS[:3]), rec[:kd, at["imu"]]),
+              (cam_meas + cam_vis, rec[:kd, at["cam"]])]
+    for names, arr in blocks:
         for j, nm in enumerate(names):
-            signals[prefix + nm] = arr[:, j]
+            signals[nm] = arr[:, j]
     tt = np.arange(kd) * cfg.step
     units = _units(list(signals))
     summary = _summary(tt, signals["err"], cfg, wall, w.fmu_info, run.failed, signals, robot)
@@ -547,14 +601,14 @@ def divergent(summary: dict, robot: Robot) -> bool:
 def _units(cols) -> dict:
     out = {}
     for c in cols:
-        if c in ("x_d", "y_d", "z_d", "x", "y", "z", "err") or c.startswith("cam.seg"):
+        if c.startswith("cam.") and c.endswith(".visible"):
+            out[c] = "1"
+        elif c in ("x_d", "y_d", "z_d", "x", "y", "z", "err") or c.startswith("cam.seg"):
             out[c] = "m"
-        elif c.startswith(("u_cmd.", "p.")):
+        elif re.fullmatch(r"seg\d+\.p\d(_cmd)?", c):
             out[c] = "Pa"
         elif c.startswith("imu."):
             out[c] = "rad"
-        elif c.startswith("cam.visible"):
-            out[c] = "1"
         elif c.endswith(".eps"):
             out[c] = "1"
         elif c.endswith("_dot"):
@@ -567,7 +621,8 @@ def _units(cols) -> dict:
 def _summary(t, err, cfg: LoopConfig, wall, fmus, failed, signals, robot) -> dict:
     sim = float(t[-1]) if len(t) else 0.0
     after = err[t >= min(cfg.transient, 0.5 * sim) - 1e-9] if len(t) else err
-    u = np.stack([v for k, v in signals.items() if k.startswith("u_cmd.")], axis=1) if len(t) else np.zeros((0, 1))
+    u = np.stack([signals[c + "_cmd"] for c in dyn_mod.input_names(robot)], axis=1) \
+        if len(t) else np.zeros((0, 1))
     sat = float(np.mean((u <= robot.p_min + 1.0) | (u >= robot.p_max - 1.0))) if u.size else 0.0
     return {
         "rms_error_m": float(np.sqrt(np.mean(after**2))) if after.size else math.nan,
@@ -747,8 +802,9 @@ def write_figures(res: CosimResult, out: Path, robot: Robot) -> None:
     act = np.stack([res["x"], res["y"], res["z"]], axis=1)
     plots.plot_tracking(res.t, des, act, out / "tracking.png", title=res.summary.get("scenario"))
     plots.plot_error(res.t, res["err"], out / "error.png", reference=des)
-    plots.plot_pressures(res.t, res.block("u_cmd."), res.block("p."), out / "pressures.png",
-                         limits=(robot.p_min, robot.p_max))
-    plots.plot_states(res.t, res.block("q_d."), res.block("q."), out / "states.png",
-                      estimated=res.block("q_hat."),
-                      labels=[k[2:] for k in res.signals if k.startswith("q.")])
+    unames = dyn_mod.input_names(robot)
+    plots.plot_pressures(res.t, res.stack([u + "_cmd" for u in unames]), res.stack(unames),
+                         out / "pressures.png", limits=(robot.p_min, robot.p_max))
+    qn = dyn_mod.state_names(robot)[:robot.n_ik * robot.n_segments]
+    plots.plot_states(res.t, res.block("q_d."), res.stack(["q." + s for s in qn]),
+                      out / "states.png", estimated=res.block("q_hat."), labels=qn)

@@ -572,7 +572,32 @@ def state_names(robot: Robot) -> list[str]:
 
 def input_names(robot: Robot) -> list[str]:
     """``seg<i>.p1 .. seg<i>.p3`` (bellow gauge pressures, Pa)."""
-    return [f"seg{i}.p{j}" for i in range(1, robot.n_segments + 1) for j in (1, 2, 3)]
+    return bellow_names(3 * robot.n_segments)
+
+
+def bellow_names(n_bellows: int) -> list[str]:
+    """Names of the first ``n_bellows`` bellow pressures: ``seg1.p1, seg1.p2, seg1.p3, seg2.p1, ...``.
+
+    The one naming of a pressure channel: the plant's inputs, the regulator's
+    outputs (``+ "_cmd"``: its inputs and the controller's outputs) and
+    ``results.csv`` all use it.
+    """
+    return [f"seg{k // 3 + 1}.p{k % 3 + 1}" for k in range(int(n_bellows))]
+
+
+def tip_rotation_names() -> list[str]:
+    """The plant's outputs ``tip.R11 .. tip.R33`` (rotation world from tip, row-major)."""
+    return [f"tip.R{a}{b}" for a in (1, 2, 3) for b in (1, 2, 3)]
+
+
+def tip_angular_velocity_names() -> list[str]:
+    """The plant's outputs ``tip.wx, tip.wy, tip.wz`` (world frame, rad/s)."""
+    return [f"tip.w{c}" for c in "xyz"]
+
+
+def segment_end_names(n_segments: int) -> list[str]:
+    """The plant's outputs ``seg<i>.end.x/y/z`` (segment ends, the camera's markers, m)."""
+    return [f"seg{i}.end.{c}" for i in range(1, int(n_segments) + 1) for c in "xyz"]
 
 
 def inverse_dynamics(robot: Robot, quadrature: int = 5, S: Symbols | None = None) -> ca.Function:
@@ -737,9 +762,10 @@ def plant_model(robot: Robot, n_newton: int = 3, quadrature: int = 5,
         for i in range(1, robot.n_segments + 1):
             for c in comps:
                 unit = _COMP_UNIT[c][int(dot)]
-                desc = _COMP_DESC[c] + (" rate" if dot else "") + f", segment {i}"
+                desc = ("rate of " if dot else "") + _COMP_DESC[c] + f" of segment {i}"
                 states.append(Var(f"seg{i}.{c}" + ("_dot" if dot else ""), unit, desc, 0.0))
-    inputs = tuple(Var(nm, "Pa", f"gauge pressure of bellow {nm[-1]} of segment {nm[3:nm.index('.')]}",
+    inputs = tuple(Var(nm, "Pa", f"Gauge pressure of bellow {nm[-1]} of segment "
+                       f"{nm[3:nm.index('.')]} [Pa] (from the regulator)",
                        0.0, robot.p_min, robot.p_max) for nm in input_names(robot))
     params = param_vars(robot)
     p_tip, R_tip = S.ends[-1]
@@ -748,16 +774,19 @@ def plant_model(robot: Robot, n_newton: int = 3, quadrature: int = 5,
     ends = ca.vertcat(*[e[0] for e in S.ends])
     y = ca.vertcat(q, qd, p_tip, ca.vec(R_tip.T), _quat_from_R(R_tip), _rpy_from_R(R_tip),
                    w_world, ends)
-    outs = [Var("q." + s, st.unit, "output of state " + s, 0.0) for s, st in zip(snames, states)]
-    outs += [Var(f"tip.{c}", "m", f"tip position {c} (world)", 0.0) for c in "xyz"]
-    outs += [Var(f"tip.R{a}{b}", "1", f"tip rotation matrix entry ({a},{b})", 0.0)
-             for a in (1, 2, 3) for b in (1, 2, 3)]
-    outs += [Var(f"tip.q{c}", "1", f"tip orientation quaternion {c} (w >= 0)", 0.0) for c in "wxyz"]
-    outs += [Var(f"tip.{c}", "rad", f"tip {c} (ZYX Euler angles)", 0.0)
+    outs = [Var("q." + s, st.unit, f"{st.description[0].upper()}{st.description[1:]} "
+                f"[{st.unit}] (the state {s})", 0.0) for s, st in zip(snames, states)]
+    outs += [Var(f"tip.{c}", "m", f"Tip position, world {c} [m] (exact arc)", 0.0) for c in "xyz"]
+    outs += [Var(nm, "1", f"Tip rotation matrix (world from tip), entry ({nm[-2]},{nm[-1]}) [1]", 0.0)
+             for nm in tip_rotation_names()]
+    outs += [Var(f"tip.q{c}", "1", f"Tip orientation quaternion, {c} [1] (w >= 0)", 0.0)
+             for c in "wxyz"]
+    outs += [Var(f"tip.{c}", "rad", f"Tip {c} [rad] (ZYX: R = Rz(yaw) Ry(pitch) Rx(roll))", 0.0)
              for c in ("roll", "pitch", "yaw")]
-    outs += [Var(f"tip.w{c}", "rad/s", f"tip angular velocity {c} (world)", 0.0) for c in "xyz"]
-    outs += [Var(f"seg{i}.end.{c}", "m", f"end of segment {i}, {c} (world)", 0.0)
-             for i in range(1, robot.n_segments + 1) for c in "xyz"]
+    outs += [Var(nm, "rad/s", f"Tip angular velocity, world {nm[-1]} [rad/s]", 0.0)
+             for nm in tip_angular_velocity_names()]
+    outs += [Var(nm, "m", f"End of segment {nm[3:nm.index('.')]}, world {nm[-1]} [m] (camera "
+                 "marker)", 0.0) for nm in segment_end_names(robot.n_segments)]
     # start values of outputs at the straight rest pose
     y0 = np.asarray(ca.Function("y0", [x, u, p], [y])(np.zeros(2 * n), np.zeros(3 * robot.n_segments),
                                                         dyn.p0)).ravel()

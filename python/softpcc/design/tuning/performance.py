@@ -90,7 +90,7 @@ def error_model(sc, cfg, ops, lm: LoopModel, cases=None, decimate: int = 2,
     if calibration is None:
         c0 = dataclasses.replace(cfg.controller, kp=np.zeros(n), kv=np.zeros(n))
         calibration = run_scenario(sc, cfg=dataclasses.replace(cfg, controller=c0, plant_parameters={}))
-    names = [k[2:] for k in calibration.signals if k.startswith("q.")]
+    names = [k[2:] for k in calibration.signals if k.startswith("q.") and not k.endswith("_dot")]
     q_true = np.stack([calibration.signals["q." + s] for s in names], axis=1)
     Kc = q_true.shape[0]
     h = cfg.step
@@ -98,8 +98,7 @@ def error_model(sc, cfg, ops, lm: LoopModel, cases=None, decimate: int = 2,
     if qh is None:  # the loop fed the true state: no estimation error
         qh, qdh = q_true, np.gradient(q_true, h, axis=0)
     nq = qh - q_true
-    nr = qdh - np.stack([calibration.signals["qd." + s] for s in
-                         [k[3:] for k in calibration.signals if k.startswith("qd.")]], axis=1)
+    nr = qdh - np.stack([calibration.signals[f"q.{s}_dot"] for s in names], axis=1)
     ref = build_reference(robot, sc.targets_at, h, Kc, IKOptions(**sc.ik_kwargs()), rates=True,
                           q0=sc.simulation.q0 or None, lead_in=sc.simulation.lead_in,
                           hold=sc.regulator.delay)
@@ -150,8 +149,9 @@ def replay_estimator(robot, cfg, res):
     q0 = np.array([res.signals[k][0] for k in res.signals if k.startswith("q_d.")])
     init = filter_inputs(robot, h, cfg.camera_std, cfg.imu_std, accel, q0=q0)
     F = filter_function(robot)
-    cam = np.stack([v for k, v in res.signals.items() if k.startswith("cam.seg")], axis=1)
-    vis = np.stack([v for k, v in res.signals.items() if k.startswith("cam.visible")], axis=1)
+    cam = np.stack([v for k, v in res.signals.items() if k.startswith("cam.seg") and ".end." in k], axis=1)
+    vis = np.stack([v for k, v in res.signals.items() if k.startswith("cam.") and
+                    k.endswith(".visible")], axis=1)
     rpy = np.stack([res.signals["imu." + a] for a in ("roll", "pitch", "yaw")], axis=1)
     x = np.asarray(init["x"], float)
     markers, visible, ang = cam[0], np.ones(N), rpy[0]
