@@ -104,13 +104,13 @@ def test_regulator_step_matches_fmu(sess, fmus):
     assert m.structure().is_balanced
     res = mo.simulate("", 0.4, 1e-4, m=m)
     ts, steps = 0.0505, (30e3, 80e3, -75e3)
-    dt = np.dtype([("time", float)] + [(f"p_cmd[{i}]", float) for i in (1, 2, 3)])
+    dt = np.dtype([("time", float)] + [(f"seg1.p{i}_cmd", float) for i in (1, 2, 3)])
     inp = np.array([(0, 0, 0, 0), (ts, 0, 0, 0), (ts, *steps), (1, *steps)], dtype=dt)
     ref = fmpy.simulate_fmu(str(fmus["regulator"]), stop_time=0.4, output_interval=1e-4, input=inp,
-                            output=["p[1]", "p[2]", "p[3]"])
+                            output=["seg1.p1", "seg1.p2", "seg1.p3"])
     t = np.linspace(0.0, 0.4, 4001)
     for i in (1, 2, 3):
-        yf = np.interp(t, ref["time"], ref[f"p[{i}]"])
+        yf = np.interp(t, ref["time"], ref[f"seg1.p{i}"])
         ym = np.interp(t, res.time, res[f"reg.p[{i}]"])
         assert np.max(np.abs(yf - ym)) < 0.5, i  # Pa, of 60 kPa (measured 0.02 Pa)
     # delay, saturation: nothing before 0.0505 + 0.125, limits held at the end

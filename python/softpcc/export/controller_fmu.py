@@ -232,8 +232,8 @@ def _controller_spec(robot, config, table: ReferenceTable, p, identifier: str,
                   f"{config.rate_hz:g} Hz")
     m = s.macros
     m.update(N_Q=n, N_U=nu)
-    _constant(s, "p_min", "Lowest pressure of the allocation [Pa]", robot.p_min)
-    _constant(s, "p_max", "Highest pressure of the allocation [Pa]", robot.p_max)
+    _constant(s, "p_min", "Lowest pressure of the allocation [Pa]", robot.p_min, "Pa")
+    _constant(s, "p_max", "Highest pressure of the allocation [Pa]", robot.p_max, "Pa")
     m["VR_RATE"] = _param(s, "sample_rate", "Hz", "Control rate (time events at k/sample_rate)",
                           config.rate_hz, 1e-3, 1e6, tunable=False)
     kp = np.broadcast_to(np.asarray(config.kp, float), (n,))

@@ -152,8 +152,8 @@ def _param(spec: _Spec, name, unit, desc, start, lo=None, hi=None, tunable=True)
                        "exact", float(start), lo, hi))
 
 
-def _constant(spec: _Spec, name, desc, value) -> int:
-    return spec.add(_V(name, "1", desc, "local", "constant", "exact", float(value)))
+def _constant(spec: _Spec, name, desc, value, unit: str = "1") -> int:
+    return spec.add(_V(name, unit, desc, "local", "constant", "exact", float(value)))
 
 
 def _identifier(name: str) -> str:
