@@ -120,7 +120,8 @@ def test_calls_in_wrong_state(version):
         _expect_error(log, _step, fmu, 0.0, 0.1)
         fmu.exitInitializationMode()
     _expect_error(log, _set, fmu, version, [vrs["n_states"]], [3.0])   # a constant
-    _expect_error(log, _set, fmu, version, [vrs["time"]], [1.0])       # the independent
+    _expect_error(log, _set, fmu, version, [vrs.get("time", 0)], [1.0])  # the independent
+    # (value reference 0; FMI 2 descriptions leave it implicit)
     _expect_error(log, _set, fmu, version, [vrs["angle"]], [1.0])      # an output
     _expect_error(log, _set, fmu, version, [vrs["theta"]], [1.0])      # a state after init
     _expect_error(log, _step, fmu, 0.5, 0.1)                 # wrong communication point
@@ -215,7 +216,7 @@ def test_reset_and_reinitialisation_reproduce(version):
     # a changed start value after reset takes effect
     fmu.terminate()
     fmu.reset()
-    _set(fmu, version, [vrs["theta"]], [0.2])
+    _set(fmu, version, [vrs["theta_start"]], [0.2])          # the initial-state parameter
     _init(fmu, version)
     c = _run_plant(fmu, version, vrs)
     assert abs(c[0] - 0.2) < 0.01
