@@ -93,6 +93,18 @@ def test_cli_export_ssp(tmp_path, capsys):
     assert "export-ssp" in capsys.readouterr().out
     text = zipfile.ZipFile(out).read("SystemStructure.ssd").decode()
     assert 'stopTime="0.5"' in text
+    assert 'name="imu"' not in text
+
+
+def test_cli_export_ssp_whole_loop(tmp_path, capsys):
+    """``--whole-loop`` adds the sensors and the estimator (its run: tests/test_fmu_naming.py)."""
+    out = tmp_path / "cli" / "e1_whole.ssp"
+    rc = main(["export-ssp", str(E1), "--out", str(out), "--whole-loop", "--set", "duration=0.5"])
+    assert rc == 0
+    z = zipfile.ZipFile(out)
+    assert {f"resources/{c}.fmu" for c in ssp.WHOLE_LOOP} <= set(z.namelist())
+    text = z.read("SystemStructure.ssd").decode()
+    assert 'estimator="kalman"' in text and 'endElement="imu" endConnector="tip.R11"' in text
 
 
 def test_cli_export_ssp_needs_closed_loop(tmp_path, capsys):
