@@ -378,3 +378,283 @@ def test_valgrind_no_leaks(kind, n, tmp_path):
                           capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "definitely lost: 0 bytes" in proc.stderr or "no leaks are possible" in proc.stderr
+
+
+# --------------------------------------------------------------------------
+# hostile calls: every one returns fmi2Error/fmi3Error with a logged reason
+# and none hangs.  Each case runs in a forked child with a time bound, so a
+# hang or a crash fails the one case (and cannot take the test run with it).
+# --------------------------------------------------------------------------
+
+import multiprocessing  # noqa: E402
+import traceback  # noqa: E402
+from ctypes import byref, c_double, c_size_t, c_void_p  # noqa: E402
+
+# [s] far above the bounded work of any refused call (lower it to check old FMUs quickly)
+_CHILD_TIMEOUT = float(__import__("os").environ.get("SOFTPCC_TEST_CHILD_TIMEOUT", "120"))
+_ALL_KINDS = [("plant", 1), ("regulator", 2), ("imu", 1), ("camera", 1)]
+_SAMPLED = [("regulator", 2), ("imu", 1), ("camera", 1)]
+
+
+def _forked(fn, *args):
+    """Run ``fn(*args)`` in a forked child; return its (picklable) result.
+
+    Fails the test if the child does not finish within ``_CHILD_TIMEOUT``
+    (a hang) or dies without a result (a crash).
+    """
+    for key in ((k, v, n) for k, n in _ALL_KINDS for v in VERSIONS):
+        if key not in _UNZIPPED:          # extract in the parent, once
+            _open(*key)[0].freeInstance()
+    ctx = multiprocessing.get_context("fork")
+    rx, tx = ctx.Pipe(duplex=False)
+
+    def child():
+        try:
+            tx.send(("ok", fn(*args)))
+        except BaseException:  # noqa: BLE001 - report everything to the parent
+            tx.send(("raised", traceback.format_exc()))
+        finally:
+            tx.close()
+
+    p = ctx.Process(target=child)
+    p.start()
+    tx.close()
+    ready = rx.poll(_CHILD_TIMEOUT)
+    if not ready:
+        p.kill()
+        p.join()
+        pytest.fail(f"{fn.__name__}{args}: no answer within {_CHILD_TIMEOUT} s (hang)")
+    try:
+        tag, res = rx.recv()
+    except EOFError:
+        p.join()
+        pytest.fail(f"{fn.__name__}{args}: the child died (exit code {p.exitcode})")
+    p.join()
+    if tag == "raised":
+        pytest.fail(res)
+    return res
+
+
+def _outcome(log, call, *args):
+    """('error', last logged error) if the call fails with a logged reason,
+    ('ok', None) if it succeeds, ('silent-error', None) if it fails unlogged."""
+    n = len(log.errors())
+    try:
+        call(*args)
+    except FMICallException:
+        return ("error", log.errors()[-1]) if len(log.errors()) > n else ("silent-error", None)
+    return ("ok", None)
+
+
+def _init_stop(fmu, version, t0=0.0, stop=None):
+    if version == 2:
+        fmu.setupExperiment(startTime=t0, stopTime=stop)
+        fmu.enterInitializationMode()
+        fmu.exitInitializationMode()
+    else:
+        fmu.enterInitializationMode(startTime=t0, stopTime=stop)
+        fmu.exitInitializationMode()
+
+
+def _case_step(kind, n, version, t0, h, stop=None):
+    fmu, vrs, log = _open(kind, version, n)
+    res = _outcome(log, _init_stop, fmu, version, t0, stop)
+    if res[0] != "ok":
+        return ("init-" + res[0], res[1])
+    return _outcome(log, fmu.doStep, t0, h)
+
+
+@pytest.mark.parametrize("version", VERSIONS)
+@pytest.mark.parametrize("kind,n", _ALL_KINDS)
+@pytest.mark.parametrize("h", [0.0, -0.0, -1e-3])
+def test_step_size_must_be_positive(kind, n, version, h):
+    """FMI 3.0 4.2.1: communicationStepSize must be > 0.0 (h = 0 and -0.0 too)."""
+    status, msg = _forked(_case_step, kind, n, version, 0.0, h)
+    assert status == "error", (status, msg)
+    assert "> 0" in msg or "must be" in msg
+
+
+@pytest.mark.parametrize("version", VERSIONS)
+@pytest.mark.parametrize("kind,n", _ALL_KINDS)
+def test_step_past_stop_time(kind, n, version):
+    """'if the environment tries to compute past stopTime the FMU has to return Error'."""
+    status, msg = _forked(_case_step, kind, n, version, 0.0, 0.25, 0.2)
+    assert status == "error", (status, msg)
+    assert "stopTime" in msg
+    # reaching stopTime exactly is fine
+    assert _forked(_case_step, kind, n, version, 0.0, 0.2, 0.2) == ("ok", None)
+
+
+@pytest.mark.parametrize("version", VERSIONS)
+@pytest.mark.parametrize("kind,n", _ALL_KINDS)
+@pytest.mark.parametrize("h", [1e4, 1e6, 1e300])
+def test_huge_step_refused_not_hung(kind, n, version, h):
+    """A step needing more than the documented work bound is refused at once.
+
+    1e4 s is within the bound of the 100 Hz IMU (1e6 samples) and the 30 fps
+    camera: it may succeed, but within the child's time bound.
+    """
+    status, msg = _forked(_case_step, kind, n, version, 0.0, h)
+    if h == 1e4 and kind in ("imu", "camera"):
+        assert status in ("ok", "error"), (status, msg)
+        return
+    assert status == "error", (status, msg)
+    assert "sub-steps" in msg or "sample events" in msg or "resolve" in msg
+
+
+def _case_huge_step_then_usable(kind, n, version):
+    fmu, vrs, log = _open(kind, version, n)
+    _init(fmu, version)
+    refused = _outcome(log, fmu.doStep, 0.0, 1e6)
+    fmu.doStep(0.0, 0.01)                   # the refused step changed nothing
+    return refused
+
+
+@pytest.mark.parametrize("version", VERSIONS)
+@pytest.mark.parametrize("kind,n", _ALL_KINDS)
+def test_refused_step_leaves_instance_usable(kind, n, version):
+    assert _forked(_case_huge_step_then_usable, kind, n, version)[0] == "error"
+
+
+@pytest.mark.parametrize("version", VERSIONS)
+@pytest.mark.parametrize("kind,n", _ALL_KINDS)
+@pytest.mark.parametrize("t0", [1e22, 1e300])
+def test_huge_start_time_never_hangs(kind, n, version, t0):
+    """At t0 >= 1e22, t0 + k/fs rounds back to t0: refused, never an endless loop."""
+    status, msg = _forked(_case_step, kind, n, version, t0, 1e-3)
+    if kind == "plant":                      # no sampling: the step itself is unresolvable
+        assert status == "error" and "resolution" in msg, (status, msg)
+    else:
+        assert status in ("init-error", "error") and "resolve" in msg, (status, msg)
+
+
+def _case_me_only_on_cs(kind, n, version):
+    fmu, vrs, log = _open(kind, version, n)
+    _init(fmu, version)
+    nx = 2 if kind == "plant" else (4 if kind == "regulator" else 0)
+    buf = (c_double * max(nx, 1))()
+    comp = c_void_p(fmu.component)
+    out = {}
+    if version == 3:
+        calls = {
+            "GetNumberOfContinuousStates": lambda: fmu.fmi3GetNumberOfContinuousStates(
+                fmu.component, byref(c_size_t())),
+            "GetNumberOfEventIndicators": lambda: fmu.fmi3GetNumberOfEventIndicators(
+                fmu.component, byref(c_size_t())),
+            "GetContinuousStates": lambda: fmu.fmi3GetContinuousStates(fmu.component, buf, nx),
+            "GetContinuousStateDerivatives": lambda: fmu.fmi3GetContinuousStateDerivatives(
+                fmu.component, buf, nx),
+            "GetEventIndicators": lambda: fmu.fmi3GetEventIndicators(fmu.component, buf, 0),
+            "GetNominalsOfContinuousStates": lambda: fmu.fmi3GetNominalsOfContinuousStates(
+                fmu.component, buf, nx),
+            "EnterStepMode": lambda: fmu.enterStepMode(),
+        }
+        for name, call in calls.items():
+            out[name] = _outcome(log, call)
+    else:
+        def raw(name, *args):
+            f = getattr(fmu.dll, name)
+            f.restype = ctypes.c_int
+            n_err = len(log.errors())
+            s = f(comp, *args)
+            return ("error" if s == 3 and len(log.errors()) > n_err else f"status {s}", None)
+        out["GetContinuousStates"] = raw("fmi2GetContinuousStates", buf, c_size_t(nx))
+        out["GetDerivatives"] = raw("fmi2GetDerivatives", buf, c_size_t(nx))
+        out["GetEventIndicators"] = raw("fmi2GetEventIndicators", buf, c_size_t(0))
+        out["GetNominalsOfContinuousStates"] = raw("fmi2GetNominalsOfContinuousStates", buf,
+                                                   c_size_t(nx))
+        out["SetTime"] = raw("fmi2SetTime", c_double(0.5))
+    return out
+
+
+@pytest.mark.parametrize("version", VERSIONS)
+@pytest.mark.parametrize("kind,n", _ALL_KINDS)
+def test_model_exchange_calls_on_cosimulation_instance(kind, n, version):
+    """ME functions and (FMI 3) fmi3EnterStepMode in Step Mode are errors in co-simulation."""
+    out = _forked(_case_me_only_on_cs, kind, n, version)
+    bad = {k: v for k, v in out.items() if v[0] != "error"}
+    assert not bad, bad
+
+
+def _case_imu_inputs(value):
+    fmu, vrs, log = _open("imu", 3, 1)
+    _init(fmu, 3)
+    names = [f"R[{k}]" for k in range(1, 10)] + [f"omega[{k}]" for k in range(1, 4)]
+    fmu.setFloat64([vrs[k] for k in names], [value] * len(names))
+    st = _outcome(log, fmu.doStep, 0.0, 0.05)
+    outs = fmu.getFloat64([vrs[k] for k in ("roll", "pitch", "yaw", "roll_rate", "pitch_rate",
+                                             "yaw_rate")])
+    return st, list(outs)
+
+
+@pytest.mark.parametrize("value", [1e154, -1e200, 1e308])
+def test_imu_never_reports_non_finite_with_ok(value):
+    (status, msg), outs = _forked(_case_imu_inputs, value)
+    if status == "ok":
+        assert np.all(np.isfinite(outs)), outs
+    else:
+        assert status == "error" and "not finite" in msg, (status, msg)
+    assert status == "error"            # these inputs overflow the Euler rates
+
+
+def _case_instantiate(version, name, token_ok):
+    path = built_fmu("regulator", version, 2)
+    d, md = _UNZIPPED[("regulator", version, 2)]
+    log = LogRecorder()
+    cls = FMU2Slave if version == 2 else FMU3Slave
+    fmu = cls(guid=md.guid, unzipDirectory=d, modelIdentifier=md.coSimulation.modelIdentifier,
+              instanceName="x")
+    token = md.guid.encode() if token_ok else None
+    nm = None if name is None else name.encode()
+    if version == 2:
+        cb = log.fmi2_callbacks()
+        c = fmu.fmi2Instantiate(nm, 1, token, b"", byref(cb), 0, 0)
+    else:
+        from fmpy.fmi3 import (fmi3InstanceEnvironment, fmi3IntermediateUpdateCallback,
+                               fmi3LogMessageCallback, fmi3ValueReference)
+        lm = fmi3LogMessageCallback(log.fmi3_logger())
+        c = fmu.fmi3InstantiateCoSimulation(nm, token, b"", False, False, False, False,
+                                            (fmi3ValueReference * 0)(), 0,
+                                            fmi3InstanceEnvironment(), lm,
+                                            fmi3IntermediateUpdateCallback())
+    del path
+    return bool(c), log.errors()
+
+
+@pytest.mark.parametrize("version", VERSIONS)
+@pytest.mark.parametrize("name,token_ok", [("", True), ("   ", True), (None, True),
+                                           ("ok", False)])
+def test_instantiate_rejects_blank_name_and_null_token(version, name, token_ok):
+    created, errors = _forked(_case_instantiate, version, name, token_ok)
+    assert not created
+    assert errors and ("instanceName" in errors[-1] or "token" in errors[-1]), errors
+    assert _forked(_case_instantiate, version, "ok", True)[0]      # the control case
+
+
+def _case_vr_bounds(kind, n, version):
+    fmu, vrs, log = _open(kind, version, n)
+    n_vars = len(vrs)
+    assert sorted(vrs.values()) == list(range(n_vars))   # dense 0..N_VARS-1
+    out = {}
+    out["last-get"] = _outcome(log, _get, fmu, version, [n_vars - 1])
+    for label, vr in (("N_VARS", n_vars), ("N_VARS+1", n_vars + 1), ("-1", -1),
+                      ("UINT_MAX", 0xFFFFFFFF), ("UINT_MAX-1", 0xFFFFFFFE)):
+        out[f"get {label}"] = _outcome(log, _get, fmu, version, [vr])
+        out[f"set {label}"] = _outcome(log, _set, fmu, version, [vr], [0.0])
+        out[f"get valid+{label}"] = _outcome(log, _get, fmu, version, [0, vr])
+    _init(fmu, version)
+    out["get N_VARS after init"] = _outcome(log, _get, fmu, version, [n_vars])
+    out["set N_VARS after init"] = _outcome(log, _set, fmu, version, [n_vars], [0.0])
+    return out
+
+
+@pytest.mark.parametrize("version", VERSIONS)
+@pytest.mark.parametrize("kind,n", _ALL_KINDS + [("regulator", 6), ("camera", 3)])
+def test_value_reference_boundaries(kind, n, version):
+    """Exactly N_VARS (one past the last), -1 and UINT_MAX are rejected; N_VARS-1 is not."""
+    if (kind, version, n) not in _UNZIPPED:
+        _open(kind, version, n)[0].freeInstance()
+    out = _forked(_case_vr_bounds, kind, n, version)
+    assert out.pop("last-get") == ("ok", None)
+    bad = {k: v for k, v in out.items() if v[0] != "error"}
+    assert not bad, bad

@@ -2,6 +2,7 @@
  * softpcc FMI layer -- instance management, logging, variable access and
  * the event/state machinery shared by FMI 2.0 and FMI 3.0 (see model.h).
  */
+#include <ctype.h>
 #include <math.h>
 #include <stdarg.h>
 #include <stdio.h>
@@ -67,12 +68,26 @@ ModelInstance *createInstance(int fmiVersion, InterfaceType type, const char *in
     comp->instanceName = (char *)malloc(strlen(name) + 1);
     if (!comp->instanceName) { free(comp); return NULL; }
     strcpy(comp->instanceName, name);
-    if (!instanceName || !instanceName[0]) {
-        logError(comp, "instantiate: instanceName must not be empty.");
+    /* FMI 2.0 2.1.5 / FMI 3.0 2.3.1: instanceName is a non-empty string
+     * identifying the instance (in log messages): whitespace alone is as
+     * useless as "" */
+    bool blank = true;
+    for (const char *ch = name; *ch; ch++)
+        if (!isspace((unsigned char)*ch)) { blank = false; break; }
+    if (blank) {
+        logError(comp, "instantiate: instanceName must not be NULL, empty or blank.");
         freeInstance(comp);
         return NULL;
     }
-    if (token && strcmp(token, INSTANTIATION_TOKEN) != 0) {
+    /* the GUID / instantiation token is how the FMU checks that the importer
+     * read this FMU's modelDescription.xml: a missing one cannot be checked */
+    if (!token) {
+        logError(comp, "instantiate: the GUID/instantiation token is NULL (expected '%s').",
+                 INSTANTIATION_TOKEN);
+        freeInstance(comp);
+        return NULL;
+    }
+    if (strcmp(token, INSTANTIATION_TOKEN) != 0) {
         logError(comp, "instantiate: wrong GUID/instantiation token '%s' (expected '%s').",
                  token, INSTANTIATION_TOKEN);
         freeInstance(comp);
@@ -263,5 +278,34 @@ Status setTime(ModelInstance *comp, double t) {
     if (!isfinite(t)) { logError(comp, "setTime: time is not finite."); return ST_ERR; }
     TIME = t;
     comp->isDirty = true;
+    return ST_OK;
+}
+
+bool requireModelExchange(ModelInstance *comp, const char *f) {
+    if (comp->type == IF_MODEL_EXCHANGE) return true;
+    logError(comp, "%s: only allowed for a model-exchange instance; this instance was "
+             "instantiated for co-simulation.", f);
+    return false;
+}
+
+Status checkTimeResolution(ModelInstance *comp, const char *who, double rate, double t) {
+    const double a = fabs(t);
+    const double spacing = nextafter(a, HUGE_VAL) - a;
+    if (!(spacing * rate <= TIME_RESOLUTION)) {
+        logError(comp, "%s: time %g is too large to resolve the sample period %g s (the "
+                 "spacing of doubles there, %g s, exceeds %g of it).", who, t, 1.0 / rate,
+                 spacing, TIME_RESOLUTION);
+        return ST_ERR;
+    }
+    return ST_OK;
+}
+
+Status checkEventCount(ModelInstance *comp, const char *who, double nEvents) {
+    if (!(nEvents <= MAX_EVENTS_PER_STEP)) {
+        logError(comp, "%s: the step would need %g sample events, more than the %g allowed "
+                 "per call; use shorter communication steps.", who, nEvents,
+                 MAX_EVENTS_PER_STEP);
+        return ST_ERR;
+    }
     return ST_OK;
 }

@@ -17,6 +17,11 @@
     if (!c) return fmi2Error;                                            \
     if (invalidState(C, name, allowed)) return fmi2Error;
 #define RET(s) return (fmi2Status)(s)
+/* Model-exchange functions (FMI 2.0 3.2) are not part of the co-simulation
+ * state machine: reject them on a co-simulation instance */
+#define CHECK_ME(name, allowed)                                          \
+    CHECK(name, allowed)                                                 \
+    if (!requireModelExchange(C, name)) return fmi2Error;
 
 static fmi2Status notSupported(fmi2Component c, const char *f) {
     if (c) logError(C, "%s is not supported by this FMU.", f);
@@ -170,13 +175,13 @@ fmi2Status fmi2GetDirectionalDerivative(fmi2Component c, const fmi2ValueReferenc
 /* ---- model exchange ------------------------------------------------------ */
 
 fmi2Status fmi2EnterEventMode(fmi2Component c) {
-    CHECK("fmi2EnterEventMode", ST_EVENT | ST_CONTINUOUS);
+    CHECK_ME("fmi2EnterEventMode", ST_EVENT | ST_CONTINUOUS);
     C->state = ST_EVENT;
     return fmi2OK;
 }
 
 fmi2Status fmi2NewDiscreteStates(fmi2Component c, fmi2EventInfo *info) {
-    CHECK("fmi2NewDiscreteStates", ST_EVENT);
+    CHECK_ME("fmi2NewDiscreteStates", ST_EVENT);
     if (!info) { logError(C, "fmi2NewDiscreteStates: eventInfo is NULL."); return fmi2Error; }
     Status s = eventUpdate(C);
     info->newDiscreteStatesNeeded = fmi2False;
@@ -189,14 +194,14 @@ fmi2Status fmi2NewDiscreteStates(fmi2Component c, fmi2EventInfo *info) {
 }
 
 fmi2Status fmi2EnterContinuousTimeMode(fmi2Component c) {
-    CHECK("fmi2EnterContinuousTimeMode", ST_EVENT);
+    CHECK_ME("fmi2EnterContinuousTimeMode", ST_EVENT);
     C->state = ST_CONTINUOUS;
     return fmi2OK;
 }
 
 fmi2Status fmi2CompletedIntegratorStep(fmi2Component c, fmi2Boolean noSetFMUStatePriorToCurrentPoint,
                                        fmi2Boolean *enterEventMode, fmi2Boolean *terminateSimulation) {
-    CHECK("fmi2CompletedIntegratorStep", ST_CONTINUOUS);
+    CHECK_ME("fmi2CompletedIntegratorStep", ST_CONTINUOUS);
     (void)noSetFMUStatePriorToCurrentPoint;
     if (!enterEventMode || !terminateSimulation) {
         logError(C, "fmi2CompletedIntegratorStep: NULL argument.");
@@ -208,22 +213,22 @@ fmi2Status fmi2CompletedIntegratorStep(fmi2Component c, fmi2Boolean noSetFMUStat
 }
 
 fmi2Status fmi2SetTime(fmi2Component c, fmi2Real time) {
-    CHECK("fmi2SetTime", ST_EVENT | ST_CONTINUOUS);
+    CHECK_ME("fmi2SetTime", ST_EVENT | ST_CONTINUOUS);
     RET(setTime(C, time));
 }
 
 fmi2Status fmi2SetContinuousStates(fmi2Component c, const fmi2Real x[], size_t nx) {
-    CHECK("fmi2SetContinuousStates", ST_CONTINUOUS | ST_EVENT);
+    CHECK_ME("fmi2SetContinuousStates", ST_CONTINUOUS | ST_EVENT);
     RET(setContinuousStates(C, x, nx));
 }
 
 fmi2Status fmi2GetDerivatives(fmi2Component c, fmi2Real derivatives[], size_t nx) {
-    CHECK("fmi2GetDerivatives", ST_INIT | ST_EVENT | ST_CONTINUOUS | ST_TERMINATED | ST_ERROR);
+    CHECK_ME("fmi2GetDerivatives", ST_INIT | ST_EVENT | ST_CONTINUOUS | ST_TERMINATED | ST_ERROR);
     RET(getDerivatives(C, derivatives, nx));
 }
 
 fmi2Status fmi2GetEventIndicators(fmi2Component c, fmi2Real eventIndicators[], size_t ni) {
-    CHECK("fmi2GetEventIndicators", ST_INIT | ST_EVENT | ST_CONTINUOUS | ST_TERMINATED | ST_ERROR);
+    CHECK_ME("fmi2GetEventIndicators", ST_INIT | ST_EVENT | ST_CONTINUOUS | ST_TERMINATED | ST_ERROR);
     (void)eventIndicators;
     if (ni != 0) {
         logError(C, "fmi2GetEventIndicators: ni = %zu, this FMU has no event indicators.", ni);
@@ -233,12 +238,12 @@ fmi2Status fmi2GetEventIndicators(fmi2Component c, fmi2Real eventIndicators[], s
 }
 
 fmi2Status fmi2GetContinuousStates(fmi2Component c, fmi2Real x[], size_t nx) {
-    CHECK("fmi2GetContinuousStates", ST_INIT | ST_EVENT | ST_CONTINUOUS | ST_TERMINATED | ST_ERROR);
+    CHECK_ME("fmi2GetContinuousStates", ST_INIT | ST_EVENT | ST_CONTINUOUS | ST_TERMINATED | ST_ERROR);
     RET(getContinuousStates(C, x, nx));
 }
 
 fmi2Status fmi2GetNominalsOfContinuousStates(fmi2Component c, fmi2Real x_nominal[], size_t nx) {
-    CHECK("fmi2GetNominalsOfContinuousStates", ST_ANY);
+    CHECK_ME("fmi2GetNominalsOfContinuousStates", ST_ANY);
     if (nx != N_STATES || (nx > 0 && !x_nominal)) {
         logError(C, "fmi2GetNominalsOfContinuousStates: nx = %zu, expected %d.", nx, (int)N_STATES);
         return fmi2Error;

@@ -16,6 +16,11 @@
     if (!instance) return fmi3Error;                                     \
     if (invalidState(C, name, allowed)) return fmi3Error;
 #define RET(s) return (fmi3Status)(s)
+/* Model-exchange functions (FMI 3.0 3.2) are not part of the co-simulation
+ * state machine: reject them on a co-simulation instance */
+#define CHECK_ME(name, allowed)                                          \
+    CHECK(name, allowed)                                                 \
+    if (!requireModelExchange(C, name)) return fmi3Error;
 
 static fmi3Status notSupported(fmi3Instance instance, const char *f) {
     if (instance) logError(C, "%s is not supported by this FMU.", f);
@@ -335,7 +340,7 @@ fmi3Status fmi3UpdateDiscreteStates(fmi3Instance instance, fmi3Boolean *discrete
 }
 
 fmi3Status fmi3EnterContinuousTimeMode(fmi3Instance instance) {
-    CHECK("fmi3EnterContinuousTimeMode", ST_EVENT);
+    CHECK_ME("fmi3EnterContinuousTimeMode", ST_EVENT);
     C->state = ST_CONTINUOUS;
     return fmi3OK;
 }
@@ -344,7 +349,7 @@ fmi3Status fmi3CompletedIntegratorStep(fmi3Instance instance,
                                        fmi3Boolean noSetFMUStatePriorToCurrentPoint,
                                        fmi3Boolean *enterEventMode,
                                        fmi3Boolean *terminateSimulation) {
-    CHECK("fmi3CompletedIntegratorStep", ST_CONTINUOUS);
+    CHECK_ME("fmi3CompletedIntegratorStep", ST_CONTINUOUS);
     (void)noSetFMUStatePriorToCurrentPoint;
     if (!enterEventMode || !terminateSimulation) {
         logError(C, "fmi3CompletedIntegratorStep: NULL argument.");
@@ -356,23 +361,23 @@ fmi3Status fmi3CompletedIntegratorStep(fmi3Instance instance,
 }
 
 fmi3Status fmi3SetTime(fmi3Instance instance, fmi3Float64 time) {
-    CHECK("fmi3SetTime", ST_EVENT | ST_CONTINUOUS);
+    CHECK_ME("fmi3SetTime", ST_EVENT | ST_CONTINUOUS);
     RET(setTime(C, time));
 }
 
 fmi3Status fmi3SetContinuousStates(fmi3Instance instance, const fmi3Float64 x[], size_t nx) {
-    CHECK("fmi3SetContinuousStates", ST_CONTINUOUS | ST_EVENT);
+    CHECK_ME("fmi3SetContinuousStates", ST_CONTINUOUS | ST_EVENT);
     RET(setContinuousStates(C, x, nx));
 }
 
 fmi3Status fmi3GetContinuousStateDerivatives(fmi3Instance instance, fmi3Float64 dx[], size_t nx) {
-    CHECK("fmi3GetContinuousStateDerivatives",
+    CHECK_ME("fmi3GetContinuousStateDerivatives",
           ST_INIT | ST_EVENT | ST_CONTINUOUS | ST_TERMINATED | ST_ERROR);
     RET(getDerivatives(C, dx, nx));
 }
 
 fmi3Status fmi3GetEventIndicators(fmi3Instance instance, fmi3Float64 z[], size_t nz) {
-    CHECK("fmi3GetEventIndicators", ST_INIT | ST_EVENT | ST_CONTINUOUS | ST_TERMINATED | ST_ERROR);
+    CHECK_ME("fmi3GetEventIndicators", ST_INIT | ST_EVENT | ST_CONTINUOUS | ST_TERMINATED | ST_ERROR);
     (void)z;
     if (nz != 0) {
         logError(C, "fmi3GetEventIndicators: nz = %zu, this FMU has no event indicators.", nz);
@@ -382,13 +387,13 @@ fmi3Status fmi3GetEventIndicators(fmi3Instance instance, fmi3Float64 z[], size_t
 }
 
 fmi3Status fmi3GetContinuousStates(fmi3Instance instance, fmi3Float64 x[], size_t nx) {
-    CHECK("fmi3GetContinuousStates", ST_INIT | ST_EVENT | ST_CONTINUOUS | ST_TERMINATED | ST_ERROR);
+    CHECK_ME("fmi3GetContinuousStates", ST_INIT | ST_EVENT | ST_CONTINUOUS | ST_TERMINATED | ST_ERROR);
     RET(getContinuousStates(C, x, nx));
 }
 
 fmi3Status fmi3GetNominalsOfContinuousStates(fmi3Instance instance, fmi3Float64 nominals[],
                                              size_t nx) {
-    CHECK("fmi3GetNominalsOfContinuousStates", ST_ANY);
+    CHECK_ME("fmi3GetNominalsOfContinuousStates", ST_ANY);
     if (nx != N_STATES || (nx > 0 && !nominals)) {
         logError(C, "fmi3GetNominalsOfContinuousStates: nx = %zu, expected %d.", nx, (int)N_STATES);
         return fmi3Error;
@@ -398,14 +403,14 @@ fmi3Status fmi3GetNominalsOfContinuousStates(fmi3Instance instance, fmi3Float64 
 }
 
 fmi3Status fmi3GetNumberOfEventIndicators(fmi3Instance instance, size_t *n) {
-    CHECK("fmi3GetNumberOfEventIndicators", ST_ANY);
+    CHECK_ME("fmi3GetNumberOfEventIndicators", ST_ANY);
     if (!n) { logError(C, "fmi3GetNumberOfEventIndicators: NULL argument."); return fmi3Error; }
     *n = 0;
     return fmi3OK;
 }
 
 fmi3Status fmi3GetNumberOfContinuousStates(fmi3Instance instance, size_t *n) {
-    CHECK("fmi3GetNumberOfContinuousStates", ST_ANY);
+    CHECK_ME("fmi3GetNumberOfContinuousStates", ST_ANY);
     if (!n) { logError(C, "fmi3GetNumberOfContinuousStates: NULL argument."); return fmi3Error; }
     *n = N_STATES;
     return fmi3OK;
@@ -414,8 +419,14 @@ fmi3Status fmi3GetNumberOfContinuousStates(fmi3Instance instance, size_t *n) {
 /* ---- co-simulation ------------------------------------------------------- */
 
 fmi3Status fmi3EnterStepMode(fmi3Instance instance) {
-    CHECK("fmi3EnterStepMode", ST_STEP);
-    return fmi3OK;
+    /* FMI 3.0 4.2: Event Mode -> Step Mode.  This FMU has no Event Mode in
+     * co-simulation (hasEventMode="false"; fmi3ExitInitializationMode enters
+     * Step Mode directly), so there is no state from which this call is valid. */
+    if (!instance) return fmi3Error;
+    logError(C, "fmi3EnterStepMode: only allowed in Event Mode, which this FMU does not have "
+             "(hasEventMode=\"false\"); the instance is %s.",
+             C->state == ST_STEP ? "already in Step Mode" : "not in Event Mode");
+    return fmi3Error;
 }
 
 fmi3Status fmi3GetOutputDerivatives(fmi3Instance instance, const fmi3ValueReference vr[],

@@ -103,6 +103,20 @@ typedef struct ModelInstance {
 /* Time tolerance for time events [s]: events closer than this are "now". */
 #define EVENT_EPS 1e-9
 
+/* Bounded work per call, so that an FMU never hangs its importer: a
+ * co-simulation step (or a model-exchange event update) that would need more
+ * internal integrator sub-steps or more sample events than these is refused
+ * with fmi2Error/fmi3Error and a logged reason, before any work is done.
+ * 1e5 sub-steps of the largest plant take about 10 s; 1e6 samples of a
+ * sampled component well below 1 s. */
+#define MAX_SUBSTEPS_PER_STEP 100000.0
+#define MAX_EVENTS_PER_STEP 1000000.0
+/* Sample instants t0 + k/rate must stay resolvable in double precision: the
+ * spacing of doubles at the current time may be at most this fraction of the
+ * sample period (at 1 kHz: |t| < 4.3e9 s).  Beyond, t0 + k/rate would round
+ * back onto earlier instants and an event loop would never advance. */
+#define TIME_RESOLUTION 1e-3
+
 /* ---- shared helpers (common.c) ------------------------------------------ */
 
 ModelInstance *createInstance(int fmiVersion, InterfaceType type, const char *instanceName,
@@ -125,6 +139,9 @@ Status getContinuousStates(ModelInstance *comp, double x[], size_t nx);
 Status setContinuousStates(ModelInstance *comp, const double x[], size_t nx);
 Status getDerivatives(ModelInstance *comp, double dx[], size_t nx);
 Status setTime(ModelInstance *comp, double t);
+bool requireModelExchange(ModelInstance *comp, const char *f);
+Status checkTimeResolution(ModelInstance *comp, const char *who, double rate, double t);
+Status checkEventCount(ModelInstance *comp, const char *who, double nEvents);
 
 /* shared co-simulation driver (cosimulation.c) */
 Status doStep(ModelInstance *comp, double currentCommunicationPoint, double h);
@@ -152,5 +169,9 @@ Status model_eventUpdate(ModelInstance *comp);
 /* Co-simulation hook: advance the continuous part by h (no event inside
  * (TIME, TIME+h)); on success TIME is advanced by the caller. */
 Status model_advance(ModelInstance *comp, double h);
+/* Co-simulation hook, called before a step [TIME, TIME+h] changes anything:
+ * refuse (log and return ST_ERR) a step whose work would exceed
+ * MAX_SUBSTEPS_PER_STEP / MAX_EVENTS_PER_STEP or the time resolution. */
+Status model_checkStep(ModelInstance *comp, double h);
 
 #endif

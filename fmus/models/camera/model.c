@@ -24,7 +24,7 @@
 
 typedef struct {
     Rng rng;
-    long k;             /* index of the next capture */
+    int64_t k;          /* index of the next capture (64 bits also where long has 32) */
     size_t cap, head, count;
     double *release;    /* cap release times */
     double *frames;     /* cap * FRAME_LEN */
@@ -67,8 +67,15 @@ static bool inView(ModelInstance *comp, const double *x) {
     return along >= nd * cos(V(VR_CONE_HALF_ANGLE));
 }
 
-static double captureTime(ModelInstance *comp, long k) {
+/* capture instants by index, never by accumulation */
+static double captureTime(ModelInstance *comp, int64_t k) {
     return comp->startTime + (double)k / V(VR_FPS);
+}
+
+Status model_checkStep(ModelInstance *comp, double h) {
+    if (checkTimeResolution(comp, "camera", V(VR_FPS), TIME + h) != ST_OK) return ST_ERR;
+    /* one capture and one delivery per frame */
+    return checkEventCount(comp, "camera", 2.0 * h * V(VR_FPS));
 }
 
 static void deliver(ModelInstance *comp, const double *f) {
@@ -106,8 +113,12 @@ static void scheduleNext(ModelInstance *comp) {
     comp->nextEventTime = t;
 }
 
-static void process(ModelInstance *comp) {
+static Status process(ModelInstance *comp) {
     CamData *d = CD;
+    /* model exchange may jump the time arbitrarily far: bound the catch-up */
+    if (checkTimeResolution(comp, "camera", V(VR_FPS), TIME) != ST_OK) return ST_ERR;
+    if (checkEventCount(comp, "camera", 2.0 * (TIME - captureTime(comp, d->k)) * V(VR_FPS))
+        != ST_OK) return ST_ERR;
     for (;;) {
         bool progressed = false;
         if (captureTime(comp, d->k) <= TIME + EVENT_EPS) { capture(comp); progressed = true; }
@@ -120,6 +131,7 @@ static void process(ModelInstance *comp) {
         if (!progressed) break;
     }
     scheduleNext(comp);
+    return ST_OK;
 }
 
 Status model_initialize(ModelInstance *comp) {
@@ -137,6 +149,7 @@ Status model_initialize(ModelInstance *comp) {
     const double na = sqrt(V(VR_CAM_AXIS) * V(VR_CAM_AXIS) + V(VR_CAM_AXIS + 1) * V(VR_CAM_AXIS + 1) +
                            V(VR_CAM_AXIS + 2) * V(VR_CAM_AXIS + 2));
     if (!(na > 0)) { logError(comp, "camera: cam_axis must not be zero."); return ST_ERR; }
+    if (checkTimeResolution(comp, "camera", V(VR_FPS), comp->startTime) != ST_OK) return ST_ERR;
     const size_t cap = (size_t)ceil(V(VR_LATENCY) * V(VR_FPS) + 1e-9) + 2;
     free(d->release); free(d->frames);
     d->release = (double *)malloc(cap * sizeof(double));
@@ -149,12 +162,11 @@ Status model_initialize(ModelInstance *comp) {
         for (int j = 0; j < 3; j++) V(VR_MEAS + 3 * i + j) = x[j];
         V(VR_VISIBLE + i) = inView(comp, x) ? 1.0 : 0.0;
     }
-    process(comp);                      /* capture at t0 (delivered now if latency = 0) */
-    return ST_OK;
+    return process(comp);               /* capture at t0 (delivered now if latency = 0) */
 }
 
 Status model_calculateValues(ModelInstance *comp) { (void)comp; return ST_OK; }
 
-Status model_eventUpdate(ModelInstance *comp) { process(comp); return ST_OK; }
+Status model_eventUpdate(ModelInstance *comp) { return process(comp); }
 
 Status model_advance(ModelInstance *comp, double h) { (void)comp; (void)h; return ST_OK; }

@@ -53,7 +53,7 @@
 typedef struct {
     double *tab;                /* rows x NCOL, row-major */
     long rows;
-    long k;                     /* index of the next sample */
+    int64_t k;                  /* index of the next sample (64 bits also where long has 32) */
     const double *arg[CTRL_SZ_ARG];
     double *res[CTRL_SZ_RES];
     casadi_int iw[CTRL_SZ_IW > 0 ? CTRL_SZ_IW : 1];
@@ -179,8 +179,14 @@ void model_free(ModelInstance *comp) {
     comp->data = NULL;
 }
 
-static double sampleTime(ModelInstance *comp, long k) {
+/* sample instants by index, never by accumulation */
+static double sampleTime(ModelInstance *comp, int64_t k) {
     return comp->startTime + (double)k / V(VR_RATE);
+}
+
+Status model_checkStep(ModelInstance *comp, double h) {
+    if (checkTimeResolution(comp, "controller", V(VR_RATE), TIME + h) != ST_OK) return ST_ERR;
+    return checkEventCount(comp, "controller", h * V(VR_RATE));
 }
 
 /* the last row with time <= t (the first row before the table) */
@@ -196,7 +202,7 @@ static const double *rowAt(ModelInstance *comp, double t) {
 }
 
 /* the command of sample k from the current inputs */
-static Status evaluate(ModelInstance *comp, long k) {
+static Status evaluate(ModelInstance *comp, int64_t k) {
     CtrlData *d = CD;
     const double *row = rowAt(comp, sampleTime(comp, k));
     d->arg[0] = &comp->v[VR_Q];
@@ -229,6 +235,8 @@ Status model_initialize(ModelInstance *comp) {
         logError(comp, "controller: sample_rate must be positive.");
         return ST_ERR;
     }
+    if (checkTimeResolution(comp, "controller", V(VR_RATE), comp->startTime) != ST_OK)
+        return ST_ERR;
     CD->k = 0;
     Status s = evaluate(comp, 0);                /* the sample at t0 */
     if (s != ST_OK) return s;
@@ -246,6 +254,10 @@ Status model_calculateValues(ModelInstance *comp) {
 }
 
 Status model_eventUpdate(ModelInstance *comp) {
+    /* model exchange may jump the time arbitrarily far: bound the catch-up */
+    if (checkTimeResolution(comp, "controller", V(VR_RATE), TIME) != ST_OK) return ST_ERR;
+    if (checkEventCount(comp, "controller", (TIME - sampleTime(comp, CD->k)) * V(VR_RATE))
+        != ST_OK) return ST_ERR;
     while (sampleTime(comp, CD->k) <= TIME + EVENT_EPS) {
         Status s = evaluate(comp, CD->k);
         if (s != ST_OK) return s;

@@ -25,7 +25,7 @@
 
 typedef struct {
     Rng rng;
-    long k;             /* index of the next sample */
+    int64_t k;          /* index of the next sample (64 bits also where long has 32) */
 } ImuData;
 
 #define ID ((ImuData *)comp->data)
@@ -44,7 +44,7 @@ void model_free(ModelInstance *comp) {
 
 static double quantise(double x, double q) { return q > 0 ? q * nearbyint(x / q) : x; }
 
-static void sample(ModelInstance *comp) {
+static Status sample(ModelInstance *comp) {
     const double *R = &comp->v[VR_R];
     const double *w = &comp->v[VR_OMEGA];
     double p = w[0], q = w[1], r = w[2];
@@ -69,16 +69,33 @@ static void sample(ModelInstance *comp) {
         V(VR_RATES + i) = quantise(de[i] + V(VR_RATE_NOISE_STD) * n2, V(VR_RATE_QUANT));
     }
     ID->k++;
+    /* finite inputs can still overflow (|R|, |omega| ~ 1e154 and more): a
+     * sensor never reports a non-finite measurement with status OK */
+    for (int i = 0; i < 3; i++) {
+        if (!isfinite(V(VR_ANGLES + i)) || !isfinite(V(VR_RATES + i))) {
+            logError(comp, "imu: the measurement at t = %g is not finite (inputs R or omega "
+                     "out of range: R must be a rotation matrix).", TIME);
+            return ST_ERR;
+        }
+    }
+    return ST_OK;
 }
 
-static double sampleTime(ModelInstance *comp, long k) {
+/* sample instants by index, never by accumulation */
+static double sampleTime(ModelInstance *comp, int64_t k) {
     return comp->startTime + (double)k / V(VR_FS);
 }
 
+Status model_checkStep(ModelInstance *comp, double h) {
+    if (checkTimeResolution(comp, "imu", V(VR_FS), TIME + h) != ST_OK) return ST_ERR;
+    return checkEventCount(comp, "imu", h * V(VR_FS));
+}
+
 Status model_initialize(ModelInstance *comp) {
+    if (checkTimeResolution(comp, "imu", V(VR_FS), comp->startTime) != ST_OK) return ST_ERR;
     rng_seed(&ID->rng, (uint64_t)llround(V(VR_SEED)));
     ID->k = 0;
-    sample(comp);
+    if (sample(comp) != ST_OK) return ST_ERR;
     comp->nextEventTimeDefined = true;
     comp->nextEventTime = sampleTime(comp, ID->k);
     return ST_OK;
@@ -87,7 +104,12 @@ Status model_initialize(ModelInstance *comp) {
 Status model_calculateValues(ModelInstance *comp) { (void)comp; return ST_OK; }
 
 Status model_eventUpdate(ModelInstance *comp) {
-    while (sampleTime(comp, ID->k) <= TIME + EVENT_EPS) sample(comp);
+    /* model exchange may jump the time arbitrarily far: bound the catch-up */
+    if (checkTimeResolution(comp, "imu", V(VR_FS), TIME) != ST_OK) return ST_ERR;
+    if (checkEventCount(comp, "imu", (TIME - sampleTime(comp, ID->k)) * V(VR_FS)) != ST_OK)
+        return ST_ERR;
+    while (sampleTime(comp, ID->k) <= TIME + EVENT_EPS)
+        if (sample(comp) != ST_OK) return ST_ERR;
     comp->nextEventTimeDefined = true;
     comp->nextEventTime = sampleTime(comp, ID->k);
     return ST_OK;

@@ -118,12 +118,30 @@ static Status subStep(ModelInstance *comp, double h, int depth) {
     return subStep(comp, 0.5 * h, depth + 1);
 }
 
+/* number of sub-steps of a step h: computed in double, so that no h can
+ * overflow an integer conversion (h / h_max may be up to 1e308 / 1e-9) */
+static double nSubSteps(ModelInstance *comp, double h) {
+    const double n = ceil(h / comp->v[VR_H_MAX] - 1e-9);
+    return n < 1 ? 1 : n;
+}
+
+Status model_checkStep(ModelInstance *comp, double h) {
+    const double n = nSubSteps(comp, h);
+    if (!(n <= MAX_SUBSTEPS_PER_STEP)) {
+        logError(comp, "plant: a step of %g s needs %g sub-steps of at most h_max = %g s, more "
+                 "than the %g allowed per step; use shorter communication steps or a larger "
+                 "h_max.", h, n, comp->v[VR_H_MAX], MAX_SUBSTEPS_PER_STEP);
+        return ST_ERR;
+    }
+    return ST_OK;
+}
+
 Status model_advance(ModelInstance *comp, double h) {
-    const double hmax = comp->v[VR_H_MAX];
-    long n = (long)ceil(h / hmax - 1e-9);
-    if (n < 1) n = 1;
+    const double nd = nSubSteps(comp, h);
+    if (!(nd <= MAX_SUBSTEPS_PER_STEP)) return model_checkStep(comp, h);
+    const int32_t n = (int32_t)nd;      /* exact: nd is an integer <= 1e5 */
     const double hs = h / (double)n;
-    for (long i = 0; i < n; i++) {
+    for (int32_t i = 0; i < n; i++) {
         Status s = subStep(comp, hs, 0);
         if (s != ST_OK) return s;
     }

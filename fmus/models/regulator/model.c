@@ -20,8 +20,8 @@
 
 typedef struct {
     double *buf;        /* N_CH * (D + 1) ring buffer of saturated commands */
-    long D;             /* delay in samples */
-    long k;             /* index of the next sample */
+    long D;             /* delay in samples (<= 1e7 by the parameter ranges) */
+    int64_t k;          /* index of the next sample (64 bits also where long has 32) */
     double r[N_CH];     /* delayed, rate-limited command held between samples */
 } RegData;
 
@@ -60,8 +60,8 @@ Status model_calculateValues(ModelInstance *comp) {
 
 static void sample(ModelInstance *comp) {
     RegData *d = RD;
-    const long L = d->D + 1;
-    const long w = d->k % L, rd = ((d->k - d->D) % L + L) % L;
+    const int64_t L = d->D + 1;
+    const int64_t w = d->k % L, rd = ((d->k - d->D) % L + L) % L;
     const double fs = V(VR_FS), dmax = V(VR_RATE) / fs;
     for (int i = 0; i < N_CH; i++) {
         d->buf[i * L + w] = clampd(V(VR_P_CMD + i), V(VR_P_MIN), V(VR_P_MAX));
@@ -71,8 +71,14 @@ static void sample(ModelInstance *comp) {
     d->k++;
 }
 
-static double sampleTime(ModelInstance *comp, long k) {
+/* sample instants by index, never by accumulation */
+static double sampleTime(ModelInstance *comp, int64_t k) {
     return comp->startTime + (double)k / V(VR_FS);
+}
+
+Status model_checkStep(ModelInstance *comp, double h) {
+    if (checkTimeResolution(comp, "regulator", V(VR_FS), TIME + h) != ST_OK) return ST_ERR;
+    return checkEventCount(comp, "regulator", h * V(VR_FS));
 }
 
 Status model_initialize(ModelInstance *comp) {
@@ -85,6 +91,8 @@ Status model_initialize(ModelInstance *comp) {
         logError(comp, "regulator: order must be 1 or 2, not %g.", V(VR_ORDER));
         return ST_ERR;
     }
+    if (checkTimeResolution(comp, "regulator", V(VR_FS), comp->startTime) != ST_OK)
+        return ST_ERR;
     d->D = lround(V(VR_DELAY) * V(VR_FS));
     const long L = d->D + 1;
     free(d->buf);
@@ -103,6 +111,10 @@ Status model_initialize(ModelInstance *comp) {
 }
 
 Status model_eventUpdate(ModelInstance *comp) {
+    /* model exchange may jump the time arbitrarily far: bound the catch-up */
+    if (checkTimeResolution(comp, "regulator", V(VR_FS), TIME) != ST_OK) return ST_ERR;
+    if (checkEventCount(comp, "regulator", (TIME - sampleTime(comp, RD->k)) * V(VR_FS)) != ST_OK)
+        return ST_ERR;
     while (sampleTime(comp, RD->k) <= TIME + EVENT_EPS) sample(comp);
     comp->nextEventTimeDefined = true;
     comp->nextEventTime = sampleTime(comp, RD->k);
