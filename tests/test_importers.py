@@ -105,6 +105,32 @@ def test_casadi_imports_plant_me(e1):
         np.testing.assert_allclose(y_ca, y_fmpy, rtol=1e-13, atol=1e-12)
 
 
+def test_casadi_imports_fmi3_plant_me(e1):
+    """CasADi's DaeBuilder imports the FMI 3.0 plant like the FMI 2.0 one: the same
+    states and inputs, and derivatives and outputs equal to the FMI 2.0 import's and
+    to softpcc.dynamics'."""
+    robot = e1["robot"]
+    fmu3 = Path(cosim.fmus_for(robot, e1["out"], 3)["plant"])
+    ca, dae3 = _casadi_dae(fmu3, e1["out"])
+    _, dae2 = _casadi_dae(Path(e1["fmus"]["plant"]), e1["out"])
+    assert dae3.x() == dae2.x() == dyn_mod.state_names(robot)
+    assert dae3.u() == dae2.u() == dyn_mod.input_names(robot)
+    f3 = dae3.create("f3", ["u"], ["ode", "y"])
+    f2 = dae2.create("f2", ["u"], ["ode", "y"])
+    model = dyn_mod.plant_model(robot)
+    p0 = dyn_mod.dynamics(robot).p0
+    x0 = np.zeros(len(dae3.x()))
+    for u in U_POINTS:
+        r3, r2 = f3(u=u), f2(u=u)
+        ode3 = np.asarray(r3["ode"]).ravel()
+        assert np.abs(ode3).max() > 0 or not u.any()
+        np.testing.assert_allclose(ode3, np.asarray(r2["ode"]).ravel(), rtol=1e-13, atol=1e-9)
+        np.testing.assert_allclose(np.asarray(r3["y"]).ravel(), np.asarray(r2["y"]).ravel(),
+                                   rtol=1e-13, atol=1e-12)
+        np.testing.assert_allclose(ode3, np.asarray(model.ode(x0, u, p0)).ravel(),
+                                   rtol=1e-10, atol=1e-7)
+
+
 def test_casadi_imports_plant_with_parameters(e1):
     """Parameters set through DaeBuilder (before initialisation) reach the FMU."""
     ca, dae = _casadi_dae(Path(e1["fmus"]["plant"]), e1["out"])

@@ -166,8 +166,10 @@ def _controller_spec(robot, config, table: ReferenceTable, p, identifier: str) -
     m.update(VR_Q=vq[0], VR_QD=vqd[0], VR_U=vu[0], VR_QREF=vref[0], VR_UFF=vff[0], VR_TAU=vtau[0])
     for v in vu:
         s.output_deps[v] = (vq + vqd, "discrete")
+        s.initial_deps[v] = sorted(vq + vqd + vkp + vkv + vp)   # the sample at t0
     for v in vref:
         s.output_deps[v] = ([], "")
+        s.initial_deps[v] = []                                   # a row of the table
 
     # the law, generated from the CasADi function the Python master compiles
     fun = densified(controller_law(robot, dyn, config), f"{identifier}_law")

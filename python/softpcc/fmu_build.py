@@ -104,6 +104,8 @@ class _Spec:
     states: list[tuple[int, int]]       # (state vr, derivative vr)
     output_deps: dict[int, tuple[list[int], str]]   # output vr -> (known vrs, kind)
     derivative_deps: dict[int, list[int]]           # derivative vr -> known vrs
+    # initial unknown vr -> knowns at initialisation (inputs, exact start values)
+    initial_deps: dict[int, list[int]] = field(default_factory=dict)
     extra_sources: dict[str, str] = field(default_factory=dict)   # generated files
     extra_c: tuple[str, ...] = ()       # extra C files among extra_sources
     resources: dict[str, bytes] = field(default_factory=dict)     # files for resources/
@@ -176,10 +178,17 @@ def _regulator_spec(n: int, identifier: str) -> _Spec:
                        "continuous", "calculated", derivative=vdp[i])) for i in range(n)]
     m.update(VR_P_CMD=vin[0], VR_P=vp[0], VR_DP=vdp[0], VR_DER_P=vderp[0], VR_DER_DP=vderdp[0])
     s.states = [(vp[i], vderp[i]) for i in range(n)] + [(vdp[i], vderdp[i]) for i in range(n)]
+    # p[i] is the state itself; the command acts on der(p) only through the
+    # sampled, held set point (at events, not instantaneously)
+    params = [v.vr for v in s.variables if v.causality == "parameter"]
     for i in range(n):
-        s.output_deps[vp[i]] = ([], "")
+        s.output_deps[vp[i]] = ([vp[i]], "")
         s.derivative_deps[vderp[i]] = [vp[i], vdp[i]]
         s.derivative_deps[vderdp[i]] = [vp[i], vdp[i]]
+        # at t0 the set point r is the first sample of p_cmd[i] (rate limited
+        # from the rest pressure p[i]), so the derivatives depend on it there
+        for d in (vderp[i], vderdp[i]):
+            s.initial_deps[d] = sorted([vp[i], vdp[i], vin[i], *params])
     s.stop_time = 1.0
     return s
 
@@ -218,10 +227,17 @@ def _imu_spec(identifier: str) -> _Spec:
     vrt = [s.add(_V(f"{a}_rate", "rad/s", f"Measured rate of {a}", "output", "discrete",
                     "calculated")) for a in ("roll", "pitch", "yaw")]
     m.update(VR_R=vr_[0], VR_OMEGA=vw[0], VR_ANGLES=va[0], VR_RATES=vrt[0])
-    for v in va:
-        s.output_deps[v] = (vr_, "discrete")
+    # roll = atan2(R32, R33), pitch = -asin(R31), yaw = atan2(R21, R11)
+    angle_r = ([vr_[7], vr_[8]], [vr_[6]], [vr_[0], vr_[3]])
+    # the measurement at t0 adds bias, noise (seed, std) and quantisation
+    noise = [m["VR_NOISE_STD"], m["VR_QUANT"], m["VR_SEED"]]
+    rate_noise = [m["VR_RATE_NOISE_STD"], m["VR_RATE_QUANT"], m["VR_SEED"], m["VR_OMEGA_FRAME"]]
+    for i, v in enumerate(va):
+        s.output_deps[v] = (angle_r[i], "discrete")
+        s.initial_deps[v] = sorted(angle_r[i] + [vb[i]] + noise)
     for v in vrt:
         s.output_deps[v] = (vr_ + vw, "discrete")
+        s.initial_deps[v] = sorted(vr_ + vw + rate_noise)
     return s
 
 
@@ -264,10 +280,17 @@ def _camera_spec(n: int, identifier: str) -> _Spec:
                      "delivered frame, else 0", "output", "discrete", "calculated"))
             for i in range(n)]
     m.update(VR_POS=vpos[0], VR_MEAS=vmeas[0], VR_VISIBLE=vvis[0])
+    # a coordinate is held while its marker is lost, so it depends on all
+    # three (through the field of view); at t0 also on the field of view's
+    # parameters, the noise and, through a zero latency, the frame delivery
+    params = [v.vr for v in s.variables if v.causality == "parameter"]
     for i in range(n):
+        own = vpos[3 * i: 3 * i + 3]
         for j in range(3):
-            s.output_deps[vmeas[3 * i + j]] = (vpos[3 * i: 3 * i + 3], "discrete")
-        s.output_deps[vvis[i]] = (vpos[3 * i: 3 * i + 3], "discrete")
+            s.output_deps[vmeas[3 * i + j]] = (own, "discrete")
+            s.initial_deps[vmeas[3 * i + j]] = sorted(own + params)
+        s.output_deps[vvis[i]] = (own, "discrete")
+        s.initial_deps[vvis[i]] = sorted(own + params)
     return s
 
 
@@ -310,19 +333,23 @@ def _plant_spec(model: SymbolicModel, identifier: str) -> _Spec:
         raise AssertionError("parameter block is not contiguous")
     s.states = list(zip(vx, vdx))
 
-    def deps(fun, out_index: int, rows: list[int]) -> dict[int, list[int]]:
-        sx = fun.jac_sparsity(out_index, 0)
-        su = fun.jac_sparsity(out_index, 1)
+    def deps(fun, out_index: int, rows: list[int], with_params: bool = False
+             ) -> dict[int, list[int]]:
+        # exact structural dependencies: CasADi's Jacobian sparsity w.r.t.
+        # the states (input 0), inputs (1) and, at initialisation, parameters (2)
+        blocks = [(fun.jac_sparsity(out_index, 0), vx), (fun.jac_sparsity(out_index, 1), vu)]
+        if with_params:
+            blocks.append((fun.jac_sparsity(out_index, 2), vp))
         res = {}
         for i, vr in enumerate(rows):
-            d = [vx[j] for j in range(nx) if sx.has_nz(i, j)]
-            d += [vu[j] for j in range(nu) if su.has_nz(i, j)]
-            res[vr] = sorted(d)
+            res[vr] = sorted(known[j] for sp, known in blocks for j in range(len(known))
+                             if sp.has_nz(i, j))
         return res
 
     for vr, d in deps(model.output, 0, vy).items():
         s.output_deps[vr] = (d, "dependent")
     s.derivative_deps = deps(model.ode, 0, vdx)
+    s.initial_deps = {**deps(model.output, 0, vy, True), **deps(model.ode, 0, vdx, True)}
 
     # generate C from the CasADi functions, prefixed with the model identifier
     funs = {}
@@ -549,6 +576,12 @@ def _model_structure(spec: _Spec, fmi_version: int) -> str:
             s += f' dependenciesKind="{" ".join([kind] * len(known))}"'
         return s
 
+    def init_attrs(vr: int) -> str:
+        # without the attribute an initial unknown depends on every known
+        if vr not in spec.initial_deps:
+            return ""
+        return f' dependencies="{" ".join(str(ref(k)) for k in spec.initial_deps[vr])}"'
+
     outputs = [v for v in spec.variables if v.causality == "output"]
     derivs = [spec.variables[d] for _, d in spec.states]
     initial = sorted({v.vr for v in outputs if v.initial in ("calculated", "approx")}
@@ -572,7 +605,7 @@ def _model_structure(spec: _Spec, fmi_version: int) -> str:
         if initial:
             lines.append("    <InitialUnknowns>")
             for vr in initial:
-                lines.append(f'      <Unknown index="{ref(vr)}"/>')
+                lines.append(f'      <Unknown index="{ref(vr)}"{init_attrs(vr)}/>')
             lines.append("    </InitialUnknowns>")
     else:
         for v in outputs:
@@ -583,7 +616,7 @@ def _model_structure(spec: _Spec, fmi_version: int) -> str:
             lines.append(f'    <ContinuousStateDerivative valueReference="{v.vr}"'
                          f'{dep_attrs(known, "dependent")}/>')
         for vr in initial:
-            lines.append(f'    <InitialUnknown valueReference="{vr}"/>')
+            lines.append(f'    <InitialUnknown valueReference="{vr}"{init_attrs(vr)}/>')
     lines.append("  </ModelStructure>")
     return "\n".join(lines)
 
