@@ -47,7 +47,7 @@ from .fmi_model import SymbolicModel
 __all__ = ["build_plant_fmu", "build_component_fmu", "build_all", "COMPONENT_KINDS",
            "fmu_sources_dir"]
 
-BUILDER_VERSION = "1"
+BUILDER_VERSION = "2"   # 2: generated C marks unused parameters (warning-free)
 GENERATION_TOOL = "softpcc.fmu_build"
 COMPONENT_KINDS = ("regulator", "imu", "camera")
 

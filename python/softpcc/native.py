@@ -72,7 +72,12 @@ def generate_c(functions, basename: str, options: dict) -> dict[str, str]:
 
     ``casadi.CodeGenerator`` writes into the working directory, so this runs
     it in a temporary one and returns ``{"<basename>.c": ..., ["<basename>.h": ...]}``.
+    Unused parameters of the generated functions are marked as such
+    (:func:`softpcc.csource.mark_unused_parameters`), so that the sources
+    compile without warnings at ``-Wall -Wextra``.
     """
+    from .csource import mark_unused_parameters
+
     gen = ca.CodeGenerator(basename + ".c", options)
     for f in functions:
         gen.add(f)
@@ -83,7 +88,8 @@ def generate_c(functions, basename: str, options: dict) -> dict[str, str]:
             gen.generate()
         finally:
             os.chdir(old)
-        return {p.name: p.read_text() for p in sorted(Path(tmp).iterdir())}
+        return {p.name: mark_unused_parameters(p.read_text()) if p.suffix == ".c"
+                else p.read_text() for p in sorted(Path(tmp).iterdir())}
 
 
 def _compile(f: ca.Function, name: str, flags: tuple[str, ...]) -> Path:

@@ -63,18 +63,22 @@ typedef struct {
 #define CD ((CtrlData *)comp->data)
 #define V(vr) (comp->v[vr])
 
+/* an object inside this library: its address names the library (a data
+ * pointer, since ISO C has no conversion of function pointers to void *) */
+static const char libraryAnchor = 0;
+
 /* <fmu>/resources/<file> from the path of this library */
 static int resourceFile(char *buf, size_t n, const char *file) {
 #ifdef _WIN32
     HMODULE h = NULL;
     if (!GetModuleHandleExA(GET_MODULE_HANDLE_EX_FLAG_FROM_ADDRESS |
                             GET_MODULE_HANDLE_EX_FLAG_UNCHANGED_REFCOUNT,
-                            (LPCSTR)(void *)&resourceFile, &h)) return -1;
+                            (LPCSTR)&libraryAnchor, &h)) return -1;
     DWORD len = GetModuleFileNameA(h, buf, (DWORD)n);
     if (len == 0 || len >= n) return -1;
 #else
     Dl_info info;
-    if (!dladdr((void *)&resourceFile, &info) || !info.dli_fname) return -1;
+    if (!dladdr((const void *)&libraryAnchor, &info) || !info.dli_fname) return -1;
     if (strlen(info.dli_fname) >= n) return -1;
     strcpy(buf, info.dli_fname);
 #endif
