@@ -304,7 +304,10 @@ def cmd_build_fmus(args) -> int:
                 robots.append(sc.robot())
     versions = tuple(args.fmi) if args.fmi else (2, 3)
     Path(args.out).mkdir(parents=True, exist_ok=True)
-    paths = fn(robots, args.out, fmi_versions=versions)
+    platforms = None
+    if args.platforms:
+        platforms = [p.strip() for item in args.platforms for p in item.split(",") if p.strip()]
+    paths = fn(robots, args.out, fmi_versions=versions, platforms=platforms)
     for p in paths or ():
         print(p)
     print(f"softpcc build-fmus: {len(paths or ())} FMU(s) in {args.out}/")
@@ -419,6 +422,10 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--out", metavar="DIR", default="fmus", help="output directory (default: fmus)")
     sp.add_argument("--fmi", type=int, choices=(2, 3), action="append",
                     help="FMI version (repeatable; default both)")
+    sp.add_argument("--platforms", action="append", metavar="P1,P2",
+                    help="binary platforms: x86_64-linux, x86_64-windows, aarch64-linux "
+                         "(comma separated or repeated; default x86_64-linux only; "
+                         "aarch64-linux goes into FMI 3 FMUs only)")
     sp.set_defaults(func=cmd_build_fmus)
 
     sp = sub.add_parser("bench", help="benchmarks: ik, fmu or cosim")

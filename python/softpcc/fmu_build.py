@@ -45,7 +45,7 @@ from xml.sax.saxutils import quoteattr
 from .fmi_model import SymbolicModel
 
 __all__ = ["build_plant_fmu", "build_component_fmu", "build_all", "COMPONENT_KINDS",
-           "fmu_sources_dir"]
+           "fmu_sources_dir", "PLATFORMS", "DEFAULT_PLATFORMS"]
 
 BUILDER_VERSION = "2"   # 2: generated C marks unused parameters (warning-free)
 GENERATION_TOOL = "softpcc.fmu_build"
@@ -61,7 +61,36 @@ _FMI_HEADERS = {
     3: ("fmi3Functions.h", "fmi3FunctionTypes.h", "fmi3PlatformTypes.h"),
 }
 _PLATFORM = {2: "linux64", 3: "x86_64-linux"}
-CFLAGS = ("-O2", "-std=c99", "-fPIC", "-shared", "-fvisibility=hidden", "-Wall",
+
+
+@dataclass(frozen=True)
+class _Platform:
+    """A target of the binaries: its folder per FMI version and its toolchain."""
+
+    folder2: str | None                 # FMI 2.0 folder (None: FMI 2 defines none)
+    folder3: str
+    cc: str
+    suffix: str
+    debian_package: str
+    flags: tuple[str, ...] = ()
+
+
+PLATFORMS = {
+    "x86_64-linux": _Platform("linux64", "x86_64-linux", "gcc", ".so", "gcc", ("-fPIC",)),
+    # static libgcc: the DLL must load on a Windows without MinGW's runtime DLLs
+    "x86_64-windows": _Platform("win64", "x86_64-windows", "x86_64-w64-mingw32-gcc", ".dll",
+                                "gcc-mingw-w64-x86-64", ("-static-libgcc",)),
+    "aarch64-linux": _Platform(None, "aarch64-linux", "aarch64-linux-gnu-gcc", ".so",
+                               "gcc-aarch64-linux-gnu", ("-fPIC",)),
+}
+"""Supported binary platforms (FMI 3 names).  FMI 2.0 names only win32/64,
+linux32/64 and darwin32/64, so ``aarch64-linux`` exists in FMI 3 FMUs only."""
+
+DEFAULT_PLATFORMS = ("x86_64-linux",)
+"""Native only: a default build must not depend on which cross toolchains happen
+to be installed (the same inputs give the same FMU on every machine), and stays
+fast; cross binaries are asked for with ``platforms=`` / ``--platforms``."""
+CFLAGS = ("-O2", "-std=c99", "-shared", "-fvisibility=hidden", "-Wall",
           "-Wno-unused-function", "-Wno-unused-variable")
 _ZIP_DATE = (1980, 1, 1, 0, 0, 0)
 
@@ -681,17 +710,17 @@ def _build_description(spec: _Spec) -> str:
 # compile, package, cache
 # --------------------------------------------------------------------------
 
-def _gcc_version() -> str:
+def _gcc_version(cc: str = "gcc") -> str:
     try:
-        return subprocess.run(["gcc", "--version"], capture_output=True, text=True,
+        return subprocess.run([cc, "--version"], capture_output=True, text=True,
                               check=True).stdout.splitlines()[0]
     except (OSError, subprocess.CalledProcessError) as e:  # pragma: no cover
-        raise RuntimeError("gcc is required to build FMUs") from e
+        raise RuntimeError(f"{cc} is required to build FMUs") from e
 
 
 def compile_sources(sources_dir: Path, identifier: str, c_files: Sequence[str],
-                    output: Path) -> Path:
-    """Compile an FMU's ``sources/`` into a shared library with gcc.
+                    output: Path, platform: str = "x86_64-linux") -> Path:
+    """Compile an FMU's ``sources/`` into a shared library for one platform.
 
     Parameters
     ----------
@@ -703,18 +732,47 @@ def compile_sources(sources_dir: Path, identifier: str, c_files: Sequence[str],
         C files to compile, relative to ``sources_dir``.
     output : Path
         The shared library to write.
+    platform : str
+        A key of :data:`PLATFORMS` (its toolchain compiles).
 
     Returns
     -------
     Path
         ``output``.
     """
+    plat = PLATFORMS[platform]
     output.parent.mkdir(parents=True, exist_ok=True)
-    cmd = ["gcc", *CFLAGS, "-I", ".", "-o", str(output.resolve()), *c_files, "-lm"]
+    cmd = [plat.cc, *CFLAGS, *plat.flags, "-I", ".", "-o", str(output.resolve()), *c_files,
+           "-lm"]
     proc = subprocess.run(cmd, cwd=sources_dir, capture_output=True, text=True)
     if proc.returncode != 0:
-        raise RuntimeError(f"gcc failed for {identifier}:\n{' '.join(cmd)}\n{proc.stderr}")
+        raise RuntimeError(f"{plat.cc} failed for {identifier}:\n{' '.join(cmd)}\n{proc.stderr}")
     return output
+
+
+def _check_platforms(platforms: Sequence[str] | None, fmi_version: int) -> tuple[str, ...]:
+    """The requested platforms, validated before anything is built.
+
+    Raises SoftPCCError with one line for an unknown platform, one FMI 2
+    cannot name, or a missing toolchain, so that no FMU is ever half-built.
+    """
+    from .errors import SoftPCCError
+
+    plats = tuple(DEFAULT_PLATFORMS if platforms is None else platforms)
+    if not plats:
+        raise SoftPCCError("platforms: at least one platform is needed")
+    for p in plats:
+        if p not in PLATFORMS:
+            raise SoftPCCError(f"platform {p!r} is not supported (choose from "
+                               f"{', '.join(PLATFORMS)})")
+        if fmi_version == 2 and PLATFORMS[p].folder2 is None:
+            raise SoftPCCError(f"platform {p!r}: FMI 2.0 defines no binaries folder for it "
+                               f"(build it as FMI 3)")
+        if shutil.which(PLATFORMS[p].cc) is None:
+            raise SoftPCCError(f"platform {p!r} needs the compiler {PLATFORMS[p].cc}, which is "
+                               f"not installed (Debian: apt-get install "
+                               f"{PLATFORMS[p].debian_package})")
+    return tuple(dict.fromkeys(plats))
 
 
 def _cache_dir() -> Path:
@@ -734,9 +792,13 @@ def _layer_files(spec: _Spec, fmi_version: int) -> list[Path]:
     return files
 
 
-def _cache_key(spec: _Spec, fmi_version: int) -> str:
+def _cache_key(spec: _Spec, fmi_version: int,
+               platforms: Sequence[str] = DEFAULT_PLATFORMS) -> str:
     h = hashlib.sha256()
     h.update(f"{BUILDER_VERSION}|{fmi_version}|{_gcc_version()}|{CFLAGS}|".encode())
+    if tuple(platforms) != DEFAULT_PLATFORMS:   # (keeps the native-only keys unchanged)
+        for p in platforms:
+            h.update(f"{p}|{_gcc_version(PLATFORMS[p].cc)}|{PLATFORMS[p].flags}|".encode())
     h.update(_model_description(spec, fmi_version).encode())
     h.update(_config_h(spec, fmi_version).encode())
     h.update(_read_tree(_layer_files(spec, fmi_version)))
@@ -753,19 +815,21 @@ def _write_zip(tree: Path, fmu: Path) -> None:
         for p in entries:
             info = zipfile.ZipInfo(p.relative_to(tree).as_posix(), date_time=_ZIP_DATE)
             info.compress_type = zipfile.ZIP_DEFLATED
-            info.external_attr = (0o755 if p.suffix == ".so" else 0o644) << 16
+            info.external_attr = (0o755 if p.suffix in (".so", ".dll") else 0o644) << 16
             info.create_system = 3
             z.writestr(info, p.read_bytes())
     os.replace(tmp, fmu)
 
 
-def _build(spec: _Spec, out_dir: Path | str, fmi_version: int, cache: bool = True) -> Path:
+def _build(spec: _Spec, out_dir: Path | str, fmi_version: int, cache: bool = True,
+           platforms: Sequence[str] | None = None) -> Path:
     if fmi_version not in (2, 3):
         raise ValueError(f"fmi_version must be 2 or 3, got {fmi_version!r}")
+    plats = _check_platforms(platforms, fmi_version)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     fmu = out_dir / f"{spec.identifier}.fmu"
-    key = _cache_key(spec, fmi_version)
+    key = _cache_key(spec, fmi_version, plats)
     cached = _cache_dir() / f"{spec.identifier}-{key}.fmu"
     if cache and cached.is_file():
         if not (fmu.is_file() and fmu.read_bytes() == cached.read_bytes()):
@@ -790,8 +854,11 @@ def _build(spec: _Spec, out_dir: Path | str, fmi_version: int, cache: bool = Tru
         for name, data in spec.resources.items():
             (tree / "resources").mkdir(exist_ok=True)
             (tree / "resources" / name).write_bytes(data)
-        lib = tree / "binaries" / _PLATFORM[fmi_version] / f"{spec.identifier}.so"
-        compile_sources(src, spec.identifier, _source_files(spec, fmi_version), lib)
+        for p in plats:       # every binary first: a failure leaves no FMU behind
+            plat = PLATFORMS[p]
+            folder = plat.folder2 if fmi_version == 2 else plat.folder3
+            lib = tree / "binaries" / folder / f"{spec.identifier}{plat.suffix}"
+            compile_sources(src, spec.identifier, _source_files(spec, fmi_version), lib, p)
         _write_zip(tree, fmu)
     if cache:
         _cache_dir().mkdir(parents=True, exist_ok=True)
@@ -806,7 +873,7 @@ def _build(spec: _Spec, out_dir: Path | str, fmi_version: int, cache: bool = Tru
 # --------------------------------------------------------------------------
 
 def build_plant_fmu(model: SymbolicModel, out_dir: Path | str, fmi_version: int = 2,
-                    cache: bool = True) -> Path:
+                    cache: bool = True, platforms: Sequence[str] | None = None) -> Path:
     """Build the plant FMU of a symbolic model.
 
     Parameters
@@ -823,6 +890,10 @@ def build_plant_fmu(model: SymbolicModel, out_dir: Path | str, fmi_version: int 
         FMI version of the FMU.
     cache : bool
         Reuse a cached FMU built from identical inputs.
+    platforms : sequence of str, optional
+        Binary platforms, keys of :data:`PLATFORMS` (default
+        :data:`DEFAULT_PLATFORMS`, native only).  A missing cross compiler
+        raises :class:`~softpcc.errors.SoftPCCError` before anything is built.
 
     Returns
     -------
@@ -831,11 +902,12 @@ def build_plant_fmu(model: SymbolicModel, out_dir: Path | str, fmi_version: int 
         file's stem.  Model exchange and co-simulation are both provided.
     """
     ident = _identifier(f"{model.name}_fmi{fmi_version}")
-    return _build(_plant_spec(model, ident), out_dir, fmi_version, cache)
+    return _build(_plant_spec(model, ident), out_dir, fmi_version, cache, platforms)
 
 
 def build_component_fmu(kind: str, n_channels: int, out_dir: Path | str,
-                        fmi_version: int = 2, cache: bool = True) -> Path:
+                        fmi_version: int = 2, cache: bool = True,
+                        platforms: Sequence[str] | None = None) -> Path:
     """Build a regulator, IMU or camera FMU.
 
     Parameters
@@ -855,6 +927,8 @@ def build_component_fmu(kind: str, n_channels: int, out_dir: Path | str,
         FMI version of the FMU.
     cache : bool
         Reuse a cached FMU built from identical inputs.
+    platforms : sequence of str, optional
+        Binary platforms, as for :func:`build_plant_fmu`.
 
     Returns
     -------
@@ -874,11 +948,12 @@ def build_component_fmu(kind: str, n_channels: int, out_dir: Path | str,
         spec = _imu_spec(f"imu_fmi{fmi_version}")
     else:
         spec = _camera_spec(n, f"camera{n}_fmi{fmi_version}")
-    return _build(spec, out_dir, fmi_version, cache)
+    return _build(spec, out_dir, fmi_version, cache, platforms)
 
 
 def build_all(robots: Sequence, out_dir: Path | str,
-              fmi_versions: Sequence[int] = (2, 3)) -> list[Path]:
+              fmi_versions: Sequence[int] = (2, 3),
+              platforms: Sequence[str] | None = None) -> list[Path]:
     """Build every FMU the given robots need.
 
     For each robot: its plant (``softpcc.dynamics.plant_model(robot)``), a
@@ -894,6 +969,10 @@ def build_all(robots: Sequence, out_dir: Path | str,
         Directory for the ``.fmu`` files.
     fmi_versions : sequence of {2, 3}
         FMI versions to build.
+    platforms : sequence of str, optional
+        Binary platforms of every FMU (see :func:`build_plant_fmu`).  FMI 2
+        FMUs get those FMI 2 can name (``aarch64-linux`` only goes into FMI 3);
+        every toolchain is checked before the first FMU is built.
 
     Returns
     -------
@@ -902,12 +981,22 @@ def build_all(robots: Sequence, out_dir: Path | str,
     """
     from . import dynamics  # imported lazily: written independently of this module
 
+    per_version = {}
+    for v in fmi_versions:
+        plats = None if platforms is None else tuple(
+            p for p in platforms if v == 3 or PLATFORMS.get(p, PLATFORMS["x86_64-linux"]).folder2)
+        # nothing FMI 2 can name: let the check say so for the platforms asked for
+        per_version[v] = _check_platforms(plats or platforms, v)
+
     paths: list[Path] = []
     for v in fmi_versions:
         for robot in robots:
-            paths.append(build_plant_fmu(dynamics.plant_model(robot), out_dir, v))
-            paths.append(build_component_fmu("regulator", 3 * robot.n_segments, out_dir, v))
-            paths.append(build_component_fmu("camera", robot.n_segments, out_dir, v))
-        paths.append(build_component_fmu("imu", 1, out_dir, v))
+            paths.append(build_plant_fmu(dynamics.plant_model(robot), out_dir, v,
+                                         platforms=per_version[v]))
+            paths.append(build_component_fmu("regulator", 3 * robot.n_segments, out_dir, v,
+                                             platforms=per_version[v]))
+            paths.append(build_component_fmu("camera", robot.n_segments, out_dir, v,
+                                             platforms=per_version[v]))
+        paths.append(build_component_fmu("imu", 1, out_dir, v, platforms=per_version[v]))
     seen: set[Path] = set()
     return [p for p in paths if not (p in seen or seen.add(p))]
