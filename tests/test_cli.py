@@ -217,6 +217,36 @@ def test_build_fmus_passes_closed_loop_robots(tmp_path, capsys, monkeypatch):
     assert "1 FMU(s)" in capsys.readouterr().out
 
 
+def test_build_fmus_platforms(tmp_path, capsys, monkeypatch):
+    calls = {}
+
+    def build_all(robots, out_dir, fmi_versions=(2, 3), platforms=None):
+        calls.update(platforms=platforms)
+        return []
+
+    _fake(monkeypatch, build_all)
+    monkeypatch.chdir(ROOT)
+    assert cli.main(["build-fmus", "scenarios/e1_circle.toml", "--out", str(tmp_path),
+                     "--platforms", "x86_64-linux,x86_64-windows",
+                     "--platforms", "aarch64-linux"]) == 0
+    assert calls["platforms"] == ["x86_64-linux", "x86_64-windows", "aarch64-linux"]
+
+
+def test_build_fmus_missing_toolchain_is_one_line(tmp_path, capsys, monkeypatch):
+    from softpcc import fmu_build
+
+    plat = fmu_build.PLATFORMS["aarch64-linux"]
+    monkeypatch.setitem(fmu_build.PLATFORMS, "aarch64-linux", fmu_build._Platform(
+        None, plat.folder3, "no-such-aarch64-gcc", plat.suffix, plat.debian_package))
+    monkeypatch.chdir(ROOT)
+    assert cli.main(["build-fmus", "scenarios/e1_circle.toml", "--out", str(tmp_path),
+                     "--platforms", "x86_64-linux,aarch64-linux"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "no-such-aarch64-gcc" in err and "gcc-aarch64-linux-gnu" in err
+    assert len(err.splitlines()) == 1
+    assert not list(tmp_path.glob("*.fmu"))
+
+
 def test_bench_prints_json(capsys, monkeypatch):
     _fake(monkeypatch, lambda: {"machine": {"cpu": "x"}, "cases": [
         {"case": "S1 m=10", "solvers": {"softpcc": {"ms_per_point": np.float64(0.004),

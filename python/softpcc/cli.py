@@ -304,10 +304,11 @@ def cmd_build_fmus(args) -> int:
                 robots.append(sc.robot())
     versions = tuple(args.fmi) if args.fmi else (2, 3)
     Path(args.out).mkdir(parents=True, exist_ok=True)
-    platforms = None
-    if args.platforms:
-        platforms = [p.strip() for item in args.platforms for p in item.split(",") if p.strip()]
-    paths = fn(robots, args.out, fmi_versions=versions, platforms=platforms)
+    kw = {}
+    if args.platforms:      # only when asked for: the default is build_all's
+        kw["platforms"] = [p.strip() for item in args.platforms for p in item.split(",")
+                           if p.strip()]
+    paths = fn(robots, args.out, fmi_versions=versions, **kw)
     for p in paths or ():
         print(p)
     print(f"softpcc build-fmus: {len(paths or ())} FMU(s) in {args.out}/")
