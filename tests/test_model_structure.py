@@ -202,3 +202,38 @@ def test_component_initial_unknowns_declare_dependencies(kind, n, version):
     assert deps and all(d is not None for d in deps.values())
     if kind == "regulator":        # channels are independent
         assert "p_cmd[2]" not in deps["der(p[1])"] and "p_cmd[1]" in deps["der(p[1])"]
+
+
+@pytest.mark.parametrize("version", VERSIONS)
+def test_cosimulation_derivatives_are_current_when_read(version):
+    """In co-simulation the plant computes der(x) only when read: the values read
+    after a step are those of the ODE at the state reached."""
+    from fmpy.fmi2 import FMU2Slave
+    from fmpy.fmi3 import FMU3Slave
+
+    path = built_fmu("plant", version)
+    md = read_model_description(str(path))
+    vr = {v.name: v.valueReference for v in md.modelVariables}
+    cls = FMU2Slave if version == 2 else FMU3Slave
+    fmu = cls(guid=md.guid, unzipDirectory=extract(str(path)),
+              modelIdentifier=md.coSimulation.modelIdentifier, instanceName="cs")
+    fmu.instantiate()
+    get = fmu.getReal if version == 2 else fmu.getFloat64
+    set_ = fmu.setReal if version == 2 else fmu.setFloat64
+    if version == 2:
+        fmu.setupExperiment(startTime=0.0)
+        fmu.enterInitializationMode()
+    else:
+        fmu.enterInitializationMode(startTime=0.0)
+    fmu.exitInitializationMode()
+    set_([vr["u"]], [0.7])
+    L, g, c = get([vr["L"], vr["g"], vr["c"]])
+    t = 0.0
+    for k in range(3):
+        fmu.doStep(t, 0.05)
+        t += 0.05
+        th, om, dth, dom = get([vr["theta"], vr["omega"], vr["der(theta)"], vr["der(omega)"]])
+        assert dth == om
+        assert dom == pytest.approx(-(g / L) * np.sin(th) - c * om + 0.7, rel=1e-14, abs=1e-14)
+    fmu.terminate()
+    fmu.freeInstance()

@@ -192,6 +192,7 @@ Status getFloat64(ModelInstance *comp, const unsigned vr[], size_t nvr, double v
     if (!(comp->state & (ST_ERROR | ST_STEP_FAILED | ST_TERMINATED))) {
         Status s = updateIfDirty(comp);
         if (s != ST_OK) return s;
+        if ((s = model_prepareGet(comp, vr, nvr)) != ST_OK) return s;
     }
     for (size_t i = 0; i < nvr; i++) value[i] = comp->v[vr[i]];
     return ST_OK;

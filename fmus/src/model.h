@@ -169,6 +169,10 @@ Status model_eventUpdate(ModelInstance *comp);
 /* Co-simulation hook: advance the continuous part by h (no event inside
  * (TIME, TIME+h)); on success TIME is advanced by the caller. */
 Status model_advance(ModelInstance *comp, double h);
+/* Called by the getters after updateIfDirty, with the value references about
+ * to be read: a model that computes some variables lazily (the plant's
+ * derivatives in co-simulation) computes them here. */
+Status model_prepareGet(ModelInstance *comp, const unsigned vr[], size_t nvr);
 /* Co-simulation hook, called before a step [TIME, TIME+h] changes anything:
  * refuse (log and return ST_ERR) a step whose work would exceed
  * MAX_SUBSTEPS_PER_STEP / MAX_EVENTS_PER_STEP or the time resolution. */

@@ -27,6 +27,7 @@ typedef struct {
     double w[PLANT_SZ_W > 0 ? PLANT_SZ_W : 1];
     double xnext[NX > 0 ? NX : 1];
     double residual;
+    bool dxStale;       /* co-simulation: der(x) not computed since the states changed */
 } PlantData;
 
 #define D ((PlantData *)comp->data)
@@ -54,7 +55,7 @@ static bool allFinite(const double *x, size_t n) {
     return true;
 }
 
-Status model_calculateValues(ModelInstance *comp) {
+static Status evalDerivatives(ModelInstance *comp) {
     PlantData *d = D;
     d->arg[0] = &comp->v[VR_X0];
     d->arg[1] = &comp->v[VR_U0];
@@ -64,15 +65,45 @@ Status model_calculateValues(ModelInstance *comp) {
         logError(comp, "plant: evaluation of the ode function failed at t = %g.", TIME);
         return ST_ERR;
     }
+    if (!allFinite(&comp->v[VR_DX0], NX)) {
+        logError(comp, "plant: derivatives are not finite at t = %g.", TIME);
+        return ST_ERR;
+    }
+    d->dxStale = false;
+    return ST_OK;
+}
+
+/* Outputs always; the derivatives only where they are used.  In
+ * co-simulation der(x) are locals that an importer rarely reads, and the ODE
+ * (a symbolic solve with M(q)) costs as much as a third of a step, so there
+ * they are computed when read (model_prepareGet). */
+Status model_calculateValues(ModelInstance *comp) {
+    PlantData *d = D;
+    if (comp->type == IF_CO_SIMULATION) {
+        d->dxStale = true;
+    } else {
+        Status s = evalDerivatives(comp);
+        if (s != ST_OK) return s;
+    }
+    d->arg[0] = &comp->v[VR_X0];
+    d->arg[1] = &comp->v[VR_U0];
+    d->arg[2] = &comp->v[VR_P0];
     d->res[0] = &comp->v[VR_Y0];
     if (PLANT_OUTPUT(d->arg, d->res, d->iw, d->w, 0)) {
         logError(comp, "plant: evaluation of the output function failed at t = %g.", TIME);
         return ST_ERR;
     }
-    if (!allFinite(&comp->v[VR_DX0], NX) || !allFinite(&comp->v[VR_Y0], NY)) {
-        logError(comp, "plant: derivatives or outputs are not finite at t = %g.", TIME);
+    if (!allFinite(&comp->v[VR_Y0], NY)) {
+        logError(comp, "plant: outputs are not finite at t = %g.", TIME);
         return ST_ERR;
     }
+    return ST_OK;
+}
+
+Status model_prepareGet(ModelInstance *comp, const unsigned vr[], size_t nvr) {
+    if (!D->dxStale) return ST_OK;
+    for (size_t i = 0; i < nvr; i++)
+        if (vr[i] >= VR_DX0 && vr[i] < VR_DX0 + NX) return evalDerivatives(comp);
     return ST_OK;
 }
 

@@ -184,3 +184,8 @@ Status model_advance(ModelInstance *comp, double h) {
     }
     return ST_OK;
 }
+
+Status model_prepareGet(ModelInstance *comp, const unsigned vr[], size_t nvr) {
+    (void)comp; (void)vr; (void)nvr;    /* every variable is computed eagerly */
+    return ST_OK;
+}
