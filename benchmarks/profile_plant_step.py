@@ -109,10 +109,11 @@ def main():
     args = ap.parse_args()
     for n in args.segments:
         t = profile(n)
-        share = {k: t[k] * m / t["sum_factor+4resid+3update"] for k, m in (("factor", 1), ("resid", 4), ("update", 3))}
+        total = t["sum_factor+4resid+3update"]
+        share = {k: t[k] * m / total for k, m in (("factor", 1), ("resid", 4), ("update", 3))}
         print(f"{n} segment(s), spatial: step {t['step']:.2f} us = factor {t['factor']:.2f} + "
               f"4 x resid {t['resid']:.2f} + 3 x update {t['update']:.3f} "
-              f"(sum {t["sum_factor+4resid+3update"]:.2f}); shares of the sum "
+              f"(sum {total:.2f}); shares of the sum "
               + ", ".join(f"{k} {100 * v:.0f} %" for k, v in share.items())
               + f"; SX instructions {t['ops']}; besides the step, the FMU evaluates "
               f"ode {t['ode']:.2f} us and output {t['output']:.2f} us")
