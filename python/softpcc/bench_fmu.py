@@ -26,8 +26,12 @@ orchestrator's default; FMI 3.0 runs the same C code).
 * ``call_overhead_us``: a bound ``fmi2GetReal`` of zero variables
   (:meth:`Instance.bind_read`, the master loop's call path) from the same
   loop, i.e. what the Python loop and ctypes add to every figure above.
+* ``step_error_rel`` (plant): the co-simulation's error at this step against
+  a tight reference integration (:func:`softpcc.bench_accuracy.step_error`:
+  0.5 s of the same bending step response), beside its time.
 
-Targets (issue 3): one-segment plant ``doStep`` <= 20 us, four-segment <= 100 us.
+Targets (issue 3): one-segment plant ``doStep`` <= 20 us, four-segment <= 100 us;
+(issue 14): <= 5 us and <= 50 us (four spatial segments) at unchanged accuracy.
 """
 
 from __future__ import annotations
@@ -208,7 +212,7 @@ def _bench_me(path: Path, start: dict, calls: int, repeats: int, fmpy_calls: int
 
 def run(step: float = 0.004, calls: int = 2000, repeats: int = 5,
         segments=(1, 2, 3, 4), fmi_version: int = 2, out_dir=None,
-        fmpy_calls: int | None = None) -> dict:
+        fmpy_calls: int | None = None, accuracy: bool = True) -> dict:
     """Run the FMU benchmark (module docstring).
 
     Parameters
@@ -228,6 +232,8 @@ def run(step: float = 0.004, calls: int = 2000, repeats: int = 5,
         takes ~30 s of gcc).
     fmpy_calls : int, optional
         Calls of the FMPy baseline per repeat (default ``calls``).
+    accuracy : bool
+        Also measure each plant's ``step_error_rel`` (a few seconds per plant).
 
     Returns
     -------
@@ -251,6 +257,9 @@ def run(step: float = 0.004, calls: int = 2000, repeats: int = 5,
                      "segments": n, "planar": planar}
                 c.update(_bench_cs(path, start, calls, repeats, step, fmpy_calls))
                 c.update(_bench_me(path, start, calls, repeats, fmpy_calls, robot))
+                if accuracy:
+                    from .bench_accuracy import step_error
+                    c.update(step_error(path, robot, start, step))
                 cases.append(c)
         comps = [("regulator", n, 3 * n) for n in segments] + \
                 [("camera", n, n) for n in segments] + [("imu", 1, 1)]
