@@ -658,3 +658,31 @@ def test_value_reference_boundaries(kind, n, version):
     assert out.pop("last-get") == ("ok", None)
     bad = {k: v for k, v in out.items() if v[0] != "error"}
     assert not bad, bad
+
+
+def _case_me_time_jump(kind, n, version, t):
+    fmu, vrs, log = _open(kind, version, n, me=True)
+    _init(fmu, version)
+    if version == 2:
+        fmu.enterEventMode()
+        fmu.newDiscreteStates()
+        fmu.enterContinuousTimeMode()
+        fmu.setTime(t)
+        fmu.enterEventMode()
+        return _outcome(log, fmu.newDiscreteStates)
+    fmu.updateDiscreteStates()
+    fmu.enterContinuousTimeMode()
+    fmu.setTime(t)
+    fmu.enterEventMode()
+    return _outcome(log, fmu.updateDiscreteStates)
+
+
+@pytest.mark.parametrize("version", VERSIONS)
+@pytest.mark.parametrize("kind,n", _SAMPLED)
+@pytest.mark.parametrize("t", [1e6, 1e22])
+def test_model_exchange_time_jump_is_bounded(kind, n, version, t):
+    """Model exchange: an event update after a jump far ahead in time is refused
+    (too many samples to catch up, or an unresolvable time), never an endless loop."""
+    status, msg = _forked(_case_me_time_jump, kind, n, version, t)
+    assert status == "error", (status, msg)
+    assert "sample events" in msg or "resolve" in msg
