@@ -304,7 +304,11 @@ def cmd_build_fmus(args) -> int:
                 robots.append(sc.robot())
     versions = tuple(args.fmi) if args.fmi else (2, 3)
     Path(args.out).mkdir(parents=True, exist_ok=True)
-    paths = fn(robots, args.out, fmi_versions=versions)
+    kw = {}
+    if args.platforms:      # only when asked for: the default is build_all's
+        kw["platforms"] = [p.strip() for item in args.platforms for p in item.split(",")
+                           if p.strip()]
+    paths = fn(robots, args.out, fmi_versions=versions, **kw)
     for p in paths or ():
         print(p)
     print(f"softpcc build-fmus: {len(paths or ())} FMU(s) in {args.out}/")
@@ -332,7 +336,7 @@ _BENCH_FLAGS = {
     "--with-scaling": dict(action="store_true", help="ik: also the segments/m scaling study"),
     "--calls": dict(type=int, default=None, help="fmu: calls per repeat (default 2000)"),
     "--step": dict(type=float, default=None, help="fmu: communication step [s] (default 0.004)"),
-    "--segments": dict(default=None, help="fmu: robot sizes, e.g. 1,2,3,4"),
+    "--segments": dict(default=None, help="fmu, plant_step: robot sizes, e.g. 1,2,3,4"),
     "--fmi": dict(type=int, choices=(2, 3), default=None, help="fmu: FMI version (default 2)"),
     "--runs": dict(type=int, default=None, help="study: number of runs (default 64)"),
     "--duration": dict(type=float, default=None, help="study: simulated time per run [s] (default 2)"),
@@ -471,10 +475,14 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--out", metavar="DIR", default="fmus", help="output directory (default: fmus)")
     sp.add_argument("--fmi", type=int, choices=(2, 3), action="append",
                     help="FMI version (repeatable; default both)")
+    sp.add_argument("--platforms", action="append", metavar="P1,P2",
+                    help="binary platforms: x86_64-linux, x86_64-windows, aarch64-linux "
+                         "(comma separated or repeated; default x86_64-linux only; "
+                         "aarch64-linux goes into FMI 3 FMUs only)")
     sp.set_defaults(func=cmd_build_fmus)
 
     sp = sub.add_parser("bench", help="benchmarks: ik, fmu, cosim or study (figures in BENCHMARKS.md)")
-    sp.add_argument("kind", choices=("ik", "fmu", "cosim", "study"))
+    sp.add_argument("kind", choices=("ik", "fmu", "cosim", "study", "plant_step"))
     sp.add_argument("--json", action="store_true", help="print the full JSON")
     for flag, kw in _BENCH_FLAGS.items():
         sp.add_argument(flag, **kw)

@@ -64,7 +64,7 @@
 typedef struct {
     double *tab;                /* rows x NCOL, row-major */
     long rows;
-    long k;                     /* index of the next sample */
+    int64_t k;                  /* index of the next sample (64 bits also where long has 32) */
     const double *arg[CTRL_SZ_ARG];
     double *res[CTRL_SZ_RES];
     casadi_int iw[CTRL_SZ_IW > 0 ? CTRL_SZ_IW : 1];
@@ -80,18 +80,22 @@ typedef struct {
 #define CD ((CtrlData *)comp->data)
 #define V(vr) (comp->v[vr])
 
+/* an object inside this library: its address names the library (a data
+ * pointer, since ISO C has no conversion of function pointers to void *) */
+static const char libraryAnchor = 0;
+
 /* <fmu>/resources/<file> from the path of this library */
 static int resourceFile(char *buf, size_t n, const char *file) {
 #ifdef _WIN32
     HMODULE h = NULL;
     if (!GetModuleHandleExA(GET_MODULE_HANDLE_EX_FLAG_FROM_ADDRESS |
                             GET_MODULE_HANDLE_EX_FLAG_UNCHANGED_REFCOUNT,
-                            (LPCSTR)(void *)&resourceFile, &h)) return -1;
+                            (LPCSTR)&libraryAnchor, &h)) return -1;
     DWORD len = GetModuleFileNameA(h, buf, (DWORD)n);
     if (len == 0 || len >= n) return -1;
 #else
     Dl_info info;
-    if (!dladdr((void *)&resourceFile, &info) || !info.dli_fname) return -1;
+    if (!dladdr((const void *)&libraryAnchor, &info) || !info.dli_fname) return -1;
     if (strlen(info.dli_fname) >= n) return -1;
     strcpy(buf, info.dli_fname);
 #endif
@@ -196,8 +200,14 @@ void model_free(ModelInstance *comp) {
     comp->data = NULL;
 }
 
-static double sampleTime(ModelInstance *comp, long k) {
+/* sample instants by index, never by accumulation */
+static double sampleTime(ModelInstance *comp, int64_t k) {
     return comp->startTime + (double)k / V(VR_RATE);
+}
+
+Status model_checkStep(ModelInstance *comp, double h) {
+    if (checkTimeResolution(comp, "controller", V(VR_RATE), TIME + h) != ST_OK) return ST_ERR;
+    return checkEventCount(comp, "controller", h * V(VR_RATE));
 }
 
 /* the last row with time <= t (the first row before the table) */
@@ -249,7 +259,7 @@ static Status estimateAndControl(ModelInstance *comp, long k, const double *row)
 #endif
 
 /* the command of sample k from the current inputs */
-static Status evaluate(ModelInstance *comp, long k) {
+static Status evaluate(ModelInstance *comp, int64_t k) {
     CtrlData *d = CD;
     const double *row = rowAt(comp, sampleTime(comp, k));
 #ifdef CTRL_ESTIMATOR
@@ -288,6 +298,8 @@ Status model_initialize(ModelInstance *comp) {
         logError(comp, "controller: sample_rate must be positive.");
         return ST_ERR;
     }
+    if (checkTimeResolution(comp, "controller", V(VR_RATE), comp->startTime) != ST_OK)
+        return ST_ERR;
     CD->k = 0;
 #ifdef CTRL_ESTIMATOR
     memcpy(CD->xin, &comp->v[VR_XF0], sizeof(CD->xin));   /* the filter's initial state */
@@ -309,6 +321,10 @@ Status model_calculateValues(ModelInstance *comp) {
 }
 
 Status model_eventUpdate(ModelInstance *comp) {
+    /* model exchange may jump the time arbitrarily far: bound the catch-up */
+    if (checkTimeResolution(comp, "controller", V(VR_RATE), TIME) != ST_OK) return ST_ERR;
+    if (checkEventCount(comp, "controller", (TIME - sampleTime(comp, CD->k)) * V(VR_RATE))
+        != ST_OK) return ST_ERR;
     while (sampleTime(comp, CD->k) <= TIME + EVENT_EPS) {
         Status s = evaluate(comp, CD->k);
         if (s != ST_OK) return s;
@@ -320,3 +336,8 @@ Status model_eventUpdate(ModelInstance *comp) {
 }
 
 Status model_advance(ModelInstance *comp, double h) { (void)comp; (void)h; return ST_OK; }
+
+Status model_prepareGet(ModelInstance *comp, const unsigned vr[], size_t nvr) {
+    (void)comp; (void)vr; (void)nvr;    /* every variable is computed eagerly */
+    return ST_OK;
+}

@@ -274,11 +274,14 @@ def _controller_spec(robot, config, table: ReferenceTable, p, identifier: str,
                        for i in range(n)][0]
     for v in vref:
         s.output_deps[v] = ([], "")
+        s.initial_deps[v] = []                                   # a row of the table
     if estimator is not None:
         _estimator_variables(s, robot, estimator, snames, unit_of)
     for v in vu:
         s.output_deps[v] = (vq + vqd + (s.output_deps[s.macros["VR_QHAT"]][0]
                                         if estimator is not None else []), "discrete")
+        if estimator is None:   # the sample at t0 (with the estimator: all, undeclared)
+            s.initial_deps[v] = sorted(vq + vqd + vkp + vkv + vp)
 
     # the law (and estimator), generated from the CasADi function the Python master compiles
     if estimator is None:

@@ -50,9 +50,11 @@ from softpcc.model.symbolic import SymbolicModel
 
 __all__ = ["build_plant_fmu", "build_component_fmu", "build_all", "COMPONENT_KINDS",
            "fmu_sources_dir", "generation_date", "start_parameter_name", "IMU_OUTPUTS",
-           "camera_output_names"]
+           "camera_output_names", "PLATFORMS", "DEFAULT_PLATFORMS"]
 
-BUILDER_VERSION = "2"
+# 2: generated C marks unused parameters (warning-free), signal names shared across FMUs;
+# 3: both of those together, with the platforms and the initial unknowns' dependencies
+BUILDER_VERSION = "3"
 GENERATION_DATE = "2026-12-16T00:00:00Z"    # the date of BUILDER_VERSION (see generation_date)
 GENERATION_TOOL = "softpcc.fmi.build"
 COMPONENT_KINDS = ("regulator", "imu", "camera")
@@ -67,7 +69,36 @@ _FMI_HEADERS = {
     3: ("fmi3Functions.h", "fmi3FunctionTypes.h", "fmi3PlatformTypes.h"),
 }
 _PLATFORM = {2: "linux64", 3: "x86_64-linux"}
-CFLAGS = ("-O2", "-std=c99", "-fPIC", "-shared", "-fvisibility=hidden", "-Wall",
+
+
+@dataclass(frozen=True)
+class _Platform:
+    """A target of the binaries: its folder per FMI version and its toolchain."""
+
+    folder2: str | None                 # FMI 2.0 folder (None: FMI 2 defines none)
+    folder3: str
+    cc: str
+    suffix: str
+    debian_package: str
+    flags: tuple[str, ...] = ()
+
+
+PLATFORMS = {
+    "x86_64-linux": _Platform("linux64", "x86_64-linux", "gcc", ".so", "gcc", ("-fPIC",)),
+    # static libgcc: the DLL must load on a Windows without MinGW's runtime DLLs
+    "x86_64-windows": _Platform("win64", "x86_64-windows", "x86_64-w64-mingw32-gcc", ".dll",
+                                "gcc-mingw-w64-x86-64", ("-static-libgcc",)),
+    "aarch64-linux": _Platform(None, "aarch64-linux", "aarch64-linux-gnu-gcc", ".so",
+                               "gcc-aarch64-linux-gnu", ("-fPIC",)),
+}
+"""Supported binary platforms (FMI 3 names).  FMI 2.0 names only win32/64,
+linux32/64 and darwin32/64, so ``aarch64-linux`` exists in FMI 3 FMUs only."""
+
+DEFAULT_PLATFORMS = ("x86_64-linux",)
+"""Native only: a default build must not depend on which cross toolchains happen
+to be installed (the same inputs give the same FMU on every machine), and stays
+fast; cross binaries are asked for with ``platforms=`` / ``--platforms``."""
+CFLAGS = ("-O2", "-std=c99", "-shared", "-fvisibility=hidden", "-Wall",
           "-Wno-unused-function", "-Wno-unused-variable")
 _ZIP_DATE = (1980, 1, 1, 0, 0, 0)
 
@@ -129,6 +160,8 @@ class _Spec:
     states: list[tuple[int, int]]       # (state vr, derivative vr)
     output_deps: dict[int, tuple[list[int], str]]   # output vr -> (known vrs, kind)
     derivative_deps: dict[int, list[int]]           # derivative vr -> known vrs
+    # initial unknown vr -> knowns at initialisation (inputs, exact start values)
+    initial_deps: dict[int, list[int]] = field(default_factory=dict)
     extra_sources: dict[str, str] = field(default_factory=dict)   # generated files
     extra_c: tuple[str, ...] = ()       # extra C files among extra_sources
     resources: dict[str, bytes] = field(default_factory=dict)     # files for resources/
@@ -220,10 +253,17 @@ def _regulator_spec(n: int, identifier: str) -> _Spec:
               for i, c in enumerate(chans)]
     m.update(VR_P_CMD=vin[0], VR_P=vp[0], VR_DP=vdp[0], VR_DER_P=vderp[0], VR_DER_DP=vderdp[0])
     s.states = [(vp[i], vderp[i]) for i in range(n)] + [(vdp[i], vderdp[i]) for i in range(n)]
+    # p[i] is the state itself; the command acts on der(p) only through the
+    # sampled, held set point (at events, not instantaneously)
+    params = [v.vr for v in s.variables if v.causality == "parameter"]
     for i in range(n):
-        s.output_deps[vp[i]] = ([], "")
+        s.output_deps[vp[i]] = ([vp[i]], "")
         s.derivative_deps[vderp[i]] = [vp[i], vdp[i]]
         s.derivative_deps[vderdp[i]] = [vp[i], vdp[i]]
+        # at t0 the set point r is the first sample of p_cmd[i] (rate limited
+        # from the rest pressure p[i]), so the derivatives depend on it there
+        for d in (vderp[i], vderdp[i]):
+            s.initial_deps[d] = sorted([vp[i], vdp[i], vin[i], *params])
     s.stop_time = 1.0
     return s
 
@@ -263,10 +303,17 @@ def _imu_spec(identifier: str) -> _Spec:
     vrt = [s.add(_V(nm, "rad/s", f"Measured rate of {nm[4:-5]} [rad/s]", "output", "discrete",
                     "calculated")) for nm in IMU_OUTPUTS[3:]]
     m.update(VR_R=vr_[0], VR_OMEGA=vw[0], VR_ANGLES=va[0], VR_RATES=vrt[0])
-    for v in va:
-        s.output_deps[v] = (vr_, "discrete")
+    # roll = atan2(R32, R33), pitch = -asin(R31), yaw = atan2(R21, R11)
+    angle_r = ([vr_[7], vr_[8]], [vr_[6]], [vr_[0], vr_[3]])
+    # the measurement at t0 adds bias, noise (seed, std) and quantisation
+    noise = [m["VR_NOISE_STD"], m["VR_QUANT"], m["VR_SEED"]]
+    rate_noise = [m["VR_RATE_NOISE_STD"], m["VR_RATE_QUANT"], m["VR_SEED"], m["VR_OMEGA_FRAME"]]
+    for i, v in enumerate(va):
+        s.output_deps[v] = (angle_r[i], "discrete")
+        s.initial_deps[v] = sorted(angle_r[i] + [vb[i]] + noise)
     for v in vrt:
         s.output_deps[v] = (vr_ + vw, "discrete")
+        s.initial_deps[v] = sorted(vr_ + vw + rate_noise)
     return s
 
 
@@ -312,10 +359,17 @@ def _camera_spec(n: int, identifier: str) -> _Spec:
                      "else 0 [1]", "output", "discrete", "calculated"))
             for i, nm in enumerate(vis)]
     m.update(VR_POS=vpos[0], VR_MEAS=vmeas[0], VR_VISIBLE=vvis[0])
+    # a coordinate is held while its marker is lost, so it depends on all
+    # three (through the field of view); at t0 also on the field of view's
+    # parameters, the noise and, through a zero latency, the frame delivery
+    params = [v.vr for v in s.variables if v.causality == "parameter"]
     for i in range(n):
+        own = vpos[3 * i: 3 * i + 3]
         for j in range(3):
-            s.output_deps[vmeas[3 * i + j]] = (vpos[3 * i: 3 * i + 3], "discrete")
-        s.output_deps[vvis[i]] = (vpos[3 * i: 3 * i + 3], "discrete")
+            s.output_deps[vmeas[3 * i + j]] = (own, "discrete")
+            s.initial_deps[vmeas[3 * i + j]] = sorted(own + params)
+        s.output_deps[vvis[i]] = (own, "discrete")
+        s.initial_deps[vvis[i]] = sorted(own + params)
     return s
 
 
@@ -375,19 +429,23 @@ def _plant_spec(model: SymbolicModel, identifier: str) -> _Spec:
         raise AssertionError("parameter block is not contiguous")
     s.states = list(zip(vx, vdx))
 
-    def deps(fun, out_index: int, rows: list[int]) -> dict[int, list[int]]:
-        sx = fun.jac_sparsity(out_index, 0)
-        su = fun.jac_sparsity(out_index, 1)
+    def deps(fun, out_index: int, rows: list[int], with_params: bool = False
+             ) -> dict[int, list[int]]:
+        # exact structural dependencies: CasADi's Jacobian sparsity w.r.t.
+        # the states (input 0), inputs (1) and, at initialisation, parameters (2)
+        blocks = [(fun.jac_sparsity(out_index, 0), vx), (fun.jac_sparsity(out_index, 1), vu)]
+        if with_params:
+            blocks.append((fun.jac_sparsity(out_index, 2), vp))
         res = {}
         for i, vr in enumerate(rows):
-            d = [vx[j] for j in range(nx) if sx.has_nz(i, j)]
-            d += [vu[j] for j in range(nu) if su.has_nz(i, j)]
-            res[vr] = sorted(d)
+            res[vr] = sorted(known[j] for sp, known in blocks for j in range(len(known))
+                             if sp.has_nz(i, j))
         return res
 
     for vr, d in deps(model.output, 0, vy).items():
         s.output_deps[vr] = (d, "dependent")
     s.derivative_deps = deps(model.ode, 0, vdx)
+    s.initial_deps = {**deps(model.output, 0, vy, True), **deps(model.ode, 0, vdx, True)}
 
     # generate C from the CasADi functions, prefixed with the model identifier
     funs = {}
@@ -634,6 +692,12 @@ def _model_structure(spec: _Spec, fmi_version: int) -> str:
             s += f' dependenciesKind="{" ".join([kind] * len(known))}"'
         return s
 
+    def init_attrs(vr: int) -> str:
+        # without the attribute an initial unknown depends on every known
+        if vr not in spec.initial_deps:
+            return ""
+        return f' dependencies="{" ".join(str(ref(k)) for k in spec.initial_deps[vr])}"'
+
     outputs = [v for v in spec.variables if v.causality == "output"]
     derivs = [spec.variables[d] for _, d in spec.states]
     initial = sorted({v.vr for v in outputs if v.initial in ("calculated", "approx")}
@@ -657,7 +721,7 @@ def _model_structure(spec: _Spec, fmi_version: int) -> str:
         if initial:
             lines.append("    <InitialUnknowns>")
             for vr in initial:
-                lines.append(f'      <Unknown index="{ref(vr)}"/>')
+                lines.append(f'      <Unknown index="{ref(vr)}"{init_attrs(vr)}/>')
             lines.append("    </InitialUnknowns>")
     else:
         for v in outputs:
@@ -668,7 +732,7 @@ def _model_structure(spec: _Spec, fmi_version: int) -> str:
             lines.append(f'    <ContinuousStateDerivative valueReference="{v.vr}"'
                          f'{dep_attrs(known, "dependent")}/>')
         for vr in initial:
-            lines.append(f'    <InitialUnknown valueReference="{vr}"/>')
+            lines.append(f'    <InitialUnknown valueReference="{vr}"{init_attrs(vr)}/>')
     lines.append("  </ModelStructure>")
     return "\n".join(lines)
 
@@ -733,17 +797,17 @@ def _build_description(spec: _Spec) -> str:
 # compile, package, cache
 # --------------------------------------------------------------------------
 
-def _gcc_version() -> str:
+def _gcc_version(cc: str = "gcc") -> str:
     try:
-        return subprocess.run(["gcc", "--version"], capture_output=True, text=True,
+        return subprocess.run([cc, "--version"], capture_output=True, text=True,
                               check=True).stdout.splitlines()[0]
     except (OSError, subprocess.CalledProcessError) as e:  # pragma: no cover
-        raise RuntimeError("gcc is required to build FMUs") from e
+        raise RuntimeError(f"{cc} is required to build FMUs") from e
 
 
 def compile_sources(sources_dir: Path, identifier: str, c_files: Sequence[str],
-                    output: Path) -> Path:
-    """Compile an FMU's ``sources/`` into a shared library with gcc.
+                    output: Path, platform: str = "x86_64-linux") -> Path:
+    """Compile an FMU's ``sources/`` into a shared library for one platform.
 
     Parameters
     ----------
@@ -755,18 +819,47 @@ def compile_sources(sources_dir: Path, identifier: str, c_files: Sequence[str],
         C files to compile, relative to ``sources_dir``.
     output : Path
         The shared library to write.
+    platform : str
+        A key of :data:`PLATFORMS` (its toolchain compiles).
 
     Returns
     -------
     Path
         ``output``.
     """
+    plat = PLATFORMS[platform]
     output.parent.mkdir(parents=True, exist_ok=True)
-    cmd = ["gcc", *CFLAGS, "-I", ".", "-o", str(output.resolve()), *c_files, "-lm"]
+    cmd = [plat.cc, *CFLAGS, *plat.flags, "-I", ".", "-o", str(output.resolve()), *c_files,
+           "-lm"]
     proc = subprocess.run(cmd, cwd=sources_dir, capture_output=True, text=True)
     if proc.returncode != 0:
-        raise RuntimeError(f"gcc failed for {identifier}:\n{' '.join(cmd)}\n{proc.stderr}")
+        raise RuntimeError(f"{plat.cc} failed for {identifier}:\n{' '.join(cmd)}\n{proc.stderr}")
     return output
+
+
+def _check_platforms(platforms: Sequence[str] | None, fmi_version: int) -> tuple[str, ...]:
+    """The requested platforms, validated before anything is built.
+
+    Raises SoftPCCError with one line for an unknown platform, one FMI 2
+    cannot name, or a missing toolchain, so that no FMU is ever half-built.
+    """
+    from softpcc.errors import SoftPCCError
+
+    plats = tuple(DEFAULT_PLATFORMS if platforms is None else platforms)
+    if not plats:
+        raise SoftPCCError("platforms: at least one platform is needed")
+    for p in plats:
+        if p not in PLATFORMS:
+            raise SoftPCCError(f"platform {p!r} is not supported (choose from "
+                               f"{', '.join(PLATFORMS)})")
+        if fmi_version == 2 and PLATFORMS[p].folder2 is None:
+            raise SoftPCCError(f"platform {p!r}: FMI 2.0 defines no binaries folder for it "
+                               f"(build it as FMI 3)")
+        if shutil.which(PLATFORMS[p].cc) is None:
+            raise SoftPCCError(f"platform {p!r} needs the compiler {PLATFORMS[p].cc}, which is "
+                               f"not installed (Debian: apt-get install "
+                               f"{PLATFORMS[p].debian_package})")
+    return tuple(dict.fromkeys(plats))
 
 
 def _cache_dir() -> Path:
@@ -788,10 +881,11 @@ def _layer_files(spec: _Spec, fmi_version: int) -> list[Path]:
     return files
 
 
-def _cache_key(spec: _Spec, fmi_version: int) -> str:
+def _cache_key(spec: _Spec, fmi_version: int,
+               platforms: Sequence[str] = DEFAULT_PLATFORMS) -> str:
     """Everything an FMU is built from: its files, the C layer, the code that
     generates them (this module and what it imports, by source), the
-    compiler, its flags and CasADi (which writes the models' C)."""
+    compilers of its platforms, their flags and CasADi (which writes the models' C)."""
     import casadi as ca
 
     from softpcc.native import compiler_id, source_fingerprint
@@ -799,6 +893,9 @@ def _cache_key(spec: _Spec, fmi_version: int) -> str:
     h = hashlib.sha256()
     h.update(f"{BUILDER_VERSION}|{fmi_version}|{compiler_id('gcc')}|{CFLAGS}|"
              f"{ca.__version__}|{source_fingerprint(__name__)}|".encode())
+    if tuple(platforms) != DEFAULT_PLATFORMS:
+        for p in platforms:
+            h.update(f"{p}|{compiler_id(PLATFORMS[p].cc)}|{PLATFORMS[p].flags}|".encode())
     for name in sorted(spec.extra_sources):
         h.update(b"source\0" + name.encode() + b"\0" + spec.extra_sources[name].encode())
     h.update(_model_description(spec, fmi_version).encode())
@@ -817,19 +914,21 @@ def _write_zip(tree: Path, fmu: Path) -> None:
         for p in entries:
             info = zipfile.ZipInfo(p.relative_to(tree).as_posix(), date_time=_ZIP_DATE)
             info.compress_type = zipfile.ZIP_DEFLATED
-            info.external_attr = (0o755 if p.suffix == ".so" else 0o644) << 16
+            info.external_attr = (0o755 if p.suffix in (".so", ".dll") else 0o644) << 16
             info.create_system = 3
             z.writestr(info, p.read_bytes())
     os.replace(tmp, fmu)
 
 
-def _build(spec: _Spec, out_dir: Path | str, fmi_version: int, cache: bool = True) -> Path:
+def _build(spec: _Spec, out_dir: Path | str, fmi_version: int, cache: bool = True,
+           platforms: Sequence[str] | None = None) -> Path:
     if fmi_version not in (2, 3):
         raise ValueError(f"fmi_version must be 2 or 3, got {fmi_version!r}")
+    plats = _check_platforms(platforms, fmi_version)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     fmu = out_dir / f"{spec.identifier}.fmu"
-    key = _cache_key(spec, fmi_version)
+    key = _cache_key(spec, fmi_version, plats)
     cached = _cache_dir() / f"{spec.identifier}-{key}.fmu"
     if cache and cached.is_file():
         if not (fmu.is_file() and fmu.read_bytes() == cached.read_bytes()):
@@ -854,8 +953,11 @@ def _build(spec: _Spec, out_dir: Path | str, fmi_version: int, cache: bool = Tru
         for name, data in spec.resources.items():
             (tree / "resources").mkdir(exist_ok=True)
             (tree / "resources" / name).write_bytes(data)
-        lib = tree / "binaries" / _PLATFORM[fmi_version] / f"{spec.identifier}.so"
-        compile_sources(src, spec.identifier, _source_files(spec, fmi_version), lib)
+        for p in plats:       # every binary first: a failure leaves no FMU behind
+            plat = PLATFORMS[p]
+            folder = plat.folder2 if fmi_version == 2 else plat.folder3
+            lib = tree / "binaries" / folder / f"{spec.identifier}{plat.suffix}"
+            compile_sources(src, spec.identifier, _source_files(spec, fmi_version), lib, p)
         _write_zip(tree, fmu)
     if cache:
         _cache_dir().mkdir(parents=True, exist_ok=True)
@@ -870,7 +972,7 @@ def _build(spec: _Spec, out_dir: Path | str, fmi_version: int, cache: bool = Tru
 # --------------------------------------------------------------------------
 
 def build_plant_fmu(model: SymbolicModel, out_dir: Path | str, fmi_version: int = 2,
-                    cache: bool = True) -> Path:
+                    cache: bool = True, platforms: Sequence[str] | None = None) -> Path:
     """Build the plant FMU of a symbolic model.
 
     Parameters
@@ -887,6 +989,10 @@ def build_plant_fmu(model: SymbolicModel, out_dir: Path | str, fmi_version: int 
         FMI version of the FMU.
     cache : bool
         Reuse a cached FMU built from identical inputs.
+    platforms : sequence of str, optional
+        Binary platforms, keys of :data:`PLATFORMS` (default
+        :data:`DEFAULT_PLATFORMS`, native only).  A missing cross compiler
+        raises :class:`~softpcc.errors.SoftPCCError` before anything is built.
 
     Returns
     -------
@@ -895,11 +1001,12 @@ def build_plant_fmu(model: SymbolicModel, out_dir: Path | str, fmi_version: int 
         file's stem.  Model exchange and co-simulation are both provided.
     """
     ident = _identifier(f"{model.name}_fmi{fmi_version}")
-    return _build(_plant_spec(model, ident), out_dir, fmi_version, cache)
+    return _build(_plant_spec(model, ident), out_dir, fmi_version, cache, platforms)
 
 
 def build_component_fmu(kind: str, n_channels: int, out_dir: Path | str,
-                        fmi_version: int = 2, cache: bool = True) -> Path:
+                        fmi_version: int = 2, cache: bool = True,
+                        platforms: Sequence[str] | None = None) -> Path:
     """Build a regulator, IMU or camera FMU.
 
     Parameters
@@ -923,6 +1030,8 @@ def build_component_fmu(kind: str, n_channels: int, out_dir: Path | str,
         FMI version of the FMU.
     cache : bool
         Reuse a cached FMU built from identical inputs.
+    platforms : sequence of str, optional
+        Binary platforms, as for :func:`build_plant_fmu`.
 
     Returns
     -------
@@ -942,11 +1051,12 @@ def build_component_fmu(kind: str, n_channels: int, out_dir: Path | str,
         spec = _imu_spec(f"imu_fmi{fmi_version}")
     else:
         spec = _camera_spec(n, f"camera{n}_fmi{fmi_version}")
-    return _build(spec, out_dir, fmi_version, cache)
+    return _build(spec, out_dir, fmi_version, cache, platforms)
 
 
 def build_all(robots: Sequence, out_dir: Path | str,
-              fmi_versions: Sequence[int] = (2, 3)) -> list[Path]:
+              fmi_versions: Sequence[int] = (2, 3),
+              platforms: Sequence[str] | None = None) -> list[Path]:
     """Build every FMU the given robots need.
 
     For each robot: its plant (``softpcc.model.dynamics.plant_model(robot)``), a
@@ -962,18 +1072,32 @@ def build_all(robots: Sequence, out_dir: Path | str,
         Directory for the ``.fmu`` files.
     fmi_versions : sequence of {2, 3}
         FMI versions to build.
+    platforms : sequence of str, optional
+        Binary platforms of every FMU (see :func:`build_plant_fmu`).  FMI 2
+        FMUs get those FMI 2 can name (``aarch64-linux`` only goes into FMI 3);
+        every toolchain is checked before the first FMU is built.
 
     Returns
     -------
     list of Path
         The FMUs, in build order, without duplicates.
     """
+    per_version = {}
+    for v in fmi_versions:
+        plats = None if platforms is None else tuple(
+            p for p in platforms if v == 3 or PLATFORMS.get(p, PLATFORMS["x86_64-linux"]).folder2)
+        # nothing FMI 2 can name: let the check say so for the platforms asked for
+        per_version[v] = _check_platforms(plats or platforms, v)
+
     paths: list[Path] = []
     for v in fmi_versions:
         for robot in robots:
-            paths.append(build_plant_fmu(dyn.plant_model(robot), out_dir, v))
-            paths.append(build_component_fmu("regulator", 3 * robot.n_segments, out_dir, v))
-            paths.append(build_component_fmu("camera", robot.n_segments, out_dir, v))
-        paths.append(build_component_fmu("imu", 1, out_dir, v))
+            paths.append(build_plant_fmu(dyn.plant_model(robot), out_dir, v,
+                                         platforms=per_version[v]))
+            paths.append(build_component_fmu("regulator", 3 * robot.n_segments, out_dir, v,
+                                             platforms=per_version[v]))
+            paths.append(build_component_fmu("camera", robot.n_segments, out_dir, v,
+                                             platforms=per_version[v]))
+        paths.append(build_component_fmu("imu", 1, out_dir, v, platforms=per_version[v]))
     seen: set[Path] = set()
     return [p for p in paths if not (p in seen or seen.add(p))]
