@@ -29,6 +29,7 @@ cached FMU.  The cache lives in the checkout's ``build/fmu_cache`` (or
 
 from __future__ import annotations
 
+import datetime
 import hashlib
 import math
 import os
@@ -44,13 +45,18 @@ from typing import Iterable, Sequence
 from xml.sax.saxutils import quoteattr
 
 from softpcc.paths import REPO_ROOT
+from softpcc.model import dynamics as dyn
 from softpcc.model.symbolic import SymbolicModel
 from softpcc.outputs import progress
 
 __all__ = ["build_plant_fmu", "build_component_fmu", "build_all", "COMPONENT_KINDS",
-           "fmu_sources_dir"]
+           "fmu_sources_dir", "generation_date", "start_parameter_name", "IMU_OUTPUTS",
+           "camera_output_names", "PLATFORMS", "DEFAULT_PLATFORMS"]
 
-BUILDER_VERSION = "1"
+# 2: generated C marks unused parameters (warning-free), signal names shared across FMUs;
+# 3: both of those together, with the platforms and the initial unknowns' dependencies
+BUILDER_VERSION = "3"
+GENERATION_DATE = "2026-12-16T00:00:00Z"    # the date of BUILDER_VERSION (see generation_date)
 GENERATION_TOOL = "softpcc.fmi.build"
 COMPONENT_KINDS = ("regulator", "imu", "camera")
 
@@ -64,11 +70,59 @@ _FMI_HEADERS = {
     3: ("fmi3Functions.h", "fmi3FunctionTypes.h", "fmi3PlatformTypes.h"),
 }
 _PLATFORM = {2: "linux64", 3: "x86_64-linux"}
+
+
+@dataclass(frozen=True)
+class _Platform:
+    """A target of the binaries: its folder per FMI version and its toolchain."""
+
+    folder2: str | None                 # FMI 2.0 folder (None: FMI 2 defines none)
+    folder3: str
+    cc: str
+    suffix: str
+    debian_package: str
+    flags: tuple[str, ...] = ()
+
+
+PLATFORMS = {
+    "x86_64-linux": _Platform("linux64", "x86_64-linux", "gcc", ".so", "gcc", ("-fPIC",)),
+    # static libgcc: the DLL must load on a Windows without MinGW's runtime DLLs
+    "x86_64-windows": _Platform("win64", "x86_64-windows", "x86_64-w64-mingw32-gcc", ".dll",
+                                "gcc-mingw-w64-x86-64", ("-static-libgcc",)),
+    "aarch64-linux": _Platform(None, "aarch64-linux", "aarch64-linux-gnu-gcc", ".so",
+                               "gcc-aarch64-linux-gnu", ("-fPIC",)),
+}
+"""Supported binary platforms (FMI 3 names).  FMI 2.0 names only win32/64,
+linux32/64 and darwin32/64, so ``aarch64-linux`` exists in FMI 3 FMUs only."""
+
+DEFAULT_PLATFORMS = ("x86_64-linux",)
+"""Native only: a default build must not depend on which cross toolchains happen
+to be installed (the same inputs give the same FMU on every machine), and stays
+fast; cross binaries are asked for with ``platforms=`` / ``--platforms``."""
 # -O1: the plant's generated C (2 MB for three segments) compiles in about half
-# the time of -O2 and runs as fast (BENCHMARKS.md, "first run")
-CFLAGS = ("-O1", "-std=c99", "-fPIC", "-shared", "-fvisibility=hidden", "-Wall",
+# the time of -O2 and runs as fast (BENCHMARKS.md, "First contact")
+CFLAGS = ("-O1", "-std=c99", "-shared", "-fvisibility=hidden", "-Wall",
           "-Wno-unused-function", "-Wno-unused-variable")
 _ZIP_DATE = (1980, 1, 1, 0, 0, 0)
+
+
+def generation_date() -> str:
+    """The ``generationDateAndTime`` of every FMU built here (ISO 8601, UTC).
+
+    Builds are reproducible (same inputs, same bytes) and cached by their
+    inputs, so the date is not the wall clock's: it is ``$SOURCE_DATE_EPOCH``
+    when set (the reproducible-builds convention, e.g. a release's commit
+    time), else :data:`GENERATION_DATE`, the date of the builder's version
+    (:data:`BUILDER_VERSION`).
+    """
+    epoch = os.environ.get("SOURCE_DATE_EPOCH")
+    if epoch is None:
+        return GENERATION_DATE
+    try:
+        stamp = datetime.datetime.fromtimestamp(int(epoch), datetime.timezone.utc)
+    except (ValueError, OverflowError, OSError):
+        raise ValueError(f"SOURCE_DATE_EPOCH: {epoch!r} is not a Unix time in seconds") from None
+    return stamp.strftime("%Y-%m-%dT%H:%M:%SZ")
 
 
 def fmu_sources_dir() -> Path:
@@ -109,6 +163,8 @@ class _Spec:
     states: list[tuple[int, int]]       # (state vr, derivative vr)
     output_deps: dict[int, tuple[list[int], str]]   # output vr -> (known vrs, kind)
     derivative_deps: dict[int, list[int]]           # derivative vr -> known vrs
+    # initial unknown vr -> knowns at initialisation (inputs, exact start values)
+    initial_deps: dict[int, list[int]] = field(default_factory=dict)
     extra_sources: dict[str, str] = field(default_factory=dict)   # generated files
     extra_c: tuple[str, ...] = ()       # extra C files among extra_sources
     resources: dict[str, bytes] = field(default_factory=dict)     # files for resources/
@@ -133,8 +189,8 @@ def _param(spec: _Spec, name, unit, desc, start, lo=None, hi=None, tunable=True)
                        "exact", float(start), lo, hi))
 
 
-def _constant(spec: _Spec, name, desc, value) -> int:
-    return spec.add(_V(name, "1", desc, "local", "constant", "exact", float(value)))
+def _constant(spec: _Spec, name, desc, value, unit: str = "1") -> int:
+    return spec.add(_V(name, unit, desc, "local", "constant", "exact", float(value)))
 
 
 def _identifier(name: str) -> str:
@@ -145,6 +201,24 @@ def _identifier(name: str) -> str:
 
 
 # ---- components ------------------------------------------------------------
+#
+# Naming: a signal has one name on every FMU that produces or consumes it --
+# the plant's (softpcc.model.dynamics): the regulator delivers seg<i>.p<j> to
+# the plant and takes seg<i>.p<j>_cmd from the controller; the IMU takes the
+# plant's tip.R11..R33, tip.wx..wz, the camera its seg<i>.end.x|y|z.  What a
+# sensor measures carries the sensor's prefix (imu.roll, cam.seg1.end.x), as
+# in results.csv.
+
+IMU_OUTPUTS = ("imu.roll", "imu.pitch", "imu.yaw",
+               "imu.roll_rate", "imu.pitch_rate", "imu.yaw_rate")
+"""The IMU FMU's outputs: measured ZYX angles [rad], then their rates [rad/s]."""
+
+
+def camera_output_names(n_markers: int) -> tuple[list[str], list[str]]:
+    """The camera FMU's outputs: ``cam.seg<i>.end.x|y|z`` [m] and ``cam.seg<i>.visible``."""
+    return (["cam." + nm for nm in dyn.segment_end_names(n_markers)],
+            [f"cam.seg{i}.visible" for i in range(1, n_markers + 1)])
+
 
 def _regulator_spec(n: int, identifier: str) -> _Spec:
     s = _new_spec("regulator", identifier,
@@ -167,24 +241,32 @@ def _regulator_spec(n: int, identifier: str) -> _Spec:
                           2e6, 1e-3, 1e12)
     m["VR_FS"] = _param(s, "sample_rate", "Hz", "Internal sample rate of the delay line",
                         1000.0, 1.0, 1e6, tunable=False)
-    vin = [s.add(_V(f"p_cmd[{i+1}]", "Pa", f"Commanded pressure of channel {i+1}", "input",
-                    "continuous", None, 0.0)) for i in range(n)]
-    vp = [s.add(_V(f"p[{i+1}]", "Pa", f"Delivered pressure of channel {i+1} (state; its "
-                   "start value is the pressure at rest before t0)", "output", "continuous",
-                   "exact", 0.0)) for i in range(n)]
-    vdp = [s.add(_V(f"dp[{i+1}]", "Pa/s", f"Rate of the delivered pressure of channel {i+1} "
-                    "(state of the 2nd-order lag)", "local", "continuous", "exact", 0.0))
-           for i in range(n)]
-    vderp = [s.add(_V(f"der(p[{i+1}])", "Pa/s", f"Derivative of p[{i+1}]", "local",
-                      "continuous", "calculated", derivative=vp[i])) for i in range(n)]
-    vderdp = [s.add(_V(f"der(dp[{i+1}])", "Pa/s2", f"Derivative of dp[{i+1}]", "local",
-                       "continuous", "calculated", derivative=vdp[i])) for i in range(n)]
+    chans = dyn.bellow_names(n)
+    vin = [s.add(_V(f"{c}_cmd", "Pa", f"Commanded gauge pressure of bellow {c} [Pa] (from the "
+                    "controller)", "input", "continuous", None, 0.0)) for c in chans]
+    vp = [s.add(_V(c, "Pa", f"Delivered gauge pressure of bellow {c} [Pa] (to the plant; a "
+                   "state, its start value is the pressure at rest before t0)", "output",
+                   "continuous", "exact", 0.0)) for c in chans]
+    vdp = [s.add(_V(f"{c}_rate", "Pa/s", f"Rate of the delivered pressure {c} [Pa/s] (state of "
+                    "the 2nd-order lag)", "local", "continuous", "exact", 0.0)) for c in chans]
+    vderp = [s.add(_V(f"der({c})", "Pa/s", f"Derivative of {c} [Pa/s]", "local",
+                      "continuous", "calculated", derivative=vp[i])) for i, c in enumerate(chans)]
+    vderdp = [s.add(_V(f"der({c}_rate)", "Pa/s2", f"Derivative of {c}_rate [Pa/s2]", "local",
+                       "continuous", "calculated", derivative=vdp[i]))
+              for i, c in enumerate(chans)]
     m.update(VR_P_CMD=vin[0], VR_P=vp[0], VR_DP=vdp[0], VR_DER_P=vderp[0], VR_DER_DP=vderdp[0])
     s.states = [(vp[i], vderp[i]) for i in range(n)] + [(vdp[i], vderdp[i]) for i in range(n)]
+    # p[i] is the state itself; the command acts on der(p) only through the
+    # sampled, held set point (at events, not instantaneously)
+    params = [v.vr for v in s.variables if v.causality == "parameter"]
     for i in range(n):
-        s.output_deps[vp[i]] = ([], "")
+        s.output_deps[vp[i]] = ([vp[i]], "")
         s.derivative_deps[vderp[i]] = [vp[i], vdp[i]]
         s.derivative_deps[vderdp[i]] = [vp[i], vdp[i]]
+        # at t0 the set point r is the first sample of p_cmd[i] (rate limited
+        # from the rest pressure p[i]), so the derivatives depend on it there
+        for d in (vderp[i], vderdp[i]):
+            s.initial_deps[d] = sorted([vp[i], vdp[i], vin[i], *params])
     s.stop_time = 1.0
     return s
 
@@ -213,20 +295,28 @@ def _imu_spec(identifier: str) -> _Spec:
     m["VR_OMEGA_FRAME"] = _param(s, "omega_frame", "1", "Frame of the input omega: 1 world "
                                  "(as the plant's tip.w*), 0 tip (gyroscope)", 1, 0, 1)
     eye = [1, 0, 0, 0, 1, 0, 0, 0, 1]
-    vr_ = [s.add(_V(f"R[{k+1}]", "1", f"Tip rotation matrix (world from tip), row-major "
-                    f"entry {k // 3 + 1},{k % 3 + 1}", "input", "continuous", None,
-                    float(eye[k]))) for k in range(9)]
-    vw = [s.add(_V(f"omega[{k+1}]", "rad/s", f"Tip angular velocity (frame: omega_frame), "
-                   f"component {'xyz'[k]}", "input", "continuous", None, 0.0)) for k in range(3)]
-    va = [s.add(_V(a, "rad", f"Measured {a} (ZYX: R = Rz(yaw) Ry(pitch) Rx(roll))", "output",
-                   "discrete", "calculated")) for a in ("roll", "pitch", "yaw")]
-    vrt = [s.add(_V(f"{a}_rate", "rad/s", f"Measured rate of {a}", "output", "discrete",
-                    "calculated")) for a in ("roll", "pitch", "yaw")]
+    vr_ = [s.add(_V(nm, "1", f"Tip rotation matrix (world from tip), row-major entry "
+                    f"({nm[-2]},{nm[-1]}) [1] (the plant's {nm})", "input", "continuous", None,
+                    float(eye[k]))) for k, nm in enumerate(dyn.tip_rotation_names())]
+    vw = [s.add(_V(nm, "rad/s", f"Tip angular velocity, {nm[-1]} [rad/s] (frame: omega_frame; "
+                   f"the plant's {nm} is world)", "input", "continuous", None, 0.0))
+          for nm in dyn.tip_angular_velocity_names()]
+    va = [s.add(_V(nm, "rad", f"Measured {nm[4:]} [rad] (ZYX: R = Rz(yaw) Ry(pitch) Rx(roll))",
+                   "output", "discrete", "calculated")) for nm in IMU_OUTPUTS[:3]]
+    vrt = [s.add(_V(nm, "rad/s", f"Measured rate of {nm[4:-5]} [rad/s]", "output", "discrete",
+                    "calculated")) for nm in IMU_OUTPUTS[3:]]
     m.update(VR_R=vr_[0], VR_OMEGA=vw[0], VR_ANGLES=va[0], VR_RATES=vrt[0])
-    for v in va:
-        s.output_deps[v] = (vr_, "discrete")
+    # roll = atan2(R32, R33), pitch = -asin(R31), yaw = atan2(R21, R11)
+    angle_r = ([vr_[7], vr_[8]], [vr_[6]], [vr_[0], vr_[3]])
+    # the measurement at t0 adds bias, noise (seed, std) and quantisation
+    noise = [m["VR_NOISE_STD"], m["VR_QUANT"], m["VR_SEED"]]
+    rate_noise = [m["VR_RATE_NOISE_STD"], m["VR_RATE_QUANT"], m["VR_SEED"], m["VR_OMEGA_FRAME"]]
+    for i, v in enumerate(va):
+        s.output_deps[v] = (angle_r[i], "discrete")
+        s.initial_deps[v] = sorted(angle_r[i] + [vb[i]] + noise)
     for v in vrt:
         s.output_deps[v] = (vr_ + vw, "discrete")
+        s.initial_deps[v] = sorted(vr_ + vw + rate_noise)
     return s
 
 
@@ -260,29 +350,48 @@ def _camera_spec(n: int, identifier: str) -> _Spec:
                                 2.0, 0.0, 1e3)
     m["VR_SEED"] = _param(s, "seed", "1", "Seed of the noise generator", 1, 0, 2.0 ** 53,
                           tunable=False)
-    vpos = [s.add(_V(f"marker[{i+1}].{ax}", "m", f"True position of marker {i+1}, {ax}",
-                     "input", "continuous", None, 0.0)) for i in range(n) for ax in "xyz"]
-    vmeas = [s.add(_V(f"meas[{i+1}].{ax}", "m", f"Measured position of marker {i+1}, {ax} "
+    ends = dyn.segment_end_names(n)
+    meas, vis = camera_output_names(n)
+    vpos = [s.add(_V(nm, "m", f"True position of marker {k // 3 + 1} (end of segment "
+                     f"{k // 3 + 1}), world {nm[-1]} [m] (the plant's {nm})", "input",
+                     "continuous", None, 0.0)) for k, nm in enumerate(ends)]
+    vmeas = [s.add(_V(nm, "m", f"Measured position of marker {k // 3 + 1}, world {nm[-1]} [m] "
                       "(held while lost)", "output", "discrete", "calculated"))
-             for i in range(n) for ax in "xyz"]
-    vvis = [s.add(_V(f"visible[{i+1}]", "1", f"1 if marker {i+1} was seen in the last "
-                     "delivered frame, else 0", "output", "discrete", "calculated"))
-            for i in range(n)]
+             for k, nm in enumerate(meas)]
+    vvis = [s.add(_V(nm, "1", f"1 if marker {i + 1} was seen in the last delivered frame, "
+                     "else 0 [1]", "output", "discrete", "calculated"))
+            for i, nm in enumerate(vis)]
     m.update(VR_POS=vpos[0], VR_MEAS=vmeas[0], VR_VISIBLE=vvis[0])
+    # a coordinate is held while its marker is lost, so it depends on all
+    # three (through the field of view); at t0 also on the field of view's
+    # parameters, the noise and, through a zero latency, the frame delivery
+    params = [v.vr for v in s.variables if v.causality == "parameter"]
     for i in range(n):
+        own = vpos[3 * i: 3 * i + 3]
         for j in range(3):
-            s.output_deps[vmeas[3 * i + j]] = (vpos[3 * i: 3 * i + 3], "discrete")
-        s.output_deps[vvis[i]] = (vpos[3 * i: 3 * i + 3], "discrete")
+            s.output_deps[vmeas[3 * i + j]] = (own, "discrete")
+            s.initial_deps[vmeas[3 * i + j]] = sorted(own + params)
+        s.output_deps[vvis[i]] = (own, "discrete")
+        s.initial_deps[vvis[i]] = sorted(own + params)
     return s
 
 
 # ---- plant -----------------------------------------------------------------
+
+def start_parameter_name(state: str) -> str:
+    """The plant FMU's parameter holding the initial value of ``state``: ``<state>_start``.
+
+    (The Modelica convention of ``y_start``; e.g. ``seg1.eps_start``.)
+    """
+    return f"{state}_start"
+
 
 def _plant_spec(model: SymbolicModel, identifier: str) -> _Spec:
     import casadi as ca
 
     s = _new_spec("plant", identifier, model.description)
     names = [v.name for v in (*model.states, *model.inputs, *model.parameters, *model.outputs)]
+    names += [start_parameter_name(v.name) for v in model.states]
     for reserved in ("time", "h_max", "step_tol"):
         if reserved in names:
             raise ValueError(f"{model.name}: variable name {reserved!r} is reserved")
@@ -300,34 +409,46 @@ def _plant_spec(model: SymbolicModel, identifier: str) -> _Spec:
                            "integrator", model.default_step, 1e-9, 10.0)
     m["VR_STEP_TOL"] = _param(s, "step_tol", "1", "Largest accepted residual of an implicit "
                               "step (then the step is halved, up to 4 times)", tol, 0.0, 1e10)
+    # initial states as parameters (importers and SSP tools set parameters, not locals):
+    # the FMU copies them into the states when it initialises (fmus/models/plant/model.c)
+    vxs = [_param(s, start_parameter_name(v.name), v.unit, f"Initial value of {v.name} "
+                  f"[{v.unit}] ({v.description})", v.start, v.min, v.max, tunable=False)
+           for v in model.states]
     vu = [s.add(_V(v.name, v.unit, v.description, "input", "continuous", None,
                    float(v.start), v.min, v.max)) for v in model.inputs]
     vy = [s.add(_V(v.name, v.unit, v.description, "output", "continuous", "calculated",
                    None, v.min, v.max)) for v in model.outputs]
-    vx = [s.add(_V(v.name, v.unit, v.description + " (continuous state)", "local",
-                   "continuous", "exact", float(v.start), v.min, v.max)) for v in model.states]
-    vdx = [s.add(_V(f"der({v.name})", _der_unit(v.unit), f"Derivative of {v.name}", "local",
-                    "continuous", "calculated", derivative=vx[i]))
+    vx = [s.add(_V(v.name, v.unit, f"{v.description} [{v.unit}] (continuous state; initial "
+                   f"value {start_parameter_name(v.name)})", "local", "continuous",
+                   "calculated", None, v.min, v.max)) for v in model.states]
+    vdx = [s.add(_V(f"der({v.name})", _der_unit(v.unit), f"Derivative of {v.name} "
+                    f"[{_der_unit(v.unit)}]", "local", "continuous", "calculated",
+                    derivative=vx[i]))
            for i, v in enumerate(model.states)]
     m.update(VR_P0=vp[0] if vp else m["VR_H_MAX"], VR_U0=vu[0] if vu else 0,
-             VR_Y0=vy[0] if vy else 0, VR_X0=vx[0] if vx else 0, VR_DX0=vdx[0] if vdx else 0)
+             VR_Y0=vy[0] if vy else 0, VR_X0=vx[0] if vx else 0, VR_DX0=vdx[0] if vdx else 0,
+             VR_XS0=vxs[0] if vxs else 0)
     if vp and vp[-1] + 1 != m["VR_H_MAX"]:
         raise AssertionError("parameter block is not contiguous")
     s.states = list(zip(vx, vdx))
 
-    def deps(fun, out_index: int, rows: list[int]) -> dict[int, list[int]]:
-        sx = fun.jac_sparsity(out_index, 0)
-        su = fun.jac_sparsity(out_index, 1)
+    def deps(fun, out_index: int, rows: list[int], with_params: bool = False
+             ) -> dict[int, list[int]]:
+        # exact structural dependencies: CasADi's Jacobian sparsity w.r.t.
+        # the states (input 0), inputs (1) and, at initialisation, parameters (2)
+        blocks = [(fun.jac_sparsity(out_index, 0), vx), (fun.jac_sparsity(out_index, 1), vu)]
+        if with_params:
+            blocks.append((fun.jac_sparsity(out_index, 2), vp))
         res = {}
         for i, vr in enumerate(rows):
-            d = [vx[j] for j in range(nx) if sx.has_nz(i, j)]
-            d += [vu[j] for j in range(nu) if su.has_nz(i, j)]
-            res[vr] = sorted(d)
+            res[vr] = sorted(known[j] for sp, known in blocks for j in range(len(known))
+                             if sp.has_nz(i, j))
         return res
 
     for vr, d in deps(model.output, 0, vy).items():
         s.output_deps[vr] = (d, "dependent")
     s.derivative_deps = deps(model.ode, 0, vdx)
+    s.initial_deps = {**deps(model.output, 0, vy, True), **deps(model.ode, 0, vdx, True)}
 
     # generate C from the CasADi functions, prefixed with the model identifier
     funs = {}
@@ -471,6 +592,21 @@ def _guid(spec: _Spec, fmi_version: int) -> str:
     return "{" + str(uuid.UUID(bytes=h.digest()[:16])) + "}"
 
 
+def _index(vr: int) -> int:
+    """FMI 2 index (1-based position in ModelVariables) of the variable with reference ``vr``.
+
+    FMI 2 FMUs list no ``time`` variable: the standard (section 2.2.7) makes an
+    independent variable ``time`` [s] implicit when none is given, and FMI
+    Library logs "Start attribute is required for this causality, variability
+    and initial combination" for an explicit one (it forbids nothing else).
+    ``time`` is value reference 0 (:func:`_new_spec`), so the index of every
+    other variable equals its value reference.
+    """
+    if vr < 1:
+        raise ValueError("time (value reference 0) has no index in an FMI 2 description")
+    return vr
+
+
 def _source_files(spec: _Spec, fmi_version: int) -> list[str]:
     return [f"fmi{fmi_version}Functions.c", *_COMMON_SOURCES, "model.c", *spec.extra_c]
 
@@ -483,8 +619,9 @@ def _model_description(spec: _Spec, fmi_version: int) -> str:
     if fmi_version == 2:
         out.append(f'<fmiModelDescription fmiVersion="2.0" modelName={quoteattr(ident)} '
                    f'guid="{guid}" description={quoteattr(spec.description)} '
-                   f'generationTool="{GENERATION_TOOL}" variableNamingConvention="structured" '
-                   f'numberOfEventIndicators="0">')
+                   f'generationTool="{GENERATION_TOOL}" '
+                   f'generationDateAndTime="{generation_date()}" '
+                   f'variableNamingConvention="structured" numberOfEventIndicators="0">')
         files = "".join(f'\n      <File name="{f}"/>' for f in _source_files(spec, 2))
         common = ('canNotUseMemoryManagementFunctions="true" canGetAndSetFMUstate="false" '
                   'canSerializeFMUstate="false" providesDirectionalDerivative="false" '
@@ -499,7 +636,9 @@ def _model_description(spec: _Spec, fmi_version: int) -> str:
     else:
         out.append(f'<fmiModelDescription fmiVersion="3.0" modelName={quoteattr(ident)} '
                    f'instantiationToken="{guid}" description={quoteattr(spec.description)} '
-                   f'generationTool="{GENERATION_TOOL}" variableNamingConvention="structured">')
+                   f'generationTool="{GENERATION_TOOL}" '
+                   f'generationDateAndTime="{generation_date()}" '
+                   f'variableNamingConvention="structured">')
         out.append(f'  <ModelExchange modelIdentifier="{ident}" '
                    f'needsCompletedIntegratorStep="false" canGetAndSetFMUState="false" '
                    f'canSerializeFMUState="false" providesDirectionalDerivatives="false"/>')
@@ -516,6 +655,8 @@ def _model_description(spec: _Spec, fmi_version: int) -> str:
                f'stepSize="{_num(spec.step_size)}"/>')
     out.append("  <ModelVariables>")
     for v in spec.variables:
+        if fmi_version == 2 and v.causality == "independent":
+            continue        # implicit in FMI 2 (see _index)
         attrs = (f'name={quoteattr(v.name)} valueReference="{v.vr}" '
                  f'description={quoteattr(v.description)} causality="{v.causality}" '
                  f'variability="{v.variability}"')
@@ -524,7 +665,7 @@ def _model_description(spec: _Spec, fmi_version: int) -> str:
         tattrs = ""
         if v.derivative is not None:
             # FMI 2: 1-based index of the state; FMI 3: its value reference
-            tattrs += f' derivative="{v.derivative + 1 if fmi_version == 2 else v.derivative}"'
+            tattrs += f' derivative="{_index(v.derivative) if fmi_version == 2 else v.derivative}"'
         if v.unit:
             tattrs += f' unit={quoteattr(v.unit)}'
         if v.min is not None:
@@ -534,7 +675,7 @@ def _model_description(spec: _Spec, fmi_version: int) -> str:
         if v.start is not None and v.initial != "calculated":
             tattrs += f' start="{_num(v.start)}"'
         if fmi_version == 2:
-            out.append(f"    <!-- index {v.vr + 1} -->")
+            out.append(f"    <!-- index {_index(v.vr)} -->")
             out.append(f"    <ScalarVariable {attrs}>\n      <Real{tattrs}/>\n"
                        f"    </ScalarVariable>")
         else:
@@ -546,13 +687,19 @@ def _model_description(spec: _Spec, fmi_version: int) -> str:
 
 
 def _model_structure(spec: _Spec, fmi_version: int) -> str:
-    ref = (lambda vr: vr + 1) if fmi_version == 2 else (lambda vr: vr)
+    ref = (lambda vr: _index(vr)) if fmi_version == 2 else (lambda vr: vr)
 
     def dep_attrs(known: Sequence[int], kind: str) -> str:
         s = f' dependencies="{" ".join(str(ref(k)) for k in known)}"'
         if known and kind:
             s += f' dependenciesKind="{" ".join([kind] * len(known))}"'
         return s
+
+    def init_attrs(vr: int) -> str:
+        # without the attribute an initial unknown depends on every known
+        if vr not in spec.initial_deps:
+            return ""
+        return f' dependencies="{" ".join(str(ref(k)) for k in spec.initial_deps[vr])}"'
 
     outputs = [v for v in spec.variables if v.causality == "output"]
     derivs = [spec.variables[d] for _, d in spec.states]
@@ -577,7 +724,7 @@ def _model_structure(spec: _Spec, fmi_version: int) -> str:
         if initial:
             lines.append("    <InitialUnknowns>")
             for vr in initial:
-                lines.append(f'      <Unknown index="{ref(vr)}"/>')
+                lines.append(f'      <Unknown index="{ref(vr)}"{init_attrs(vr)}/>')
             lines.append("    </InitialUnknowns>")
     else:
         for v in outputs:
@@ -588,7 +735,7 @@ def _model_structure(spec: _Spec, fmi_version: int) -> str:
             lines.append(f'    <ContinuousStateDerivative valueReference="{v.vr}"'
                          f'{dep_attrs(known, "dependent")}/>')
         for vr in initial:
-            lines.append(f'    <InitialUnknown valueReference="{vr}"/>')
+            lines.append(f'    <InitialUnknown valueReference="{vr}"{init_attrs(vr)}/>')
     lines.append("  </ModelStructure>")
     return "\n".join(lines)
 
@@ -653,17 +800,17 @@ def _build_description(spec: _Spec) -> str:
 # compile, package, cache
 # --------------------------------------------------------------------------
 
-def _gcc_version() -> str:
+def _gcc_version(cc: str = "gcc") -> str:
     try:
-        return subprocess.run(["gcc", "--version"], capture_output=True, text=True,
+        return subprocess.run([cc, "--version"], capture_output=True, text=True,
                               check=True).stdout.splitlines()[0]
     except (OSError, subprocess.CalledProcessError) as e:  # pragma: no cover
-        raise RuntimeError("gcc is required to build FMUs") from e
+        raise RuntimeError(f"{cc} is required to build FMUs") from e
 
 
 def compile_sources(sources_dir: Path, identifier: str, c_files: Sequence[str],
-                    output: Path) -> Path:
-    """Compile an FMU's ``sources/`` into a shared library with gcc.
+                    output: Path, platform: str = "x86_64-linux") -> Path:
+    """Compile an FMU's ``sources/`` into a shared library for one platform.
 
     Parameters
     ----------
@@ -675,18 +822,47 @@ def compile_sources(sources_dir: Path, identifier: str, c_files: Sequence[str],
         C files to compile, relative to ``sources_dir``.
     output : Path
         The shared library to write.
+    platform : str
+        A key of :data:`PLATFORMS` (its toolchain compiles).
 
     Returns
     -------
     Path
         ``output``.
     """
+    plat = PLATFORMS[platform]
     output.parent.mkdir(parents=True, exist_ok=True)
-    cmd = ["gcc", *CFLAGS, "-I", ".", "-o", str(output.resolve()), *c_files, "-lm"]
+    cmd = [plat.cc, *CFLAGS, *plat.flags, "-I", ".", "-o", str(output.resolve()), *c_files,
+           "-lm"]
     proc = subprocess.run(cmd, cwd=sources_dir, capture_output=True, text=True)
     if proc.returncode != 0:
-        raise RuntimeError(f"gcc failed for {identifier}:\n{' '.join(cmd)}\n{proc.stderr}")
+        raise RuntimeError(f"{plat.cc} failed for {identifier}:\n{' '.join(cmd)}\n{proc.stderr}")
     return output
+
+
+def _check_platforms(platforms: Sequence[str] | None, fmi_version: int) -> tuple[str, ...]:
+    """The requested platforms, validated before anything is built.
+
+    Raises SoftPCCError with one line for an unknown platform, one FMI 2
+    cannot name, or a missing toolchain, so that no FMU is ever half-built.
+    """
+    from softpcc.errors import SoftPCCError
+
+    plats = tuple(DEFAULT_PLATFORMS if platforms is None else platforms)
+    if not plats:
+        raise SoftPCCError("platforms: at least one platform is needed")
+    for p in plats:
+        if p not in PLATFORMS:
+            raise SoftPCCError(f"platform {p!r} is not supported (choose from "
+                               f"{', '.join(PLATFORMS)})")
+        if fmi_version == 2 and PLATFORMS[p].folder2 is None:
+            raise SoftPCCError(f"platform {p!r}: FMI 2.0 defines no binaries folder for it "
+                               f"(build it as FMI 3)")
+        if shutil.which(PLATFORMS[p].cc) is None:
+            raise SoftPCCError(f"platform {p!r} needs the compiler {PLATFORMS[p].cc}, which is "
+                               f"not installed (Debian: apt-get install "
+                               f"{PLATFORMS[p].debian_package})")
+    return tuple(dict.fromkeys(plats))
 
 
 def _cache_dir() -> Path:
@@ -708,10 +884,11 @@ def _layer_files(spec: _Spec, fmi_version: int) -> list[Path]:
     return files
 
 
-def _cache_key(spec: _Spec, fmi_version: int) -> str:
+def _cache_key(spec: _Spec, fmi_version: int,
+               platforms: Sequence[str] = DEFAULT_PLATFORMS) -> str:
     """Everything an FMU is built from: its files, the C layer, the code that
     generates them (this module and what it imports, by source), the
-    compiler, its flags and CasADi (which writes the models' C)."""
+    compilers of its platforms, their flags and CasADi (which writes the models' C)."""
     import casadi as ca
 
     from softpcc.native import compiler_id, source_fingerprint
@@ -719,6 +896,9 @@ def _cache_key(spec: _Spec, fmi_version: int) -> str:
     h = hashlib.sha256()
     h.update(f"{BUILDER_VERSION}|{fmi_version}|{compiler_id('gcc')}|{CFLAGS}|"
              f"{ca.__version__}|{source_fingerprint(__name__)}|".encode())
+    if tuple(platforms) != DEFAULT_PLATFORMS:
+        for p in platforms:
+            h.update(f"{p}|{compiler_id(PLATFORMS[p].cc)}|{PLATFORMS[p].flags}|".encode())
     for name in sorted(spec.extra_sources):
         h.update(b"source\0" + name.encode() + b"\0" + spec.extra_sources[name].encode())
     h.update(_model_description(spec, fmi_version).encode())
@@ -737,19 +917,21 @@ def _write_zip(tree: Path, fmu: Path) -> None:
         for p in entries:
             info = zipfile.ZipInfo(p.relative_to(tree).as_posix(), date_time=_ZIP_DATE)
             info.compress_type = zipfile.ZIP_DEFLATED
-            info.external_attr = (0o755 if p.suffix == ".so" else 0o644) << 16
+            info.external_attr = (0o755 if p.suffix in (".so", ".dll") else 0o644) << 16
             info.create_system = 3
             z.writestr(info, p.read_bytes())
     os.replace(tmp, fmu)
 
 
-def _build(spec: _Spec, out_dir: Path | str, fmi_version: int, cache: bool = True) -> Path:
+def _build(spec: _Spec, out_dir: Path | str, fmi_version: int, cache: bool = True,
+           platforms: Sequence[str] | None = None) -> Path:
     if fmi_version not in (2, 3):
         raise ValueError(f"fmi_version must be 2 or 3, got {fmi_version!r}")
+    plats = _check_platforms(platforms, fmi_version)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     fmu = out_dir / f"{spec.identifier}.fmu"
-    key = _cache_key(spec, fmi_version)
+    key = _cache_key(spec, fmi_version, plats)
     cached = _cache_dir() / f"{spec.identifier}-{key}.fmu"
     if cache and cached.is_file():
         if not (fmu.is_file() and fmu.read_bytes() == cached.read_bytes()):
@@ -786,8 +968,11 @@ def _build_uncached(spec: _Spec, fmu: Path, fmi_version: int) -> None:
         for name, data in spec.resources.items():
             (tree / "resources").mkdir(exist_ok=True)
             (tree / "resources" / name).write_bytes(data)
-        lib = tree / "binaries" / _PLATFORM[fmi_version] / f"{spec.identifier}.so"
-        compile_sources(src, spec.identifier, _source_files(spec, fmi_version), lib)
+        for p in plats:       # every binary first: a failure leaves no FMU behind
+            plat = PLATFORMS[p]
+            folder = plat.folder2 if fmi_version == 2 else plat.folder3
+            lib = tree / "binaries" / folder / f"{spec.identifier}{plat.suffix}"
+            compile_sources(src, spec.identifier, _source_files(spec, fmi_version), lib, p)
         _write_zip(tree, fmu)
 
 
@@ -796,7 +981,7 @@ def _build_uncached(spec: _Spec, fmu: Path, fmi_version: int) -> None:
 # --------------------------------------------------------------------------
 
 def build_plant_fmu(model: SymbolicModel, out_dir: Path | str, fmi_version: int = 2,
-                    cache: bool = True) -> Path:
+                    cache: bool = True, platforms: Sequence[str] | None = None) -> Path:
     """Build the plant FMU of a symbolic model.
 
     Parameters
@@ -813,6 +998,10 @@ def build_plant_fmu(model: SymbolicModel, out_dir: Path | str, fmi_version: int 
         FMI version of the FMU.
     cache : bool
         Reuse a cached FMU built from identical inputs.
+    platforms : sequence of str, optional
+        Binary platforms, keys of :data:`PLATFORMS` (default
+        :data:`DEFAULT_PLATFORMS`, native only).  A missing cross compiler
+        raises :class:`~softpcc.errors.SoftPCCError` before anything is built.
 
     Returns
     -------
@@ -821,22 +1010,27 @@ def build_plant_fmu(model: SymbolicModel, out_dir: Path | str, fmi_version: int 
         file's stem.  Model exchange and co-simulation are both provided.
     """
     ident = _identifier(f"{model.name}_fmi{fmi_version}")
-    return _build(_plant_spec(model, ident), out_dir, fmi_version, cache)
+    return _build(_plant_spec(model, ident), out_dir, fmi_version, cache, platforms)
 
 
 def build_component_fmu(kind: str, n_channels: int, out_dir: Path | str,
-                        fmi_version: int = 2, cache: bool = True) -> Path:
+                        fmi_version: int = 2, cache: bool = True,
+                        platforms: Sequence[str] | None = None) -> Path:
     """Build a regulator, IMU or camera FMU.
 
     Parameters
     ----------
     kind : {"regulator", "imu", "camera"}
-        ``"regulator"``: ``n_channels`` pressure regulators (inputs
-        ``p_cmd[i]``, outputs ``p[i]`` [Pa]).  ``"imu"``: one BNO055-like IMU
-        (``n_channels`` must be 1; inputs ``R[1..9]``, ``omega[1..3]``,
-        outputs ``roll``, ``pitch``, ``yaw`` [rad] and their ``*_rate``).
-        ``"camera"``: tracking of ``n_channels`` markers (inputs
-        ``marker[i].x|y|z``, outputs ``meas[i].x|y|z`` [m], ``visible[i]``).
+        Variables are named as the plant's signals they carry (see
+        ``fmus/VARIABLES.md``).  ``"regulator"``: ``n_channels`` pressure
+        regulators (inputs ``seg<i>.p<j>_cmd``, outputs ``seg<i>.p<j>`` [Pa],
+        channel k is bellow ``k % 3 + 1`` of segment ``k // 3 + 1``).
+        ``"imu"``: one BNO055-like IMU (``n_channels`` must be 1; inputs
+        ``tip.R11 .. tip.R33``, ``tip.wx|wy|wz``, outputs :data:`IMU_OUTPUTS`
+        ``imu.roll|pitch|yaw`` [rad] and their ``*_rate``).  ``"camera"``:
+        tracking of ``n_channels`` markers, the segment ends (inputs
+        ``seg<i>.end.x|y|z``, outputs ``cam.seg<i>.end.x|y|z`` [m],
+        ``cam.seg<i>.visible``).
     n_channels : int
         Number of channels (regulator) or markers (camera), >= 1.
     out_dir : path-like
@@ -845,6 +1039,8 @@ def build_component_fmu(kind: str, n_channels: int, out_dir: Path | str,
         FMI version of the FMU.
     cache : bool
         Reuse a cached FMU built from identical inputs.
+    platforms : sequence of str, optional
+        Binary platforms, as for :func:`build_plant_fmu`.
 
     Returns
     -------
@@ -864,11 +1060,12 @@ def build_component_fmu(kind: str, n_channels: int, out_dir: Path | str,
         spec = _imu_spec(f"imu_fmi{fmi_version}")
     else:
         spec = _camera_spec(n, f"camera{n}_fmi{fmi_version}")
-    return _build(spec, out_dir, fmi_version, cache)
+    return _build(spec, out_dir, fmi_version, cache, platforms)
 
 
 def build_all(robots: Sequence, out_dir: Path | str,
-              fmi_versions: Sequence[int] = (2, 3)) -> list[Path]:
+              fmi_versions: Sequence[int] = (2, 3),
+              platforms: Sequence[str] | None = None) -> list[Path]:
     """Build every FMU the given robots need.
 
     For each robot: its plant (``softpcc.model.dynamics.plant_model(robot)``), a
@@ -884,20 +1081,32 @@ def build_all(robots: Sequence, out_dir: Path | str,
         Directory for the ``.fmu`` files.
     fmi_versions : sequence of {2, 3}
         FMI versions to build.
+    platforms : sequence of str, optional
+        Binary platforms of every FMU (see :func:`build_plant_fmu`).  FMI 2
+        FMUs get those FMI 2 can name (``aarch64-linux`` only goes into FMI 3);
+        every toolchain is checked before the first FMU is built.
 
     Returns
     -------
     list of Path
         The FMUs, in build order, without duplicates.
     """
-    from softpcc.model import dynamics  # imported lazily: written independently of this module
+    per_version = {}
+    for v in fmi_versions:
+        plats = None if platforms is None else tuple(
+            p for p in platforms if v == 3 or PLATFORMS.get(p, PLATFORMS["x86_64-linux"]).folder2)
+        # nothing FMI 2 can name: let the check say so for the platforms asked for
+        per_version[v] = _check_platforms(plats or platforms, v)
 
     paths: list[Path] = []
     for v in fmi_versions:
         for robot in robots:
-            paths.append(build_plant_fmu(dynamics.plant_model(robot), out_dir, v))
-            paths.append(build_component_fmu("regulator", 3 * robot.n_segments, out_dir, v))
-            paths.append(build_component_fmu("camera", robot.n_segments, out_dir, v))
-        paths.append(build_component_fmu("imu", 1, out_dir, v))
+            paths.append(build_plant_fmu(dyn.plant_model(robot), out_dir, v,
+                                         platforms=per_version[v]))
+            paths.append(build_component_fmu("regulator", 3 * robot.n_segments, out_dir, v,
+                                             platforms=per_version[v]))
+            paths.append(build_component_fmu("camera", robot.n_segments, out_dir, v,
+                                             platforms=per_version[v]))
+        paths.append(build_component_fmu("imu", 1, out_dir, v, platforms=per_version[v]))
     seen: set[Path] = set()
     return [p for p in paths if not (p in seen or seen.add(p))]

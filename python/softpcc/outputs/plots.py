@@ -17,6 +17,7 @@ points of the poses to draw.
 from __future__ import annotations
 
 import os
+import re
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
@@ -478,7 +479,8 @@ def run_figures(columns: Mapping[str, np.ndarray], units: Mapping[str, str], inf
     ----------
     columns, units : mapping
         The columns of ``results.csv`` (``t``, ``x_d``, ``x``, ``err``,
-        ``u_cmd.*``, ``p.*``, ``q_d.*``, ``q.*``, ``q_hat.*``) and their units.
+        ``seg<i>.p<j>_cmd`` and ``seg<i>.p<j>`` (commanded and delivered pressures),
+        ``q_d.*``, ``q.*`` (rates ``q.*_dot`` are not drawn), ``q_hat.*``) and their units.
     info : mapping
         From ``summary.json``: ``scenario`` (title), ``transient_s``,
         ``planar`` and ``pressure_range_pa`` (each optional).
@@ -501,17 +503,21 @@ def run_figures(columns: Mapping[str, np.ndarray], units: Mapping[str, str], inf
     act = np.stack([c["x"], c["y"], c["z"]], axis=1)
     kw = dict(title=info.get("scenario"), transient=info.get("transient_s"))
     lim = info.get("pressure_range_pa")
-    snames = [k[2:] for k in c if k.startswith("q.")]
+    snames = [k[2:] for k in c if k.startswith("q.") and not k.endswith("_dot")]
+    pressures = [k for k in c if re.fullmatch(r"seg\d+\.p\d+", k)]
+    stack = lambda names: np.stack([np.asarray(c[k], float) for k in names], axis=1)
     jobs = [
         lambda: plot_tracking(t, des, act, out / f"tracking.{fmt}", planar=bool(info.get("planar")),
                               **kw),
-        lambda: plot_states(t, block("q_d."), block("q."), out / f"states.{fmt}",
+        lambda: plot_states(t, block("q_d."), stack(["q." + nm for nm in snames]),
+                            out / f"states.{fmt}",
                             estimated=block("q_hat."),
                             labels=[state_label(nm, units.get("q." + nm, "")) for nm in snames],
                             **kw),
         lambda: plot_error(t, np.asarray(c["err"], float), out / f"error.{fmt}", reference=des,
                            **kw),
-        lambda: plot_pressures(t, block("u_cmd."), block("p."), out / f"pressures.{fmt}",
+        lambda: plot_pressures(t, stack([k + "_cmd" for k in pressures]), stack(pressures),
+                               out / f"pressures.{fmt}",
                                limits=tuple(lim) if lim else None, **kw),
     ]
     in_two_processes(jobs)
