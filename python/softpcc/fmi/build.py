@@ -938,7 +938,7 @@ def _build(spec: _Spec, out_dir: Path | str, fmi_version: int, cache: bool = Tru
             shutil.copyfile(cached, fmu)
         return fmu
     with progress.step(f"building FMU {spec.identifier} (C code and gcc; cached for next time)"):
-        _build_uncached(spec, fmu, fmi_version)
+        _build_uncached(spec, fmu, fmi_version, plats)
     if cache:
         _cache_dir().mkdir(parents=True, exist_ok=True)
         tmpc = cached.with_suffix(f".{os.getpid()}.tmp")
@@ -947,7 +947,7 @@ def _build(spec: _Spec, out_dir: Path | str, fmi_version: int, cache: bool = Tru
     return fmu
 
 
-def _build_uncached(spec: _Spec, fmu: Path, fmi_version: int) -> None:
+def _build_uncached(spec: _Spec, fmu: Path, fmi_version: int, plats: tuple) -> None:
     """Generate, compile and zip one FMU into ``fmu``."""
     with tempfile.TemporaryDirectory(prefix="softpcc_fmu_") as tmpd:
         tmp = Path(tmpd)
