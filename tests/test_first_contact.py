@@ -201,3 +201,29 @@ def test_help_says_what_the_command_does(command, capsys):
         cli.main([command, "--help"])
     text = capsys.readouterr().out
     assert len(text.split()) > 60
+
+
+def test_the_parsed_imports_memo_follows_each_files_content(tmp_path, monkeypatch):
+    """Cache keys read the imports of ~20 sources; the parse is memoised on disk by
+    content: an edited file is parsed again, an unchanged one is not."""
+    from softpcc import native
+
+    monkeypatch.setenv("SOFTPCC_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setattr(native, "_AST_MEMO", {})
+    pkg = tmp_path / "root" / "softpcc"
+    pkg.mkdir(parents=True)
+    (pkg / "__init__.py").write_text("")
+    (pkg / "b.py").write_text("x = 1\n")
+    (pkg / "c.py").write_text("y = 2\n")
+    (pkg / "a.py").write_text("from softpcc import b\n")
+    names = lambda: [p.name for p in native.source_closure("softpcc.a", root=tmp_path / "root")]
+    assert names() == ["__init__.py", "a.py", "b.py"]
+    assert (tmp_path / "cache" / "native" / "ast_imports.json").is_file()
+    (pkg / "a.py").write_text("def f():\n    from softpcc import c  # a lazy import counts\n")
+    assert names() == ["__init__.py", "a.py", "c.py"]
+    parsed = []
+    monkeypatch.setattr(native, "_parsed_imports",
+                        lambda *a: parsed.append(a) or ([], []))
+    monkeypatch.setattr(native, "_AST_MEMO", {})  # a new process: only the file on disk
+    native._softpcc_imports.cache_clear()
+    assert names() == ["__init__.py", "a.py", "c.py"] and parsed == []

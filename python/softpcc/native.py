@@ -30,6 +30,7 @@ import ast
 import ctypes
 import functools
 import hashlib
+import json
 import os
 import shutil
 import subprocess
@@ -127,25 +128,74 @@ def _module_file(mod: str, root: Path) -> Path | None:
     return None
 
 
-@functools.lru_cache(maxsize=512)
-def _softpcc_imports(path: str, mtime_ns: int, size: int, root: str) -> tuple[str, ...]:
-    """softpcc modules imported anywhere in a file (module level and in functions)."""
-    rootp = Path(root)
-    package = list(Path(path).relative_to(rootp).with_suffix("").parts[:-1])
-    out = set()
-    for node in ast.walk(ast.parse(Path(path).read_text(), path)):
+def _parsed_imports(text: str, path: str, package: list) -> tuple[list, list]:
+    """``(modules, candidates)`` a source imports: the modules named, and the
+    ``module.name`` of each ``from module import name`` (a submodule if its file exists)."""
+    mods, cands = set(), set()
+    for node in ast.walk(ast.parse(text, path)):
         if isinstance(node, ast.Import):
-            out.update(a.name for a in node.names)
+            mods.update(a.name for a in node.names)
         elif isinstance(node, ast.ImportFrom):
             mod = node.module or ""
             if node.level:
                 base = package[:len(package) - node.level + 1]
                 mod = ".".join(base + ([mod] if mod else []))
-            out.add(mod)
-            # "from softpcc.model import dynamics" imports softpcc.model.dynamics
-            out.update(f"{mod}.{a.name}" for a in node.names
-                       if _module_file(f"{mod}.{a.name}", rootp) is not None)
-    return tuple(sorted(m for m in out if m == "softpcc" or m.startswith("softpcc.")))
+            mods.add(mod)
+            cands.update(f"{mod}.{a.name}" for a in node.names)
+    keep = lambda ms: sorted(m for m in ms if m == "softpcc" or m.startswith("softpcc."))
+    return keep(mods), keep(cands)
+
+
+_AST_MEMO: dict = {}
+"""Parsed imports by the SHA-256 of (source, package): parsing the ~20 sources of a
+cache key costs about half a second, paid once per source version across processes
+(``<cache root>/native/ast_imports.json``)."""
+
+
+def _memo_file() -> Path:
+    return cache_path("native") / "ast_imports.json"
+
+
+def _memo_lookup(digest: str):
+    if not _AST_MEMO:
+        try:
+            _AST_MEMO.update(json.loads(_memo_file().read_text()))
+        except (OSError, ValueError):
+            _AST_MEMO["_"] = None  # nothing on disk: do not look again
+    return _AST_MEMO.get(digest)
+
+
+def _memo_store(digest: str, entry: list) -> None:
+    _AST_MEMO[digest] = entry
+    try:
+        f = _memo_file()
+        f.parent.mkdir(parents=True, exist_ok=True)
+        tmp = f.with_name(f".{f.name}.{os.getpid()}.tmp")
+        tmp.write_text(json.dumps({k: v for k, v in _AST_MEMO.items() if k != "_"}))
+        os.replace(tmp, f)
+    except OSError:  # a read-only cache only costs the parse next time
+        pass
+
+
+@functools.lru_cache(maxsize=512)
+def _softpcc_imports(path: str, mtime_ns: int, size: int, root: str) -> tuple[str, ...]:
+    """softpcc modules imported anywhere in a file (module level and in functions).
+
+    The parse is memoised on disk by the file's content; which ``from m import
+    name`` are submodules is decided here, from the files that exist now.
+    """
+    rootp = Path(root)
+    package = list(Path(path).relative_to(rootp).with_suffix("").parts[:-1])
+    data = Path(path).read_bytes()
+    digest = hashlib.sha256(data + b"\0" + ".".join(package).encode()).hexdigest()
+    entry = _memo_lookup(digest)
+    if entry is None:
+        entry = list(_parsed_imports(data.decode(), path, package))
+        _memo_store(digest, entry)
+    mods, cands = entry
+    # "from softpcc.model import dynamics" imports softpcc.model.dynamics
+    out = set(mods) | {c for c in cands if _module_file(c, rootp) is not None}
+    return tuple(sorted(out))
 
 
 def source_closure(*modules: str, root: Path | None = None) -> list[Path]:
