@@ -23,6 +23,7 @@ import pytest
 from fmpy import read_model_description
 
 from softpcc.fmi import build as fmu_build
+from softpcc.fmi.build import IMU_OUTPUTS
 from softpcc.errors import SoftPCCError
 
 HERE = Path(__file__).parent
@@ -117,19 +118,17 @@ def _vrs_header(res) -> str:
                 f"{{{', '.join(str(v) for v in values)}}};")
 
     lines = ["#define T_END 1.0", f"#define N_P {n_p}", f"#define N_Y {len(outs)}",
-             arr("REG_PCMD", [vr["regulator"][f"p_cmd[{i + 1}]"] for i in range(n_p)]),
-             arr("REG_P", [vr["regulator"][f"p[{i + 1}]"] for i in range(n_p)]),
+             arr("REG_PCMD", [vr["regulator"][f"{n}_cmd"] for n in inputs]),
+             arr("REG_P", [vr["regulator"][n] for n in inputs]),
              arr("PLANT_U", [vr["plant"][n] for n in inputs]),
              arr("PLANT_Y", [vr["plant"][n] for n in outs]),
              f"static const int IMU_FROM[12] = {{{', '.join(map(str, imu_from))}}};",
              f"static const int CAM_FROM[3] = {{{', '.join(map(str, cam_from))}}};",
-             arr("IMU_U", [vr["imu"][f"R[{k}]"] for k in range(1, 10)]
-                 + [vr["imu"][f"omega[{k}]"] for k in range(1, 4)]),
-             arr("IMU_Y", [vr["imu"][n] for n in ("roll", "pitch", "yaw", "roll_rate",
-                                                   "pitch_rate", "yaw_rate")]),
-             arr("CAM_U", [vr["camera"][f"marker[1].{a}"] for a in "xyz"]),
-             arr("CAM_Y", [vr["camera"][n] for n in ("meas[1].x", "meas[1].y", "meas[1].z",
-                                                      "visible[1]")])]
+             arr("IMU_U", [vr["imu"][n] for n in r + ["tip.wx", "tip.wy", "tip.wz"]]),
+             arr("IMU_Y", [vr["imu"][n] for n in IMU_OUTPUTS]),
+             arr("CAM_U", [vr["camera"][f"seg1.end.{a}"] for a in "xyz"]),
+             arr("CAM_Y", [vr["camera"][n] for n in ("cam.seg1.end.x", "cam.seg1.end.y",
+                                                      "cam.seg1.end.z", "cam.seg1.visible")])]
     return "\n".join(lines) + "\n"
 
 

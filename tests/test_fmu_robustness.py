@@ -23,6 +23,8 @@ from fmpy.fmi3 import FMU3Model, FMU3Slave
 sys.path.insert(0, str(Path(__file__).parent))
 from toy_model import LogRecorder, built_fmu  # noqa: E402
 
+from softpcc.fmi.build import IMU_OUTPUTS  # noqa: E402
+
 _UNZIPPED: dict = {}
 
 
@@ -580,11 +582,10 @@ def test_model_exchange_calls_on_cosimulation_instance(kind, n, version):
 def _case_imu_inputs(value):
     fmu, vrs, log = _open("imu", 3, 1)
     _init(fmu, 3)
-    names = [f"R[{k}]" for k in range(1, 10)] + [f"omega[{k}]" for k in range(1, 4)]
+    names = [f"tip.R{i}{j}" for i in (1, 2, 3) for j in (1, 2, 3)] + ["tip.wx", "tip.wy", "tip.wz"]
     fmu.setFloat64([vrs[k] for k in names], [value] * len(names))
     st = _outcome(log, fmu.doStep, 0.0, 0.05)
-    outs = fmu.getFloat64([vrs[k] for k in ("roll", "pitch", "yaw", "roll_rate", "pitch_rate",
-                                             "yaw_rate")])
+    outs = fmu.getFloat64([vrs[k] for k in IMU_OUTPUTS])
     return st, list(outs)
 
 
@@ -634,8 +635,9 @@ def test_instantiate_rejects_blank_name_and_null_token(version, name, token_ok):
 
 def _case_vr_bounds(kind, n, version):
     fmu, vrs, log = _open(kind, version, n)
-    n_vars = len(vrs)
-    assert sorted(vrs.values()) == list(range(n_vars))   # dense 0..N_VARS-1
+    # dense 0..N_VARS-1; the FMI 2 descriptions leave out time, which keeps reference 0
+    n_vars = max(vrs.values()) + 1
+    assert sorted(set(vrs.values()) | {0}) == list(range(n_vars))
     out = {}
     out["last-get"] = _outcome(log, _get, fmu, version, [n_vars - 1])
     for label, vr in (("N_VARS", n_vars), ("N_VARS+1", n_vars + 1), ("-1", -1),

@@ -137,17 +137,21 @@ def test_pendulum_initial_dependencies_are_exact(version):
     assert deps and all(d is not None for d in deps.values())   # declared, not "all"
     names = list(deps)
 
+    # at initialisation the states are unknowns, set through their start parameters
+    start = {f"{x}_start": BASE[x] for x in STATES}
+    init_base = {**start, **{k: v for k, v in BASE.items() if k not in STATES}}
+
     def values(changes):
         m = _ME(path, version)
-        m.set({**BASE, **changes})
+        m.set({**init_base, **changes})
         m.enter_init()
         v = m.get(names)
         m.fmu.freeInstance()
         return v
 
     base = values({})
-    for known in STATES + INPUTS + PARAMS:
-        moved = _changed(base, values({known: BASE[known] * 1.01 + 1e-3}))
+    for known in tuple(start) + INPUTS + PARAMS:
+        moved = _changed(base, values({known: init_base[known] * 1.01 + 1e-3}))
         declared = {u for u, d in deps.items() if known in d}
         assert moved == declared, (known, moved, declared)
 
@@ -186,8 +190,10 @@ def test_real_plant_dependencies_match_casadi_sparsity(real_plant, version):
     ders = [f"der({x})" for x in xs]
     assert deps["output"] == expected(model.output, ys, False)
     assert deps["derivative"] == expected(model.ode, ders, False)
-    assert deps["initial"] == {**expected(model.output, ys, True),
-                               **expected(model.ode, ders, True)}
+    # at initialisation a state is known through its start parameter
+    init = {**expected(model.output, ys, True), **expected(model.ode, ders, True)}
+    init = {u: {f"{k}_start" if k in xs else k for k in d} for u, d in init.items()}
+    assert deps["initial"] == {**init, **{x: {f"{x}_start"} for x in xs}}
     # the sparsity is informative: not every derivative depends on everything
     n_known = len(xs) + len(us)
     assert any(len(d) < n_known for d in deps["derivative"].values())
@@ -201,7 +207,7 @@ def test_component_initial_unknowns_declare_dependencies(kind, n, version):
     deps = _deps(md)["initial"]
     assert deps and all(d is not None for d in deps.values())
     if kind == "regulator":        # channels are independent
-        assert "p_cmd[2]" not in deps["der(p[1])"] and "p_cmd[1]" in deps["der(p[1])"]
+        assert "seg1.p2_cmd" not in deps["der(seg1.p1)"] and "seg1.p1_cmd" in deps["der(seg1.p1)"]
 
 
 @pytest.mark.parametrize("version", VERSIONS)

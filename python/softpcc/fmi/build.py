@@ -445,7 +445,12 @@ def _plant_spec(model: SymbolicModel, identifier: str) -> _Spec:
     for vr, d in deps(model.output, 0, vy).items():
         s.output_deps[vr] = (d, "dependent")
     s.derivative_deps = deps(model.ode, 0, vdx)
-    s.initial_deps = {**deps(model.output, 0, vy, True), **deps(model.ode, 0, vdx, True)}
+    # at initialisation the states are unknowns calculated from their start
+    # parameters: each depends on its own, and the other unknowns through them
+    start_of = dict(zip(vx, vxs))
+    init = {**deps(model.output, 0, vy, True), **deps(model.ode, 0, vdx, True)}
+    s.initial_deps = {vr: sorted({start_of.get(k, k) for k in d}) for vr, d in init.items()}
+    s.initial_deps.update({x: [start_of[x]] for x in vx})
 
     # generate C from the CasADi functions, prefixed with the model identifier
     funs = {}
