@@ -274,7 +274,7 @@ def cmd_tune(args) -> int:
 def cmd_sweep(args) -> int:
     """``softpcc sweep``: a parameter study on Dask (resumes finished runs found in DIR)."""
     fn = _resolve("softpcc.design.study", "run_study", "sweep")
-    from softpcc.design.study import study_from_options
+    from softpcc.design.study import format_table, study_from_options
 
     st = study_from_options(args.study, scenario=args.scenario, grid=parse_grid(args.grid),
                             sample=parse_samples(args.sample), samples=args.samples,
@@ -282,8 +282,16 @@ def cmd_sweep(args) -> int:
     res = fn(st, args.out, scheduler=args.scheduler, workers=args.workers,
              retry_failed=args.retry_failed, quiet=args.quiet)
     s = res.summary
+    print(format_table(s["statistics"]))
     print(f"softpcc sweep: {s['runs']} runs ({s['executed']} executed, {s['resumed']} resumed, "
           f"{s['failed']} failed) in {s['wall_time_s']:.1f} s; results in {args.out}/results.csv")
+    if s["failed"]:
+        for f in s["failures"][:10]:
+            print(f"softpcc sweep: run {f['index']} ({f['key']}) failed: {f['error']}", file=sys.stderr)
+        more = s["failed"] - min(10, len(s["failures"]))
+        if more > 0:
+            print(f"softpcc sweep: ... and {more} more (summary.json, results.csv)", file=sys.stderr)
+        return EXIT_FAILED
     return EXIT_OK
 
 

@@ -32,18 +32,22 @@ Parameter keys:
   to every segment (``mass``, ``a4`` …).
 
 Every run is a full co-simulation of the FMUs (:func:`softpcc.loop.master.run_scenario`),
-keyed by a hash of its parameters and the scenario file's content; each
-result is written to ``DIR/runs/<key>.json`` as it arrives, so a study that
-is run again on the same ``DIR`` skips finished runs (resume).  A failing
-run is recorded with its error and does not stop the study.  Outputs:
-``results.csv`` (parameters, summary metrics, error), ``study.json`` and the
-figures ``error_vs_<param>.png`` and ``heatmap.png`` (first two grid
-parameters).
+keyed by a hash of its parameters and the scenario file's content.  Each finished
+run is appended to ``DIR/runs.jsonl`` at once (:mod:`softpcc.design.study_store`),
+so a study that is killed, or run again on the same ``DIR``, skips finished runs
+(resume).  A failing run is recorded with its reason and does not stop the study;
+:func:`run_study` reports it (``softpcc sweep`` then exits non-zero).  Outputs:
+``results.csv`` (parameters, summary metrics, error), ``summary.json`` (counts,
+failures, statistics, where the time went), the figures ``error_distribution.png``,
+``error_vs_<param>.png`` and ``heatmap.png`` (first two grid parameters) of
+:mod:`softpcc.design.study_stats`, and, for studies of at most
+:data:`SERIES_AUTO_MAX_RUNS` runs (``[outputs] series = true/false`` to choose),
+each run's signals in ``runs/<key>.npz``.
 
-Execution: a :class:`dask.distributed.LocalCluster` (processes, 2 workers, 1
-thread each) by default, or an existing scheduler by address; ``"serial"``
-runs in this process (the benchmark's baseline).  Each worker builds or
-loads the FMUs itself (they are cached on disk, :func:`softpcc.loop.master.fmus_for`).
+Execution (:mod:`softpcc.design.study_exec`): a :class:`dask.distributed.LocalCluster`
+(processes, 2 workers, 1 thread each) by default, or any Dask scheduler by address;
+``"serial"`` runs in this process (the benchmark's baseline).  The workers get the
+scenario and the FMUs from the driver through Dask, not through the file system.
 """
 
 from __future__ import annotations
@@ -55,13 +59,18 @@ import json
 import math
 import time
 import tomllib
-import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from softpcc.design.study_exec import Profile, connect, make_bundle, run_on_client, run_one, split_params
+from softpcc.design.study_stats import figures, format_table, study_statistics
+from softpcc.design.study_store import RunStore
 from softpcc.errors import SoftPCCError
+
+__all__ = ["Study", "StudyResult", "load_study", "study_from_dict", "study_from_options",
+           "run_study", "run_key", "run_one", "format_table"]
 
 METRICS = ("rms_error_m", "rms_error_total_m", "max_error_m", "final_error_m",
            "saturated_fraction", "sim_time_s", "wall_time_s", "realtime_factor")
@@ -80,6 +89,7 @@ class Study:
     metrics: tuple = METRICS
     figures: bool = True
     path: Path | None = None
+    series: bool | None = None  # keep each run's time series (None: only for small studies)
 
     @property
     def parameters(self) -> list:
@@ -135,7 +145,7 @@ def study_from_dict(data: dict, base_dir: Path = Path("."), path: Path | None = 
     return Study(name=str(data.get("name", path.stem if path else "study")), scenario=scen, base=base,
                  grid=grid, monte_carlo=mc, runs=runs,
                  metrics=tuple(out.get("metrics", METRICS)), figures=bool(out.get("figures", True)),
-                 path=path)
+                 path=path, series=None if out.get("series") is None else bool(out["series"]))
 
 
 def _read_study(p: Path) -> dict:
@@ -210,72 +220,6 @@ def run_key(scenario_text: str, base: dict, params: dict) -> str:
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
-def _split(params: dict):
-    over, plant, scale = {}, {}, {}
-    for k, v in params.items():
-        if k.startswith("plant."):
-            plant[k[6:]] = float(v)
-        elif k.startswith("plant_scale."):
-            scale[k[12:]] = float(v)
-        else:
-            over[k] = v
-    return over, plant, scale
-
-
-def run_one(task: dict) -> dict:
-    """One study run (executed on a worker): a full co-simulation; never raises."""
-    t0 = time.perf_counter()
-    row = {"key": task["key"], "index": task["index"], "params": task["params"], "error": None,
-           "metrics": {}}
-    try:
-        from softpcc.model import dynamics as dyn_mod
-        from softpcc.loop.config import loop_config
-        from softpcc.loop.master import run_scenario
-        from softpcc.scenario import load_scenario
-
-        over, plant, scale = _split({**task["base"], **task["params"]})
-        sc = load_scenario(task["scenario"], overrides=over)
-        cfg = loop_config(sc)
-        if plant or scale:
-            robot = sc.robot()
-            names = [v.name for v in dyn_mod.param_vars(robot)]
-            nominal = dict(zip(names, dyn_mod.param_values(robot)))
-            pp = dict(cfg.plant_parameters)
-            for k, v in plant.items():
-                if k not in nominal:
-                    raise SoftPCCError(f"plant.{k}: unknown plant parameter; known: {', '.join(names)}")
-                pp[k] = v
-            for k, f in scale.items():
-                targets = [k] if k in nominal else [nm for nm in names if nm.split(".", 1)[-1] == k]
-                if not targets:
-                    raise SoftPCCError(f"plant_scale.{k}: unknown plant parameter")
-                for nm in targets:
-                    pp[nm] = pp.get(nm, nominal[nm]) * f
-            cfg.plant_parameters = pp
-        # the driver's FMUs, if they are this run's (a run that changes the
-        # robot builds or finds its own): spares each worker building the
-        # symbolic plant model just to look its FMUs up in the cache
-        pre = task.get("fmus")
-        fm = None
-        if pre and pre["robot"] == repr(sc.robot()) and pre["fmi_version"] == cfg.fmi_version \
-                and all(Path(v).is_file() for v in pre["paths"].values()):
-            fm = {k: Path(v) for k, v in pre["paths"].items()}
-        res = run_scenario(sc, cfg=cfg, fmus=fm)
-        row["metrics"] = {k: res.summary.get(k) for k in task["metrics"]}
-        if res.summary.get("failed"):
-            row["error"] = str(res.summary["failed"])
-    except Exception as e:  # a failing run is recorded, the study goes on
-        row["error"] = f"{type(e).__name__}: {' '.join(str(e).split())}"
-        row["traceback"] = traceback.format_exc(limit=6)
-    row["run_wall_s"] = time.perf_counter() - t0
-    return row
-
-
-def run_batch(tasks: list) -> list:
-    """Several study runs one after the other (one Dask task); never raises."""
-    return [run_one(t) for t in tasks]
-
-
 @dataclass
 class StudyResult:
     """Result of :func:`run_study`."""
@@ -286,152 +230,145 @@ class StudyResult:
     error: str | None = None
 
 
-def _prepare_fmus(scenario: Path, base: dict) -> dict:
-    """Build the FMUs once on the driver, for the local workers to load.
 
-    Returns the robot they are for (its repr), the FMI version and the paths.
-    """
+# above this many runs a study keeps only the summary row of each run, unless its
+# [outputs] series says otherwise: a 10 s E1 run's signals are ~1 MB compressed
+SERIES_AUTO_MAX_RUNS = 50
+
+
+def _tasks(st: Study, scen_text: str, series: bool) -> list:
+    return [{"key": run_key(scen_text, st.base, p), "index": i, "params": p, "base": st.base,
+             "scenario": str(st.scenario), "metrics": list(st.metrics), "series": series}
+            for i, p in enumerate(st.runs)]
+
+
+def _serial_fmus(st: Study) -> dict | None:
+    """The base robot's FMUs for runs in this process (None: each run finds its own)."""
     from softpcc.loop.config import loop_config
     from softpcc.loop.master import fmus_for
     from softpcc.scenario import load_scenario
 
-    over, _, _ = _split(base)
-    sc = load_scenario(scenario, overrides=over)
-    v = loop_config(sc).fmi_version
-    paths = fmus_for(sc.robot(), fmi_version=v)
-    return {"robot": repr(sc.robot()), "fmi_version": v,
-            "paths": {k: str(p) for k, p in paths.items()}}
+    over, _, _ = split_params(st.base)
+    sc = load_scenario(st.scenario, overrides=over)
+    paths = fmus_for(sc.robot(), fmi_version=loop_config(sc).fmi_version)
+    return {"robot": repr(sc.robot()), "paths": {k: str(p) for k, p in paths.items()}}
 
 
-def _client(scheduler, workers: int):
-    from dask.distributed import Client, LocalCluster
+def _run_cluster(st: Study, todo: list, save, scheduler, workers: int) -> tuple:
+    """Run ``todo`` on Dask; returns ``(profile dict, number of workers)``."""
+    import concurrent.futures
 
-    if scheduler:
-        return Client(scheduler), None
-    import dask
-
-    # the workers' statistical profiler samples every thread's stack every
-    # 10 ms, which taxes a Python-heavy master loop
-    with dask.config.set({"distributed.worker.profile.enabled": False}):
-        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                               dashboard_address=None, env={"OMP_NUM_THREADS": "1",
-                                                            "OPENBLAS_NUM_THREADS": "1"})
-    return Client(cluster), cluster
+    prof = Profile()
+    t = time.perf_counter()
+    # the cluster starts (worker processes spawning and importing) while this
+    # process builds or finds the FMUs and packs them for the workers
+    with concurrent.futures.ThreadPoolExecutor(1) as ex:
+        starting = ex.submit(connect, scheduler, workers)
+        try:
+            bundle = make_bundle(st.scenario, st.base)
+        finally:
+            client, cluster = starting.result()
+        prof.connect_s = time.perf_counter() - t
+    try:
+        n_workers = len(client.scheduler_info().get("workers", {})) or workers
+        run_on_client(client, todo, save, bundle, prof)
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+    return prof.as_dict(n_workers), n_workers
 
 
 def run_study(study, out_dir, scheduler: str | None = None, workers: int = 2,
               retry_failed: bool = False, quiet: bool = True) -> StudyResult:
     """Run a study (path or :class:`Study`) into ``out_dir``; resumes finished runs.
 
+    Every finished run is appended to ``out_dir/runs.jsonl`` at once
+    (:class:`~softpcc.design.study_store.RunStore`); at the end come
+    ``results.csv`` (one row per run: parameters, metrics, error),
+    ``summary.json`` (counts, failures with their reasons, the statistics of
+    :func:`~softpcc.design.study_stats.study_statistics`, where the time went)
+    and the figures.
+
     Parameters
     ----------
     scheduler : str, optional
         ``None``: a LocalCluster of ``workers`` processes (1 thread each);
-        ``"tcp://host:port"``: an existing Dask scheduler; ``"serial"``: in
-        this process, one run after the other.
+        ``"tcp://host:port"``: an existing Dask scheduler (its workers need
+        softpcc installed, not the driver's files); ``"serial"``: in this
+        process, one run after the other.
     retry_failed : bool
         Redo runs recorded with an error (default: keep them).
+
+    Returns
+    -------
+    StudyResult
+        ``summary["failed"]`` counts the runs that failed (``summary["failures"]``
+        says why); the caller decides what that means for its exit status.
     """
     st = study if isinstance(study, Study) else load_study(study)
     out = Path(out_dir)
-    runs_dir = out / "runs"
-    runs_dir.mkdir(parents=True, exist_ok=True)
     try:
         scen_text = st.scenario.read_text(encoding="utf-8")
     except OSError as e:
         raise SoftPCCError(f"{st.scenario}: cannot read scenario: {e.strerror or e}") from None
-    tasks = []
-    for i, p in enumerate(st.runs):
-        key = run_key(scen_text, st.base, p)
-        tasks.append({"key": key, "index": i, "params": p, "base": st.base,
-                      "scenario": str(st.scenario), "metrics": list(st.metrics)})
-    done = {}
-    for t in tasks:
-        f = runs_dir / f"{t['key']}.json"
-        if f.is_file():
-            try:
-                row = json.loads(f.read_text(encoding="utf-8"))
-            except (OSError, json.JSONDecodeError):
-                continue
-            if row.get("error") and retry_failed:
-                continue
-            done[t["key"]] = row
+    series = st.series if st.series is not None else len(st.runs) <= SERIES_AUTO_MAX_RUNS
+    tasks = _tasks(st, scen_text, series)
+    store = RunStore(out)
+    done = {k: r for k, r in store.finished().items() if not (retry_failed and r.get("error"))}
     todo = [t for t in tasks if t["key"] not in done]
     t0 = time.perf_counter()
 
     def save(row):
-        tmp = runs_dir / f".{row['key']}.tmp"
-        tmp.write_text(json.dumps(row, indent=1, default=str), encoding="utf-8")
-        tmp.replace(runs_dir / f"{row['key']}.json")
-        done[row["key"]] = row
+        row = store.add(row)
+        # in memory only what the table and statistics need
+        done[row["key"]] = {k: row.get(k) for k in ("key", "index", "params", "metrics", "error",
+                                                   "run_wall_s", "series_file")}
         if not quiet:
             msg = row["error"] or f"rms {row['metrics'].get('rms_error_m')}"
             print(f"run {row['index']:4d} {row['key']}: {msg}", flush=True)
 
-    n_workers = 1
-    if todo:
-        if scheduler == "serial":
+    profile, n_workers = None, 1
+    try:
+        if todo and scheduler == "serial":
+            pre = _serial_fmus(st)
             for t in todo:
-                save(run_one(t))
-        else:
-            import concurrent.futures
-
-            from dask.distributed import as_completed
-
-            # the cluster starts (worker processes spawning and importing) while
-            # this process builds or finds the FMUs
-            with concurrent.futures.ThreadPoolExecutor(1) as ex:
-                starting = ex.submit(_client, scheduler, workers)
-                if not scheduler:
-                    try:
-                        pre = _prepare_fmus(st.scenario, st.base)
-                        todo = [{**t, "fmus": pre} for t in todo]
-                    except Exception:  # the runs will report it
-                        pass
-                client, cluster = starting.result()
-            try:
-                n_workers = len(client.scheduler_info().get("workers", {})) or workers
-                # a few runs per task: fewer scheduler round trips on the driver,
-                # which shares the machine with the workers; about eight tasks
-                # per worker still balance the load
-                per = max(1, min(8, len(todo) // (8 * max(n_workers, 1))))
-                batches = [todo[i:i + per] for i in range(0, len(todo), per)]
-                futs = client.map(run_batch, batches, pure=False)
-                for fut in as_completed(futs):
-                    try:
-                        rows_ = fut.result()
-                    except Exception as e:  # worker died: record, go on
-                        rows_ = [{"key": t["key"], "index": t["index"], "params": t["params"],
-                                  "metrics": {}, "error": f"{type(e).__name__}: {e}"}
-                                 for t in batches[futs.index(fut)]]
-                    for row in rows_:
-                        save(row)
-            finally:
-                client.close()
-                if cluster is not None:
-                    cluster.close()
+                save(run_one({**t, "fmus": pre}))
+        elif todo:
+            profile, n_workers = _run_cluster(st, todo, save, scheduler, workers)
+    finally:
+        store.close()
     wall = time.perf_counter() - t0
     rows = [done[t["key"]] for t in tasks if t["key"] in done]
-    files = _write_table(out, st, rows)
-    if st.figures:
-        files += _figures(out, st, rows)
-    summary = {"name": st.name, "scenario": str(st.scenario), "runs": len(tasks),
-               "executed": len(todo), "resumed": len(tasks) - len(todo),
-               "failed": sum(1 for r in rows if r.get("error")), "wall_time_s": wall,
-               "scheduler": scheduler or f"LocalCluster({workers} processes)", "workers": n_workers,
-               "parameters": st.parameters}
+    return _finish(out, st, rows, {
+        "name": st.name, "scenario": str(st.scenario), "runs": len(tasks), "executed": len(todo),
+        "resumed": len(tasks) - len(todo), "wall_time_s": wall, "series": series,
+        "scheduler": scheduler or f"LocalCluster({workers} processes)", "workers": n_workers,
+        "parameters": st.parameters, "profile": profile})
+
+
+def _finish(out: Path, st: Study, rows: list, summary: dict) -> StudyResult:
+    """Table, statistics, figures and ``summary.json`` of a study's rows."""
     from softpcc.outputs.results import atomic_write_text
 
-    atomic_write_text(out / "study.json", json.dumps(summary, indent=2))
-    files.append("study.json")
-    return StudyResult(rows, summary, files)
+    files = _write_table(out, st, rows)
+    stats = study_statistics(st, rows)
+    if st.figures:
+        files += figures(out, st, rows, stats)
+    failures = [{"index": r["index"], "key": r["key"], "error": r["error"]}
+                for r in sorted(rows, key=lambda r: r["index"]) if r.get("error")]
+    summary = {**summary, "failed": len(failures), "failures": failures[:200],
+               "statistics": stats}
+    atomic_write_text(out / "summary.json", json.dumps(summary, indent=2, default=str))
+    files.append("summary.json")
+    return StudyResult(rows, summary, files, error=failures[0]["error"] if failures else None)
 
 
 def _write_table(out: Path, st: Study, rows: list) -> list:
-    params = st.parameters
-    cols = ["index", "key"] + params + list(st.metrics) + ["error"]
     from softpcc.outputs.results import atomic_open
 
+    params = st.parameters
+    cols = ["index", "key"] + params + list(st.metrics) + ["error"]
     with atomic_open(out / "results.csv", "w", newline="", encoding="utf-8") as fh:
         w = csv.writer(fh)
         w.writerow(cols)
@@ -440,50 +377,3 @@ def _write_table(out: Path, st: Study, rows: list) -> list:
                        + [r["metrics"].get(m, "") if r["metrics"].get(m) is not None else ""
                           for m in st.metrics] + [r.get("error") or ""])
     return ["results.csv"]
-
-
-def _figures(out: Path, st: Study, rows: list) -> list:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    metric = "rms_error_m" if "rms_error_m" in st.metrics else st.metrics[0]
-    ok = [r for r in rows if not r.get("error") and r["metrics"].get(metric) is not None]
-    files = []
-    for p in st.parameters:
-        xs = [r["params"].get(p) for r in ok]
-        if not xs or not all(isinstance(x, (int, float)) for x in xs):
-            continue
-        ys = [r["metrics"][metric] * 1e3 for r in ok]
-        fig, ax = plt.subplots(figsize=(5, 3.5))
-        ax.plot(xs, ys, "o", ms=4)
-        ax.set_xlabel(p)
-        ax.set_ylabel(f"{metric} [mm]")
-        ax.set_title(st.name, fontsize=9)
-        fig.tight_layout()
-        name = "error_vs_" + p.replace(".", "_") + ".png"
-        fig.savefig(out / name, dpi=100)
-        plt.close(fig)
-        files.append(name)
-    gk = [k for k in st.grid if len(st.grid[k]) > 1]
-    if len(gk) >= 2:
-        a, b = gk[:2]
-        va, vb = st.grid[a], st.grid[b]
-        Z = np.full((len(vb), len(va)), np.nan)
-        for i, x in enumerate(va):
-            for j, y in enumerate(vb):
-                vals = [r["metrics"][metric] for r in ok if r["params"].get(a) == x and r["params"].get(b) == y]
-                if vals:
-                    Z[j, i] = np.mean(vals) * 1e3
-        fig, ax = plt.subplots(figsize=(5.5, 4))
-        im = ax.imshow(Z, origin="lower", aspect="auto", cmap="viridis")
-        ax.set_xticks(range(len(va)), [f"{x:g}" for x in va])
-        ax.set_yticks(range(len(vb)), [f"{y:g}" for y in vb])
-        ax.set_xlabel(a)
-        ax.set_ylabel(b)
-        fig.colorbar(im, ax=ax, label=f"{metric} [mm] (failed runs blank)")
-        fig.tight_layout()
-        fig.savefig(out / "heatmap.png", dpi=100)
-        plt.close(fig)
-        files.append("heatmap.png")
-    return files

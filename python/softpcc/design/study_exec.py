@@ -1,0 +1,370 @@
+"""Executing a study's runs: in this process, or on any Dask cluster.
+
+Workers need not share the driver's file system.  What a run reads from files — the
+scenario (and a CSV trajectory it names) and the four FMUs — travels as a
+:class:`Bundle` of bytes in a Dask worker plugin (:class:`StudyPlugin`): each worker
+writes it once into its own local directory, then warms up (imports, loads the FMUs
+and the compiled controller) with one short run before the first task arrives, and
+every later worker that joins gets the same.  Tasks carry only parameters.
+
+Runs go to the workers in batches of decreasing size (guided self-scheduling: a
+batch is a quarter of the remaining runs per worker, at most :data:`MAX_BATCH`),
+with two batches per worker in flight: few scheduler round trips at the start, no
+worker left idle behind a long last batch at the end, and a bounded number of
+results held anywhere at once (memory stays flat however many runs a study has).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import os
+import pickle
+import tempfile
+import time
+import traceback
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from softpcc.errors import SoftPCCError
+
+MAX_BATCH = 16
+WARMUP_DURATION_S = 0.1
+
+# digest -> (scenario path, fmu paths, extra overrides) on this process
+_LOCAL: dict = {}
+
+
+@dataclass(frozen=True)
+class Bundle:
+    """The files a study's runs read, as bytes (see the module docstring).
+
+    Attributes
+    ----------
+    digest : str
+        Hash of everything below (names the worker-side copy).
+    scenario : str
+        The scenario's path on the driver (error messages name it).
+    files : dict
+        File name -> content: the scenario and, if it names one, its CSV trajectory.
+    trajectory : str or None
+        File name of the CSV trajectory within ``files``.
+    fmus : dict
+        Role (``plant``, ``regulator``, ``imu``, ``camera``) -> (file name, content).
+    robot : str
+        ``repr`` of the robot the FMUs were built for (runs that change the
+        robot build their own).
+    fmi_version : int
+    """
+
+    digest: str
+    scenario: str
+    files: dict
+    trajectory: str | None
+    fmus: dict
+    robot: str
+    fmi_version: int
+
+
+def split_params(params: dict):
+    """``(scenario overrides, plant.* values, plant_scale.* factors)`` of a run."""
+    over, plant, scale = {}, {}, {}
+    for k, v in params.items():
+        if k.startswith("plant."):
+            plant[k[6:]] = float(v)
+        elif k.startswith("plant_scale."):
+            scale[k[12:]] = float(v)
+        else:
+            over[k] = v
+    return over, plant, scale
+
+
+def make_bundle(scenario: Path, base: dict) -> Bundle:
+    """Build (or find) the FMUs of the study's base scenario and pack them with its files."""
+    from softpcc.loop.config import loop_config
+    from softpcc.loop.master import fmus_for
+    from softpcc.scenario import load_scenario
+
+    over, _, _ = split_params(base)
+    sc = load_scenario(scenario, overrides=over)
+    v = loop_config(sc).fmi_version
+    paths = fmus_for(sc.robot(), fmi_version=v)
+    files = {scenario.name: scenario.read_bytes()}
+    traj = None
+    tfile = getattr(sc.trajectory, "file", None)
+    if tfile:
+        traj = "trajectory_" + Path(tfile).name
+        files[traj] = Path(tfile).read_bytes()
+    fmus = {role: (p.name, p.read_bytes()) for role, p in paths.items()}
+    h = hashlib.sha256()
+    for name, blob in sorted(files.items()) + sorted((r, b) for r, (_, b) in fmus.items()):
+        h.update(name.encode() + b"\0" + blob)
+    h.update(repr(sc.robot()).encode())
+    return Bundle(h.hexdigest()[:16], str(scenario), files, traj, fmus, repr(sc.robot()), v)
+
+
+def materialise(bundle: Bundle, root=None) -> tuple:
+    """Write a bundle's files under ``root`` (once per process); return where they are.
+
+    Returns
+    -------
+    tuple
+        ``(scenario path, {role: FMU path}, extra scenario overrides)``.
+    """
+    if bundle.digest in _LOCAL:
+        return _LOCAL[bundle.digest]
+    base = Path(root) if root else Path(tempfile.gettempdir()) / f"softpcc-study-{os.getuid()}"
+    d = base / f"bundle-{bundle.digest}-{os.getpid()}"
+    (d / "fmus").mkdir(parents=True, exist_ok=True)
+    for name, blob in bundle.files.items():
+        (d / name).write_bytes(blob)
+    fmus = {}
+    for role, (name, blob) in bundle.fmus.items():
+        (d / "fmus" / name).write_bytes(blob)
+        fmus[role] = d / "fmus" / name
+    extra = {"trajectory.file": bundle.trajectory} if bundle.trajectory else {}
+    scen = d / Path(bundle.scenario).name
+    _LOCAL[bundle.digest] = (scen, fmus, extra)
+    return _LOCAL[bundle.digest]
+
+
+def _plant_parameters(sc, cfg, plant: dict, scale: dict) -> dict:
+    """The plant FMU's parameters with a run's ``plant.*`` values and ``plant_scale.*`` factors."""
+    from softpcc.model import dynamics as dyn_mod
+
+    robot = sc.robot()
+    names = [v.name for v in dyn_mod.param_vars(robot)]
+    nominal = dict(zip(names, dyn_mod.param_values(robot)))
+    pp = dict(cfg.plant_parameters)
+    for k, v in plant.items():
+        if k not in nominal:
+            raise SoftPCCError(f"plant.{k}: unknown plant parameter; known: {', '.join(names)}")
+        pp[k] = v
+    for k, f in scale.items():
+        targets = [k] if k in nominal else [nm for nm in names if nm.split(".", 1)[-1] == k]
+        if not targets:
+            raise SoftPCCError(f"plant_scale.{k}: unknown plant parameter")
+        for nm in targets:
+            pp[nm] = pp.get(nm, nominal[nm]) * f
+    return pp
+
+
+def _where(task: dict, bundle: Bundle | None):
+    """Scenario path, FMU paths (or None: build them), extra overrides for a task."""
+    if bundle is not None:
+        return materialise(bundle, _worker_dir())
+    pre = task.get("fmus")
+    fmus = None
+    if pre and all(Path(v).is_file() for v in pre["paths"].values()):
+        fmus = {k: Path(v) for k, v in pre["paths"].items()}
+    return Path(task["scenario"]), fmus, {}
+
+
+def _simulate(task: dict, bundle: Bundle | None):
+    from softpcc.loop.config import loop_config
+    from softpcc.loop.master import run_scenario
+    from softpcc.scenario import load_scenario
+
+    scen, fmus, extra = _where(task, bundle)
+    over, plant, scale = split_params({**task["base"], **task["params"]})
+    sc = load_scenario(scen, overrides={**over, **extra})
+    cfg = loop_config(sc)
+    if plant or scale:
+        cfg.plant_parameters = _plant_parameters(sc, cfg, plant, scale)
+    # the shipped FMUs are for the base robot; a run that changes the robot's
+    # structure parameters finds or builds its own
+    made_for = bundle.robot if bundle is not None else (task.get("fmus") or {}).get("robot")
+    if fmus is not None and (made_for != repr(sc.robot())
+                             or (bundle is not None and bundle.fmi_version != cfg.fmi_version)):
+        fmus = None
+    return run_scenario(sc, cfg=cfg, fmus=fmus)
+
+
+def run_one(task: dict, bundle: Bundle | None = None) -> dict:
+    """One study run: a full co-simulation; never raises (a failure is recorded in the row).
+
+    Parameters
+    ----------
+    task : dict
+        ``key``, ``index``, ``params``, ``base``, ``scenario`` (driver path),
+        ``metrics`` (summary keys to keep), ``series`` (keep the time series).
+    bundle : Bundle, optional
+        The study's files (on a worker); without it the paths in ``task`` are read.
+    """
+    t0 = time.perf_counter()
+    row = {"key": task["key"], "index": task["index"], "params": task["params"], "error": None,
+           "metrics": {}}
+    try:
+        res = _simulate(task, bundle)
+        row["metrics"] = {k: res.summary.get(k) for k in task["metrics"]}
+        if res.summary.get("failed"):
+            row["error"] = str(res.summary["failed"])
+        if task.get("series"):
+            from softpcc.design.study_store import pack_series
+
+            row["series"] = pack_series(res)
+    except Exception as e:  # a failing run is recorded, the study goes on
+        row["error"] = f"{type(e).__name__}: {' '.join(str(e).split())}"
+        row["traceback"] = traceback.format_exc(limit=6)
+    if bundle is not None and row["error"]:
+        # name the driver's file, not the worker's copy
+        local = str(materialise(bundle)[0])
+        row["error"] = row["error"].replace(local, bundle.scenario)
+    row["run_wall_s"] = time.perf_counter() - t0
+    return row
+
+
+def run_batch(tasks: list, digest: str | None = None) -> dict:
+    """Several runs one after the other (one Dask task); never raises.
+
+    Returns ``{"rows": [...], "worker": pid, "t0": .., "t1": ..}`` (wall-clock
+    times, for the study's profile of where the time goes).
+    """
+    t0 = time.time()
+    bundle = _PLUGIN_BUNDLES.get(digest) if digest else None
+    if digest and bundle is None:
+        rows = [{"key": t["key"], "index": t["index"], "params": t["params"], "metrics": {},
+                 "error": f"worker {os.getpid()}: the study's files never arrived "
+                          f"(worker plugin softpcc-study-{digest} missing)"} for t in tasks]
+    else:
+        rows = [run_one(t, bundle) for t in tasks]
+    return {"rows": rows, "worker": os.getpid(), "t0": t0, "t1": time.time()}
+
+
+_PLUGIN_BUNDLES: dict = {}
+
+
+def _worker_dir():
+    try:
+        from distributed import get_worker
+
+        return Path(get_worker().local_directory) / "softpcc-study"
+    except (ImportError, ValueError):
+        return None
+
+
+try:
+    from distributed.diagnostics.plugin import WorkerPlugin
+except ImportError:  # pragma: no cover - dask is a dependency; serial studies do without
+    WorkerPlugin = object
+
+
+class StudyPlugin(WorkerPlugin):
+    """Gives every worker a study's files and warms it up with one short run.
+
+    Parameters
+    ----------
+    bundle : Bundle
+    warmup : dict, optional
+        A task (as for :func:`run_one`) run once at set-up; its failure fails
+        the plugin's registration, so a broken worker shows at once.
+    """
+
+    def __init__(self, bundle: Bundle, warmup: dict | None = None):
+        self.bundle = bundle
+        self.warmup = warmup
+        self.name = f"softpcc-study-{bundle.digest}"
+
+    def setup(self, worker):
+        t0 = time.perf_counter()
+        materialise(self.bundle, Path(worker.local_directory) / "softpcc-study")
+        _PLUGIN_BUNDLES[self.bundle.digest] = self.bundle
+        if self.warmup is not None:
+            row = run_one(self.warmup, self.bundle)
+            if row["error"]:
+                raise SoftPCCError(f"warm-up run on worker {worker.address}: {row['error']}")
+        worker.softpcc_setup_s = time.perf_counter() - t0
+
+
+def warmup_task(task: dict) -> dict:
+    """A short copy of a study's first run, with its base parameters only."""
+    return {**task, "key": "warmup", "index": -1, "params": {}, "series": False,
+            "base": {**task["base"], "duration": WARMUP_DURATION_S}}
+
+
+@dataclass
+class Profile:
+    """Where a cluster study's time went (seconds, bytes)."""
+
+    connect_s: float = 0.0          # cluster start (or connecting to a scheduler)
+    setup_s: float = 0.0            # plugin: files to every worker + warm-up run
+    compute_s: float = 0.0          # first submit to last result
+    busy_s: dict = field(default_factory=dict)   # worker pid -> time inside run_batch
+    tasks: int = 0
+    bytes_sent: int = 0             # pickled task batches
+    bytes_received: int = 0         # pickled results
+
+    def as_dict(self, n_workers: int) -> dict:
+        busy = sum(self.busy_s.values())
+        return {"connect_s": self.connect_s, "setup_s": self.setup_s,
+                "compute_s": self.compute_s, "worker_busy_s": busy,
+                # worker time not spent running: scheduling, transfer, load imbalance
+                "worker_idle_s": max(0.0, n_workers * self.compute_s - busy),
+                "tasks": self.tasks, "bytes_sent": self.bytes_sent,
+                "bytes_received": self.bytes_received}
+
+
+def _batch_size(remaining: int, n_workers: int) -> int:
+    return max(1, min(MAX_BATCH, math.ceil(remaining / (4 * max(n_workers, 1)))))
+
+
+def run_on_client(client, todo: list, on_row, bundle: Bundle, prof: Profile) -> None:
+    """Run ``todo`` on a connected cluster, calling ``on_row`` for every finished row."""
+    from dask.distributed import as_completed
+
+    n_workers = max(1, len(client.scheduler_info().get("workers", {})))
+    t = time.perf_counter()
+    client.register_plugin(StudyPlugin(bundle, warmup_task(todo[0])))
+    prof.setup_s = time.perf_counter() - t
+    t = time.perf_counter()
+    pending = list(reversed(todo))
+    inflight: dict = {}
+
+    def submit():
+        n = _batch_size(len(pending), n_workers)
+        batch = [pending.pop() for _ in range(min(n, len(pending)))]
+        prof.bytes_sent += len(pickle.dumps(batch))
+        prof.tasks += 1
+        fut = client.submit(run_batch, batch, bundle.digest, pure=False)
+        inflight[fut.key] = batch
+        return fut
+
+    ac = as_completed([submit() for _ in range(2 * n_workers) if pending])
+    for fut in ac:
+        batch = inflight.pop(fut.key)
+        try:
+            out = fut.result()
+            rows = out["rows"]
+            prof.busy_s[out["worker"]] = prof.busy_s.get(out["worker"], 0.0) + out["t1"] - out["t0"]
+            prof.bytes_received += len(pickle.dumps(out))
+        except Exception as e:  # the worker died or the task was lost: record, go on
+            rows = [{"key": t["key"], "index": t["index"], "params": t["params"], "metrics": {},
+                     "error": f"on the cluster: {type(e).__name__}: {' '.join(str(e).split())}"}
+                    for t in batch]
+        fut.release()
+        for row in rows:
+            on_row(row)
+        if pending:
+            ac.add(submit())
+    prof.compute_s = time.perf_counter() - t
+
+
+def connect(scheduler: str | None, workers: int):
+    """A Dask client: to ``scheduler`` (an address), or to a new LocalCluster of ``workers`` processes.
+
+    Returns ``(client, cluster or None)``.
+    """
+    import dask
+    from dask.distributed import Client, LocalCluster
+
+    if scheduler:
+        client = Client(scheduler, timeout="30s")
+        client.wait_for_workers(1, timeout=60)
+        return client, None
+    # the workers' statistical profiler samples every thread's stack every
+    # 10 ms, which taxes a Python-heavy master loop
+    with dask.config.set({"distributed.worker.profile.enabled": False}):
+        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                               dashboard_address=None, env={"OMP_NUM_THREADS": "1",
+                                                            "OPENBLAS_NUM_THREADS": "1"})
+    return Client(cluster), cluster
