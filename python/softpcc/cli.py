@@ -333,7 +333,8 @@ def cmd_export_ssp(args) -> int:
 
 # options of `softpcc bench`, each passed to the kinds whose run() takes it
 _BENCH_FLAGS = {
-    "--cases": dict(default=None, help="ik, cosim: comma-separated subset of the cases"),
+    "--cases": dict(default=None, help="ik, cosim, study: comma-separated subset of the cases "
+                                       "(study: serial,cold,warm)"),
     "--repeats": dict(type=int, default=None, help="ik, fmu, cosim: repeats (median reported)"),
     "--points": dict(type=int, default=None, help="ik: targets per case (default all)"),
     "--baseline-points": dict(default=None, help="ik: points each baseline solves, or 'all' (default 100)"),
@@ -342,8 +343,8 @@ _BENCH_FLAGS = {
     "--step": dict(type=float, default=None, help="fmu: communication step [s] (default 0.004)"),
     "--segments": dict(default=None, help="fmu: robot sizes, e.g. 1,2,3,4"),
     "--fmi": dict(type=int, choices=(2, 3), default=None, help="fmu: FMI version (default 2)"),
-    "--runs": dict(type=int, default=None, help="study: number of runs (default 64)"),
-    "--duration": dict(type=float, default=None, help="study: simulated time per run [s] (default 2)"),
+    "--runs": dict(type=int, default=None, help="study: number of runs (default 256)"),
+    "--duration": dict(type=float, default=None, help="study: simulated time per run [s] (default 10)"),
     "--workers": dict(type=int, default=None, help="study: Dask workers (default 2)"),
 }
 

@@ -1,27 +1,105 @@
-"""Benchmark: a 64-run study (2 s of E1 each) on the local Dask cluster vs serial.
+"""Benchmark: a Monte Carlo study of E1 serially and on a 2-worker Dask cluster.
 
-    softpcc bench study --json [--runs 64] [--duration 2] [--workers 2]
+    softpcc bench study --json [--runs 256] [--duration 10] [--workers 2] [--cases serial,cold,warm]
 
-Prints JSON: wall times, the median and slowest single run in each mode, and the
-speed-up of the cluster over serial.
+The same study (regulator delay uniform in [60, 150] ms, the paper's controller, E1
+for ``duration`` seconds, no figures) is run in this process, one case after the other:
+
+* ``serial``: one run after the other in this process (the baseline);
+* ``cold``: on a new LocalCluster of ``workers`` processes, its start included
+  (what ``softpcc sweep`` without ``--scheduler`` costs);
+* ``warm``: on a LocalCluster started beforehand and idle (what a study on a running
+  cluster costs, ``softpcc sweep --scheduler ADDRESS``).
+
+Prints JSON: wall times, speed-ups (serial / cluster), where a cluster's wall time
+goes beyond the ideal ``serial compute / workers`` (cluster start, worker set-up,
+slower runs when both cores work, idle workers: scheduling, transfer and load
+imbalance, writing the tables), and the driver's memory (peak RSS, and its RSS
+sampled through the study: flat when it does not grow with the runs).
 """
+
+from __future__ import annotations
+
+import resource
 import tempfile
+import threading
 import time
 from pathlib import Path
+
 from softpcc.bench import machine
 from softpcc.paths import REPO_ROOT
 
-ROOT = REPO_ROOT
+CASES = ("serial", "cold", "warm")
 
 
-def run_times(rows):
-    """Median and slowest wall time of one run (the slowest: a process's first, cold run)."""
-    w = sorted(r["run_wall_s"] for r in rows)
-    return {"median": w[len(w) // 2], "max": w[-1]}
+def _study(runs: int, duration: float):
+    from softpcc.design.study import study_from_dict
+
+    return study_from_dict({
+        "name": "bench", "scenario": str(REPO_ROOT / "scenarios" / "e1_circle_paper_controller.toml"),
+        "base": {"duration": duration},
+        "monte_carlo": {"samples": runs, "seed": 1, "parameters": {
+            "regulator.delay": {"dist": "uniform", "low": 0.06, "high": 0.15}}},
+        "outputs": {"figures": False, "series": False}}, REPO_ROOT)
 
 
-def run(runs: int = 64, duration: float = 2.0, workers: int = 2) -> dict:
-    """Time one Monte Carlo study of E1 serially and on a local Dask cluster.
+class _RssSampler:
+    """The driver's resident memory every ``period`` seconds, in a thread."""
+
+    def __init__(self, period: float = 0.5):
+        import psutil
+
+        self.proc, self.period, self.samples = psutil.Process(), period, []
+        self._stop = threading.Event()
+        self._t = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self):
+        while not self._stop.is_set():
+            self.samples.append(self.proc.memory_info().rss)
+            self._stop.wait(self.period)
+
+    def __enter__(self):
+        self._t.start()
+        return self
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        self._t.join()
+
+    def summary(self) -> dict:
+        s = self.samples or [self.proc.memory_info().rss]
+        q = [s[min(len(s) - 1, int(f * (len(s) - 1)))] / 2 ** 20 for f in (0.1, 0.5, 1.0)]
+        return {"rss_at_10_50_100pct_mb": q, "rss_max_mb": max(s) / 2 ** 20, "samples": len(s)}
+
+
+def _timed(st, out: Path, **kw) -> dict:
+    from softpcc.design.study import run_study
+
+    with _RssSampler() as rss:
+        t = time.perf_counter()
+        r = run_study(st, out, **kw)
+        wall = time.perf_counter() - t
+    walls = sorted(row["run_wall_s"] for row in r.rows)
+    return {"wall_s": wall, "failed": r.summary["failed"], "run_s_sum": sum(walls),
+            "run_s_median": walls[len(walls) // 2], "run_s_max": walls[-1],
+            "profile": r.summary["profile"], "driver_memory": rss.summary()}
+
+
+def _where(case: dict, serial: dict, workers: int) -> dict:
+    """A cluster case's wall time split into the ideal and what comes on top [s]."""
+    p = case["profile"]
+    ideal = serial["run_s_sum"] / workers
+    return {"ideal_s": ideal, "cluster_start_s": p["connect_s"], "worker_setup_s": p["setup_s"],
+            # both cores busy (and the driver beside them): each run is slower
+            "slower_runs_s": (case["run_s_sum"] - serial["run_s_sum"]) / workers,
+            # workers waiting: scheduler round trips, (de)serialisation, the last batches
+            "idle_workers_s": p["worker_idle_s"] / workers,
+            "cluster_close_s": p["close_s"],
+            "finish_s": case["wall_s"] - p["connect_s"] - p["setup_s"] - p["compute_s"] - p["close_s"]}
+
+
+def run(runs: int = 256, duration: float = 10.0, workers: int = 2, cases=CASES) -> dict:
+    """Time one Monte Carlo study of E1 serially and on local Dask clusters.
 
     Parameters
     ----------
@@ -30,33 +108,41 @@ def run(runs: int = 64, duration: float = 2.0, workers: int = 2) -> dict:
     duration : float
         Simulated time of each run [s].
     workers : int
-        Worker processes of the local cluster.
+        Worker processes of the local clusters.
+    cases : sequence of str
+        Any of ``serial``, ``cold``, ``warm`` (see the module docstring).
 
     Returns
     -------
     dict
-        Wall times of both modes, their median and slowest single run, and
-        ``speedup`` = serial / cluster.
+        Per case: wall time, the sum/median/slowest of the runs' own times, the
+        cluster profile and the driver's memory; ``speedup_<case>`` = serial /
+        case and ``where_<case>`` (the split of its wall time) when ``serial`` ran;
+        ``driver_peak_rss_mb`` (the process's peak over all cases).
     """
-    from softpcc.design.study import run_study, study_from_dict
+    from softpcc.design.study_exec import connect
 
-    data = {"name": "bench", "scenario": str(ROOT / "scenarios" / "e1_circle_paper_controller.toml"),
-            "base": {"duration": duration},
-            "monte_carlo": {"samples": runs, "seed": 1, "parameters": {
-                "regulator.delay": {"dist": "uniform", "low": 0.06, "high": 0.15}}},
-            "outputs": {"figures": False}}
-    st = study_from_dict(data, ROOT)
+    bad = [c for c in cases if c not in CASES]
+    if bad:
+        raise ValueError(f"bench study: cases {bad} unknown; allowed: {', '.join(CASES)}")
+    st = _study(runs, duration)
     out = {"machine": machine(), "runs": runs, "duration_s": duration, "workers": workers}
     with tempfile.TemporaryDirectory() as d:
-        t = time.perf_counter()
-        r = run_study(st, Path(d) / "serial", scheduler="serial")
-        out["serial_s"] = time.perf_counter() - t
-        out["serial_failed"] = r.summary["failed"]
-        out["serial_run_s"] = run_times(r.rows)
-        t = time.perf_counter()
-        r = run_study(st, Path(d) / "cluster", workers=workers)
-        out["cluster_s"] = time.perf_counter() - t
-        out["cluster_failed"] = r.summary["failed"]
-        out["cluster_run_s"] = run_times(r.rows)
-    out["speedup"] = out["serial_s"] / out["cluster_s"]
+        for case in cases:
+            if case == "serial":
+                out["serial"] = _timed(st, Path(d) / case, scheduler="serial")
+            elif case == "cold":
+                out["cold"] = _timed(st, Path(d) / case, workers=workers)
+            else:
+                client, cluster = connect(None, workers)
+                try:
+                    out["warm"] = _timed(st, Path(d) / case, scheduler=cluster.scheduler_address)
+                finally:
+                    client.close()
+                    cluster.close()
+    for case in ("cold", "warm"):
+        if case in out and "serial" in out:
+            out[f"speedup_{case}"] = out["serial"]["wall_s"] / out[case]["wall_s"]
+            out[f"where_{case}"] = _where(out[case], out["serial"], workers)
+    out["driver_peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     return out

@@ -256,26 +256,22 @@ def _serial_fmus(st: Study) -> dict | None:
 
 def _run_cluster(st: Study, todo: list, save, scheduler, workers: int) -> tuple:
     """Run ``todo`` on Dask; returns ``(profile dict, number of workers)``."""
-    import concurrent.futures
-
     prof = Profile()
+    # first the FMUs and the imports they need, then the cluster: a local
+    # cluster's workers are forked from this process and inherit both
+    bundle = make_bundle(st.scenario, st.base)
     t = time.perf_counter()
-    # the cluster starts (worker processes spawning and importing) while this
-    # process builds or finds the FMUs and packs them for the workers
-    with concurrent.futures.ThreadPoolExecutor(1) as ex:
-        starting = ex.submit(connect, scheduler, workers)
-        try:
-            bundle = make_bundle(st.scenario, st.base)
-        finally:
-            client, cluster = starting.result()
-        prof.connect_s = time.perf_counter() - t
+    client, cluster = connect(scheduler, workers)
+    prof.connect_s = time.perf_counter() - t
     try:
         n_workers = len(client.scheduler_info().get("workers", {})) or workers
         run_on_client(client, todo, save, bundle, prof)
     finally:
+        t = time.perf_counter()
         client.close()
         if cluster is not None:
             cluster.close()
+        prof.close_s = time.perf_counter() - t
     return prof.as_dict(n_workers), n_workers
 
 

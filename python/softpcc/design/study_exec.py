@@ -289,6 +289,7 @@ class Profile:
     connect_s: float = 0.0          # cluster start (or connecting to a scheduler)
     setup_s: float = 0.0            # plugin: files to every worker + warm-up run
     compute_s: float = 0.0          # first submit to last result
+    close_s: float = 0.0            # closing the client (and stopping a local cluster)
     busy_s: dict = field(default_factory=dict)   # worker pid -> time inside run_batch
     tasks: int = 0
     bytes_sent: int = 0             # pickled task batches
@@ -297,7 +298,7 @@ class Profile:
     def as_dict(self, n_workers: int) -> dict:
         busy = sum(self.busy_s.values())
         return {"connect_s": self.connect_s, "setup_s": self.setup_s,
-                "compute_s": self.compute_s, "worker_busy_s": busy,
+                "compute_s": self.compute_s, "close_s": self.close_s, "worker_busy_s": busy,
                 # worker time not spent running: scheduling, transfer, load imbalance
                 "worker_idle_s": max(0.0, n_workers * self.compute_s - busy),
                 "tasks": self.tasks, "bytes_sent": self.bytes_sent,
@@ -352,8 +353,17 @@ def run_on_client(client, todo: list, on_row, bundle: Bundle, prof: Profile) -> 
 def connect(scheduler: str | None, workers: int):
     """A Dask client: to ``scheduler`` (an address), or to a new LocalCluster of ``workers`` processes.
 
+    The local cluster's worker processes are forked from this one where the
+    platform can (POSIX): they inherit the modules already imported (CasADi,
+    FMPy, softpcc), which a spawned worker imports again — measured here, fork
+    cuts the cluster's start from 3–6 s to under 1 s and its shutdown from 1–3 s
+    to 0.1–0.3 s on two busy cores (BENCHMARKS.md).  Call it from the main thread
+    with no other thread of this process busy.
+
     Returns ``(client, cluster or None)``.
     """
+    import multiprocessing
+
     import dask
     from dask.distributed import Client, LocalCluster
 
@@ -361,10 +371,12 @@ def connect(scheduler: str | None, workers: int):
         client = Client(scheduler, timeout="30s")
         client.wait_for_workers(1, timeout=60)
         return client, None
+    method = "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
     # the workers' statistical profiler samples every thread's stack every
     # 10 ms, which taxes a Python-heavy master loop
-    with dask.config.set({"distributed.worker.profile.enabled": False}):
+    with dask.config.set({"distributed.worker.profile.enabled": False,
+                          "distributed.worker.multiprocessing-method": method}):
         cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                               dashboard_address=None, env={"OMP_NUM_THREADS": "1",
-                                                            "OPENBLAS_NUM_THREADS": "1"})
+                               dashboard_address=None, worker_dashboard_address=None,
+                               env={"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"})
     return Client(cluster), cluster
