@@ -80,8 +80,10 @@ def _timed(st, out: Path, **kw) -> dict:
         r = run_study(st, out, **kw)
         wall = time.perf_counter() - t
     walls = sorted(row["run_wall_s"] for row in r.rows)
+    cpu = sorted(row.get("run_cpu_s") or 0.0 for row in r.rows)
     return {"wall_s": wall, "failed": r.summary["failed"], "run_s_sum": sum(walls),
             "run_s_median": walls[len(walls) // 2], "run_s_max": walls[-1],
+            "run_cpu_s_sum": sum(cpu), "run_cpu_s_median": cpu[len(cpu) // 2],
             "profile": r.summary["profile"], "driver_memory": rss.summary()}
 
 
@@ -95,7 +97,22 @@ def _where(case: dict, serial: dict, workers: int) -> dict:
             # workers waiting: scheduler round trips, (de)serialisation, the last batches
             "idle_workers_s": p["worker_idle_s"] / workers,
             "cluster_close_s": p["close_s"],
-            "finish_s": case["wall_s"] - p["connect_s"] - p["setup_s"] - p["compute_s"] - p["close_s"]}
+            "finish_s": case["wall_s"] - p["connect_s"] - p["setup_s"] - p["compute_s"] - p["close_s"],
+            # of slower_runs_s, what the runs' own CPU time explains (the rest: the
+            # cores shared with other processes)
+            "slower_runs_cpu_s": (case["run_cpu_s_sum"] - serial["run_cpu_s_sum"]) / workers}
+
+
+def _projection(case: dict, serial: dict, workers: int) -> float:
+    """Serial / cluster wall time if no other process took the cores (an estimate).
+
+    Both sides' runs at their CPU times, plus the cluster's measured fixed costs;
+    not a measurement — the lead re-measures on a quiet machine.
+    """
+    p = case["profile"]
+    fixed = p["connect_s"] + p["setup_s"] + p["close_s"] + p["worker_idle_s"] / workers
+    serial_wall = serial["wall_s"] - serial["run_s_sum"] + serial["run_cpu_s_sum"]
+    return serial_wall / (fixed + case["run_cpu_s_sum"] / workers)
 
 
 def run(runs: int = 256, duration: float = 10.0, workers: int = 2, cases=CASES) -> dict:
@@ -144,5 +161,6 @@ def run(runs: int = 256, duration: float = 10.0, workers: int = 2, cases=CASES) 
         if case in out and "serial" in out:
             out[f"speedup_{case}"] = out["serial"]["wall_s"] / out[case]["wall_s"]
             out[f"where_{case}"] = _where(out[case], out["serial"], workers)
+            out[f"projected_idle_machine_speedup_{case}"] = _projection(out[case], out["serial"], workers)
     out["driver_peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     return out

@@ -319,7 +319,7 @@ def run_study(study, out_dir, scheduler: str | None = None, workers: int = 2,
         row = store.add(row)
         # in memory only what the table and statistics need
         done[row["key"]] = {k: row.get(k) for k in ("key", "index", "params", "metrics", "error",
-                                                   "run_wall_s", "series_file")}
+                                                   "run_wall_s", "run_cpu_s", "series_file")}
         if not quiet:
             msg = row["error"] or f"rms {row['metrics'].get('rms_error_m')}"
             print(f"run {row['index']:4d} {row['key']}: {msg}", flush=True)

@@ -191,7 +191,7 @@ def run_one(task: dict, bundle: Bundle | None = None) -> dict:
     bundle : Bundle, optional
         The study's files (on a worker); without it the paths in ``task`` are read.
     """
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.thread_time()
     row = {"key": task["key"], "index": task["index"], "params": task["params"], "error": None,
            "metrics": {}}
     try:
@@ -211,6 +211,9 @@ def run_one(task: dict, bundle: Bundle | None = None) -> dict:
         local = str(materialise(bundle)[0])
         row["error"] = row["error"].replace(local, bundle.scenario)
     row["run_wall_s"] = time.perf_counter() - t0
+    # CPU time of this thread: unlike the wall time, not stretched by other
+    # processes taking turns on the cores
+    row["run_cpu_s"] = time.thread_time() - c0
     return row
 
 

@@ -75,8 +75,17 @@ class RunStore:
         self._fh = None
 
     def finished(self) -> dict:
-        """The rows already recorded, by key."""
-        return read_rows(self.path)
+        """The rows already recorded, by key (also a study directory's older ``runs/<key>.json``)."""
+        rows = {}
+        for f in sorted((self.dir / "runs").glob("*.json")):
+            try:
+                row = json.loads(f.read_text(encoding="utf-8"))
+            except (OSError, json.JSONDecodeError):
+                continue
+            if isinstance(row, dict) and "key" in row:
+                rows[row["key"]] = row
+        rows.update(read_rows(self.path))
+        return rows
 
     def add(self, row: dict) -> dict:
         """Record one run: its time series to ``runs/<key>.npz`` (if any), then its line.
