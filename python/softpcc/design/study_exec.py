@@ -259,8 +259,9 @@ class StudyPlugin(WorkerPlugin):
     ----------
     bundle : Bundle
     warmup : dict, optional
-        A task (as for :func:`run_one`) run once at set-up; its failure fails
-        the plugin's registration, so a broken worker shows at once.
+        A task (as for :func:`run_one`) run once at set-up.  Its failure is
+        kept (``worker.softpcc_warmup_error``), not raised: the study's own
+        runs then report what is wrong, each with its reason.
     """
 
     def __init__(self, bundle: Bundle, warmup: dict | None = None):
@@ -273,9 +274,7 @@ class StudyPlugin(WorkerPlugin):
         materialise(self.bundle, Path(worker.local_directory) / "softpcc-study")
         _PLUGIN_BUNDLES[self.bundle.digest] = self.bundle
         if self.warmup is not None:
-            row = run_one(self.warmup, self.bundle)
-            if row["error"]:
-                raise SoftPCCError(f"warm-up run on worker {worker.address}: {row['error']}")
+            worker.softpcc_warmup_error = run_one(self.warmup, self.bundle)["error"]
         worker.softpcc_setup_s = time.perf_counter() - t0
 
 
