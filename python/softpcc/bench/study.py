@@ -106,13 +106,13 @@ def _where(case: dict, serial: dict, workers: int) -> dict:
 def _projection(case: dict, serial: dict, workers: int) -> float:
     """Serial / cluster wall time if no other process took the cores (an estimate).
 
-    Both sides' runs at their CPU times, plus the cluster's measured fixed costs;
-    not a measurement — the lead re-measures on a quiet machine.
+    Both sides' runs at their CPU times (the serial side nothing else), the
+    cluster's measured fixed costs on top; not a measurement — the lead
+    re-measures on a quiet machine.
     """
     p = case["profile"]
     fixed = p["connect_s"] + p["setup_s"] + p["close_s"] + p["worker_idle_s"] / workers
-    serial_wall = serial["wall_s"] - serial["run_s_sum"] + serial["run_cpu_s_sum"]
-    return serial_wall / (fixed + case["run_cpu_s_sum"] / workers)
+    return serial["run_cpu_s_sum"] / (fixed + case["run_cpu_s_sum"] / workers)
 
 
 def run(runs: int = 256, duration: float = 10.0, workers: int = 2, cases=CASES) -> dict:
