@@ -23,6 +23,17 @@
  * evaluates the sample with the inputs of the step start; it is evaluated
  * again if new inputs are set at t_k before the next doStep.
  *
+ * With the estimator (CTRL_ESTIMATOR, softpcc.export.controller_fmu's option
+ * estimator=True) the generated function is softpcc.loop.master's
+ * loop_step_function instead: the Kalman filter of
+ * softpcc.loop.estimation.filter_function, then the same law,
+ *   (x, markers, visible, rpy, new_cam, new_imu, r, Q, dt, q_true, qd_true,
+ *    use_true, ref, kp, kv, p) -> (x_next, u, q_hat)
+ * with the filter state x kept here between samples.  The sensors' sample
+ * instants (IMU j / imu_rate, camera j / camera_rate + camera_latency) give
+ * the flags new_imu, new_cam of a sample as in the master: a measurement is
+ * new at the first sample at or after it arrives (and at the first sample).
+ *
  * The resources folder is found from the location of this shared library
  * (<fmu>/binaries/<platform>/<id>.so -> <fmu>/resources), so no FMI-layer
  * support for the resource location is needed.
@@ -53,15 +64,25 @@
 typedef struct {
     double *tab;                /* rows x NCOL, row-major */
     long rows;
-    long k;                     /* index of the next sample */
+    int64_t k;                  /* index of the next sample (64 bits also where long has 32) */
     const double *arg[CTRL_SZ_ARG];
     double *res[CTRL_SZ_RES];
     casadi_int iw[CTRL_SZ_IW > 0 ? CTRL_SZ_IW : 1];
     double w[CTRL_SZ_W > 0 ? CTRL_SZ_W : 1];
+#ifdef CTRL_ESTIMATOR
+    double xin[N_XF];           /* filter state entering sample kx */
+    double xout[N_XF];          /* ... and leaving it */
+    long kx;                    /* the sample xin/xout belong to (-1: none yet) */
+    double flags[3];            /* new_cam, new_imu, dt of sample kx */
+#endif
 } CtrlData;
 
 #define CD ((CtrlData *)comp->data)
 #define V(vr) (comp->v[vr])
+
+/* an object inside this library: its address names the library (a data
+ * pointer, since ISO C has no conversion of function pointers to void *) */
+static const char libraryAnchor = 0;
 
 /* <fmu>/resources/<file> from the path of this library */
 static int resourceFile(char *buf, size_t n, const char *file) {
@@ -69,12 +90,12 @@ static int resourceFile(char *buf, size_t n, const char *file) {
     HMODULE h = NULL;
     if (!GetModuleHandleExA(GET_MODULE_HANDLE_EX_FLAG_FROM_ADDRESS |
                             GET_MODULE_HANDLE_EX_FLAG_UNCHANGED_REFCOUNT,
-                            (LPCSTR)(void *)&resourceFile, &h)) return -1;
+                            (LPCSTR)&libraryAnchor, &h)) return -1;
     DWORD len = GetModuleFileNameA(h, buf, (DWORD)n);
     if (len == 0 || len >= n) return -1;
 #else
     Dl_info info;
-    if (!dladdr((void *)&resourceFile, &info) || !info.dli_fname) return -1;
+    if (!dladdr((const void *)&libraryAnchor, &info) || !info.dli_fname) return -1;
     if (strlen(info.dli_fname) >= n) return -1;
     strcpy(buf, info.dli_fname);
 #endif
@@ -179,8 +200,14 @@ void model_free(ModelInstance *comp) {
     comp->data = NULL;
 }
 
-static double sampleTime(ModelInstance *comp, long k) {
+/* sample instants by index, never by accumulation */
+static double sampleTime(ModelInstance *comp, int64_t k) {
     return comp->startTime + (double)k / V(VR_RATE);
+}
+
+Status model_checkStep(ModelInstance *comp, double h) {
+    if (checkTimeResolution(comp, "controller", V(VR_RATE), TIME + h) != ST_OK) return ST_ERR;
+    return checkEventCount(comp, "controller", h * V(VR_RATE));
 }
 
 /* the last row with time <= t (the first row before the table) */
@@ -195,10 +222,50 @@ static const double *rowAt(ModelInstance *comp, double t) {
     return d->tab + lo * NCOL;
 }
 
+#ifdef CTRL_ESTIMATOR
+/* how many of the events j / rate + latency (j >= 0) have arrived by t */
+static double arrived(double t, double rate, double latency) {
+    const double x = t + 1e-9 - latency;     /* the master's tolerance */
+    return x < 0 ? 0 : floor(x * rate) + 1;
+}
+
+/* the filter (from its state before sample k) and the law at sample k */
+static Status estimateAndControl(ModelInstance *comp, long k, const double *row) {
+    CtrlData *d = CD;
+    if (k != d->kx) {                        /* a new sample: the last one's state is final */
+        if (d->kx >= 0) memcpy(d->xin, d->xout, sizeof(d->xin));
+        d->kx = k;
+    }
+    const double t = sampleTime(comp, k), tp = sampleTime(comp, k - 1);
+    const double cr = V(VR_CAM_RATE), cl = V(VR_CAM_LATENCY), ir = V(VR_IMU_RATE);
+    d->flags[0] = k == 0 || arrived(t, cr, cl) > arrived(tp, cr, cl);
+    d->flags[1] = k == 0 || arrived(t, ir, 0.0) > arrived(tp, ir, 0.0);
+    d->flags[2] = k == 0 ? 0.0 : 1.0 / V(VR_RATE);   /* no prediction before the first */
+    const double *args[16] = {d->xin, &comp->v[VR_MARKERS], &comp->v[VR_VISIBLE],
+                              &comp->v[VR_RPY], &d->flags[0], &d->flags[1], &comp->v[VR_R],
+                              &comp->v[VR_QN], &d->flags[2], &comp->v[VR_Q], &comp->v[VR_QD],
+                              &comp->v[VR_USE_TRUE], row + 1, &comp->v[VR_KP],
+                              &comp->v[VR_KV], &comp->v[VR_P0]};
+    for (int i = 0; i < 16; i++) d->arg[i] = args[i];
+    d->res[0] = d->xout;
+    d->res[1] = &comp->v[VR_U];
+    d->res[2] = &comp->v[VR_QHAT];
+    if (CTRL_LAW(d->arg, d->res, d->iw, d->w, 0)) {
+        logError(comp, "controller: evaluation of the estimator and law failed at t = %g.", TIME);
+        return ST_ERR;
+    }
+    return ST_OK;
+}
+#endif
+
 /* the command of sample k from the current inputs */
-static Status evaluate(ModelInstance *comp, long k) {
+static Status evaluate(ModelInstance *comp, int64_t k) {
     CtrlData *d = CD;
     const double *row = rowAt(comp, sampleTime(comp, k));
+#ifdef CTRL_ESTIMATOR
+    Status st = estimateAndControl(comp, k, row);
+    if (st != ST_OK) return st;
+#else
     d->arg[0] = &comp->v[VR_Q];
     d->arg[1] = &comp->v[VR_QD];
     d->arg[2] = row + 1;
@@ -213,9 +280,11 @@ static Status evaluate(ModelInstance *comp, long k) {
         logError(comp, "controller: evaluation of the control law failed at t = %g.", TIME);
         return ST_ERR;
     }
+#endif
     for (int i = 0; i < N_U; i++) {
         if (!isfinite(V(VR_U + i))) {
-            logError(comp, "controller: command p_cmd[%d] is not finite at t = %g.", i + 1, TIME);
+            logError(comp, "controller: command %s is not finite at t = %g.", VARS[VR_U + i].name,
+                     TIME);
             return ST_ERR;
         }
     }
@@ -229,7 +298,13 @@ Status model_initialize(ModelInstance *comp) {
         logError(comp, "controller: sample_rate must be positive.");
         return ST_ERR;
     }
+    if (checkTimeResolution(comp, "controller", V(VR_RATE), comp->startTime) != ST_OK)
+        return ST_ERR;
     CD->k = 0;
+#ifdef CTRL_ESTIMATOR
+    memcpy(CD->xin, &comp->v[VR_XF0], sizeof(CD->xin));   /* the filter's initial state */
+    CD->kx = -1;
+#endif
     Status s = evaluate(comp, 0);                /* the sample at t0 */
     if (s != ST_OK) return s;
     CD->k = 1;
@@ -246,6 +321,10 @@ Status model_calculateValues(ModelInstance *comp) {
 }
 
 Status model_eventUpdate(ModelInstance *comp) {
+    /* model exchange may jump the time arbitrarily far: bound the catch-up */
+    if (checkTimeResolution(comp, "controller", V(VR_RATE), TIME) != ST_OK) return ST_ERR;
+    if (checkEventCount(comp, "controller", (TIME - sampleTime(comp, CD->k)) * V(VR_RATE))
+        != ST_OK) return ST_ERR;
     while (sampleTime(comp, CD->k) <= TIME + EVENT_EPS) {
         Status s = evaluate(comp, CD->k);
         if (s != ST_OK) return s;
@@ -257,3 +336,8 @@ Status model_eventUpdate(ModelInstance *comp) {
 }
 
 Status model_advance(ModelInstance *comp, double h) { (void)comp; (void)h; return ST_OK; }
+
+Status model_prepareGet(ModelInstance *comp, const unsigned vr[], size_t nvr) {
+    (void)comp; (void)vr; (void)nvr;    /* every variable is computed eagerly */
+    return ST_OK;
+}
