@@ -112,7 +112,7 @@ def test_sweep_with_failed_runs_exits_nonzero_with_count_reason_and_no_figure(tm
     assert rc == 1
     assert "2 of 2 runs failed; the first:" in err and "seg1.mass" in err
     assert not list(out.glob("*.png"))
-    assert json.loads((out / "study.json").read_text())["failed"] == 2
+    assert json.loads((out / "summary.json").read_text())["failed"] == 2
 
 
 # --------------------------------------------------------------------------

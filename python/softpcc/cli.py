@@ -290,7 +290,7 @@ def cmd_tune(args) -> int:
 def cmd_sweep(args) -> int:
     """``softpcc sweep``: a parameter study on Dask (resumes finished runs found in DIR)."""
     fn = _resolve("softpcc.design.study", "run_study", "sweep")
-    from softpcc.design.study import study_from_options
+    from softpcc.design.study import format_table, study_from_options
 
     st = study_from_options(args.study, scenario=args.scenario, grid=parse_grid(args.grid),
                             sample=parse_samples(args.sample), samples=args.samples,
@@ -298,12 +298,18 @@ def cmd_sweep(args) -> int:
     res = fn(st, args.out, scheduler=args.scheduler, workers=args.workers,
              retry_failed=args.retry_failed, quiet=args.quiet)
     s = res.summary
+    print(format_table(s["statistics"]))
     print(f"softpcc sweep: {s['runs']} runs ({s['executed']} executed, {s['resumed']} resumed, "
           f"{s['failed']} failed) in {s['wall_time_s']:.1f} s; results in {args.out}/results.csv")
     if s["failed"]:
-        first = " ".join(str(s.get("first_error") or "?").split())
+        first = " ".join(str(s["failures"][0]["error"] if s.get("failures") else "?").split())
         print(f"softpcc: error: {s['failed']} of {s['runs']} runs failed; the first: {first}",
               file=sys.stderr)
+        for f in s["failures"][:10]:
+            print(f"softpcc sweep: run {f['index']} ({f['key']}) failed: {f['error']}", file=sys.stderr)
+        more = s["failed"] - min(10, len(s["failures"]))
+        if more > 0:
+            print(f"softpcc sweep: ... and {more} more (summary.json, results.csv)", file=sys.stderr)
         return EXIT_FAILED
     return EXIT_OK
 
@@ -350,7 +356,8 @@ def cmd_export_ssp(args) -> int:
 
 # options of `softpcc bench`, each passed to the kinds whose run() takes it
 _BENCH_FLAGS = {
-    "--cases": dict(default=None, help="ik, cosim: comma-separated subset of the cases"),
+    "--cases": dict(default=None, help="ik, cosim, study: comma-separated subset of the cases "
+                                       "(study: serial,cold,warm)"),
     "--repeats": dict(type=int, default=None,
                       help="ik, fmu, cosim, first-run: repeats (median reported)"),
     "--points": dict(type=int, default=None, help="ik: targets per case (default all)"),
@@ -360,8 +367,8 @@ _BENCH_FLAGS = {
     "--step": dict(type=float, default=None, help="fmu: communication step [s] (default 0.004)"),
     "--segments": dict(default=None, help="fmu, plant_step: robot sizes, e.g. 1,2,3,4"),
     "--fmi": dict(type=int, choices=(2, 3), default=None, help="fmu: FMI version (default 2)"),
-    "--runs": dict(type=int, default=None, help="study: number of runs (default 64)"),
-    "--duration": dict(type=float, default=None, help="study: simulated time per run [s] (default 2)"),
+    "--runs": dict(type=int, default=None, help="study: number of runs (default 256)"),
+    "--duration": dict(type=float, default=None, help="study: simulated time per run [s] (default 10)"),
     "--workers": dict(type=int, default=None, help="study: Dask workers (default 2)"),
 }
 
