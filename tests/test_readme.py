@@ -31,7 +31,7 @@ def test_readme_python_block_runs(i, tmp_path, monkeypatch):
 
 def _commands(block: str) -> list[list[str]]:
     out = []
-    for line in block.splitlines():
+    for line in block.replace("\\\n", " ").splitlines():  # continuation lines joined
         line = line.split("#", 1)[0].strip()
         if line:
             out.append(shlex.split(line))
