@@ -249,26 +249,116 @@ class Symbols(NamedTuple):
     Ve: ca.SX
     ends: list  # [(p, R)] per segment end, world frame
     pts: list  # quadrature points (p_world, R_world, weight*L0, mu, inertia diag)
+    sections: int = 1  # sections per segment
+    section_ends: list = ()  # [(p, R)] per section end, world frame
 
 
-def _split_q(robot: Robot, q):
+def section_basis(sections: int) -> np.ndarray:
+    """Map ``B`` (sections x sections) from a segment's coordinates to its sections' values.
+
+    A segment of ``n`` sections has, per component (eps, kx, ky), the mean
+    over its sections ``c`` and the deviations ``d_1 .. d_{n-1}`` of the first
+    ``n - 1`` sections from it; the last section's deviation is ``-sum d_j``,
+    so that the mean stays ``c``.  Section ``j``'s value is ``(B @ (c, d))[j]``.
+    With ``d = 0`` all sections are equal: the PCC segment.  ``n = 1``: ``B = [[1]]``.
+    """
+    if sections < 1:
+        raise SoftPCCError(f"sections must be >= 1, got {sections!r}")
+    B = np.zeros((sections, sections))
+    B[:, 0] = 1.0
+    for j in range(1, sections):
+        B[j - 1, j] = 1.0
+        B[sections - 1, j] = -1.0
+    return B
+
+
+def section_map(robot: Robot, sections: int = 1) -> np.ndarray:
+    """Constant matrix ``T`` with ``q_sections = T q``: all sections' ``(eps, kx[, ky])``.
+
+    ``q`` is the model's coordinate vector (layout of :func:`state_names`:
+    per segment, the ``k`` mean components, then ``k`` deviations per section
+    but the last); ``q_sections`` lists per segment, per section, its ``k``
+    components.  Built from :func:`section_basis`, one block per component.
+    """
     k = 2 if robot.planar else 3
+    B = section_basis(sections)
+    blk = np.kron(B, np.eye(k))  # (n k) x (n k): section-major in both
+    N = robot.n_segments
+    return np.kron(np.eye(N), blk)
+
+
+def _split_q(robot: Robot, q, sections: int = 1):
+    """Per segment, per section, ``(eps, kx, ky)`` of the coordinates ``q`` (``ky = 0`` planar)."""
+    k = 2 if robot.planar else 3
+    qs = q if sections == 1 else ca.mtimes(ca.DM(section_map(robot, sections)), q)
     out = []
     for i in range(robot.n_segments):
-        eps, kx = q[k * i], q[k * i + 1]
-        ky = q[k * i + 2] if k == 3 else ca.SX(0)
-        out.append((eps, kx, ky))
+        secs = []
+        for j in range(sections):
+            b = k * (sections * i + j)
+            secs.append((qs[b], qs[b + 1], qs[b + 2] if k == 3 else ca.SX(0)))
+        out.append(secs)
     return out
 
 
-def n_dof(robot: Robot) -> int:
-    """Number of generalised coordinates (2 or 3 per segment)."""
-    return (2 if robot.planar else 3) * robot.n_segments
+def n_dof(robot: Robot, sections: int = 1) -> int:
+    """Number of generalised coordinates (2 or 3 per segment and section)."""
+    return (2 if robot.planar else 3) * robot.n_segments * sections
 
 
-def build_symbols(robot: Robot, quadrature: int = 5) -> Symbols:
-    """Build the SX expressions of M, C q', G, K, D, H, T, V (see module docstring)."""
-    n = n_dof(robot)
+def _section_elastic(sp: dict, eps, kx, ky, L0, sections: int, k: int, K: list):
+    """Elastic energy of one section; appends its ``K`` rows (section coordinates) to ``K``.
+
+    ``K`` is written explicitly so it is regular at zero curvature.  The
+    ``1/n`` factors are left out for one section so that the PCC model's
+    expressions are unchanged.
+    """
+    t2 = kx * kx + ky * ky
+    beta = _sqrt_reg(L0 * L0 * t2)
+    kb = _tanh_k(beta, sp["a4"], sp["a5"], sp["a6"])
+    ke = _tanh_k(eps, sp["a1"], sp["a2"], sp["a3"])
+    Ve = _tanh_energy(eps, sp["a1"], sp["a2"], sp["a3"]) \
+        + _tanh_energy(beta, sp["a4"], sp["a5"], sp["a6"])
+    rows = [ke * eps, kb * L0 * L0 * kx] + ([kb * L0 * L0 * ky] if k == 3 else [])
+    if sections == 1:
+        K += rows
+        return Ve
+    K += [r_ / sections for r_ in rows]
+    return Ve / sections
+
+
+def _bellows_columns(H, sp: dict, i: int, k: int, sections: int) -> None:
+    """Fill segment ``i``'s rows of ``H`` (section coordinates): each section ``1/n`` of Eq. (9)."""
+    ae = sp["bellow_area"] * sp["L0"]
+    if sections > 1:
+        ae = ae / sections
+    ak = ae * sp["bellow_offset"]
+    for j in range(sections):
+        row = k * (sections * i + j)
+        for c in range(3):
+            gam = c * 2 * math.pi / 3
+            H[row, 3 * i + c] = ae
+            H[row + 1, 3 * i + c] = -ak * math.cos(gam)
+            if k == 3:
+                H[row + 2, 3 * i + c] = ak * math.sin(gam)
+
+
+def build_symbols(robot: Robot, quadrature: int = 5, sections: int = 1) -> Symbols:
+    """Build the SX expressions of M, C q', G, K, D, H, T, V (see module docstring).
+
+    ``sections > 1`` divides every segment into that many sections of equal
+    rest length, each an exact arc with its own strain and curvatures
+    (coordinates :func:`section_map`), chained like segments.  Their law is
+    the segment's written per unit rest length: section ``j`` of a segment
+    of rest length ``L0`` carries ``1/n`` of the segment's elastic energy at
+    its own strain and bending angle ``beta_j = L0 |k_j|`` (the angle the
+    whole segment would have at that curvature), ``1/n`` of its damping, and
+    ``1/n`` of its bellows' virtual work (each bellow runs along all
+    sections).  So equal sections have exactly the segment's energy, damping
+    and pressure forces, and ``sections = 1`` is the PCC model itself.
+    ``quadrature`` is the number of Gauss nodes per section.
+    """
+    n = n_dof(robot, sections)
     N = robot.n_segments
     q = ca.SX.sym("q", n)
     qd = ca.SX.sym("qd", n)
@@ -276,50 +366,46 @@ def build_symbols(robot: Robot, quadrature: int = 5) -> Symbols:
     p = ca.SX.sym("p", N_SEG_PARAMS * N + 1)
     g = _gravity_par(p, N)
     nodes, weights = gauss_legendre(quadrature)
+    Tm = None if sections == 1 else ca.DM(section_map(robot, sections))
+    qds = qd if Tm is None else ca.mtimes(Tm, qd)
 
     pb = ca.SX.zeros(3)
     Rb = ca.SX(ca.DM(robot.base_rotation))
-    pts = []  # (world position, world rotation, weight * mu, inertia diag)
+    pts = []  # (world position, world rotation, weight * section rest length, mu, inertia diag)
     Ve = ca.SX(0)
     K = []
     D = []
     H = ca.SX.zeros(n, 3 * N)
     ends = []
+    section_ends = []
     k = 2 if robot.planar else 3
-    for i, (eps, kx, ky) in enumerate(_split_q(robot, q)):
+    for i, secs in enumerate(_split_q(robot, q, sections)):
         sp = _seg_par(p, i)
         L0 = sp["L0"]
         mu = sp["mass"] / L0
         r = sp["radius"]
         inertia = ca.vertcat(r * r / 4, r * r / 4, r * r / 2) * mu
-        L = (1 + eps) * L0
-        tx, ty = kx * L0, ky * L0
-        for s, w in zip(nodes, weights):
-            lp, lR = kin.segment_point(L, tx, ty, float(s), None)
-            pts.append((pb + Rb @ lp, Rb @ lR, float(w) * L0, mu, inertia))
-        lp, lR = kin.segment_transform(L, tx, ty, None)
-        pb = pb + Rb @ lp
-        Rb = Rb @ lR
+        ls = L0 if sections == 1 else L0 / sections  # section rest length
+        for j, (eps, kx, ky) in enumerate(secs):
+            L = (1 + eps) * ls
+            tx, ty = kx * ls, ky * ls
+            for s, w in zip(nodes, weights):
+                lp, lR = kin.segment_point(L, tx, ty, float(s), None)
+                pts.append((pb + Rb @ lp, Rb @ lR, float(w) * ls, mu, inertia))
+            lp, lR = kin.segment_transform(L, tx, ty, None)
+            pb = pb + Rb @ lp
+            Rb = Rb @ lR
+            section_ends.append((pb, Rb))
+            Ve = Ve + _section_elastic(sp, eps, kx, ky, L0, sections, k, K)
+            b = k * (sections * i + j)
+            cd = [sp["damping_strain"]] + [sp["damping_curvature"]] * (k - 1)
+            D += [c * qds[b + m] if sections == 1 else c / sections * qds[b + m]
+                  for m, c in enumerate(cd)]
         ends.append((pb, Rb))
-        # elastic
-        t2 = kx * kx + ky * ky
-        beta2 = L0 * L0 * t2
-        beta = _sqrt_reg(beta2)
-        kb = _tanh_k(beta, sp["a4"], sp["a5"], sp["a6"])
-        ke = _tanh_k(eps, sp["a1"], sp["a2"], sp["a3"])
-        Ve = Ve + _tanh_energy(eps, sp["a1"], sp["a2"], sp["a3"]) \
-            + _tanh_energy(beta, sp["a4"], sp["a5"], sp["a6"])
-        K += [ke * eps, kb * L0 * L0 * kx] + ([kb * L0 * L0 * ky] if k == 3 else [])
-        D += [sp["damping_strain"] * qd[k * i]] + \
-             [sp["damping_curvature"] * qd[k * i + j] for j in range(1, k)]
-        ae = sp["bellow_area"] * L0
-        ak = ae * sp["bellow_offset"]
-        for j in range(3):
-            gam = j * 2 * math.pi / 3
-            H[k * i, 3 * i + j] = ae
-            H[k * i + 1, 3 * i + j] = -ak * math.cos(gam)
-            if k == 3:
-                H[k * i + 2, 3 * i + j] = ak * math.sin(gam)
+        _bellows_columns(H, sp, i, k, sections)
+    K, D = ca.vertcat(*K), ca.vertcat(*D)
+    if Tm is not None:  # generalised forces of the coordinates q from the sections'
+        K, D, H = ca.mtimes(Tm.T, K), ca.mtimes(Tm.T, D), ca.mtimes(Tm.T, H)
     # one Jacobian sweep over all quadrature points (shared chain terms computed once)
     P = ca.vertcat(*[pt[0] for pt in pts])
     Rv = ca.vertcat(*[ca.vec(pt[1]) for pt in pts])
@@ -357,7 +443,7 @@ def build_symbols(robot: Robot, quadrature: int = 5) -> Symbols:
         al = Al[3 * m:3 * m + 3]
         Iw = inertia * om
         Cqd = Cqd + wl * (mu * (Jvs[m].T @ a) + Jws[m].T @ (inertia * al + ca.cross(om, Iw)))
-    return Symbols(q, qd, u, p, M, Cqd, G, ca.vertcat(*K), ca.vertcat(*D), H, T, Vg, Ve, ends, pts)
+    return Symbols(q, qd, u, p, M, Cqd, G, K, D, H, T, Vg, Ve, ends, pts, sections, section_ends)
 
 
 class HoldingPressures(NamedTuple):
@@ -384,13 +470,14 @@ class Dynamics:
     with M, no inverse), ``ode(x,u,p)`` with ``x = (q, qd)``.
     """
 
-    def __init__(self, robot: Robot, quadrature: int = 5):
+    def __init__(self, robot: Robot, quadrature: int = 5, sections: int = 1):
         self.robot = robot
         self.quadrature = quadrature
-        self.n = n_dof(robot)
+        self.sections = sections
+        self.n = n_dof(robot, sections)
         self.nu = 3 * robot.n_segments
         self.p0 = param_values(robot)
-        S = build_symbols(robot, quadrature)
+        S = build_symbols(robot, quadrature, sections)
         self.sym = S
         q, qd, u, p = S.q, S.qd, S.u, S.p
         n = self.n
@@ -549,9 +636,9 @@ class Dynamics:
 
 
 @lru_cache(maxsize=32)
-def dynamics(robot: Robot, quadrature: int = 5) -> Dynamics:
-    """The (cached) :class:`Dynamics` of a robot."""
-    return Dynamics(robot, quadrature)
+def dynamics(robot: Robot, quadrature: int = 5, sections: int = 1) -> Dynamics:
+    """The (cached) :class:`Dynamics` of a robot (``sections`` per segment, :func:`build_symbols`)."""
+    return Dynamics(robot, quadrature, sections)
 
 
 # ---------------------------------------------------------------------------
@@ -563,10 +650,18 @@ _COMP_DESC = {"eps": "strain (L - L0)/L0", "kx": "curvature x per rest length (t
               "ky": "curvature y per rest length (theta_y/L0)"}
 
 
-def state_names(robot: Robot) -> list[str]:
-    """``seg<i>.eps, seg<i>.kx[, seg<i>.ky]`` for q, then the same with ``_dot`` for q'."""
+def state_names(robot: Robot, sections: int = 1) -> list[str]:
+    """``seg<i>.eps, seg<i>.kx[, seg<i>.ky]`` for q, then the same with ``_dot`` for q'.
+
+    With ``sections > 1`` these are the means over the segment's sections,
+    each followed by the deviations ``seg<i>.sec<j>.eps_dev, ...`` of its
+    sections ``j = 1 .. n-1`` (:func:`section_basis`).
+    """
     comps = _COMP[:2] if robot.planar else _COMP
-    qn = [f"seg{i}.{c}" for i in range(1, robot.n_segments + 1) for c in comps]
+    qn = []
+    for i in range(1, robot.n_segments + 1):
+        qn += [f"seg{i}.{c}" for c in comps]
+        qn += [f"seg{i}.sec{j}.{c}_dev" for j in range(1, sections) for c in comps]
     return qn + [f"{s}_dot" for s in qn]
 
 
@@ -585,7 +680,7 @@ def inverse_dynamics(robot: Robot, quadrature: int = 5, S: Symbols | None = None
     """
     S = S or build_symbols(robot, quadrature)
     q, p = S.q, S.p
-    n = n_dof(robot)
+    n = S.q.numel()
     v = ca.SX.sym("v", n)
     a = ca.SX.sym("a", n)
     g = _gravity_par(p, robot.n_segments)
@@ -626,7 +721,8 @@ def inverse_dynamics(robot: Robot, quadrature: int = 5, S: Symbols | None = None
 
 
 def implicit_midpoint(robot: Robot, n_newton: int = 3, quadrature: int = 5,
-                      jacobian: str = "modified", cse: bool = True) -> ca.Function:
+                      jacobian: str = "modified", cse: bool = True,
+                      sections: int = 1) -> ca.Function:
     """``step(x, u, p, h) -> (x_next, residual)``: one implicit-midpoint step (module docstring).
 
     The momentum residual ``r(v1) = h (ID(q_m, v_m, (v1 - v0)/h) + K(q_m) +
@@ -653,6 +749,8 @@ def implicit_midpoint(robot: Robot, n_newton: int = 3, quadrature: int = 5,
         "each": the exact Jacobian at every iterate (full Newton).
     cse : bool
         Apply CasADi common-subexpression elimination to the SX functions.
+    sections : int
+        Sections per segment (:func:`build_symbols`).
 
     The ``residual`` output is ``max(|q1 - q0 - h v_m|_inf, h |r_i / M_ii|_inf)``
     at the result (``M`` at the first iterate): both in units of q; the second
@@ -662,9 +760,9 @@ def implicit_midpoint(robot: Robot, n_newton: int = 3, quadrature: int = 5,
         raise SoftPCCError(f"n_newton must be >= 1, got {n_newton!r}")
     if jacobian not in ("modified", "once", "each"):
         raise SoftPCCError(f"jacobian must be 'modified', 'once' or 'each', got {jacobian!r}")
-    S = build_symbols(robot, quadrature)
+    S = build_symbols(robot, quadrature, sections)
     ID = inverse_dynamics(robot, quadrature, S)
-    n = n_dof(robot)
+    n = n_dof(robot, sections)
     q0, v0, u, p = S.q, S.qd, S.u, S.p
     h = ca.SX.sym("h")
     v1 = ca.SX.sym("v1", n)
@@ -708,8 +806,46 @@ def implicit_midpoint(robot: Robot, n_newton: int = 3, quadrature: int = 5,
                        ["x", "u", "p", "h"], ["x_next", "residual"])
 
 
+def _state_vars(robot: Robot, sections: int) -> list[Var]:
+    """The states' :class:`Var` in the order of :func:`state_names`."""
+    out = []
+    for name in state_names(robot, sections):
+        dot = name.endswith("_dot")
+        parts = name.removesuffix("_dot").split(".")
+        seg, comp = parts[0][3:], parts[-1].removesuffix("_dev")
+        desc = _COMP_DESC[comp]
+        if len(parts) == 3:
+            desc = f"deviation of section {parts[1][3:]}'s {desc} from the segment mean"
+        elif sections > 1:
+            desc = f"mean over the sections of the {desc}"
+        out.append(Var(name, _COMP_UNIT[comp][int(dot)],
+                       desc + (" rate" if dot else "") + f", segment {seg}", 0.0))
+    return out
+
+
+def _section_outputs(robot: Robot, S: Symbols) -> tuple[list[Var], list]:
+    """Extra outputs of a sectioned plant: every section's strain, curvatures and end point."""
+    n = S.sections
+    if n == 1:
+        return [], []
+    comps = _COMP[:2] if robot.planar else _COMP
+    qs = ca.mtimes(ca.DM(section_map(robot, n)), S.q)
+    names, exprs = [], [qs]
+    for i in range(1, robot.n_segments + 1):
+        for j in range(1, n + 1):
+            names += [Var(f"seg{i}.sec{j}.{c}", _COMP_UNIT[c][0],
+                          f"{_COMP_DESC[c]} of section {j} of segment {i}", 0.0) for c in comps]
+    for i in range(1, robot.n_segments + 1):
+        for j in range(1, n + 1):
+            names += [Var(f"seg{i}.sec{j}.end.{c}", "m",
+                          f"end of section {j} of segment {i}, {c} (world)", 0.0) for c in "xyz"]
+    exprs += [e[0] for e in S.section_ends]
+    return names, exprs
+
+
 def plant_model(robot: Robot, n_newton: int = 3, quadrature: int = 5,
-                default_step: float = 4e-3, jacobian: str = "modified") -> SymbolicModel:
+                default_step: float = 4e-3, jacobian: str = "modified",
+                sections: int = 1) -> SymbolicModel:
     """The PCC plant as a :class:`~softpcc.model.symbolic.SymbolicModel` (FMU builder contract).
 
     States ``x = (q, q')`` named by :func:`state_names`; inputs the bellow
@@ -724,21 +860,20 @@ def plant_model(robot: Robot, n_newton: int = 3, quadrature: int = 5,
     * ``tip.roll, tip.pitch, tip.yaw`` ZYX Euler angles [rad],
     * ``tip.wx, tip.wy, tip.wz`` angular velocity in the world frame [rad/s],
     * ``seg<i>.end.x/y/z`` every segment end (camera markers) [m].
+
+    ``sections > 1`` gives the higher-fidelity plant of
+    :func:`softpcc.model.sections.sections_plant_model` (``quadrature`` nodes
+    per section), whose ``seg<i>.eps, seg<i>.kx ..`` states are the segment
+    means (so a master sets and reads them as for the PCC plant) and which
+    also outputs ``seg<i>.sec<j>.eps/kx/ky`` and ``seg<i>.sec<j>.end.x/y/z``.
     """
-    dyn = dynamics(robot, quadrature)
+    dyn = dynamics(robot, quadrature, sections)
     S = dyn.sym
     n = dyn.n
     q, qd, u, p = S.q, S.qd, S.u, S.p
     x = ca.vertcat(q, qd)
-    snames = state_names(robot)
-    comps = _COMP[:2] if robot.planar else _COMP
-    states = []
-    for dot in (False, True):
-        for i in range(1, robot.n_segments + 1):
-            for c in comps:
-                unit = _COMP_UNIT[c][int(dot)]
-                desc = _COMP_DESC[c] + (" rate" if dot else "") + f", segment {i}"
-                states.append(Var(f"seg{i}.{c}" + ("_dot" if dot else ""), unit, desc, 0.0))
+    snames = state_names(robot, sections)
+    states = _state_vars(robot, sections)
     inputs = tuple(Var(nm, "Pa", f"gauge pressure of bellow {nm[-1]} of segment {nm[3:nm.index('.')]}",
                        0.0, robot.p_min, robot.p_max) for nm in input_names(robot))
     params = param_vars(robot)
@@ -746,8 +881,9 @@ def plant_model(robot: Robot, n_newton: int = 3, quadrature: int = 5,
     Rdot = ca.reshape(ca.jtimes(ca.vec(R_tip), q, qd), 3, 3)
     w_world = _vee(Rdot @ R_tip.T)
     ends = ca.vertcat(*[e[0] for e in S.ends])
+    sec_vars, sec_exprs = _section_outputs(robot, S)
     y = ca.vertcat(q, qd, p_tip, ca.vec(R_tip.T), _quat_from_R(R_tip), _rpy_from_R(R_tip),
-                   w_world, ends)
+                   w_world, ends, *sec_exprs)
     outs = [Var("q." + s, st.unit, "output of state " + s, 0.0) for s, st in zip(snames, states)]
     outs += [Var(f"tip.{c}", "m", f"tip position {c} (world)", 0.0) for c in "xyz"]
     outs += [Var(f"tip.R{a}{b}", "1", f"tip rotation matrix entry ({a},{b})", 0.0)
@@ -758,6 +894,7 @@ def plant_model(robot: Robot, n_newton: int = 3, quadrature: int = 5,
     outs += [Var(f"tip.w{c}", "rad/s", f"tip angular velocity {c} (world)", 0.0) for c in "xyz"]
     outs += [Var(f"seg{i}.end.{c}", "m", f"end of segment {i}, {c} (world)", 0.0)
              for i in range(1, robot.n_segments + 1) for c in "xyz"]
+    outs += sec_vars
     # start values of outputs at the straight rest pose
     y0 = np.asarray(ca.Function("y0", [x, u, p], [y])(np.zeros(2 * n), np.zeros(3 * robot.n_segments),
                                                         dyn.p0)).ravel()
@@ -766,15 +903,19 @@ def plant_model(robot: Robot, n_newton: int = 3, quadrature: int = 5,
     ode = ca.Function("ode", [x, u, p], [ca.vertcat(qd, ca.solve(S.M, S.H @ u - S.Cqd - S.G - S.K - S.D))],
                       ["x", "u", "p"], ["xdot"])
     output = ca.Function("output", [x, u, p], [y], ["x", "u", "p"], ["y"])
-    step = implicit_midpoint(robot, n_newton=n_newton, quadrature=quadrature, jacobian=jacobian)
+    step = implicit_midpoint(robot, n_newton=n_newton, quadrature=quadrature, jacobian=jacobian,
+                             sections=sections)
+    kind = "PCC" if sections == 1 else f"piecewise-constant-strain ({sections} sections per segment)"
     return SymbolicModel(
-        name=f"softpcc_plant_{robot.layout}" + (f"_{robot.base}" if robot.base != "up" else ""),
-        description=(f"extensible PCC soft robot, {robot.n_segments} segment(s), "
+        name=f"softpcc_plant_{robot.layout}" + (f"_{robot.base}" if robot.base != "up" else "")
+        + (f"_s{sections}" if sections > 1 else ""),
+        description=(f"extensible {kind} soft robot, {robot.n_segments} segment(s), "
                      f"{'planar' if robot.planar else 'spatial'}, base {robot.base}"),
         states=tuple(states), inputs=inputs, parameters=params, outputs=tuple(outs),
         ode=ode, output=output, step=step, output_depends_on_input=False,
         default_step=default_step,
         meta={"n_newton": n_newton, "quadrature": quadrature, "jacobian": jacobian,
+              **({"sections": sections} if sections > 1 else {}),
               "integrator": "implicit midpoint, Newton (fixed iterations), SX QR solve",
               "residual": "max(|q1-q0-h vm|, h |r_i/M_ii|), units of q; "
                           "flag a failed step above ~1e-6",
