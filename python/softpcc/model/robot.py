@@ -162,9 +162,12 @@ class Robot:
     planar : bool
         If true the robot bends in the X-Z plane only (``phi = 0``, signed
         ``theta``); each segment then has the IK variables ``(dL, theta)``.
-    base : {"up", "down"}
+    base : {"up", "down", "horizontal"}
         "up": the base frame is the world frame (robot along +Z).
         "down": hanging; the base frame is ``Rx(pi)`` (robot along -Z).
+        "horizontal": a cantilever; the base frame is ``Ry(pi/2)`` (robot along
+        +X, its bending plane X-Z the vertical plane; used by the validation
+        against a rod simulator, :mod:`softpcc.bench.elastica`).
     gravity : float
         Magnitude of gravity along world -Z [m/s^2]; 0 for a robot moving in
         a horizontal plane.
@@ -182,8 +185,8 @@ class Robot:
     def __post_init__(self) -> None:
         if len(self.segments) < 1:
             raise ValueError("robot needs at least one segment")
-        if self.base not in ("up", "down"):
-            raise ValueError(f"robot base must be 'up' or 'down', got {self.base!r}")
+        if self.base not in ("up", "down", "horizontal"):
+            raise ValueError(f"robot base must be 'up', 'down' or 'horizontal', got {self.base!r}")
         if not self.p_min < 0 < self.p_max:
             raise ValueError(f"robot pressure range must satisfy p_min < 0 < p_max, "
                              f"got {self.p_min!r}, {self.p_max!r}")
@@ -204,6 +207,8 @@ class Robot:
     @property
     def base_rotation(self) -> np.ndarray:
         """Rotation of the base frame in the world frame."""
+        if self.base == "horizontal":
+            return np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])
         return np.diag([1.0, -1.0, -1.0]) if self.base == "down" else np.eye(3)
 
     @property
