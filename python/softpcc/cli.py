@@ -9,7 +9,7 @@ returns a results object; the function does the work and writes the files:
 ``softpcc tune SCENARIO --out DIR``           :func:`softpcc.design.tuning.tune_scenario` ``(scenario, out_dir)``
 ``softpcc sweep [STUDY] --out DIR``           :func:`softpcc.design.study.run_study` ``(study, out_dir, scheduler=...)``
 ``softpcc build-fmus [SCENARIO...] [--out]``  :func:`softpcc.fmi.build.build_all` ``(robots, out_dir, fmi_versions)``
-``softpcc bench KIND [--json] [options]``    ``softpcc.bench.<kind>.run(**options)`` -> dict (KIND: ik, fmu, cosim, study)
+``softpcc bench KIND [--json] [options]``    ``softpcc.bench.<kind>.run(**options)`` -> dict (KIND: ik, fmu, cosim, study, sections, elastica)
 ``softpcc check SCENARIO...``                 :func:`softpcc.scenario.load_scenario` only
 ``softpcc export-ssp SCENARIO --out FILE``    :func:`softpcc.export.ssp.export_ssp` ``(scenario, path)``
 ============================================  =====================================================
@@ -458,8 +458,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="FMI version (repeatable; default both)")
     sp.set_defaults(func=cmd_build_fmus)
 
-    sp = sub.add_parser("bench", help="benchmarks: ik, fmu, cosim or study (figures in BENCHMARKS.md)")
-    sp.add_argument("kind", choices=("ik", "fmu", "cosim", "study"))
+    sp = sub.add_parser("bench", help="benchmarks: ik, fmu, cosim, study, sections or elastica "
+                                      "(figures in BENCHMARKS.md)")
+    sp.add_argument("kind", choices=("ik", "fmu", "cosim", "study", "sections", "elastica"))
     sp.add_argument("--json", action="store_true", help="print the full JSON")
     for flag, kw in _BENCH_FLAGS.items():
         sp.add_argument(flag, **kw)
