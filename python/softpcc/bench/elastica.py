@@ -321,8 +321,9 @@ def compare(case: str, sections=SECTIONS, n_el: int = 20, rod: Rod | None = None
     out["elastica_seconds"] = time.perf_counter() - t0
     out["elastica"] = {"coarse": np.asarray(coarse).tolist(), "fine": np.asarray(fine).tolist(),
                        "extrapolated": np.asarray(ref).tolist(),
-                       "discretisation": float(np.linalg.norm(np.asarray(fine) - ref))
-                       / (1.0 if case == "frequency" else rod.L0)}
+                       # |fine - extrapolated|: relative (frequency) or in units of L0
+                       "discretisation": float(np.linalg.norm(np.asarray(fine) - ref)
+                                               / (ref if case == "frequency" else rod.L0))}
     for n in sections:
         q = model_statics(robot, n, setup["force"], setup["moment"])
         if case == "frequency":

@@ -593,7 +593,12 @@ class Dynamics:
                            "(the robot may buckle or the pressures are out of reach)")
 
     def _newton(self, q, u, p, tol, max_iter):
-        scale = np.maximum(np.abs(self.input_matrix(p)).max(axis=1), 1e-30) * 1e3  # residual scale ~ 1 kPa
+        h = np.abs(self.input_matrix(p)).max(axis=1)
+        if self.sections > 1:  # deviation rows have no pressure force: their component's mean row
+            k = 2 if self.robot.planar else 3
+            idx = np.arange(self.n)
+            h = h[(idx // (k * self.sections)) * (k * self.sections) + idx % k]
+        scale = np.maximum(h, 1e-30) * 1e3  # residual scale ~ 1 kPa
         for _ in range(max_iter):
             F, dF = self._static(q, u, p)
             F = np.asarray(F).ravel()
