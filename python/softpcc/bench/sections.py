@@ -12,7 +12,7 @@
   PCC plant as the baseline; its tip errors beside;
 * ``energy``: the undamped sections plant FMU released from a bent pose with
   unequal sections, 2 s through its own implicit-midpoint step with internal
-  steps ``h_max`` = 0.1 ms and 10 us, the largest energy change relative to
+  steps ``h_max`` = 0.1 ms, 10 us and 5 us, the largest energy change relative to
   the oscillation energy (:func:`energy_drift`).
 
 Targets (issue 11): doStep <= 100 us for 1 segment, n = 5; E1 on it >= 20x
@@ -150,7 +150,7 @@ def run(sections: int = 5, calls: int = 2000, repeats: int = 3, duration: float 
                "doStep": _do_step(paths, robot, calls, repeats),
                "e1_closed_loop": _closed_loop(paths, duration, repeats),
                "energy": {f"h_max_{h:g}": energy_drift(paths["sections"]["plant"], sections, h_max=h)
-                          for h in (1e-4, 1e-5)}}
+                          for h in (1e-4, 1e-5, 5e-6)}}
     res["targets_met"] = {
         "doStep_le_100us": res["doStep"]["sections"]["doStep_us"] <= TARGETS["doStep_us"],
         "e1_realtime_factor_ge_20": (res["e1_closed_loop"]["sections"]["realtime_factor"]
