@@ -98,7 +98,7 @@ def test_convergence_second_order_in_section_length():
     """Horizontal cantilever under its own weight (mu g L0^3 / EI = 2.8): tip positions at
     n = 2, 4, 8, 16.  Piecewise-constant strain is a Galerkin method whose tip position
     (a smooth functional of the strain) converges as h^2: successive differences fall
-    by 4 per halving (measured 3.6, 3.9, 4.0)."""
+    by 4 per halving (measured 4.03 and 4.01)."""
     from softpcc.bench.elastica import model_statics, model_tip, validation_robot
 
     robot = validation_robot("horizontal")
