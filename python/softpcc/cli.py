@@ -9,7 +9,7 @@ returns a results object; the function does the work and writes the files:
 ``softpcc tune SCENARIO --out DIR``           :func:`softpcc.design.tuning.tune_scenario` ``(scenario, out_dir)``
 ``softpcc sweep [STUDY] --out DIR``           :func:`softpcc.design.study.run_study` ``(study, out_dir, scheduler=...)``
 ``softpcc build-fmus [SCENARIO...] [--out]``  :func:`softpcc.fmi.build.build_all` ``(robots, out_dir, fmi_versions)``
-``softpcc bench KIND [--json] [options]``    ``softpcc.bench.<kind>.run(**options)`` -> dict (KIND: ik, fmu, cosim, study)
+``softpcc bench KIND [--json] [options]``    ``softpcc.bench.<kind>.run(**options)`` -> dict (KIND: ik, fmu, cosim, study, plant_step, sections, elastica)
 ``softpcc check SCENARIO...``                 :func:`softpcc.scenario.load_scenario` only
 ``softpcc export-ssp SCENARIO --out FILE``    :func:`softpcc.export.ssp.export_ssp` ``(scenario, path, whole_loop=)``
 ============================================  =====================================================
@@ -565,7 +565,7 @@ def build_parser() -> argparse.ArgumentParser:
     sp.set_defaults(func=cmd_build_fmus)
 
     sp = sub.add_parser(
-        "bench", help="benchmarks: ik, fmu, cosim or study (figures in BENCHMARKS.md)",
+        "bench", help="benchmarks: ik, fmu, cosim, study, ... (figures in BENCHMARKS.md)",
         formatter_class=argparse.RawDescriptionHelpFormatter,
         description="Run a benchmark and print one line per case (--json: everything, with "
                     "the machine's description and load).  Each is softpcc.bench.KIND.run(...).",
@@ -579,8 +579,11 @@ def build_parser() -> argparse.ArgumentParser:
                "  plant_step  where the plant FMU's co-simulation step spends its time\n"
                "  first-run  whole 'softpcc run' commands: warm E1 and a cold 3-segment\n"
                "         first run (empty caches), wall clock and CPU\n"
+               "  sections  the sections plant against the PCC plant: doStep, E1 loop, energy\n"
+               "  elastica  PCC and sections plants against PyElastica (statics, frequency)\n"
                "options apply to the kinds listed in their help; others are refused.")
-    sp.add_argument("kind", choices=("ik", "fmu", "cosim", "study", "plant_step", "first-run"),
+    sp.add_argument("kind", choices=("ik", "fmu", "cosim", "study", "plant_step", "first-run",
+                                       "sections", "elastica"),
                     help="which benchmark")
     sp.add_argument("--json", action="store_true", help="print the full JSON")
     for flag, kw in _BENCH_FLAGS.items():
