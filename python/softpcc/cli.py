@@ -11,6 +11,9 @@ returns a results object; the function does the work and writes the files:
 ``softpcc build-fmus [SCENARIO...] [--out]``  :func:`softpcc.fmi.build.build_all` ``(robots, out_dir, fmi_versions)``
 ``softpcc bench KIND [--json] [options]``    ``softpcc.bench.<kind>.run(**options)`` -> dict (KIND: ik, fmu, cosim, study)
 ``softpcc check SCENARIO...``                 :func:`softpcc.scenario.load_scenario` only
+``softpcc experiment SCENARIO --out DIR``     :func:`softpcc.design.identify.write_experiment` ``(scenario, out_dir)``
+``softpcc identify SCENARIO --data F --out``  :func:`softpcc.design.identify.identify` ``(scenario, data, out_dir)``
+``softpcc learn SCENARIO --trials N --out``   :func:`softpcc.design.learn.learn` ``(scenario, out_dir, trials)``
 ``softpcc export-ssp SCENARIO --out FILE``    :func:`softpcc.export.ssp.export_ssp` ``(scenario, path)``
 ============================================  =====================================================
 
@@ -271,6 +274,30 @@ def cmd_tune(args) -> int:
     return _staged("tune", args.out, fn, sc)
 
 
+def cmd_experiment(args) -> int:
+    """``softpcc experiment``: the identification experiment's pressure program and scenario."""
+    sc = _load(args)
+    fn = _resolve("softpcc.design.identify", "write_experiment", "experiment")
+    return _staged("experiment", args.out, lambda s, out: fn(s, out, sets=args.sets, hold=args.hold),
+                   sc)
+
+
+def cmd_identify(args) -> int:
+    """``softpcc identify``: the robot's model and the regulators from measured data."""
+    sc = _load(args)
+    fn = _resolve("softpcc.design.identify", "identify", "identify")
+    return _staged("identify", args.out, lambda s, out: fn(s, args.data, out), sc)
+
+
+def cmd_learn(args) -> int:
+    """``softpcc learn``: iterative learning of the feedforward over repeated runs."""
+    sc = _load(args)
+    fn = _resolve("softpcc.design.learn", "learn", "learn")
+    return _staged("learn", args.out, lambda s, out: fn(s, out, trials=args.trials,
+                                                        quiet=args.quiet),
+                   sc, report_quiet=args.quiet)
+
+
 def cmd_sweep(args) -> int:
     """``softpcc sweep``: a parameter study on Dask (resumes finished runs found in DIR)."""
     fn = _resolve("softpcc.design.study", "run_study", "sweep")
@@ -418,6 +445,27 @@ def build_parser() -> argparse.ArgumentParser:
     scen(sp)
     sp.add_argument("--quiet", action="store_true", help="no progress bar, no summary")
     sp.set_defaults(func=cmd_run)
+
+    sp = sub.add_parser("experiment", help="identification experiment: program.csv (pressures to "
+                                           "play) and experiment.toml (plays it on the plant)")
+    scen(sp)
+    sp.add_argument("--sets", type=int, default=16, help="quasi-static sets (default 16)")
+    sp.add_argument("--hold", type=float, default=5.0, help="hold time per set [s] (default 5)")
+    sp.set_defaults(func=cmd_experiment)
+
+    sp = sub.add_parser("identify", help="identify the robot's model from measured data: "
+                                         "robot.toml, identify.json, figures")
+    scen(sp)
+    sp.add_argument("--data", metavar="FILE.csv", required=True,
+                    help="measured record (results.csv columns with a units line)")
+    sp.set_defaults(func=cmd_identify)
+
+    sp = sub.add_parser("learn", help="iterative learning control of the feedforward over "
+                                      "repeated runs: per-trial summaries, learned feedforward")
+    scen(sp)
+    sp.add_argument("--trials", type=int, default=10, help="number of runs (default 10)")
+    sp.add_argument("--quiet", action="store_true", help="no progress, no summary")
+    sp.set_defaults(func=cmd_learn)
 
     sp = sub.add_parser("tune", help="controller design (linearised loop, margins) for a scenario")
     scen(sp)

@@ -41,6 +41,14 @@ class LoopConfig:
     multirate : bool
         Step the sensor FMUs only over periods with one of their events
         (same results, fewer calls); false steps every FMU every period.
+    program : (K, 3N) array, optional
+        Pressure program [Pa] per control step, played instead of the model
+        feedforward (``[controller] program``; an identification experiment).
+    feedforward_correction : (K, 3N) array, optional
+        Added to the feedforward pressures of every step [Pa] (a learned
+        correction, :mod:`softpcc.design.learn`); rows past its end add 0.
+    repetitive : softpcc.loop.learning.Repetitive, optional
+        Repetitive control: the correction learnt across the periods of the run.
     """
 
     duration: float
@@ -58,7 +66,9 @@ class LoopConfig:
     plant_parameters: dict = field(default_factory=dict)
     transient: float = 1.0
     multirate: bool = True
-
+    program: np.ndarray | None = None
+    feedforward_correction: np.ndarray | None = None
+    repetitive: object | None = None
 
 
 def loop_config(sc) -> LoopConfig:
@@ -98,9 +108,50 @@ def loop_config(sc) -> LoopConfig:
                             preview=dead if comp else 0.0, lag=lag if comp else 0.0,
                             rate_hz=c.rate_hz,
                             use_reference_rates=bool({"M", "C", "D"} & set(c.feedforward)))
-    return LoopConfig(duration=sc.duration, step=1.0 / c.rate_hz, controller=ctrl,
+    program = read_program(c.program, robot, 1.0 / c.rate_hz, sc.duration) \
+        if c.program is not None else None
+    return LoopConfig(duration=sc.duration, step=1.0 / c.rate_hz, controller=ctrl, program=program,
                       regulator=regulator, imu=imu, camera=camera,
                       estimator=sc.estimator.kind, process_noise=50.0 * sc.estimator.process_noise,
                       camera_std=cm.noise_std, imu_std=im.noise_std,
                       fmi_version=sc.simulation.fmi_version, interface=sc.simulation.interface,
                       transient=reg.delay + sc.simulation.lead_in)
+
+
+def read_program(path, robot, h: float, duration: float) -> np.ndarray:
+    """A pressure program CSV on the control grid: row ``k`` holds the program at ``k h``.
+
+    The file has a column ``t`` [s] (increasing, from 0) and one column per
+    bellow, ``seg<i>.p<j>`` [Pa] (:func:`softpcc.model.dynamics.input_names`);
+    a units line, if present, must say ``s`` and ``Pa``.  Each value holds
+    from its time to the next (zero-order hold), the last one to the end.
+
+    Raises
+    ------
+    SoftPCCError
+        One line naming the file, the row or column and what is wrong.
+    """
+    from softpcc.errors import SoftPCCError
+    from softpcc.model.dynamics import input_names
+    from softpcc.outputs.results import read_csv
+
+    try:
+        cols, units = read_csv(path)
+    except OSError as e:
+        raise SoftPCCError(f"{path}: cannot read the pressure program: {e.strerror or e}") from None
+    names = ["t"] + input_names(robot)
+    for nm in names:
+        if nm not in cols:
+            raise SoftPCCError(f"{path}: column {nm}: missing (a program needs {', '.join(names)})")
+        want = "s" if nm == "t" else "Pa"
+        if units and units.get(nm, want) != want:
+            raise SoftPCCError(f"{path}: column {nm}: unit {units[nm]!r}, expected {want!r}")
+        bad = np.flatnonzero(~np.isfinite(np.asarray(cols[nm], float)))
+        if bad.size:
+            raise SoftPCCError(f"{path}: row {bad[0] + 1}, column {nm}: not a finite number")
+    t = np.asarray(cols["t"], float)
+    if t.size == 0 or t[0] != 0.0 or np.any(np.diff(t) <= 0):
+        raise SoftPCCError(f"{path}: column t: must start at 0 and increase")
+    U = np.stack([np.asarray(cols[nm], float) for nm in names[1:]], axis=1)
+    grid = np.arange(int(round(duration / h)) + 1) * h
+    return U[np.searchsorted(t, grid + 1e-9, side="right") - 1]

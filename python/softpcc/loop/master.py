@@ -300,10 +300,23 @@ def _loop_step(robot: Robot, dyn, reference: Reference, cfg: LoopConfig, w: _Wir
     step_fn.bind_output(1, w.frame[w.at["u"]])
     step_fn.bind_output(2, w.frame[w.at["q_hat"]])
     if getattr(reference, "fill", None) is None:
-        u_ff = feedforward_pressures(robot, dyn, cfg.controller, reference.q, reference.qd,
-                                     reference.qdd, h, dyn.p0)
+        if cfg.program is not None:  # an experiment: the program replaces the feedforward
+            P = cfg.program
+            u_ff = P[np.minimum(np.arange(reference.q.shape[0]), len(P) - 1)]
+        else:
+            u_ff = feedforward_pressures(robot, dyn, cfg.controller, reference.q, reference.qd,
+                                         reference.qdd, h, dyn.p0)
+        if cfg.feedforward_correction is not None:
+            dc = np.asarray(cfg.feedforward_correction, float)
+            m = min(len(dc), len(u_ff))
+            u_ff = u_ff.copy()
+            u_ff[:m] += dc[:m]
         ref_qd = reference.qd if cfg.controller.use_reference_rates else np.zeros_like(reference.q)
         S = {**S, "ref_rows": np.hstack([reference.q, ref_qd, u_ff])}
+    elif cfg.program is not None or cfg.feedforward_correction is not None \
+            or cfg.repetitive is not None:
+        raise SoftPCCError("a pressure program, a learned feedforward or repetitive control "
+                           "needs the IK up front ([ik] online = false)")
     return step_fn, S
 
 

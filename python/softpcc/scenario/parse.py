@@ -180,7 +180,7 @@ RUN_OUT = 1.0
 
 _TOP_KEYS = ("name", "description", "duration", "units", "robot", "trajectory", "ik",
              "controller", "regulator", "sensors", "estimator", "simulation", "outputs",
-             "tuning")
+             "tuning", "robot_file")
 _SEGMENT_FIELDS = tuple(f.name for f in fields(Segment))
 _ROBOT_KEYS = ("segments", "planar", "base", "gravity", "p_min", "p_max") + _SEGMENT_FIELDS
 
@@ -391,9 +391,11 @@ def _parse_ik(file: str, data: Any, units: Units, planar: bool) -> IKSpec:
         online=s.boolean("online", False))
 
 
-def _parse_controller(file: str, data: Any, n_q: int) -> ControllerSpec:
+def _parse_controller(file: str, data: Any, n_q: int, base: Path | None = None) -> ControllerSpec:
     s = _Section(file, "[controller]", data, ("kp", "kv", "rate_hz", "feedforward",
-                                              "delay_compensation", "feedback"))
+                                              "delay_compensation", "feedback", "program",
+                                              "repetitive", "repetitive_period",
+                                              "repetitive_gain", "repetitive_bandwidth"))
     what = f"one per state, {n_q} states"
     kp = s.numbers("kp", n_q, (0.0,) * n_q, what=what, ge=0.0)
     kv = s.numbers("kv", n_q, (0.0,) * n_q, what=what, ge=0.0)
@@ -409,9 +411,25 @@ def _parse_controller(file: str, data: Any, n_q: int) -> ControllerSpec:
         if len(set(v)) != len(v):
             raise s.error("feedforward", "lists a term twice")
         ff = tuple(v)
+    program = None
+    if s.has("program"):
+        program = Path(s.string("program"))
+        if not program.is_absolute():
+            program = (base or Path.cwd()) / program
+        if not program.is_file():
+            raise s.error("program", "no such file (a pressure program CSV: t [s], "
+                                     "seg<i>.p<j> [Pa])")
+    repetitive = s.boolean("repetitive", False)
+    period = s.number("repetitive_period", None, gt=0.0, unit="s")
+    if repetitive and period is None:
+        raise s.error("repetitive", "needs repetitive_period (s > 0): the reference's period")
     return ControllerSpec(kp=kp, kv=kv, rate_hz=s.number("rate_hz", 250.0, gt=0.0, le=1e6, unit="Hz"),
                           feedforward=ff, delay_compensation=s.boolean("delay_compensation", False),
-                          feedback=s.boolean("feedback", True))
+                          feedback=s.boolean("feedback", True), program=program,
+                          repetitive=repetitive, repetitive_period=period,
+                          repetitive_gain=s.number("repetitive_gain", 0.5, gt=0.0, le=1.0),
+                          repetitive_bandwidth=s.number("repetitive_bandwidth", None, gt=0.0,
+                                                        unit="Hz"))
 
 
 def _parse_regulator(file: str, data: Any) -> RegulatorSpec:
@@ -540,7 +558,7 @@ def scenario_from_dict(data: Mapping[str, Any], *, file: str | os.PathLike = "<s
     description = top.string("description", "")
     duration = top.number("duration", None, gt=0.0, unit="s")
     units = _parse_units(file, top.data.get("units", {}))
-    rspec, robot = _parse_robot(file, top.data.get("robot", {}), units)
+    rspec, robot = _parse_robot(*_robot_source(file, top, units, base))
     n_q = rspec.segments * (2 if rspec.planar else 3)
     tspec, ref = _parse_trajectory(file, top.data.get("trajectory"), units, duration, base)
     if rspec.planar:
@@ -550,7 +568,7 @@ def scenario_from_dict(data: Mapping[str, Any], *, file: str | os.PathLike = "<s
                                 f"a planar robot bends in the X-Z plane, so y must be 0 "
                                 f"(|y| reaches {ymax / units.length_scale:g} {units.length})")
     ik = _parse_ik(file, top.data.get("ik", {}), units, rspec.planar)
-    ctrl = _parse_controller(file, top.data.get("controller", {}), n_q)
+    ctrl = _parse_controller(file, top.data.get("controller", {}), n_q, base)
     reg = _parse_regulator(file, top.data.get("regulator", {}))
     sim = _parse_simulation(file, top.data.get("simulation", {}), ctrl.rate_hz, n_q)
     sensors = _parse_sensors(file, top.data.get("sensors", {}), units, sim.seed)
@@ -562,6 +580,31 @@ def scenario_from_dict(data: Mapping[str, Any], *, file: str | os.PathLike = "<s
                     sensors=sensors, estimator=est, simulation=sim, outputs=outs,
                     tuning=tuning, path=path,
                     raw=dict(data), _robot=robot, _reference=ref, _reread=_with_overrides)
+
+
+def _robot_source(file: str, top: _Section, units: Units, base: Path) -> tuple:
+    """Where ``[robot]`` comes from: the scenario, or the file ``robot_file`` names.
+
+    ``robot_file`` (e.g. the ``robot.toml`` that ``softpcc identify`` writes)
+    holds a ``[robot]`` section in its own ``[units]``; a scenario that names
+    it must not have a ``[robot]`` of its own (one place for the robot).
+    """
+    if not top.has("robot_file"):
+        return file, top.data.get("robot", {}), units
+    name = top.string("robot_file")
+    if top.has("robot"):
+        raise top.error("robot_file", "a scenario with robot_file must not have a [robot] section")
+    path = Path(name) if Path(name).is_absolute() else base / name
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except OSError as e:
+        raise top.error("robot_file", f"cannot read: {e.strerror or e}") from None
+    except tomllib.TOMLDecodeError as e:
+        raise top.error("robot_file", f"invalid TOML: {e}") from None
+    inc = _Section(str(path), "", data, ("units", "robot"))
+    if not inc.has("robot"):
+        raise ScenarioError(str(path), "[robot]", NO_VALUE, "missing (robot_file needs a [robot] section)")
+    return str(path), inc.data["robot"], _parse_units(str(path), inc.data.get("units", {}))
 
 
 def _with_overrides(sc: Scenario, overrides: Mapping[str, Any]) -> Scenario:

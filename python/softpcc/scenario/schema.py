@@ -87,7 +87,20 @@ top level
     ``kp`` (1/s^2 >= 0) [0], ``kv`` (1/s >= 0) [0] — scalar or a list of nq,
     ``rate_hz`` (> 0) [250], ``feedforward`` (list of "K", "G", "M", "C",
     "D") [["K", "G"]], ``delay_compensation`` (bool) [false],
-    ``feedback`` (bool) [true; false = open loop, feedforward only].
+    ``feedback`` (bool) [true; false = open loop, feedforward only],
+    ``program`` (path of a pressure-program CSV with columns ``t`` [s] and
+    ``seg<i>.p<j>`` [Pa], relative to the scenario) [none: the model's
+    feedforward; with a program the commanded pressures are the program's,
+    held between rows; see :mod:`softpcc.design.identify`],
+    ``repetitive`` (bool) [false: repetitive control, the feedforward learnt
+    across the periods of a periodic reference within the run,
+    :mod:`softpcc.design.learn`], ``repetitive_period`` (s > 0, required with
+    it), ``repetitive_gain`` (in (0, 1]) [0.5], ``repetitive_bandwidth``
+    (Hz > 0) [from the linearised loop].
+top level ``robot_file``
+    (path, relative to the scenario) a TOML file with ``[units]`` and
+    ``[robot]`` (e.g. ``robot.toml`` from ``softpcc identify``) used as the
+    scenario's ``[robot]``; the scenario then has no ``[robot]`` of its own.
 ``[regulator]``
     ``delay`` (s >= 0) [0.12], ``tau`` (s >= 0) [0.03], ``order`` (1 | 2)
     [1: first-order lag with time constant tau; 2: second-order with natural
@@ -258,6 +271,16 @@ class ControllerSpec:
     feedforward: tuple[str, ...] = ("K", "G")
     delay_compensation: bool = False
     feedback: bool = True
+    program: Path | None = None
+    """A pressure program (CSV ``t, seg<i>.p<j>``) played instead of the model feedforward."""
+    repetitive: bool = False
+    """Repetitive control: learn the feedforward across periods within the run."""
+    repetitive_period: float | None = None
+    """Period of the reference [s] (required with ``repetitive``)."""
+    repetitive_gain: float = 0.5
+    """Learning gain of the repetitive update, in (0, 1]."""
+    repetitive_bandwidth: float | None = None
+    """Cut-off of the learning (Q) filter [Hz] (default: from the linearised loop)."""
 
     @property
     def period(self) -> float:
