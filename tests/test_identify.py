@@ -1,0 +1,162 @@
+"""softpcc.design.identify: parameter recovery, standard errors, bad data.
+
+The data come from the real loop: the experiment's pressure program played
+by the plant FMU with a hidden parameter draw (``LoopConfig.plant_parameters``)
+and a regulator whose delay and lag differ from the scenario's; the
+identification never sees the draw.  Truth is the draw itself.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from helpers import ROOT, SCENARIOS
+
+from softpcc.design import identify as idf
+from softpcc.errors import SoftPCCError
+from softpcc.loop.config import loop_config
+from softpcc.loop.master import run_scenario
+from softpcc.model import dynamics as dm
+from softpcc.outputs.results import read_csv, write_csv
+from softpcc.scenario import load_scenario
+from softpcc.scenario.parse import scenario_from_dict
+
+DRAW = {"a1": 1.10, "a2": 1.10, "a4": 0.85, "a5": 0.90, "bellow_area": 1.05,
+        "bellow_offset": 1.05, "damping_strain": 1.30, "damping_curvature": 0.80}
+"""Hidden plant factors on the nominal values (segment 1)."""
+DELAY, TAU = 0.14, 0.035
+"""The hidden regulator (the scenario says 0.12 s, 0.03 s)."""
+
+
+def _record(tmp, noise: bool, seed: int = 0, sets: int = 10):
+    """Play the experiment on the drawn plant; returns (experiment scenario, data path, truth)."""
+    ex = idf.write_experiment(SCENARIOS / "e1_circle.toml", tmp / "exp", sets=sets)
+    over = {"simulation.seed": seed}
+    if not noise:
+        over.update({"sensors.camera.noise_std": 0.0, "sensors.imu.noise_std": 0.0})
+    sc = load_scenario(ex["scenario"], overrides=over)
+    cfg = loop_config(sc)
+    robot = sc.robot()
+    nominal = dict(zip([v.name for v in dm.param_vars(robot)], dm.param_values(robot)))
+    truth = {f"seg1.{k}": nominal[f"seg1.{k}"] * f for k, f in DRAW.items()}
+    cfg.plant_parameters = dict(truth)
+    cfg.regulator.update(delay=DELAY, tau=TAU)
+    res = run_scenario(sc, tmp / "data", cfg=cfg)
+    assert not res.summary["failed"]
+    return ex["scenario"], tmp / "data" / "results.csv", truth
+
+
+@pytest.fixture(scope="module")
+def clean(tmp_path_factory):
+    return _record(tmp_path_factory.mktemp("clean"), noise=False)
+
+
+def test_statics_and_regulator_recovered_without_noise(clean, tmp_path):
+    scen, data, truth = clean
+    res = idf.identify(scen, data, tmp_path / "id", dynamics=True)
+    for nm, v in zip(res.statics.names, res.statics.values):
+        assert v == pytest.approx(truth[nm], rel=0.01), nm
+    # the regulator FMU picks the command up one 1 ms sample after the step start
+    assert res.regulator.values[0] == pytest.approx(DELAY + 1e-3, rel=0.01)
+    assert res.regulator.values[1] == pytest.approx(TAU, rel=0.01)
+    assert res.regulator_keys["delay"] == pytest.approx(DELAY, abs=1e-4)
+    for nm, v in zip(res.damping.names, res.damping.values):
+        assert v == pytest.approx(truth[nm], rel=0.01), nm
+    # the identified model predicts the sets far better than the nominal one
+    assert res.prediction["identified_rms_m"] < 0.05 * res.prediction["nominal_rms_m"]
+    # robot.toml is a [robot] a scenario can use as is, giving back the estimates
+    data_ = dict(load_scenario(scen).raw)
+    data_.pop("robot")
+    data_["robot_file"] = str(tmp_path / "id" / "robot.toml")
+    sc2 = scenario_from_dict(data_, file="with_robot_file.toml", base_dir=scen.parent)
+    seg = sc2.robot().segments[0]
+    assert seg.a4 == pytest.approx(res.robot.segments[0].a4, rel=1e-12)
+    assert (tmp_path / "id" / "identify.json").is_file()
+
+
+@pytest.mark.slow
+def test_standard_errors_cover_the_truth_over_noisy_repeats(tmp_path):
+    """Default camera noise (0.2 mm), three seeds: every estimate within 3 SE of the truth."""
+    misses, z = 0, []
+    for seed in (1, 2, 3):
+        scen, data, truth = _record(tmp_path / f"s{seed}", noise=True, seed=seed)
+        res = idf.identify(scen, data, dynamics=False)
+        for nm, v, se in zip(res.statics.names, res.statics.values, res.statics.se):
+            z.append((v - truth[nm]) / se)
+            misses += abs(v - truth[nm]) > 3 * se
+    assert misses == 0, z
+    # and the standard errors are not vacuous: the estimates scatter on their scale
+    assert 0.1 < np.sqrt(np.mean(np.square(z))) < 3.0, z
+
+
+# ---------------------------------------------------------------------------
+# bad data: one line naming file, row and column; nothing written
+# ---------------------------------------------------------------------------
+def _synthetic(path, sets=8, hold=1.5, h=0.004, drop=None, unit=None, nan_at=None):
+    """A data file in results.csv's format (values arbitrary but well formed)."""
+    K = int(sets * hold / h)
+    t = np.arange(K) * h
+    level = np.repeat(np.arange(sets) * 1000.0, int(hold / h))[:K]
+    cols = {"t": t, "x": np.zeros(K), "y": np.zeros(K), "z": np.full(K, 0.064)}
+    units = {"t": "s", "x": "m", "y": "m", "z": "m"}
+    for j in (1, 2, 3):
+        cols[f"u_cmd.seg1.p{j}"] = level
+        cols[f"p.seg1.p{j}"] = level
+        units[f"u_cmd.seg1.p{j}"] = units[f"p.seg1.p{j}"] = "Pa"
+    if nan_at is not None:
+        cols[nan_at[1]] = cols[nan_at[1]].copy()
+        cols[nan_at[1]][nan_at[0] - 1] = np.nan
+    if unit is not None:
+        units[unit[0]] = unit[1]
+    if drop:
+        cols.pop(drop)
+        units.pop(drop)
+    write_csv(path, cols, units)
+    return path
+
+
+@pytest.mark.parametrize("kind, expect", [
+    ("missing", ["column p.seg1.p2", "missing"]),
+    ("unit", ["column x", "'mm'", "expected 'm'"]),
+    ("nan", ["row 17, column y", "not a finite number"]),
+    ("few", ["columns u_cmd.*", "3 settled", "at least 6"]),
+])
+def test_identify_rejects_bad_data_and_writes_nothing(tmp_path, kind, expect):
+    f = tmp_path / "data.csv"
+    opts = {"missing": dict(drop="p.seg1.p2"), "unit": dict(unit=("x", "mm")),
+            "nan": dict(nan_at=(17, "y")), "few": dict(sets=3)}[kind]
+    _synthetic(f, **opts)
+    out = tmp_path / "out"
+    proc = subprocess.run([sys.executable, "-m", "softpcc.cli", "identify",
+                           str(SCENARIOS / "e1_circle.toml"), "--data", str(f), "--out", str(out)],
+                          capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert proc.returncode == 2, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1, proc.stderr
+    assert str(f) in lines[0]
+    for e in expect:
+        assert e in lines[0], lines[0]
+    assert not out.exists()
+
+
+def test_units_line_required(tmp_path):
+    f = _synthetic(tmp_path / "d.csv")
+    text = f.read_text().splitlines()
+    f.write_text("\n".join([text[0]] + text[2:]) + "\n")
+    robot = load_scenario(SCENARIOS / "e1_circle.toml").robot()
+    with pytest.raises(SoftPCCError, match="no units line"):
+        idf.read_data(f, robot)
+
+
+def test_settled_sets_average_the_held_part(tmp_path):
+    f = _synthetic(tmp_path / "d.csv", sets=8)
+    robot = load_scenario(SCENARIOS / "e1_circle.toml").robot()
+    sets = idf.settled_sets(idf.read_data(f, robot))
+    assert len(sets) == 8
+    assert [s.u[0] for s in sets] == [1000.0 * j for j in range(8)]
+    cols, _ = read_csv(f)
+    assert sets[3].settled.stop == 4 * int(1.5 / 0.004)
