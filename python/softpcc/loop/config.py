@@ -12,6 +12,9 @@ import numpy as np
 
 from softpcc.loop.control import ControllerConfig
 
+REPETITIVE_BANDWIDTH_HZ = 4.0
+"""Default cut-off of the repetitive controller's Q filter [Hz] (E1's robust design, softpcc learn)."""
+
 
 @dataclass
 class LoopConfig:
@@ -110,7 +113,10 @@ def loop_config(sc) -> LoopConfig:
                             use_reference_rates=bool({"M", "C", "D"} & set(c.feedforward)))
     program = read_program(c.program, robot, 1.0 / c.rate_hz, sc.duration) \
         if c.program is not None else None
-    return LoopConfig(duration=sc.duration, step=1.0 / c.rate_hz, controller=ctrl, program=program,
+    rep = {"period": c.repetitive_period, "gain": c.repetitive_gain,
+           "bandwidth_hz": c.repetitive_bandwidth or REPETITIVE_BANDWIDTH_HZ} \
+        if c.repetitive else None
+    return LoopConfig(duration=sc.duration, step=1.0 / c.rate_hz, controller=ctrl, program=program, repetitive=rep,
                       regulator=regulator, imu=imu, camera=camera,
                       estimator=sc.estimator.kind, process_noise=50.0 * sc.estimator.process_noise,
                       camera_std=cm.noise_std, imu_std=im.noise_std,

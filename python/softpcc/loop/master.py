@@ -313,11 +313,25 @@ def _loop_step(robot: Robot, dyn, reference: Reference, cfg: LoopConfig, w: _Wir
             u_ff[:m] += dc[:m]
         ref_qd = reference.qd if cfg.controller.use_reference_rates else np.zeros_like(reference.q)
         S = {**S, "ref_rows": np.hstack([reference.q, ref_qd, u_ff])}
+        if cfg.repetitive is not None:
+            S["repetitive"] = _repetitive(robot, dyn, reference, cfg)
     elif cfg.program is not None or cfg.feedforward_correction is not None \
             or cfg.repetitive is not None:
         raise SoftPCCError("a pressure program, a learned feedforward or repetitive control "
                            "needs the IK up front ([ik] online = false)")
     return step_fn, S
+
+
+def _repetitive(robot: Robot, dyn, reference: Reference, cfg: LoopConfig):
+    """The :class:`softpcc.loop.learning.Repetitive` of ``cfg.repetitive`` (a dict)."""
+    from softpcc.loop.learning import LearningLaw, Repetitive, inverse_model
+
+    rc, h = cfg.repetitive, cfg.step
+    lead = int(round((cfg.controller.preview + cfg.controller.lag) / h))
+    law = LearningLaw(rc["gain"], lead, rc["bandwidth_hz"], h)
+    start = int(np.ceil(cfg.transient / h))
+    return Repetitive(int(round(rc["period"] / h)), start, inverse_model(robot, dyn, reference.q),
+                      law, dyn.n)
 
 
 @dataclass
@@ -418,6 +432,9 @@ def _run_loop(w: _Wiring, step_fn, S: dict, sched: _Schedule, reference: Referen
     in_q_true, in_qd_true = S["q_true"], S["qd_true"]
     in_ref = S["ref"]
     ref_rows = S.get("ref_rows")
+    rc = S.get("repetitive")
+    rc_next = rc.next if rc is not None else K + 1  # the step after a period's end
+    q_hat_rec = rec[:, w.at["q_hat"]]
     use_true = cfg.estimator == "true"
     clock = time.perf_counter
     # wall time per part of the period: FMU get, loop-step inputs, loop step,
@@ -468,6 +485,8 @@ def _run_loop(w: _Wiring, step_fn, S: dict, sched: _Schedule, reference: Referen
         c3 = clock()
         rec[k] = frame
         k_done = k + 1
+        if k_done == rc_next:  # repetitive control: the next period's feedforward
+            rc_next = rc(k_done, q_hat_rec, ref_rows)
         c4 = clock()
         t_get += c1 - c0
         t_in += c2 - c1

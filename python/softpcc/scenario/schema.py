@@ -96,7 +96,8 @@ top level
     across the periods of a periodic reference within the run,
     :mod:`softpcc.design.learn`], ``repetitive_period`` (s > 0, required with
     it), ``repetitive_gain`` (in (0, 1]) [0.5], ``repetitive_bandwidth``
-    (Hz > 0) [from the linearised loop].
+    (Hz > 0, the learning filter's cut-off) [4 Hz; ``softpcc learn``
+    designs it on the linearised loop and reports it].
 top level ``robot_file``
     (path, relative to the scenario) a TOML file with ``[units]`` and
     ``[robot]`` (e.g. ``robot.toml`` from ``softpcc identify``) used as the
