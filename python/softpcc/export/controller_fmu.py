@@ -92,18 +92,23 @@ def scenario_reference(sc, cfg=None):
     return reference(sc, cfg)
 
 
-def reference_table(robot, config, reference, h: float, p=None) -> ReferenceTable:
+def reference_table(robot, config, reference, h: float, p=None, correction=None) -> ReferenceTable:
     """The table of a :class:`~softpcc.loop.reference.Reference` for a controller configuration.
 
     ``u_ff`` is :func:`softpcc.loop.control.feedforward_pressures` of the reference
-    (what the Python master applies), ``qd_d`` the reference rate when
-    ``config.use_reference_rates``, else zero.
+    (what the Python master applies) plus ``correction`` (K', 3N) [Pa], a
+    learned feedforward (:mod:`softpcc.design.learn`, rows past its end add
+    nothing), ``qd_d`` the reference rate when ``config.use_reference_rates``,
+    else zero.
     """
     from softpcc.loop.control import feedforward_pressures
 
     dyn = dyn_mod.dynamics(robot)
     p = dyn.p0 if p is None else np.asarray(p, float)
     u_ff = feedforward_pressures(robot, dyn, config, reference.q, reference.qd, reference.qdd, h, p)
+    if correction is not None:
+        m = min(len(correction), len(u_ff))
+        u_ff[:m] += np.asarray(correction, float)[:m]
     qd = reference.qd if config.use_reference_rates else np.zeros_like(reference.q)
     K = reference.q.shape[0]
     return ReferenceTable(np.arange(K) * h, np.asarray(reference.q, float).copy(),
@@ -238,7 +243,8 @@ def build_scenario_controller_fmu(scenario, out_dir, fmi_version: int = 2, cfg=N
     cfg = cfg or loop_config(sc)
     robot = sc.robot()
     ref = reference if reference is not None else scenario_reference(sc, cfg)
-    table = reference_table(robot, cfg.controller, ref, cfg.step)
+    table = reference_table(robot, cfg.controller, ref, cfg.step,
+                            correction=cfg.feedforward_correction)
     stem = Path(str(sc.path)).stem if getattr(sc, "path", None) else "scenario"
     return build_controller_fmu(robot, cfg.controller, table, out_dir, fmi_version,
                                 name=name or _identifier(f"softpcc_controller_{stem}"))

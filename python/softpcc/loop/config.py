@@ -113,10 +113,13 @@ def loop_config(sc) -> LoopConfig:
                             use_reference_rates=bool({"M", "C", "D"} & set(c.feedforward)))
     program = read_program(c.program, robot, 1.0 / c.rate_hz, sc.duration) \
         if c.program is not None else None
+    learned = read_program(c.learned_feedforward, robot, 1.0 / c.rate_hz, sc.duration) \
+        if c.learned_feedforward is not None else None
     rep = {"period": c.repetitive_period, "gain": c.repetitive_gain,
            "bandwidth_hz": c.repetitive_bandwidth or REPETITIVE_BANDWIDTH_HZ} \
         if c.repetitive else None
     return LoopConfig(duration=sc.duration, step=1.0 / c.rate_hz, controller=ctrl, program=program, repetitive=rep,
+                      feedforward_correction=learned,
                       regulator=regulator, imu=imu, camera=camera,
                       estimator=sc.estimator.kind, process_noise=50.0 * sc.estimator.process_noise,
                       camera_std=cm.noise_std, imu_std=im.noise_std,

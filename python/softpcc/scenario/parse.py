@@ -394,7 +394,7 @@ def _parse_ik(file: str, data: Any, units: Units, planar: bool) -> IKSpec:
 def _parse_controller(file: str, data: Any, n_q: int, base: Path | None = None) -> ControllerSpec:
     s = _Section(file, "[controller]", data, ("kp", "kv", "rate_hz", "feedforward",
                                               "delay_compensation", "feedback", "program",
-                                              "repetitive", "repetitive_period",
+                                              "learned_feedforward", "repetitive", "repetitive_period",
                                               "repetitive_gain", "repetitive_bandwidth"))
     what = f"one per state, {n_q} states"
     kp = s.numbers("kp", n_q, (0.0,) * n_q, what=what, ge=0.0)
@@ -419,6 +419,13 @@ def _parse_controller(file: str, data: Any, n_q: int, base: Path | None = None) 
         if not program.is_file():
             raise s.error("program", "no such file (a pressure program CSV: t [s], "
                                      "seg<i>.p<j> [Pa])")
+    learned = None
+    if s.has("learned_feedforward"):
+        learned = Path(s.string("learned_feedforward"))
+        if not learned.is_absolute():
+            learned = (base or Path.cwd()) / learned
+        if not learned.is_file():
+            raise s.error("learned_feedforward", "no such file (feedforward.csv of softpcc learn)")
     repetitive = s.boolean("repetitive", False)
     period = s.number("repetitive_period", None, gt=0.0, unit="s")
     if repetitive and period is None:
@@ -426,6 +433,7 @@ def _parse_controller(file: str, data: Any, n_q: int, base: Path | None = None) 
     return ControllerSpec(kp=kp, kv=kv, rate_hz=s.number("rate_hz", 250.0, gt=0.0, le=1e6, unit="Hz"),
                           feedforward=ff, delay_compensation=s.boolean("delay_compensation", False),
                           feedback=s.boolean("feedback", True), program=program,
+                          learned_feedforward=learned,
                           repetitive=repetitive, repetitive_period=period,
                           repetitive_gain=s.number("repetitive_gain", 0.5, gt=0.0, le=1.0),
                           repetitive_bandwidth=s.number("repetitive_bandwidth", None, gt=0.0,

@@ -92,6 +92,9 @@ top level
     ``seg<i>.p<j>`` [Pa], relative to the scenario) [none: the model's
     feedforward; with a program the commanded pressures are the program's,
     held between rows; see :mod:`softpcc.design.identify`],
+    ``learned_feedforward`` (path of ``feedforward.csv`` from ``softpcc
+    learn``, same columns, added to the feedforward; also exported into the
+    controller FMU / SSP) [none],
     ``repetitive`` (bool) [false: repetitive control, the feedforward learnt
     across the periods of a periodic reference within the run,
     :mod:`softpcc.design.learn`], ``repetitive_period`` (s > 0, required with
@@ -274,6 +277,8 @@ class ControllerSpec:
     feedback: bool = True
     program: Path | None = None
     """A pressure program (CSV ``t, seg<i>.p<j>``) played instead of the model feedforward."""
+    learned_feedforward: Path | None = None
+    """A learned feedforward correction (CSV ``t, seg<i>.p<j>`` [Pa], ``softpcc learn``)."""
     repetitive: bool = False
     """Repetitive control: learn the feedforward across periods within the run."""
     repetitive_period: float | None = None

@@ -462,3 +462,21 @@ def _jsonable(obj):
     if isinstance(obj, complex):
         return [obj.real, obj.imag]
     return obj
+
+
+def feedforward_frf(op: OperatingPoint, lm: LoopModel, kp, kv, w: np.ndarray) -> np.ndarray:
+    """(W, n, nu) response of ``q`` to an added feedforward pressure, the feedback loop closed.
+
+    ``x = (I + P F Kfb E)^-1 P F du_ff`` with exact delays: ``F`` the
+    regulators (delay + ZOH half step, lag), ``E`` the estimator's lag,
+    ``Kfb`` the PD law (:func:`gain_matrices`); what iterative learning
+    control acts through (:mod:`softpcc.design.learn`).
+    """
+    n = op.n
+    P = _plant_frf(op, w)
+    F = (np.exp(-1j * w * lm.input_delay) / (1j * w * lm.tau + 1.0))[:, None, None]
+    E = np.exp(-1j * w * lm.estimator_delay)[:, None, None]
+    Kfb, _ = gain_matrices(op, kp, kv)
+    PF = F * P
+    X = np.linalg.solve(np.eye(2 * n)[None] + PF @ (E * Kfb[None]), PF)
+    return X[:, :n, :]

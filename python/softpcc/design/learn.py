@@ -1,0 +1,312 @@
+"""Iterative learning control of the feedforward over repeated trials (``softpcc learn``).
+
+Each trial is a full co-simulation of the scenario (:func:`softpcc.loop.master.simulate`,
+the same reference every time); between trials the feedforward correction is
+updated from the trial's error by the learning law of
+:mod:`softpcc.loop.learning`::
+
+    du_{j+1}(t) = Q[ du_j(t) + gamma (L(t) e_j(t + lead) + L_d e_j'(t + lead)) ]
+
+Why this filter: a Q-filtered, phase-lead ILC with the model's inverse
+below its inertial modes.  The lifted (norm-optimal) form would need the
+loop's K x K impulse-response matrix per state pair (2500 x 2500 x 9 for the
+10 s E1), and it is only as good as the model; the frequency-domain law
+needs the model only to pick three numbers, and it keeps *robust
+monotonic convergence*: :func:`design_learning` evaluates the convergence
+factor ``rho(f) = |Q(f)| sigma_max(I - gamma e^{j w lead} G(j w) (L + j w L_d))``
+on the linearised loop (:func:`softpcc.design.tuning.linear.feedforward_frf`)
+for the nominal model and for a mismatch set (stiffness and bellows map
++-``mismatch``, regulator delay +-``delay_error``) and takes the largest
+cut-off ``f_c`` (and the lead) with ``rho < 1`` at every frequency for every
+model.  Above ``f_c`` nothing is learnt, so the sensor noise, which is not
+repeatable, is not accumulated beyond the filter's band, and ``gamma < 1``
+averages it over trials (the learnt noise has variance
+``gamma / (2 - gamma)`` of the per-trial noise in the band).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from softpcc.errors import SoftPCCError
+from softpcc.loop.learning import LearningLaw, inverse_model, update
+from softpcc.model import dynamics as dyn_mod
+
+
+@dataclass
+class LearningDesign:
+    """The law and what it was checked against."""
+
+    law: LearningLaw
+    f: np.ndarray
+    """Frequencies [Hz] of the check."""
+    rho: np.ndarray
+    """(models, F) convergence factor with the chosen law."""
+    models: list
+    """Labels of the models."""
+
+    def to_dict(self) -> dict:
+        return {"gain": self.law.gain, "lead_steps": self.law.lead,
+                "lead_s": self.law.lead * self.law.h, "cutoff_hz": self.law.cutoff_hz,
+                "order": self.law.order, "max_rho": float(self.rho.max()),
+                "models": self.models}
+
+
+def _mismatch_models(sc, cfg, mismatch: float, delay_error: float, points: int):
+    """(label, operating points, loop model) of the nominal loop and the mismatch set."""
+    from softpcc.design.tuning.linear import loop_model_of, operating_points, scenario_operating_points
+
+    robot = sc.robot()
+    ops = scenario_operating_points(sc, points, cfg)
+    lm = loop_model_of(cfg)
+    names = [v.name for v in dyn_mod.param_vars(robot)]
+    p0 = dyn_mod.param_values(robot)
+    scaled = ("a1", "a2", "a4", "a5", "bellow_area")
+    out = [("nominal", ops, lm)]
+    for f in (1 - mismatch, 1 + mismatch):
+        p = p0.copy()
+        for j, nm in enumerate(names):
+            if nm.split(".", 1)[-1] in scaled[:4]:
+                p[j] *= f
+        out.append((f"stiffness x{f:.2f}", operating_points(robot, [o.q0 for o in ops], p), lm))
+    for dd in (-delay_error, delay_error):
+        out.append((f"delay {dd * 1e3:+.0f} ms", ops, replace(lm, delay=lm.delay + dd)))
+    return out
+
+
+def _loop_products(models, cfg, f: np.ndarray, robot) -> list:
+    """Per model and operating point, ``G(j w) (L + j w L_d)`` (W, n, n); L from the nominal model."""
+    from softpcc.design.tuning.linear import feedforward_frf
+
+    dyn = dyn_mod.dynamics(robot)
+    w = 2 * np.pi * f
+    kp, kv = cfg.controller.kp, cfg.controller.kv
+    nominal = models[0][1]
+    L, Ld = inverse_model(robot, dyn, np.array([o.q0 for o in nominal]))
+    out = []
+    for _, ops, lm in models:
+        out.append([feedforward_frf(op, lm, kp, kv, w) @ (L[i][None] + 1j * w[:, None, None] * Ld[None])
+                    for i, op in enumerate(ops)])
+    return out
+
+
+def convergence_factor(products, law: LearningLaw, f: np.ndarray) -> np.ndarray:
+    """``rho(f)`` per model (module docstring), from :func:`_loop_products`."""
+    w = 2 * np.pi * f
+    ph = np.exp(1j * w * law.lead * law.h)[:, None, None]
+    rho = np.zeros((len(products), len(f)))
+    for m, prods in enumerate(products):
+        for GL in prods:
+            A = np.eye(GL.shape[1])[None] - law.gain * ph * GL
+            rho[m] = np.maximum(rho[m], np.linalg.svd(A, compute_uv=False)[:, 0])
+    return rho * law.q_gain(f)[None]
+
+
+def reference_band(ref, cfg, energy: float = 0.999) -> float:
+    """Frequency [Hz] below which ``energy`` of the reference's variation (after the lead-in) lies."""
+    k0 = int(np.ceil(cfg.transient / cfg.step))
+    K = int(round(cfg.duration / cfg.step)) + 1
+    q = ref.q[k0:K] - ref.q[k0:K].mean(axis=0)
+    if len(q) < 8 or not np.any(q):
+        return 0.0
+    q = q * np.hanning(len(q))[:, None]  # no leakage from the window's ends
+    P = (np.abs(np.fft.rfft(q, axis=0)) ** 2).sum(axis=1)
+    c = np.cumsum(P[1:]) / max(P[1:].sum(), 1e-300)
+    f = np.fft.rfftfreq(len(q), cfg.step)[1:]
+    return float(f[np.searchsorted(c, energy)])
+
+
+def design_learning(sc, cfg, gain: float = 0.5, mismatch: float = 0.2, delay_error: float = 0.02,
+                    points: int = 3, ref=None) -> LearningDesign:
+    """Lead and Q cut-off: ``rho < 1`` on the mismatch set at every frequency.
+
+    The lead is taken from around the loop's dead time (preview + lag) so
+    as to allow the highest robust cut-off; the cut-off is that highest
+    robust one, but no higher than twice the band of the reference
+    (:func:`reference_band`, at least 1 Hz): learning beyond the reference's
+    content only learns the noise.
+    """
+    from softpcc.loop.master import scenario_reference
+
+    robot = sc.robot()
+    h = cfg.step
+    models = _mismatch_models(sc, cfg, mismatch, delay_error, points)
+    f = np.logspace(-2, math.log10(0.5 / h), 300)
+    prods = _loop_products(models, cfg, f, robot)
+    dead = cfg.controller.preview + cfg.controller.lag
+    best = None
+    for lead in np.unique(np.round(np.linspace(0.5, 1.5, 11) * dead / h).astype(int)):
+        raw = convergence_factor(prods, LearningLaw(gain, int(lead), 1e12, h), f).max(axis=0)
+        # largest f_c with |Q(f)| raw(f) < 1 - 1e-3 everywhere: |Q| = 1/(1 + (f/fc)^4)
+        need = raw / (1.0 - 1e-3) - 1.0  # (f/fc)^4 must exceed this where positive
+        bad = need > 0
+        fc = 0.25 / h if not bad.any() else float(np.min(f[bad] / need[bad] ** 0.25))
+        if best is None or fc > best[1]:
+            best = (int(lead), fc)
+    ref = ref if ref is not None else scenario_reference(sc, cfg)
+    band = max(2.0 * reference_band(ref, cfg), 1.0)
+    law = LearningLaw(gain, best[0], min(best[1], band) * (1 - 1e-6), h)
+    rho = convergence_factor(prods, law, f)
+    if not rho.max() < 1.0:
+        raise SoftPCCError(f"{sc.path}: no learning filter keeps the learning convergent on the "
+                           f"mismatch set (+-{mismatch:.0%} stiffness, +-{delay_error * 1e3:.0f} ms)")
+    return LearningDesign(law, f, rho, [m[0] for m in models])
+
+
+@dataclass
+class LearnResult:
+    """Result of :func:`learn`: per-trial summaries, the learnt correction, the design."""
+
+    trials: list
+    correction: np.ndarray
+    design: LearningDesign
+    summary: dict
+    failed: str | None = None
+
+
+def learn(scenario, out_dir=None, trials: int = 10, quiet: bool = True, cfg=None, fmus=None,
+          design: LearningDesign | None = None) -> LearnResult:
+    """Run a scenario ``trials`` times, learning the feedforward between the runs.
+
+    Parameters
+    ----------
+    scenario : Scenario or path
+    out_dir : path, optional
+        ``trial_<j>/summary.json`` per trial, ``feedforward.csv`` (the
+        learnt correction, ``t`` [s], ``seg<i>.p<j>`` [Pa]: a scenario uses
+        it as ``[controller] learned_feedforward``, which also exports it into
+        the controller FMU / SSP), ``learn.json``, ``summary.json`` (the last
+        trial), ``rms_vs_trial.png`` and ``convergence.png``.
+    trials : int
+    cfg : LoopConfig, optional
+        E.g. with ``plant_parameters`` (a robot that is not the model).
+    design : LearningDesign, optional
+        Default :func:`design_learning` of the scenario.
+    """
+    from softpcc.loop.config import loop_config
+    from softpcc.loop.master import fmus_for, scenario_reference, simulate
+    from softpcc.scenario import load_scenario
+
+    sc = scenario if hasattr(scenario, "robot") else load_scenario(scenario)
+    if trials < 1:
+        raise SoftPCCError(f"--trials {trials}: must be >= 1")
+    if sc.ik.online or sc.controller.repetitive:
+        raise SoftPCCError(f"{sc.path}: [controller]/[ik]: learn needs the IK up front and no "
+                           "repetitive control (both learn the same feedforward)")
+    robot = sc.robot()
+    cfg = cfg or loop_config(sc)
+    ref = scenario_reference(sc, cfg)
+    fm = fmus or fmus_for(robot, fmi_version=cfg.fmi_version)
+    design = design or design_learning(sc, cfg, ref=ref)
+    L = inverse_model(robot, dyn_mod.dynamics(robot), ref.q)
+    K = int(round(cfg.duration / cfg.step)) + 1
+    du = np.zeros((K, dyn_mod.dynamics(robot).nu)) if cfg.feedforward_correction is None \
+        else np.asarray(cfg.feedforward_correction, float)[:K].copy()
+    rows, failed, last = [], None, None
+    n = dyn_mod.dynamics(robot).n
+    for j in range(trials):
+        t0 = time.perf_counter()
+        res = simulate(robot, ref, replace(cfg, feedforward_correction=du.copy()), fm)
+        s = dict(res.summary, trial=j + 1, correction_rms_pa=float(np.sqrt(np.mean(du ** 2))),
+                 trial_wall_s=time.perf_counter() - t0)
+        rows.append(s)
+        last = res
+        if not quiet:
+            print(f"softpcc learn: trial {j + 1}/{trials}: RMS tip error "
+                  f"{s['rms_error_m'] * 1e3:.4g} mm")
+        if s.get("failed"):
+            failed = f"trial {j + 1}: {s['failed']}"
+            break
+        e = res.block("q_d.")[:, :n] - measured_states(res, robot, cfg)
+        du = update(du, e, (L[0][:K], L[1]), design.law)
+    summary = {"scenario": sc.name, "trials": len(rows),
+               "rms_error_m": [r["rms_error_m"] for r in rows],
+               "max_error_m": [r["max_error_m"] for r in rows],
+               "learning": design.to_dict(), "failed": failed}
+    out = LearnResult(rows, du, design, summary, failed)
+    if out_dir is not None:
+        _write(out, last, Path(out_dir), robot, cfg.step)
+    return out
+
+
+def measured_states(res, robot, cfg) -> np.ndarray:
+    """The trial's configurations from the camera frames, realigned to their capture times (K, n).
+
+    Between trials the whole record is at hand, so the learning need not
+    use the run's causal estimate, which lags a moving robot: each frame's
+    markers give ``q`` (:func:`softpcc.loop.estimation.reconstruct`), placed
+    at the frame's capture time (arrival minus the latency, on the camera's
+    clock) and interpolated linearly onto the control grid.
+    """
+    from softpcc.loop.estimation import reconstruct
+
+    N = robot.n_segments
+    M = np.stack([res[f"cam.seg{i}.end.{c}"] for i in range(1, N + 1) for c in "xyz"], axis=1)
+    fps = float(cfg.camera.get("frame_rate", 30.0))
+    lat = float(cfg.camera.get("latency", 1.0 / 30.0))
+    new = np.r_[True, np.any(M[1:] != M[:-1], axis=1)]
+    rows = np.flatnonzero(new)
+    t_cap = np.floor((res.t[rows] - lat) * fps + 1e-6) / fps
+    keep = t_cap >= 0
+    rows, t_cap = rows[keep], t_cap[keep]
+    Q = np.array([reconstruct(robot, M[r].reshape(N, 3))[0] for r in rows])
+    if len(rows) < 2:
+        return res.block("q_hat.")
+    return np.stack([np.interp(res.t, t_cap, Q[:, j]) for j in range(Q.shape[1])], axis=1)
+
+
+def _write(res: LearnResult, last, out: Path, robot, h: float) -> None:
+    from softpcc.outputs.results import write_csv, write_json
+
+    out.mkdir(parents=True, exist_ok=True)
+    for r in res.trials:
+        d = out / f"trial_{r['trial']:02d}"
+        d.mkdir(exist_ok=True)
+        write_json(d / "summary.json", r)
+    names = dyn_mod.input_names(robot)
+    t = np.arange(len(res.correction)) * h
+    write_csv(out / "feedforward.csv", {"t": t, **{nm: res.correction[:, i] for i, nm in enumerate(names)}},
+              {"t": "s", **{nm: "Pa" for nm in names}})
+    _figures(res, out)
+    write_json(out / "learn.json", res.summary)
+    if last is not None:
+        write_json(out / "summary.json", {**last.summary, "learning": res.summary})
+
+
+def _figures(res: LearnResult, out: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from softpcc.outputs.results import save_figure
+
+    j = np.arange(1, len(res.trials) + 1)
+    fig, ax = plt.subplots(figsize=(6.5, 3.8))
+    ax.semilogy(j, np.array(res.summary["rms_error_m"]) * 1e3, "o-", label="RMS tip error")
+    ax.semilogy(j, np.array(res.summary["max_error_m"]) * 1e3, "s--", color="tab:gray",
+                label="max tip error")
+    ax.set_xlabel("trial")
+    ax.set_ylabel("tip error after the lead-in [mm]")
+    ax.set_xticks(j)
+    ax.grid(True, which="both", lw=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title(f"iterative learning: {res.summary['scenario']}", fontsize=10)
+    save_figure(fig, out / "rms_vs_trial.png")
+    d = res.design
+    fig, ax = plt.subplots(figsize=(6.5, 3.8))
+    for lab, r in zip(d.models, d.rho):
+        ax.semilogx(d.f, r, lw=1.0, label=lab)
+    ax.axhline(1.0, color="k", lw=0.8, ls="--")
+    ax.set_xlabel("frequency [Hz]")
+    ax.set_ylabel("convergence factor rho [-]")
+    ax.set_title(f"gain {d.law.gain}, lead {d.law.lead * d.law.h * 1e3:.0f} ms, "
+                 f"Q cut-off {d.law.cutoff_hz:.2g} Hz", fontsize=10)
+    ax.grid(True, which="both", lw=0.3)
+    ax.legend(fontsize=8)
+    save_figure(fig, out / "convergence.png")
