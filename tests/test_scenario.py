@@ -245,7 +245,8 @@ def test_out_of_range_names_file_key_value(tmp_path):
 def test_unknown_key_lists_allowed_keys(tmp_path):
     msg = error_of(tmp_path, MINIMAL + "[controller]\nkd = 1\n")
     assert msg.endswith("[controller] kd = 1: unknown key (allowed: kp, kv, rate_hz, feedforward, "
-                        "delay_compensation, feedback)")
+                        "delay_compensation, feedback, program, learned_feedforward, repetitive, "
+                        "repetitive_period, repetitive_gain, repetitive_bandwidth)")
     msg = error_of(tmp_path, MINIMAL + "[controler]\nkv = 1\n")
     assert "[controler]: unknown section (allowed: name, description, duration, units" in msg
     msg = error_of(tmp_path, MINIMAL + "[sensors.imu]\nrate = 100\n")
@@ -253,7 +254,7 @@ def test_unknown_key_lists_allowed_keys(tmp_path):
     msg = error_of(tmp_path, "durattion = 3\n" + MINIMAL)
     assert msg.endswith(": durattion = 3: unknown key (allowed: name, description, duration, units, "
                         "robot, trajectory, ik, controller, regulator, sensors, estimator, "
-                        "simulation, outputs, tuning)")
+                        "simulation, outputs, tuning, robot_file)")
     # keys of another trajectory kind are unknown for this one
     msg = error_of(tmp_path, MINIMAL + 'file = "a.csv"\n')
     assert '[trajectory] file = "a.csv": unknown key (allowed: kind, time_scale, t_start' in msg
@@ -379,3 +380,26 @@ p_max = 80e3
 def test_scenario_from_dict_reports_given_file_name():
     with pytest.raises(ScenarioError, match=r"^mem: \[trajectory\] kind: missing"):
         scenario_from_dict({"trajectory": {}}, file="mem")
+
+
+def test_robot_file_include(tmp_path):
+    (tmp_path / "robot.toml").write_text('[units]\nlength = "mm"\n[robot]\nsegments = 2\nL0 = 50.0\n')
+    sc = load_scenario(write(tmp_path, 'robot_file = "robot.toml"\n' + MINIMAL))
+    assert sc.robot().n_segments == 2
+    assert sc.robot().segments[1].L0 == pytest.approx(0.05)
+    msg = error_of(tmp_path, 'robot_file = "robot.toml"\n[robot]\nsegments = 1\n' + MINIMAL)
+    assert "robot_file" in msg and "must not have a [robot]" in msg
+    msg = error_of(tmp_path, 'robot_file = "nope.toml"\n' + MINIMAL)
+    assert 'robot_file = "nope.toml": cannot read' in msg
+
+
+def test_controller_program_learned_and_repetitive_keys(tmp_path):
+    msg = error_of(tmp_path, MINIMAL + '[controller]\nprogram = "missing.csv"\n')
+    assert '[controller] program = "missing.csv": no such file' in msg
+    msg = error_of(tmp_path, MINIMAL + '[controller]\nlearned_feedforward = "ff.csv"\n')
+    assert '[controller] learned_feedforward = "ff.csv": no such file' in msg
+    msg = error_of(tmp_path, MINIMAL + "[controller]\nrepetitive = true\n")
+    assert "[controller] repetitive = true: needs repetitive_period" in msg
+    msg = error_of(tmp_path, MINIMAL + "[controller]\nrepetitive = true\nrepetitive_period = 1.0\n"
+                   "repetitive_gain = 1.5\n")
+    assert "[controller] repetitive_gain = 1.5: must be in (0, 1]" in msg

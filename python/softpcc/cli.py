@@ -9,7 +9,7 @@ returns a results object; the function does the work and writes the files:
 ``softpcc tune SCENARIO --out DIR``           :func:`softpcc.design.tuning.tune_scenario` ``(scenario, out_dir)``
 ``softpcc sweep [STUDY] --out DIR``           :func:`softpcc.design.study.run_study` ``(study, out_dir, scheduler=...)``
 ``softpcc build-fmus [SCENARIO...] [--out]``  :func:`softpcc.fmi.build.build_all` ``(robots, out_dir, fmi_versions)``
-``softpcc bench KIND [--json] [options]``    ``softpcc.bench.<kind>.run(**options)`` -> dict (KIND: ik, fmu, cosim, study)
+``softpcc bench KIND [--json] [options]``    ``softpcc.bench.<kind>.run(**options)`` -> dict (KIND: ik, fmu, cosim, study, learn, identify)
 ``softpcc check SCENARIO...``                 :func:`softpcc.scenario.load_scenario` only
 ``softpcc experiment SCENARIO --out DIR``     :func:`softpcc.design.identify.write_experiment` ``(scenario, out_dir)``
 ``softpcc identify SCENARIO --data F --out``  :func:`softpcc.design.identify.identify` ``(scenario, data, out_dir)``
@@ -364,6 +364,8 @@ _BENCH_FLAGS = {
     "--runs": dict(type=int, default=None, help="study: number of runs (default 64)"),
     "--duration": dict(type=float, default=None, help="study: simulated time per run [s] (default 2)"),
     "--workers": dict(type=int, default=None, help="study: Dask workers (default 2)"),
+    "--trials": dict(type=int, default=None, help="learn: trials per case (default 10)"),
+    "--seeds": dict(type=int, default=None, help="identify: noisy repeats (default 5)"),
 }
 
 
@@ -507,7 +509,7 @@ def build_parser() -> argparse.ArgumentParser:
     sp.set_defaults(func=cmd_build_fmus)
 
     sp = sub.add_parser("bench", help="benchmarks: ik, fmu, cosim or study (figures in BENCHMARKS.md)")
-    sp.add_argument("kind", choices=("ik", "fmu", "cosim", "study"))
+    sp.add_argument("kind", choices=("ik", "fmu", "cosim", "study", "learn", "identify"))
     sp.add_argument("--json", action="store_true", help="print the full JSON")
     for flag, kw in _BENCH_FLAGS.items():
         sp.add_argument(flag, **kw)

@@ -616,8 +616,8 @@ def _halton(k: int, base: int) -> float:
 
 
 def experiment_program(robot: Robot, sets: int = 16, hold: float = 5.0, chirp: float = 4.0,
-                       h: float = 0.004, common: float = 0.35, differential: float = 0.45
-                       ) -> tuple[np.ndarray, np.ndarray]:
+                       h: float = 0.004, common: float = 0.35, differential: float = 0.45,
+                       offset: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """The pressure program of an identification experiment.
 
     ``sets`` quasi-static sets, each held ``hold`` seconds, then a chirp of
@@ -626,7 +626,8 @@ def experiment_program(robot: Robot, sets: int = 16, hold: float = 5.0, chirp: f
     common pressure ``c`` (strain) and a differential ``D`` in the
     direction ``phi`` (bending), spread over ``|c| <= common p_max``,
     ``D <= differential p_max``, all directions, by a Halton sequence (bases
-    2, 3, 5; other segments shifted along it), the first set at rest.  The
+    2, 3, 5, from index ``offset``: another offset gives held-out sets;
+    other segments shifted along it), the first set at rest.  The
     chirp sweeps 0.2 -> 4 Hz on the common and differential parts.
 
     Returns
@@ -643,7 +644,7 @@ def experiment_program(robot: Robot, sets: int = 16, hold: float = 5.0, chirp: f
         u = np.zeros(3 * N)
         if j > 0:
             for i in range(N):
-                k = j + 7 * i
+                k = j + offset + 7 * i
                 c = (2 * _halton(k, 2) - 1) * common * pm
                 D = _halton(k, 3) * differential * pm
                 phi = 2 * np.pi * _halton(k, 5)
@@ -709,7 +710,7 @@ def _toml_tables(data: dict, prefix: str = "") -> list[str]:
 
 
 def write_experiment(scenario, out_dir, sets: int = 16, hold: float = 5.0,
-                     chirp: float = 4.0) -> dict:
+                     chirp: float = 4.0, offset: int = 0) -> dict:
     """Write an identification experiment for a scenario's robot.
 
     ``DIR/program.csv`` is the pressure program (``t`` [s], ``seg<i>.p<j>``
@@ -730,7 +731,7 @@ def write_experiment(scenario, out_dir, sets: int = 16, hold: float = 5.0,
     sc = scenario if hasattr(scenario, "robot") else load_scenario(scenario)
     robot = sc.robot()
     h = sc.controller.period
-    t, U = experiment_program(robot, sets, hold, chirp, h)
+    t, U = experiment_program(robot, sets, hold, chirp, h, offset=offset)
     raw = {k: v for k, v in dict(sc.raw).items()
            if k not in ("trajectory", "controller", "ik", "tuning", "duration", "name",
                         "description", "outputs")}

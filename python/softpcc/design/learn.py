@@ -7,6 +7,11 @@ updated from the trial's error by the learning law of
 
     du_{j+1}(t) = Q[ du_j(t) + gamma (L(t) e_j(t + lead) + L_d e_j'(t + lead)) ]
 
+A trial whose RMS tip error exceeds the best so far is rejected: the
+learning goes back to the best correction and halves ``gamma`` (the design
+holds on the linearised loop; saturation or a nonlinearity can break it,
+and the guard keeps the learnt error non-increasing whatever happens).
+
 Why this filter: a Q-filtered, phase-lead ILC with the model's inverse
 below its inertial modes.  The lifted (norm-optimal) form would need the
 loop's K x K impulse-response matrix per state pair (2500 x 2500 x 9 for the
@@ -208,6 +213,7 @@ def learn(scenario, out_dir=None, trials: int = 10, quiet: bool = True, cfg=None
     du = np.zeros((K, dyn_mod.dynamics(robot).nu)) if cfg.feedforward_correction is None \
         else np.asarray(cfg.feedforward_correction, float)[:K].copy()
     rows, failed, last = [], None, None
+    law, best = design.law, None
     n = dyn_mod.dynamics(robot).n
     for j in range(trials):
         t0 = time.perf_counter()
@@ -222,9 +228,21 @@ def learn(scenario, out_dir=None, trials: int = 10, quiet: bool = True, cfg=None
         if s.get("failed"):
             failed = f"trial {j + 1}: {s['failed']}"
             break
-        e = res.block("q_d.")[:, :n] - measured_states(res, robot, cfg)
-        du = update(du, e, (L[0][:K], L[1]), design.law)
-    summary = {"scenario": sc.name, "trials": len(rows),
+        if j > 0 and s["rms_error_m"] > best[0]:
+            # the trial got worse (the linear design's promise broken by saturation or
+            # nonlinearity): back to the best correction, half the gain
+            law = replace(law, gain=law.gain / 2)
+            s["rejected"] = True
+            du, e = best[1], best[2]
+        else:
+            e = res.block("q_d.")[:, :n] - measured_states(res, robot, cfg)
+            best = (s["rms_error_m"], du, e)
+        s["gain"] = law.gain
+        du = update(du, e, (L[0][:K], L[1]), law)
+    if best is not None and rows[-1].get("rejected"):
+        du = best[1]  # what the learning ends with: the best correction found
+    summary = {"scenario": sc.name, "trials": len(rows), "final_gain": law.gain,
+               "rejected_trials": [r["trial"] for r in rows if r.get("rejected")],
                "rms_error_m": [r["rms_error_m"] for r in rows],
                "max_error_m": [r["max_error_m"] for r in rows],
                "learning": design.to_dict(), "failed": failed}
