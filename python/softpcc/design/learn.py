@@ -236,6 +236,7 @@ def learn(scenario, out_dir=None, trials: int = 10, quiet: bool = True, cfg=None
             du, e = best[1], best[2]
         else:
             e = res.block("q_d.")[:, :n] - measured_states(res, robot, cfg)
+            e[np.isnan(e)] = 0.0  # unobserved rows teach nothing
             best = (s["rms_error_m"], du, e)
         s["gain"] = law.gain
         du = update(du, e, (L[0][:K], L[1]), law)
@@ -275,7 +276,9 @@ def measured_states(res, robot, cfg) -> np.ndarray:
     Q = np.array([reconstruct(robot, M[r].reshape(N, 3))[0] for r in rows])
     if len(rows) < 2:
         return res.block("q_hat.")
-    return np.stack([np.interp(res.t, t_cap, Q[:, j]) for j in range(Q.shape[1])], axis=1)
+    out = np.stack([np.interp(res.t, t_cap, Q[:, j]) for j in range(Q.shape[1])], axis=1)
+    out[res.t > t_cap[-1] + 1e-9] = np.nan  # after the last frame's capture: not observed
+    return out
 
 
 def _write(res: LearnResult, last, out: Path, robot, h: float) -> None:

@@ -64,12 +64,17 @@ def q_filter(x: np.ndarray, law: LearningLaw, periodic: bool = False) -> np.ndar
 
 
 def shifted(e: np.ndarray, lead: int, periodic: bool = False) -> np.ndarray:
-    """``e(t + lead)``: rows moved ``lead`` earlier; the last row held (or wrapped, periodic)."""
+    """``e(t + lead)``: rows moved ``lead`` earlier (wrapped, periodic).
+
+    Past the end of a trial the error is unknown; it counts as zero there
+    (nothing is learnt from it): holding the last value instead learns a
+    ramp that grows from trial to trial in the last ``lead`` of the run.
+    """
     if lead <= 0:
         return e
     if periodic:
         return np.roll(e, -lead, axis=0)
-    return np.vstack([e[lead:], np.repeat(e[-1:], min(lead, len(e)), axis=0)])[:len(e)]
+    return np.vstack([e[lead:], np.zeros((min(lead, len(e)), e.shape[1]))])[:len(e)]
 
 
 def update(du: np.ndarray, e: np.ndarray, L, law: LearningLaw,
