@@ -40,7 +40,7 @@ def test_ilc_error_non_increasing_on_the_mismatched_plant(tmp_path):
     sc = load_scenario(SCENARIOS / "e1_circle.toml", overrides={"duration": 5.0})
     cfg = _mismatched(sc)
     res = ln.learn(sc, tmp_path / "learn", trials=5, cfg=cfg)
-    rms = res.summary["rms_error_m"]
+    rms = res.summary["rms_error_m_per_trial"]
     assert all(b <= a for a, b in zip(rms, rms[1:])), rms
     assert rms[-1] < 0.35 * rms[0], rms
     # the design's promise on the linearised mismatch set
@@ -51,7 +51,7 @@ def test_ilc_error_non_increasing_on_the_mismatched_plant(tmp_path):
     again = run_scenario(sc2, cfg=cfg2)
     one_more = ln.learn(sc, None, trials=1, cfg=replace(cfg, feedforward_correction=res.correction),
                         design=res.design)
-    assert again.summary["rms_error_m"] == pytest.approx(one_more.summary["rms_error_m"][0], rel=1e-9)
+    assert again.summary["rms_error_m"] == pytest.approx(one_more.summary["rms_error_m_per_trial"][0], rel=1e-9)
     cols, units = read_csv(tmp_path / "learn" / "feedforward.csv")
     assert units["seg1.p1"] == "Pa" and len(cols["t"]) == len(res.correction)
     for j in range(1, 6):
@@ -68,3 +68,17 @@ def test_repetitive_control_reduces_the_error_within_one_run():
         late = r.t >= 9.0
         out[name] = float(np.sqrt(np.mean(r["err"][late] ** 2)))
     assert out["on"] < 0.3 * out["off"], out
+
+
+def test_learned_feedforward_goes_into_the_controller_fmu_table(tmp_path):
+    from softpcc.export.controller_fmu import reference_table, scenario_reference
+
+    sc = load_scenario(SCENARIOS / "e1_circle.toml", overrides={"duration": 1.0})
+    cfg = loop_config(sc)
+    ref = scenario_reference(sc, cfg)
+    dc = np.random.default_rng(0).normal(0.0, 500.0, (100, 3))
+    plain = reference_table(sc.robot(), cfg.controller, ref, cfg.step)
+    learnt = reference_table(sc.robot(), cfg.controller, ref, cfg.step, correction=dc)
+    assert np.array_equal(learnt.u_ff[:100] - plain.u_ff[:100], dc) or \
+        np.allclose(learnt.u_ff[:100] - plain.u_ff[:100], dc, rtol=0, atol=1e-9)
+    assert np.array_equal(learnt.u_ff[100:], plain.u_ff[100:])

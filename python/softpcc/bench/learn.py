@@ -59,8 +59,9 @@ def run(cases=None, trials: int = 10) -> dict:
         t0 = time.perf_counter()
         res = learn(sc, None, trials=trials, cfg=cfg)
         t_learn = time.perf_counter() - t0
-        row = {"case": name, "rms_error_m": res.summary["rms_error_m"],
-               "max_error_m": res.summary["max_error_m"], "learning": res.summary["learning"],
+        row = {"case": name, "rms_error_m": res.summary["rms_error_m_per_trial"],
+               "max_error_m": res.summary["max_error_m_per_trial"], "learning": res.summary["learning"],
+               "rejected_trials": res.summary["rejected_trials"],
                "plain_run_rms_error_m": plain.summary["rms_error_m"],
                "trial_wall_over_plain_run": t_learn / trials / t_plain}
         if period is not None:

@@ -244,8 +244,9 @@ def learn(scenario, out_dir=None, trials: int = 10, quiet: bool = True, cfg=None
         du = best[1]  # what the learning ends with: the best correction found
     summary = {"scenario": sc.name, "trials": len(rows), "final_gain": law.gain,
                "rejected_trials": [r["trial"] for r in rows if r.get("rejected")],
-               "rms_error_m": [r["rms_error_m"] for r in rows],
-               "max_error_m": [r["max_error_m"] for r in rows],
+               "rms_error_m_per_trial": [r["rms_error_m"] for r in rows],
+               "max_error_m_per_trial": [r["max_error_m"] for r in rows],
+               "rms_error_m": min(r["rms_error_m"] for r in rows),
                "learning": design.to_dict(), "failed": failed}
     out = LearnResult(rows, du, design, summary, failed)
     if out_dir is not None:
@@ -309,8 +310,8 @@ def _figures(res: LearnResult, out: Path) -> None:
 
     j = np.arange(1, len(res.trials) + 1)
     fig, ax = plt.subplots(figsize=(6.5, 3.8))
-    ax.semilogy(j, np.array(res.summary["rms_error_m"]) * 1e3, "o-", label="RMS tip error")
-    ax.semilogy(j, np.array(res.summary["max_error_m"]) * 1e3, "s--", color="tab:gray",
+    ax.semilogy(j, np.array(res.summary["rms_error_m_per_trial"]) * 1e3, "o-", label="RMS tip error")
+    ax.semilogy(j, np.array(res.summary["max_error_m_per_trial"]) * 1e3, "s--", color="tab:gray",
                 label="max tip error")
     ax.set_xlabel("trial")
     ax.set_ylabel("tip error after the lead-in [mm]")
