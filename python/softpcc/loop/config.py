@@ -10,7 +10,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from softpcc.errors import SoftPCCError
 from softpcc.loop.control import ControllerConfig
+from softpcc.model import dynamics as dyn_mod
+from softpcc.scenario.plant import plant_factors
 
 
 @dataclass
@@ -36,6 +39,16 @@ class LoopConfig:
     interface : {"cs", "me"}
     plant_parameters : dict
         Plant FMU parameter overrides (model mismatch), by name.
+    plant_model : {"pcc", "sections"}
+        The plant FMU's model (:func:`softpcc.loop.master.fmus_for`).
+    plant_sections : int or None
+        Sections per segment of the "sections" plant.
+    regulator_gain : float
+        Delivered / commanded pressure of the actual regulators (applied to
+        the command the regulator FMU receives, so that it saturates after).
+    plant : dict
+        What ``[plant]`` made of the plant, for ``summary.json``
+        (:func:`plant_setup`).
     transient : float
         Time after which the tracking error counts for ``rms_error_m`` [s].
     multirate : bool
@@ -56,6 +69,10 @@ class LoopConfig:
     fmi_version: int = 2
     interface: str = "cs"
     plant_parameters: dict = field(default_factory=dict)
+    plant_model: str = "pcc"
+    plant_sections: int | None = None
+    regulator_gain: float = 1.0
+    plant: dict = field(default_factory=dict)
     transient: float = 1.0
     multirate: bool = True
 
@@ -73,7 +90,9 @@ def loop_config(sc) -> LoopConfig:
     if not c.feedback:
         kp, kv = np.zeros(n), np.zeros(n)
     reg = sc.regulator
-    regulator = {"delay": reg.delay, "tau": reg.tau, "order": reg.order, "zeta": reg.zeta}
+    pars, delay, tau, gain, record = plant_setup(sc)
+    # the regulator FMU is the actual one; the controller's preview below keeps the nominal
+    regulator = {"delay": delay, "tau": tau, "order": reg.order, "zeta": reg.zeta}
     if reg.rate_limit is not None:
         regulator["rate_limit"] = reg.rate_limit
     if reg.sample_rate is not None:
@@ -103,4 +122,56 @@ def loop_config(sc) -> LoopConfig:
                       estimator=sc.estimator.kind, process_noise=50.0 * sc.estimator.process_noise,
                       camera_std=cm.noise_std, imu_std=im.noise_std,
                       fmi_version=sc.simulation.fmi_version, interface=sc.simulation.interface,
+                      plant_parameters=pars, plant_model=sc.plant.model,
+                      plant_sections=sc.plant.sections, regulator_gain=gain, plant=record,
                       transient=reg.delay + sc.simulation.lead_in)
+
+
+def plant_setup(sc) -> tuple[dict, float, float, float, dict]:
+    """The plant a scenario's loop meets: ``[robot]`` changed by ``[plant]``.
+
+    Returns
+    -------
+    parameters : dict
+        Plant FMU parameters that differ from ``[robot]``'s, by name (``seg1.mass``).
+    delay, tau : float
+        The actual regulators' delay and lag [s].
+    gain : float
+        Their delivered / commanded pressure.
+    record : dict
+        For ``summary.json``: model, sections, the factors per segment, the
+        draw, the actual regulator and the parameter values set.
+
+    Raises
+    ------
+    SoftPCCError
+        The factors make a stiffness non-positive at rest, or a parameter
+        leaves the plant FMU's range.
+    """
+    robot, spec = sc.robot(), sc.plant
+    fac = plant_factors(spec, robot.n_segments)
+    variables = {v.name: v for v in dyn_mod.param_vars(robot)}
+    pars = {}
+    for i, f in enumerate(fac.segments, 1):
+        for name, factor in f.items():
+            v = variables[f"seg{i}.{name}"]
+            pars[v.name] = v.start * factor
+            if not v.min <= pars[v.name] <= v.max:
+                raise SoftPCCError(f"{sc.path}: [plant]: {v.name} = {pars[v.name]:.6g} {v.unit} "
+                                   f"(factor {factor:.4g}) is outside [{v.min:g}, {v.max:g}]")
+        for c0, c1 in (("a1", "a2"), ("a4", "a5")):  # k(0) = c0 - c1 must stay positive
+            k0 = pars.get(f"seg{i}.{c0}", variables[f"seg{i}.{c0}"].start) \
+                - pars.get(f"seg{i}.{c1}", variables[f"seg{i}.{c1}"].start)
+            if not k0 > 0:
+                raise SoftPCCError(f"{sc.path}: [plant.scale]: segment {i}'s {c0} - {c1} = {k0:.3g} "
+                                   f"makes its stiffness at rest non-positive; scale {c0} and {c1} alike")
+    delay, tau = fac.regulator(sc.regulator.delay, sc.regulator.tau)
+    record = {"model": spec.model, "sections": spec.sections, "nominal": spec.nominal,
+              "factors": [dict(f) for f in fac.segments],
+              "uncertainty": {"seed": spec.uncertainty.seed,
+                              "distribution": spec.uncertainty.distribution,
+                              "spreads": dict(spec.uncertainty.spreads), "draw": fac.draw},
+              "regulator": {"delay": delay, "tau": tau, "gain": fac.gain,
+                            "nominal_delay": sc.regulator.delay, "nominal_tau": sc.regulator.tau},
+              "parameters": dict(pars)}
+    return pars, delay, tau, fac.gain, record

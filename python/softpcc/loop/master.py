@@ -42,7 +42,7 @@ from softpcc.loop.estimation import filter_function, filter_inputs
 from softpcc.native import NativeFunction
 from softpcc.loop.config import LoopConfig, loop_config
 from softpcc.loop.reference import Reference, build_reference
-from softpcc.model.robot import Robot
+from softpcc.model.robot import Robot, state_range
 
 
 @lru_cache(maxsize=32)
@@ -181,7 +181,9 @@ def simulate(robot: Robot, reference: Reference, cfg: LoopConfig, fmus: dict,
         w = _open_fmus(robot, dyn, reference, cfg, fmus, logger, opened)
         step_fn, S = _loop_step(robot, dyn, reference, cfg, w)
         sched = _sensor_schedule(cfg, K)
-        run = _run_loop(w, step_fn, S, sched, reference, cfg, K, progress, time.perf_counter() - wall0)
+        bounds = _bounds_check(robot, reference, w)
+        run = _run_loop(w, step_fn, S, sched, reference, cfg, K, progress, time.perf_counter() - wall0,
+                        bounds)
     finally:
         for inst in opened:
             inst.free()
@@ -369,8 +371,48 @@ class _Run:
     time_split: dict
 
 
+BOUNDS_EVERY = 25
+"""Communication steps between two checks of the run's bounds (:func:`_bounds_check`)."""
+
+
+def _bounds_check(robot: Robot, reference: Reference, w: _Wiring):
+    """``check(y, k) -> message or None``: has the run left its bounds at step ``k``?
+
+    A run stops when the plant's outputs are not finite, its tip is farther
+    from the desired point than the robot is long (diverged), or a state
+    leaves the model's range (:func:`softpcc.model.robot.state_range`:
+    buckled, or driven beyond the stiffness law).
+    """
+    N, k_ik = robot.n_segments, robot.n_ik
+    lo, hi, th = state_range(robot)
+    L0 = np.array([s.L0 for s in robot.segments])
+    length = robot.total_length
+    n = len(w.snames) // 2
+    o_tip = 2 * n
+    P = reference.p
+
+    def check(y, k, t):
+        if not np.isfinite(y).all():
+            return f"plant outputs are not finite at t = {t:.6g} s (the loop diverged)"
+        q = y[:n].reshape(N, k_ik)
+        theta = L0 * np.sqrt(np.sum(q[:, 1:] ** 2, axis=1))
+        bad = np.flatnonzero((q[:, 0] < lo) | (q[:, 0] > hi) | (theta > th))
+        if bad.size:
+            i = int(bad[0])
+            return (f"segment {i + 1} left the model's range at t = {t:.6g} s (strain "
+                    f"{q[i, 0]:.3g}, allowed [{lo[i]:.3g}, {hi[i]:.3g}]; bending "
+                    f"{math.degrees(theta[i]):.4g} deg, allowed <= {math.degrees(th[i]):.4g} deg): "
+                    f"the robot buckled or the loop diverged")
+        err = float(np.linalg.norm(y[o_tip:o_tip + 3] - P[k]))
+        if err > length:
+            return (f"the loop diverged: tip error {err:.3g} m at t = {t:.6g} s, more than the "
+                    f"robot's length {length:.3g} m")
+        return None
+    return check
+
+
 def _run_loop(w: _Wiring, step_fn, S: dict, sched: _Schedule, reference: Reference,
-              cfg: LoopConfig, K: int, progress: bool, t_setup: float) -> _Run:
+              cfg: LoopConfig, K: int, progress: bool, t_setup: float, bounds=None) -> _Run:
     """The hot loop: read, estimate and control, record, write, step; K periods.
 
     Everything it touches is bound to locals first: the loop makes no
@@ -406,6 +448,7 @@ def _run_loop(w: _Wiring, step_fn, S: dict, sched: _Schedule, reference: Referen
     in_ref = S["ref"]
     ref_rows = S.get("ref_rows")
     use_true = cfg.estimator == "true"
+    gain = float(cfg.regulator_gain)
     clock = time.perf_counter
     # wall time per part of the period: FMU get, loop-step inputs, loop step,
     # record, FMU set + doStep (Python floats: cheaper than numpy in the loop)
@@ -462,7 +505,10 @@ def _run_loop(w: _Wiring, step_fn, S: dict, sched: _Schedule, reference: Referen
         t_rec += c4 - c3
         if k == K - 1:
             break
-        reg_v[:] = u
+        if gain == 1.0:
+            reg_v[:] = u
+        else:  # the actual regulators deliver gain x the command (saturating after)
+            np.multiply(u, gain, out=reg_v)
         u_v[:] = p_del
         try:
             s1, s2 = wr_reg(), wr_plant()
@@ -491,11 +537,13 @@ def _run_loop(w: _Wiring, step_fn, S: dict, sched: _Schedule, reference: Referen
             failed = str(exc)
             break
         t_fmu += clock() - c4
-        if k % 250 == 0:
-            if not np.isfinite(y).all():
-                failed = f"plant outputs are not finite at t = {t:.6g} s (the loop diverged)"
+        if k % BOUNDS_EVERY == 0:
+            # y still holds the outputs read at t_k (recorded above)
+            failed = bounds(y, k, t) if bounds is not None else None
+            if failed:
                 break
-            bar(k)
+            if k % 250 == 0:
+                bar(k)
     bar(K - 1)
     loop = clock() - t_loop0
     split = {"setup": t_setup, "fmu_get": t_get, "loop_inputs": t_in - t_ref,
@@ -596,8 +644,13 @@ def fmu_dir() -> Path:
     return Path(env) if env else REPO_ROOT / "fmus"
 
 
-def fmus_for(robot: Robot, out_dir: Path | None = None, fmi_version: int = 2) -> dict:
+def fmus_for(robot: Robot, out_dir: Path | None = None, fmi_version: int = 2,
+             plant_model: str = "pcc", sections: int | None = None) -> dict:
     """Build (or find in the build cache) the four FMUs a robot's loop needs.
+
+    ``plant_model = "sections"`` builds the plant from
+    :func:`softpcc.model.sections.sections_plant_model` with ``sections``
+    sections per segment (same inputs and outputs as the PCC plant).
 
     Within a process the answer is remembered while the files exist (building
     the plant's symbolic model and hashing it for the cache costs more than a
@@ -609,21 +662,32 @@ def fmus_for(robot: Robot, out_dir: Path | None = None, fmi_version: int = 2) ->
         Paths of ``"plant"``, ``"regulator"``, ``"imu"``, ``"camera"``.
     """
     out = Path(out_dir) if out_dir else fmu_dir()
-    paths = _fmus_for(robot, str(out), fmi_version)
+    key = (plant_model, int(sections) if plant_model == "sections" else None)
+    paths = _fmus_for(robot, str(out), fmi_version, key)
     if not all(p.exists() for p in paths.values()):
         _fmus_for.cache_clear()
-        paths = _fmus_for(robot, str(out), fmi_version)
+        paths = _fmus_for(robot, str(out), fmi_version, key)
     return dict(paths)
 
 
+def _plant_model(robot: Robot, plant: tuple):
+    """The symbolic plant model of ``plant = (model, sections)``."""
+    if plant[0] == "pcc":
+        return dyn_mod.plant_model(robot)
+    if plant[0] == "sections":
+        from softpcc.model.sections import sections_plant_model
+        return sections_plant_model(robot, plant[1])
+    raise SoftPCCError(f"plant model {plant[0]!r} unknown; allowed: pcc, sections")
+
+
 @lru_cache(maxsize=64)
-def _fmus_for(robot: Robot, out: str, fmi_version: int) -> dict:
+def _fmus_for(robot: Robot, out: str, fmi_version: int, plant: tuple = ("pcc", None)) -> dict:
     from softpcc.fmi.build import build_component_fmu, build_plant_fmu
 
     out = Path(out)
     N = robot.n_segments
     return {
-        "plant": build_plant_fmu(dyn_mod.plant_model(robot), out, fmi_version),
+        "plant": build_plant_fmu(_plant_model(robot, plant), out, fmi_version),
         "regulator": build_component_fmu("regulator", 3 * N, out, fmi_version),
         "imu": build_component_fmu("imu", 1, out, fmi_version),
         "camera": build_component_fmu("camera", N, out, fmi_version),
@@ -696,7 +760,8 @@ def run_scenario(scenario, out_dir=None, progress: bool = False, quiet: bool = T
         raise SoftPCCError(f"{sc.path}: duration: missing (needed for a closed-loop run)")
     robot = sc.robot()
     cfg = cfg or loop_config(sc)
-    fm = fmus or fmus_for(robot, fmi_version=cfg.fmi_version)
+    fm = fmus or fmus_for(robot, fmi_version=cfg.fmi_version, plant_model=cfg.plant_model,
+                          sections=cfg.plant_sections)
     t_ik = time.perf_counter()
     if sc.ik.online:
         try:
@@ -721,6 +786,7 @@ def run_scenario(scenario, out_dir=None, progress: bool = False, quiet: bool = T
                                                    else ref.ik.unreachable))
     res.summary["ik_solver"] = ref.solver if sc.ik.online else ref.ik.solver
     res.summary["scenario"] = sc.name
+    res.summary["plant"] = cfg.plant or {"model": cfg.plant_model, "sections": cfg.plant_sections}
     if out_dir is not None:
         write_outputs(res, Path(out_dir), robot, figures=sc.outputs.figures)
     return res

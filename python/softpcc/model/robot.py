@@ -217,6 +217,20 @@ class Robot:
         return sum(s.L0 for s in self.segments)
 
 
+def state_range(robot: Robot) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Where the model is meant to hold, per segment: ``(eps_lo, eps_hi, theta_hi)``.
+
+    The IK box widened by its own width in strain (a default segment: -30 %
+    .. +30 %) and the bending angle up to ``max(pi, 1.25 theta_max)``: the
+    stiffness law is fitted over the box, and a state far beyond it is a
+    buckled or diverged robot, not a result.
+    """
+    lo = np.array([s.strain_min - (s.strain_max - s.strain_min) for s in robot.segments])
+    hi = np.array([s.strain_max + (s.strain_max - s.strain_min) for s in robot.segments])
+    th = np.array([max(math.pi, 1.25 * s.theta_max) for s in robot.segments])
+    return np.maximum(lo, -0.95), hi, th
+
+
 CALIBRATION_SHARE_STRAIN = 0.25
 """Share of p_max that holds the strain bound (see module docstring)."""
 CALIBRATION_SHARE_BEND = 0.55

@@ -20,7 +20,8 @@ from softpcc.model.robot import GRAVITY, Robot, Segment, default_segment, make_r
 from softpcc.model.trajectories import (ANGLE_UNITS, LENGTH_UNITS, PAPER_TRAJECTORIES, Trajectory,
                            evaluate_constant, expr_trajectory, to_si, load_csv_trajectory, paper_trajectory)
 
-from softpcc.scenario.schema import (Scenario, Units, RobotSpec, TrajectorySpec, PieceSpec, IKSpec, ControllerSpec, RegulatorSpec, IMUSpec, CameraSpec, SensorsSpec, EstimatorSpec, SimulationSpec, TuningSpec, OutputsSpec, FEEDFORWARD_TERMS)
+from softpcc.scenario.schema import (Scenario, Units, RobotSpec, TrajectorySpec, PieceSpec, IKSpec, ControllerSpec, RegulatorSpec, IMUSpec, CameraSpec, SensorsSpec, EstimatorSpec, SimulationSpec, TuningSpec, OutputsSpec, FEEDFORWARD_TERMS,
+                                     PlantSpec, UncertaintySpec, PLANT_SCALE_KEYS, UNCERTAINTY_GROUPS)
 
 __all__ = ["load_scenario", "scenario_from_dict"]
 
@@ -180,9 +181,9 @@ RUN_OUT = 1.0
 
 _TOP_KEYS = ("name", "description", "duration", "units", "robot", "trajectory", "ik",
              "controller", "regulator", "sensors", "estimator", "simulation", "outputs",
-             "tuning")
+             "tuning", "plant")
 _SEGMENT_FIELDS = tuple(f.name for f in fields(Segment))
-_ROBOT_KEYS = ("segments", "planar", "base", "gravity", "p_min", "p_max") + _SEGMENT_FIELDS
+_ROBOT_KEYS = ("segments", "planar", "base", "gravity", "p_min", "p_max", "calibration") + _SEGMENT_FIELDS
 
 # per-segment fields: unit kind and range (in SI)
 _SEGMENT_RULES: dict[str, dict] = {
@@ -241,15 +242,76 @@ def _parse_robot(file: str, data: Any, units: Units) -> tuple[RobotSpec, Robot]:
         if not lo < hi:
             key = "strain_max" if "strain_max" in ov else "strain_min"
             raise s.error(key, f"strain_min must be < strain_max (segment {i + 1}: {lo:g} >= {hi:g})")
+    calibration = s.string("calibration", "chain", ("chain", "segment"))
     try:
         segs = tuple(default_segment(p_max=p_max, **ov) for ov in per_seg)
         robot = make_robot(n_segments=n, planar=planar, base=base, gravity=gravity,
                            p_min=p_min, p_max=p_max, segment=segs)
     except ValueError as e:
         raise ScenarioError(file, "[robot]", NO_VALUE, str(e)) from None
+    if calibration == "chain" and n > 1 and base == "up" and gravity > 0:
+        from softpcc.model.stability import stiffen_upright
+        # only the bending stiffness the file leaves to the calibration
+        robot = stiffen_upright(robot, keep=[("a4" in ov or "a5" in ov) for ov in per_seg])
     spec = RobotSpec(segments=n, planar=planar, base=base, gravity=gravity, p_min=p_min, p_max=p_max,
-                     segment_overrides=tuple(tuple(sorted(ov.items())) for ov in per_seg))
+                     segment_overrides=tuple(tuple(sorted(ov.items())) for ov in per_seg),
+                     calibration=calibration)
     return spec, robot
+
+
+def _require_stable(file: str, rspec: RobotSpec, robot: Robot) -> None:
+    """Refuse a closed-loop upright chain that buckles under its own weight, saying what to change."""
+    if not (robot.base == "up" and robot.gravity > 0 and robot.n_segments > 1):
+        return
+    from softpcc.model.stability import static_stability
+    st = static_stability(robot)
+    if st.stable:
+        return
+    i = st.weakest
+    need = robot.segments[i].a4 * st.required_factor[i]
+    given = any("a4" in dict(ov) or "a5" in dict(ov) for ov in rspec.segment_overrides)
+    how = ("raise [robot] a4 (and a5) of the lower segments" if given else
+           'leave [robot] calibration at "chain" (the default)')
+    raise ScenarioError(file, "[robot] a4", [s.a4 for s in robot.segments],
+                        f"the upright chain buckles under its own weight (straight pose unstable, "
+                        f"segment {i + 1} needs a4 >= {need:.3g} J/rad^2 to hold the weight above "
+                        f"it with a margin of 2); {how}, or hang it (base = \"down\")")
+
+
+_PLANT_KEYS = ("model", "sections", "scale", "regulator", "uncertainty")
+
+
+def _parse_plant(file: str, data: Any, n: int) -> PlantSpec:
+    s = _Section(file, "[plant]", data, _PLANT_KEYS)
+    model = s.string("model", "pcc", ("pcc", "sections"))
+    if s.has("sections") and model != "sections":
+        raise s.error("sections", 'only with model = "sections"')
+    sections = s.number("sections", 5, integer=True, ge=1, le=50) if model == "sections" else None
+    sc = _Section(file, "[plant.scale]", s.data.get("scale", {}), PLANT_SCALE_KEYS)
+    per_seg: list[dict] = [dict() for _ in range(n)]
+    for name in PLANT_SCALE_KEYS:
+        if sc.has(name):
+            vals = sc.numbers(name, n, what="one per segment", gt=0.0, le=100.0)
+            targets = ("damping_strain", "damping_curvature") if name == "damping" else (name,)
+            for i, v in enumerate(vals):
+                for t in targets:
+                    per_seg[i][t] = per_seg[i].get(t, 1.0) * v
+    rg = _Section(file, "[plant.regulator]", s.data.get("regulator", {}),
+                  ("delay_offset", "lag_scale", "gain"))
+    un = _Section(file, "[plant.uncertainty]", s.data.get("uncertainty", {}),
+                  ("seed", "distribution", "all") + tuple(UNCERTAINTY_GROUPS))
+    dist = un.string("distribution", "uniform", ("uniform", "normal"))
+    hi = 0.9 if dist == "uniform" else 0.3
+    default = un.number("all", 0.0, ge=0.0, le=hi)
+    spreads = tuple((g, un.number(g, default, ge=0.0, le=hi)) for g in UNCERTAINTY_GROUPS)
+    return PlantSpec(model=model, sections=sections,
+                     scale=tuple(tuple(sorted(ov.items())) for ov in per_seg),
+                     delay_offset=rg.number("delay_offset", 0.0, ge=-10.0, le=10.0, unit="s"),
+                     lag_scale=rg.number("lag_scale", 1.0, gt=0.0, le=100.0),
+                     gain=rg.number("gain", 1.0, gt=0.0, le=10.0),
+                     uncertainty=UncertaintySpec(seed=un.number("seed", 0, integer=True, ge=0),
+                                                 distribution=dist,
+                                                 spreads=tuple((g, v) for g, v in spreads if v > 0)))
 
 
 _TRAJ_COMMON = ("kind", "time_scale")
@@ -557,10 +619,18 @@ def scenario_from_dict(data: Mapping[str, Any], *, file: str | os.PathLike = "<s
     est = _parse_estimator(file, top.data.get("estimator", {}))
     outs = _parse_outputs(file, top.data.get("outputs", {}))
     tuning = _parse_tuning(file, top.data.get("tuning", {}))
+    if top.has("plant") and duration is None:
+        raise ScenarioError(file, "[plant]", NO_VALUE, "only for a closed-loop run (give a duration)")
+    plant = _parse_plant(file, top.data.get("plant", {}), rspec.segments)
+    if plant.delay_offset + reg.delay < 0:
+        raise ScenarioError(file, "[plant.regulator] delay_offset", plant.delay_offset,
+                            f"must be >= -[regulator] delay = {-reg.delay:g} s (the actual delay is >= 0)")
+    if duration is not None:
+        _require_stable(file, rspec, robot)
     return Scenario(name=name, description=description, duration=duration, units=units,
                     robot_spec=rspec, trajectory=tspec, ik=ik, controller=ctrl, regulator=reg,
                     sensors=sensors, estimator=est, simulation=sim, outputs=outs,
-                    tuning=tuning, path=path,
+                    tuning=tuning, plant=plant, path=path,
                     raw=dict(data), _robot=robot, _reference=ref, _reread=_with_overrides)
 
 

@@ -40,6 +40,11 @@ top level
 ``[robot]``
     ``segments`` (int >= 1) [1, or the length of a list below],
     ``planar`` (bool) [false], ``base`` = "up" | "down" ["up"],
+    ``calibration`` = "chain" | "segment" ["chain": the bending stiffness of
+    an upright chain's segments is raised, where needed, to twice what holds
+    the weight above them straight (:func:`softpcc.model.stability.stiffen_upright`);
+    "segment": each segment calibrated for itself only; a closed-loop
+    upright chain that is statically unstable is refused either way],
     ``gravity`` (m/s^2 >= 0) [9.81], ``p_min`` (Pa < 0) [-60e3],
     ``p_max`` (Pa > 0) [60e3], and any :class:`~softpcc.model.robot.Segment`
     field as a scalar or a list of n: ``L0`` [0.0644 m], ``links`` [6],
@@ -113,6 +118,33 @@ top level
 ``[outputs]``
     ``figures`` (bool) [true], ``record`` ("all" or a list of signal names)
     ["all"], ``record_every`` (int >= 1) [1].
+``[plant]`` (closed loop: the robot the loop meets, when it is not ``[robot]``)
+    ``model`` = "pcc" | "sections" ["pcc": the PCC model of ``[robot]``;
+    "sections": each segment divided into ``sections`` pieces of constant
+    strain, :func:`softpcc.model.sections.sections_plant_model`],
+    ``sections`` (int in [1, 50], only with "sections") [5].  The
+    controller, IK and estimator keep the PCC model of ``[robot]``.
+``[plant.scale]``
+    Factors actual / nominal on ``[robot]``'s segment parameters, each a
+    number or a list of n (one per segment) in (0, 100] [1]: ``mass``,
+    ``L0`` (a rest-length error), ``a1`` .. ``a6``, ``damping_strain``,
+    ``damping_curvature``, ``damping`` (both), ``bellow_area``,
+    ``bellow_offset``.
+``[plant.regulator]``
+    The regulators the robot actually has, against ``[regulator]`` (which
+    the controller assumes): ``delay_offset`` (s, added to ``delay``,
+    result >= 0) [0], ``lag_scale`` (factor on ``tau``, > 0) [1], ``gain``
+    (delivered / commanded pressure, > 0) [1].
+``[plant.uncertainty]``
+    A seeded random draw of further factors: ``seed`` (int >= 0) [0],
+    ``distribution`` = "uniform" | "normal" ["uniform"], and per group a
+    relative spread (the half-width of a uniform draw, in [0, 0.9]; the
+    standard deviation of a normal one, in [0, 0.3]) [0]: ``mass``,
+    ``elongation`` (a1, a2), ``bending`` (a4, a5), ``damping``,
+    ``bellow_area``, ``bellow_offset``, ``length`` (L0), ``delay``, ``lag``,
+    ``gain``; or ``all`` for every group not given.  The same seed gives
+    the same plant (:func:`softpcc.scenario.plant.plant_factors`);
+    ``summary.json``'s ``plant`` records what was simulated.
 ``[tuning]`` (``softpcc tune``; :class:`softpcc.design.tuning.Spec` has the meanings)
     ``method`` = "performance" | "pole" | "lqr" ["performance"],
     ``zeta_min`` [0.5], ``pm_min_deg`` [45], ``gm_min_db`` [6],
@@ -141,8 +173,26 @@ from softpcc.model.trajectories import ANGLE_UNITS, LENGTH_UNITS, Trajectory
 __all__ = [
     "Scenario", "Units", "RobotSpec", "TrajectorySpec", "PieceSpec", "IKSpec",
     "ControllerSpec", "RegulatorSpec", "IMUSpec", "CameraSpec", "SensorsSpec",
-    "EstimatorSpec", "SimulationSpec", "TuningSpec", "OutputsSpec", "FEEDFORWARD_TERMS",
+    "EstimatorSpec", "SimulationSpec", "TuningSpec", "OutputsSpec", "PlantSpec",
+    "UncertaintySpec", "FEEDFORWARD_TERMS", "PLANT_SCALE_KEYS", "UNCERTAINTY_GROUPS",
 ]
+
+PLANT_SCALE_KEYS = ("mass", "L0", "a1", "a2", "a3", "a4", "a5", "a6", "damping_strain",
+                    "damping_curvature", "damping", "bellow_area", "bellow_offset")
+"""``[plant.scale]`` keys: per-segment factors (actual / nominal); ``damping`` scales both dampings."""
+
+UNCERTAINTY_GROUPS = {
+    "mass": ("mass",), "elongation": ("a1", "a2"), "bending": ("a4", "a5"),
+    "damping": ("damping_strain", "damping_curvature"), "bellow_area": ("bellow_area",),
+    "bellow_offset": ("bellow_offset",), "length": ("L0",),
+    "delay": (), "lag": (), "gain": (),
+}
+"""``[plant.uncertainty]`` groups and the segment parameters each draw scales together.
+
+One factor is drawn per group and segment (``a1, a2`` share one, keeping the
+stiffness law's shape; so do ``a4, a5`` and the two dampings); ``delay``,
+``lag`` and ``gain`` are drawn once, for the regulators of the whole robot.
+"""
 
 FEEDFORWARD_TERMS = ("K", "G", "M", "C", "D")
 """Terms of Eq. (10) the controller may feed forward (stiffness, gravity, inertia, Coriolis, damping)."""
@@ -186,6 +236,7 @@ class RobotSpec:
     p_min: float = -60e3
     p_max: float = 60e3
     segment_overrides: tuple[tuple[tuple[str, Any], ...], ...] = ((),)
+    calibration: str = "chain"
 
 
 @dataclass(frozen=True)
@@ -359,6 +410,44 @@ class OutputsSpec:
 
 
 @dataclass(frozen=True)
+class UncertaintySpec:
+    """``[plant.uncertainty]``: relative spreads by group (:data:`UNCERTAINTY_GROUPS`) and the seed."""
+
+    seed: int = 0
+    distribution: str = "uniform"
+    spreads: tuple[tuple[str, float], ...] = ()
+
+    @property
+    def active(self) -> bool:
+        """True when any group has a non-zero spread."""
+        return any(v > 0 for _, v in self.spreads)
+
+
+@dataclass(frozen=True)
+class PlantSpec:
+    """``[plant]``: the robot the closed loop meets (see module docstring).
+
+    ``scale[i]`` holds segment ``i``'s factors (actual / nominal) as sorted
+    ``(name, factor)`` pairs of :data:`PLANT_SCALE_KEYS` (``damping`` already
+    split into its two parameters); absent names are 1.
+    """
+
+    model: str = "pcc"
+    sections: int | None = None
+    scale: tuple[tuple[tuple[str, float], ...], ...] = ((),)
+    delay_offset: float = 0.0
+    lag_scale: float = 1.0
+    gain: float = 1.0
+    uncertainty: UncertaintySpec = field(default_factory=UncertaintySpec)
+
+    @property
+    def nominal(self) -> bool:
+        """True when the plant is ``[robot]``'s PCC model with the nominal regulators."""
+        return (self.model == "pcc" and not any(self.scale) and self.delay_offset == 0.0
+                and self.lag_scale == 1.0 and self.gain == 1.0 and not self.uncertainty.active)
+
+
+@dataclass(frozen=True)
 class Scenario:
     """A validated scenario, all numbers in SI.
 
@@ -380,6 +469,7 @@ class Scenario:
     simulation: SimulationSpec
     outputs: OutputsSpec
     tuning: TuningSpec = field(default_factory=TuningSpec)
+    plant: PlantSpec = field(default_factory=PlantSpec)
     path: Path | None = None
     raw: Mapping[str, Any] = field(default_factory=dict, repr=False, compare=False)
     _robot: Robot | None = field(default=None, repr=False, compare=False)
@@ -466,9 +556,11 @@ class Scenario:
         out = {"name": self.name, "description": self.description, "duration": self.duration,
                "file": None if self.path is None else str(self.path)}
         for f in ("robot_spec", "trajectory", "ik", "controller", "regulator", "sensors",
-                  "estimator", "simulation", "outputs", "tuning"):
+                  "estimator", "simulation", "outputs", "tuning", "plant"):
             out[f.replace("_spec", "")] = conv(asdict(getattr(self, f)))
         out["robot"]["segment_overrides"] = [dict(ov) for ov in self.robot_spec.segment_overrides]
+        out["plant"]["scale"] = [dict(sc) for sc in self.plant.scale]
+        out["plant"]["uncertainty"]["spreads"] = dict(self.plant.uncertainty.spreads)
         out["robot"]["segment_parameters"] = [
             {f.name: getattr(s, f.name) for f in fields(Segment)} for s in self.robot().segments]
         return out
