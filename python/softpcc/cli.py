@@ -10,7 +10,7 @@ returns a results object; the function does the work and writes the files:
 ``softpcc sweep [STUDY] --out DIR``           :func:`softpcc.design.study.run_study` ``(study, out_dir, scheduler=...)``
 ``softpcc build-fmus [SCENARIO...] [--out]``  :func:`softpcc.fmi.build.build_all` ``(robots, out_dir, fmi_versions)``
 ``softpcc bench KIND [--json] [options]``    ``softpcc.bench.<kind>.run(**options)`` -> dict (KIND: ik, fmu, cosim, study)
-``softpcc check SCENARIO...``                 :func:`softpcc.scenario.load_scenario` only
+``softpcc check SCENARIO...``                 :func:`softpcc.design.checks.check_scenario` ``(load_scenario(f))``
 ``softpcc export-ssp SCENARIO --out FILE``    :func:`softpcc.export.ssp.export_ssp` ``(scenario, path)``
 ============================================  =====================================================
 
@@ -170,6 +170,8 @@ def _failure_message(result: Any) -> str | None:
             err = "run failed"
     if getattr(result, "failed", False) and not err:
         err = "run failed"
+    if not err and not isinstance(result, dict):  # a run's summary says why it stopped
+        err = _summary_of(result).get("failed")
     return str(err) if err else None
 
 
@@ -227,11 +229,30 @@ def _staged(cmd: str, out: str, fn: Callable[..., Any], scenario: Any, *,
 # --------------------------------------------------------------------------
 
 def cmd_check(args) -> int:
-    """Validate scenario files; print one line per file."""
+    """Check scenario files: the schema, then :func:`softpcc.design.checks.check_scenario`.
+
+    One line per problem (``FILE: error: KEY: ...`` or ``FILE: warning: ...``)
+    and an ``ok`` line for a file without errors; exit 2 if any file has an
+    error, else 0 (warnings alone do not fail).
+    """
     from softpcc.scenario import load_scenario
+    check = _resolve("softpcc.design.checks", "check_scenario", "check")
     overrides = parse_set(args.set)
+    errors = 0
     for f in args.scenarios:
-        sc = load_scenario(f, overrides=overrides)
+        try:
+            sc = load_scenario(f, overrides=overrides)
+            problems = check(sc)
+        except SoftPCCError as e:
+            print(f"softpcc: error: {e}", file=sys.stderr)
+            errors += 1
+            continue
+        for pr in problems:
+            print(pr.line(f))
+        n_err = sum(pr.severity == "error" for pr in problems)
+        errors += n_err > 0
+        if n_err:
+            continue
         r = sc.robot()
         t, P = sc.targets()
         if sc.closed_loop:
@@ -239,9 +260,11 @@ def cmd_check(args) -> int:
             kind = f"co-simulation of {sc.duration:g} s, {loop}"
         else:
             kind = "IK only"
+        n_warn = len(problems)
         print(f"{f}: ok — {sc.name}: {r.n_segments} segment(s) {'planar' if r.planar else '3D'}, "
-              f"base {r.base}, {len(t)} targets, {kind}")
-    return EXIT_OK
+              f"base {r.base}, {len(t)} targets, {kind}, all reachable"
+              + (f", {n_warn} warning(s)" if n_warn else ""))
+    return EXIT_INPUT if errors else EXIT_OK
 
 
 def cmd_ik(args) -> int:
@@ -473,7 +496,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="override a scenario key, e.g. duration=2 (repeatable)")
     sp.set_defaults(func=cmd_export_ssp)
 
-    sp = sub.add_parser("check", help="validate scenario files")
+    sp = sub.add_parser("check", help="check scenario files: schema, magnitudes, reachability, pressures, static stability",
+                        description="Checks what can be known before running: the schema, physically implausible magnitudes (with a hint about [units]), reachability of the whole trajectory by the IK, the feedforward pressures against the regulator limits and the static stability of the robot. One line per problem; exit 2 on an error, 0 with warnings only.")
     sp.add_argument("scenarios", nargs="+", metavar="SCENARIO")
     sp.add_argument("--set", metavar="KEY=VALUE", action="append", default=[])
     sp.set_defaults(func=cmd_check)

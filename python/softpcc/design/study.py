@@ -25,11 +25,15 @@ Parameter keys:
   ``robot.mass``, ``sensors.camera.noise_std`` …) — an override given to
   :func:`softpcc.scenario.load_scenario` (in the scenario's units); it changes
   the plant *and* the controller's model alike;
-* ``plant.<fmu parameter>`` (e.g. ``plant.seg1.mass``) — a plant-only value
-  (model mismatch), through ``LoopConfig.plant_parameters``;
-* ``plant_scale.<name>`` — a plant-only factor on the nominal value, where
-  ``<name>`` is an FMU parameter (``seg1.a4``) or a per-segment name applied
-  to every segment (``mass``, ``a4`` …).
+* ``plant.<key>`` of the scenario's ``[plant]`` section (``plant.model``,
+  ``plant.scale.mass``, ``plant.regulator.delay_offset``,
+  ``plant.uncertainty.seed`` …; :mod:`softpcc.scenario.schema`) — the robot
+  the loop meets, the controller's model unchanged; ``plant_scale.<name>``
+  with a ``[plant.scale]`` name (``mass``, ``a4`` …) is the same as
+  ``plant.scale.<name>``;
+* ``plant.<fmu parameter>`` (e.g. ``plant.seg1.mass``) — a plant-only
+  absolute value of one FMU parameter, through ``LoopConfig.plant_parameters``;
+  ``plant_scale.<fmu parameter>`` (``plant_scale.seg1.a4``) a factor on it.
 
 Every run is a full co-simulation of the FMUs (:func:`softpcc.loop.master.run_scenario`),
 keyed by a hash of its parameters and the scenario file's content; each
@@ -211,15 +215,32 @@ def run_key(scenario_text: str, base: dict, params: dict) -> str:
 
 
 def _split(params: dict):
+    """Scenario overrides, absolute plant FMU values and per-FMU-parameter factors.
+
+    ``plant.<key>`` of the scenario's ``[plant]`` schema (``plant.scale.mass``,
+    ``plant.uncertainty.seed`` …) and ``plant_scale.<name>`` for a
+    ``[plant.scale]`` name (an alias of ``plant.scale.<name>``) are scenario
+    overrides, read and validated like any other; ``plant.seg<i>.<name>``
+    (an absolute FMU value) and ``plant_scale.seg<i>.<name>`` act on one
+    FMU parameter.
+    """
+    from softpcc.scenario.schema import PLANT_SCALE_KEYS
+
     over, plant, scale = {}, {}, {}
     for k, v in params.items():
-        if k.startswith("plant."):
+        if k.startswith("plant_scale.") and k[12:] in PLANT_SCALE_KEYS:
+            over["plant.scale." + k[12:]] = v
+        elif k.startswith("plant.") and k.split(".")[1] not in _PLANT_SECTION_KEYS:
             plant[k[6:]] = float(v)
         elif k.startswith("plant_scale."):
             scale[k[12:]] = float(v)
         else:
             over[k] = v
     return over, plant, scale
+
+
+_PLANT_SECTION_KEYS = ("model", "sections", "scale", "regulator", "uncertainty")
+"""Keys of the scenario's ``[plant]`` section (the rest of ``plant.*`` are FMU parameters)."""
 
 
 def run_one(task: dict) -> dict:
@@ -258,6 +279,7 @@ def run_one(task: dict) -> dict:
         pre = task.get("fmus")
         fm = None
         if pre and pre["robot"] == repr(sc.robot()) and pre["fmi_version"] == cfg.fmi_version \
+                and pre.get("plant") == [cfg.plant_model, cfg.plant_sections] \
                 and all(Path(v).is_file() for v in pre["paths"].values()):
             fm = {k: Path(v) for k, v in pre["paths"].items()}
         res = run_scenario(sc, cfg=cfg, fmus=fm)
@@ -297,9 +319,12 @@ def _prepare_fmus(scenario: Path, base: dict) -> dict:
 
     over, _, _ = _split(base)
     sc = load_scenario(scenario, overrides=over)
-    v = loop_config(sc).fmi_version
-    paths = fmus_for(sc.robot(), fmi_version=v)
+    cfg = loop_config(sc)
+    v = cfg.fmi_version
+    paths = fmus_for(sc.robot(), fmi_version=v, plant_model=cfg.plant_model,
+                     sections=cfg.plant_sections)
     return {"robot": repr(sc.robot()), "fmi_version": v,
+            "plant": [cfg.plant_model, cfg.plant_sections],
             "paths": {k: str(p) for k, p in paths.items()}}
 
 

@@ -17,7 +17,8 @@ def _cosim_summary(sc, cfg, kp, kv, plant_parameters=None) -> dict:
 
     c = dataclasses.replace(cfg, controller=dataclasses.replace(
         cfg.controller, kp=np.asarray(kp, float), kv=np.asarray(kv, float)),
-        plant_parameters=dict(plant_parameters or {}))
+        # the scenario's [plant] is the nominal case; a mismatch case overrides what it sets
+        plant_parameters={**cfg.plant_parameters, **(plant_parameters or {})})
     s = run_scenario(sc, cfg=c).summary
     return {k: s[k] for k in ("rms_error_m", "max_error_m", "failed", "saturated_fraction")}
 

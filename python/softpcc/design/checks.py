@@ -1,0 +1,227 @@
+"""What can be known about a scenario before running it (``softpcc check``).
+
+:func:`check_scenario` returns the problems of a valid scenario (the reader,
+:func:`softpcc.scenario.load_scenario`, has already rejected what breaks the
+schema), each one line:
+
+* physically implausible magnitudes -- segment lengths, sensor noise,
+  rates, delays, tip speeds -- with a hint about ``[units]`` where the
+  number would be plausible in the other unit (``L0 = 64.4`` without
+  ``[units]`` is a 64 m segment);
+* reachability of the whole trajectory by the IK;
+* the pressures the feedforward needs (closed loop) against the regulators'
+  ``[p_min, p_max]``;
+* the static stability of the robot's straight pose
+  (:func:`softpcc.model.stability.static_stability`).
+
+Errors make a run meaningless (or impossible); warnings are worth a look.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["Problem", "check_scenario", "PLAUSIBLE"]
+
+PLAUSIBLE = {
+    "L0": (2e-3, 2.0),                # m: a soft segment, 2 mm .. 2 m
+    "camera_noise_rel": 0.05,         # camera noise / robot length, error above
+    "camera_noise_warn_rel": 0.01,    # ... warning above
+    "imu_noise": (math.radians(5.0), math.radians(45.0)),  # rad: warning, error above
+    "rate_hz": (10.0, 1e5),           # controller: warning outside
+    "delay": 1.0,                     # s: regulator delay, camera latency: warning above
+    "tip_speed": 10.0,                # m/s: warning above
+}
+"""Bounds of what a soft pneumatic robot's scenario plausibly says (SI)."""
+
+
+@dataclass(frozen=True)
+class Problem:
+    """One problem of a scenario.
+
+    Attributes
+    ----------
+    severity : {"error", "warning"}
+    key : str
+        Where: ``"[robot] L0"``, ``"[trajectory]"`` …
+    message : str
+        One line: the value, what is wrong and what to change.
+    """
+
+    severity: str
+    key: str
+    message: str
+
+    def line(self, file: str) -> str:
+        """``file: error: [robot] L0 ...: message`` (one line)."""
+        return f"{file}: {self.severity}: {self.key}: {self.message}"
+
+
+def _length_hint(sc, si_value: float, lo: float, hi: float) -> str:
+    u = sc.units.length
+    raw = si_value / sc.units.length_scale
+    if u == "m" and lo <= raw * 1e-3 <= hi:
+        return ' -- lengths are in m without [units]; did you mean mm? (add [units] length = "mm")'
+    if u == "mm" and lo <= raw <= hi:
+        return " -- [units] length = \"mm\"; did you mean m? (remove [units] length)"
+    return ""
+
+
+def _angle_hint(sc, si_value: float, hi: float) -> str:
+    if sc.units.angle == "rad" and math.radians(si_value) <= hi:
+        return ' -- angles are in rad without [units]; did you mean deg? (add [units] angle = "deg")'
+    return ""
+
+
+def _magnitudes(sc) -> list[Problem]:
+    out = []
+    robot = sc.robot()
+    lo, hi = PLAUSIBLE["L0"]
+    for i, s in enumerate(robot.segments, 1):
+        if not lo <= s.L0 <= hi:
+            out.append(Problem("error", "[robot] L0",
+                               f"segment {i} is {s.L0:.4g} m long, implausible for a soft segment "
+                               f"(expected {lo * 1e3:g} mm .. {hi:g} m){_length_hint(sc, s.L0, lo, hi)}"))
+    length = robot.total_length
+    cam, imu = sc.sensors.camera, sc.sensors.imu
+    if sc.closed_loop:
+        rel = cam.noise_std / length
+        if rel > PLAUSIBLE["camera_noise_warn_rel"]:
+            sev = "error" if rel > PLAUSIBLE["camera_noise_rel"] else "warning"
+            hint = _length_hint(sc, cam.noise_std, 0.0, PLAUSIBLE["camera_noise_warn_rel"] * length)
+            out.append(Problem(sev, "[sensors.camera] noise_std",
+                               f"{cam.noise_std * 1e3:.4g} mm is {100 * rel:.3g} % of the robot's "
+                               f"length {length * 1e3:.4g} mm (a marker camera resolves well below "
+                               f"{100 * PLAUSIBLE['camera_noise_warn_rel']:g} %){hint}"))
+        warn, err = PLAUSIBLE["imu_noise"]
+        if imu.noise_std > warn:
+            out.append(Problem("error" if imu.noise_std > err else "warning", "[sensors.imu] noise_std",
+                               f"{math.degrees(imu.noise_std):.4g} deg is implausible for an IMU "
+                               f"(expected < {math.degrees(warn):g} deg){_angle_hint(sc, imu.noise_std, warn)}"))
+        out += _rates(sc)
+    return out
+
+
+def _rates(sc) -> list[Problem]:
+    out = []
+    r = sc.controller.rate_hz
+    lo, hi = PLAUSIBLE["rate_hz"]
+    if not lo <= r <= hi:
+        out.append(Problem("warning", "[controller] rate_hz",
+                           f"{r:g} Hz is outside the {lo:g} Hz .. {hi:g} Hz of a robot's control loop"))
+    for key, rate in (("[sensors.imu] rate_hz", sc.sensors.imu.rate_hz),
+                      ("[sensors.camera] rate_hz", sc.sensors.camera.rate_hz)):
+        if rate > r:
+            out.append(Problem("warning", key, f"{rate:g} Hz samples faster than the "
+                                               f"{r:g} Hz loop reads it (samples are lost)"))
+    dmax = PLAUSIBLE["delay"]
+    for key, v in (("[regulator] delay", sc.regulator.delay),
+                   ("[sensors.camera] latency", sc.sensors.camera.latency)):
+        if v > dmax:
+            out.append(Problem("warning", key, f"{v:g} s is implausibly long (expected < {dmax:g} s)"))
+    if sc.regulator.delay > 0.5 * sc.duration:
+        out.append(Problem("warning", "[regulator] delay",
+                           f"{sc.regulator.delay:g} s is more than half the run ({sc.duration:g} s)"))
+    return out
+
+
+def _tip_speed(sc, ref) -> list[Problem]:
+    v = np.linalg.norm(np.diff(ref.p, axis=0), axis=1) / (ref.t[1] - ref.t[0])
+    vmax = PLAUSIBLE["tip_speed"]
+    if v.max() > vmax:
+        k = int(np.argmax(v))
+        return [Problem("warning", "[trajectory]",
+                        f"the desired tip moves at up to {v.max():.3g} m/s (t = {ref.t[k]:.4g} s), "
+                        f"implausible for a soft robot (expected < {vmax:g} m/s); check "
+                        f"time_scale and the length unit")]
+    return []
+
+
+def _reach(where: str, t, err, bad, n) -> list[Problem]:
+    if len(bad) == 0:
+        return []
+    return [Problem("error", "[trajectory]",
+                    f"{len(bad)} of {n} {where} points are out of the robot's reach (first at "
+                    f"t = {t[bad[0]]:.4g}, IK residual up to {1e3 * float(np.max(err)):.4g} mm)")]
+
+
+def _pressures(sc, ref, cfg) -> list[Problem]:
+    from softpcc.loop.control import feedforward_pressures
+    from softpcc.model import dynamics as dyn_mod
+
+    robot = sc.robot()
+    dyn = dyn_mod.dynamics(robot)
+    u = feedforward_pressures(robot, dyn, cfg.controller, ref.q, ref.qd, ref.qdd, cfg.step, dyn.p0)
+    K = int(round(sc.duration / cfg.step)) + 1
+    u = u[:K]
+    names = dyn_mod.input_names(robot)
+    out = []
+    for bound, sign, label in ((robot.p_max, 1.0, "p_max"), (robot.p_min, -1.0, "p_min")):
+        over = sign * (u - bound)
+        if over.max() > 1.0:  # 1 Pa: round-off of a command at the limit
+            k, j = np.unravel_index(int(np.argmax(over)), over.shape)
+            share = float(np.mean(np.any(over > 1.0, axis=1)))
+            out.append(Problem("warning", f"[robot] {label}",
+                               f"the feedforward needs {u[k, j] / 1e3:.4g} kPa on {names[j]} at "
+                               f"t = {k * cfg.step:.4g} s, beyond {label} = {bound / 1e3:g} kPa "
+                               f"({100 * share:.3g} % of the run saturates); slow the trajectory, "
+                               f"keep it nearer the straight pose, or widen the regulators' range"))
+    return out
+
+
+def _stability(sc) -> list[Problem]:
+    from softpcc.model.stability import static_stability
+
+    robot = sc.robot()
+    if robot.gravity == 0 or robot.base == "down":
+        return []
+    st = static_stability(robot)
+    if st.stable:
+        return []
+    i = st.weakest
+    return [Problem("error" if sc.closed_loop else "warning", "[robot] a4",
+                    f"the upright robot is statically unstable when straight (segment {i + 1}'s "
+                    f"bending stiffness is {st.ratio[i]:.3g}x softened by the weight above it); "
+                    f'raise its a4 (and a5) {st.required_factor[i]:.3g}x or use [robot] '
+                    f'calibration = "chain"')]
+
+
+def check_scenario(sc) -> list[Problem]:
+    """The problems of a scenario that can be known before running it.
+
+    Parameters
+    ----------
+    sc : softpcc.scenario.Scenario
+
+    Returns
+    -------
+    list of Problem
+        Errors first; empty when nothing was found.
+    """
+    problems = _magnitudes(sc) + _stability(sc)
+    if not any(p.severity == "error" and p.key == "[robot] L0" for p in problems):
+        problems += _trajectory(sc)
+    return sorted(problems, key=lambda p: p.severity != "error")
+
+
+def _trajectory(sc) -> list[Problem]:
+    """Reachability (and, closed loop, tip speed and feedforward pressures)."""
+    if not sc.closed_loop:
+        from softpcc import ik
+
+        t, P = sc.targets()
+        res = ik.solve_trajectory(sc.robot(), P, ik.IKOptions(**sc.ik_kwargs()))
+        return _reach("target", t, res.err, res.unreachable, len(t))
+    from softpcc.loop.config import loop_config
+    from softpcc.loop.master import scenario_reference
+
+    cfg = loop_config(sc)
+    ref = scenario_reference(sc, cfg)
+    out = _reach("reference", ref.t, ref.ik.err, ref.ik.unreachable, len(ref.t))
+    out += _tip_speed(sc, ref)
+    if not out or all(p.severity == "warning" for p in out):
+        out += _pressures(sc, ref, cfg)
+    return out
