@@ -1,0 +1,198 @@
+"""[plant]: the robot the loop meets; upright chains that stand; runs that say when they fail; check.
+
+Independent truths: the uniform distribution's moments for the draw; the
+regulator's delay and gain measured from the recorded pressures (cross-
+correlation); a plant-only value set two ways (the study's absolute FMU
+value and the scenario's factor) giving the same run; the potential energy
+evaluated directly (not its Jacobian) around the straight pose.
+"""
+
+import json
+
+import numpy as np
+import pytest
+
+from softpcc import cli
+from softpcc.errors import ScenarioError, SoftPCCError
+from softpcc.model import dynamics as dy
+from softpcc.model.robot import make_robot
+from softpcc.model.stability import static_stability, stiffen_upright
+from softpcc.scenario import load_scenario
+from softpcc.scenario.plant import plant_factors
+from helpers import SCENARIOS
+
+E1 = str(SCENARIOS / "e1_circle.toml")
+SHORT = {"duration": 1.5, "outputs.figures": False}
+
+
+# --- the draw -----------------------------------------------------------------
+
+def _spec(**over):
+    return load_scenario(E1, overrides={**SHORT, **over}).plant
+
+
+def test_draw_is_reproducible_from_its_seed_and_groups_are_independent():
+    a = plant_factors(_spec(**{"plant.uncertainty.all": 0.2, "plant.uncertainty.seed": 7}), 3)
+    b = plant_factors(_spec(**{"plant.uncertainty.all": 0.2, "plant.uncertainty.seed": 7}), 3)
+    c = plant_factors(_spec(**{"plant.uncertainty.all": 0.2, "plant.uncertainty.seed": 8}), 3)
+    assert a == b and a.draw != c.draw
+    # switching one group off leaves the other groups' factors as they were
+    d = plant_factors(_spec(**{"plant.uncertainty.all": 0.2, "plant.uncertainty.seed": 7,
+                               "plant.uncertainty.mass": 0.0}), 3)
+    assert d.draw["mass"] == [1.0] * 3 and d.draw["bending"] == a.draw["bending"]
+    assert a.segments[0]["a4"] == a.segments[0]["a5"] == a.draw["bending"][0]  # shape kept
+
+
+def test_uniform_draw_has_the_moments_of_the_uniform_distribution():
+    f = np.array(plant_factors(_spec(**{"plant.uncertainty.mass": 0.2}), 4000).draw["mass"])
+    assert f.min() >= 0.8 and f.max() <= 1.2
+    assert abs(f.mean() - 1.0) < 4 * 0.2 / np.sqrt(3 * 4000)
+    assert f.std() == pytest.approx(0.2 / np.sqrt(3), rel=0.05)
+
+
+def test_scale_and_draw_compose_and_bad_values_are_one_line():
+    f = plant_factors(_spec(**{"plant.scale.mass": 1.5, "plant.scale.damping": 2.0}), 1)
+    assert f.segments[0] == {"mass": 1.5, "damping_strain": 2.0, "damping_curvature": 2.0}
+    for key, value, text in (("plant.scale.mass", -1.0, "must be in (0, 100]"),
+                             ("plant.sections", 5, 'only with model = "sections"'),
+                             ("plant.model", "fem", "must be one of"),
+                             ("plant.uncertainty.mass", 0.5, "[0, 0.3]"),
+                             ("plant.scale.masss", 1.0, "unknown key")):
+        over = {key: value}
+        if key == "plant.uncertainty.mass":
+            over["plant.uncertainty.distribution"] = "normal"
+        with pytest.raises(ScenarioError) as e:
+            load_scenario(E1, overrides=over)
+        assert text in str(e.value) and "\n" not in str(e.value), str(e.value)
+
+
+# --- the plant actually simulated --------------------------------------------
+
+def _run(tmp_path, name, sets):
+    out = tmp_path / name
+    args = ["run", E1, "--out", str(out), "--quiet"]
+    for k, v in {**SHORT, **sets}.items():
+        args += ["--set", f"{k}={json.dumps(v)}"]
+    rc = cli.main(args)
+    s = json.loads((out / "summary.json").read_text())
+    from softpcc.outputs.results import read_csv
+    return rc, s, read_csv(out / "results.csv")[0]
+
+
+def test_run_accepts_plant_set_and_records_it_like_the_studys_absolute_value(tmp_path):
+    from softpcc.design.study import run_one
+
+    rc, s, r = _run(tmp_path, "scaled", {"plant.scale.mass": 1.2, "plant.scale.a4": 0.9})
+    assert rc == 0 and s["failed"] is None
+    m0 = load_scenario(E1).robot().segments[0]
+    assert s["plant"]["parameters"]["seg1.mass"] == pytest.approx(1.2 * m0.mass, rel=1e-15)
+    assert s["plant"]["parameters"]["seg1.a4"] == pytest.approx(0.9 * m0.a4, rel=1e-15)
+    # the same plant by the study's other road: absolute FMU values, no [plant]
+    row = run_one({"key": "k", "index": 0, "scenario": E1, "base": SHORT, "metrics": ["rms_error_m"],
+                   "params": {"plant.seg1.mass": 1.2 * m0.mass, "plant.seg1.a4": 0.9 * m0.a4}})
+    alias = run_one({"key": "k", "index": 0, "scenario": E1, "base": SHORT, "metrics": ["rms_error_m"],
+                     "params": {"plant_scale.mass": 1.2, "plant_scale.a4": 0.9}})
+    assert row["error"] is None and alias["error"] is None
+    assert row["metrics"]["rms_error_m"] == s["rms_error_m"] == alias["metrics"]["rms_error_m"]
+    _, s0, _ = _run(tmp_path, "nominal", {})
+    assert s0["rms_error_m"] != s["rms_error_m"] and s0["plant"]["nominal"] is True
+
+
+def test_actual_regulator_delay_and_gain_are_what_the_plant_receives(tmp_path):
+    """tau ~ 0: delivered p(t) = gain * u_cmd(t - delay); measured by least squares over shifts."""
+    rc, s, r = _run(tmp_path, "reg", {"regulator.tau": 1e-6, "plant.regulator.delay_offset": 0.02,
+                                      "plant.regulator.gain": 0.9})
+    assert rc == 0
+    h = 1 / 250
+    u, p = r["u_cmd.seg1.p1"], r["p.seg1.p1"]
+    best = None
+    for shift in range(20, 60):
+        a, b = u[:-shift], p[shift:]
+        g = float(a @ b / (a @ a))
+        res = float(np.sum((b - g * a) ** 2))
+        best = min(best or (res, shift, g), (res, shift, g))
+    _, shift, g = best
+    assert s["plant"]["regulator"]["delay"] == pytest.approx(0.14)
+    assert abs(shift * h - 0.14) <= 2 * h + 1e-12, shift * h  # + one step and one regulator sample
+    assert g == pytest.approx(0.9, rel=1e-3)
+
+
+def test_a_diverging_run_stops_keeps_its_records_and_exits_nonzero(tmp_path, capsys):
+    rc, s, r = _run(tmp_path, "div", {"duration": 3.0, "plant.scale.mass": 30.0})
+    assert rc == 1 and s["failed"] and "diverged" in s["failed"] or "range" in s["failed"]
+    assert 1 < s["steps"] < 3.0 * 250 and len(r["t"]) == s["steps"]
+    assert "partial results kept" in capsys.readouterr().err
+
+
+# --- upright chains ----------------------------------------------------------
+
+def _energy_rises_around_straight(robot, directions):
+    d = dy.dynamics(robot)
+    q0 = np.zeros(d.n)
+    q0[::3] = d.equilibrium(np.zeros(d.nu))[::3]
+    V0 = float(d.V(q0, d.p0))
+    return [float(d.V(q0 + 1e-3 * v, d.p0)) - V0 > 0 for v in directions]
+
+
+def test_default_upright_chain_is_calibrated_stable_by_its_energy():
+    weak = make_robot(2)  # each segment calibrated for itself: buckles
+    st = static_stability(weak)
+    assert not st.stable
+    strong = stiffen_upright(weak)
+    assert static_stability(strong).stable and static_stability(strong).reserve >= 0.25
+    assert strong.segments[1] == weak.segments[1]  # the top segment carries nothing above it
+    rng = np.random.default_rng(0)
+    dirs = [v / np.linalg.norm(v) for v in rng.standard_normal((20, 6))]
+    dirs += [np.array([0, 1.0, 0, 0, -0.4, 0]), np.array([0, 1.0, 0, 0, 0.3, 0])]
+    assert not all(_energy_rises_around_straight(weak, dirs))   # a way down exists
+    assert all(_energy_rises_around_straight(strong, dirs))
+    # the scenario reader applies it by default, and refuses the per-segment calibration
+    sc = load_scenario(E1, overrides={"robot.segments": 2})
+    assert sc.robot() == stiffen_upright(make_robot(2))
+    with pytest.raises(ScenarioError) as e:
+        load_scenario(E1, overrides={"robot.segments": 2, "robot.calibration": "segment"})
+    assert "buckles under its own weight" in str(e.value) and "a4 >=" in str(e.value)
+
+
+# --- softpcc check ------------------------------------------------------------
+
+def _check(tmp_path, text, capsys):
+    f = tmp_path / "s.toml"
+    f.write_text(text)
+    rc = cli.main(["check", str(f)])
+    out = capsys.readouterr()
+    return rc, out.out + out.err
+
+
+CIRCLE = """
+duration = 2.0
+[trajectory]
+kind = "expr"
+x = "{r} * cos(6 * t)"
+y = "{r} * sin(6 * t)"
+z = {z}
+"""
+
+
+@pytest.mark.parametrize("text, rc, words", [
+    (CIRCLE.format(r=20, z=60) + "[units]\nlength = \"mm\"\n", 0, "ok"),
+    (CIRCLE.format(r=0.02, z=0.06), 0, "ok"),
+    (CIRCLE.format(r=0.08, z=0.06), 2, "out of the robot's reach"),
+    (CIRCLE.format(r=0.02, z=0.06) + "[robot]\nL0 = 64.4\n", 2, "did you mean mm"),
+    (CIRCLE.format(r=20, z=60) + "[units]\nlength = \"mm\"\n[sensors.camera]\nnoise_std = 5000\n",
+     2, "[sensors.camera] noise_std"),
+    (CIRCLE.format(r=0.02, z=0.06) + "[robot]\np_min = -1000\n", 0, "warning: [robot] p_min"),
+    (CIRCLE.format(r=0.02, z=0.06) + "[sensors.imu]\nnoise_std = 0.2\n", 0, "did you mean deg"),
+])
+def test_check_catches_each_case(tmp_path, capsys, text, rc, words):
+    got, out = _check(tmp_path, text, capsys)
+    assert got == rc and words in out, out
+    for line in out.strip().splitlines():
+        assert ": ok — " in line or ": error: " in line or ": warning: " in line, line
+
+
+def test_check_reports_an_unstable_ik_only_chain_as_a_warning(tmp_path, capsys):
+    text = ('[robot]\nsegments = 2\ncalibration = "segment"\n[trajectory]\nkind = "expr"\n'
+            'x = "0.02 * cos(t)"\ny = "0.02 * sin(t)"\nz = 0.12\nt_end = 6.0\npoints = 50\n')
+    rc, out = _check(tmp_path, text, capsys)
+    assert rc == 0 and "warning: [robot] a4: the upright robot is statically unstable" in out
