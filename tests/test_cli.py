@@ -233,10 +233,17 @@ def test_console_script_no_traceback(tmp_path):
     assert not out.exists()
 
 
+@pytest.mark.slow  # the IK and the feedforward of every shipped scenario: ~1 min
 def test_check_all_shipped_scenarios(capsys):
     files = sorted(str(p) for p in (ROOT / "scenarios").glob("*.toml"))
     assert cli.main(["check", *files]) == 0
     assert capsys.readouterr().out.count(": ok") == len(files)
+
+
+def test_check_e1_is_ok(capsys):
+    assert cli.main(["check", str(ROOT / "scenarios" / "e1_circle.toml")]) == 0
+    out = capsys.readouterr().out
+    assert out.count(": ok") == 1 and "error" not in out and "warning" not in out
 
 
 # ---------------------------------------------------------------- atomic writes

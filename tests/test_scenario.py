@@ -253,7 +253,7 @@ def test_unknown_key_lists_allowed_keys(tmp_path):
     msg = error_of(tmp_path, "durattion = 3\n" + MINIMAL)
     assert msg.endswith(": durattion = 3: unknown key (allowed: name, description, duration, units, "
                         "robot, trajectory, ik, controller, regulator, sensors, estimator, "
-                        "simulation, outputs, tuning)")
+                        "simulation, outputs, tuning, plant)")
     # keys of another trajectory kind are unknown for this one
     msg = error_of(tmp_path, MINIMAL + 'file = "a.csv"\n')
     assert '[trajectory] file = "a.csv": unknown key (allowed: kind, time_scale, t_start' in msg

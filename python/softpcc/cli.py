@@ -262,7 +262,7 @@ def cmd_check(args) -> int:
             kind = "IK only"
         n_warn = len(problems)
         print(f"{f}: ok — {sc.name}: {r.n_segments} segment(s) {'planar' if r.planar else '3D'}, "
-              f"base {r.base}, {len(t)} targets, {kind}, all reachable"
+              f"base {r.base}, {len(t)} targets, {kind}"
               + (f", {n_warn} warning(s)" if n_warn else ""))
     return EXIT_INPUT if errors else EXIT_OK
 

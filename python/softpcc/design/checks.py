@@ -8,7 +8,9 @@ schema), each one line:
   rates, delays, tip speeds -- with a hint about ``[units]`` where the
   number would be plausible in the other unit (``L0 = 64.4`` without
   ``[units]`` is a 64 m segment);
-* reachability of the whole trajectory by the IK;
+* reachability of the whole trajectory by the IK (an error for a closed
+  loop, which ``softpcc run`` refuses; a warning for an IK-only scenario,
+  whose unreachable points ``softpcc ik`` reports);
 * the pressures the feedforward needs (closed loop) against the regulators'
   ``[p_min, p_max]``;
 * the static stability of the robot's straight pose
@@ -140,10 +142,10 @@ def _tip_speed(sc, ref) -> list[Problem]:
     return []
 
 
-def _reach(where: str, t, err, bad, n) -> list[Problem]:
+def _reach(where: str, t, err, bad, n, severity: str = "error") -> list[Problem]:
     if len(bad) == 0:
         return []
-    return [Problem("error", "[trajectory]",
+    return [Problem(severity, "[trajectory]",
                     f"{len(bad)} of {n} {where} points are out of the robot's reach (first at "
                     f"t = {t[bad[0]]:.4g}, IK residual up to {1e3 * float(np.max(err)):.4g} mm)")]
 
@@ -214,7 +216,8 @@ def _trajectory(sc) -> list[Problem]:
 
         t, P = sc.targets()
         res = ik.solve_trajectory(sc.robot(), P, ik.IKOptions(**sc.ik_kwargs()))
-        return _reach("target", t, res.err, res.unreachable, len(t))
+        # 'softpcc ik' reports unreachable targets (nearest pose) rather than failing: a warning
+        return _reach("target", t, res.err, res.unreachable, len(t), "warning")
     from softpcc.loop.config import loop_config
     from softpcc.loop.master import scenario_reference
 
