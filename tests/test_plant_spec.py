@@ -68,9 +68,9 @@ def test_scale_and_draw_compose_and_bad_values_are_one_line():
 
 # --- the plant actually simulated --------------------------------------------
 
-def _run(tmp_path, name, sets):
+def _run(tmp_path, name, sets, scenario=E1):
     out = tmp_path / name
-    args = ["run", E1, "--out", str(out), "--quiet"]
+    args = ["run", str(scenario), "--out", str(out), "--quiet"]
     for k, v in {**SHORT, **sets}.items():
         args += ["--set", f"{k}={json.dumps(v)}"]
     rc = cli.main(args)
@@ -196,3 +196,28 @@ def test_check_reports_an_unstable_ik_only_chain_as_a_warning(tmp_path, capsys):
             'x = "0.02 * cos(t)"\ny = "0.02 * sin(t)"\nz = 0.12\nt_end = 6.0\npoints = 50\n')
     rc, out = _check(tmp_path, text, capsys)
     assert rc == 0 and "warning: [robot] a4: the upright robot is statically unstable" in out
+
+
+# --- slow: the plant-model choice and an upright chain in closed loop -----------
+
+@pytest.mark.slow  # builds a sections FMU (n = 1)
+def test_sections_plant_with_one_section_runs_the_pcc_loop(tmp_path):
+    """n = 1 is the PCC plant: the loop through fmus_for's sections FMU gives the PCC run."""
+    rc0, s0, r0 = _run(tmp_path, "pcc", {})
+    rc1, s1, r1 = _run(tmp_path, "sec1", {"plant.model": "sections", "plant.sections": 1})
+    assert rc0 == rc1 == 0 and s1["plant"]["model"] == "sections" and s1["plant"]["sections"] == 1
+    assert s1["fmus"]["plant"]["file"] != s0["fmus"]["plant"]["file"]
+    for k in ("x", "y", "z", "q.seg1.kx", "p.seg1.p1"):
+        assert np.allclose(r1[k], r0[k], rtol=1e-9, atol=1e-12 * max(1.0, np.abs(r0[k]).max())), k
+
+
+@pytest.mark.slow  # builds a 2-segment upright PCC FMU
+def test_two_upright_segments_stand_and_track(tmp_path):
+    """The issue's case: two upright segments used to buckle (61 mm, "failed": null, exit 0)."""
+    f = tmp_path / "up2.toml"
+    f.write_text(CIRCLE.format(r=0.01, z=0.12).replace("duration = 2.0", "duration = 4.0")
+                 + "[robot]\nsegments = 2\n[controller]\nfeedforward = [\"K\", \"G\", \"M\", \"C\", \"D\"]\n"
+                 "delay_compensation = true\nkv = 0.16\n")
+    rc, s, r = _run(tmp_path, "up2", {"duration": 4.0}, scenario=f)
+    assert rc == 0 and s["failed"] is None
+    assert s["rms_error_m"] < 2e-3, s["rms_error_m"]

@@ -149,7 +149,11 @@ def export_ssp(scenario, path, cfg=None, fmu_dir=None) -> Path:
         fmu_dir = tmp
     try:
         ref = scenario_reference(sc, cfg)
-        fm = fmus_for(robot, Path(fmu_dir), fmi_version=2)
+        if cfg.regulator_gain != 1.0:
+            raise SoftPCCError("export-ssp: [plant.regulator] gain is applied by softpcc's master "
+                               "and has no place in the SSP; leave it at 1")
+        fm = fmus_for(robot, Path(fmu_dir), fmi_version=2, plant_model=cfg.plant_model,
+                      sections=cfg.plant_sections)
         files = {"plant": Path(fm["plant"]), "regulator": Path(fm["regulator"]),
                  "controller": build_scenario_controller_fmu(sc, fmu_dir, 2, cfg=cfg, reference=ref)}
         params = ssp_parameters(sc, cfg, ref)
