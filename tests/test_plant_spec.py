@@ -202,11 +202,10 @@ def test_check_reports_an_unstable_ik_only_chain_as_a_warning(tmp_path, capsys):
 
 @pytest.mark.slow  # builds a sections FMU (n = 1)
 def test_sections_plant_with_one_section_runs_the_pcc_loop(tmp_path):
-    """n = 1 is the PCC plant: the loop through fmus_for's sections FMU gives the PCC run."""
+    """n = 1 is the PCC plant (the same model, hence the same FMU): the loop gives the PCC run."""
     rc0, s0, r0 = _run(tmp_path, "pcc", {})
     rc1, s1, r1 = _run(tmp_path, "sec1", {"plant.model": "sections", "plant.sections": 1})
     assert rc0 == rc1 == 0 and s1["plant"]["model"] == "sections" and s1["plant"]["sections"] == 1
-    assert s1["fmus"]["plant"]["file"] != s0["fmus"]["plant"]["file"]
     for k in ("x", "y", "z", "q.seg1.kx", "p.seg1.p1"):
         assert np.allclose(r1[k], r0[k], rtol=1e-9, atol=1e-12 * max(1.0, np.abs(r0[k]).max())), k
 
