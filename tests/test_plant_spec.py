@@ -98,6 +98,20 @@ def test_run_accepts_plant_set_and_records_it_like_the_studys_absolute_value(tmp
     assert s0["rms_error_m"] != s["rms_error_m"] and s0["plant"]["nominal"] is True
 
 
+def test_summary_records_the_drawn_plant(tmp_path):
+    sets = {"plant.uncertainty.all": 0.2, "plant.uncertainty.seed": 3}
+    rc, s, _ = _run(tmp_path, "drawn", sets)
+    f = plant_factors(load_scenario(E1, overrides=sets).plant, 1)
+    rec = s["plant"]
+    assert rc == 0 and rec["uncertainty"]["seed"] == 3 and rec["uncertainty"]["draw"] == f.draw
+    seg = load_scenario(E1).robot().segments[0]
+    for name in ("mass", "a1", "a2", "a4", "a5", "bellow_area", "L0", "damping_strain"):
+        assert rec["parameters"][f"seg1.{name}"] == pytest.approx(getattr(seg, name) * f.segments[0][name],
+                                                                 rel=1e-15)
+    assert rec["regulator"]["delay"] == pytest.approx(0.12 * f.delay_factor, rel=1e-15)
+    assert rec["regulator"]["gain"] == f.gain != 1.0
+
+
 def test_actual_regulator_delay_and_gain_are_what_the_plant_receives(tmp_path):
     """tau ~ 0: delivered p(t) = gain * u_cmd(t - delay); measured by least squares over shifts."""
     rc, s, r = _run(tmp_path, "reg", {"regulator.tau": 1e-6, "plant.regulator.delay_offset": 0.02,
