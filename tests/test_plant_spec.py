@@ -210,6 +210,9 @@ def test_check_reports_an_unstable_ik_only_chain_as_a_warning(tmp_path, capsys):
             'x = "0.02 * cos(t)"\ny = "0.02 * sin(t)"\nz = 0.12\nt_end = 6.0\npoints = 50\n')
     rc, out = _check(tmp_path, text, capsys)
     assert rc == 0 and "warning: [robot] a4: the upright robot is statically unstable" in out
+    assert "statically UNSTABLE when straight" in out  # the ok line says it too
+    rc, out = _check(tmp_path, text.replace('calibration = "segment"', 'calibration = "chain"'), capsys)
+    assert rc == 0 and "warning" not in out and "statically stable upright (gravity leaves" in out
 
 
 # --- slow: the plant-model choice and an upright chain in closed loop -----------

@@ -237,6 +237,7 @@ def cmd_check(args) -> int:
     """
     from softpcc.scenario import load_scenario
     check = _resolve("softpcc.design.checks", "check_scenario", "check")
+    stability = _resolve("softpcc.design.checks", "stability_summary", "check")
     overrides = parse_set(args.set)
     errors = 0
     for f in args.scenarios:
@@ -262,7 +263,7 @@ def cmd_check(args) -> int:
             kind = "IK only"
         n_warn = len(problems)
         print(f"{f}: ok — {sc.name}: {r.n_segments} segment(s) {'planar' if r.planar else '3D'}, "
-              f"base {r.base}, {len(t)} targets, {kind}"
+              f"base {r.base}, {len(t)} targets, {kind}, {stability(sc)}"
               + (f", {n_warn} warning(s)" if n_warn else ""))
     return EXIT_INPUT if errors else EXIT_OK
 

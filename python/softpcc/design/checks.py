@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Problem", "check_scenario", "PLAUSIBLE"]
+__all__ = ["Problem", "check_scenario", "stability_summary", "PLAUSIBLE"]
 
 PLAUSIBLE = {
     "L0": (2e-3, 2.0),                # m: a soft segment, 2 mm .. 2 m
@@ -178,7 +178,7 @@ def _stability(sc) -> list[Problem]:
     from softpcc.model.stability import static_stability
 
     robot = sc.robot()
-    if robot.gravity == 0 or robot.base == "down":
+    if robot.gravity == 0 or robot.base != "up":  # hanging is stable; horizontal is not straight
         return []
     st = static_stability(robot)
     if st.stable:
@@ -189,6 +189,23 @@ def _stability(sc) -> list[Problem]:
                     f"bending stiffness is {st.ratio[i]:.3g}x softened by the weight above it); "
                     f'raise its a4 (and a5) {st.required_factor[i]:.3g}x or use [robot] '
                     f'calibration = "chain"')]
+
+
+def stability_summary(sc) -> str:
+    """One phrase on the static stability of the scenario's robot, for ``softpcc check``'s ok line."""
+    from softpcc.model.stability import static_stability
+
+    robot = sc.robot()
+    if robot.base == "down":
+        return "hanging: stable under gravity"
+    if robot.gravity == 0 or robot.base != "up":
+        return "statically stable (no gravity along the chain)" if robot.gravity == 0 else \
+            "horizontal: sags under gravity (stability not assessed)"
+    st = static_stability(robot)
+    if not st.stable:
+        return "statically UNSTABLE when straight"
+    return (f"statically stable upright (gravity leaves {100 * st.reserve:.0f} % of the "
+            f"bending stiffness in the weakest mode)")
 
 
 def check_scenario(sc) -> list[Problem]:
