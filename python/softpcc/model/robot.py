@@ -162,9 +162,12 @@ class Robot:
     planar : bool
         If true the robot bends in the X-Z plane only (``phi = 0``, signed
         ``theta``); each segment then has the IK variables ``(dL, theta)``.
-    base : {"up", "down"}
+    base : {"up", "down", "horizontal"}
         "up": the base frame is the world frame (robot along +Z).
         "down": hanging; the base frame is ``Rx(pi)`` (robot along -Z).
+        "horizontal": a cantilever; the base frame is ``Ry(pi/2)`` (robot along
+        +X, its bending plane X-Z the vertical plane; used by the validation
+        against a rod simulator, :mod:`softpcc.bench.elastica`).
     gravity : float
         Magnitude of gravity along world -Z [m/s^2]; 0 for a robot moving in
         a horizontal plane.
@@ -182,8 +185,8 @@ class Robot:
     def __post_init__(self) -> None:
         if len(self.segments) < 1:
             raise ValueError("robot needs at least one segment")
-        if self.base not in ("up", "down"):
-            raise ValueError(f"robot base must be 'up' or 'down', got {self.base!r}")
+        if self.base not in ("up", "down", "horizontal"):
+            raise ValueError(f"robot base must be 'up', 'down' or 'horizontal', got {self.base!r}")
         if not self.p_min < 0 < self.p_max:
             raise ValueError(f"robot pressure range must satisfy p_min < 0 < p_max, "
                              f"got {self.p_min!r}, {self.p_max!r}")
@@ -204,6 +207,8 @@ class Robot:
     @property
     def base_rotation(self) -> np.ndarray:
         """Rotation of the base frame in the world frame."""
+        if self.base == "horizontal":
+            return np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])
         return np.diag([1.0, -1.0, -1.0]) if self.base == "down" else np.eye(3)
 
     @property
@@ -215,6 +220,20 @@ class Robot:
     def total_length(self) -> float:
         """Sum of rest lengths [m]."""
         return sum(s.L0 for s in self.segments)
+
+
+def state_range(robot: Robot) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Where the model is meant to hold, per segment: ``(eps_lo, eps_hi, theta_hi)``.
+
+    The IK box widened by its own width in strain (a default segment: -30 %
+    .. +30 %) and the bending angle up to ``max(pi, 1.25 theta_max)``: the
+    stiffness law is fitted over the box, and a state far beyond it is a
+    buckled or diverged robot, not a result.
+    """
+    lo = np.array([s.strain_min - (s.strain_max - s.strain_min) for s in robot.segments])
+    hi = np.array([s.strain_max + (s.strain_max - s.strain_min) for s in robot.segments])
+    th = np.array([max(math.pi, 1.25 * s.theta_max) for s in robot.segments])
+    return np.maximum(lo, -0.95), hi, th
 
 
 CALIBRATION_SHARE_STRAIN = 0.25
