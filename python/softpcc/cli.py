@@ -548,7 +548,7 @@ def build_parser() -> argparse.ArgumentParser:
     sp.set_defaults(func=cmd_build_fmus)
 
     sp = sub.add_parser("bench", help="benchmarks: ik, fmu, cosim or study (figures in BENCHMARKS.md)")
-    sp.add_argument("kind", choices=("ik", "fmu", "cosim", "study", "learn", "identify"))
+    sp.add_argument("kind", choices=("ik", "fmu", "cosim", "study", "learn", "identify", "gap"))
     sp.add_argument("--json", action="store_true", help="print the full JSON")
     for flag, kw in _BENCH_FLAGS.items():
         sp.add_argument(flag, **kw)

@@ -137,8 +137,8 @@ def loop_config(sc) -> LoopConfig:
     rep = {"period": c.repetitive_period, "gain": c.repetitive_gain,
            "bandwidth_hz": c.repetitive_bandwidth or REPETITIVE_BANDWIDTH_HZ} \
         if c.repetitive else None
-    return LoopConfig(duration=sc.duration, step=1.0 / c.rate_hz, controller=ctrl, program=program, repetitive=rep,
-                      feedforward_correction=learned,
+    return LoopConfig(duration=sc.duration, step=1.0 / c.rate_hz, controller=ctrl,
+                      program=program, repetitive=rep, feedforward_correction=learned,
                       regulator=regulator, imu=imu, camera=camera,
                       estimator=sc.estimator.kind, process_noise=50.0 * sc.estimator.process_noise,
                       camera_std=cm.noise_std, imu_std=im.noise_std,
