@@ -206,7 +206,8 @@ def learn(scenario, out_dir=None, trials: int = 10, quiet: bool = True, cfg=None
     robot = sc.robot()
     cfg = cfg or loop_config(sc)
     ref = scenario_reference(sc, cfg)
-    fm = fmus or fmus_for(robot, fmi_version=cfg.fmi_version)
+    fm = fmus or fmus_for(robot, fmi_version=cfg.fmi_version, plant_model=cfg.plant_model,
+                          sections=cfg.plant_sections)  # the plant [plant] says
     design = design or design_learning(sc, cfg, ref=ref)
     L = inverse_model(robot, dyn_mod.dynamics(robot), ref.q)
     K = int(round(cfg.duration / cfg.step)) + 1
