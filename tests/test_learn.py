@@ -82,3 +82,14 @@ def test_learned_feedforward_goes_into_the_controller_fmu_table(tmp_path):
     assert np.array_equal(learnt.u_ff[:100] - plain.u_ff[:100], dc) or \
         np.allclose(learnt.u_ff[:100] - plain.u_ff[:100], dc, rtol=0, atol=1e-9)
     assert np.array_equal(learnt.u_ff[100:], plain.u_ff[100:])
+
+
+@pytest.mark.slow
+def test_learning_trials_meet_the_plant_of_the_plant_section():
+    """A trial with no correction is the scenario's own run, on the sections plant too."""
+    sc = load_scenario(SCENARIOS / "e1_circle.toml",
+                       overrides={"duration": 2.0, "plant.model": "sections", "plant.sections": 5,
+                                  "plant.scale.a4": 0.8})
+    one = ln.learn(sc, None, trials=1)
+    run = run_scenario(sc)
+    assert one.summary["rms_error_m_per_trial"][0] == pytest.approx(run.summary["rms_error_m"], rel=1e-9)
