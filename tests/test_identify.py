@@ -104,9 +104,9 @@ def _synthetic(path, sets=8, hold=1.5, h=0.004, drop=None, unit=None, nan_at=Non
     cols = {"t": t, "x": np.zeros(K), "y": np.zeros(K), "z": np.full(K, 0.064)}
     units = {"t": "s", "x": "m", "y": "m", "z": "m"}
     for j in (1, 2, 3):
-        cols[f"u_cmd.seg1.p{j}"] = level
-        cols[f"p.seg1.p{j}"] = level
-        units[f"u_cmd.seg1.p{j}"] = units[f"p.seg1.p{j}"] = "Pa"
+        cols[f"seg1.p{j}_cmd"] = level
+        cols[f"seg1.p{j}"] = level
+        units[f"seg1.p{j}_cmd"] = units[f"seg1.p{j}"] = "Pa"
     if nan_at is not None:
         cols[nan_at[1]] = cols[nan_at[1]].copy()
         cols[nan_at[1]][nan_at[0] - 1] = np.nan
@@ -120,14 +120,14 @@ def _synthetic(path, sets=8, hold=1.5, h=0.004, drop=None, unit=None, nan_at=Non
 
 
 @pytest.mark.parametrize("kind, expect", [
-    ("missing", ["column p.seg1.p2", "missing"]),
+    ("missing", ["column seg1.p2:", "missing"]),
     ("unit", ["column x", "'mm'", "expected 'm'"]),
     ("nan", ["row 17, column y", "not a finite number"]),
-    ("few", ["columns u_cmd.*", "3 settled", "at least 6"]),
+    ("few", ["columns seg<i>.p<j>_cmd", "3 settled", "at least 6"]),
 ])
 def test_identify_rejects_bad_data_and_writes_nothing(tmp_path, kind, expect):
     f = tmp_path / "data.csv"
-    opts = {"missing": dict(drop="p.seg1.p2"), "unit": dict(unit=("x", "mm")),
+    opts = {"missing": dict(drop="seg1.p2"), "unit": dict(unit=("x", "mm")),
             "nan": dict(nan_at=(17, "y")), "few": dict(sets=3)}[kind]
     _synthetic(f, **opts)
     out = tmp_path / "out"

@@ -9,12 +9,12 @@ returns a results object; the function does the work and writes the files:
 ``softpcc tune SCENARIO --out DIR``           :func:`softpcc.design.tuning.tune_scenario` ``(scenario, out_dir)``
 ``softpcc sweep [STUDY] --out DIR``           :func:`softpcc.design.study.run_study` ``(study, out_dir, scheduler=...)``
 ``softpcc build-fmus [SCENARIO...] [--out]``  :func:`softpcc.fmi.build.build_all` ``(robots, out_dir, fmi_versions)``
-``softpcc bench KIND [--json] [options]``    ``softpcc.bench.<kind>.run(**options)`` -> dict (KIND: ik, fmu, cosim, study, learn, identify)
+``softpcc bench KIND [--json] [options]``    ``softpcc.bench.<kind>.run(**options)`` -> dict (KIND: ik, fmu, cosim, study, plant_step, learn, identify, gap)
 ``softpcc check SCENARIO...``                 :func:`softpcc.design.checks.check_scenario` ``(load_scenario(f))``
 ``softpcc experiment SCENARIO --out DIR``     :func:`softpcc.design.identify.write_experiment` ``(scenario, out_dir)``
 ``softpcc identify SCENARIO --data F --out``  :func:`softpcc.design.identify.identify` ``(scenario, data, out_dir)``
 ``softpcc learn SCENARIO --trials N --out``   :func:`softpcc.design.learn.learn` ``(scenario, out_dir, trials)``
-``softpcc export-ssp SCENARIO --out FILE``    :func:`softpcc.export.ssp.export_ssp` ``(scenario, path)``
+``softpcc export-ssp SCENARIO --out FILE``    :func:`softpcc.export.ssp.export_ssp` ``(scenario, path, whole_loop=)``
 ============================================  =====================================================
 
 Scenario options ``--set section.key=VALUE`` (VALUE in TOML syntax, e.g.
@@ -325,7 +325,7 @@ def cmd_learn(args) -> int:
 def cmd_sweep(args) -> int:
     """``softpcc sweep``: a parameter study on Dask (resumes finished runs found in DIR)."""
     fn = _resolve("softpcc.design.study", "run_study", "sweep")
-    from softpcc.design.study import study_from_options
+    from softpcc.design.study import format_table, study_from_options
 
     st = study_from_options(args.study, scenario=args.scenario, grid=parse_grid(args.grid),
                             sample=parse_samples(args.sample), samples=args.samples,
@@ -333,8 +333,16 @@ def cmd_sweep(args) -> int:
     res = fn(st, args.out, scheduler=args.scheduler, workers=args.workers,
              retry_failed=args.retry_failed, quiet=args.quiet)
     s = res.summary
+    print(format_table(s["statistics"]))
     print(f"softpcc sweep: {s['runs']} runs ({s['executed']} executed, {s['resumed']} resumed, "
           f"{s['failed']} failed) in {s['wall_time_s']:.1f} s; results in {args.out}/results.csv")
+    if s["failed"]:
+        for f in s["failures"][:10]:
+            print(f"softpcc sweep: run {f['index']} ({f['key']}) failed: {f['error']}", file=sys.stderr)
+        more = s["failed"] - min(10, len(s["failures"]))
+        if more > 0:
+            print(f"softpcc sweep: ... and {more} more (summary.json, results.csv)", file=sys.stderr)
+        return EXIT_FAILED
     return EXIT_OK
 
 
@@ -355,7 +363,11 @@ def cmd_build_fmus(args) -> int:
                 robots.append(sc.robot())
     versions = tuple(args.fmi) if args.fmi else (2, 3)
     Path(args.out).mkdir(parents=True, exist_ok=True)
-    paths = fn(robots, args.out, fmi_versions=versions)
+    kw = {}
+    if args.platforms:      # only when asked for: the default is build_all's
+        kw["platforms"] = [p.strip() for item in args.platforms for p in item.split(",")
+                           if p.strip()]
+    paths = fn(robots, args.out, fmi_versions=versions, **kw)
     for p in paths or ():
         print(p)
     print(f"softpcc build-fmus: {len(paths or ())} FMU(s) in {args.out}/")
@@ -369,24 +381,25 @@ def cmd_export_ssp(args) -> int:
         raise SoftPCCError(f"{args.scenario}: duration: missing (export-ssp needs a closed-loop "
                            f"scenario)")
     fn = _resolve("softpcc.export.ssp", "export_ssp", "export-ssp")
-    path = fn(sc, args.out)
+    path = fn(sc, args.out, whole_loop=args.whole_loop)
     print(f"softpcc export-ssp: {path}")
     return EXIT_OK
 
 
 # options of `softpcc bench`, each passed to the kinds whose run() takes it
 _BENCH_FLAGS = {
-    "--cases": dict(default=None, help="ik, cosim: comma-separated subset of the cases"),
+    "--cases": dict(default=None, help="ik, cosim, study: comma-separated subset of the cases "
+                                       "(study: serial,cold,warm)"),
     "--repeats": dict(type=int, default=None, help="ik, fmu, cosim: repeats (median reported)"),
     "--points": dict(type=int, default=None, help="ik: targets per case (default all)"),
     "--baseline-points": dict(default=None, help="ik: points each baseline solves, or 'all' (default 100)"),
     "--with-scaling": dict(action="store_true", help="ik: also the segments/m scaling study"),
     "--calls": dict(type=int, default=None, help="fmu: calls per repeat (default 2000)"),
     "--step": dict(type=float, default=None, help="fmu: communication step [s] (default 0.004)"),
-    "--segments": dict(default=None, help="fmu: robot sizes, e.g. 1,2,3,4"),
+    "--segments": dict(default=None, help="fmu, plant_step: robot sizes, e.g. 1,2,3,4"),
     "--fmi": dict(type=int, choices=(2, 3), default=None, help="fmu: FMI version (default 2)"),
-    "--runs": dict(type=int, default=None, help="study: number of runs (default 64)"),
-    "--duration": dict(type=float, default=None, help="study: simulated time per run [s] (default 2)"),
+    "--runs": dict(type=int, default=None, help="study: number of runs (default 256)"),
+    "--duration": dict(type=float, default=None, help="study: simulated time per run [s] (default 10)"),
     "--workers": dict(type=int, default=None, help="study: Dask workers (default 2)"),
     "--trials": dict(type=int, default=None, help="learn: trials per case (default 10)"),
     "--seeds": dict(type=int, default=None, help="identify: noisy repeats (default 5)"),
@@ -545,10 +558,14 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--out", metavar="DIR", default="fmus", help="output directory (default: fmus)")
     sp.add_argument("--fmi", type=int, choices=(2, 3), action="append",
                     help="FMI version (repeatable; default both)")
+    sp.add_argument("--platforms", action="append", metavar="P1,P2",
+                    help="binary platforms: x86_64-linux, x86_64-windows, aarch64-linux "
+                         "(comma separated or repeated; default x86_64-linux only; "
+                         "aarch64-linux goes into FMI 3 FMUs only)")
     sp.set_defaults(func=cmd_build_fmus)
 
     sp = sub.add_parser("bench", help="benchmarks: ik, fmu, cosim or study (figures in BENCHMARKS.md)")
-    sp.add_argument("kind", choices=("ik", "fmu", "cosim", "study", "learn", "identify", "gap"))
+    sp.add_argument("kind", choices=("ik", "fmu", "cosim", "study", "plant_step", "learn", "identify", "gap"))
     sp.add_argument("--json", action="store_true", help="print the full JSON")
     for flag, kw in _BENCH_FLAGS.items():
         sp.add_argument(flag, **kw)
@@ -558,6 +575,10 @@ def build_parser() -> argparse.ArgumentParser:
                                            "as an SSP 1.0 package")
     sp.add_argument("scenario", metavar="SCENARIO", help="scenario TOML file")
     sp.add_argument("--out", metavar="FILE.ssp", required=True, help="the .ssp file to write")
+    sp.add_argument("--whole-loop", action="store_true",
+                    help="the whole loop of 'softpcc run': also the IMU and camera FMUs, and "
+                         "the scenario's estimator in the controller FMU (default: plant, "
+                         "regulator and controller reading the plant's state)")
     sp.add_argument("--set", metavar="KEY=VALUE", action="append", default=[],
                     help="override a scenario key, e.g. duration=2 (repeatable)")
     sp.set_defaults(func=cmd_export_ssp)

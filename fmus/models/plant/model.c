@@ -5,7 +5,8 @@
  * PLANT_ODE, PLANT_OUTPUT and PLANT_STEP, named in config.h with the FMU's
  * model identifier as prefix).  Variable layout (contiguous blocks of value
  * references, see config.h): parameters VR_P0.., inputs VR_U0.., outputs
- * VR_Y0.., states VR_X0.., derivatives VR_DX0.., plus the integrator
+ * VR_Y0.., states VR_X0.., derivatives VR_DX0.., initial states VR_XS0..
+ * (parameters, copied into the states at initialisation), plus the integrator
  * parameters VR_H_MAX (largest sub-step) and VR_STEP_TOL (residual bound).
  */
 #include <math.h>
@@ -27,6 +28,7 @@ typedef struct {
     double w[PLANT_SZ_W > 0 ? PLANT_SZ_W : 1];
     double xnext[NX > 0 ? NX : 1];
     double residual;
+    bool dxStale;       /* co-simulation: der(x) not computed since the states changed */
 } PlantData;
 
 #define D ((PlantData *)comp->data)
@@ -54,7 +56,7 @@ static bool allFinite(const double *x, size_t n) {
     return true;
 }
 
-Status model_calculateValues(ModelInstance *comp) {
+static Status evalDerivatives(ModelInstance *comp) {
     PlantData *d = D;
     d->arg[0] = &comp->v[VR_X0];
     d->arg[1] = &comp->v[VR_U0];
@@ -64,20 +66,52 @@ Status model_calculateValues(ModelInstance *comp) {
         logError(comp, "plant: evaluation of the ode function failed at t = %g.", TIME);
         return ST_ERR;
     }
+    if (!allFinite(&comp->v[VR_DX0], NX)) {
+        logError(comp, "plant: derivatives are not finite at t = %g.", TIME);
+        return ST_ERR;
+    }
+    d->dxStale = false;
+    return ST_OK;
+}
+
+/* Outputs always; the derivatives only where they are used.  In
+ * co-simulation der(x) are locals that an importer rarely reads, and the ODE
+ * (a symbolic solve with M(q)) costs as much as a third of a step, so there
+ * they are computed when read (model_prepareGet). */
+Status model_calculateValues(ModelInstance *comp) {
+    PlantData *d = D;
+    if (comp->type == IF_CO_SIMULATION) {
+        d->dxStale = true;
+    } else {
+        Status s = evalDerivatives(comp);
+        if (s != ST_OK) return s;
+    }
+    d->arg[0] = &comp->v[VR_X0];
+    d->arg[1] = &comp->v[VR_U0];
+    d->arg[2] = &comp->v[VR_P0];
     d->res[0] = &comp->v[VR_Y0];
     if (PLANT_OUTPUT(d->arg, d->res, d->iw, d->w, 0)) {
         logError(comp, "plant: evaluation of the output function failed at t = %g.", TIME);
         return ST_ERR;
     }
-    if (!allFinite(&comp->v[VR_DX0], NX) || !allFinite(&comp->v[VR_Y0], NY)) {
-        logError(comp, "plant: derivatives or outputs are not finite at t = %g.", TIME);
+    if (!allFinite(&comp->v[VR_Y0], NY)) {
+        logError(comp, "plant: outputs are not finite at t = %g.", TIME);
         return ST_ERR;
     }
     return ST_OK;
 }
 
+Status model_prepareGet(ModelInstance *comp, const unsigned vr[], size_t nvr) {
+    if (!D->dxStale) return ST_OK;
+    for (size_t i = 0; i < nvr; i++)
+        if (vr[i] >= VR_DX0 && vr[i] < VR_DX0 + NX) return evalDerivatives(comp);
+    return ST_OK;
+}
+
 Status model_initialize(ModelInstance *comp) {
     comp->nextEventTimeDefined = false;
+    /* the states start at their parameters <state>_start (block VR_XS0..) */
+    memcpy(&comp->v[VR_X0], &comp->v[VR_XS0], NX * sizeof(double));
     if (!allFinite(&comp->v[VR_X0], NX)) {
         logError(comp, "plant: initial states are not finite.");
         return ST_ERR;
@@ -118,12 +152,30 @@ static Status subStep(ModelInstance *comp, double h, int depth) {
     return subStep(comp, 0.5 * h, depth + 1);
 }
 
+/* number of sub-steps of a step h: computed in double, so that no h can
+ * overflow an integer conversion (h / h_max may be up to 1e308 / 1e-9) */
+static double nSubSteps(ModelInstance *comp, double h) {
+    const double n = ceil(h / comp->v[VR_H_MAX] - 1e-9);
+    return n < 1 ? 1 : n;
+}
+
+Status model_checkStep(ModelInstance *comp, double h) {
+    const double n = nSubSteps(comp, h);
+    if (!(n <= MAX_SUBSTEPS_PER_STEP)) {
+        logError(comp, "plant: a step of %g s needs %g sub-steps of at most h_max = %g s, more "
+                 "than the %g allowed per step; use shorter communication steps or a larger "
+                 "h_max.", h, n, comp->v[VR_H_MAX], MAX_SUBSTEPS_PER_STEP);
+        return ST_ERR;
+    }
+    return ST_OK;
+}
+
 Status model_advance(ModelInstance *comp, double h) {
-    const double hmax = comp->v[VR_H_MAX];
-    long n = (long)ceil(h / hmax - 1e-9);
-    if (n < 1) n = 1;
+    const double nd = nSubSteps(comp, h);
+    if (!(nd <= MAX_SUBSTEPS_PER_STEP)) return model_checkStep(comp, h);
+    const int32_t n = (int32_t)nd;      /* exact: nd is an integer <= 1e5 */
     const double hs = h / (double)n;
-    for (long i = 0; i < n; i++) {
+    for (int32_t i = 0; i < n; i++) {
         Status s = subStep(comp, hs, 0);
         if (s != ST_OK) return s;
     }

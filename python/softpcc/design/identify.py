@@ -2,7 +2,7 @@
 
 Input: a CSV in the format of ``results.csv`` (a header, a ``# units:`` line,
 the columns ``t`` [s], the commanded and delivered bellow pressures
-``u_cmd.seg<i>.p<j>``, ``p.seg<i>.p<j>`` [Pa], the tip position ``x, y, z``
+``seg<i>.p<j>_cmd``, ``seg<i>.p<j>`` [Pa], the tip position ``x, y, z``
 [m] and, optionally, the camera's segment-end markers
 ``cam.seg<i>.end.{x,y,z}`` [m]).  Any run of ``softpcc run`` is valid input;
 :func:`experiment_program` writes the pressure program of an identification
@@ -137,8 +137,8 @@ def read_data(path, robot: Robot) -> DataSet:
     N = robot.n_segments
     unames = dyn_mod.input_names(robot)
     need = {"t": "s", "x": "m", "y": "m", "z": "m"}
-    need.update({f"u_cmd.{u}": "Pa" for u in unames})
-    need.update({f"p.{u}": "Pa" for u in unames})
+    need.update({f"{u}_cmd": "Pa" for u in unames})
+    need.update({u: "Pa" for u in unames})
     mk = [f"cam.seg{i}.end.{c}" for i in range(1, N + 1) for c in "xyz"]
     has_markers = all(m in cols for m in mk)
     want = dict(need, **({m: "m" for m in mk} if has_markers else {}))
@@ -146,7 +146,8 @@ def read_data(path, robot: Robot) -> DataSet:
         raise _bad(file, None, "t", "no units line ('# units: s,...' after the header, as results.csv has)")
     for nm, unit in want.items():
         if nm not in cols:
-            raise _bad(file, None, nm, f"missing (needed: t, x, y, z, u_cmd.*, p.* for {N} segment(s))")
+            raise _bad(file, None, nm, f"missing (needed: t, x, y, z, seg<i>.p<j>_cmd, seg<i>.p<j> "
+                                       f"for {N} segment(s))")
         if units.get(nm) != unit:
             raise _bad(file, None, nm, f"unit {units.get(nm)!r} in the units line, expected {unit!r}")
         v = cols[nm]
@@ -169,7 +170,7 @@ def read_data(path, robot: Robot) -> DataSet:
     def block(names):
         return np.stack([cols[c] for c in names], axis=1)
 
-    return DataSet(t, block([f"u_cmd.{u}" for u in unames]), block([f"p.{u}" for u in unames]),
+    return DataSet(t, block([f"{u}_cmd" for u in unames]), block(unames),
                    block(["x", "y", "z"]), block(mk) if has_markers else None, file)
 
 
@@ -463,7 +464,7 @@ def fit_regulator(data: DataSet, delay0: float = 0.1, tau0: float = 0.03,
     dt = 1.0 / sample_rate
     U, P = data.u_cmd, data.p
     if not np.any(np.abs(np.diff(U, axis=0)) > 0):
-        raise SoftPCCError(f"{data.file}: columns u_cmd.*: the command never changes; "
+        raise SoftPCCError(f"{data.file}: columns seg<i>.p<j>_cmd: the command never changes; "
                            "the regulator cannot be identified")
     V = rate_limited(U, sub, rate_limit, sample_rate)
     coef = _lag_coefficients()
@@ -845,7 +846,7 @@ def identify(scenario, data, out_dir=None, dynamics: bool = True,
     d = read_data(data, robot)
     sets = settled_sets(d)
     if len(sets) < min_sets:
-        raise SoftPCCError(f"{d.file}: columns u_cmd.*: {len(sets)} settled quasi-static sets "
+        raise SoftPCCError(f"{d.file}: columns seg<i>.p<j>_cmd: {len(sets)} settled quasi-static sets "
                            f"(commands held >= 1 s), at least {min_sets} needed")
     use_m = d.markers is not None
     st, p = fit_statics(robot, sets, use_m)
