@@ -390,6 +390,9 @@ def _bounds_check(robot: Robot, reference: Reference, w: _Wiring):
     n = len(w.snames) // 2
     o_tip = 2 * n
     P = reference.p
+    # an online reference knows its lead-in's desired tip only after the run
+    # (OnlineReference.finish): the tip error counts from the end of the lead-in
+    k_err = getattr(reference, "n_lead", 0) if getattr(reference, "fill", None) is not None else 0
 
     def check(y, k, t):
         if not np.isfinite(y).all():
@@ -403,7 +406,7 @@ def _bounds_check(robot: Robot, reference: Reference, w: _Wiring):
                     f"{q[i, 0]:.3g}, allowed [{lo[i]:.3g}, {hi[i]:.3g}]; bending "
                     f"{math.degrees(theta[i]):.4g} deg, allowed <= {math.degrees(th[i]):.4g} deg): "
                     f"the robot buckled or the loop diverged")
-        err = float(np.linalg.norm(y[o_tip:o_tip + 3] - P[k]))
+        err = float(np.linalg.norm(y[o_tip:o_tip + 3] - P[k])) if k >= k_err else 0.0
         if err > length:
             return (f"the loop diverged: tip error {err:.3g} m at t = {t:.6g} s, more than the "
                     f"robot's length {length:.3g} m")
