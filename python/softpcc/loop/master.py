@@ -371,8 +371,8 @@ class _Run:
     time_split: dict
 
 
-BOUNDS_EVERY = 25
-"""Communication steps between two checks of the run's bounds (:func:`_bounds_check`)."""
+BOUNDS_EVERY = 125
+"""Communication steps between two checks of the run's bounds (:func:`_bounds_check`): 0.5 s at 250 Hz, under 1 µs per step."""
 
 
 def _bounds_check(robot: Robot, reference: Reference, w: _Wiring):
