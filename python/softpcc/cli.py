@@ -11,7 +11,7 @@ returns a results object; the function does the work and writes the files:
 ``softpcc build-fmus [SCENARIO...] [--out]``  :func:`softpcc.fmi.build.build_all` ``(robots, out_dir, fmi_versions)``
 ``softpcc bench KIND [--json] [options]``    ``softpcc.bench.<kind>.run(**options)`` -> dict (KIND: ik, fmu, cosim, study)
 ``softpcc check SCENARIO...``                 :func:`softpcc.design.checks.check_scenario` ``(load_scenario(f))``
-``softpcc export-ssp SCENARIO --out FILE``    :func:`softpcc.export.ssp.export_ssp` ``(scenario, path)``
+``softpcc export-ssp SCENARIO --out FILE``    :func:`softpcc.export.ssp.export_ssp` ``(scenario, path, whole_loop=)``
 ============================================  =====================================================
 
 Scenario options ``--set section.key=VALUE`` (VALUE in TOML syntax, e.g.
@@ -328,7 +328,11 @@ def cmd_build_fmus(args) -> int:
                 robots.append(sc.robot())
     versions = tuple(args.fmi) if args.fmi else (2, 3)
     Path(args.out).mkdir(parents=True, exist_ok=True)
-    paths = fn(robots, args.out, fmi_versions=versions)
+    kw = {}
+    if args.platforms:      # only when asked for: the default is build_all's
+        kw["platforms"] = [p.strip() for item in args.platforms for p in item.split(",")
+                           if p.strip()]
+    paths = fn(robots, args.out, fmi_versions=versions, **kw)
     for p in paths or ():
         print(p)
     print(f"softpcc build-fmus: {len(paths or ())} FMU(s) in {args.out}/")
@@ -342,7 +346,7 @@ def cmd_export_ssp(args) -> int:
         raise SoftPCCError(f"{args.scenario}: duration: missing (export-ssp needs a closed-loop "
                            f"scenario)")
     fn = _resolve("softpcc.export.ssp", "export_ssp", "export-ssp")
-    path = fn(sc, args.out)
+    path = fn(sc, args.out, whole_loop=args.whole_loop)
     print(f"softpcc export-ssp: {path}")
     return EXIT_OK
 
@@ -356,7 +360,7 @@ _BENCH_FLAGS = {
     "--with-scaling": dict(action="store_true", help="ik: also the segments/m scaling study"),
     "--calls": dict(type=int, default=None, help="fmu: calls per repeat (default 2000)"),
     "--step": dict(type=float, default=None, help="fmu: communication step [s] (default 0.004)"),
-    "--segments": dict(default=None, help="fmu: robot sizes, e.g. 1,2,3,4"),
+    "--segments": dict(default=None, help="fmu, plant_step: robot sizes, e.g. 1,2,3,4"),
     "--fmi": dict(type=int, choices=(2, 3), default=None, help="fmu: FMI version (default 2)"),
     "--runs": dict(type=int, default=None, help="study: number of runs (default 64)"),
     "--duration": dict(type=float, default=None, help="study: simulated time per run [s] (default 2)"),
@@ -495,10 +499,14 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--out", metavar="DIR", default="fmus", help="output directory (default: fmus)")
     sp.add_argument("--fmi", type=int, choices=(2, 3), action="append",
                     help="FMI version (repeatable; default both)")
+    sp.add_argument("--platforms", action="append", metavar="P1,P2",
+                    help="binary platforms: x86_64-linux, x86_64-windows, aarch64-linux "
+                         "(comma separated or repeated; default x86_64-linux only; "
+                         "aarch64-linux goes into FMI 3 FMUs only)")
     sp.set_defaults(func=cmd_build_fmus)
 
     sp = sub.add_parser("bench", help="benchmarks: ik, fmu, cosim or study (figures in BENCHMARKS.md)")
-    sp.add_argument("kind", choices=("ik", "fmu", "cosim", "study"))
+    sp.add_argument("kind", choices=("ik", "fmu", "cosim", "study", "plant_step"))
     sp.add_argument("--json", action="store_true", help="print the full JSON")
     for flag, kw in _BENCH_FLAGS.items():
         sp.add_argument(flag, **kw)
@@ -508,6 +516,10 @@ def build_parser() -> argparse.ArgumentParser:
                                            "as an SSP 1.0 package")
     sp.add_argument("scenario", metavar="SCENARIO", help="scenario TOML file")
     sp.add_argument("--out", metavar="FILE.ssp", required=True, help="the .ssp file to write")
+    sp.add_argument("--whole-loop", action="store_true",
+                    help="the whole loop of 'softpcc run': also the IMU and camera FMUs, and "
+                         "the scenario's estimator in the controller FMU (default: plant, "
+                         "regulator and controller reading the plant's state)")
     sp.add_argument("--set", metavar="KEY=VALUE", action="append", default=[],
                     help="override a scenario key, e.g. duration=2 (repeatable)")
     sp.set_defaults(func=cmd_export_ssp)
