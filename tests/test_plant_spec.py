@@ -118,7 +118,7 @@ def test_actual_regulator_delay_and_gain_are_what_the_plant_receives(tmp_path):
                                       "plant.regulator.gain": 0.9})
     assert rc == 0
     h = 1 / 250
-    u, p = r["u_cmd.seg1.p1"], r["p.seg1.p1"]
+    u, p = r["seg1.p1_cmd"], r["seg1.p1"]  # commanded, delivered
     best = None
     for shift in range(20, 60):
         a, b = u[:-shift], p[shift:]
@@ -223,7 +223,7 @@ def test_sections_plant_with_one_section_runs_the_pcc_loop(tmp_path):
     rc0, s0, r0 = _run(tmp_path, "pcc", {})
     rc1, s1, r1 = _run(tmp_path, "sec1", {"plant.model": "sections", "plant.sections": 1})
     assert rc0 == rc1 == 0 and s1["plant"]["model"] == "sections" and s1["plant"]["sections"] == 1
-    for k in ("x", "y", "z", "q.seg1.kx", "p.seg1.p1"):
+    for k in ("x", "y", "z", "q.seg1.kx", "seg1.p1"):
         assert np.allclose(r1[k], r0[k], rtol=1e-9, atol=1e-12 * max(1.0, np.abs(r0[k]).max())), k
 
 
