@@ -843,8 +843,9 @@ def _state_vars(robot: Robot, sections: int) -> list[Var]:
             desc = f"deviation of section {parts[1][3:]}'s {desc} from the segment mean"
         elif sections > 1:
             desc = f"mean over the sections of the {desc}"
+        # main's wording ("rate of <what> of segment i"): fmus/VARIABLES.md is generated from it
         out.append(Var(name, _COMP_UNIT[comp][int(dot)],
-                       desc + (" rate" if dot else "") + f", segment {seg}", 0.0))
+                       ("rate of " if dot else "") + desc + f" of segment {seg}", 0.0))
     return out
 
 
