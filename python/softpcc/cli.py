@@ -9,8 +9,11 @@ returns a results object; the function does the work and writes the files:
 ``softpcc tune SCENARIO --out DIR``           :func:`softpcc.design.tuning.tune_scenario` ``(scenario, out_dir)``
 ``softpcc sweep [STUDY] --out DIR``           :func:`softpcc.design.study.run_study` ``(study, out_dir, scheduler=...)``
 ``softpcc build-fmus [SCENARIO...] [--out]``  :func:`softpcc.fmi.build.build_all` ``(robots, out_dir, fmi_versions)``
-``softpcc bench KIND [--json] [options]``    ``softpcc.bench.<kind>.run(**options)`` -> dict (KIND: ik, fmu, cosim, study, plant_step, sections, elastica)
-``softpcc check SCENARIO...``                 :func:`softpcc.scenario.load_scenario` only
+``softpcc bench KIND [--json] [options]``    ``softpcc.bench.<kind>.run(**options)`` -> dict (kinds: ``softpcc bench --help``)
+``softpcc check SCENARIO...``                 :func:`softpcc.design.checks.check_scenario` ``(load_scenario(f))``
+``softpcc experiment SCENARIO --out DIR``     :func:`softpcc.design.identify.write_experiment` ``(scenario, out_dir)``
+``softpcc identify SCENARIO --data F --out``  :func:`softpcc.design.identify.identify` ``(scenario, data, out_dir)``
+``softpcc learn SCENARIO --trials N --out``   :func:`softpcc.design.learn.learn` ``(scenario, out_dir, trials)``
 ``softpcc export-ssp SCENARIO --out FILE``    :func:`softpcc.export.ssp.export_ssp` ``(scenario, path, whole_loop=)``
 ============================================  =====================================================
 
@@ -171,6 +174,8 @@ def _failure_message(result: Any) -> str | None:
             err = "run failed"
     if getattr(result, "failed", False) and not err:
         err = "run failed"
+    if not err and not isinstance(result, dict):  # a run's summary says why it stopped
+        err = _summary_of(result).get("failed")
     return str(err) if err else None
 
 
@@ -228,11 +233,31 @@ def _staged(cmd: str, out: str, fn: Callable[..., Any], scenario: Any, *,
 # --------------------------------------------------------------------------
 
 def cmd_check(args) -> int:
-    """Validate scenario files; print one line per file."""
+    """Check scenario files: the schema, then :func:`softpcc.design.checks.check_scenario`.
+
+    One line per problem (``FILE: error: KEY: ...`` or ``FILE: warning: ...``)
+    and an ``ok`` line for a file without errors; exit 2 if any file has an
+    error, else 0 (warnings alone do not fail).
+    """
     from softpcc.scenario import load_scenario
+    check = _resolve("softpcc.design.checks", "check_scenario", "check")
+    stability = _resolve("softpcc.design.checks", "stability_summary", "check")
     overrides = parse_set(args.set)
+    errors = 0
     for f in args.scenarios:
-        sc = load_scenario(f, overrides=overrides)
+        try:
+            sc = load_scenario(f, overrides=overrides)
+            problems = check(sc)
+        except SoftPCCError as e:
+            print(f"softpcc: error: {e}", file=sys.stderr)
+            errors += 1
+            continue
+        for pr in problems:
+            print(pr.line(f))
+        n_err = sum(pr.severity == "error" for pr in problems)
+        errors += n_err > 0
+        if n_err:
+            continue
         r = sc.robot()
         t, P = sc.targets()
         if sc.closed_loop:
@@ -240,9 +265,11 @@ def cmd_check(args) -> int:
             kind = f"co-simulation of {sc.duration:g} s, {loop}"
         else:
             kind = "IK only"
+        n_warn = len(problems)
         print(f"{f}: ok — {sc.name}: {r.n_segments} segment(s) {'planar' if r.planar else '3D'}, "
-              f"base {r.base}, {len(t)} targets, {kind}")
-    return EXIT_OK
+              f"base {r.base}, {len(t)} targets, {kind}, {stability(sc)}"
+              + (f", {n_warn} warning(s)" if n_warn else ""))
+    return EXIT_INPUT if errors else EXIT_OK
 
 
 def cmd_ik(args) -> int:
@@ -285,6 +312,30 @@ def cmd_tune(args) -> int:
     sc = _load(args)
     fn = _resolve("softpcc.design.tuning", "tune_scenario", "tune")
     return _staged("tune", args.out, fn, sc)
+
+
+def cmd_experiment(args) -> int:
+    """``softpcc experiment``: the identification experiment's pressure program and scenario."""
+    sc = _load(args)
+    fn = _resolve("softpcc.design.identify", "write_experiment", "experiment")
+    return _staged("experiment", args.out, lambda s, out: fn(s, out, sets=args.sets, hold=args.hold),
+                   sc)
+
+
+def cmd_identify(args) -> int:
+    """``softpcc identify``: the robot's model and the regulators from measured data."""
+    sc = _load(args)
+    fn = _resolve("softpcc.design.identify", "identify", "identify")
+    return _staged("identify", args.out, lambda s, out: fn(s, args.data, out), sc)
+
+
+def cmd_learn(args) -> int:
+    """``softpcc learn``: iterative learning of the feedforward over repeated runs."""
+    sc = _load(args)
+    fn = _resolve("softpcc.design.learn", "learn", "learn")
+    return _staged("learn", args.out, lambda s, out: fn(s, out, trials=args.trials,
+                                                        quiet=args.quiet),
+                   sc, report_quiet=args.quiet)
 
 
 def cmd_sweep(args) -> int:
@@ -370,6 +421,8 @@ _BENCH_FLAGS = {
     "--runs": dict(type=int, default=None, help="study: number of runs (default 256)"),
     "--duration": dict(type=float, default=None, help="study: simulated time per run [s] (default 10)"),
     "--workers": dict(type=int, default=None, help="study: Dask workers (default 2)"),
+    "--trials": dict(type=int, default=None, help="learn: trials per case (default 10)"),
+    "--seeds": dict(type=int, default=None, help="identify: noisy repeats (default 5)"),
 }
 
 
@@ -504,6 +557,27 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--quiet", action="store_true", help="no progress messages, no summary")
     sp.set_defaults(func=cmd_run)
 
+    sp = sub.add_parser("experiment", help="identification experiment: program.csv (pressures to "
+                                           "play) and experiment.toml (plays it on the plant)")
+    scen(sp)
+    sp.add_argument("--sets", type=int, default=16, help="quasi-static sets (default 16)")
+    sp.add_argument("--hold", type=float, default=5.0, help="hold time per set [s] (default 5)")
+    sp.set_defaults(func=cmd_experiment)
+
+    sp = sub.add_parser("identify", help="identify the robot's model from measured data: "
+                                         "robot.toml, identify.json, figures")
+    scen(sp)
+    sp.add_argument("--data", metavar="FILE.csv", required=True,
+                    help="measured record (results.csv columns with a units line)")
+    sp.set_defaults(func=cmd_identify)
+
+    sp = sub.add_parser("learn", help="iterative learning control of the feedforward over "
+                                      "repeated runs: per-trial summaries, learned feedforward")
+    scen(sp)
+    sp.add_argument("--trials", type=int, default=10, help="number of runs (default 10)")
+    sp.add_argument("--quiet", action="store_true", help="no progress, no summary")
+    sp.set_defaults(func=cmd_learn)
+
     sp = sub.add_parser(
         "tune", help="controller design (linearised loop, margins) for a scenario",
         formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -581,9 +655,12 @@ def build_parser() -> argparse.ArgumentParser:
                "         first run (empty caches), wall clock and CPU\n"
                "  sections  the sections plant against the PCC plant: doStep, E1 loop, energy\n"
                "  elastica  PCC and sections plants against PyElastica (statics, frequency)\n"
+               "  identify  parameter recovery from synthetic data (PCC, sections plants)\n"
+               "  learn  ILC over trials on mismatched plants (E1, E3, E4)\n"
+               "  gap   the nominal vs identified model on the robot != model plant\n"
                "options apply to the kinds listed in their help; others are refused.")
     sp.add_argument("kind", choices=("ik", "fmu", "cosim", "study", "plant_step", "first-run",
-                                       "sections", "elastica"),
+                                       "sections", "elastica", "learn", "identify", "gap"),
                     help="which benchmark")
     sp.add_argument("--json", action="store_true", help="print the full JSON")
     for flag, kw in _BENCH_FLAGS.items():
@@ -602,32 +679,15 @@ def build_parser() -> argparse.ArgumentParser:
                     help="override a scenario key, e.g. duration=2 (repeatable)")
     sp.set_defaults(func=cmd_export_ssp)
 
-    sp = sub.add_parser("plot", help="redraw a run's figures from its results.csv",
-                        description="Redraw the figures of a 'softpcc run' output directory "
-                                    "(tracking, error, pressures, states) from its results.csv "
-                                    "and summary.json, e.g. as PDF for a paper.")
-    sp.add_argument("dir", metavar="DIR", help="output directory of 'softpcc run'")
-    sp.add_argument("--format", choices=("png", "pdf", "svg"), default="png",
-                    help="figure format (default png)")
-    sp.set_defaults(func=cmd_plot)
-
-    sp = sub.add_parser("animate", help="animation of the robot's backbone over a run (GIF/MP4)",
-                        description="The robot's shape (from the recorded states), the desired "
-                                    "and the reached tip path over a 'softpcc run', written to "
-                                    "DIR/animation.gif (Pillow) or .mp4 (ffmpeg).")
-    sp.add_argument("dir", metavar="DIR", help="output directory of 'softpcc run'")
-    sp.add_argument("--frames", type=int, default=60, help="number of frames (default 60)")
-    sp.add_argument("--fps", type=float, default=15.0, help="frames per second (default 15)")
-    sp.add_argument("--format", choices=("gif", "mp4"), default="gif",
-                    help="gif (Pillow) or mp4 (needs ffmpeg on PATH); default gif")
-    sp.set_defaults(func=cmd_animate)
-
     sp = sub.add_parser(
-        "check", help="validate scenario files",
-        description="Read and validate scenario files without running them: every key, "
-                    "type, range and unit against softpcc.scenario.schema, the trajectory "
-                    "sampled.  One line per file: 'ok' with what the scenario is, or the "
-                    "first error (file, key, value, allowed range); exit status 2 on an error.")
+        "check", help="check scenario files: schema, magnitudes, reachability, pressures, "
+                      "static stability",
+        description="Check what can be known before running: the schema (every key, type, "
+                    "range and unit against softpcc.scenario.schema), physically implausible "
+                    "magnitudes (with a hint about [units]), reachability of the whole "
+                    "trajectory by the IK, the feedforward pressures against the regulator "
+                    "limits and the static stability of the robot.  One line per problem, "
+                    "warnings marked; exit status 2 on an error, 0 with warnings only.")
     sp.add_argument("scenarios", nargs="+", metavar="SCENARIO", help="scenario TOML files")
     sp.add_argument("--set", metavar="KEY=VALUE", action="append", default=[],
                     help="override a scenario key before checking (repeatable)")

@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import math
 import re
-import sys
 import time
 from dataclasses import dataclass
 from functools import lru_cache
@@ -44,7 +43,7 @@ from softpcc.loop.estimation import filter_function, filter_inputs
 from softpcc.native import NativeFunction
 from softpcc.loop.config import LoopConfig, loop_config
 from softpcc.loop.reference import Reference, build_reference
-from softpcc.model.robot import Robot
+from softpcc.model.robot import Robot, state_range
 from softpcc.outputs import progress as progress_mod
 
 
@@ -171,7 +170,9 @@ def simulate(robot: Robot, reference: Reference, cfg: LoopConfig, fmus: dict,
         w = _open_fmus(robot, dyn, reference, cfg, fmus, logger, opened)
         step_fn, S = _loop_step(robot, dyn, reference, cfg, w)
         sched = _sensor_schedule(cfg, K)
-        run = _run_loop(w, step_fn, S, sched, reference, cfg, K, progress, time.perf_counter() - wall0)
+        bounds = _bounds_check(robot, reference, w)
+        run = _run_loop(w, step_fn, S, sched, reference, cfg, K, progress, time.perf_counter() - wall0,
+                        bounds)
     finally:
         for inst in opened:
             inst.free()
@@ -322,11 +323,38 @@ def _loop_step(robot: Robot, dyn, reference: Reference, cfg: LoopConfig, w: _Wir
     step_fn.bind_output(1, w.frame[w.at["u"]])
     step_fn.bind_output(2, w.frame[w.at["q_hat"]])
     if getattr(reference, "fill", None) is None:
-        u_ff = feedforward_pressures(robot, dyn, cfg.controller, reference.q, reference.qd,
-                                     reference.qdd, h, dyn.p0)
+        if cfg.program is not None:  # an experiment: the program replaces the feedforward
+            P = cfg.program
+            u_ff = P[np.minimum(np.arange(reference.q.shape[0]), len(P) - 1)]
+        else:
+            u_ff = feedforward_pressures(robot, dyn, cfg.controller, reference.q, reference.qd,
+                                         reference.qdd, h, dyn.p0)
+        if cfg.feedforward_correction is not None:
+            dc = np.asarray(cfg.feedforward_correction, float)
+            m = min(len(dc), len(u_ff))
+            u_ff = u_ff.copy()
+            u_ff[:m] += dc[:m]
         ref_qd = reference.qd if cfg.controller.use_reference_rates else np.zeros_like(reference.q)
         S = {**S, "ref_rows": np.hstack([reference.q, ref_qd, u_ff])}
+        if cfg.repetitive is not None:
+            S["repetitive"] = _repetitive(robot, dyn, reference, cfg)
+    elif cfg.program is not None or cfg.feedforward_correction is not None \
+            or cfg.repetitive is not None:
+        raise SoftPCCError("a pressure program, a learned feedforward or repetitive control "
+                           "needs the IK up front ([ik] online = false)")
     return step_fn, S
+
+
+def _repetitive(robot: Robot, dyn, reference: Reference, cfg: LoopConfig):
+    """The :class:`softpcc.loop.learning.Repetitive` of ``cfg.repetitive`` (a dict)."""
+    from softpcc.loop.learning import LearningLaw, Repetitive, inverse_model
+
+    rc, h = cfg.repetitive, cfg.step
+    lead = int(round((cfg.controller.preview + cfg.controller.lag) / h))
+    law = LearningLaw(rc["gain"], lead, rc["bandwidth_hz"], h)
+    start = int(np.ceil(cfg.transient / h))
+    return Repetitive(int(round(rc["period"] / h)), start, inverse_model(robot, dyn, reference.q),
+                      law, dyn.n)
 
 
 def filter_setup(robot: Robot, cfg: LoopConfig, q0) -> dict:
@@ -403,8 +431,51 @@ class _Run:
     time_split: dict
 
 
+BOUNDS_EVERY = 125
+"""Communication steps between two checks of the run's bounds (:func:`_bounds_check`): 0.5 s at 250 Hz, under 1 µs per step."""
+
+
+def _bounds_check(robot: Robot, reference: Reference, w: _Wiring):
+    """``check(y, k) -> message or None``: has the run left its bounds at step ``k``?
+
+    A run stops when the plant's outputs are not finite, its tip is farther
+    from the desired point than the robot is long (diverged), or a state
+    leaves the model's range (:func:`softpcc.model.robot.state_range`:
+    buckled, or driven beyond the stiffness law).
+    """
+    N, k_ik = robot.n_segments, robot.n_ik
+    lo, hi, th = state_range(robot)
+    L0 = np.array([s.L0 for s in robot.segments])
+    length = robot.total_length
+    n = len(w.snames) // 2
+    o_tip = 2 * n
+    P = reference.p
+    # an online reference knows its lead-in's desired tip only after the run
+    # (OnlineReference.finish): the tip error counts from the end of the lead-in
+    k_err = getattr(reference, "n_lead", 0) if getattr(reference, "fill", None) is not None else 0
+
+    def check(y, k, t):
+        if not np.isfinite(y).all():
+            return f"plant outputs are not finite at t = {t:.6g} s (the loop diverged)"
+        q = y[:n].reshape(N, k_ik)
+        theta = L0 * np.sqrt(np.sum(q[:, 1:] ** 2, axis=1))
+        bad = np.flatnonzero((q[:, 0] < lo) | (q[:, 0] > hi) | (theta > th))
+        if bad.size:
+            i = int(bad[0])
+            return (f"segment {i + 1} left the model's range at t = {t:.6g} s (strain "
+                    f"{q[i, 0]:.3g}, allowed [{lo[i]:.3g}, {hi[i]:.3g}]; bending "
+                    f"{math.degrees(theta[i]):.4g} deg, allowed <= {math.degrees(th[i]):.4g} deg): "
+                    f"the robot buckled or the loop diverged")
+        err = float(np.linalg.norm(y[o_tip:o_tip + 3] - P[k])) if k >= k_err else 0.0
+        if err > length:
+            return (f"the loop diverged: tip error {err:.3g} m at t = {t:.6g} s, more than the "
+                    f"robot's length {length:.3g} m")
+        return None
+    return check
+
+
 def _run_loop(w: _Wiring, step_fn, S: dict, sched: _Schedule, reference: Reference,
-              cfg: LoopConfig, K: int, progress: bool, t_setup: float) -> _Run:
+              cfg: LoopConfig, K: int, progress: bool, t_setup: float, bounds=None) -> _Run:
     """The hot loop: read, estimate and control, record, write, step; K periods.
 
     Everything it touches is bound to locals first: the loop makes no
@@ -439,7 +510,11 @@ def _run_loop(w: _Wiring, step_fn, S: dict, sched: _Schedule, reference: Referen
     in_q_true, in_qd_true = S["q_true"], S["qd_true"]
     in_ref = S["ref"]
     ref_rows = S.get("ref_rows")
+    rc = S.get("repetitive")
+    rc_next = rc.next if rc is not None else K + 1  # the step after a period's end
+    q_hat_rec = rec[:, w.at["q_hat"]]
     use_true = cfg.estimator == "true"
+    gain = float(cfg.regulator_gain)
     clock = time.perf_counter
     # wall time per part of the period: FMU get, loop-step inputs, loop step,
     # record, FMU set + doStep (Python floats: cheaper than numpy in the loop)
@@ -489,6 +564,8 @@ def _run_loop(w: _Wiring, step_fn, S: dict, sched: _Schedule, reference: Referen
         c3 = clock()
         rec[k] = frame
         k_done = k + 1
+        if k_done == rc_next:  # repetitive control: the next period's feedforward
+            rc_next = rc(k_done, q_hat_rec, ref_rows)
         c4 = clock()
         t_get += c1 - c0
         t_in += c2 - c1
@@ -496,7 +573,10 @@ def _run_loop(w: _Wiring, step_fn, S: dict, sched: _Schedule, reference: Referen
         t_rec += c4 - c3
         if k == K - 1:
             break
-        reg_v[:] = u
+        if gain == 1.0:
+            reg_v[:] = u
+        else:  # the actual regulators deliver gain x the command (saturating after)
+            np.multiply(u, gain, out=reg_v)
         u_v[:] = p_del
         try:
             s1, s2 = wr_reg(), wr_plant()
@@ -525,9 +605,10 @@ def _run_loop(w: _Wiring, step_fn, S: dict, sched: _Schedule, reference: Referen
             failed = str(exc)
             break
         t_fmu += clock() - c4
-        if k % 250 == 0:
-            if not np.isfinite(y).all():
-                failed = f"plant outputs are not finite at t = {t:.6g} s (the loop diverged)"
+        if k % BOUNDS_EVERY == 0:
+            # y still holds the outputs read at t_k (recorded above)
+            failed = bounds(y, k, t) if bounds is not None else None
+            if failed:
                 break
             bar(k)
     if progress:
@@ -636,8 +717,13 @@ def fmu_dir() -> Path:
     return Path(env) if env else REPO_ROOT / "fmus"
 
 
-def fmus_for(robot: Robot, out_dir: Path | None = None, fmi_version: int = 2) -> dict:
+def fmus_for(robot: Robot, out_dir: Path | None = None, fmi_version: int = 2,
+             plant_model: str = "pcc", sections: int | None = None) -> dict:
     """Build (or find in the build cache) the four FMUs a robot's loop needs.
+
+    ``plant_model = "sections"`` builds the plant from
+    :func:`softpcc.model.sections.sections_plant_model` with ``sections``
+    sections per segment (same inputs and outputs as the PCC plant).
 
     Within a process the answer is remembered while the files exist (building
     the plant's symbolic model and hashing it for the cache costs more than a
@@ -649,15 +735,26 @@ def fmus_for(robot: Robot, out_dir: Path | None = None, fmi_version: int = 2) ->
         Paths of ``"plant"``, ``"regulator"``, ``"imu"``, ``"camera"``.
     """
     out = Path(out_dir) if out_dir else fmu_dir()
-    paths = _fmus_for(robot, str(out), fmi_version)
+    key = (plant_model, int(sections) if plant_model == "sections" else None)
+    paths = _fmus_for(robot, str(out), fmi_version, key)
     if not all(p.exists() for p in paths.values()):
         _fmus_for.cache_clear()
-        paths = _fmus_for(robot, str(out), fmi_version)
+        paths = _fmus_for(robot, str(out), fmi_version, key)
     return dict(paths)
 
 
+def _plant_model(robot: Robot, plant: tuple):
+    """The symbolic plant model of ``plant = (model, sections)``."""
+    if plant[0] == "pcc":
+        return dyn_mod.plant_model(robot)
+    if plant[0] == "sections":
+        from softpcc.model.sections import sections_plant_model
+        return sections_plant_model(robot, plant[1])
+    raise SoftPCCError(f"plant model {plant[0]!r} unknown; allowed: pcc, sections")
+
+
 @lru_cache(maxsize=64)
-def _fmus_for(robot: Robot, out: str, fmi_version: int) -> dict:
+def _fmus_for(robot: Robot, out: str, fmi_version: int, plant: tuple = ("pcc", None)) -> dict:
     from softpcc.fmi.build import build_component_fmu, build_plant_fmu
 
     from concurrent.futures import ThreadPoolExecutor
@@ -670,7 +767,7 @@ def _fmus_for(robot: Robot, out: str, fmi_version: int) -> dict:
     # working directory, so it starts only once they are done
     with ThreadPoolExecutor(len(comps)) as pool:
         futs = {k: pool.submit(build_component_fmu, k, n, out, fmi_version) for k, n in comps.items()}
-        model = dyn_mod.plant_model(robot)
+        model = _plant_model(robot, plant)
         paths = {k: f.result() for k, f in futs.items()}
     return {"plant": build_plant_fmu(model, out, fmi_version), **paths}
 
@@ -751,7 +848,8 @@ def run_scenario(scenario, out_dir=None, progress: bool = False, quiet: bool = T
     cfg = cfg or loop_config(sc)
     clock = time.perf_counter
     c0 = clock()
-    pending = None if fmus else _fmus_in_background(robot, cfg.fmi_version)
+    pending = None if fmus else _fmus_in_background(robot, cfg.fmi_version, cfg.plant_model,
+                                                       cfg.plant_sections)
     c1 = clock()
     # the loop's functions compile (gcc in threads) while the IK is solved
     compiled = _prebuild_loop(robot, cfg, online=sc.ik.online)
@@ -776,6 +874,7 @@ def run_scenario(scenario, out_dir=None, progress: bool = False, quiet: bool = T
     res.summary["process_split_s"] = {"startup": t_start, "build": (c1 - c0) + (c5 - c4),
                                       "ik": c3 - c2, "setup": (c2 - c1) + (c4 - c3),
                                       "loop": c6 - c5}
+    res.summary["plant"] = cfg.plant or {"model": cfg.plant_model, "sections": cfg.plant_sections}
     if out_dir is not None:
         write_outputs(res, Path(out_dir), robot, figures=sc.outputs.figures,
                       animation=sc.outputs.animation and sc.outputs.animation_frames)
@@ -822,7 +921,8 @@ def _prebuild_loop(robot: Robot, cfg: LoopConfig, online: bool):
     return prebuild(funcs, wait=False)
 
 
-def _fmus_in_background(robot: Robot, fmi_version: int):
+def _fmus_in_background(robot: Robot, fmi_version: int, plant_model: str = "pcc",
+                        sections: int | None = None):
     """Start finding or building the robot's FMUs; returns a call that waits for their paths.
 
     The build (symbolic model, C generation, gcc: tens of seconds for a new
@@ -835,7 +935,8 @@ def _fmus_in_background(robot: Robot, fmi_version: int):
     import multiprocessing as mp
 
     out = str(fmu_dir())
-    known = _KNOWN_FMUS.get((robot, out, fmi_version))
+    key = (robot, out, fmi_version, plant_model, sections)
+    known = _KNOWN_FMUS.get(key)
     if known and all(Path(p).exists() for p in known.values()):
         return lambda: dict(known)
     import threading
@@ -844,25 +945,26 @@ def _fmus_in_background(robot: Robot, fmi_version: int):
     # runner's helpers) could copy a held lock into the child: direct way then
     if (mp.current_process().daemon or threading.active_count() > 1
             or "fork" not in mp.get_all_start_methods()):
-        return lambda: fmus_for(robot, fmi_version=fmi_version)
+        return lambda: fmus_for(robot, fmi_version=fmi_version, plant_model=plant_model,
+                                sections=sections)
     from concurrent.futures import ProcessPoolExecutor
 
     pool = ProcessPoolExecutor(1, mp_context=mp.get_context("fork"))
-    fut = pool.submit(fmus_for, robot, None, fmi_version)
+    fut = pool.submit(fmus_for, robot, None, fmi_version, plant_model, sections)
 
     def wait() -> dict:
         try:
             paths = fut.result()
         finally:
             pool.shutdown()
-        _KNOWN_FMUS[(robot, out, fmi_version)] = dict(paths)
+        _KNOWN_FMUS[key] = dict(paths)
         return paths
 
     return wait
 
 
 _KNOWN_FMUS: dict = {}
-"""FMU paths this process found or built: (robot, dir, fmi version) -> paths."""
+"""FMU paths this process found or built: (robot, dir, fmi version, plant model, sections) -> paths."""
 
 
 def write_outputs(res: CosimResult, out: Path, robot: Robot, figures: bool = True,

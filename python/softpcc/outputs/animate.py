@@ -8,7 +8,6 @@ there, a matplotlib dependency); MP4 through ffmpeg where it is on ``PATH``.
 
 from __future__ import annotations
 
-import io
 import os
 import shutil
 import subprocess

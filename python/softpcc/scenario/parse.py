@@ -20,7 +20,8 @@ from softpcc.model.robot import GRAVITY, Robot, Segment, default_segment, make_r
 from softpcc.model.trajectories import (ANGLE_UNITS, LENGTH_UNITS, PAPER_TRAJECTORIES, Trajectory,
                            evaluate_constant, expr_trajectory, to_si, load_csv_trajectory, paper_trajectory)
 
-from softpcc.scenario.schema import (Scenario, Units, RobotSpec, TrajectorySpec, PieceSpec, IKSpec, ControllerSpec, RegulatorSpec, IMUSpec, CameraSpec, SensorsSpec, EstimatorSpec, SimulationSpec, TuningSpec, OutputsSpec, FEEDFORWARD_TERMS)
+from softpcc.scenario.schema import (Scenario, Units, RobotSpec, TrajectorySpec, PieceSpec, IKSpec, ControllerSpec, RegulatorSpec, IMUSpec, CameraSpec, SensorsSpec, EstimatorSpec, SimulationSpec, TuningSpec, OutputsSpec, FEEDFORWARD_TERMS,
+                                     PlantSpec, UncertaintySpec, PLANT_SCALE_KEYS, UNCERTAINTY_GROUPS)
 
 __all__ = ["load_scenario", "scenario_from_dict"]
 
@@ -193,9 +194,9 @@ RUN_OUT = 1.0
 
 _TOP_KEYS = ("name", "description", "duration", "units", "robot", "trajectory", "ik",
              "controller", "regulator", "sensors", "estimator", "simulation", "outputs",
-             "tuning")
+             "tuning", "plant", "robot_file")
 _SEGMENT_FIELDS = tuple(f.name for f in fields(Segment))
-_ROBOT_KEYS = ("segments", "planar", "base", "gravity", "p_min", "p_max") + _SEGMENT_FIELDS
+_ROBOT_KEYS = ("segments", "planar", "base", "gravity", "p_min", "p_max", "calibration") + _SEGMENT_FIELDS
 
 # per-segment fields: unit kind and range (in SI)
 _SEGMENT_RULES: dict[str, dict] = {
@@ -254,15 +255,76 @@ def _parse_robot(file: str, data: Any, units: Units) -> tuple[RobotSpec, Robot]:
         if not lo < hi:
             key = "strain_max" if "strain_max" in ov else "strain_min"
             raise s.error(key, f"strain_min must be < strain_max (segment {i + 1}: {lo:g} >= {hi:g})")
+    calibration = s.string("calibration", "chain", ("chain", "segment"))
     try:
         segs = tuple(default_segment(p_max=p_max, **ov) for ov in per_seg)
         robot = make_robot(n_segments=n, planar=planar, base=base, gravity=gravity,
                            p_min=p_min, p_max=p_max, segment=segs)
     except ValueError as e:
         raise ScenarioError(file, "[robot]", NO_VALUE, str(e)) from None
+    if calibration == "chain" and n > 1 and base == "up" and gravity > 0:
+        from softpcc.model.stability import stiffen_upright
+        # only the bending stiffness the file leaves to the calibration
+        robot = stiffen_upright(robot, keep=[("a4" in ov or "a5" in ov) for ov in per_seg])
     spec = RobotSpec(segments=n, planar=planar, base=base, gravity=gravity, p_min=p_min, p_max=p_max,
-                     segment_overrides=tuple(tuple(sorted(ov.items())) for ov in per_seg))
+                     segment_overrides=tuple(tuple(sorted(ov.items())) for ov in per_seg),
+                     calibration=calibration)
     return spec, robot
+
+
+def _require_stable(file: str, rspec: RobotSpec, robot: Robot) -> None:
+    """Refuse a closed-loop upright chain that buckles under its own weight, saying what to change."""
+    if not (robot.base == "up" and robot.gravity > 0 and robot.n_segments > 1):
+        return
+    from softpcc.model.stability import static_stability
+    st = static_stability(robot)
+    if st.stable:
+        return
+    i = st.weakest
+    need = robot.segments[i].a4 * st.required_factor[i]
+    given = any("a4" in dict(ov) or "a5" in dict(ov) for ov in rspec.segment_overrides)
+    how = ("raise [robot] a4 (and a5) of the lower segments" if given else
+           'leave [robot] calibration at "chain" (the default)')
+    raise ScenarioError(file, "[robot] a4", [s.a4 for s in robot.segments],
+                        f"the upright chain buckles under its own weight (straight pose unstable, "
+                        f"segment {i + 1} needs a4 >= {need:.3g} J/rad^2 to hold the weight above "
+                        f"it with a margin of 2); {how}, or hang it (base = \"down\")")
+
+
+_PLANT_KEYS = ("model", "sections", "scale", "regulator", "uncertainty")
+
+
+def _parse_plant(file: str, data: Any, n: int) -> PlantSpec:
+    s = _Section(file, "[plant]", data, _PLANT_KEYS)
+    model = s.string("model", "pcc", ("pcc", "sections"))
+    if s.has("sections") and model != "sections":
+        raise s.error("sections", 'only with model = "sections"')
+    sections = s.number("sections", 5, integer=True, ge=1, le=50) if model == "sections" else None
+    sc = _Section(file, "[plant.scale]", s.data.get("scale", {}), PLANT_SCALE_KEYS)
+    per_seg: list[dict] = [dict() for _ in range(n)]
+    for name in PLANT_SCALE_KEYS:
+        if sc.has(name):
+            vals = sc.numbers(name, n, what="one per segment", gt=0.0, le=100.0)
+            targets = ("damping_strain", "damping_curvature") if name == "damping" else (name,)
+            for i, v in enumerate(vals):
+                for t in targets:
+                    per_seg[i][t] = per_seg[i].get(t, 1.0) * v
+    rg = _Section(file, "[plant.regulator]", s.data.get("regulator", {}),
+                  ("delay_offset", "lag_scale", "gain"))
+    un = _Section(file, "[plant.uncertainty]", s.data.get("uncertainty", {}),
+                  ("seed", "distribution", "all") + tuple(UNCERTAINTY_GROUPS))
+    dist = un.string("distribution", "uniform", ("uniform", "normal"))
+    hi = 0.9 if dist == "uniform" else 0.3
+    default = un.number("all", 0.0, ge=0.0, le=hi)
+    spreads = tuple((g, un.number(g, default, ge=0.0, le=hi)) for g in UNCERTAINTY_GROUPS)
+    return PlantSpec(model=model, sections=sections,
+                     scale=tuple(tuple(sorted(ov.items())) for ov in per_seg),
+                     delay_offset=rg.number("delay_offset", 0.0, ge=-10.0, le=10.0, unit="s"),
+                     lag_scale=rg.number("lag_scale", 1.0, gt=0.0, le=100.0),
+                     gain=rg.number("gain", 1.0, gt=0.0, le=10.0),
+                     uncertainty=UncertaintySpec(seed=un.number("seed", 0, integer=True, ge=0),
+                                                 distribution=dist,
+                                                 spreads=tuple((g, v) for g, v in spreads if v > 0)))
 
 
 _TRAJ_COMMON = ("kind", "time_scale")
@@ -404,9 +466,11 @@ def _parse_ik(file: str, data: Any, units: Units, planar: bool) -> IKSpec:
         online=s.boolean("online", False))
 
 
-def _parse_controller(file: str, data: Any, n_q: int) -> ControllerSpec:
+def _parse_controller(file: str, data: Any, n_q: int, base: Path | None = None) -> ControllerSpec:
     s = _Section(file, "[controller]", data, ("kp", "kv", "rate_hz", "feedforward",
-                                              "delay_compensation", "feedback"))
+                                              "delay_compensation", "feedback", "program",
+                                              "learned_feedforward", "repetitive", "repetitive_period",
+                                              "repetitive_gain", "repetitive_bandwidth"))
     what = f"one per state, {n_q} states"
     kp = s.numbers("kp", n_q, (0.0,) * n_q, what=what, ge=0.0)
     kv = s.numbers("kv", n_q, (0.0,) * n_q, what=what, ge=0.0)
@@ -422,9 +486,33 @@ def _parse_controller(file: str, data: Any, n_q: int) -> ControllerSpec:
         if len(set(v)) != len(v):
             raise s.error("feedforward", "lists a term twice")
         ff = tuple(v)
+    program = None
+    if s.has("program"):
+        program = Path(s.string("program"))
+        if not program.is_absolute():
+            program = (base or Path.cwd()) / program
+        if not program.is_file():
+            raise s.error("program", "no such file (a pressure program CSV: t [s], "
+                                     "seg<i>.p<j> [Pa])")
+    learned = None
+    if s.has("learned_feedforward"):
+        learned = Path(s.string("learned_feedforward"))
+        if not learned.is_absolute():
+            learned = (base or Path.cwd()) / learned
+        if not learned.is_file():
+            raise s.error("learned_feedforward", "no such file (feedforward.csv of softpcc learn)")
+    repetitive = s.boolean("repetitive", False)
+    period = s.number("repetitive_period", None, gt=0.0, unit="s")
+    if repetitive and period is None:
+        raise s.error("repetitive", "needs repetitive_period (s > 0): the reference's period")
     return ControllerSpec(kp=kp, kv=kv, rate_hz=s.number("rate_hz", 250.0, gt=0.0, le=1e6, unit="Hz"),
                           feedforward=ff, delay_compensation=s.boolean("delay_compensation", False),
-                          feedback=s.boolean("feedback", True))
+                          feedback=s.boolean("feedback", True), program=program,
+                          learned_feedforward=learned,
+                          repetitive=repetitive, repetitive_period=period,
+                          repetitive_gain=s.number("repetitive_gain", 0.5, gt=0.0, le=1.0),
+                          repetitive_bandwidth=s.number("repetitive_bandwidth", None, gt=0.0,
+                                                        unit="Hz"))
 
 
 def _parse_regulator(file: str, data: Any) -> RegulatorSpec:
@@ -556,7 +644,7 @@ def scenario_from_dict(data: Mapping[str, Any], *, file: str | os.PathLike = "<s
     description = top.string("description", "")
     duration = top.number("duration", None, gt=0.0, unit="s")
     units = _parse_units(file, top.data.get("units", {}))
-    rspec, robot = _parse_robot(file, top.data.get("robot", {}), units)
+    rspec, robot = _parse_robot(*_robot_source(file, top, units, base))
     n_q = rspec.segments * (2 if rspec.planar else 3)
     tspec, ref = _parse_trajectory(file, top.data.get("trajectory"), units, duration, base)
     if rspec.planar:
@@ -566,18 +654,51 @@ def scenario_from_dict(data: Mapping[str, Any], *, file: str | os.PathLike = "<s
                                 f"a planar robot bends in the X-Z plane, so y must be 0 "
                                 f"(|y| reaches {ymax / units.length_scale:g} {units.length})")
     ik = _parse_ik(file, top.data.get("ik", {}), units, rspec.planar)
-    ctrl = _parse_controller(file, top.data.get("controller", {}), n_q)
+    ctrl = _parse_controller(file, top.data.get("controller", {}), n_q, base)
     reg = _parse_regulator(file, top.data.get("regulator", {}))
     sim = _parse_simulation(file, top.data.get("simulation", {}), ctrl.rate_hz, n_q)
     sensors = _parse_sensors(file, top.data.get("sensors", {}), units, sim.seed)
     est = _parse_estimator(file, top.data.get("estimator", {}))
     outs = _parse_outputs(file, top.data.get("outputs", {}))
     tuning = _parse_tuning(file, top.data.get("tuning", {}))
+    if top.has("plant") and duration is None:
+        raise ScenarioError(file, "[plant]", NO_VALUE, "only for a closed-loop run (give a duration)")
+    plant = _parse_plant(file, top.data.get("plant", {}), rspec.segments)
+    if plant.delay_offset + reg.delay < 0:
+        raise ScenarioError(file, "[plant.regulator] delay_offset", plant.delay_offset,
+                            f"must be >= -[regulator] delay = {-reg.delay:g} s (the actual delay is >= 0)")
+    if duration is not None:
+        _require_stable(file, rspec, robot)
     return Scenario(name=name, description=description, duration=duration, units=units,
                     robot_spec=rspec, trajectory=tspec, ik=ik, controller=ctrl, regulator=reg,
                     sensors=sensors, estimator=est, simulation=sim, outputs=outs,
-                    tuning=tuning, path=path,
+                    tuning=tuning, plant=plant, path=path,
                     raw=dict(data), _robot=robot, _reference=ref, _reread=_with_overrides)
+
+
+def _robot_source(file: str, top: _Section, units: Units, base: Path) -> tuple:
+    """Where ``[robot]`` comes from: the scenario, or the file ``robot_file`` names.
+
+    ``robot_file`` (e.g. the ``robot.toml`` that ``softpcc identify`` writes)
+    holds a ``[robot]`` section in its own ``[units]``; a scenario that names
+    it must not have a ``[robot]`` of its own (one place for the robot).
+    """
+    if not top.has("robot_file"):
+        return file, top.data.get("robot", {}), units
+    name = top.string("robot_file")
+    if top.has("robot"):
+        raise top.error("robot_file", "a scenario with robot_file must not have a [robot] section")
+    path = Path(name) if Path(name).is_absolute() else base / name
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except OSError as e:
+        raise top.error("robot_file", f"cannot read: {e.strerror or e}") from None
+    except tomllib.TOMLDecodeError as e:
+        raise top.error("robot_file", f"invalid TOML: {e}") from None
+    inc = _Section(str(path), "", data, ("units", "robot"))
+    if not inc.has("robot"):
+        raise ScenarioError(str(path), "[robot]", NO_VALUE, "missing (robot_file needs a [robot] section)")
+    return str(path), inc.data["robot"], _parse_units(str(path), inc.data.get("units", {}))
 
 
 def _with_overrides(sc: Scenario, overrides: Mapping[str, Any]) -> Scenario:
