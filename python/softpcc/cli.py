@@ -679,6 +679,26 @@ def build_parser() -> argparse.ArgumentParser:
                     help="override a scenario key, e.g. duration=2 (repeatable)")
     sp.set_defaults(func=cmd_export_ssp)
 
+    sp = sub.add_parser("plot", help="redraw a run's figures from its results.csv",
+                        description="Redraw the figures of a 'softpcc run' output directory "
+                                    "(tracking, error, pressures, states) from its results.csv "
+                                    "and summary.json, e.g. as PDF for a paper.")
+    sp.add_argument("dir", metavar="DIR", help="output directory of 'softpcc run'")
+    sp.add_argument("--format", choices=("png", "pdf", "svg"), default="png",
+                    help="figure format (default png)")
+    sp.set_defaults(func=cmd_plot)
+
+    sp = sub.add_parser("animate", help="animation of the robot's backbone over a run (GIF/MP4)",
+                        description="The robot's shape (from the recorded states), the desired "
+                                    "and the reached tip path over a 'softpcc run', written to "
+                                    "DIR/animation.gif (Pillow) or .mp4 (ffmpeg).")
+    sp.add_argument("dir", metavar="DIR", help="output directory of 'softpcc run'")
+    sp.add_argument("--frames", type=int, default=60, help="number of frames (default 60)")
+    sp.add_argument("--fps", type=float, default=15.0, help="frames per second (default 15)")
+    sp.add_argument("--format", choices=("gif", "mp4"), default="gif",
+                    help="gif (Pillow) or mp4 (needs ffmpeg on PATH); default gif")
+    sp.set_defaults(func=cmd_animate)
+
     sp = sub.add_parser(
         "check", help="check scenario files: schema, magnitudes, reachability, pressures, "
                       "static stability",
