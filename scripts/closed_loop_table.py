@@ -36,19 +36,14 @@ import sys
 import time
 from pathlib import Path
 
+from softpcc.scenario.plant import ROBOT_NE_MODEL
+
 ROOT = Path(__file__).resolve().parents[1]
 
 SCENARIOS = ("e1_circle", "e1_circle_paper_controller", "e2_flower", "e3_spiral_hanging",
              "e3_spiral_hanging_closed_loop", "e4_saddle_hanging",
              "e4_saddle_hanging_closed_loop", "s3_circle_4seg_tip30_closed_loop")
 
-ROBOT_NE_MODEL = {
-    "plant.model": "sections", "plant.sections": 5,
-    "plant.uncertainty.seed": 1, "plant.uncertainty.distribution": "uniform",
-    "plant.uncertainty.all": 0.2, "plant.uncertainty.length": 0.0,
-    "plant.uncertainty.delay": 0.0, "plant.uncertainty.lag": 0.0, "plant.uncertainty.gain": 0.0,
-    "plant.regulator.delay_offset": 0.02,
-}
 """The "robot ≠ model" overrides (scenario keys, as ``--set`` takes them)."""
 
 

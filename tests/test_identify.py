@@ -18,36 +18,17 @@ from helpers import ROOT, SCENARIOS
 
 from softpcc.design import identify as idf
 from softpcc.errors import SoftPCCError
-from softpcc.loop.config import loop_config
-from softpcc.loop.master import run_scenario
-from softpcc.model import dynamics as dm
 from softpcc.outputs.results import read_csv, write_csv
 from softpcc.scenario import load_scenario
 from softpcc.scenario.parse import scenario_from_dict
+from softpcc.bench.identify import DELAY, TAU, record
 
-DRAW = {"a1": 1.10, "a2": 1.10, "a4": 0.85, "a5": 0.90, "bellow_area": 1.05,
-        "bellow_offset": 1.05, "damping_strain": 1.30, "damping_curvature": 0.80}
-"""Hidden plant factors on the nominal values (segment 1)."""
-DELAY, TAU = 0.14, 0.035
-"""The hidden regulator (the scenario says 0.12 s, 0.03 s)."""
-
-
+# the hidden plant (DRAW: factors on segment 1; DELAY, TAU: the regulator) and the
+# record of the experiment played on it are the benchmark's (softpcc.bench.identify)
 def _record(tmp, noise: bool, seed: int = 0, sets: int = 10):
     """Play the experiment on the drawn plant; returns (experiment scenario, data path, truth)."""
-    ex = idf.write_experiment(SCENARIOS / "e1_circle.toml", tmp / "exp", sets=sets)
-    over = {"simulation.seed": seed}
-    if not noise:
-        over.update({"sensors.camera.noise_std": 0.0, "sensors.imu.noise_std": 0.0})
-    sc = load_scenario(ex["scenario"], overrides=over)
-    cfg = loop_config(sc)
-    robot = sc.robot()
-    nominal = dict(zip([v.name for v in dm.param_vars(robot)], dm.param_values(robot)))
-    truth = {f"seg1.{k}": nominal[f"seg1.{k}"] * f for k, f in DRAW.items()}
-    cfg.plant_parameters = dict(truth)
-    cfg.regulator.update(delay=DELAY, tau=TAU)
-    res = run_scenario(sc, tmp / "data", cfg=cfg)
-    assert not res.summary["failed"]
-    return ex["scenario"], tmp / "data" / "results.csv", truth
+    scenario, data, truth, _wall = record(tmp, noise, seed=seed, sets=sets)
+    return scenario, data, truth
 
 
 @pytest.fixture(scope="module")

@@ -22,14 +22,8 @@ import numpy as np
 
 from softpcc.bench import machine
 from softpcc.paths import REPO_ROOT
+from softpcc.scenario.plant import ROBOT_NE_MODEL
 
-ROBOT_NE_MODEL = {
-    "plant.model": "sections", "plant.sections": 5,
-    "plant.uncertainty.seed": 1, "plant.uncertainty.distribution": "uniform",
-    "plant.uncertainty.all": 0.2, "plant.uncertainty.length": 0.0,
-    "plant.uncertainty.delay": 0.0, "plant.uncertainty.lag": 0.0, "plant.uncertainty.gain": 0.0,
-    "plant.regulator.delay_offset": 0.02,
-}
 
 
 def _last_periods(res, period, n=5):

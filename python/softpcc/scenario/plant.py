@@ -92,3 +92,15 @@ def plant_factors(spec: PlantSpec, n_segments: int) -> PlantFactors:
     return PlantFactors(segments=tuple(segs), delay_offset=spec.delay_offset,
                         delay_factor=draw["delay"], lag_factor=spec.lag_scale * draw["lag"],
                         gain=spec.gain * draw["gain"], draw=draw)
+
+
+ROBOT_NE_MODEL = {
+    "plant.model": "sections", "plant.sections": 5,
+    "plant.uncertainty.seed": 1, "plant.uncertainty.distribution": "uniform",
+    "plant.uncertainty.all": 0.2, "plant.uncertainty.length": 0.0,
+    "plant.uncertainty.delay": 0.0, "plant.uncertainty.lag": 0.0, "plant.uncertainty.gain": 0.0,
+    "plant.regulator.delay_offset": 0.02,
+}
+"""README's "robot != model" plant as scenario overrides: the sections plant (n = 5), a seeded
++-20 % uniform draw of every segment's mass, stiffness, damping and bellows, and regulators
+20 ms slower than the controller assumes."""
