@@ -36,7 +36,7 @@ TARGETS = {"doStep_us": 100.0, "realtime_factor": 20.0, "energy_rel": 1e-6}
 def _fmus(robot, sections: int, out: Path, fmi_version: int) -> dict:
     """The loop's four FMUs with the sections plant in place of the PCC plant."""
     from softpcc.fmi.build import build_plant_fmu
-    from softpcc.loop.master import fmus_for
+    from softpcc.loop.fmus import fmus_for
     from softpcc.model.sections import sections_plant_model
 
     fm = dict(fmus_for(robot, out, fmi_version))

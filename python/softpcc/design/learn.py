@@ -194,7 +194,8 @@ def learn(scenario, out_dir=None, trials: int = 10, quiet: bool = True, cfg=None
         Default :func:`design_learning` of the scenario.
     """
     from softpcc.loop.config import loop_config
-    from softpcc.loop.master import fmus_for, scenario_reference, simulate
+    from softpcc.loop.fmus import fmus_for
+    from softpcc.loop.master import scenario_reference, simulate
     from softpcc.scenario import load_scenario
 
     sc = scenario if hasattr(scenario, "robot") else load_scenario(scenario)

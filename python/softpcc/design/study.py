@@ -258,7 +258,7 @@ def _tasks(st: Study, scen_text: str, series: bool) -> list:
 def _serial_fmus(st: Study) -> dict | None:
     """The base robot's FMUs for runs in this process (None: each run finds its own)."""
     from softpcc.loop.config import loop_config
-    from softpcc.loop.master import fmus_for
+    from softpcc.loop.fmus import fmus_for
     from softpcc.scenario import load_scenario
 
     over, _, _ = split_params(st.base)

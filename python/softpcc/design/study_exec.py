@@ -82,7 +82,7 @@ def split_params(params: dict):
 def make_bundle(scenario: Path, base: dict) -> Bundle:
     """Build (or find) the FMUs of the study's base scenario and pack them with its files."""
     from softpcc.loop.config import loop_config
-    from softpcc.loop.master import fmus_for
+    from softpcc.loop.fmus import fmus_for
     from softpcc.scenario import load_scenario
 
     over, _, _ = split_params(base)

@@ -169,7 +169,7 @@ def export_ssp(scenario, path, cfg=None, fmu_dir=None, whole_loop: bool = False)
     """
     from softpcc.export.controller_fmu import build_scenario_controller_fmu, scenario_reference
     from softpcc.loop.config import loop_config
-    from softpcc.loop.master import fmus_for
+    from softpcc.loop.fmus import fmus_for
     from softpcc.errors import SoftPCCError
     from softpcc.scenario import load_scenario
 

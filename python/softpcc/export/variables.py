@@ -54,7 +54,7 @@ def reference_fmus(out_dir, fmi_version: int = 2) -> dict:
     """The FMUs of scenario E1 by role (:data:`ROLES`; the controller twice: reading the
     plant's state, and with the estimator, as in the whole-loop SSP)."""
     from softpcc.export.controller_fmu import build_scenario_controller_fmu
-    from softpcc.loop.master import fmus_for
+    from softpcc.loop.fmus import fmus_for
     from softpcc.scenario import load_scenario
 
     sc = load_scenario(_SCENARIO)
