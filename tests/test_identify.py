@@ -141,3 +141,26 @@ def test_settled_sets_average_the_held_part(tmp_path):
     assert [s.u[0] for s in sets] == [1000.0 * j for j in range(8)]
     cols, _ = read_csv(f)
     assert sets[3].settled.stop == 4 * int(1.5 / 0.004)
+
+
+# the second segment of a two-segment robot carries another draw than the first
+DRAW2 = {"a1": 0.92, "a2": 0.95, "a4": 1.12, "a5": 1.08, "bellow_area": 0.96,
+         "bellow_offset": 0.97, "damping_strain": 0.85, "damping_curvature": 1.25}
+
+
+@pytest.mark.slow
+def test_two_segment_hanging_robot_recovered_without_noise(tmp_path):
+    """E4's robot (two segments, base down): the experiment plays and identify recovers both."""
+    from softpcc.bench.identify import DRAW
+
+    scen, data, truth, _ = record(tmp_path, noise=False, sets=12,
+                                  scenario="e4_saddle_hanging_closed_loop.toml", draws=(DRAW, DRAW2))
+    res = idf.identify(scen, data, tmp_path / "id", dynamics=True)
+    assert len(res.statics.names) == 12
+    for nm, v in zip(res.statics.names, res.statics.values):
+        assert v == pytest.approx(truth[nm], rel=0.01), nm
+    for nm, v in zip(res.damping.names, res.damping.values):
+        assert v == pytest.approx(truth[nm], rel=0.01), nm
+    assert res.regulator_keys["delay"] == pytest.approx(DELAY, abs=1e-4)
+    # the covariance is the standard errors' square on its diagonal (the learning design uses it)
+    assert np.allclose(np.sqrt(np.diag(res.statics.cov)), res.statics.se, rtol=1e-9)

@@ -334,7 +334,8 @@ def cmd_learn(args) -> int:
     sc = _load(args)
     fn = _resolve("softpcc.design.learn", "learn", "learn")
     return _staged("learn", args.out, lambda s, out: fn(s, out, trials=args.trials,
-                                                        quiet=args.quiet),
+                                                        quiet=args.quiet,
+                                                        uncertainty=args.uncertainty),
                    sc, report_quiet=args.quiet)
 
 
@@ -575,6 +576,10 @@ def build_parser() -> argparse.ArgumentParser:
                                       "repeated runs: per-trial summaries, learned feedforward")
     scen(sp)
     sp.add_argument("--trials", type=int, default=10, help="number of runs (default 10)")
+    sp.add_argument("--uncertainty", metavar="IDENTIFY.json", default=None,
+                    help="the identify.json of the scenario's (identified) robot: the learning "
+                         "filter is designed for its 3-sigma covariance ellipsoid instead of "
+                         "+-20 %% stiffness")
     sp.add_argument("--quiet", action="store_true", help="no progress, no summary")
     sp.set_defaults(func=cmd_learn)
 

@@ -3,13 +3,20 @@
 Robot ≠ model as in README's closed-loop table (``ROBOT_NE_MODEL``): the sections
 plant (5 per segment), a seeded uniform ±20 % draw (seed 1) of mass, stiffness, damping,
 bellow area and offset, regulators 20 ms slower than the controller assumes, default
-sensor noise.  Per case:
+sensor noise.  The workflow of README, per case (``--cases E1,E3,E4,tune``):
 
-* identification (E1's robot): the experiment played on that plant, the PCC model
-  identified from it; held-out sets (another experiment) predicted by the nominal and
-  the identified model;
-* E1 with the nominal model, with learning, and with the identified model + learning;
-* E3, E4 with learning.
+* **data -> identify**: the scenario's identification experiment
+  (:func:`softpcc.design.identify.write_experiment`) played on that plant, the PCC
+  model and the regulators identified from it; held-out sets (another experiment)
+  predicted by the nominal and the identified model;
+* **learn -> run** (E1, E3, E4): the scenario with the nominal model, with the
+  identified model, and with the identified model and ``trials`` trials of learning
+  whose filter is designed for the identification's covariance
+  (:func:`softpcc.design.learn.uncertainty_from_identification`); E1 also with
+  learning on the nominal model (the +-20 % design);
+* **tune** (E1): the paper's gains against gains tuned by ``softpcc tune`` on the
+  identified model, co-simulated on the robot ≠ model plant with the identified
+  model in the controller, same seeds (:func:`tune_case`).
 """
 
 from __future__ import annotations
@@ -21,9 +28,15 @@ from pathlib import Path
 import numpy as np
 
 from softpcc.bench import machine
+from softpcc.errors import SoftPCCError
 from softpcc.paths import REPO_ROOT
 from softpcc.scenario.plant import ROBOT_NE_MODEL
 
+CASES = ("E1", "E3", "E4", "tune")
+FILES = {"E1": "e1_circle.toml", "E3": "e3_spiral_hanging_closed_loop.toml",
+         "E4": "e4_saddle_hanging_closed_loop.toml"}
+PERIODS = {"E1": 2 * np.pi / 6, "E4": 5 * np.pi}
+"""Reference periods [s] (E1: the circle's turn; E4: one revolution of the saddle)."""
 
 
 def _last_periods(res, period, n=5):
@@ -31,8 +44,13 @@ def _last_periods(res, period, n=5):
     return float(np.sqrt(np.mean(res["err"][win] ** 2)))
 
 
-def identified_e1(tmp: Path) -> dict:
-    """Identify E1's robot on the robot ≠ model plant; held-out prediction; the robot file."""
+def identified(file: Path, tmp: Path) -> dict:
+    """Identify a scenario's robot on the robot ≠ model plant; held-out prediction.
+
+    Returns ``robot_file``, ``identify_json`` (paths in ``tmp``), the
+    ``regulator`` keys, the statics/damping estimates and the held-out RMS
+    marker errors of the nominal and the identified model.
+    """
     from softpcc.design import identify as idf
     from softpcc.loop.master import run_scenario
     from softpcc.model import dynamics as dm
@@ -40,77 +58,128 @@ def identified_e1(tmp: Path) -> dict:
 
     out = {}
     for tag, off in (("fit", 0), ("held", 40)):
-        ex = idf.write_experiment(REPO_ROOT / "scenarios" / "e1_circle.toml", tmp / f"exp_{tag}",
-                                  offset=off)
+        ex = idf.write_experiment(file, tmp / f"exp_{tag}", offset=off)
         sc = load_scenario(ex["scenario"], overrides=ROBOT_NE_MODEL)
-        run_scenario(sc, tmp / f"data_{tag}")
+        r = run_scenario(sc, tmp / f"data_{tag}")
+        if r.summary.get("failed"):
+            raise SoftPCCError(f"{file}: identification experiment failed: {r.summary['failed']}")
         out[tag] = (ex["scenario"], tmp / f"data_{tag}" / "results.csv")
     res = idf.identify(out["fit"][0], out["fit"][1], tmp / "id")
     robot = load_scenario(out["held"][0]).robot()
-    hd = idf.read_data(out["held"][1], robot)
-    sets = idf.settled_sets(hd)
+    sets = idf.settled_sets(idf.read_data(out["held"][1], robot))
     e_nom = idf.static_prediction(robot, sets, True)
     e_id = idf.static_prediction(robot, sets, True, dm.param_values(res.robot))
     rn, ri = float(np.sqrt(np.mean(e_nom ** 2))), float(np.sqrt(np.mean(e_id ** 2)))
-    return {"robot_file": str(tmp / "id" / "robot.toml"), "regulator": res.regulator_keys,
+    return {"robot_file": str(tmp / "id" / "robot.toml"),
+            "identify_json": str(tmp / "id" / "identify.json"), "regulator": res.regulator_keys,
             "statics": res.summary["statics"], "damping": res.summary["damping"],
             "held_out": {"sets": len(sets), "nominal_rms_m": rn, "identified_rms_m": ri,
                          "improvement": rn / ri}}
 
 
-def run(trials: int = 10) -> dict:
-    """Run the benchmark; returns a JSON-ready dict."""
-    from softpcc.design.learn import learn
+def identified_scenario(file: Path, ident: dict, overrides: dict | None = None):
+    """``(scenario, cfg)``: the identified model (robot, regulator) in the controller, the same plant.
+
+    The plant is the robot ≠ model plant of the nominal scenario, given to
+    the loop as absolute parameters (the controller's robot is now another).
+    """
     from softpcc.loop.config import loop_config
-    from softpcc.loop.master import run_scenario
     from softpcc.model import dynamics as dm
     from softpcc.scenario import load_scenario
     from softpcc.scenario.parse import scenario_from_dict
 
+    sc = load_scenario(file, overrides={**ROBOT_NE_MODEL, **(overrides or {})})
+    cfg = loop_config(sc)
+    data = {k: v for k, v in dict(sc.raw).items() if k not in ("robot", "plant")}
+    data["robot_file"] = ident["robot_file"]
+    data["regulator"] = dict(data.get("regulator", {}), delay=ident["regulator"]["delay"],
+                             tau=ident["regulator"]["tau"])
+    sc_id = scenario_from_dict(data, file=str(file), base_dir=file.parent, path=file)
+    nominal = dict(zip([v.name for v in dm.param_vars(sc.robot())], dm.param_values(sc.robot())))
+    cfg_id = dataclasses.replace(loop_config(sc_id),
+                                 plant_parameters={**nominal, **cfg.plant_parameters},
+                                 plant_model=cfg.plant_model, plant_sections=cfg.plant_sections,
+                                 regulator=dict(cfg.regulator), regulator_gain=cfg.regulator_gain)
+    return sc_id, cfg_id
+
+
+def _learning(sc, cfg, trials, period, uncertainty=None) -> dict:
+    from softpcc.design.learn import learn
+    from softpcc.loop.master import run_scenario
+
+    lr = learn(sc, None, trials=trials, cfg=cfg, uncertainty=uncertainty)
+    out = {"per_trial_m": lr.summary["rms_error_m_per_trial"],
+           "after_trials_m": lr.summary["rms_error_m_per_trial"][-1],
+           "rejected": lr.summary["rejected_trials"], "learning": lr.summary["learning"]}
+    if period:
+        last = run_scenario(sc, cfg=dataclasses.replace(cfg, feedforward_correction=lr.correction))
+        out["last5_m"] = _last_periods(last, period)
+    return out
+
+
+def _plain(sc, cfg, period) -> dict:
+    from softpcc.loop.master import run_scenario
+
+    r = run_scenario(sc, cfg=cfg)
+    out = {"rms_m": r.summary["rms_error_m"]}
+    if period:
+        out["last5_m"] = _last_periods(r, period)
+    return out
+
+
+def learning_case(name: str, tmp: Path, trials: int) -> dict:
+    """One of E1, E3, E4: identify, then run with the nominal / identified model, then learn."""
+    from softpcc.loop.config import loop_config
+    from softpcc.scenario import load_scenario
+
+    file = REPO_ROOT / "scenarios" / FILES[name]
+    period = PERIODS.get(name)
+    ident = identified(file, tmp / name)
+    sc = load_scenario(file, overrides=ROBOT_NE_MODEL)
+    cfg = loop_config(sc)
+    sc_id, cfg_id = identified_scenario(file, ident)
+    out = {"identification": ident, "nominal_model": _plain(sc, cfg, period),
+           "identified_model": _plain(sc_id, cfg_id, period)}
+    if name == "E1":
+        out["nominal_model_learning"] = _learning(sc, cfg, trials, period)
+    out["identified_model_learning"] = _learning(sc_id, cfg_id, trials, period,
+                                                 uncertainty=ident["identify_json"])
+    return out
+
+
+def tune_case(tmp: Path, ident: dict | None = None) -> dict:
+    """E1: the paper's gains vs gains tuned on the identified model, on the robot ≠ model plant."""
+    from softpcc.design.tuning.tune import tune_scenario
+    from softpcc.loop.master import run_scenario
+
+    file = REPO_ROOT / "scenarios" / FILES["E1"]
+    ident = ident or identified(file, tmp / "E1")
+    sc_id, cfg_id = identified_scenario(file, ident)
+    res = tune_scenario(sc_id, tmp / "tune", quiet=True)
+    out = {"paper": {"kp": cfg_id.controller.kp.tolist(), "kv": cfg_id.controller.kv.tolist()},
+           "tuned": {"kp": np.asarray(res.kp).tolist(), "kv": np.asarray(res.kv).tolist()}}
+    for label in ("paper", "tuned"):
+        kp, kv = np.asarray(out[label]["kp"]), np.asarray(out[label]["kv"])
+        c = dataclasses.replace(cfg_id, controller=dataclasses.replace(cfg_id.controller, kp=kp, kv=kv))
+        r = run_scenario(sc_id, cfg=c)
+        out[label]["rms_m"] = r.summary["rms_error_m"]
+        out[label]["last5_m"] = _last_periods(r, PERIODS["E1"])
+    out["ratio_tuned_over_paper"] = out["tuned"]["rms_m"] / out["paper"]["rms_m"]
+    return out
+
+
+def run(trials: int = 10, cases=CASES) -> dict:
+    """Run the benchmark's ``cases`` (module docstring); returns a JSON-ready dict."""
+    bad = [c for c in cases if c not in CASES]
+    if bad:
+        raise SoftPCCError(f"bench gap: --cases {','.join(bad)} unknown; allowed: {','.join(CASES)}")
     out = {"machine": machine(), "robot_ne_model": ROBOT_NE_MODEL, "trials": trials}
     with tempfile.TemporaryDirectory() as d:
         d = Path(d)
-        ident = identified_e1(d)
-        out["identification"] = ident
-        e1 = REPO_ROOT / "scenarios" / "e1_circle.toml"
-        sc = load_scenario(e1, overrides=ROBOT_NE_MODEL)
-        cfg = loop_config(sc)
-        period = 2 * np.pi / 6
-        plain = run_scenario(sc, cfg=cfg)
-        lr = learn(sc, None, trials=trials, cfg=cfg)
-        last = run_scenario(sc, cfg=dataclasses.replace(cfg, feedforward_correction=lr.correction))
-        # the identified model in the controller, the same plant (absolute parameters)
-        data = dict(sc.raw)
-        data.pop("robot")
-        data["robot_file"] = ident["robot_file"]
-        data.setdefault("regulator", {})
-        data["regulator"] = dict(data["regulator"], delay=ident["regulator"]["delay"],
-                                 tau=ident["regulator"]["tau"])
-        data = {k: v for k, v in data.items() if k != "plant"}
-        sc_id = scenario_from_dict(data, file=str(e1), base_dir=e1.parent, path=e1)
-        cfg_id = loop_config(sc_id)
-        nominal = dict(zip([v.name for v in dm.param_vars(sc.robot())], dm.param_values(sc.robot())))
-        cfg_id = dataclasses.replace(cfg_id, plant_parameters={**nominal, **cfg.plant_parameters},
-                                     plant_model=cfg.plant_model, plant_sections=cfg.plant_sections,
-                                     regulator=dict(cfg.regulator), regulator_gain=cfg.regulator_gain)
-        id_plain = run_scenario(sc_id, cfg=cfg_id)
-        lr_id = learn(sc_id, None, trials=trials, cfg=cfg_id)
-        id_last = run_scenario(sc_id, cfg=dataclasses.replace(cfg_id, feedforward_correction=lr_id.correction))
-        out["E1"] = {
-            "nominal_model": {"rms_m": plain.summary["rms_error_m"], "last5_m": _last_periods(plain, period)},
-            "nominal_model_learning": {"per_trial_m": lr.summary["rms_error_m_per_trial"],
-                                       "last5_m": _last_periods(last, period),
-                                       "rejected": lr.summary["rejected_trials"]},
-            "identified_model": {"rms_m": id_plain.summary["rms_error_m"],
-                                 "last5_m": _last_periods(id_plain, period)},
-            "identified_model_learning": {"per_trial_m": lr_id.summary["rms_error_m_per_trial"],
-                                          "last5_m": _last_periods(id_last, period),
-                                          "rejected": lr_id.summary["rejected_trials"],
-                                          "learning": lr_id.summary["learning"]}}
-        for name, file in (("E3", "e3_spiral_hanging_closed_loop.toml"),
-                           ("E4", "e4_saddle_hanging_closed_loop.toml")):
-            s2 = load_scenario(REPO_ROOT / "scenarios" / file, overrides=ROBOT_NE_MODEL)
-            r = learn(s2, None, trials=trials, cfg=loop_config(s2))
-            out[name] = {"per_trial_m": r.summary["rms_error_m_per_trial"],
-                         "rejected": r.summary["rejected_trials"], "learning": r.summary["learning"]}
+        for name in cases:
+            if name == "tune":
+                ident = out.get("E1", {}).get("identification")
+                out["tune"] = tune_case(d, ident)
+            else:
+                out[name] = learning_case(name, d, trials)
     return out

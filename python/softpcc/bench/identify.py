@@ -27,15 +27,19 @@ DRAW = {"a1": 1.10, "a2": 1.10, "a4": 0.85, "a5": 0.90, "bellow_area": 1.05,
 DELAY, TAU = 0.14, 0.035
 
 
-def record(tmp: Path, noise: bool, seed: int = 0, offset: int = 0, sets: int = 16):
-    """Play the experiment on the drawn plant: (experiment scenario, data file, truth, wall s)."""
+def record(tmp: Path, noise: bool, seed: int = 0, offset: int = 0, sets: int = 16,
+           scenario: str = "e1_circle.toml", draws: tuple = (DRAW,)):
+    """Play the experiment on the drawn plant: (experiment scenario, data file, truth, wall s).
+
+    Segment ``i`` of the scenario's robot carries ``draws[(i - 1) % len(draws)]``.
+    """
     from softpcc.design.identify import write_experiment
     from softpcc.loop.config import loop_config
     from softpcc.loop.master import run_scenario
     from softpcc.model import dynamics as dm
     from softpcc.scenario import load_scenario
 
-    ex = write_experiment(REPO_ROOT / "scenarios" / "e1_circle.toml", tmp / "exp", sets=sets,
+    ex = write_experiment(REPO_ROOT / "scenarios" / scenario, tmp / "exp", sets=sets,
                           offset=offset)
     over = {"simulation.seed": seed}
     if not noise:
@@ -44,7 +48,9 @@ def record(tmp: Path, noise: bool, seed: int = 0, offset: int = 0, sets: int = 1
     cfg = loop_config(sc)
     robot = sc.robot()
     nominal = dict(zip([v.name for v in dm.param_vars(robot)], dm.param_values(robot)))
-    truth = {f"seg1.{k}": nominal[f"seg1.{k}"] * f for k, f in DRAW.items()}
+    truth = {f"seg{i}.{k}": nominal[f"seg{i}.{k}"] * f
+             for i in range(1, robot.n_segments + 1)
+             for k, f in draws[(i - 1) % len(draws)].items()}
     cfg.plant_parameters = dict(truth)
     cfg.regulator.update(delay=DELAY, tau=TAU)
     t0 = time.perf_counter()

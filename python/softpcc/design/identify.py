@@ -248,6 +248,8 @@ class Estimate:
         parameters that dominate it (loadings).
     iterations : int
     residuals : (m,) at the optimum
+    cov : (p, p) covariance of the estimates (absolute units; the square of ``se``
+        on its diagonal), ``s^2 (J^T J)^-1`` on the identifiable part
     """
 
     names: list
@@ -261,6 +263,7 @@ class Estimate:
     iterations: int
     residuals: np.ndarray = field(repr=False, default=None)
     _weak: dict = field(repr=False, default_factory=dict)
+    cov: np.ndarray = field(repr=False, default=None)
 
     def to_dict(self) -> dict:
         return {
@@ -272,6 +275,7 @@ class Estimate:
             "condition_number": float(self.singular_values[0] / max(self.singular_values[-1], 1e-300)),
             "not_identifiable": self.not_identifiable,
             "weakest_direction": self.weakest_direction(), "iterations": self.iterations,
+            "covariance": None if self.cov is None else np.asarray(self.cov, float).tolist(),
         }
 
     def weakest_direction(self) -> dict:
@@ -344,7 +348,8 @@ def _finish(x, x0, r, J, names, unit, it, S) -> Estimate:
     rms = float(np.sqrt(np.mean(r ** 2))) if m else math.nan
     v = Vt[-1] * np.sign(Vt[-1][np.argmax(np.abs(Vt[-1]))])
     weak = {names[j]: round(float(v[j]), 4) for j in np.argsort(-np.abs(v)) if abs(v[j]) > 0.05}
-    return Estimate(list(names), x, x0, se, rms, unit, sv / sv[0], notid, it, r, weak)
+    cov = cov_z * S[:, None] * S[None, :]
+    return Estimate(list(names), x, x0, se, rms, unit, sv / sv[0], notid, it, r, weak, cov)
 
 
 # ---------------------------------------------------------------------------
@@ -601,7 +606,7 @@ def fit_damping(robot: Robot, p_static: np.ndarray, data: DataSet, sets: list,
                     "m", est.singular_values,
                     [d for d in est.not_identifiable
                      if any(k in names for k in d["direction"])], est.iterations, est.residuals,
-                    est._weak)
+                    est._weak, est.cov[keep, keep])
 
 
 # ---------------------------------------------------------------------------

@@ -62,23 +62,119 @@ class LearningDesign:
                 "models": self.models}
 
 
-def _mismatch_models(sc, cfg, mismatch: float, delay_error: float, points: int):
-    """(label, operating points, loop model) of the nominal loop and the mismatch set."""
+@dataclass(frozen=True)
+class ModelUncertainty:
+    """What is known of the controller's model: an identification's covariance.
+
+    ``names`` are parameter names (``seg<i>.<name>``, :func:`softpcc.model.dynamics.param_vars`),
+    ``cov`` their covariance (absolute units), ``delay_se`` the standard error
+    of the regulators' delay [s]; the mismatch set is the ends of the
+    principal axes of the ``sigmas``-sigma ellipsoid (:func:`design_learning`).
+    """
+
+    names: tuple
+    cov: np.ndarray
+    delay_se: float = 0.0
+    sigmas: float = 3.0
+    prior: float = 0.2
+    """Largest relative step along an axis: the spread known before the identification."""
+    source: str = ""
+
+
+def uncertainty_from_identification(summary, sigmas: float = 3.0) -> ModelUncertainty:
+    """The :class:`ModelUncertainty` of an ``identify.json`` (a path or its dict).
+
+    Statics and damping come from separate fits: their covariances are
+    independent blocks.
+    """
+    import json
+
+    src = ""
+    if not isinstance(summary, dict):
+        src = str(summary)
+        try:
+            summary = json.loads(Path(summary).read_text(encoding="utf-8"))
+        except (OSError, ValueError) as e:
+            raise SoftPCCError(f"{summary}: not an identify.json ({e})") from None
+    names, blocks = [], []
+    for key in ("statics", "damping"):
+        est = summary.get(key)
+        if not est:
+            continue
+        cov = est.get("covariance")
+        if cov is None:
+            raise SoftPCCError(f"{src or 'identification'}: [{key}] has no covariance "
+                               "(identified by an older softpcc: identify again)")
+        names += list(est["parameters"])
+        blocks.append(np.asarray(cov, float))
+    if not names:
+        raise SoftPCCError(f"{src or 'identification'}: no estimated parameters")
+    cov = np.zeros((len(names), len(names)))
+    o = 0
+    for b in blocks:
+        cov[o:o + len(b), o:o + len(b)] = b
+        o += len(b)
+    reg = summary.get("regulator") or {}
+    dse = float(reg.get("parameters", {}).get("delay", {}).get("se", 0.0)) if reg else 0.0
+    return ModelUncertainty(tuple(names), cov, delay_se=dse, sigmas=float(sigmas), source=src)
+
+
+def _covariance_draws(robot, unc: ModelUncertainty) -> list[tuple[str, np.ndarray]]:
+    """``(label, p)``: the model's parameters moved to both ends of each principal axis.
+
+    The axes are those of the relative covariance (parameters of different
+    units made comparable: ``C_ij / (p_i p_j)``), and the ends are taken
+    multiplicatively, ``p exp(+-sigmas sqrt(lambda) v)``: a relative standard
+    error means a factor, and a factor keeps a stiffness or an area positive.
+    """
+    p0 = dyn_mod.param_values(robot)
+    idx = [dyn_mod.param_index(robot, nm) for nm in unc.names]
+    s = np.abs(p0[idx])
+    C = unc.cov / s[:, None] / s[None, :]
+    lam, V = np.linalg.eigh(0.5 * (C + C.T))
+    out = []
+    for a, k in enumerate(np.argsort(-lam), 1):
+        if not lam[k] > 0:
+            continue
+        # an axis the data hardly bound is bounded by what was known before them
+        step = min(unc.sigmas * math.sqrt(lam[k]), math.log1p(unc.prior)) * V[:, k]
+        for sgn in (1, -1):
+            p = p0.copy()
+            p[idx] *= np.exp(sgn * step)
+            out.append((f"{'+-'[sgn < 0]}{unc.sigmas:g} sigma axis {a}", p))
+    return out
+
+
+def _mismatch_models(sc, cfg, mismatch: float, delay_error: float, points: int,
+                     uncertainty: ModelUncertainty | None = None):
+    """(label, operating points, loop model) of the nominal loop and the mismatch set.
+
+    Without ``uncertainty``: stiffness (a1, a2, a4, a5) scaled by ``1 +- mismatch``,
+    the delay ``+- delay_error``.  With it: the ends of the covariance
+    ellipsoid's axes (:func:`_covariance_draws`), the delay ``+- max(sigmas
+    se, one control step)`` (the loop's dead time is only resolved to a step).
+    """
     from softpcc.design.tuning.linear import loop_model_of, operating_points, scenario_operating_points
 
     robot = sc.robot()
     ops = scenario_operating_points(sc, points, cfg)
     lm = loop_model_of(cfg)
-    names = [v.name for v in dyn_mod.param_vars(robot)]
-    p0 = dyn_mod.param_values(robot)
-    scaled = ("a1", "a2", "a4", "a5", "bellow_area")
     out = [("nominal", ops, lm)]
-    for f in (1 - mismatch, 1 + mismatch):
-        p = p0.copy()
-        for j, nm in enumerate(names):
-            if nm.split(".", 1)[-1] in scaled[:4]:
-                p[j] *= f
-        out.append((f"stiffness x{f:.2f}", operating_points(robot, [o.q0 for o in ops], p), lm))
+    if uncertainty is None:
+        names = [v.name for v in dyn_mod.param_vars(robot)]
+        p0 = dyn_mod.param_values(robot)
+        draws = []
+        for f in (1 - mismatch, 1 + mismatch):
+            p = p0.copy()
+            for j, nm in enumerate(names):
+                if nm.split(".", 1)[-1] in ("a1", "a2", "a4", "a5"):
+                    p[j] *= f
+            draws.append((f"stiffness x{f:.2f}", p))
+    else:
+        draws = _covariance_draws(robot, uncertainty)
+        delay_error = max(uncertainty.sigmas * uncertainty.delay_se, cfg.step)
+    q0 = [o.q0 for o in ops]
+    out += [(lab, operating_points(robot, q0, p), lm) for lab, p in draws]
     for dd in (-delay_error, delay_error):
         out.append((f"delay {dd * 1e3:+.0f} ms", ops, replace(lm, delay=lm.delay + dd)))
     return out
@@ -127,8 +223,14 @@ def reference_band(ref, cfg, energy: float = 0.999) -> float:
 
 
 def design_learning(sc, cfg, gain: float = 0.5, mismatch: float = 0.2, delay_error: float = 0.02,
-                    points: int = 3, ref=None) -> LearningDesign:
+                    points: int = 3, ref=None,
+                    uncertainty: ModelUncertainty | None = None) -> LearningDesign:
     """Lead and Q cut-off: ``rho < 1`` on the mismatch set at every frequency.
+
+    The mismatch set is the model's uncertainty: with ``uncertainty`` (an
+    identified model, :func:`uncertainty_from_identification`) the ends of
+    its ``sigmas``-sigma covariance ellipsoid's axes; without, a model
+    nobody measured: stiffness +-``mismatch`` and delay +-``delay_error``.
 
     The lead is taken from around the loop's dead time (preview + lag) so
     as to allow the highest robust cut-off; the cut-off is that highest
@@ -140,7 +242,7 @@ def design_learning(sc, cfg, gain: float = 0.5, mismatch: float = 0.2, delay_err
 
     robot = sc.robot()
     h = cfg.step
-    models = _mismatch_models(sc, cfg, mismatch, delay_error, points)
+    models = _mismatch_models(sc, cfg, mismatch, delay_error, points, uncertainty)
     f = np.logspace(-2, math.log10(0.5 / h), 300)
     prods = _loop_products(models, cfg, f, robot)
     dead = cfg.controller.preview + cfg.controller.lag
@@ -158,8 +260,10 @@ def design_learning(sc, cfg, gain: float = 0.5, mismatch: float = 0.2, delay_err
     law = LearningLaw(gain, best[0], min(best[1], band) * (1 - 1e-6), h)
     rho = convergence_factor(prods, law, f)
     if not rho.max() < 1.0:
+        what = (f"{uncertainty.sigmas:g}-sigma identification uncertainty" if uncertainty else
+                f"+-{mismatch:.0%} stiffness, +-{delay_error * 1e3:.0f} ms")
         raise SoftPCCError(f"{sc.path}: no learning filter keeps the learning convergent on the "
-                           f"mismatch set (+-{mismatch:.0%} stiffness, +-{delay_error * 1e3:.0f} ms)")
+                           f"mismatch set ({what})")
     return LearningDesign(law, f, rho, [m[0] for m in models])
 
 
@@ -175,7 +279,7 @@ class LearnResult:
 
 
 def learn(scenario, out_dir=None, trials: int = 10, quiet: bool = True, cfg=None, fmus=None,
-          design: LearningDesign | None = None) -> LearnResult:
+          design: LearningDesign | None = None, uncertainty=None) -> LearnResult:
     """Run a scenario ``trials`` times, learning the feedforward between the runs.
 
     Parameters
@@ -192,6 +296,9 @@ def learn(scenario, out_dir=None, trials: int = 10, quiet: bool = True, cfg=None
         E.g. with ``plant_parameters`` (a robot that is not the model).
     design : LearningDesign, optional
         Default :func:`design_learning` of the scenario.
+    uncertainty : ModelUncertainty, or path of an ``identify.json``, optional
+        The controller's model is an identified one: the design's mismatch
+        set is its covariance (:func:`design_learning`), not +-20 %.
     """
     from softpcc.loop.config import loop_config
     from softpcc.loop.fmus import fmus_for
@@ -209,7 +316,9 @@ def learn(scenario, out_dir=None, trials: int = 10, quiet: bool = True, cfg=None
     ref = scenario_reference(sc, cfg)
     fm = fmus or fmus_for(robot, fmi_version=cfg.fmi_version, plant_model=cfg.plant_model,
                           sections=cfg.plant_sections)  # the plant [plant] says
-    design = design or design_learning(sc, cfg, ref=ref)
+    if uncertainty is not None and not isinstance(uncertainty, ModelUncertainty):
+        uncertainty = uncertainty_from_identification(uncertainty)
+    design = design or design_learning(sc, cfg, ref=ref, uncertainty=uncertainty)
     L = inverse_model(robot, dyn_mod.dynamics(robot), ref.q)
     K = int(round(cfg.duration / cfg.step)) + 1
     du = np.zeros((K, dyn_mod.dynamics(robot).nu)) if cfg.feedforward_correction is None \
