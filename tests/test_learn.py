@@ -93,3 +93,66 @@ def test_learning_trials_meet_the_plant_of_the_plant_section():
     one = ln.learn(sc, None, trials=1)
     run = run_scenario(sc)
     assert one.summary["rms_error_m_per_trial"][0] == pytest.approx(run.summary["rms_error_m"], rel=1e-9)
+
+
+# ---------------------------------------------------------------------------
+# the learning design for an identified model: its covariance as the mismatch set
+# ---------------------------------------------------------------------------
+def _uncertainty(robot, rel: dict, sigmas=3.0):
+    names = [f"seg{i}.{k}" for i in range(1, robot.n_segments + 1) for k in rel]
+    p0 = dm.param_values(robot)
+    s = np.array([rel[n.split(".", 1)[1]] * p0[dm.param_index(robot, n)] for n in names])
+    return ln.ModelUncertainty(tuple(names), np.diag(s ** 2), delay_se=1e-4, sigmas=sigmas)
+
+
+def test_covariance_draws_are_the_ellipsoid_axes_ends_capped_by_the_prior():
+    robot = load_scenario(SCENARIOS / "e1_circle.toml").robot()
+    unc = _uncertainty(robot, {"a4": 0.02, "a1": 0.5})
+    draws = ln._covariance_draws(robot, unc)
+    p0 = dm.param_values(robot)
+    i4, i1 = dm.param_index(robot, "seg1.a4"), dm.param_index(robot, "seg1.a1")
+    ratios = np.array(sorted((p[i4] / p0[i4], p[i1] / p0[i1]) for _, p in draws))
+    # a1's 3 sigma (150 %) is beyond the +-20 % known before identifying: capped there
+    expect = sorted([(1.0, 1 / 1.2), (np.exp(-0.06), 1.0), (np.exp(0.06), 1.0), (1.0, 1.2)])
+    assert np.allclose(ratios, expect, rtol=1e-9, atol=0), ratios
+
+
+def _random_models(sc, cfg, robot, names, spread, count, seed=0):
+    """The nominal loop and ``count`` plants with each of ``names`` scaled by a factor in 1 +- spread."""
+    from softpcc.design.tuning.linear import operating_points
+
+    nominal = ln._mismatch_models(sc, cfg, 0.2, 0.02, 3)[0]
+    rng = np.random.default_rng(seed)
+    idx = [dm.param_index(robot, n) for n in names]
+    p0 = dm.param_values(robot)
+    models = [nominal]
+    for _ in range(count):
+        p = p0.copy()
+        p[idx] *= 1 + rng.uniform(-spread, spread, len(idx))
+        models.append(("draw", operating_points(robot, [o.q0 for o in nominal[1]], p), nominal[2]))
+    return models
+
+
+def test_weighted_norm_design_learns_e4_in_its_band_where_the_2_norm_cannot():
+    """E4 (two hanging segments): the nominal static map is non-normal.
+
+    In the 2-norm the +-20 % stiffness set leaves no cut-off above 0.05 Hz;
+    in the norm of the static map's eigenvectors the same set contracts up to
+    twice the reference's band.  The promise is checked beyond the models it
+    was designed on: plants with every stiffness and bellows parameter of each
+    segment drawn independently within +-15 % keep rho < 1 in that norm.
+    """
+    sc = load_scenario(SCENARIOS / "e4_saddle_hanging_closed_loop.toml")
+    cfg = loop_config(sc)
+    robot = sc.robot()
+    two = ln.design_learning(sc, cfg, weighted=False)
+    wtd = ln.design_learning(sc, cfg)
+    assert two.weight is None and two.law.cutoff_hz < 0.05
+    assert wtd.weight is not None and wtd.law.cutoff_hz > 0.6  # the saddle: 0.064 Hz fundamental
+    assert wtd.rho.max() < 1.0
+    names = [f"seg{i}.{k}" for i in (1, 2) for k in ("a1", "a2", "a4", "a5", "bellow_area")]
+    models = _random_models(sc, cfg, robot, names, 0.15, 6)
+    prods = ln._loop_products(models, cfg, wtd.f, robot)
+    assert ln.convergence_factor(prods, wtd.law, wtd.f, wtd.weight).max() < 1.0
+    # and the 2-norm of the same law does not contract: the weighting is what makes it
+    assert ln.convergence_factor(prods, wtd.law, wtd.f).max() > 1.0

@@ -54,11 +54,16 @@ class LearningDesign:
     """(models, F) convergence factor with the chosen law."""
     models: list
     """Labels of the models."""
+    weight: np.ndarray | None = None
+    """``W`` of the norm ``|W e|`` in which the iteration contracts (None: the 2-norm)."""
 
     def to_dict(self) -> dict:
         return {"gain": self.law.gain, "lead_steps": self.law.lead,
                 "lead_s": self.law.lead * self.law.h, "cutoff_hz": self.law.cutoff_hz,
                 "order": self.law.order, "max_rho": float(self.rho.max()),
+                "norm": "2-norm" if self.weight is None else
+                        "weighted |W e|, W = eigenvectors^-1 of the nominal static map",
+                "weight": None if self.weight is None else self.weight.tolist(),
                 "models": self.models}
 
 
@@ -196,16 +201,46 @@ def _loop_products(models, cfg, f: np.ndarray, robot) -> list:
     return out
 
 
-def convergence_factor(products, law: LearningLaw, f: np.ndarray) -> np.ndarray:
-    """``rho(f)`` per model (module docstring), from :func:`_loop_products`."""
+def convergence_factor(products, law: LearningLaw, f: np.ndarray,
+                       weight: np.ndarray | None = None) -> np.ndarray:
+    """``rho(f)`` per model (module docstring), from :func:`_loop_products`.
+
+    With ``weight`` ``W``: ``sigma_max(W (I - gamma e^{j w lead} G L) W^-1)``,
+    the contraction factor in the norm ``|W e|``.
+    """
     w = 2 * np.pi * f
     ph = np.exp(1j * w * law.lead * law.h)[:, None, None]
     rho = np.zeros((len(products), len(f)))
+    Wi = None if weight is None else np.linalg.inv(weight)
     for m, prods in enumerate(products):
         for GL in prods:
             A = np.eye(GL.shape[1])[None] - law.gain * ph * GL
+            if weight is not None:
+                A = weight[None] @ A @ Wi[None]
             rho[m] = np.maximum(rho[m], np.linalg.svd(A, compute_uv=False)[:, 0])
     return rho * law.q_gain(f)[None]
+
+
+def static_weight(products, f: np.ndarray) -> np.ndarray:
+    """``W = V^-1``, ``V`` the unit eigenvectors of the nominal static map ``G(0) L``.
+
+    The static map of a multi-segment robot under feedback is non-normal
+    (gravity couples the segments, the feedback acts per state): its
+    eigenvalues lie well inside ``(0, 1]`` while ``sigma_max(I - gamma G L)``
+    can exceed 1, so the 2-norm sees no contraction where there is one.
+    In the coordinates of its eigenvectors the map is diagonal (normal), and
+    ``|W e|`` contracts at ``1 - gamma lambda`` there.  One ``W`` for every
+    frequency, model and operating point (the nominal map averaged over the
+    points, at the lowest frequency checked): the monotonic convergence is
+    in this one fixed norm.
+    """
+    M = np.mean([GL[np.argmin(f)] for GL in products[0]], axis=0)
+    lam, V = np.linalg.eig(M)
+    if np.max(np.abs(lam.imag)) > 1e-9 * np.max(np.abs(lam)):
+        V = np.linalg.eig(M.real)[1]
+    V = np.real_if_close(V, tol=1e6).real
+    V = V / np.linalg.norm(V, axis=0)[None]
+    return np.linalg.inv(V)
 
 
 def reference_band(ref, cfg, energy: float = 0.999) -> float:
@@ -224,13 +259,17 @@ def reference_band(ref, cfg, energy: float = 0.999) -> float:
 
 def design_learning(sc, cfg, gain: float = 0.5, mismatch: float = 0.2, delay_error: float = 0.02,
                     points: int = 3, ref=None,
-                    uncertainty: ModelUncertainty | None = None) -> LearningDesign:
+                    uncertainty: ModelUncertainty | None = None,
+                    weighted: bool = True) -> LearningDesign:
     """Lead and Q cut-off: ``rho < 1`` on the mismatch set at every frequency.
 
     The mismatch set is the model's uncertainty: with ``uncertainty`` (an
     identified model, :func:`uncertainty_from_identification`) the ends of
     its ``sigmas``-sigma covariance ellipsoid's axes; without, a model
     nobody measured: stiffness +-``mismatch`` and delay +-``delay_error``.
+    With ``weighted`` the contraction may also be sought in the norm
+    ``|W e|`` of :func:`static_weight` (the design's ``weight``), the one
+    whose cut-off is higher taken.
 
     The lead is taken from around the loop's dead time (preview + lag) so
     as to allow the highest robust cut-off; the cut-off is that highest
@@ -247,24 +286,27 @@ def design_learning(sc, cfg, gain: float = 0.5, mismatch: float = 0.2, delay_err
     prods = _loop_products(models, cfg, f, robot)
     dead = cfg.controller.preview + cfg.controller.lag
     best = None
-    for lead in np.unique(np.round(np.linspace(0.5, 1.5, 11) * dead / h).astype(int)):
-        raw = convergence_factor(prods, LearningLaw(gain, int(lead), 1e12, h), f).max(axis=0)
-        # largest f_c with |Q(f)| raw(f) < 1 - 1e-3 everywhere: |Q| = 1/(1 + (f/fc)^4)
-        need = raw / (1.0 - 1e-3) - 1.0  # (f/fc)^4 must exceed this where positive
-        bad = need > 0
-        fc = 0.25 / h if not bad.any() else float(np.min(f[bad] / need[bad] ** 0.25))
-        if best is None or fc > best[1]:
-            best = (int(lead), fc)
+    # the 2-norm, or the norm in which the nominal static map is normal (static_weight):
+    # whichever allows the higher robust cut-off
+    for W in (None, static_weight(prods, f)) if weighted else (None,):
+        for lead in np.unique(np.round(np.linspace(0.5, 1.5, 11) * dead / h).astype(int)):
+            raw = convergence_factor(prods, LearningLaw(gain, int(lead), 1e12, h), f, W).max(axis=0)
+            # largest f_c with |Q(f)| raw(f) < 1 - 1e-3 everywhere: |Q| = 1/(1 + (f/fc)^4)
+            need = raw / (1.0 - 1e-3) - 1.0  # (f/fc)^4 must exceed this where positive
+            bad = need > 0
+            fc = 0.25 / h if not bad.any() else float(np.min(f[bad] / need[bad] ** 0.25))
+            if best is None or fc > best[1] * (1 + 1e-9):
+                best = (int(lead), fc, W)
     ref = ref if ref is not None else scenario_reference(sc, cfg)
     band = max(2.0 * reference_band(ref, cfg), 1.0)
     law = LearningLaw(gain, best[0], min(best[1], band) * (1 - 1e-6), h)
-    rho = convergence_factor(prods, law, f)
+    rho = convergence_factor(prods, law, f, best[2])
     if not rho.max() < 1.0:
         what = (f"{uncertainty.sigmas:g}-sigma identification uncertainty" if uncertainty else
                 f"+-{mismatch:.0%} stiffness, +-{delay_error * 1e3:.0f} ms")
         raise SoftPCCError(f"{sc.path}: no learning filter keeps the learning convergent on the "
                            f"mismatch set ({what})")
-    return LearningDesign(law, f, rho, [m[0] for m in models])
+    return LearningDesign(law, f, rho, [m[0] for m in models], best[2])
 
 
 @dataclass
