@@ -108,7 +108,7 @@ def _uncertainty(robot, rel: dict, sigmas=3.0):
 def test_covariance_draws_are_the_ellipsoid_axes_ends_capped_by_the_prior():
     robot = load_scenario(SCENARIOS / "e1_circle.toml").robot()
     unc = _uncertainty(robot, {"a4": 0.02, "a1": 0.5})
-    draws = ln._covariance_draws(robot, unc)
+    draws = ln.covariance_draws(robot, unc)
     p0 = dm.param_values(robot)
     i4, i1 = dm.param_index(robot, "seg1.a4"), dm.param_index(robot, "seg1.a1")
     ratios = np.array(sorted((p[i4] / p0[i4], p[i1] / p0[i1]) for _, p in draws))
@@ -156,3 +156,15 @@ def test_weighted_norm_design_learns_e4_in_its_band_where_the_2_norm_cannot():
     assert ln.convergence_factor(prods, wtd.law, wtd.f, wtd.weight).max() < 1.0
     # and the 2-norm of the same law does not contract: the weighting is what makes it
     assert ln.convergence_factor(prods, wtd.law, wtd.f).max() > 1.0
+
+
+@pytest.mark.slow
+def test_ilc_e4_error_non_increasing_in_the_weighted_norm_design():
+    """E4 on the mismatched plant (one revolution): the weighted-norm law learns, monotonically."""
+    sc = load_scenario(SCENARIOS / "e4_saddle_hanging_closed_loop.toml",
+                       overrides={"duration": 5 * np.pi})
+    res = ln.learn(sc, None, trials=4, cfg=_mismatched(sc))
+    rms = res.summary["rms_error_m_per_trial"]
+    assert res.design.weight is not None and res.design.law.cutoff_hz > 0.6
+    assert all(b <= a for a, b in zip(rms, rms[1:])), rms
+    assert rms[-1] < 0.5 * rms[0], rms

@@ -35,8 +35,8 @@ from softpcc.scenario.plant import ROBOT_NE_MODEL
 CASES = ("E1", "E3", "E4", "tune")
 FILES = {"E1": "e1_circle.toml", "E3": "e3_spiral_hanging_closed_loop.toml",
          "E4": "e4_saddle_hanging_closed_loop.toml"}
-PERIODS = {"E1": 2 * np.pi / 6, "E4": 5 * np.pi}
-"""Reference periods [s] (E1: the circle's turn; E4: one revolution of the saddle)."""
+PERIODS = {"E1": 2 * np.pi / 6}
+"""Reference periods [s] for the last-5-turns figure (E1: the circle's turn; E4 has only two)."""
 
 
 def _last_periods(res, period, n=5):
@@ -78,12 +78,16 @@ def identified(file: Path, tmp: Path) -> dict:
 
 
 def identified_scenario(file: Path, ident: dict, overrides: dict | None = None):
-    """``(scenario, cfg)``: the identified model (robot, regulator) in the controller, the same plant.
+    """``(scenario, cfg, fmus)``: the identified model (robot, regulator) in the controller, the same plant.
 
     The plant is the robot ≠ model plant of the nominal scenario, given to
-    the loop as absolute parameters (the controller's robot is now another).
+    the loop as absolute parameters (the controller's robot is now another),
+    and its FMUs are the nominal robot's: every parameter is set, so the
+    start values baked into an FMU built for the identified robot would
+    change nothing but cost a build.
     """
     from softpcc.loop.config import loop_config
+    from softpcc.loop.fmus import fmus_for
     from softpcc.model import dynamics as dm
     from softpcc.scenario import load_scenario
     from softpcc.scenario.parse import scenario_from_dict
@@ -100,27 +104,30 @@ def identified_scenario(file: Path, ident: dict, overrides: dict | None = None):
                                  plant_parameters={**nominal, **cfg.plant_parameters},
                                  plant_model=cfg.plant_model, plant_sections=cfg.plant_sections,
                                  regulator=dict(cfg.regulator), regulator_gain=cfg.regulator_gain)
-    return sc_id, cfg_id
+    fm = fmus_for(sc.robot(), fmi_version=cfg.fmi_version, plant_model=cfg.plant_model,
+                  sections=cfg.plant_sections)
+    return sc_id, cfg_id, fm
 
 
-def _learning(sc, cfg, trials, period, uncertainty=None) -> dict:
+def _learning(sc, cfg, trials, period, uncertainty=None, fmus=None) -> dict:
     from softpcc.design.learn import learn
     from softpcc.loop.master import run_scenario
 
-    lr = learn(sc, None, trials=trials, cfg=cfg, uncertainty=uncertainty)
+    lr = learn(sc, None, trials=trials, cfg=cfg, uncertainty=uncertainty, fmus=fmus)
     out = {"per_trial_m": lr.summary["rms_error_m_per_trial"],
            "after_trials_m": lr.summary["rms_error_m_per_trial"][-1],
            "rejected": lr.summary["rejected_trials"], "learning": lr.summary["learning"]}
     if period:
-        last = run_scenario(sc, cfg=dataclasses.replace(cfg, feedforward_correction=lr.correction))
+        last = run_scenario(sc, cfg=dataclasses.replace(cfg, feedforward_correction=lr.correction),
+                            fmus=fmus)
         out["last5_m"] = _last_periods(last, period)
     return out
 
 
-def _plain(sc, cfg, period) -> dict:
+def _plain(sc, cfg, period, fmus=None) -> dict:
     from softpcc.loop.master import run_scenario
 
-    r = run_scenario(sc, cfg=cfg)
+    r = run_scenario(sc, cfg=cfg, fmus=fmus)
     out = {"rms_m": r.summary["rms_error_m"]}
     if period:
         out["last5_m"] = _last_periods(r, period)
@@ -137,34 +144,43 @@ def learning_case(name: str, tmp: Path, trials: int) -> dict:
     ident = identified(file, tmp / name)
     sc = load_scenario(file, overrides=ROBOT_NE_MODEL)
     cfg = loop_config(sc)
-    sc_id, cfg_id = identified_scenario(file, ident)
+    sc_id, cfg_id, fm = identified_scenario(file, ident)
     out = {"identification": ident, "nominal_model": _plain(sc, cfg, period),
-           "identified_model": _plain(sc_id, cfg_id, period)}
+           "identified_model": _plain(sc_id, cfg_id, period, fm)}
     if name == "E1":
         out["nominal_model_learning"] = _learning(sc, cfg, trials, period)
     out["identified_model_learning"] = _learning(sc_id, cfg_id, trials, period,
-                                                 uncertainty=ident["identify_json"])
+                                                 uncertainty=ident["identify_json"], fmus=fm)
     return out
 
 
 def tune_case(tmp: Path, ident: dict | None = None) -> dict:
-    """E1: the paper's gains vs gains tuned on the identified model, on the robot ≠ model plant."""
+    """E1: the paper's gains vs gains tuned on the identified model, on the robot ≠ model plant.
+
+    Tuned twice, both on the identified model: with the default design plants
+    (+-20 % mass, a1, a4) and with the identification's covariance draws
+    (``tune_scenario(..., uncertainty=identify.json)``); each set of gains is
+    then co-simulated on the robot ≠ model plant, the identified model in the
+    controller, same seeds.
+    """
     from softpcc.design.tuning.tune import tune_scenario
     from softpcc.loop.master import run_scenario
 
     file = REPO_ROOT / "scenarios" / FILES["E1"]
     ident = ident or identified(file, tmp / "E1")
-    sc_id, cfg_id = identified_scenario(file, ident)
-    res = tune_scenario(sc_id, tmp / "tune", quiet=True)
-    out = {"paper": {"kp": cfg_id.controller.kp.tolist(), "kv": cfg_id.controller.kv.tolist()},
-           "tuned": {"kp": np.asarray(res.kp).tolist(), "kv": np.asarray(res.kv).tolist()}}
-    for label in ("paper", "tuned"):
-        kp, kv = np.asarray(out[label]["kp"]), np.asarray(out[label]["kv"])
+    sc_id, cfg_id, fm = identified_scenario(file, ident)
+    gains = {"paper": (cfg_id.controller.kp, cfg_id.controller.kv)}
+    for label, unc in (("tuned_20_percent", None), ("tuned_identified", ident["identify_json"])):
+        res = tune_scenario(sc_id, tmp / f"tune_{label}", quiet=True, uncertainty=unc)
+        gains[label] = (np.asarray(res.kp), np.asarray(res.kv))
+    out = {}
+    for label, (kp, kv) in gains.items():
         c = dataclasses.replace(cfg_id, controller=dataclasses.replace(cfg_id.controller, kp=kp, kv=kv))
-        r = run_scenario(sc_id, cfg=c)
-        out[label]["rms_m"] = r.summary["rms_error_m"]
-        out[label]["last5_m"] = _last_periods(r, PERIODS["E1"])
-    out["ratio_tuned_over_paper"] = out["tuned"]["rms_m"] / out["paper"]["rms_m"]
+        r = run_scenario(sc_id, cfg=c, fmus=fm)
+        out[label] = {"kp": np.asarray(kp).tolist(), "kv": np.asarray(kv).tolist(),
+                      "rms_m": r.summary["rms_error_m"], "last5_m": _last_periods(r, PERIODS["E1"])}
+    for label in ("tuned_20_percent", "tuned_identified"):
+        out[f"ratio_{label}_over_paper"] = out[label]["rms_m"] / out["paper"]["rms_m"]
     return out
 
 
@@ -183,3 +199,38 @@ def run(trials: int = 10, cases=CASES) -> dict:
             else:
                 out[name] = learning_case(name, d, trials)
     return out
+
+
+def figure(result: dict, path) -> None:
+    """RMS tip error against trial, per case of a :func:`run` result (the README's figure)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from softpcc.outputs.results import save_figure
+
+    fig, ax = plt.subplots(figsize=(7.0, 4.2))
+    colours = {"E1": "tab:blue", "E3": "tab:green", "E4": "tab:red"}
+    for name in ("E1", "E3", "E4"):
+        r = result.get(name)
+        if not r:
+            continue
+        c = colours[name]
+        y = np.array(r["identified_model_learning"]["per_trial_m"]) * 1e3
+        j = np.arange(1, len(y) + 1)
+        ax.semilogy(j, y, "o-", color=c, label=f"{name}: identified model + learning")
+        ax.axhline(r["nominal_model"]["rms_m"] * 1e3, color=c, ls=":", lw=1.2,
+                   label=f"{name}: nominal model, no learning")
+        if "nominal_model_learning" in r:
+            y0 = np.array(r["nominal_model_learning"]["per_trial_m"]) * 1e3
+            ax.semilogy(j, y0, "s--", color=c, mfc="none", label=f"{name}: nominal model + learning")
+    ax.axhline(1.0, color="k", lw=0.8, ls="-.", label="E3/E4 target 1 mm")
+    ax.axhline(0.5, color="0.4", lw=0.8, ls="--", label="E1 target 0.5 mm")
+    ax.set_xlabel("trial (1 = no learning yet)")
+    ax.set_ylabel("RMS tip error after the lead-in [mm]")
+    ax.set_title("robot ≠ model (sections plant n = 5, ±20 % draw, +20 ms regulators)", fontsize=10)
+    ax.grid(True, which="both", lw=0.3)
+    ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5))
+    fig.tight_layout()
+    save_figure(fig, path)

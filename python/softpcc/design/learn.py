@@ -39,6 +39,8 @@ from pathlib import Path
 import numpy as np
 
 from softpcc.errors import SoftPCCError
+from softpcc.design.uncertainty import (ModelUncertainty, covariance_draws,
+                                        uncertainty_from_identification)
 from softpcc.loop.learning import LearningLaw, inverse_model, update
 from softpcc.model import dynamics as dyn_mod
 
@@ -67,96 +69,13 @@ class LearningDesign:
                 "models": self.models}
 
 
-@dataclass(frozen=True)
-class ModelUncertainty:
-    """What is known of the controller's model: an identification's covariance.
-
-    ``names`` are parameter names (``seg<i>.<name>``, :func:`softpcc.model.dynamics.param_vars`),
-    ``cov`` their covariance (absolute units), ``delay_se`` the standard error
-    of the regulators' delay [s]; the mismatch set is the ends of the
-    principal axes of the ``sigmas``-sigma ellipsoid (:func:`design_learning`).
-    """
-
-    names: tuple
-    cov: np.ndarray
-    delay_se: float = 0.0
-    sigmas: float = 3.0
-    prior: float = 0.2
-    """Largest relative step along an axis: the spread known before the identification."""
-    source: str = ""
-
-
-def uncertainty_from_identification(summary, sigmas: float = 3.0) -> ModelUncertainty:
-    """The :class:`ModelUncertainty` of an ``identify.json`` (a path or its dict).
-
-    Statics and damping come from separate fits: their covariances are
-    independent blocks.
-    """
-    import json
-
-    src = ""
-    if not isinstance(summary, dict):
-        src = str(summary)
-        try:
-            summary = json.loads(Path(summary).read_text(encoding="utf-8"))
-        except (OSError, ValueError) as e:
-            raise SoftPCCError(f"{summary}: not an identify.json ({e})") from None
-    names, blocks = [], []
-    for key in ("statics", "damping"):
-        est = summary.get(key)
-        if not est:
-            continue
-        cov = est.get("covariance")
-        if cov is None:
-            raise SoftPCCError(f"{src or 'identification'}: [{key}] has no covariance "
-                               "(identified by an older softpcc: identify again)")
-        names += list(est["parameters"])
-        blocks.append(np.asarray(cov, float))
-    if not names:
-        raise SoftPCCError(f"{src or 'identification'}: no estimated parameters")
-    cov = np.zeros((len(names), len(names)))
-    o = 0
-    for b in blocks:
-        cov[o:o + len(b), o:o + len(b)] = b
-        o += len(b)
-    reg = summary.get("regulator") or {}
-    dse = float(reg.get("parameters", {}).get("delay", {}).get("se", 0.0)) if reg else 0.0
-    return ModelUncertainty(tuple(names), cov, delay_se=dse, sigmas=float(sigmas), source=src)
-
-
-def _covariance_draws(robot, unc: ModelUncertainty) -> list[tuple[str, np.ndarray]]:
-    """``(label, p)``: the model's parameters moved to both ends of each principal axis.
-
-    The axes are those of the relative covariance (parameters of different
-    units made comparable: ``C_ij / (p_i p_j)``), and the ends are taken
-    multiplicatively, ``p exp(+-sigmas sqrt(lambda) v)``: a relative standard
-    error means a factor, and a factor keeps a stiffness or an area positive.
-    """
-    p0 = dyn_mod.param_values(robot)
-    idx = [dyn_mod.param_index(robot, nm) for nm in unc.names]
-    s = np.abs(p0[idx])
-    C = unc.cov / s[:, None] / s[None, :]
-    lam, V = np.linalg.eigh(0.5 * (C + C.T))
-    out = []
-    for a, k in enumerate(np.argsort(-lam), 1):
-        if not lam[k] > 0:
-            continue
-        # an axis the data hardly bound is bounded by what was known before them
-        step = min(unc.sigmas * math.sqrt(lam[k]), math.log1p(unc.prior)) * V[:, k]
-        for sgn in (1, -1):
-            p = p0.copy()
-            p[idx] *= np.exp(sgn * step)
-            out.append((f"{'+-'[sgn < 0]}{unc.sigmas:g} sigma axis {a}", p))
-    return out
-
-
 def _mismatch_models(sc, cfg, mismatch: float, delay_error: float, points: int,
                      uncertainty: ModelUncertainty | None = None):
     """(label, operating points, loop model) of the nominal loop and the mismatch set.
 
     Without ``uncertainty``: stiffness (a1, a2, a4, a5) scaled by ``1 +- mismatch``,
     the delay ``+- delay_error``.  With it: the ends of the covariance
-    ellipsoid's axes (:func:`_covariance_draws`), the delay ``+- max(sigmas
+    ellipsoid's axes (:func:`softpcc.design.uncertainty.covariance_draws`), the delay ``+- max(sigmas
     se, one control step)`` (the loop's dead time is only resolved to a step).
     """
     from softpcc.design.tuning.linear import loop_model_of, operating_points, scenario_operating_points
@@ -176,7 +95,7 @@ def _mismatch_models(sc, cfg, mismatch: float, delay_error: float, points: int,
                     p[j] *= f
             draws.append((f"stiffness x{f:.2f}", p))
     else:
-        draws = _covariance_draws(robot, uncertainty)
+        draws = covariance_draws(robot, uncertainty)
         delay_error = max(uncertainty.sigmas * uncertainty.delay_se, cfg.step)
     q0 = [o.q0 for o in ops]
     out += [(lab, operating_points(robot, q0, p), lm) for lab, p in draws]

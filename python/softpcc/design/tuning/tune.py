@@ -175,7 +175,8 @@ def tune_scenario(scenario, out_dir, spec: Spec | None = None, method: str | Non
                   estimator_delay: float | None = None, cosim: bool | None = None,
                   cosim_duration: float | None = None, quiet: bool = False,
                   mismatch: float | None = None, design_duration: float | None = None,
-                  maxiter: int = 40, refine: bool | None = None) -> TuneResult:
+                  maxiter: int = 40, refine: bool | None = None,
+                  uncertainty=None) -> TuneResult:
     """Design gains for a closed-loop scenario and prove them in co-simulation.
 
     Every option left as None comes from the scenario's ``[tuning]`` section
@@ -204,6 +205,15 @@ def tune_scenario(scenario, out_dir, spec: Spec | None = None, method: str | Non
     with ``refine``, ``gains.json`` has the candidates' co-simulated errors
     under ``"refinement"``.  "paper" gains are the scenario's ``[controller]``
     gains.
+
+    ``uncertainty`` (a :class:`softpcc.design.uncertainty.ModelUncertainty`
+    or an ``identify.json``): the scenario's robot was identified, and the
+    design plants are the ends of its covariance ellipsoid's axes
+    (:func:`softpcc.design.uncertainty.draw_overrides`) instead of
+    +-``mismatch`` on mass, a1, a4.  Why: the +-20 % set is the right one for
+    a model nobody measured; for an identified one it is a mismatch ten times
+    what is left, and gains that are robust to it give away the accuracy that
+    the identification bought (``softpcc bench gap --cases tune``).
     """
     from softpcc.scenario import load_scenario
 
@@ -212,6 +222,12 @@ def tune_scenario(scenario, out_dir, spec: Spec | None = None, method: str | Non
         raise SoftPCCError(f"{sc.path}: tuning needs a closed-loop scenario (a duration)")
     o = _options(sc, spec, method, n_points, pade_order, estimator_delay, cosim, cosim_duration,
                  mismatch, design_duration, maxiter, refine)
+    if uncertainty is not None:
+        from softpcc.design.uncertainty import ModelUncertainty, uncertainty_from_identification
+
+        if not isinstance(uncertainty, ModelUncertainty):
+            uncertainty = uncertainty_from_identification(uncertainty)
+        o.uncertainty = uncertainty
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     from softpcc.outputs import progress
@@ -273,6 +289,7 @@ class _Options:
     design_duration: float | None
     maxiter: int
     refine: bool
+    uncertainty: object = None
 
 
 def _options(sc, spec, method, n_points, pade_order, estimator_delay, cosim, cosim_duration,
@@ -309,9 +326,18 @@ class _Designed:
     refinement: dict | None
 
 
-def _design_cases(robot, mismatch: float, mis: dict) -> list:
-    """The design plants ``(label, weight, plant_parameters)``: nominal and +-mismatch."""
+def _design_cases(robot, mismatch: float, mis: dict, uncertainty=None) -> list:
+    """The design plants ``(label, weight, plant_parameters)``: nominal and +-mismatch.
+
+    With ``uncertainty``: the nominal plant and the covariance draws, these
+    weighted so that together they count as much as the nominal one.
+    """
     cases = [("nominal", 1.0, {})]
+    if uncertainty is not None:
+        from softpcc.design.uncertainty import draw_overrides
+
+        draws = draw_overrides(robot, uncertainty)
+        return cases + [(lab, 1.0 / len(draws), pp) for lab, pp in draws]
     if mismatch:
         cases += [(f"+{100 * mismatch:g}%", 1.0, mis),
                   (f"-{100 * mismatch:g}%", 1.0, mismatch_parameters(robot, -mismatch))]
@@ -332,7 +358,7 @@ def _design_gains(sc, o: _Options) -> _Designed:
     dd = o.design_duration or o.cosim_duration
     sc_d = sc.with_overrides({"duration": dd}) if dd else sc
     cfg_d = loop_config(sc_d)
-    cases = _design_cases(robot, o.mismatch, mis)
+    cases = _design_cases(robot, o.mismatch, mis, o.uncertainty)
     em = None
     if o.method == "performance":
         em = error_model(sc_d, cfg_d, ops, lm, cases=cases)
