@@ -311,7 +311,7 @@ def cmd_tune(args) -> int:
     """``softpcc tune``: controller design for a scenario."""
     sc = _load(args)
     fn = _resolve("softpcc.design.tuning", "tune_scenario", "tune")
-    return _staged("tune", args.out, fn, sc)
+    return _staged("tune", args.out, lambda s, out: fn(s, out, uncertainty=args.uncertainty), sc)
 
 
 def cmd_experiment(args) -> int:
@@ -602,6 +602,9 @@ def build_parser() -> argparse.ArgumentParser:
                "beats the scenario's gains in co-simulation, the scenario's are kept and "
                "'gains unchanged' is printed.")
     scen(sp)
+    sp.add_argument("--uncertainty", metavar="IDENTIFY.json", default=None,
+                    help="the identify.json of the scenario's (identified) robot: the design "
+                         "plants are its 3-sigma covariance draws instead of +-20 %% mass, a1, a4")
     sp.set_defaults(func=cmd_tune)
 
     sp = sub.add_parser("sweep", help="parameter study (grid / Monte Carlo) of co-simulations on Dask",
