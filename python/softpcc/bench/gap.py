@@ -217,9 +217,14 @@ def figure(result: dict, path) -> None:
         if not r:
             continue
         c = colours[name]
-        y = np.array(r["identified_model_learning"]["per_trial_m"]) * 1e3
+        il = r["identified_model_learning"]
+        y = np.array(il["per_trial_m"]) * 1e3
         j = np.arange(1, len(y) + 1)
         ax.semilogy(j, y, "o-", color=c, label=f"{name}: identified model + learning")
+        rej = np.array(il["rejected"], int)
+        if rej.size:  # trials worse than the best so far: their correction was dropped
+            ax.semilogy(rej, y[rej - 1], "x", color="k", ms=7,
+                        label=f"{name}: trial rejected (noise floor)")
         ax.axhline(r["nominal_model"]["rms_m"] * 1e3, color=c, ls=":", lw=1.2,
                    label=f"{name}: nominal model, no learning")
         if "nominal_model_learning" in r:
@@ -227,6 +232,14 @@ def figure(result: dict, path) -> None:
             ax.semilogy(j, y0, "s--", color=c, mfc="none", label=f"{name}: nominal model + learning")
     ax.axhline(1.0, color="k", lw=0.8, ls="-.", label="E3/E4 target 1 mm")
     ax.axhline(0.5, color="0.4", lw=0.8, ls="--", label="E1 target 0.5 mm")
+    from matplotlib.ticker import FuncFormatter, NullFormatter
+
+    ax.set_yticks([0.1, 0.2, 0.5, 1, 2, 5, 10])
+    ax.set_ylim(0.1, 10)
+    ax.yaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
+    ax.yaxis.set_minor_formatter(NullFormatter())
+    ax.set_xticks(np.arange(1, 1 + max(len(result[n]["identified_model_learning"]["per_trial_m"])
+                                       for n in ("E1", "E3", "E4") if n in result)))
     ax.set_xlabel("trial (1 = no learning yet)")
     ax.set_ylabel("RMS tip error after the lead-in [mm]")
     ax.set_title("robot ≠ model (sections plant n = 5, ±20 % draw, +20 ms regulators)", fontsize=10)
