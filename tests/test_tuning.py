@@ -3,7 +3,7 @@ import math
 
 import numpy as np
 import pytest
-from helpers import ROOT
+from helpers import ROOT, SCENARIOS
 
 E1 = ROOT / "scenarios" / "e1_circle.toml"
 E1_PAPER = ROOT / "scenarios" / "e1_circle_paper_controller.toml"
@@ -203,3 +203,22 @@ def test_refinement_picks_the_best_robust_candidate_and_its_figures_reproduce():
         c = dataclasses.replace(cfg, controller=dataclasses.replace(
             cfg.controller, kp=np.array(ref["kp"]), kv=np.array(ref["kv"])), plant_parameters=pars)
         assert run_scenario(sc, cfg=c).summary["rms_error_m"] == ref["rms_m"][i][label]
+
+
+def test_design_plants_of_an_identified_model_are_its_covariance_draws():
+    """tune --uncertainty: the nominal plant, then every covariance axis end, weighted to count once."""
+    from softpcc.design.tuning.tune import _design_cases
+    from softpcc.design.uncertainty import ModelUncertainty
+    from softpcc.model import dynamics as dm
+    from softpcc.scenario import load_scenario
+
+    robot = load_scenario(SCENARIOS / "e1_circle.toml").robot()
+    p0 = dm.param_values(robot)
+    names = ("seg1.a4", "seg1.a1")
+    s = np.array([0.01, 0.02]) * p0[[dm.param_index(robot, n) for n in names]]
+    unc = ModelUncertainty(names, np.diag(s ** 2), sigmas=3.0)
+    cases = _design_cases(robot, 0.2, {}, unc)
+    assert cases[0] == ("nominal", 1.0, {})
+    assert len(cases) == 5 and sum(w for _, w, _ in cases[1:]) == pytest.approx(1.0)
+    a4 = sorted(c[2]["seg1.a4"] / p0[dm.param_index(robot, "seg1.a4")] for c in cases[1:])
+    assert a4 == pytest.approx([np.exp(-0.03), 1.0, 1.0, np.exp(0.03)], rel=1e-9)
