@@ -20,10 +20,13 @@ needs the model only to pick three numbers, and it keeps *robust
 monotonic convergence*: :func:`design_learning` evaluates the convergence
 factor ``rho(f) = |Q(f)| sigma_max(I - gamma e^{j w lead} G(j w) (L + j w L_d))``
 on the linearised loop (:func:`softpcc.design.tuning.linear.feedforward_frf`)
-for the nominal model and for a mismatch set (stiffness and bellows map
-+-``mismatch``, regulator delay +-``delay_error``) and takes the largest
+for the nominal model and for a mismatch set (stiffness +-``mismatch``,
+regulator delay +-``delay_error``; for an identified model the axes of its
+covariance, :mod:`softpcc.design.uncertainty`) and takes the largest
 cut-off ``f_c`` (and the lead) with ``rho < 1`` at every frequency for every
-model.  Above ``f_c`` nothing is learnt, so the sensor noise, which is not
+model -- in the 2-norm, or in the fixed norm ``|W e|`` of
+:func:`static_weight` (where a non-normal static map contracts), whichever
+allows more.  Above ``f_c`` nothing is learnt, so the sensor noise, which is not
 repeatable, is not accumulated beyond the filter's band, and ``gamma < 1``
 averages it over trials (the learnt noise has variance
 ``gamma / (2 - gamma)`` of the per-trial noise in the band).
