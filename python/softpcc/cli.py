@@ -408,8 +408,8 @@ def cmd_export_ssp(args) -> int:
 
 # options of `softpcc bench`, each passed to the kinds whose run() takes it
 _BENCH_FLAGS = {
-    "--cases": dict(default=None, help="ik, cosim, study: comma-separated subset of the cases "
-                                       "(study: serial,cold,warm)"),
+    "--cases": dict(default=None, help="ik, cosim, study, learn, gap: comma-separated subset "
+                                       "of the cases (study: serial,cold,warm; gap: E1,E3,E4,tune)"),
     "--repeats": dict(type=int, default=None,
                       help="ik, fmu, cosim, first-run: repeats (median reported)"),
     "--points": dict(type=int, default=None, help="ik: targets per case (default all)"),
@@ -422,7 +422,7 @@ _BENCH_FLAGS = {
     "--runs": dict(type=int, default=None, help="study: number of runs (default 256)"),
     "--duration": dict(type=float, default=None, help="study: simulated time per run [s] (default 10)"),
     "--workers": dict(type=int, default=None, help="study: Dask workers (default 2)"),
-    "--trials": dict(type=int, default=None, help="learn: trials per case (default 10)"),
+    "--trials": dict(type=int, default=None, help="learn, gap: trials per case (default 10)"),
     "--seeds": dict(type=int, default=None, help="identify: noisy repeats (default 5)"),
 }
 
@@ -665,7 +665,8 @@ def build_parser() -> argparse.ArgumentParser:
                "  elastica  PCC and sections plants against PyElastica (statics, frequency)\n"
                "  identify  parameter recovery from synthetic data (PCC, sections plants)\n"
                "  learn  ILC over trials on mismatched plants (E1, E3, E4)\n"
-               "  gap   the nominal vs identified model on the robot != model plant\n"
+               "  gap   data -> identify -> tune -> learn -> run on the robot != model plant\n"
+               "         (--cases E1,E3,E4,tune; tune reuses E1's identification if both)\n"
                "options apply to the kinds listed in their help; others are refused.")
     sp.add_argument("kind", choices=("ik", "fmu", "cosim", "study", "plant_step", "first-run",
                                        "sections", "elastica", "learn", "identify", "gap"),
