@@ -666,7 +666,8 @@ def build_parser() -> argparse.ArgumentParser:
                "  identify  parameter recovery from synthetic data (PCC, sections plants)\n"
                "  learn  ILC over trials on mismatched plants (E1, E3, E4)\n"
                "  gap   data -> identify -> tune -> learn -> run on the robot != model plant\n"
-               "         (--cases E1,E3,E4,tune; tune reuses E1's identification if both)\n"
+               "         (--cases E1,E3,E4,tune,tune_E3,tune_E4; tune is E1; a tune case reuses\n"
+               "         its scenario's identification when both run)\n"
                "options apply to the kinds listed in their help; others are refused.")
     sp.add_argument("kind", choices=("ik", "fmu", "cosim", "study", "plant_step", "first-run",
                                        "sections", "elastica", "learn", "identify", "gap"),

@@ -14,9 +14,10 @@ sensor noise.  The workflow of README, per case (``--cases E1,E3,E4,tune``):
   whose filter is designed for the identification's covariance
   (:func:`softpcc.design.learn.uncertainty_from_identification`); E1 also with
   learning on the nominal model (the +-20 % design);
-* **tune** (E1): the paper's gains against gains tuned by ``softpcc tune`` on the
-  identified model, co-simulated on the robot ≠ model plant with the identified
-  model in the controller, same seeds (:func:`tune_case`).
+* **tune** (E1; ``tune_E3``, ``tune_E4`` the same for those): the paper's gains against
+  gains tuned by ``softpcc tune`` on the identified model, co-simulated on the robot ≠
+  model plant with the identified model in the controller, same seeds (:func:`tune_case`;
+  it reuses the identification of its scenario's case when both run in one call).
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ from softpcc.errors import SoftPCCError
 from softpcc.paths import REPO_ROOT
 from softpcc.scenario.plant import ROBOT_NE_MODEL
 
-CASES = ("E1", "E3", "E4", "tune")
+CASES = ("E1", "E3", "E4", "tune", "tune_E3", "tune_E4")
 FILES = {"E1": "e1_circle.toml", "E3": "e3_spiral_hanging_closed_loop.toml",
          "E4": "e4_saddle_hanging_closed_loop.toml"}
 PERIODS = {"E1": 2 * np.pi / 6}
@@ -154,8 +155,8 @@ def learning_case(name: str, tmp: Path, trials: int) -> dict:
     return out
 
 
-def tune_case(tmp: Path, ident: dict | None = None) -> dict:
-    """E1: the paper's gains vs gains tuned on the identified model, on the robot ≠ model plant.
+def tune_case(tmp: Path, ident: dict | None = None, name: str = "E1") -> dict:
+    """The paper's gains vs gains tuned on the identified model, on the robot ≠ model plant.
 
     Tuned twice, both on the identified model: with the default design plants
     (+-20 % mass, a1, a4) and with the identification's covariance draws
@@ -166,19 +167,22 @@ def tune_case(tmp: Path, ident: dict | None = None) -> dict:
     from softpcc.design.tuning.tune import tune_scenario
     from softpcc.loop.master import run_scenario
 
-    file = REPO_ROOT / "scenarios" / FILES["E1"]
-    ident = ident or identified(file, tmp / "E1")
+    file = REPO_ROOT / "scenarios" / FILES[name]
+    ident = ident or identified(file, tmp / name)
     sc_id, cfg_id, fm = identified_scenario(file, ident)
+    period = PERIODS.get(name)
     gains = {"paper": (cfg_id.controller.kp, cfg_id.controller.kv)}
     for label, unc in (("tuned_20_percent", None), ("tuned_identified", ident["identify_json"])):
-        res = tune_scenario(sc_id, tmp / f"tune_{label}", quiet=True, uncertainty=unc)
+        res = tune_scenario(sc_id, tmp / f"tune_{name}_{label}", quiet=True, uncertainty=unc)
         gains[label] = (np.asarray(res.kp), np.asarray(res.kv))
     out = {}
     for label, (kp, kv) in gains.items():
         c = dataclasses.replace(cfg_id, controller=dataclasses.replace(cfg_id.controller, kp=kp, kv=kv))
         r = run_scenario(sc_id, cfg=c, fmus=fm)
         out[label] = {"kp": np.asarray(kp).tolist(), "kv": np.asarray(kv).tolist(),
-                      "rms_m": r.summary["rms_error_m"], "last5_m": _last_periods(r, PERIODS["E1"])}
+                      "rms_m": r.summary["rms_error_m"]}
+        if period:
+            out[label]["last5_m"] = _last_periods(r, period)
     for label in ("tuned_20_percent", "tuned_identified"):
         out[f"ratio_{label}_over_paper"] = out[label]["rms_m"] / out["paper"]["rms_m"]
     return out
@@ -193,9 +197,10 @@ def run(trials: int = 10, cases=CASES) -> dict:
     with tempfile.TemporaryDirectory() as d:
         d = Path(d)
         for name in cases:
-            if name == "tune":
-                ident = out.get("E1", {}).get("identification")
-                out["tune"] = tune_case(d, ident)
+            if name.startswith("tune"):
+                which = name.split("_", 1)[1] if "_" in name else "E1"
+                ident = out.get(which, {}).get("identification")
+                out[name] = tune_case(d, ident, which)
             else:
                 out[name] = learning_case(name, d, trials)
     return out
