@@ -26,10 +26,12 @@ import threading
 import time
 from pathlib import Path
 
+import numpy as np
+
 from softpcc.bench import machine
 from softpcc.paths import REPO_ROOT
 
-CASES = ("serial", "cold", "warm")
+CASES = ("serial", "ceiling", "cold", "warm")
 
 
 def _study(runs: int, duration: float):
@@ -76,15 +78,68 @@ def _timed(st, out: Path, **kw) -> dict:
     from softpcc.design.study import run_study
 
     with _RssSampler() as rss:
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         r = run_study(st, out, **kw)
-        wall = time.perf_counter() - t
-    walls = sorted(row["run_wall_s"] for row in r.rows)
-    cpu = sorted(row.get("run_cpu_s") or 0.0 for row in r.rows)
-    return {"wall_s": wall, "failed": r.summary["failed"], "run_s_sum": sum(walls),
+        wall, cpu_driver = time.perf_counter() - t, time.process_time() - c
+    walls = np.sort(r.table.column("run_wall_s")[r.table.done])
+    cpu = np.sort(np.nan_to_num(r.table.column("run_cpu_s")[r.table.done]))
+    return {"wall_s": wall, "failed": r.summary["failed"], "run_s_sum": float(walls.sum()),
+            "run_s_median": float(walls[len(walls) // 2]), "run_s_max": float(walls[-1]),
+            "run_cpu_s_sum": float(cpu.sum()), "run_cpu_s_median": float(cpu[len(cpu) // 2]),
+            # the driver's own CPU time over the study (all its threads; with a local
+            # cluster: its scheduler, the result handling, the tables)
+            "driver_cpu_s": cpu_driver,
+            "profile": r.summary["profile"], "driver_memory": rss.summary()}
+
+
+def _half(tasks: list, fmus: dict, conn) -> None:
+    """A forked child's share of the ceiling case: its runs one after the other."""
+    from softpcc.design.study_exec import run_one
+
+    try:
+        out = []
+        for t in tasks:
+            row = run_one({**t, "fmus": fmus})
+            out.append((row["run_wall_s"], row["run_cpu_s"], bool(row["error"])))
+        conn.send(out)
+    finally:
+        conn.close()
+
+
+def _ceiling(st, workers: int) -> dict:
+    """The study's runs split over ``workers`` forked processes, no scheduler, no files.
+
+    The machine's own limit for the cluster cases: the same runs as ``serial``
+    (every ``workers``-th run to each child), started by ``os.fork`` from this
+    warm process, results (three floats a run) back through a pipe.
+    """
+    import multiprocessing
+
+    from softpcc.design.study import local_fmus, study_tasks
+
+    tasks = list(study_tasks(st))
+    fmus = local_fmus(st)
+    ctx = multiprocessing.get_context("fork")
+    t, c = time.perf_counter(), resource.getrusage(resource.RUSAGE_CHILDREN)
+    procs, conns = [], []
+    for k in range(workers):
+        recv, send = ctx.Pipe(duplex=False)
+        p = ctx.Process(target=_half, args=(tasks[k::workers], fmus, send))
+        p.start()
+        send.close()
+        procs.append(p)
+        conns.append(recv)
+    res = [r for conn in conns for r in conn.recv()]
+    for p in procs:
+        p.join()
+    wall = time.perf_counter() - t
+    c1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    walls = sorted(r[0] for r in res)
+    cpu = sorted(r[1] for r in res)
+    return {"wall_s": wall, "failed": sum(r[2] for r in res), "run_s_sum": sum(walls),
             "run_s_median": walls[len(walls) // 2], "run_s_max": walls[-1],
             "run_cpu_s_sum": sum(cpu), "run_cpu_s_median": cpu[len(cpu) // 2],
-            "profile": r.summary["profile"], "driver_memory": rss.summary()}
+            "children_cpu_s": c1.ru_utime + c1.ru_stime - c.ru_utime - c.ru_stime}
 
 
 def _where(case: dict, serial: dict, workers: int) -> dict:
@@ -148,6 +203,8 @@ def run(runs: int = 256, duration: float = 10.0, workers: int = 2, cases=CASES) 
         for case in cases:
             if case == "serial":
                 out["serial"] = _timed(st, Path(d) / case, scheduler="serial")
+            elif case == "ceiling":
+                out["ceiling"] = _ceiling(st, workers)
             elif case == "cold":
                 out["cold"] = _timed(st, Path(d) / case, workers=workers)
             else:
@@ -157,10 +214,13 @@ def run(runs: int = 256, duration: float = 10.0, workers: int = 2, cases=CASES) 
                 finally:
                     client.close()
                     cluster.close()
-    for case in ("cold", "warm"):
+    for case in ("ceiling", "cold", "warm"):
         if case in out and "serial" in out:
             out[f"speedup_{case}"] = out["serial"]["wall_s"] / out[case]["wall_s"]
+        if case != "ceiling" and f"speedup_{case}" in out:
             out[f"where_{case}"] = _where(out[case], out["serial"], workers)
             out[f"projected_idle_machine_speedup_{case}"] = _projection(out[case], out["serial"], workers)
+            if "ceiling" in out:
+                out[f"{case}_over_ceiling"] = out["ceiling"]["wall_s"] / out[case]["wall_s"]
     out["driver_peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     return out

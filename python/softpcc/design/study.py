@@ -54,19 +54,19 @@ from __future__ import annotations
 
 import csv
 import hashlib
-import itertools
 import json
 import math
 import time
 import tomllib
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from softpcc.design.study_exec import Profile, connect, make_bundle, run_on_client, run_one, split_params
-from softpcc.design.study_stats import figures, format_table, study_statistics
-from softpcc.design.study_store import RunStore
+from softpcc.design.study_stats import StudyTable, figures, format_table, study_statistics
+from softpcc.design.study_store import RunStore, scan
 from softpcc.errors import SoftPCCError
 
 __all__ = ["Study", "StudyResult", "load_study", "study_from_dict", "study_from_options",
@@ -78,14 +78,14 @@ METRICS = ("rms_error_m", "rms_error_total_m", "max_error_m", "final_error_m",
 
 @dataclass
 class Study:
-    """A parsed study: the scenario and the list of runs (parameter dicts)."""
+    """A parsed study: the scenario and its runs (a :class:`Runs`, parameter dicts on demand)."""
 
     name: str
     scenario: Path
     base: dict
     grid: dict
     monte_carlo: dict
-    runs: list
+    runs: Sequence
     metrics: tuple = METRICS
     figures: bool = True
     path: Path | None = None
@@ -102,7 +102,8 @@ class Study:
         return keys
 
 
-def _sample(rng, spec, key):
+def _sample(rng, spec, key) -> float:
+    """One draw of ``spec``; a ``choice`` gives the index of the value it chose."""
     if not isinstance(spec, dict):
         raise SoftPCCError(f"monte_carlo.parameters.{key}: expected a table like "
                            f"{{dist = \"uniform\", low = .., high = ..}}")
@@ -114,10 +115,51 @@ def _sample(rng, spec, key):
     if dist == "lognormal":
         return float(spec.get("median", 1.0) * math.exp(rng.normal(0.0, spec["sigma"])))
     if dist == "choice":
-        vals = spec["values"]
-        return vals[int(rng.integers(len(vals)))]
+        return float(rng.integers(len(spec["values"])))
     raise SoftPCCError(f"monte_carlo.parameters.{key}: dist {dist!r} unknown "
                        f"(uniform, normal, lognormal, choice)")
+
+
+class Runs(Sequence):
+    """A study's runs, each a parameter dict made when it is asked for.
+
+    The runs are the grid points (full factorial, the first key varying slowest)
+    times ``samples`` seeded Monte-Carlo draws per point.  Only the draws are
+    stored, 8 bytes each (a ``choice`` as the index of its value): a
+    10 000-run study does not hold 10 000 dicts.  The draws are those of one
+    seeded generator in the order point, sample, parameter.
+    """
+
+    def __init__(self, grid: dict, mc: dict):
+        self.grid = grid
+        self.shape = tuple(len(v) for v in grid.values())
+        self.points = math.prod(self.shape)
+        self.specs = dict(mc.get("parameters") or {})
+        self.samples = int(mc.get("samples", 1)) if self.specs else 1
+        rng = np.random.default_rng(int(mc.get("seed", 0)))
+        self._draws = np.empty((self.points * self.samples, len(self.specs)))
+        for i in range(len(self._draws)):
+            for j, (k, spec) in enumerate(self.specs.items()):
+                self._draws[i, j] = _sample(rng, spec, k)
+
+    def __len__(self) -> int:
+        return len(self._draws)
+
+    def point(self, i: int) -> int:
+        """Index of run ``i``'s grid point (in :func:`itertools.product` order)."""
+        return i // self.samples
+
+    def __getitem__(self, i):
+        if isinstance(i, slice):
+            return [self[j] for j in range(*i.indices(len(self)))]
+        if not -len(self) <= i < len(self):
+            raise IndexError(f"run {i} of {len(self)}")
+        i %= len(self)
+        coords = np.unravel_index(self.point(i), self.shape) if self.shape else ()
+        q = {k: vals[int(c)] for (k, vals), c in zip(self.grid.items(), coords)}
+        for (k, spec), v in zip(self.specs.items(), self._draws[i]):
+            q[k] = spec["values"][int(v)] if spec.get("dist") == "choice" else float(v)
+        return q
 
 
 def study_from_dict(data: dict, base_dir: Path = Path("."), path: Path | None = None) -> Study:
@@ -130,22 +172,9 @@ def study_from_dict(data: dict, base_dir: Path = Path("."), path: Path | None = 
     base = dict(data.get("base", {}))
     grid = {k: list(v) if isinstance(v, (list, tuple)) else [v] for k, v in data.get("grid", {}).items()}
     mc = dict(data.get("monte_carlo", {}))
-    points = [dict(zip(grid, combo)) for combo in itertools.product(*grid.values())] if grid else [{}]
-    runs = []
-    if mc.get("parameters"):
-        n = int(mc.get("samples", 1))
-        rng = np.random.default_rng(int(mc.get("seed", 0)))
-        for p in points:
-            for _ in range(n):
-                q = dict(p)
-                for k, spec in mc["parameters"].items():
-                    q[k] = _sample(rng, spec, k)
-                runs.append(q)
-    else:
-        runs = points
     out = data.get("outputs", {})
     return Study(name=str(data.get("name", path.stem if path else "study")), scenario=scen, base=base,
-                 grid=grid, monte_carlo=mc, runs=runs,
+                 grid=grid, monte_carlo=mc, runs=Runs(grid, mc),
                  metrics=tuple(out.get("metrics", METRICS)), figures=bool(out.get("figures", True)),
                  path=path, series=None if out.get("series") is None else bool(out["series"]))
 
@@ -235,28 +264,55 @@ def run_key(scenario_text: str, base: dict, params: dict) -> str:
 
 @dataclass
 class StudyResult:
-    """Result of :func:`run_study`."""
+    """Result of :func:`run_study`.
 
-    rows: list
+    Attributes
+    ----------
+    table : softpcc.design.study_stats.StudyTable
+        The runs' parameters and metrics as NumPy columns (``table.column("rms_error_m")``).
+    summary : dict
+        What ``summary.json`` holds.
+    files : list of str
+        The files written into the study directory.
+    error : str or None
+        The first failed run's reason.
+    """
+
+    table: StudyTable
     summary: dict
     files: list = field(default_factory=list)
     error: str | None = None
+    runs_file: Path | None = None
+    offsets: np.ndarray | None = None
 
+    def rows(self):
+        """Every run's full row (a dict), in run order, read from ``runs.jsonl`` one at a time."""
+        yield from (row for _, row in _rows_in_order(self.runs_file, self.offsets))
 
 
 # above this many runs a study keeps only the summary row of each run, unless its
 # [outputs] series says otherwise: a 10 s E1 run's signals are ~1 MB compressed
 SERIES_AUTO_MAX_RUNS = 50
+MAX_FAILURES_LISTED = 200
 
 
-def _tasks(st: Study, scen_text: str, series: bool) -> list:
-    return [{"key": run_key(scen_text, st.base, p), "index": i, "params": p, "base": st.base,
-             "scenario": str(st.scenario), "metrics": list(st.metrics), "series": series}
-            for i, p in enumerate(st.runs)]
+def _task(st: Study, scen_text: str, i: int, series: bool) -> dict:
+    p = st.runs[i]
+    return {"key": run_key(scen_text, st.base, p), "index": i, "params": p, "base": st.base,
+            "scenario": str(st.scenario), "metrics": list(st.metrics), "series": series}
 
 
-def _serial_fmus(st: Study) -> dict | None:
-    """The base robot's FMUs for runs in this process (None: each run finds its own)."""
+def study_tasks(st: Study, series: bool = False, which=None):
+    """The study's runs as tasks for :func:`run_one` (``key``, ``index``, ``params`` ...), made one at a time.
+
+    ``which``: the run indices (default: all).
+    """
+    scen_text = st.scenario.read_text(encoding="utf-8")
+    return (_task(st, scen_text, int(i), series) for i in (range(len(st.runs)) if which is None else which))
+
+
+def local_fmus(st: Study) -> dict | None:
+    """The base robot's FMUs for runs in this process (the ``fmus`` entry of a task for :func:`run_one`)."""
     from softpcc.loop.config import loop_config
     from softpcc.loop.fmus import fmus_for
     from softpcc.scenario import load_scenario
@@ -267,8 +323,8 @@ def _serial_fmus(st: Study) -> dict | None:
     return {"robot": repr(sc.robot()), "paths": {k: str(p) for k, p in paths.items()}}
 
 
-def _run_cluster(st: Study, todo: list, save, scheduler, workers: int) -> tuple:
-    """Run ``todo`` on Dask; returns ``(profile dict, number of workers)``."""
+def _run_cluster(st: Study, todo, count: int, save, scheduler, workers: int) -> tuple:
+    """Run the ``count`` tasks of ``todo`` on Dask; returns ``(profile dict, number of workers)``."""
     prof = Profile()
     # first the FMUs and the imports they need, then the cluster: a local
     # cluster's workers are forked from this process and inherit both
@@ -278,7 +334,7 @@ def _run_cluster(st: Study, todo: list, save, scheduler, workers: int) -> tuple:
     prof.connect_s = time.perf_counter() - t
     try:
         n_workers = len(client.scheduler_info().get("workers", {})) or workers
-        run_on_client(client, todo, save, bundle, prof)
+        run_on_client(client, todo, save, bundle, prof, count=count)
     finally:
         t = time.perf_counter()
         client.close()
@@ -286,6 +342,54 @@ def _run_cluster(st: Study, todo: list, save, scheduler, workers: int) -> tuple:
             cluster.close()
         prof.close_s = time.perf_counter() - t
     return prof.as_dict(n_workers), n_workers
+
+
+class _Ledger:
+    """Where each run's line is in ``runs.jsonl`` and its numbers: 8 bytes a value, no row kept."""
+
+    def __init__(self, st: Study, store: RunStore):
+        self.store = store
+        self.table = StudyTable(st)
+        self.offsets = np.full(len(st.runs), -1, dtype=np.int64)
+
+    def record(self, i: int, row: dict, offset: int) -> None:
+        self.offsets[i] = offset
+        self.table.set(i, row)
+
+    def forget(self, i: int) -> None:
+        self.offsets[i] = -1
+        self.table.done[i] = False
+
+    def resume(self, st: Study, scen_text: str, retry_failed: bool) -> None:
+        """Mark the runs already in the store, by key (its last line wins)."""
+        for row in self.store.legacy():  # an older directory's runs/<key>.json
+            self.store.add(row)
+        if not self.store.path.is_file():
+            return
+        keys = np.array([int(run_key(scen_text, st.base, p), 16) for p in st.runs], dtype=np.uint64)
+        order = np.argsort(keys, kind="stable")
+        keys = keys[order]
+        for offset, row in scan(self.store.path):
+            try:
+                k = np.uint64(int(row["key"], 16))
+            except (TypeError, ValueError):
+                continue
+            for i in order[np.searchsorted(keys, k):np.searchsorted(keys, k, side="right")]:
+                if retry_failed and row.get("error"):
+                    self.forget(int(i))
+                else:
+                    self.record(int(i), row, offset)
+
+
+def _rows_in_order(path: Path, offsets: np.ndarray):
+    """``(index, row)`` of every recorded run, in run order, read from ``runs.jsonl`` by offset."""
+    which = np.flatnonzero(offsets >= 0)
+    if not which.size:
+        return
+    with open(path, "rb") as fh:
+        for i in which:
+            fh.seek(int(offsets[i]))
+            yield int(i), {**json.loads(fh.readline()), "index": int(i)}
 
 
 def run_study(study, out_dir, scheduler: str | None = None, workers: int = 2,
@@ -297,7 +401,10 @@ def run_study(study, out_dir, scheduler: str | None = None, workers: int = 2,
     ``results.csv`` (one row per run: parameters, metrics, error),
     ``summary.json`` (counts, failures with their reasons, the statistics of
     :func:`~softpcc.design.study_stats.study_statistics`, where the time went)
-    and the figures.
+    and the figures.  The driver keeps no run's row: only its numbers (a
+    :class:`~softpcc.design.study_stats.StudyTable`) and where its line is in
+    ``runs.jsonl``, from which ``results.csv`` is then written in run order --
+    a study's memory grows by about 100 bytes a run, whatever the runs hold.
 
     Parameters
     ----------
@@ -325,58 +432,60 @@ def run_study(study, out_dir, scheduler: str | None = None, workers: int = 2,
     except OSError as e:
         raise SoftPCCError(f"{st.scenario}: cannot read scenario: {e.strerror or e}") from None
     series = st.series if st.series is not None else len(st.runs) <= SERIES_AUTO_MAX_RUNS
-    tasks = _tasks(st, scen_text, series)
     store = RunStore(out)
-    done = {k: r for k, r in store.finished().items() if not (retry_failed and r.get("error"))}
-    todo = [t for t in tasks if t["key"] not in done]
+    ledger = _Ledger(st, store)
+    ledger.resume(st, scen_text, retry_failed)
+    todo = np.flatnonzero(~ledger.table.done)
     t0 = time.perf_counter()
 
     def save(row):
-        row = store.add(row)
-        # in memory only what the table and statistics need
-        done[row["key"]] = {k: row.get(k) for k in ("key", "index", "params", "metrics", "error",
-                                                   "run_wall_s", "run_cpu_s", "series_file")}
+        ledger.record(row["index"], row, store.add(row))
         if not quiet:
             msg = row["error"] or f"rms {row['metrics'].get('rms_error_m')}"
             print(f"run {row['index']:4d} {row['key']}: {msg}", flush=True)
 
     profile, n_workers = None, 1
+    tasks = study_tasks(st, series, todo)
     try:
-        if todo and scheduler == "serial":
-            pre = _serial_fmus(st)
-            for t in todo:
+        if todo.size and scheduler == "serial":
+            pre = local_fmus(st)
+            for t in tasks:
                 save(run_one({**t, "fmus": pre}))
-        elif todo:
-            profile, n_workers = _run_cluster(st, todo, save, scheduler, workers)
+        elif todo.size:
+            profile, n_workers = _run_cluster(st, tasks, int(todo.size), save, scheduler, workers)
     finally:
         store.close()
     wall = time.perf_counter() - t0
-    rows = [done[t["key"]] for t in tasks if t["key"] in done]
-    return _finish(out, st, rows, {
-        "name": st.name, "scenario": str(st.scenario), "runs": len(tasks), "executed": len(todo),
-        "resumed": len(tasks) - len(todo), "wall_time_s": wall, "series": series,
+    return _finish(out, st, ledger, {
+        "name": st.name, "scenario": str(st.scenario), "runs": len(st.runs), "executed": int(todo.size),
+        "resumed": len(st.runs) - int(todo.size), "wall_time_s": wall, "series": series,
         "scheduler": scheduler or f"LocalCluster({workers} processes)", "workers": n_workers,
         "parameters": st.parameters, "profile": profile})
 
 
-def _finish(out: Path, st: Study, rows: list, summary: dict) -> StudyResult:
-    """Table, statistics, figures and ``summary.json`` of a study's rows."""
+def _finish(out: Path, st: Study, ledger: _Ledger, summary: dict) -> StudyResult:
+    """Table, statistics, figures and ``summary.json`` of a study's runs."""
     from softpcc.outputs.results import atomic_write_text
 
-    files = _write_table(out, st, rows)
-    stats = study_statistics(st, rows)
+    files = _write_table(out, st, ledger)
+    t = ledger.table
+    stats = study_statistics(st, t)
     if st.figures:
-        files += figures(out, st, rows, stats)
-    failures = [{"index": r["index"], "key": r["key"], "error": r["error"]}
-                for r in sorted(rows, key=lambda r: r["index"]) if r.get("error")]
-    summary = {**summary, "failed": len(failures), "failures": failures[:200],
-               "statistics": stats}
+        files += figures(out, st, t, stats)
+    bad = np.flatnonzero(t.done & t.failed)
+    first = np.where(t.done & t.failed, ledger.offsets, -1)
+    first[bad[MAX_FAILURES_LISTED:]] = -1  # summary.json lists the first ones
+    failures = [{"index": i, "key": row["key"], "error": row["error"]}
+                for i, row in _rows_in_order(ledger.store.path, first)]
+    summary = {**summary, "failed": int(bad.size), "failures": failures, "statistics": stats}
     atomic_write_text(out / "summary.json", json.dumps(summary, indent=2, default=str))
     files.append("summary.json")
-    return StudyResult(rows, summary, files, error=failures[0]["error"] if failures else None)
+    return StudyResult(t, summary, files, error=failures[0]["error"] if failures else None,
+                       runs_file=ledger.store.path, offsets=ledger.offsets)
 
 
-def _write_table(out: Path, st: Study, rows: list) -> list:
+def _write_table(out: Path, st: Study, ledger: _Ledger) -> list:
+    """``results.csv`` in run order, streamed from ``runs.jsonl`` (one row in memory at a time)."""
     from softpcc.outputs.results import atomic_open
 
     params = st.parameters
@@ -384,8 +493,8 @@ def _write_table(out: Path, st: Study, rows: list) -> list:
     with atomic_open(out / "results.csv", "w", newline="", encoding="utf-8") as fh:
         w = csv.writer(fh)
         w.writerow(cols)
-        for r in sorted(rows, key=lambda r: r["index"]):
-            w.writerow([r["index"], r["key"]] + [r["params"].get(p, "") for p in params]
+        for i, r in _rows_in_order(ledger.store.path, ledger.offsets):
+            w.writerow([i, r["key"]] + [r["params"].get(p, "") for p in params]
                        + [r["metrics"].get(m, "") if r["metrics"].get(m) is not None else ""
                           for m in st.metrics] + [r.get("error") or ""])
     return ["results.csv"]

@@ -17,6 +17,7 @@ results held anywhere at once (memory stays flat however many runs a study has).
 from __future__ import annotations
 
 import hashlib
+import itertools
 import math
 import os
 import pickle
@@ -293,16 +294,34 @@ class Profile:
     compute_s: float = 0.0          # first submit to last result
     close_s: float = 0.0            # closing the client (and stopping a local cluster)
     busy_s: dict = field(default_factory=dict)   # worker pid -> time inside run_batch
+    span: dict = field(default_factory=dict)     # worker pid -> [first start, last end] (epoch s)
     tasks: int = 0
     bytes_sent: int = 0             # pickled task batches
     bytes_received: int = 0         # pickled results
+    driver_cpu_s: float = 0.0       # this process's CPU time (all threads) from first submit to last result
+    t_submit: float = 0.0           # epoch time of the first submit
+
+    def batch_done(self, out: dict) -> None:
+        """Account for one finished batch (``run_batch``'s result)."""
+        w = out["worker"]
+        self.busy_s[w] = self.busy_s.get(w, 0.0) + out["t1"] - out["t0"]
+        first, last = self.span.get(w, (out["t0"], out["t1"]))
+        self.span[w] = (min(first, out["t0"]), max(last, out["t1"]))
 
     def as_dict(self, n_workers: int) -> dict:
         busy = sum(self.busy_s.values())
+        ends = sorted(e for _, e in self.span.values())
         return {"connect_s": self.connect_s, "setup_s": self.setup_s,
                 "compute_s": self.compute_s, "close_s": self.close_s, "worker_busy_s": busy,
                 # worker time not spent running: scheduling, transfer, load imbalance
                 "worker_idle_s": max(0.0, n_workers * self.compute_s - busy),
+                # of it: first submit -> a worker's first batch starts (summed over workers)
+                "worker_start_lag_s": sum(max(0.0, s - self.t_submit) for s, _ in self.span.values()),
+                # the last batches: first worker done -> last worker done
+                "tail_s": ends[-1] - ends[0] if ends else 0.0,
+                # the driver (its scheduler, if local, and the result handling) competes
+                # with the workers for the cores
+                "driver_cpu_s": self.driver_cpu_s,
                 "tasks": self.tasks, "bytes_sent": self.bytes_sent,
                 "bytes_received": self.bytes_received}
 
@@ -311,34 +330,46 @@ def _batch_size(remaining: int, n_workers: int) -> int:
     return max(1, min(MAX_BATCH, math.ceil(remaining / (4 * max(n_workers, 1)))))
 
 
-def run_on_client(client, todo: list, on_row, bundle: Bundle, prof: Profile) -> None:
-    """Run ``todo`` on a connected cluster, calling ``on_row`` for every finished row."""
+def run_on_client(client, todo, on_row, bundle: Bundle, prof: Profile, count: int | None = None) -> None:
+    """Run the tasks ``todo`` on a connected cluster, calling ``on_row`` for every finished row.
+
+    ``todo`` may be an iterator of ``count`` tasks, taken from as batches go out:
+    at any moment only the batches in flight are held here.
+    """
     from dask.distributed import as_completed
 
+    if count is None:
+        todo = list(todo)
+        count = len(todo)
+    it = iter(todo)
+    first = next(it)
+    it = itertools.chain([first], it)
     n_workers = max(1, len(client.scheduler_info().get("workers", {})))
     t = time.perf_counter()
-    client.register_plugin(StudyPlugin(bundle, warmup_task(todo[0])))
+    client.register_plugin(StudyPlugin(bundle, warmup_task(first)))
     prof.setup_s = time.perf_counter() - t
-    t = time.perf_counter()
-    pending = list(reversed(todo))
+    t, c = time.perf_counter(), time.process_time()
+    prof.t_submit = time.time()
+    remaining = count
     inflight: dict = {}
 
     def submit():
-        n = _batch_size(len(pending), n_workers)
-        batch = [pending.pop() for _ in range(min(n, len(pending)))]
+        nonlocal remaining
+        batch = list(itertools.islice(it, _batch_size(remaining, n_workers)))
+        remaining -= len(batch)
         prof.bytes_sent += len(pickle.dumps(batch))
         prof.tasks += 1
         fut = client.submit(run_batch, batch, bundle.digest, pure=False)
         inflight[fut.key] = batch
         return fut
 
-    ac = as_completed([submit() for _ in range(2 * n_workers) if pending])
+    ac = as_completed([submit() for _ in range(2 * n_workers) if remaining > 0])
     for fut in ac:
         batch = inflight.pop(fut.key)
         try:
             out = fut.result()
             rows = out["rows"]
-            prof.busy_s[out["worker"]] = prof.busy_s.get(out["worker"], 0.0) + out["t1"] - out["t0"]
+            prof.batch_done(out)
             prof.bytes_received += len(pickle.dumps(out))
         except Exception as e:  # the worker died or the task was lost: record, go on
             rows = [{"key": t["key"], "index": t["index"], "params": t["params"], "metrics": {},
@@ -347,9 +378,10 @@ def run_on_client(client, todo: list, on_row, bundle: Bundle, prof: Profile) -> 
         fut.release()
         for row in rows:
             on_row(row)
-        if pending:
+        if remaining > 0:
             ac.add(submit())
     prof.compute_s = time.perf_counter() - t
+    prof.driver_cpu_s = time.process_time() - c
 
 
 def connect(scheduler: str | None, workers: int):

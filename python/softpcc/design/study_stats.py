@@ -36,7 +36,7 @@ def metric_label(m: str) -> str:
 
 def percentiles(x) -> dict:
     """``{"n", "p5", "p50", "p95", "max"}`` of the finite values of ``x`` (None when empty)."""
-    a = np.asarray([v for v in x if v is not None], dtype=float)
+    a = np.asarray(x if isinstance(x, np.ndarray) else [v for v in x if v is not None], dtype=float)
     a = a[np.isfinite(a)]
     out = {"n": int(a.size)}
     for p in PERCENTILES:
@@ -85,23 +85,73 @@ def standardised_regression(X: np.ndarray, y: np.ndarray) -> tuple:
     return coef, r2
 
 
-def _numeric(rows, p) -> bool:
-    return all(isinstance(r["params"].get(p), (int, float)) and not isinstance(r["params"].get(p), bool)
-               for r in rows)
+class StudyTable:
+    """A study's numeric columns, one row per run: all its statistics and figures read.
+
+    Parameter values and metrics as float64 arrays (NaN: the run has no value, or the
+    parameter is not a number), 8 bytes a value -- the least that exact percentiles
+    need -- plus two flags a run; no dicts or strings per run, so a study's driver
+    holds about ``8 * (parameters + metrics + 2) + 2`` bytes a run.
+
+    Parameters
+    ----------
+    study : softpcc.design.study.Study
+    """
+
+    EXTRA = ("run_wall_s", "run_cpu_s")
+
+    def __init__(self, study):
+        self.parameters = list(study.parameters)
+        self.metrics = list(study.metrics) + [c for c in self.EXTRA if c not in study.metrics]
+        self.grid = dict(study.grid)
+        self.samples = getattr(study.runs, "samples", 1)
+        n = len(study.runs)
+        self.P = np.full((n, len(self.parameters)), np.nan)
+        self.M = np.full((n, len(self.metrics)), np.nan)
+        self.done = np.zeros(n, dtype=bool)
+        self.failed = np.zeros(n, dtype=bool)
+
+    @classmethod
+    def from_rows(cls, study, rows) -> "StudyTable":
+        """The table of run rows (dicts with ``index``, ``params``, ``metrics``, ``error``)."""
+        t = cls(study)
+        for r in rows:
+            t.set(r["index"], r)
+        return t
+
+    def set(self, i: int, row: dict) -> None:
+        """Record run ``i``'s row (its last record wins)."""
+        for j, p in enumerate(self.parameters):
+            v = row["params"].get(p)
+            self.P[i, j] = v if isinstance(v, (int, float)) and not isinstance(v, bool) else np.nan
+        vals = {**row.get("metrics", {}), **{c: row.get(c) for c in self.EXTRA}}
+        self.M[i] = [v if isinstance(v, (int, float)) and v is not None else np.nan
+                     for v in map(vals.get, self.metrics)]
+        self.done[i], self.failed[i] = True, bool(row.get("error"))
+
+    def column(self, name: str) -> np.ndarray:
+        """A metric's (or ``run_wall_s``/``run_cpu_s``'s) column."""
+        return self.M[:, self.metrics.index(name)]
+
+    def ok(self, metric: str) -> np.ndarray:
+        """Runs that finished without error and have ``metric``."""
+        return self.done & ~self.failed & np.isfinite(self.column(metric))
+
+    def coords(self) -> tuple:
+        """Each run's index along each grid axis (in ``study.grid`` order)."""
+        shape = tuple(len(v) for v in self.grid.values())
+        return np.unravel_index(np.arange(len(self.done)) // self.samples, shape) if shape else ()
 
 
-def _ok(rows, metric):
-    return [r for r in rows if not r.get("error") and r["metrics"].get(metric) is not None]
-
-
-def study_statistics(study, rows: list) -> dict:
+def study_statistics(study, rows) -> dict:
     """Percentiles and sensitivities of a study's errors (see the module docstring).
 
     Parameters
     ----------
     study : softpcc.design.study.Study
-    rows : list of dict
-        The run rows (``params``, ``metrics``, ``error``).
+    rows : StudyTable or list of dict
+        The runs: a :class:`StudyTable`, or run rows (``index``, ``params``,
+        ``metrics``, ``error``).
 
     Returns
     -------
@@ -110,26 +160,27 @@ def study_statistics(study, rows: list) -> dict:
         metric: percentiles}], "sensitivity": {metric: {"parameters": {p: {"spearman",
         "src"}}, "r2"}}}``, values in SI (m).
     """
+    t = rows if isinstance(rows, StudyTable) else StudyTable.from_rows(study, rows)
     metrics = [m for m in ERROR_METRICS if m in study.metrics]
-    stats = {"metrics": metrics, "runs_ok": len(_ok(rows, metrics[0])) if metrics else 0,
-             "overall": {m: percentiles(r["metrics"][m] for r in _ok(rows, m)) for m in metrics}}
-    keys = list(study.grid)
+    stats = {"metrics": metrics, "runs_ok": int(t.ok(metrics[0]).sum()) if metrics else 0,
+             "overall": {m: percentiles(t.column(m)[t.ok(m)]) for m in metrics}}
     stats["per_point"] = []
-    if keys and any(len(v) > 1 for v in study.grid.values()):
-        for combo in itertools.product(*study.grid.values()):
-            point = dict(zip(keys, combo))
-            here = [r for r in rows if all(r["params"].get(k) == v for k, v in point.items())]
+    if t.grid and any(len(v) > 1 for v in t.grid.values()):
+        coords = t.coords()
+        for combo in itertools.product(*(range(len(v)) for v in t.grid.values())):
+            here = np.logical_and.reduce([c == k for c, k in zip(coords, combo)])
+            point = {k: v[c] for (k, v), c in zip(t.grid.items(), combo)}
             stats["per_point"].append({"point": point, **{
-                m: percentiles(r["metrics"][m] for r in _ok(here, m)) for m in metrics}})
+                m: percentiles(t.column(m)[t.ok(m) & here]) for m in metrics}})
     stats["sensitivity"] = {}
     for m in metrics:
-        ok = _ok(rows, m)
-        params = [p for p in study.parameters if ok and _numeric(ok, p)]
-        y = np.array([r["metrics"][m] for r in ok], dtype=float)
-        X = np.array([[r["params"][p] for p in params] for r in ok], dtype=float).reshape(len(ok), len(params))
-        coef, r2 = standardised_regression(X, y) if params else ([], None)
+        ok = t.ok(m)
+        cols = [j for j in range(len(t.parameters)) if ok.any() and np.isfinite(t.P[ok, j]).all()]
+        y, X = t.column(m)[ok], t.P[ok][:, cols]
+        coef, r2 = standardised_regression(X, y) if cols else ([], None)
         stats["sensitivity"][m] = {"r2": r2, "parameters": {
-            p: {"spearman": spearman(X[:, j], y), "src": coef[j]} for j, p in enumerate(params)}}
+            t.parameters[j]: {"spearman": spearman(X[:, i], y), "src": coef[i]}
+            for i, j in enumerate(cols)}}
     return stats
 
 
@@ -171,25 +222,30 @@ def param_label(p: str) -> str:
     return f"{p} [scenario units]"
 
 
-def figures(out: Path, study, rows: list, stats: dict) -> list:
-    """``error_distribution.png``, ``error_vs_<param>.png`` and (two grid axes) ``heatmap.png``."""
+def figures(out: Path, study, rows, stats: dict) -> list:
+    """``error_distribution.png``, ``error_vs_<param>.png`` and (two grid axes) ``heatmap.png``.
+
+    ``rows``: a :class:`StudyTable` or run rows, as for :func:`study_statistics`.
+    """
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    t = rows if isinstance(rows, StudyTable) else StudyTable.from_rows(study, rows)
     if not stats["metrics"]:
         return []
     m = stats["metrics"][0]
-    ok = _ok(rows, m)
-    if not ok:
+    ok = t.ok(m)
+    if not ok.any():
         return []
-    files = [_distribution(plt, out, study, ok, stats, m)]
+    files = [_distribution(plt, out, study, t.column(m)[ok], stats, m)]
     rho = stats["sensitivity"][m]["parameters"]
     for p in rho:
         fig, ax = plt.subplots(figsize=(5, 3.6))
-        for label, group in _groups(study, ok, p):
-            ax.plot([r["params"][p] for r in group], [r["metrics"][m] * 1e3 for r in group],
-                    "o", ms=3, alpha=0.6, label=f"{label} ({len(group)} runs)")
+        x = t.P[:, t.parameters.index(p)]
+        for label, sel in _groups(t, ok, p):
+            ax.plot(x[sel], t.column(m)[sel] * 1e3, "o", ms=3, alpha=0.6,
+                    label=f"{label} ({int(sel.sum())} runs)")
         s = rho[p]
         ax.set_title(f"{study.name}\nSpearman ρ = {_num(s['spearman'])}, SRC = {_num(s['src'])}",
                      fontsize=9)
@@ -202,23 +258,27 @@ def figures(out: Path, study, rows: list, stats: dict) -> list:
         fig.savefig(out / name, dpi=120)
         plt.close(fig)
         files.append(name)
-    files += _heatmap(plt, out, study, ok, m)
+    files += _heatmap(plt, out, t, ok, m)
     return files
 
 
-def _groups(study, ok, p) -> list:
+def _value(k, v) -> str:
+    return f"{k} = {v:g}" if isinstance(v, (int, float)) else f"{k} = {v}"
+
+
+def _groups(t: StudyTable, ok, p) -> list:
     """Runs grouped by the first other grid parameter with several values (for colours)."""
-    others = [k for k in study.grid if k != p and len(study.grid[k]) > 1]
-    if not others or len(study.grid[others[0]]) > 8:
+    others = [k for k in t.grid if k != p and len(t.grid[k]) > 1]
+    if not others or len(t.grid[others[0]]) > 8:
         return [("all", ok)]
     k = others[0]
-    groups = [(f"{k} = {v:g}" if isinstance(v, (int, float)) else f"{k} = {v}",
-               [r for r in ok if r["params"].get(k) == v]) for v in study.grid[k]]
-    return [g for g in groups if g[1]]
+    c = t.coords()[list(t.grid).index(k)]
+    groups = [(_value(k, v), ok & (c == i)) for i, v in enumerate(t.grid[k])]
+    return [g for g in groups if g[1].any()]
 
 
-def _distribution(plt, out, study, ok, stats, m) -> str:
-    e = np.array([r["metrics"][m] for r in ok]) * 1e3
+def _distribution(plt, out, study, e, stats, m) -> str:
+    e = np.asarray(e) * 1e3
     q = stats["overall"][m]
     fig, ax = plt.subplots(figsize=(5.5, 3.6))
     ax.hist(e, bins=min(50, max(10, int(np.sqrt(e.size)))), color="0.7", edgecolor="0.4",
@@ -235,22 +295,24 @@ def _distribution(plt, out, study, ok, stats, m) -> str:
     return "error_distribution.png"
 
 
-def _heatmap(plt, out, study, ok, m) -> list:
-    gk = [k for k in study.grid if len(study.grid[k]) > 1]
+def _heatmap(plt, out, t: StudyTable, ok, m) -> list:
+    gk = [k for k in t.grid if len(t.grid[k]) > 1]
     if len(gk) < 2:
         return []
     a, b = gk[:2]
-    va, vb = study.grid[a], study.grid[b]
+    va, vb = t.grid[a], t.grid[b]
+    coords = t.coords()
+    ca, cb = coords[list(t.grid).index(a)], coords[list(t.grid).index(b)]
     Z = np.full((len(vb), len(va)), np.nan)
-    for i, x in enumerate(va):
-        for j, y in enumerate(vb):
-            vals = [r["metrics"][m] for r in ok if r["params"].get(a) == x and r["params"].get(b) == y]
-            if vals:
+    for i in range(len(va)):
+        for j in range(len(vb)):
+            vals = t.column(m)[ok & (ca == i) & (cb == j)]
+            if vals.size:
                 Z[j, i] = np.median(vals) * 1e3
     fig, ax = plt.subplots(figsize=(5.5, 4))
     im = ax.imshow(Z, origin="lower", aspect="auto", cmap="viridis")
-    ax.set_xticks(range(len(va)), [f"{x:g}" for x in va])
-    ax.set_yticks(range(len(vb)), [f"{y:g}" for y in vb])
+    ax.set_xticks(range(len(va)), [f"{x:g}" if isinstance(x, (int, float)) else str(x) for x in va])
+    ax.set_yticks(range(len(vb)), [f"{y:g}" if isinstance(y, (int, float)) else str(y) for y in vb])
     ax.set_xlabel(param_label(a))
     ax.set_ylabel(param_label(b))
     fig.colorbar(im, ax=ax, label=f"median {metric_label(m)} (failed: blank)")

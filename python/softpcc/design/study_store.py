@@ -41,20 +41,25 @@ def _cut_torn_tail(path: Path) -> None:
         fh.truncate(pos + nl + 1 if nl >= 0 else 0)
 
 
-def read_rows(path: Path) -> dict:
-    """Rows of a ``runs.jsonl`` by key (last line wins); unreadable lines are skipped."""
-    rows: dict = {}
+def scan(path: Path):
+    """``(byte offset, row)`` of each line of a ``runs.jsonl``, one at a time; unreadable lines are skipped."""
     if not path.is_file():
-        return rows
-    with path.open("r", encoding="utf-8") as fh:
+        return
+    with path.open("rb") as fh:
+        offset = 0
         for line in fh:
             try:
                 row = json.loads(line)
-            except json.JSONDecodeError:
-                continue
+            except (json.JSONDecodeError, UnicodeDecodeError):
+                row = None
             if isinstance(row, dict) and "key" in row:
-                rows[row["key"]] = row
-    return rows
+                yield offset, row
+            offset += len(line)
+
+
+def read_rows(path: Path) -> dict:
+    """Rows of a ``runs.jsonl`` by key (last line wins); unreadable lines are skipped."""
+    return {row["key"]: row for _, row in scan(path)}
 
 
 class RunStore:
@@ -74,8 +79,14 @@ class RunStore:
             _cut_torn_tail(self.path)
         self._fh = None
 
-    def finished(self) -> dict:
-        """The rows already recorded, by key (also a study directory's older ``runs/<key>.json``)."""
+    def legacy(self) -> list:
+        """Rows of an older study directory's ``runs/<key>.json`` files not in ``runs.jsonl``."""
+        old = self._legacy_rows() if (self.dir / "runs").is_dir() else {}
+        if not old:
+            return []
+        return [r for k, r in old.items() if k not in read_rows(self.path)]
+
+    def _legacy_rows(self) -> dict:
         rows = {}
         for f in sorted((self.dir / "runs").glob("*.json")):
             try:
@@ -84,14 +95,28 @@ class RunStore:
                 continue
             if isinstance(row, dict) and "key" in row:
                 rows[row["key"]] = row
+        return rows
+
+    def read_at(self, offset: int) -> dict:
+        """The row whose line starts at byte ``offset`` of ``runs.jsonl``."""
+        if self._fh is not None:
+            self._fh.flush()
+        with self.path.open("rb") as fh:
+            fh.seek(offset)
+            return json.loads(fh.readline())
+
+    def finished(self) -> dict:
+        """The rows already recorded, by key (also a study directory's older ``runs/<key>.json``)."""
+        rows = self._legacy_rows()
         rows.update(read_rows(self.path))
         return rows
 
-    def add(self, row: dict) -> dict:
+    def add(self, row: dict) -> int:
         """Record one run: its time series to ``runs/<key>.npz`` (if any), then its line.
 
         The line is written last, so a run whose line is present has all its files.
-        Returns the row without the series.
+        The series is popped from ``row`` (``row["series_file"]`` names its file).
+        Returns the byte offset of the line in ``runs.jsonl`` (for :meth:`read_at`).
         """
         series = row.pop("series", None)
         if series is not None:
@@ -102,11 +127,12 @@ class RunStore:
             tmp.replace(d / f"{row['key']}.npz")
             row["series_file"] = f"runs/{row['key']}.npz"
         if self._fh is None:
-            self._fh = self.path.open("a", encoding="utf-8")
-        self._fh.write(json.dumps(row, default=str) + "\n")
+            self._fh = self.path.open("ab")
+        offset = self._fh.tell()
+        self._fh.write((json.dumps(row, default=str) + "\n").encode("utf-8"))
         # flushed to the kernel per run: survives a killed process (not a power cut)
         self._fh.flush()
-        return row
+        return offset
 
     def close(self) -> None:
         if self._fh is not None:
