@@ -64,7 +64,7 @@ from pathlib import Path
 
 import numpy as np
 
-from softpcc.design.study_exec import Profile, connect, make_bundle, run_on_client, run_one, split_params
+from softpcc.design.study_exec import Profile, connect, dask_settings, make_bundle, run_on_client, run_one, split_params
 from softpcc.design.study_stats import StudyTable, figures, format_table, study_statistics
 from softpcc.design.study_store import RunStore, scan
 from softpcc.errors import SoftPCCError
@@ -148,6 +148,22 @@ class Runs(Sequence):
     def point(self, i: int) -> int:
         """Index of run ``i``'s grid point (in :func:`itertools.product` order)."""
         return i // self.samples
+
+    def representatives(self) -> list:
+        """Indices of runs that hold, between them, every grid point, every ``choice`` value
+        and each other draw's smallest and largest value (what ``validate_study`` reads).
+
+        Scenario keys are checked one at a time against an allowed range, so a draw
+        inside its extremes is valid when they are.
+        """
+        idx = {p * self.samples for p in range(self.points) if self.samples}
+        for j, spec in enumerate(self.specs.values()):
+            col = self._draws[:, j]
+            if spec.get("dist") == "choice":
+                idx.update(np.unique(col, return_index=True)[1].tolist())
+            elif col.size:
+                idx.update((int(col.argmin()), int(col.argmax())))
+        return sorted(idx)
 
     def __getitem__(self, i):
         if isinstance(i, slice):
@@ -329,18 +345,19 @@ def _run_cluster(st: Study, todo, count: int, save, scheduler, workers: int) -> 
     # first the FMUs and the imports they need, then the cluster: a local
     # cluster's workers are forked from this process and inherit both
     bundle = make_bundle(st.scenario, st.base)
-    t = time.perf_counter()
-    client, cluster = connect(scheduler, workers)
-    prof.connect_s = time.perf_counter() - t
-    try:
-        n_workers = len(client.scheduler_info().get("workers", {})) or workers
-        run_on_client(client, todo, save, bundle, prof, count=count)
-    finally:
+    with dask_settings():
         t = time.perf_counter()
-        client.close()
-        if cluster is not None:
-            cluster.close()
-        prof.close_s = time.perf_counter() - t
+        client, cluster = connect(scheduler, workers)
+        prof.connect_s = time.perf_counter() - t
+        try:
+            n_workers = len(client.scheduler_info().get("workers", {})) or workers
+            run_on_client(client, todo, save, bundle, prof, count=count)
+        finally:
+            t = time.perf_counter()
+            client.close()
+            if cluster is not None:
+                cluster.close()
+            prof.close_s = time.perf_counter() - t
     return prof.as_dict(n_workers), n_workers
 
 

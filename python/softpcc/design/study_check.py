@@ -36,7 +36,14 @@ def key_sources(study_file=None, base=None, grid=None, sample=None, file_data=No
 
 
 def validate_study(st, sources: dict | None = None) -> None:
-    """Check every run's overrides of ``st`` (a :class:`softpcc.design.study.Study`).
+    """Check the overrides of ``st``'s runs (a :class:`softpcc.design.study.Study`).
+
+    Every distinct run of a plain list; of a study's :class:`~softpcc.design.study.Runs`,
+    the runs of ``Runs.representatives`` (every grid point, every ``choice`` value,
+    each continuous draw at its extremes: a 10 000-run Monte Carlo reads a handful,
+    not 10 000 scenarios).  A combination of keys that the scenario rejects only
+    together, inside those extremes, is not caught here: that run then fails with
+    the reason and the study reports it.
 
     Raises
     ------
@@ -49,7 +56,9 @@ def validate_study(st, sources: dict | None = None) -> None:
 
     sources = sources or {}
     seen = set()
-    for i, params in enumerate(st.runs):
+    pick = getattr(st.runs, "representatives", None)
+    for i in (pick() if pick else range(len(st.runs))):
+        params = st.runs[i]
         merged = {**st.base, **params}
         sig = json.dumps(merged, sort_keys=True, default=str)
         if sig in seen:

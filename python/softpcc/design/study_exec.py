@@ -384,6 +384,35 @@ def run_on_client(client, todo, on_row, bundle: Bundle, prof: Profile, count: in
     prof.driver_cpu_s = time.process_time() - c
 
 
+# Dask settings while a study's client and local cluster live (measured, BENCHMARKS.md
+# "Parameter studies"): with the defaults an idle 2-worker LocalCluster took 42 ms of CPU
+# a second in the driver and 23 ms in each worker -- 4 % of two cores the runs need --
+# and 10 ms / 4 ms with these; and every comm kept its last 1000 messages, which for a
+# study are batches of tasks: the driver grew by ~1.6 kB a run, now bounded.
+DASK_SETTINGS = {
+    # the workers' statistical profiler samples every thread's stack every 10 ms
+    "distributed.worker.profile.enabled": False,
+    # event-loop health check of every server: 20 ms by default
+    "distributed.admin.tick.interval": "1s",
+    "distributed.admin.system-monitor.interval": "5s",
+    "distributed.admin.system-monitor.log-length": 120,
+    "distributed.worker.memory.monitor-interval": "1s",
+    # tasks are queued on the scheduler and handed out as threads free up: nothing to steal
+    "distributed.scheduler.work-stealing": False,
+    # messages (task batches), transitions and events each comm/server keeps for debugging
+    "distributed.admin.low-level-log-length": 20,
+    "distributed.admin.log-length": 1000,
+    "distributed.diagnostics.computations.max-history": 10,
+}
+
+
+def dask_settings():
+    """A context in which :data:`DASK_SETTINGS` apply (``dask.config.set``)."""
+    import dask
+
+    return dask.config.set(DASK_SETTINGS)
+
+
 def connect(scheduler: str | None, workers: int):
     """A Dask client: to ``scheduler`` (an address), or to a new LocalCluster of ``workers`` processes.
 
@@ -392,7 +421,8 @@ def connect(scheduler: str | None, workers: int):
     FMPy, softpcc), which a spawned worker imports again — measured here, fork
     cuts the cluster's start from 3–6 s to under 1 s and its shutdown from 1–3 s
     to 0.1–0.3 s on two busy cores (BENCHMARKS.md).  Call it from the main thread
-    with no other thread of this process busy.
+    with no other thread of this process busy, within :func:`dask_settings` for
+    the client's whole life (its comms read the settings when they open).
 
     Returns ``(client, cluster or None)``.
     """
@@ -406,10 +436,7 @@ def connect(scheduler: str | None, workers: int):
         client.wait_for_workers(1, timeout=60)
         return client, None
     method = "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
-    # the workers' statistical profiler samples every thread's stack every
-    # 10 ms, which taxes a Python-heavy master loop
-    with dask.config.set({"distributed.worker.profile.enabled": False,
-                          "distributed.worker.multiprocessing-method": method}):
+    with dask_settings(), dask.config.set({"distributed.worker.multiprocessing-method": method}):
         cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
                                dashboard_address=None, worker_dashboard_address=None,
                                env={"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"})
