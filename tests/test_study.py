@@ -279,3 +279,43 @@ def test_separate_process_cluster_gives_the_serial_table(tmp_path, loopback_clus
     copies = list(wdir.glob("local*/**/bundle-*/e1_circle.toml"))
     assert len(copies) == 2, "\n".join(sorted(str(p) for p in wdir.rglob("*")))
     assert all(len(list(c.parent.glob("fmus/*.fmu"))) == 4 for c in copies)
+
+
+def test_runs_are_made_on_demand_with_the_draws_of_one_seeded_generator(tmp_path):
+    """``Study.runs`` holds only the draws: the same values as drawing run by run (resume keys)."""
+    from softpcc.design.study import Runs, study_from_dict
+
+    spec = {"grid": {"g": [0.1, 0.2], "h": ["x", "y", "z"]},
+            "monte_carlo": {"samples": 4, "seed": 7, "parameters": {
+                "u": {"dist": "uniform", "low": 1, "high": 2},
+                "c": {"dist": "choice", "values": ["a", "b", "c"]},
+                "n": {"dist": "normal", "mean": 0, "std": 1}}}}
+    st = study_from_dict({"scenario": "x.toml", **spec}, tmp_path)
+    assert isinstance(st.runs, Runs) and len(st.runs) == 24
+    rng = np.random.default_rng(7)
+    expected = []
+    for g in (0.1, 0.2):
+        for h in ("x", "y", "z"):
+            for _ in range(4):
+                expected.append({"g": g, "h": h, "u": float(rng.uniform(1, 2)),
+                                 "c": ["a", "b", "c"][int(rng.integers(3))],
+                                 "n": float(rng.normal(0, 1))})
+    assert list(st.runs) == expected and st.runs[-1] == expected[-1]
+    assert [st.runs.point(i) for i in (0, 3, 4, 23)] == [0, 0, 1, 5]
+    picks = st.runs.representatives()
+    u = [r["u"] for r in expected]
+    assert {u.index(min(u)), u.index(max(u))} <= set(picks)
+    assert {expected[i]["c"] for i in picks} == {"a", "b", "c"}
+    assert {(expected[i]["g"], expected[i]["h"]) for i in picks} == {(g, h) for g in (0.1, 0.2) for h in "xyz"}
+
+
+def test_a_sampled_value_out_of_range_stops_the_study_before_any_run(tmp_path, capsys):
+    """Validation reads each draw's extremes: a negative delay among 500 draws is caught."""
+    from softpcc import cli
+
+    out = tmp_path / "bad"
+    rc = cli.main(["sweep", "--scenario", str(E1), "--sample", "regulator.delay=uniform:-0.05:0.1",
+                   "--samples", "500", "--seed", "1", "--out", str(out), "--scheduler", "serial", "--quiet"])
+    err = capsys.readouterr().err
+    assert rc == 2 and err.count("\n") == 1 and "--sample: run " in err and "delay" in err
+    assert not out.exists()

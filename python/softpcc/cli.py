@@ -408,7 +408,7 @@ def cmd_export_ssp(args) -> int:
 # options of `softpcc bench`, each passed to the kinds whose run() takes it
 _BENCH_FLAGS = {
     "--cases": dict(default=None, help="ik, cosim, study: comma-separated subset of the cases "
-                                       "(study: serial,cold,warm)"),
+                                       "(study: serial,ceiling,cold,warm)"),
     "--repeats": dict(type=int, default=None,
                       help="ik, fmu, cosim, first-run: repeats (median reported)"),
     "--points": dict(type=int, default=None, help="ik: targets per case (default all)"),

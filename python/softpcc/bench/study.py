@@ -6,12 +6,20 @@ The same study (regulator delay uniform in [60, 150] ms, the paper's controller,
 for ``duration`` seconds, no figures) is run in this process, one case after the other:
 
 * ``serial``: one run after the other in this process (the baseline);
+* ``ceiling``: the machine's own limit, no Dask: the same runs split over ``workers``
+  processes forked from this one (each every ``workers``-th run, one after the other;
+  three floats a run back through a pipe) -- what two cores give when nothing but
+  the runs competes for them;
 * ``cold``: on a new LocalCluster of ``workers`` processes, its start included
   (what ``softpcc sweep`` without ``--scheduler`` costs);
 * ``warm``: on a LocalCluster started beforehand and idle (what a study on a running
   cluster costs, ``softpcc sweep --scheduler ADDRESS``).
 
-Prints JSON: wall times, speed-ups (serial / cluster), where a cluster's wall time
+Before the cases, one short run in this process imports everything and loads the FMUs
+(``prewarm_s``), so that the serial case does not pay for imports the later cases
+inherit.  Prints JSON: wall times, speed-ups (serial / case; ``speedup_ceiling``
+counts the study's serial fixed costs -- validation, tables -- on both sides,
+``speedup_ceiling_runs`` the runs alone), ``<case>_over_ceiling``, where a cluster's wall time
 goes beyond the ideal ``serial compute / workers`` (cluster start, worker set-up,
 slower runs when both cores work, idle workers: scheduling, transfer and load
 imbalance, writing the tables), and the driver's memory (peak RSS, and its RSS
@@ -46,18 +54,31 @@ def _study(runs: int, duration: float):
 
 
 class _RssSampler:
-    """The driver's resident memory every ``period`` seconds, in a thread."""
+    """The driver's resident memory every ``period`` seconds, in a thread, beside the
+    number of runs finished by then (the lines of ``runs.jsonl``)."""
 
-    def __init__(self, period: float = 0.5):
+    def __init__(self, runs_file: Path, period: float = 0.5):
         import psutil
 
         self.proc, self.period, self.samples = psutil.Process(), period, []
+        self.runs_file, self._read, self._done = runs_file, 0, 0
         self._stop = threading.Event()
         self._t = threading.Thread(target=self._run, daemon=True)
 
+    def _runs_done(self) -> int:
+        try:
+            with open(self.runs_file, "rb") as fh:
+                fh.seek(self._read)
+                new = fh.read()
+        except OSError:
+            return self._done
+        self._read += len(new)
+        self._done += new.count(b"\n")
+        return self._done
+
     def _run(self):
         while not self._stop.is_set():
-            self.samples.append(self.proc.memory_info().rss)
+            self.samples.append((self._runs_done(), self.proc.memory_info().rss))
             self._stop.wait(self.period)
 
     def __enter__(self):
@@ -68,16 +89,25 @@ class _RssSampler:
         self._stop.set()
         self._t.join()
 
-    def summary(self) -> dict:
-        s = self.samples or [self.proc.memory_info().rss]
-        q = [s[min(len(s) - 1, int(f * (len(s) - 1)))] / 2 ** 20 for f in (0.1, 0.5, 1.0)]
-        return {"rss_at_10_50_100pct_mb": q, "rss_max_mb": max(s) / 2 ** 20, "samples": len(s)}
+    def summary(self, runs: int) -> dict:
+        """RSS when 10, 50, 100 % of the runs had finished, the peak, and the growth a run.
+
+        The growth is the slope of a straight line through the samples taken
+        while the runs went on (after the first 10 %: start-up is not growth).
+        """
+        s = np.array(self.samples or [(runs, self.proc.memory_info().rss)], dtype=float)
+        mb = 2.0 ** 20
+        at = [float(s[min(np.searchsorted(s[:, 0], f * runs), len(s) - 1), 1] / mb) for f in (0.1, 0.5, 1.0)]
+        on = s[(s[:, 0] >= 0.1 * runs) & (s[:, 0] < runs)]
+        slope = float(np.polyfit(on[:, 0], on[:, 1], 1)[0]) if len(on) > 2 and np.ptp(on[:, 0]) > 0 else None
+        return {"rss_at_10_50_100pct_runs_mb": at, "rss_max_mb": float(s[:, 1].max() / mb),
+                "rss_growth_bytes_per_run": slope, "samples": len(s)}
 
 
 def _timed(st, out: Path, **kw) -> dict:
     from softpcc.design.study import run_study
 
-    with _RssSampler() as rss:
+    with _RssSampler(Path(out) / "runs.jsonl") as rss:
         t, c = time.perf_counter(), time.process_time()
         r = run_study(st, out, **kw)
         wall, cpu_driver = time.perf_counter() - t, time.process_time() - c
@@ -89,7 +119,7 @@ def _timed(st, out: Path, **kw) -> dict:
             # the driver's own CPU time over the study (all its threads; with a local
             # cluster: its scheduler, the result handling, the tables)
             "driver_cpu_s": cpu_driver,
-            "profile": r.summary["profile"], "driver_memory": rss.summary()}
+            "profile": r.summary["profile"], "driver_memory": rss.summary(len(st.runs))}
 
 
 def _half(tasks: list, fmus: dict, conn) -> None:
@@ -146,7 +176,13 @@ def _where(case: dict, serial: dict, workers: int) -> dict:
     """A cluster case's wall time split into the ideal and what comes on top [s]."""
     p = case["profile"]
     ideal = serial["run_s_sum"] / workers
-    return {"ideal_s": ideal, "cluster_start_s": p["connect_s"], "worker_setup_s": p["setup_s"],
+    return {"ideal_s": ideal,
+            # the study's own serial part (validation, tables, statistics), as in serial
+            "study_fixed_s": serial["wall_s"] - serial["run_s_sum"],
+            # the driver's CPU while the workers ran (its scheduler, the result
+            # handling): taken from the workers' cores
+            "driver_cpu_during_runs_s": p.get("driver_cpu_s", 0.0) / workers,
+            "tail_s": p.get("tail_s", 0.0), "cluster_start_s": p["connect_s"], "worker_setup_s": p["setup_s"],
             # both cores busy (and the driver beside them): each run is slower
             "slower_runs_s": (case["run_s_sum"] - serial["run_s_sum"]) / workers,
             # workers waiting: scheduler round trips, (de)serialisation, the last batches
@@ -170,6 +206,26 @@ def _projection(case: dict, serial: dict, workers: int) -> float:
     return serial["run_cpu_s_sum"] / (fixed + case["run_cpu_s_sum"] / workers)
 
 
+def _ratios(out: dict, workers: int) -> None:
+    """Speed-ups against ``serial``, the ceiling's, each cluster's share of it."""
+    serial = out["serial"]
+    if "ceiling" in out:
+        c = out["ceiling"]
+        out["speedup_ceiling_runs"] = serial["run_s_sum"] / c["wall_s"]
+        # a perfect scheduler still has the study's serial part (validation, tables)
+        out["speedup_ceiling"] = serial["wall_s"] / (c["wall_s"] + serial["wall_s"] - serial["run_s_sum"])
+        # CPU time a run takes with two side by side over one alone: the cores'
+        # shared resources (caches, memory bandwidth, the hypervisor), not Dask
+        out["ceiling_run_cpu_over_serial"] = c["run_cpu_s_sum"] / serial["run_cpu_s_sum"]
+    for case in ("cold", "warm"):
+        if case in out:
+            out[f"speedup_{case}"] = serial["wall_s"] / out[case]["wall_s"]
+            out[f"where_{case}"] = _where(out[case], serial, workers)
+            out[f"projected_idle_machine_speedup_{case}"] = _projection(out[case], serial, workers)
+            if "ceiling" in out:
+                out[f"{case}_over_ceiling"] = out[f"speedup_{case}"] / out["speedup_ceiling"]
+
+
 def run(runs: int = 256, duration: float = 10.0, workers: int = 2, cases=CASES) -> dict:
     """Time one Monte Carlo study of E1 serially and on local Dask clusters.
 
@@ -182,17 +238,19 @@ def run(runs: int = 256, duration: float = 10.0, workers: int = 2, cases=CASES) 
     workers : int
         Worker processes of the local clusters.
     cases : sequence of str
-        Any of ``serial``, ``cold``, ``warm`` (see the module docstring).
+        Any of ``serial``, ``ceiling``, ``cold``, ``warm`` (see the module docstring).
 
     Returns
     -------
     dict
         Per case: wall time, the sum/median/slowest of the runs' own times, the
         cluster profile and the driver's memory; ``speedup_<case>`` = serial /
-        case and ``where_<case>`` (the split of its wall time) when ``serial`` ran;
+        case, ``where_<case>`` (the split of its wall time) and ``<case>_over_ceiling``
+        when ``serial`` (and ``ceiling``) ran;
         ``driver_peak_rss_mb`` (the process's peak over all cases).
     """
-    from softpcc.design.study_exec import connect
+    from softpcc.design.study import run_study
+    from softpcc.design.study_exec import connect, dask_settings
 
     bad = [c for c in cases if c not in CASES]
     if bad:
@@ -200,6 +258,9 @@ def run(runs: int = 256, duration: float = 10.0, workers: int = 2, cases=CASES) 
     st = _study(runs, duration)
     out = {"machine": machine(), "runs": runs, "duration_s": duration, "workers": workers}
     with tempfile.TemporaryDirectory() as d:
+        t = time.perf_counter()
+        run_study(_study(1, 0.2), Path(d) / "prewarm", scheduler="serial")
+        out["prewarm_s"] = time.perf_counter() - t
         for case in cases:
             if case == "serial":
                 out["serial"] = _timed(st, Path(d) / case, scheduler="serial")
@@ -208,19 +269,14 @@ def run(runs: int = 256, duration: float = 10.0, workers: int = 2, cases=CASES) 
             elif case == "cold":
                 out["cold"] = _timed(st, Path(d) / case, workers=workers)
             else:
-                client, cluster = connect(None, workers)
-                try:
-                    out["warm"] = _timed(st, Path(d) / case, scheduler=cluster.scheduler_address)
-                finally:
-                    client.close()
-                    cluster.close()
-    for case in ("ceiling", "cold", "warm"):
-        if case in out and "serial" in out:
-            out[f"speedup_{case}"] = out["serial"]["wall_s"] / out[case]["wall_s"]
-        if case != "ceiling" and f"speedup_{case}" in out:
-            out[f"where_{case}"] = _where(out[case], out["serial"], workers)
-            out[f"projected_idle_machine_speedup_{case}"] = _projection(out[case], out["serial"], workers)
-            if "ceiling" in out:
-                out[f"{case}_over_ceiling"] = out["ceiling"]["wall_s"] / out[case]["wall_s"]
+                with dask_settings():
+                    client, cluster = connect(None, workers)
+                    try:
+                        out["warm"] = _timed(st, Path(d) / case, scheduler=cluster.scheduler_address)
+                    finally:
+                        client.close()
+                        cluster.close()
+    if "serial" in out:
+        _ratios(out, workers)
     out["driver_peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     return out
