@@ -44,6 +44,13 @@ failures, statistics, where the time went), the figures ``error_distribution.png
 :data:`SERIES_AUTO_MAX_RUNS` runs (``[outputs] series = true/false`` to choose),
 each run's signals in ``runs/<key>.npz``.
 
+Memory: the driver keeps no run's row.  The runs are made on demand from the stored
+draws (:class:`Runs`), each finished run's numbers go into NumPy columns
+(:class:`~softpcc.design.study_stats.StudyTable`: 8 bytes a value, the least that exact
+percentiles need) beside where its line is in ``runs.jsonl``, and ``results.csv`` is
+written from ``runs.jsonl`` in run order, one row at a time: about 100 bytes a run
+(BENCHMARKS.md "Parameter studies").
+
 Execution (:mod:`softpcc.design.study_exec`): a :class:`dask.distributed.LocalCluster`
 (processes, 2 workers, 1 thread each) by default, or any Dask scheduler by address;
 ``"serial"`` runs in this process (the benchmark's baseline).  The workers get the
