@@ -197,13 +197,16 @@ def _where(case: dict, serial: dict, workers: int) -> dict:
 def _projection(case: dict, serial: dict, workers: int) -> float:
     """Serial / cluster wall time if no other process took the cores (an estimate).
 
-    Both sides' runs at their CPU times (the serial side nothing else), the
-    cluster's measured fixed costs on top; not a measurement — the lead
-    re-measures on a quiet machine.
+    Both sides' runs at their CPU times, the study's serial part (validation,
+    tables) on both, the cluster's measured fixed costs on top (start, set-up,
+    shutdown, idle workers); not a measurement -- the lead re-measures on a quiet
+    machine.  For the ceiling case (no cluster): its runs' CPU time over ``workers``.
     """
-    p = case["profile"]
-    fixed = p["connect_s"] + p["setup_s"] + p["close_s"] + p["worker_idle_s"] / workers
-    return serial["run_cpu_s_sum"] / (fixed + case["run_cpu_s_sum"] / workers)
+    study = serial["wall_s"] - serial["run_s_sum"]
+    p = case.get("profile") or {}
+    fixed = (p.get("connect_s", 0.0) + p.get("setup_s", 0.0) + p.get("close_s", 0.0)
+             + p.get("worker_idle_s", 0.0) / workers)
+    return (serial["run_cpu_s_sum"] + study) / (study + fixed + case["run_cpu_s_sum"] / workers)
 
 
 def _ratios(out: dict, workers: int) -> None:
@@ -217,6 +220,7 @@ def _ratios(out: dict, workers: int) -> None:
         # CPU time a run takes with two side by side over one alone: the cores'
         # shared resources (caches, memory bandwidth, the hypervisor), not Dask
         out["ceiling_run_cpu_over_serial"] = c["run_cpu_s_sum"] / serial["run_cpu_s_sum"]
+        out["projected_idle_machine_speedup_ceiling"] = _projection(c, serial, workers)
     for case in ("cold", "warm"):
         if case in out:
             out[f"speedup_{case}"] = serial["wall_s"] / out[case]["wall_s"]
@@ -224,6 +228,9 @@ def _ratios(out: dict, workers: int) -> None:
             out[f"projected_idle_machine_speedup_{case}"] = _projection(out[case], serial, workers)
             if "ceiling" in out:
                 out[f"{case}_over_ceiling"] = out[f"speedup_{case}"] / out["speedup_ceiling"]
+                out[f"projected_idle_machine_{case}_over_ceiling"] = (
+                    out[f"projected_idle_machine_speedup_{case}"]
+                    / out["projected_idle_machine_speedup_ceiling"])
 
 
 def run(runs: int = 256, duration: float = 10.0, workers: int = 2, cases=CASES) -> dict:
