@@ -71,7 +71,8 @@ from pathlib import Path
 
 import numpy as np
 
-from softpcc.design.study_exec import Profile, connect, dask_settings, make_bundle, run_on_client, run_one, split_params
+from softpcc.design.study_exec import (Profile, connect, dask_settings, make_bundle, run_on_client,
+                                       run_one, split_params)
 from softpcc.design.study_stats import StudyTable, figures, format_table, study_statistics
 from softpcc.design.study_store import RunStore, scan
 from softpcc.errors import SoftPCCError
@@ -308,9 +309,25 @@ class StudyResult:
     runs_file: Path | None = None
     offsets: np.ndarray | None = None
 
-    def rows(self):
-        """Every run's full row (a dict), in run order, read from ``runs.jsonl`` one at a time."""
-        yield from (row for _, row in _rows_in_order(self.runs_file, self.offsets))
+    @property
+    def rows(self) -> "RunRows":
+        """Every run's full row (a dict), in run order: a view that reads ``runs.jsonl``
+        one line at a time as it is iterated (nothing held)."""
+        return RunRows(self.runs_file, self.offsets)
+
+
+class RunRows:
+    """The rows of a study's runs, read from ``runs.jsonl`` each time they are iterated."""
+
+    def __init__(self, path: Path | None, offsets: np.ndarray | None):
+        self.path = path
+        self.offsets = offsets if offsets is not None else np.zeros(0, dtype=np.int64)
+
+    def __len__(self) -> int:
+        return int((self.offsets >= 0).sum())
+
+    def __iter__(self):
+        return (row for _, row in _rows_in_order(self.path, self.offsets))
 
 
 # above this many runs a study keeps only the summary row of each run, unless its
