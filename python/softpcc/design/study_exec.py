@@ -221,10 +221,11 @@ def run_one(task: dict, bundle: Bundle | None = None) -> dict:
 def run_batch(tasks: list, digest: str | None = None) -> dict:
     """Several runs one after the other (one Dask task); never raises.
 
-    Returns ``{"rows": [...], "worker": pid, "t0": .., "t1": ..}`` (wall-clock
-    times, for the study's profile of where the time goes).
+    Returns ``{"rows": [...], "worker": pid, "t0": .., "t1": .., "busy_s": ..}``
+    (wall-clock times and the batch's duration, for the study's profile of where the
+    time goes).
     """
-    t0 = time.time()
+    t0, p0 = time.time(), time.perf_counter()
     bundle = _PLUGIN_BUNDLES.get(digest) if digest else None
     if digest and bundle is None:
         rows = [{"key": t["key"], "index": t["index"], "params": t["params"], "metrics": {},
@@ -232,7 +233,8 @@ def run_batch(tasks: list, digest: str | None = None) -> dict:
                           f"(worker plugin softpcc-study-{digest} missing)"} for t in tasks]
     else:
         rows = [run_one(t, bundle) for t in tasks]
-    return {"rows": rows, "worker": os.getpid(), "t0": t0, "t1": time.time()}
+    return {"rows": rows, "worker": os.getpid(), "t0": t0, "t1": time.time(),
+            "busy_s": time.perf_counter() - p0}
 
 
 _PLUGIN_BUNDLES: dict = {}
@@ -294,6 +296,7 @@ class Profile:
     compute_s: float = 0.0          # first submit to last result
     close_s: float = 0.0            # closing the client (and stopping a local cluster)
     busy_s: dict = field(default_factory=dict)   # worker pid -> time inside run_batch
+    between_runs_s: float = 0.0     # time inside run_batch outside the runs' own timings
     span: dict = field(default_factory=dict)     # worker pid -> [first start, last end] (epoch s)
     tasks: int = 0
     bytes_sent: int = 0             # pickled task batches
@@ -304,7 +307,9 @@ class Profile:
     def batch_done(self, out: dict) -> None:
         """Account for one finished batch (``run_batch``'s result)."""
         w = out["worker"]
-        self.busy_s[w] = self.busy_s.get(w, 0.0) + out["t1"] - out["t0"]
+        busy = out.get("busy_s", out["t1"] - out["t0"])
+        self.busy_s[w] = self.busy_s.get(w, 0.0) + busy
+        self.between_runs_s += busy - sum(r.get("run_wall_s") or 0.0 for r in out["rows"])
         first, last = self.span.get(w, (out["t0"], out["t1"]))
         self.span[w] = (min(first, out["t0"]), max(last, out["t1"]))
 
@@ -315,6 +320,7 @@ class Profile:
                 "compute_s": self.compute_s, "close_s": self.close_s, "worker_busy_s": busy,
                 # worker time not spent running: scheduling, transfer, load imbalance
                 "worker_idle_s": max(0.0, n_workers * self.compute_s - busy),
+                "between_runs_s": self.between_runs_s,
                 # of it: first submit -> a worker's first batch starts (summed over workers)
                 "worker_start_lag_s": sum(max(0.0, s - self.t_submit) for s, _ in self.span.values()),
                 # the last batches: first worker done -> last worker done
