@@ -1,5 +1,7 @@
 """Statistics and figures of a study's results: what a controller designer reads.
 
+Everything here reads a :class:`StudyTable` -- the runs' parameters and metrics as NumPy
+columns, no rows -- so a study of any size is summed up from about 100 bytes a run.
 For the tracking errors (:data:`ERROR_METRICS`) over the runs that finished:
 
 * percentiles p5, p50, p95 and the maximum, over all runs and per grid point
