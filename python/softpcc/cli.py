@@ -409,7 +409,8 @@ def cmd_export_ssp(args) -> int:
 # options of `softpcc bench`, each passed to the kinds whose run() takes it
 _BENCH_FLAGS = {
     "--cases": dict(default=None, help="ik, cosim, study, learn, gap: comma-separated subset "
-                                       "of the cases (study: serial,cold,warm; gap: E1,E3,E4,tune)"),
+                                       "of the cases (study: serial,ceiling,cold,warm; gap: "
+                                       "E1,E3,E4,tune,tune_E3,tune_E4)"),
     "--repeats": dict(type=int, default=None,
                       help="ik, fmu, cosim, first-run: repeats (median reported)"),
     "--points": dict(type=int, default=None, help="ik: targets per case (default all)"),
