@@ -70,9 +70,10 @@ Integrator of the plant model
 
 with ``q_m = (q0+q1)/2``, ``v_m = (v0+v1)/2``.  The first equation is
 eliminated exactly (``q_m = q0 + h/4 (v0 + v1)``), the second is solved for
-``v1`` by a fixed number of Newton iterations written out in SX, with the
-exact Jacobian from CasADi and a symbolic QR solve (``casadi.solve`` on SX:
-plain arithmetic, so it code-generates).  No ``M^-1`` is formed.
+``v1`` by a fixed number of Newton iterations (an MX graph calling the SX
+functions of :func:`plant_parts`: inverse dynamics, mass matrix, a generic
+QR factorisation and solve of :func:`dense_solvers`: plain arithmetic, so it
+code-generates, each function once).  No ``M^-1`` is formed.
 """
 
 from __future__ import annotations
@@ -750,28 +751,99 @@ def inverse_dynamics(robot: Robot, quadrature: int = 5, S: Symbols | None = None
     return ca.Function("ID", [q, v, a, p], [Q], ["q", "v", "a", "p"], ["tau"])
 
 
+def dense_solvers(n: int) -> tuple[ca.Function, ca.Function, ca.Function]:
+    """Generic ``n x n`` linear algebra as SX functions: ``(qr_factor, qr_solve, lin_solve)``.
+
+    ``qr_factor(A) -> (Q, R)`` (CasADi's symbolic QR, ``R`` upper triangular),
+    ``qr_solve(Q, R, b) -> A^-1 b`` (``Q^T b``, then back substitution) and
+    ``lin_solve(A, b) -> A^-1 b`` (``casadi.solve`` on SX: QR, then back
+    substitution).  Their entries are plain symbols, so the code is O(n^3)
+    operations whatever the model; a model calls them on its own matrices
+    from an MX graph instead of solving its (long) SX expressions
+    symbolically, which would copy the model's expressions through the
+    whole factorisation.
+    """
+    A = ca.SX.sym("A", n, n)
+    Q, R = ca.qr(A)
+    qr_factor = ca.Function("qr_factor", [A], [Q, R], ["A"], ["Q", "R"])
+    Qs, Rs, b = ca.SX.sym("Q", n, n), ca.SX.sym("R", ca.Sparsity.upper(n)), ca.SX.sym("b", n)
+    qr_solve = ca.Function("qr_solve", [Qs, Rs, b], [ca.solve(Rs, Qs.T @ b)],
+                           ["Q", "R", "b"], ["x"])
+    lin_solve = ca.Function("lin_solve", [A, b], [ca.solve(A, b)], ["A", "b"], ["x"])
+    return qr_factor, qr_solve, lin_solve
+
+
+class PlantParts(NamedTuple):
+    """The SX functions the plant's step and ODE call (each generated once in C).
+
+    ``ID(q, v, a, p)``: :func:`inverse_dynamics`; ``KD(q, v, u, p) = K + D - H u``;
+    ``Mf(q, p) -> (M, dK/dq, dD/dq')``; the solvers of :func:`dense_solvers`.
+    """
+
+    S: Symbols
+    ID: ca.Function
+    KD: ca.Function
+    Mf: ca.Function
+    qr_factor: ca.Function
+    qr_solve: ca.Function
+    lin_solve: ca.Function
+
+
+def plant_parts(robot: Robot, quadrature: int = 5, sections: int = 1,
+                cse: bool = True) -> PlantParts:
+    """Build the :class:`PlantParts` of a robot (``cse``: CasADi's common-subexpression elimination)."""
+    S = build_symbols(robot, quadrature, sections)
+    tidy = ca.cse if cse else (lambda e: e)
+    ID = inverse_dynamics(robot, quadrature, S)
+    ins = [ID.sx_in(i) for i in range(ID.n_in())]
+    ID = ca.Function("ID", ins, [tidy(ID(*ins))], ID.name_in(), ID.name_out())
+    q, v, u, p = S.q, S.qd, S.u, S.p
+    KD = ca.Function("KD", [q, v, u, p], [tidy(S.K + S.D - S.H @ u)], ["q", "v", "u", "p"], ["KD"])
+    Mf = ca.Function("Mf", [q, p], [tidy(S.M), tidy(ca.jacobian(S.K, q)),
+                                    ca.densify(ca.jacobian(S.D, v))],
+                     ["q", "p"], ["M", "dK_dq", "dD_dv"])
+    return PlantParts(S, ID, KD, Mf, *dense_solvers(n_dof(robot, sections)))
+
+
+def plant_ode(robot: Robot, parts: PlantParts) -> ca.Function:
+    """``ode(x, u, p) -> xdot``: ``q'' = M^-1 (H u - K - D - (C q' + G))`` as an MX graph.
+
+    ``C q' + G`` is :func:`inverse_dynamics` at zero acceleration and ``M`` the
+    mass matrix of ``Mf``; the solve is the generic :func:`dense_solvers` one,
+    so generated code shares ``ID``, ``KD`` and ``Mf`` with the step.
+    """
+    n = parts.S.q.numel()
+    x = ca.MX.sym("x", 2 * n)
+    u, p = ca.MX.sym("u", parts.S.u.numel()), ca.MX.sym("p", parts.S.p.numel())
+    q, v = x[:n], x[n:]
+    M = parts.Mf(q, p)[0]
+    rhs = -(parts.ID(q, v, ca.MX.zeros(n), p) + parts.KD(q, v, u, p))
+    return ca.Function("ode", [x, u, p], [ca.vertcat(v, parts.lin_solve(M, rhs))],
+                       ["x", "u", "p"], ["xdot"])
+
+
 def implicit_midpoint(robot: Robot, n_newton: int = 3, quadrature: int = 5,
                       jacobian: str = "modified", cse: bool = True,
-                      sections: int = 1) -> ca.Function:
+                      sections: int = 1, parts: PlantParts | None = None) -> ca.Function:
     """``step(x, u, p, h) -> (x_next, residual)``: one implicit-midpoint step (module docstring).
 
     The momentum residual ``r(v1) = h (ID(q_m, v_m, (v1 - v0)/h) + K(q_m) +
     R v_m - H u)`` (``= M(q_m)(v1 - v0) - h (H u - C v_m - G - K - R v_m)``)
     is evaluated by :func:`inverse_dynamics`, never forming ``M^-1``.
 
-    The step is an MX graph over three SX functions -- the residual, the
-    Newton matrix's QR factorisation, the Newton update -- so generated code
-    holds one copy of the residual, called once per iteration and once at
-    the end, instead of ``n_newton + 1`` inlined copies: the same operations
-    (results equal to rounding) in about two thirds of the machine code, which
-    matters when the plant shares the caches with the rest of a master loop.
+    The step is an MX graph over the SX functions of :class:`PlantParts` --
+    the inverse dynamics, ``K + D - H u``, the mass matrix and the generic
+    QR factorisation and solve -- so generated code holds one copy of each,
+    called once per iteration, instead of ``n_newton + 1`` inlined copies of
+    the residual and a QR factorisation written out over the mass matrix's
+    expressions (BENCHMARKS.md, "Smaller generated code").
 
     Parameters
     ----------
     n_newton : int
         Newton iterations (fixed, unrolled); start from ``v1 = v0``.
     jacobian : {"modified", "once", "each"}
-        Newton matrix.  "modified" (default): CasADi's ``M(q_m) + h/2 R +
+        Newton matrix.  "modified" (default): ``M(q_m) + h/2 R +
         h^2/4 dK/dq`` at the first iterate, i.e. the exact Jacobian without
         the (small, O(h |v| |dM/dq| / |M|) and O(h^2 g |d2z/dq2| / |M|))
         Coriolis and gravity-stiffness terms; factorised once (QR) and reused.
@@ -781,6 +853,8 @@ def implicit_midpoint(robot: Robot, n_newton: int = 3, quadrature: int = 5,
         Apply CasADi common-subexpression elimination to the SX functions.
     sections : int
         Sections per segment (:func:`build_symbols`).
+    parts : PlantParts, optional
+        The functions to call (:func:`plant_parts`; built here if not given).
 
     The ``residual`` output is ``max(|q1 - q0 - h v_m|_inf, h |r_i / M_ii|_inf)``
     at the result (``M`` at the first iterate): both in units of q; the second
@@ -790,50 +864,40 @@ def implicit_midpoint(robot: Robot, n_newton: int = 3, quadrature: int = 5,
         raise SoftPCCError(f"n_newton must be >= 1, got {n_newton!r}")
     if jacobian not in ("modified", "once", "each"):
         raise SoftPCCError(f"jacobian must be 'modified', 'once' or 'each', got {jacobian!r}")
-    S = build_symbols(robot, quadrature, sections)
-    ID = inverse_dynamics(robot, quadrature, S)
+    P = parts or plant_parts(robot, quadrature, sections, cse)
     n = n_dof(robot, sections)
-    q0, v0, u, p = S.q, S.qd, S.u, S.p
-    h = ca.SX.sym("h")
-    v1 = ca.SX.sym("v1", n)
-    tidy = ca.cse if cse else (lambda e: e)
-    KD = ca.Function("KD", [q0, v0, u, p], [S.K + S.D - S.H @ u])
-    qm, vm = q0 + h / 4 * (v0 + v1), (v0 + v1) / 2
-    r = h * (ID(qm, vm, (v1 - v0) / h, p) + KD(qm, vm, u, p))
-    resid = ca.Function("resid", [v1, q0, v0, u, p, h], [tidy(r)])
-    if jacobian == "modified":
-        Mf = ca.Function("Mf", [q0, p], [S.M, ca.jacobian(S.K, q0)])
-        M0, Kq0 = Mf(q0 + h / 2 * v0, p)
-        Jk = M0 + h / 2 * ca.jacobian(S.D, v0) + h * h / 4 * Kq0
-    else:
-        M0 = ca.Function("Mf", [q0, p], [S.M])(q0 + h / 2 * v0, p)
-        Jk = ca.jacobian(r, v1)
-    Qf, Rf = ca.qr(Jk)
-    factor = ca.Function("factor", [v1, q0, v0, u, p, h],
-                         [tidy(ca.vertcat(ca.vec(Qf), ca.vec(Rf), ca.diag(M0)))])
-    rk, Qs, Rs = ca.SX.sym("r", n), ca.SX.sym("Q", n, n), ca.SX.sym("R", n, n)
-    # R upper triangular: back substitution
-    update = ca.Function("update", [v1, rk, Qs, Rs], [v1 - ca.solve(Rs, Qs.T @ rk)])
-
     x_ = ca.MX.sym("x", 2 * n)
-    u_, p_, h_ = ca.MX.sym("u", u.numel()), ca.MX.sym("p", p.numel()), ca.MX.sym("h")
+    u_, p_, h_ = ca.MX.sym("u", P.S.u.numel()), ca.MX.sym("p", P.S.p.numel()), ca.MX.sym("h")
     q0_, v0_ = x_[:n], x_[n:]
+
+    def resid(v1):
+        qm, vm = q0_ + h_ / 4 * (v0_ + v1), (v0_ + v1) / 2
+        return h_ * (P.ID(qm, vm, (v1 - v0_) / h_, p_) + P.KD(qm, vm, u_, p_))
+
+    M0_, Kq0_, Dv_ = P.Mf(q0_ + h_ / 2 * v0_, p_)
+    newton_matrix = _exact_newton_matrix(P, n) if jacobian != "modified" else None
     vk = v0_
-    F = None
     for it in range(n_newton):
-        if F is None or jacobian == "each":
-            F = factor(vk, q0_, v0_, u_, p_, h_)
-            Q_ = ca.reshape(F[:n * n], n, n)
-            R_ = ca.reshape(F[n * n:2 * n * n], n, n)
-            if it == 0:
-                M0_diag = F[2 * n * n:]
-        vk = update(vk, resid(vk, q0_, v0_, u_, p_, h_), Q_, R_)
+        if it == 0 or jacobian == "each":
+            Jk = (M0_ + h_ / 2 * Dv_ + h_ * h_ / 4 * Kq0_ if newton_matrix is None
+                  else newton_matrix(vk, q0_, v0_, u_, p_, h_))
+            Q_, R_ = P.qr_factor(Jk)
+        vk = vk - P.qr_solve(Q_, R_, resid(vk))
     q_1 = q0_ + h_ / 2 * (v0_ + vk)
-    r_end = resid(vk, q0_, v0_, u_, p_, h_)
     r_q = q_1 - q0_ - h_ * (v0_ + vk) / 2
-    resid_norm = ca.fmax(ca.mmax(ca.fabs(r_q)), ca.mmax(ca.fabs(h_ * r_end / M0_diag)))
+    M0_diag = ca.diag(M0_)
+    resid_norm = ca.fmax(ca.mmax(ca.fabs(r_q)), ca.mmax(ca.fabs(h_ * resid(vk) / M0_diag)))
     return ca.Function("step", [x_, u_, p_, h_], [ca.vertcat(q_1, vk), resid_norm],
                        ["x", "u", "p", "h"], ["x_next", "residual"])
+
+
+def _exact_newton_matrix(P: PlantParts, n: int) -> ca.Function:
+    """``J(v1, q0, v0, u, p, h) = dr/dv1``, the exact Jacobian of the momentum residual (SX)."""
+    q0, v0, u, p = P.S.q, P.S.qd, P.S.u, P.S.p
+    h, v1 = ca.SX.sym("h"), ca.SX.sym("v1", n)
+    qm, vm = q0 + h / 4 * (v0 + v1), (v0 + v1) / 2
+    r = h * (P.ID(qm, vm, (v1 - v0) / h, p) + P.KD(qm, vm, u, p))
+    return ca.Function("newton_matrix", [v1, q0, v0, u, p, h], [ca.jacobian(r, v1)])
 
 
 def _state_vars(robot: Robot, sections: int) -> list[Var]:
@@ -935,11 +999,12 @@ def plant_model(robot: Robot, n_newton: int = 3, quadrature: int = 5,
                                                         dyn.p0)).ravel()
     outs = [Var(o.name, o.unit, o.description, float(v)) for o, v in zip(outs, y0)]
     outs[:2 * n] = [Var(o.name, o.unit, o.description, 0.0) for o in outs[:2 * n]]
-    ode = ca.Function("ode", [x, u, p], [ca.vertcat(qd, ca.solve(S.M, S.H @ u - S.Cqd - S.G - S.K - S.D))],
-                      ["x", "u", "p"], ["xdot"])
+    # the ODE and the step call the same functions (generated once in C)
+    parts = plant_parts(robot, quadrature, sections)
+    ode = plant_ode(robot, parts)
     output = ca.Function("output", [x, u, p], [y], ["x", "u", "p"], ["y"])
     step = implicit_midpoint(robot, n_newton=n_newton, quadrature=quadrature, jacobian=jacobian,
-                             sections=sections)
+                             sections=sections, parts=parts)
     kind = "PCC" if sections == 1 else f"piecewise-constant-strain ({sections} sections per segment)"
     return SymbolicModel(
         name=f"softpcc_plant_{robot.layout}" + (f"_{robot.base}" if robot.base != "up" else "")
@@ -951,7 +1016,7 @@ def plant_model(robot: Robot, n_newton: int = 3, quadrature: int = 5,
         default_step=default_step,
         meta={"n_newton": n_newton, "quadrature": quadrature, "jacobian": jacobian,
               **({"sections": sections} if sections > 1 else {}),
-              "integrator": "implicit midpoint, Newton (fixed iterations), SX QR solve",
+              "integrator": "implicit midpoint, Newton (fixed iterations), QR solve",
               "residual": "max(|q1-q0-h vm|, h |r_i/M_ii|), units of q; "
                           "flag a failed step above ~1e-6",
               "residual_tol": 1e-6,
