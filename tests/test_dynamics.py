@@ -89,6 +89,34 @@ def test_inverse_dynamics_matches_matrices():
     assert np.allclose(got, ref, rtol=1e-10, atol=1e-12 * np.abs(ref).max())
 
 
+@pytest.mark.parametrize("planar", [False, True])
+def test_mass_times_matches_the_formed_mass_matrix(planar):
+    # two implementations: M from the point Jacobians, M a from the inverse dynamics
+    robot = make_robot(3, planar=planar, base="down")
+    d = dy.dynamics(robot)
+    rng = np.random.default_rng(7)
+    q, a = rand_q(robot, rng), rng.normal(size=d.n) * 30
+    p = d.p0.copy()
+    p[-1] = 50.0          # gravity must not enter M a
+    ref = d.mass_matrix(q, p) @ a
+    got = np.asarray(d.Ma(q, a, p)).ravel()
+    assert np.allclose(got, ref, rtol=1e-11, atol=1e-13 * np.abs(ref).max())
+
+
+def test_plant_ode_matches_the_dynamics_forward_solve():
+    # the plant's ODE (inverse dynamics at zero acceleration, generic QR solve)
+    # against Dynamics.ode (C q' and G from the Christoffel form, casadi.solve on M)
+    robot = make_robot(3, base="down")
+    d = dy.dynamics(robot)
+    ode = dy.plant_ode(robot, dy.plant_parts(robot))
+    rng = np.random.default_rng(8)
+    x = np.concatenate([rand_q(robot, rng), rng.normal(size=d.n) * 3])
+    u = rng.uniform(-50e3, 50e3, size=d.nu)
+    ref = np.asarray(d.ode(x, u, d.p0)).ravel()
+    got = np.asarray(ode(x, u, d.p0)).ravel()
+    assert np.allclose(got, ref, rtol=1e-10, atol=1e-12 * np.abs(ref).max())
+
+
 def test_quadrature_converged_and_rigid_limit():
     """5 Gauss points per segment vs 12 agree; straight M matches the rod integrals."""
     robot = make_robot(2)

@@ -234,9 +234,9 @@ def control_function(robot: Robot, dyn) -> ca.Function:
     u_ff = ca.SX.sym("u_ff", dyn.nu)
     p = ca.SX.sym("p", len(dyn.p0))
     kw = dict(q=q, qd=qd, u=ca.SX.zeros(dyn.nu), p=p)
-    M = call_named(dyn.M, **kw)
     H = call_named(dyn.H, **kw)
-    tau = ca.mtimes(M, kv * (qd_d - qd) + kp * (q_d - q)) + ca.mtimes(H, u_ff)
+    # M applied to the wanted acceleration without forming M: less code to compile
+    tau = dyn.Ma(q, kv * (qd_d - qd) + kp * (q_d - q), p) + ca.mtimes(H, u_ff)
     u = _pseudo_inverse_pressures(robot, H, tau)
     us = [limit_pressures(u[3 * i:3 * i + 3], robot.p_min, robot.p_max)
           for i in range(robot.n_segments)]

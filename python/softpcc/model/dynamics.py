@@ -464,8 +464,8 @@ class Dynamics:
     CasADi functions (inputs always named and in the order q, qd, u, p,
     each function taking only those it uses):
 
-    ``M(q,p)``, ``C(q,qd,p)`` (matrix), ``Cqd(q,qd,p)`` (the vector C q'),
-    ``G(q,p)``, ``K(q,p)``, ``D(qd,p)``, ``H(p)``, ``T(q,qd,p)`` (kinetic),
+    ``M(q,p)``, ``Ma(q,a,p)`` (``M a`` without forming M, :func:`mass_times`),
+    ``C(q,qd,p)`` (matrix), ``Cqd(q,qd,p)`` (the vector C q'), ``G(q,p)``, ``K(q,p)``, ``D(qd,p)``, ``H(p)``, ``T(q,qd,p)`` (kinetic),
     ``V(q,p)`` (gravity + elastic), ``Vg(q,p)``, ``Ve(q,p)``,
     ``energy(q,qd,p)``, ``qdd(q,qd,u,p)`` (forward dynamics, linear solve
     with M, no inverse), ``ode(x,u,p)`` with ``x = (q, qd)``.
@@ -492,6 +492,7 @@ class Dynamics:
         V = S.Vg + S.Ve
         F = ca.Function
         self.M = F("M", [q, p], [S.M], ["q", "p"], ["M"])
+        self.Ma = mass_times(robot, quadrature, S)
         self.C = F("C", [q, qd, p], [Cmat], ["q", "qd", "p"], ["C"])
         self.Cqd = F("Cqd", [q, qd, p], [S.Cqd], ["q", "qd", "p"], ["Cqd"])
         self.G = F("G", [q, p], [S.G], ["q", "p"], ["G"])
@@ -749,6 +750,23 @@ def inverse_dynamics(robot: Robot, quadrature: int = 5, S: Symbols | None = None
     proj = ca.Function("proj", [q, p, Fs, Ts, Rb], [ca.gradient(s, q)])
     Q = proj(q, p, ca.vertcat(*F), ca.vertcat(*Tq), Rv)
     return ca.Function("ID", [q, v, a, p], [Q], ["q", "v", "a", "p"], ["tau"])
+
+
+def mass_times(robot: Robot, quadrature: int = 5, S: Symbols | None = None) -> ca.Function:
+    """``Ma(q, a, p) -> M(q) a`` without forming ``M`` (SX, common subexpressions eliminated).
+
+    :func:`inverse_dynamics` at zero velocity and zero gravity: one forward
+    sweep of the backbone along ``a`` and one reverse sweep (about 60 % of
+    the operations of ``M`` itself for three segments), for laws that need
+    ``M`` only applied to a vector.
+    """
+    S = S or build_symbols(robot, quadrature)
+    ID = inverse_dynamics(robot, quadrature, S)
+    n = S.q.numel()
+    a = ca.SX.sym("a", n)
+    p_g0 = ca.vertcat(S.p[:-1], 0)  # gravity is the last parameter (param_vars)
+    return ca.Function("Ma", [S.q, a, S.p], [ca.cse(ID(S.q, ca.SX.zeros(n), a, p_g0))],
+                       ["q", "a", "p"], ["Ma"])
 
 
 def dense_solvers(n: int) -> tuple[ca.Function, ca.Function, ca.Function]:
