@@ -79,7 +79,7 @@ code-generates, each function once).  No ``M^-1`` is formed.
 from __future__ import annotations
 
 import math
-from functools import lru_cache
+from functools import cached_property, lru_cache
 from typing import NamedTuple
 
 import casadi as ca
@@ -482,18 +482,11 @@ class Dynamics:
         self.sym = S
         q, qd, u, p = S.q, S.qd, S.u, S.p
         n = self.n
-        Mqd = S.M @ qd
-        J = ca.jacobian(Mqd, q)
-        Mdot = J  # placeholder, replaced below
-        Mdot = ca.reshape(ca.jacobian(ca.vec(S.M), q) @ qd, n, n)
-        Cmat = 0.5 * (Mdot + J - J.T)
         rhs = S.H @ u - S.Cqd - S.G - S.K - S.D
         acc = ca.solve(S.M, rhs)
         V = S.Vg + S.Ve
         F = ca.Function
         self.M = F("M", [q, p], [S.M], ["q", "p"], ["M"])
-        self.Ma = mass_times(robot, quadrature, S)
-        self.C = F("C", [q, qd, p], [Cmat], ["q", "qd", "p"], ["C"])
         self.Cqd = F("Cqd", [q, qd, p], [S.Cqd], ["q", "qd", "p"], ["Cqd"])
         self.G = F("G", [q, p], [S.G], ["q", "p"], ["G"])
         self.K = F("K", [q, p], [S.K], ["q", "p"], ["K"])
@@ -507,15 +500,40 @@ class Dynamics:
         self.qdd = F("qdd", [q, qd, u, p], [acc], ["q", "qd", "u", "p"], ["qdd"])
         x = ca.vertcat(q, qd)
         self.ode = F("ode", [x, u, p], [ca.vertcat(qd, acc)], ["x", "u", "p"], ["xdot"])
-        self._static = F("static", [q, u, p], [S.G + S.K - S.H @ u,
-                                               ca.jacobian(S.G + S.K, q)],
-                         ["q", "u", "p"], ["F", "dF"])
-        self._lin = F("lin", [x, u, p], [ca.jacobian(ca.vertcat(qd, acc), x),
-                                        ca.jacobian(ca.vertcat(qd, acc), u)],
-                      ["x", "u", "p"], ["A", "B"])
         ends = ca.horzcat(*[e[0] for e in S.ends])
         self.fk = F("fk", [q, p], [S.ends[-1][0], S.ends[-1][1], ends],
                     ["q", "p"], ["p_tip", "R_tip", "ends"])
+
+    # the Jacobians below cost most of the construction and many users never
+    # need them (a run's loop, the FMU builder): built on first use
+    @cached_property
+    def Ma(self) -> ca.Function:
+        """``Ma(q, a, p) = M(q) a`` without forming M (:func:`mass_times`)."""
+        return mass_times(self.robot, self.quadrature, self.sym)
+
+    @cached_property
+    def C(self) -> ca.Function:
+        """``C(q, qd, p)``, the Coriolis matrix (Christoffel symbols)."""
+        S, n = self.sym, self.n
+        J = ca.jacobian(S.M @ S.qd, S.q)
+        Mdot = ca.reshape(ca.jacobian(ca.vec(S.M), S.q) @ S.qd, n, n)
+        return ca.Function("C", [S.q, S.qd, S.p], [0.5 * (Mdot + J - J.T)],
+                           ["q", "qd", "p"], ["C"])
+
+    @cached_property
+    def _static(self) -> ca.Function:
+        S = self.sym
+        return ca.Function("static", [S.q, S.u, S.p], [S.G + S.K - S.H @ S.u,
+                                                       ca.jacobian(S.G + S.K, S.q)],
+                           ["q", "u", "p"], ["F", "dF"])
+
+    @cached_property
+    def _lin(self) -> ca.Function:
+        S = self.sym
+        x = ca.vertcat(S.q, S.qd)
+        f = ca.vertcat(S.qd, ca.solve(S.M, S.H @ S.u - S.Cqd - S.G - S.K - S.D))
+        return ca.Function("lin", [x, S.u, S.p], [ca.jacobian(f, x), ca.jacobian(f, S.u)],
+                           ["x", "u", "p"], ["A", "B"])
 
     # ---- numpy helpers ---------------------------------------------------
     def _p(self, p):
