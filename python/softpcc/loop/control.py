@@ -166,6 +166,12 @@ FF_CHUNK = 256
 """Points per call of the compiled feedforward (one map of fixed size serves any
 length, the last chunk padded)."""
 
+FF_FLAGS = ("-Og",)
+"""gcc flags of the compiled feedforward.  It runs once per run, over the whole
+trajectory: at ``-Og`` the 3-segment map compiles in about a third of the CPU time of
+``-O1`` (1.3 against 4.3 s) and runs 10 % slower (5.7 against 5.2 us per point, i.e.
+under a millisecond for 10 s at 250 Hz; BENCHMARKS.md, "Smaller generated code")."""
+
 
 def feedforward_map(robot: Robot, dyn, config: ControllerConfig) -> ca.Function:
     """The feedforward of :data:`FF_CHUNK` points per call, as compiled by
@@ -200,7 +206,7 @@ def feedforward_pressures(robot: Robot, dyn, config: ControllerConfig, q_ref, qd
     from softpcc.native import NativeFunction
 
     chunk = FF_CHUNK
-    f = NativeFunction(feedforward_map(robot, dyn, config))
+    f = NativeFunction(feedforward_map(robot, dyn, config), FF_FLAGS)
     f.inputs[3][:] = np.tile(p, chunk)
     n_pad = -Kn % chunk
     qs = [np.concatenate([a, np.repeat(a[-1:], n_pad, axis=0)]) for a in (q_ref, qd_ref, qdd_ref)]

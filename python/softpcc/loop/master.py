@@ -848,14 +848,14 @@ def _prebuild_loop(robot: Robot, cfg: LoopConfig, online: bool):
 
     Returns the call that waits for them (:func:`softpcc.native.prebuild`).
     """
-    from softpcc.loop.control import feedforward_map
+    from softpcc.loop.control import FF_FLAGS, feedforward_map
     from softpcc.native import prebuild
 
     dyn = dyn_mod.dynamics(robot)
-    funcs = [loop_step_function(robot, dyn)]
-    if not online:
-        funcs.append(feedforward_map(robot, dyn, cfg.controller))
-    return prebuild(funcs, wait=False)
+    waits = [prebuild([loop_step_function(robot, dyn)], wait=False)]
+    if not online:  # its own flags (control.FF_FLAGS), compiled at the same time
+        waits.append(prebuild([feedforward_map(robot, dyn, cfg.controller)], FF_FLAGS, wait=False))
+    return lambda: [w() for w in waits]
 
 
 def write_outputs(res: CosimResult, out: Path, robot: Robot, figures: bool = True,
