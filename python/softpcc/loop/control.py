@@ -132,7 +132,6 @@ def feedforward_function(robot: Robot, dyn, terms: tuple) -> ca.Function:
         ``(q_r, qd_r, qdd_r, p) -> (u_ff, tau_ff)``; ``u_ff = H^+ tau_ff``
         (not limited: limits apply to the total command).
     """
-    from softpcc.model.dynamics import inverse_dynamics
 
     n = dyn.n
     q, qd, qdd = (ca.SX.sym(nm, n) for nm in ("q_r", "qd_r", "qdd_r"))
@@ -145,7 +144,7 @@ def feedforward_function(robot: Robot, dyn, terms: tuple) -> ca.Function:
         # gravity is the last parameter (dynamics.param_vars)
         p_id = p if "G" in terms else ca.vertcat(p[:-1], 0)
         zero = ca.SX.zeros(n)
-        ID = inverse_dynamics(robot, dyn.quadrature, dyn.sym)
+        ID = dyn.ID
         tau += ID(q, qd if "C" in terms else zero, qdd if "M" in terms else zero, p_id)
     elif "G" in terms:
         tau += call_named(dyn.G, **kw)

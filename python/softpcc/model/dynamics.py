@@ -507,9 +507,14 @@ class Dynamics:
     # the Jacobians below cost most of the construction and many users never
     # need them (a run's loop, the FMU builder): built on first use
     @cached_property
+    def ID(self) -> ca.Function:
+        """``ID(q, v, a, p) = M a + C v + G`` without forming M (:func:`inverse_dynamics`)."""
+        return inverse_dynamics(self.robot, self.quadrature, self.sym)
+
+    @cached_property
     def Ma(self) -> ca.Function:
         """``Ma(q, a, p) = M(q) a`` without forming M (:func:`mass_times`)."""
-        return mass_times(self.robot, self.quadrature, self.sym)
+        return mass_times(self.robot, self.quadrature, self.sym, self.ID)
 
     @cached_property
     def C(self) -> ca.Function:
@@ -770,7 +775,8 @@ def inverse_dynamics(robot: Robot, quadrature: int = 5, S: Symbols | None = None
     return ca.Function("ID", [q, v, a, p], [Q], ["q", "v", "a", "p"], ["tau"])
 
 
-def mass_times(robot: Robot, quadrature: int = 5, S: Symbols | None = None) -> ca.Function:
+def mass_times(robot: Robot, quadrature: int = 5, S: Symbols | None = None,
+               ID: ca.Function | None = None) -> ca.Function:
     """``Ma(q, a, p) -> M(q) a`` without forming ``M`` (SX, common subexpressions eliminated).
 
     :func:`inverse_dynamics` at zero velocity and zero gravity: one forward
@@ -779,7 +785,7 @@ def mass_times(robot: Robot, quadrature: int = 5, S: Symbols | None = None) -> c
     ``M`` only applied to a vector.
     """
     S = S or build_symbols(robot, quadrature)
-    ID = inverse_dynamics(robot, quadrature, S)
+    ID = ID or inverse_dynamics(robot, quadrature, S)
     n = S.q.numel()
     a = ca.SX.sym("a", n)
     p_g0 = ca.vertcat(S.p[:-1], 0)  # gravity is the last parameter (param_vars)
@@ -826,11 +832,15 @@ class PlantParts(NamedTuple):
 
 
 def plant_parts(robot: Robot, quadrature: int = 5, sections: int = 1,
-                cse: bool = True) -> PlantParts:
-    """Build the :class:`PlantParts` of a robot (``cse``: CasADi's common-subexpression elimination)."""
-    S = build_symbols(robot, quadrature, sections)
+                cse: bool = True, dyn: "Dynamics | None" = None) -> PlantParts:
+    """Build the :class:`PlantParts` of a robot (``cse``: CasADi's common-subexpression elimination).
+
+    ``dyn``: the robot's :class:`Dynamics` (same quadrature and sections), whose
+    symbols and inverse dynamics are then reused instead of built again.
+    """
+    S = dyn.sym if dyn is not None else build_symbols(robot, quadrature, sections)
     tidy = ca.cse if cse else (lambda e: e)
-    ID = inverse_dynamics(robot, quadrature, S)
+    ID = dyn.ID if dyn is not None else inverse_dynamics(robot, quadrature, S)
     ins = [ID.sx_in(i) for i in range(ID.n_in())]
     ID = ca.Function("ID", ins, [tidy(ID(*ins))], ID.name_in(), ID.name_out())
     q, v, u, p = S.q, S.qd, S.u, S.p
@@ -1036,7 +1046,7 @@ def plant_model(robot: Robot, n_newton: int = 3, quadrature: int = 5,
     outs = [Var(o.name, o.unit, o.description, float(v)) for o, v in zip(outs, y0)]
     outs[:2 * n] = [Var(o.name, o.unit, o.description, 0.0) for o in outs[:2 * n]]
     # the ODE and the step call the same functions (generated once in C)
-    parts = plant_parts(robot, quadrature, sections)
+    parts = plant_parts(robot, quadrature, sections, dyn=dyn)
     ode = plant_ode(robot, parts)
     output = ca.Function("output", [x, u, p], [y], ["x", "u", "p"], ["y"])
     step = implicit_midpoint(robot, n_newton=n_newton, quadrature=quadrature, jacobian=jacobian,
