@@ -219,3 +219,43 @@ def test_build_all_with_real_plant(tmp_path):
     b = simulate_fmu(str(plant), fmi_type="ModelExchange", stop_time=0.3, output_interval=0.01,
                      start_values={inputs[0]: 2e4})
     np.testing.assert_allclose(a["tip.x"], b["tip.x"], atol=1e-5)
+
+
+def _plant_library(spec, d: Path) -> Path:
+    import subprocess
+
+    d.mkdir()
+    for name, text in spec.extra_sources.items():
+        (d / name).write_text(text)
+    so = d / "plant.so"
+    subprocess.run(["gcc", "-O1", "-std=c99", "-shared", "-fPIC", "-o", str(so), *spec.extra_c,
+                    "-lm"], cwd=d, check=True, capture_output=True)
+    return so
+
+
+def test_plant_functions_in_files_of_their_own_compute_the_same_bits(tmp_path, monkeypatch):
+    """The plant's large callees moved to their own files: the same step, bit for bit."""
+    import casadi as ca
+
+    from softpcc.model import dynamics as dy
+    from softpcc.model.robot import make_robot
+
+    robot = make_robot(1)
+    model = dy.plant_model(robot)
+    rng = np.random.default_rng(3)
+    x = np.concatenate([[0.05, 4.0, -3.0], rng.normal(size=3)])
+    u = rng.uniform(-30e3, 30e3, size=3)
+    p = dy.param_values(robot)
+    results = []
+    for threshold in (10 ** 9, 50):        # never split; split every callee of 50+ operations
+        monkeypatch.setattr(fmu_build, "SPLIT_MIN_INSTRUCTIONS", threshold)
+        spec = fmu_build._plant_spec(model, "tsplit")
+        fmu_build._generate_casadi(spec, tmp_path)
+        so = _plant_library(spec, tmp_path / str(threshold))
+        step = ca.external("tsplit_step", str(so))
+        results.append((spec.extra_c, [np.asarray(o) for o in step(x, u, p, 4e-3)]))
+    (files0, out0), (files1, out1) = results
+    assert files0 == ("plant_casadi.c",) and len(files1) >= 3
+    assert all(np.array_equal(a, b) for a, b in zip(out0, out1))
+    ref = [np.asarray(o) for o in model.step(x, u, p, 4e-3)]
+    assert np.allclose(out1[0], ref[0], rtol=1e-12, atol=1e-15)

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import re
 
-__all__ = ["mark_unused_parameters"]
+__all__ = ["mark_unused_parameters", "forward_function"]
 
 # a one-line function definition as CasADi writes it:
 #   static int casadi_f1(const casadi_real** arg, casadi_real** res, ..., int mem) {
@@ -61,3 +61,33 @@ def mark_unused_parameters(src: str) -> str:
         if names:
             out.append("  " + " ".join(f"(void){n};" for n in names) + "\n")
     return "".join(out)
+
+
+def forward_function(src: str, name: str, symbol: str) -> str | None:
+    """Replace the body of the generated function ``name`` by a call of ``symbol``.
+
+    CasADi writes each function a generated file calls as
+    ``/* name:(inputs)->(outputs) */`` followed by ``static int casadi_fK(arg,
+    res, iw, w, mem) {`` ... ``}``.  When the same function is generated in a
+    file of its own (exported as ``symbol``, the same calling convention and
+    work vectors), this keeps the call sites and makes the function's body
+    one line, so that the two files compile in parallel.
+
+    Returns
+    -------
+    str or None
+        The new source, or None if ``name`` is not found exactly once in
+        that form (then the caller keeps the source as it is).
+    """
+    pat = re.compile(r"^/\* " + re.escape(name) + r":\([^\n]*\*/\n"
+                     r"(static int (casadi_f\d+)\(const casadi_real\*\* arg, casadi_real\*\* res, "
+                     r"casadi_int\* iw, casadi_real\* w, int mem\) \{\n)(?:.*\n)*?\}\n", re.M)
+    found = list(pat.finditer(src))
+    if len(found) != 1:
+        return None
+    m = found[0]
+    proto = (f"int {symbol}(const casadi_real** arg, casadi_real** res, casadi_int* iw, "
+             "casadi_real* w, int mem);\n")
+    body = f"{m.group(1)}  return {symbol}(arg, res, iw, w, mem);\n}}\n"
+    head = src[m.start():m.start(1)]
+    return src[:m.start()] + head.replace("*/\n", f"(in its own file) */\n{proto}", 1) + body + src[m.end():]

@@ -475,15 +475,76 @@ def _plant_spec(model: SymbolicModel, identifier: str) -> _Spec:
     return s
 
 
+SPLIT_MIN_INSTRUCTIONS = 5000
+"""A function the plant's step or ODE calls with at least this many operations is
+compiled in a file of its own, in parallel with the rest (:func:`_generate_casadi`)."""
+
+
+def _large_callees(funs) -> list:
+    """SX functions the MX functions ``funs`` call (recursively), of at least
+    :data:`SPLIT_MIN_INSTRUCTIONS` operations, each once."""
+    import casadi as ca
+
+    seen: dict = {}
+
+    def walk(f) -> None:
+        if not f.is_a("MXFunction"):
+            return
+        for k in range(f.n_instructions()):
+            if f.instruction_id(k) == ca.OP_CALL:
+                g = f.instruction_MX(k).which_function()
+                if g.name() not in seen:
+                    seen[g.name()] = g
+                    walk(g)
+
+    for f in funs:
+        walk(f)
+    return [g for g in seen.values()
+            if g.is_a("SXFunction") and g.n_instructions() >= SPLIT_MIN_INSTRUCTIONS]
+
+
+def _own_file(g, symbol: str):
+    """``g`` re-traced under the name ``symbol`` (the same operations), or None if it differs."""
+    import casadi as ca
+
+    ins = [ca.SX.sym(g.name_in(i), g.sparsity_in(i)) for i in range(g.n_in())]
+    h = ca.Function(symbol, ins, g.call(ins), g.name_in(), g.name_out())
+    same = (h.n_instructions() == g.n_instructions() and h.sz_w() <= g.sz_w()
+            and h.sz_iw() <= g.sz_iw() and h.sz_arg() <= g.sz_arg() and h.sz_res() <= g.sz_res())
+    return h if same else None
+
+
 def _generate_casadi(spec: _Spec, workdir: Path) -> None:
+    """The plant's C: ``plant_casadi.c``, and its large callees in files of their own.
+
+    gcc spends most of its time on the few long straight-line functions (the
+    inverse dynamics, the mass matrix); each goes to ``plant_casadi_<k>.c``
+    (:func:`softpcc.csource.forward_function`), so that :func:`compile_sources`
+    compiles them at the same time.
+    """
     funs = getattr(spec, "_casadi_funs", None)
     if not funs:
         return
+    from softpcc.csource import forward_function
     from softpcc.native import generate_c
 
-    spec.extra_sources.update(generate_c(
-        funs.values(), "plant_casadi",
-        {"with_header": True, "prefix": f"{spec.identifier}_casadi_"}))
+    sources = generate_c(funs.values(), "plant_casadi",
+                         {"with_header": True, "prefix": f"{spec.identifier}_casadi_"})
+    main, extra = sources["plant_casadi.c"], []
+    for k, g in enumerate(_large_callees(funs.values()), 1):
+        symbol = f"{spec.identifier}_part{k}_{g.name()}"
+        h = _own_file(g, symbol)
+        new = forward_function(main, g.name(), symbol) if h is not None else None
+        if new is None:
+            continue
+        name = f"plant_casadi_{k}"
+        sources[name + ".c"] = generate_c([h], name, {"with_header": False,
+                                                       "prefix": f"{spec.identifier}_casadi{k}_"})[name + ".c"]
+        main = new
+        extra.append(name + ".c")
+    sources["plant_casadi.c"] = main
+    spec.extra_sources.update(sources)
+    spec.extra_c = ("plant_casadi.c", *extra)
 
 
 def _der_unit(unit: str) -> str:
@@ -835,13 +896,27 @@ def compile_sources(sources_dir: Path, identifier: str, c_files: Sequence[str],
     Path
         ``output``.
     """
+    from concurrent.futures import ThreadPoolExecutor
+
     plat = PLATFORMS[platform]
     output.parent.mkdir(parents=True, exist_ok=True)
-    cmd = [plat.cc, *CFLAGS, *plat.flags, "-I", ".", "-o", str(output.resolve()), *c_files,
-           "-lm"]
-    proc = subprocess.run(cmd, cwd=sources_dir, capture_output=True, text=True)
-    if proc.returncode != 0:
-        raise RuntimeError(f"{plat.cc} failed for {identifier}:\n{' '.join(cmd)}\n{proc.stderr}")
+    with tempfile.TemporaryDirectory(prefix="softpcc_obj_") as objd:
+        # one gcc per file, in parallel (the plant's large functions are files of
+        # their own), the largest first; then one link
+        objs = {c: str(Path(objd) / f"{i}_{Path(c).stem}.o") for i, c in enumerate(c_files)}
+        order = sorted(c_files, key=lambda c: -(sources_dir / c).stat().st_size)
+        cmds = [[plat.cc, *CFLAGS, *plat.flags, "-I", ".", "-c", c, "-o", objs[c]] for c in order]
+        link = [plat.cc, *CFLAGS, *plat.flags, "-o", str(output.resolve()),
+                *(objs[c] for c in c_files), "-lm"]
+        with ThreadPoolExecutor(max(1, min(len(cmds), os.cpu_count() or 1))) as pool:
+            procs = list(pool.map(lambda cmd: (cmd, subprocess.run(
+                cmd, cwd=sources_dir, capture_output=True, text=True)), cmds))
+        procs.append((link, subprocess.run(link, cwd=sources_dir, capture_output=True, text=True)
+                      if all(p.returncode == 0 for _, p in procs) else None))
+        for cmd, proc in procs:
+            if proc is not None and proc.returncode != 0:
+                raise RuntimeError(f"{plat.cc} failed for {identifier}:\n{' '.join(cmd)}\n"
+                                   f"{proc.stderr}")
     return output
 
 
