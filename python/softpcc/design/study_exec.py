@@ -17,6 +17,7 @@ results held anywhere at once (memory stays flat however many runs a study has).
 from __future__ import annotations
 
 import hashlib
+import itertools
 import math
 import os
 import pickle
@@ -220,10 +221,11 @@ def run_one(task: dict, bundle: Bundle | None = None) -> dict:
 def run_batch(tasks: list, digest: str | None = None) -> dict:
     """Several runs one after the other (one Dask task); never raises.
 
-    Returns ``{"rows": [...], "worker": pid, "t0": .., "t1": ..}`` (wall-clock
-    times, for the study's profile of where the time goes).
+    Returns ``{"rows": [...], "worker": pid, "t0": .., "t1": .., "busy_s": ..}``
+    (wall-clock times and the batch's duration, for the study's profile of where the
+    time goes).
     """
-    t0 = time.time()
+    t0, p0 = time.time(), time.perf_counter()
     bundle = _PLUGIN_BUNDLES.get(digest) if digest else None
     if digest and bundle is None:
         rows = [{"key": t["key"], "index": t["index"], "params": t["params"], "metrics": {},
@@ -231,7 +233,8 @@ def run_batch(tasks: list, digest: str | None = None) -> dict:
                           f"(worker plugin softpcc-study-{digest} missing)"} for t in tasks]
     else:
         rows = [run_one(t, bundle) for t in tasks]
-    return {"rows": rows, "worker": os.getpid(), "t0": t0, "t1": time.time()}
+    return {"rows": rows, "worker": os.getpid(), "t0": t0, "t1": time.time(),
+            "busy_s": time.perf_counter() - p0}
 
 
 _PLUGIN_BUNDLES: dict = {}
@@ -293,16 +296,38 @@ class Profile:
     compute_s: float = 0.0          # first submit to last result
     close_s: float = 0.0            # closing the client (and stopping a local cluster)
     busy_s: dict = field(default_factory=dict)   # worker pid -> time inside run_batch
+    between_runs_s: float = 0.0     # time inside run_batch outside the runs' own timings
+    span: dict = field(default_factory=dict)     # worker pid -> [first start, last end] (epoch s)
     tasks: int = 0
     bytes_sent: int = 0             # pickled task batches
     bytes_received: int = 0         # pickled results
+    driver_cpu_s: float = 0.0       # this process's CPU time (all threads) from first submit to last result
+    t_submit: float = 0.0           # epoch time of the first submit
+
+    def batch_done(self, out: dict) -> None:
+        """Account for one finished batch (``run_batch``'s result)."""
+        w = out["worker"]
+        busy = out.get("busy_s", out["t1"] - out["t0"])
+        self.busy_s[w] = self.busy_s.get(w, 0.0) + busy
+        self.between_runs_s += busy - sum(r.get("run_wall_s") or 0.0 for r in out["rows"])
+        first, last = self.span.get(w, (out["t0"], out["t1"]))
+        self.span[w] = (min(first, out["t0"]), max(last, out["t1"]))
 
     def as_dict(self, n_workers: int) -> dict:
         busy = sum(self.busy_s.values())
+        ends = sorted(e for _, e in self.span.values())
         return {"connect_s": self.connect_s, "setup_s": self.setup_s,
                 "compute_s": self.compute_s, "close_s": self.close_s, "worker_busy_s": busy,
                 # worker time not spent running: scheduling, transfer, load imbalance
                 "worker_idle_s": max(0.0, n_workers * self.compute_s - busy),
+                "between_runs_s": self.between_runs_s,
+                # of it: first submit -> a worker's first batch starts (summed over workers)
+                "worker_start_lag_s": sum(max(0.0, s - self.t_submit) for s, _ in self.span.values()),
+                # the last batches: first worker done -> last worker done
+                "tail_s": ends[-1] - ends[0] if ends else 0.0,
+                # the driver (its scheduler, if local, and the result handling) competes
+                # with the workers for the cores
+                "driver_cpu_s": self.driver_cpu_s,
                 "tasks": self.tasks, "bytes_sent": self.bytes_sent,
                 "bytes_received": self.bytes_received}
 
@@ -311,34 +336,46 @@ def _batch_size(remaining: int, n_workers: int) -> int:
     return max(1, min(MAX_BATCH, math.ceil(remaining / (4 * max(n_workers, 1)))))
 
 
-def run_on_client(client, todo: list, on_row, bundle: Bundle, prof: Profile) -> None:
-    """Run ``todo`` on a connected cluster, calling ``on_row`` for every finished row."""
+def run_on_client(client, todo, on_row, bundle: Bundle, prof: Profile, count: int | None = None) -> None:
+    """Run the tasks ``todo`` on a connected cluster, calling ``on_row`` for every finished row.
+
+    ``todo`` may be an iterator of ``count`` tasks, taken from as batches go out:
+    at any moment only the batches in flight are held here.
+    """
     from dask.distributed import as_completed
 
+    if count is None:
+        todo = list(todo)
+        count = len(todo)
+    it = iter(todo)
+    first = next(it)
+    it = itertools.chain([first], it)
     n_workers = max(1, len(client.scheduler_info().get("workers", {})))
     t = time.perf_counter()
-    client.register_plugin(StudyPlugin(bundle, warmup_task(todo[0])))
+    client.register_plugin(StudyPlugin(bundle, warmup_task(first)))
     prof.setup_s = time.perf_counter() - t
-    t = time.perf_counter()
-    pending = list(reversed(todo))
+    t, c = time.perf_counter(), time.process_time()
+    prof.t_submit = time.time()
+    remaining = count
     inflight: dict = {}
 
     def submit():
-        n = _batch_size(len(pending), n_workers)
-        batch = [pending.pop() for _ in range(min(n, len(pending)))]
+        nonlocal remaining
+        batch = list(itertools.islice(it, _batch_size(remaining, n_workers)))
+        remaining -= len(batch)
         prof.bytes_sent += len(pickle.dumps(batch))
         prof.tasks += 1
         fut = client.submit(run_batch, batch, bundle.digest, pure=False)
         inflight[fut.key] = batch
         return fut
 
-    ac = as_completed([submit() for _ in range(2 * n_workers) if pending])
+    ac = as_completed([submit() for _ in range(2 * n_workers) if remaining > 0])
     for fut in ac:
         batch = inflight.pop(fut.key)
         try:
             out = fut.result()
             rows = out["rows"]
-            prof.busy_s[out["worker"]] = prof.busy_s.get(out["worker"], 0.0) + out["t1"] - out["t0"]
+            prof.batch_done(out)
             prof.bytes_received += len(pickle.dumps(out))
         except Exception as e:  # the worker died or the task was lost: record, go on
             rows = [{"key": t["key"], "index": t["index"], "params": t["params"], "metrics": {},
@@ -347,9 +384,39 @@ def run_on_client(client, todo: list, on_row, bundle: Bundle, prof: Profile) -> 
         fut.release()
         for row in rows:
             on_row(row)
-        if pending:
+        if remaining > 0:
             ac.add(submit())
     prof.compute_s = time.perf_counter() - t
+    prof.driver_cpu_s = time.process_time() - c
+
+
+# Dask settings while a study's client and local cluster live (measured, BENCHMARKS.md
+# "Parameter studies"): with the defaults an idle 2-worker LocalCluster took 42 ms of CPU
+# a second in the driver and 23 ms in each worker -- 4 % of two cores the runs need --
+# and 10 ms / 4 ms with these; and every comm kept its last 1000 messages, which for a
+# study are batches of tasks: the driver grew by ~1.6 kB a run, now bounded.
+DASK_SETTINGS = {
+    # the workers' statistical profiler samples every thread's stack every 10 ms
+    "distributed.worker.profile.enabled": False,
+    # event-loop health check of every server: 20 ms by default
+    "distributed.admin.tick.interval": "1s",
+    "distributed.admin.system-monitor.interval": "5s",
+    "distributed.admin.system-monitor.log-length": 120,
+    "distributed.worker.memory.monitor-interval": "1s",
+    # tasks are queued on the scheduler and handed out as threads free up: nothing to steal
+    "distributed.scheduler.work-stealing": False,
+    # messages (task batches), transitions and events each comm/server keeps for debugging
+    "distributed.admin.low-level-log-length": 20,
+    "distributed.admin.log-length": 1000,
+    "distributed.diagnostics.computations.max-history": 10,
+}
+
+
+def dask_settings():
+    """A context in which :data:`DASK_SETTINGS` apply (``dask.config.set``)."""
+    import dask
+
+    return dask.config.set(DASK_SETTINGS)
 
 
 def connect(scheduler: str | None, workers: int):
@@ -360,7 +427,8 @@ def connect(scheduler: str | None, workers: int):
     FMPy, softpcc), which a spawned worker imports again — measured here, fork
     cuts the cluster's start from 3–6 s to under 1 s and its shutdown from 1–3 s
     to 0.1–0.3 s on two busy cores (BENCHMARKS.md).  Call it from the main thread
-    with no other thread of this process busy.
+    with no other thread of this process busy, within :func:`dask_settings` for
+    the client's whole life (its comms read the settings when they open).
 
     Returns ``(client, cluster or None)``.
     """
@@ -374,10 +442,7 @@ def connect(scheduler: str | None, workers: int):
         client.wait_for_workers(1, timeout=60)
         return client, None
     method = "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
-    # the workers' statistical profiler samples every thread's stack every
-    # 10 ms, which taxes a Python-heavy master loop
-    with dask.config.set({"distributed.worker.profile.enabled": False,
-                          "distributed.worker.multiprocessing-method": method}):
+    with dask_settings(), dask.config.set({"distributed.worker.multiprocessing-method": method}):
         cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
                                dashboard_address=None, worker_dashboard_address=None,
                                env={"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"})
