@@ -752,5 +752,28 @@ def main(argv: Sequence[str] | None = None) -> int:
         return EXIT_INTERRUPT
 
 
+def console_main() -> None:
+    """The ``softpcc`` console script (and ``python -m softpcc.cli``): :func:`main`, then exit.
+
+    When :func:`main` returns, every output is written, closed and renamed
+    into place; the exit handlers (``atexit``: temporary directories,
+    multiprocessing's clean-up) run here and the standard streams are flushed.
+    What is left of a normal exit is the interpreter freeing every object of
+    every module (CasADi's, NumPy's, matplotlib's), 0.1-0.2 s of a short
+    command that nothing needs, so the process ends with :func:`os._exit`.
+    """
+    import atexit
+    import os
+
+    code = main()
+    atexit._run_exitfuncs()
+    try:
+        sys.stdout.flush()
+        sys.stderr.flush()
+    except (OSError, ValueError):  # a closed pipe (``softpcc ... | head``)
+        code = code or EXIT_FAILED
+    os._exit(code)
+
+
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+    console_main()

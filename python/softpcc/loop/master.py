@@ -44,7 +44,7 @@ from softpcc.loop.config import LoopConfig, loop_config
 from softpcc.loop.fmus import _fmus_in_background, fmu_dir, fmus_for  # noqa: F401 (re-exported)
 from softpcc.loop.reference import Reference, build_reference
 from softpcc.model.robot import Robot, state_range
-from softpcc.outputs import progress as progress_mod
+from softpcc.outputs import figure_workers, progress as progress_mod
 
 
 @lru_cache(maxsize=32)
@@ -783,6 +783,19 @@ def run_scenario(scenario, out_dir=None, progress: bool = False, quiet: bool = T
         raise SoftPCCError(f"{sc.path}: duration: missing (needed for a closed-loop run)")
     robot = sc.robot()
     cfg = cfg or loop_config(sc)
+    # forked before any thread starts, they import matplotlib on the other core
+    # while this process sets up and runs the loop
+    workers = figure_workers.start(2) if out_dir is not None and sc.outputs.figures else None
+    try:
+        return _run(sc, robot, cfg, out_dir, fmus, progress, workers, t_start)
+    finally:
+        if workers is not None:
+            workers.close()
+
+
+def _run(sc, robot: Robot, cfg: LoopConfig, out_dir, fmus, progress: bool, workers,
+         t_start: float) -> CosimResult:
+    """:func:`run_scenario`'s steps, timed."""
     clock = time.perf_counter
     c0 = clock()
     pending = None if fmus else _fmus_in_background(robot, cfg.fmi_version, cfg.plant_model,
@@ -814,7 +827,8 @@ def run_scenario(scenario, out_dir=None, progress: bool = False, quiet: bool = T
     res.summary["plant"] = cfg.plant or {"model": cfg.plant_model, "sections": cfg.plant_sections}
     if out_dir is not None:
         write_outputs(res, Path(out_dir), robot, figures=sc.outputs.figures,
-                      animation=sc.outputs.animation and sc.outputs.animation_frames)
+                      animation=sc.outputs.animation and sc.outputs.animation_frames,
+                      workers=workers)
     return res
 
 
@@ -859,11 +873,13 @@ def _prebuild_loop(robot: Robot, cfg: LoopConfig, online: bool):
 
 
 def write_outputs(res: CosimResult, out: Path, robot: Robot, figures: bool = True,
-                  animation: int = 0) -> None:
+                  animation: int = 0, workers=None) -> None:
     """``results.csv``, the figures (and an animation of ``animation`` frames), then ``summary.json``.
 
-    ``summary.json`` is written last so that its ``process_split_s["outputs"]``
-    and ``process_wall_time_s`` include the figures.
+    The figures are drawn by ``workers`` (:mod:`softpcc.outputs.figure_workers`,
+    started by :func:`run_scenario`; forked now when None) while this process writes
+    ``results.csv``.  ``summary.json`` is written last so that its
+    ``process_split_s["outputs"]`` and ``process_wall_time_s`` include the figures.
     """
     from softpcc.outputs.results import write_csv, write_json
 
@@ -871,10 +887,13 @@ def write_outputs(res: CosimResult, out: Path, robot: Robot, figures: bool = Tru
     out.mkdir(parents=True, exist_ok=True)
     cols = {"t": res.t, **res.signals}
     units = {"t": "s", **res.units}
-    write_csv(out / "results.csv", cols, units)
     if figures and len(res.t) > 1:
         with progress_mod.step("writing figures"):
-            write_figures(res, out, robot)
+            drawn = start_figures(res, out, robot, workers=workers)
+            write_csv(out / "results.csv", cols, units)
+            drawn()
+    else:
+        write_csv(out / "results.csv", cols, units)
     if animation and len(res.t) > 1:
         from softpcc.loop.replay import animate_run
 
@@ -885,9 +904,18 @@ def write_outputs(res: CosimResult, out: Path, robot: Robot, figures: bool = Tru
     write_json(out / "summary.json", res.summary)
 
 
-def write_figures(res: CosimResult, out: Path, robot: Robot, fmt: str = "png") -> list:
-    """The paper-style figures (Figs. 5-8) of a run (:func:`softpcc.outputs.plots.run_figures`)."""
+def start_figures(res: CosimResult, out: Path, robot: Robot, fmt: str = "png", workers=None):
+    """Start drawing a run's paper-style figures (Figs. 5-8); returns the call that waits.
+
+    See :func:`softpcc.outputs.plots.start_run_figures`.
+    """
     from softpcc.outputs import plots
 
     info = {**res.summary, "planar": robot.planar, "pressure_range_pa": [robot.p_min, robot.p_max]}
-    return plots.run_figures({"t": res.t, **res.signals}, {"t": "s", **res.units}, info, out, fmt)
+    return plots.start_run_figures({"t": res.t, **res.signals}, {"t": "s", **res.units}, info, out,
+                                   fmt, workers)
+
+
+def write_figures(res: CosimResult, out: Path, robot: Robot, fmt: str = "png") -> list:
+    """The paper-style figures (Figs. 5-8) of a run (:func:`softpcc.outputs.plots.run_figures`)."""
+    return start_figures(res, out, robot, fmt)()

@@ -21,16 +21,19 @@ import re
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
-import matplotlib
 import numpy as np
 
 from softpcc.outputs.results import save_figure
 
 # figures are built as matplotlib.figure.Figure, outside pyplot: no GUI
-# backend, no global figure registry, and pyplot's import (0.2-0.5 s) saved
+# backend, no global figure registry, and pyplot's import (0.2-0.5 s) saved;
+# matplotlib itself is imported where a figure is drawn, so that a run's own
+# process, which leaves its figures to forked workers (outputs.figure_workers),
+# never imports it
 
 __all__ = ["plot_ik", "plot_tracking", "plot_error", "plot_pressures", "plot_states",
-           "config_arrays", "run_figures", "replot_run", "state_label"]
+           "config_arrays", "run_figures", "start_run_figures", "run_figure_jobs", "replot_run",
+           "state_label"]
 
 _MM = 1e3
 _DEG = 180.0 / np.pi
@@ -164,6 +167,7 @@ def plot_ik(robot: Any, targets: np.ndarray, configs: Any, fk_backbone: Any,
     poses = _backbones(fk_backbone, n, n_poses)
 
     rows = ["L", "theta"] + ([] if planar else ["phi"]) + (["err"] if errors is not None else [])
+    import matplotlib
     from matplotlib.figure import Figure
 
     fig = Figure(figsize=(13, 2.0 + 1.6 * len(rows)))
@@ -472,7 +476,7 @@ RUN_FIGURES = ("tracking", "error", "pressures", "states")
 
 
 def run_figures(columns: Mapping[str, np.ndarray], units: Mapping[str, str], info: Mapping[str, Any],
-                out: str | os.PathLike, fmt: str = "png") -> list[Path]:
+                out: str | os.PathLike, fmt: str = "png", workers: Any = None) -> list[Path]:
     """The figures of a closed-loop run from its recorded columns (as in ``results.csv``).
 
     Parameters
@@ -488,78 +492,82 @@ def run_figures(columns: Mapping[str, np.ndarray], units: Mapping[str, str], inf
         Directory; writes ``tracking``, ``error``, ``pressures`` and
         ``states`` with the suffix ``fmt``.
     fmt : {"png", "pdf", "svg"}
+    workers : softpcc.outputs.figure_workers.FigureWorkers, optional
+        Workers started earlier (matplotlib imported meanwhile); by default two
+        are forked now.  Without fork (or with other threads running) the
+        figures are drawn in this process.
 
     Returns
     -------
     list of Path
     """
+    return start_run_figures(columns, units, info, out, fmt, workers)()
+
+
+def start_run_figures(columns: Mapping[str, np.ndarray], units: Mapping[str, str],
+                      info: Mapping[str, Any], out: str | os.PathLike, fmt: str = "png",
+                      workers: Any = None):
+    """Start drawing :func:`run_figures`'s figures; returns the call that waits for them.
+
+    Between the two the caller's process is free (e.g. to write ``results.csv``).
+    """
+    from softpcc.outputs import figure_workers
+
+    jobs, costs = run_figure_jobs(columns, units, info, out, fmt)
+    workers = workers or figure_workers.start(2)
+    names = [out_path(out, name, fmt) for name in RUN_FIGURES]
+    if workers is None:
+        figure_workers.run_jobs(jobs)
+        return lambda: names
+    workers.submit(jobs, costs)
+
+    def wait() -> list[Path]:
+        workers.wait()
+        return names
+
+    return wait
+
+
+def out_path(out: str | os.PathLike, name: str, fmt: str) -> Path:
+    """Where figure ``name`` of a run goes."""
+    return Path(out) / f"{name}.{fmt}"
+
+
+def run_figure_jobs(columns: Mapping[str, np.ndarray], units: Mapping[str, str],
+                    info: Mapping[str, Any], out: str | os.PathLike, fmt: str = "png"
+                    ) -> tuple[list[tuple], list[float]]:
+    """:func:`run_figures`'s figures as ``(function, args, kwargs)`` jobs, with their costs.
+
+    Each job holds only the arrays its figure draws (the jobs are pickled to
+    the figure workers).  The costs are the CPU seconds a figure took on the
+    development machine (per panel: tracking 0.12, states 0.08, pressures
+    0.05 + 0.08; error 0.15), only used to balance the workers.
+    """
     if fmt not in ("png", "pdf", "svg"):
         raise ValueError(f"figure format {fmt!r}: allowed png, pdf, svg")
-    out = Path(out)
     c = columns
     t = np.asarray(c["t"], float)
-    block = lambda pre: np.stack([np.asarray(c[k], float) for k in c if k.startswith(pre)], axis=1)
-    des = np.stack([c["x_d"], c["y_d"], c["z_d"]], axis=1)
-    act = np.stack([c["x"], c["y"], c["z"]], axis=1)
+    stack = lambda names: np.stack([np.asarray(c[k], float) for k in names], axis=1)
+    block = lambda pre: stack([k for k in c if k.startswith(pre)])
+    des, act = stack(["x_d", "y_d", "z_d"]), stack(["x", "y", "z"])
     kw = dict(title=info.get("scenario"), transient=info.get("transient_s"))
     lim = info.get("pressure_range_pa")
+    planar = bool(info.get("planar"))
     snames = [k[2:] for k in c if k.startswith("q.") and not k.endswith("_dot")]
     pressures = [k for k in c if re.fullmatch(r"seg\d+\.p\d+", k)]
-    stack = lambda names: np.stack([np.asarray(c[k], float) for k in names], axis=1)
+    p = lambda name: out_path(out, name, fmt)
     jobs = [
-        lambda: plot_tracking(t, des, act, out / f"tracking.{fmt}", planar=bool(info.get("planar")),
-                              **kw),
-        lambda: plot_states(t, block("q_d."), stack(["q." + nm for nm in snames]),
-                            out / f"states.{fmt}",
-                            estimated=block("q_hat."),
-                            labels=[state_label(nm, units.get("q." + nm, "")) for nm in snames],
-                            **kw),
-        lambda: plot_error(t, np.asarray(c["err"], float), out / f"error.{fmt}", reference=des,
-                           **kw),
-        lambda: plot_pressures(t, stack([k + "_cmd" for k in pressures]), stack(pressures),
-                               out / f"pressures.{fmt}",
-                               limits=tuple(lim) if lim else None, **kw),
+        (plot_tracking, (t, des, act, p("tracking")), dict(planar=planar, **kw)),
+        (plot_states, (t, block("q_d."), stack(["q." + nm for nm in snames]), p("states")),
+         dict(estimated=block("q_hat."),
+              labels=[state_label(nm, units.get("q." + nm, "")) for nm in snames], **kw)),
+        (plot_error, (t, np.asarray(c["err"], float), p("error")), dict(reference=des, **kw)),
+        (plot_pressures, (t, stack([k + "_cmd" for k in pressures]), stack(pressures),
+                          p("pressures")), dict(limits=tuple(lim) if lim else None, **kw)),
     ]
-    in_two_processes(jobs)
-    return [out / f"{name}.{fmt}" for name in RUN_FIGURES]
-
-
-def in_two_processes(jobs: list) -> list:
-    """Run the figure-writing callables, half of them in a forked child process.
-
-    Drawing is single-threaded Python: on two cores two processes halve the
-    time.  The child inherits everything already imported and built (no
-    pickling; each job writes its own file atomically) and reports only its
-    exit status; if it fails, or fork is not safe (Windows, other threads
-    running), this process draws everything itself.
-
-    Each job writes a file; return values are not collected.
-    """
-    import threading
-
-    half = len(jobs) // 2
-    if half == 0 or not hasattr(os, "fork") or threading.active_count() > 1:
-        for j in jobs:
-            j()
-        return
-    pid = os.fork()
-    if pid == 0:  # child: the second half, then leave without cleanup handlers
-        code = 0
-        try:
-            for j in jobs[half:]:
-                j()
-        except BaseException:  # noqa: BLE001 - the parent redraws what failed
-            code = 1
-        finally:
-            os._exit(code)
-    try:
-        for j in jobs[:half]:
-            j()
-    finally:
-        _, status = os.waitpid(pid, 0)
-    if os.waitstatus_to_exitcode(status) != 0:
-        for j in jobs[half:]:  # the child failed: redraw here, where its error is raised
-            j()
+    costs = [0.12 * (1 if planar else 2), 0.08 * len(snames), 0.15,
+             0.05 + 0.08 * max(1, len(pressures) // 3)]
+    return jobs, costs
 
 
 def replot_run(run_dir: str | os.PathLike, fmt: str = "png") -> list[Path]:
