@@ -2,6 +2,7 @@
 figures redrawn from results.csv, the backbone animation (issue 13)."""
 
 import json
+import shutil
 import subprocess
 import sys
 
@@ -142,6 +143,25 @@ def test_animation_has_the_frames_asked_for(e1_run, capsys):
     assert cli.main(["animate", str(out), "--frames", "7", "--quiet"]) == 0
     with Image.open(out / "animation.gif") as im:
         assert im.n_frames == 7
+
+
+@pytest.mark.skipif(shutil.which("ffmpeg") is None or shutil.which("ffprobe") is None,
+                    reason="MP4 needs ffmpeg (and ffprobe to read it back): apt-get install ffmpeg")
+def test_mp4_animation_has_the_frames_and_size_asked_for(e1_run, capsys):
+    """ffprobe (an independent reader) decodes every frame of the MP4 and counts them."""
+    out = e1_run[0]
+    assert cli.main(["animate", str(out), "--format", "mp4", "--frames", "9", "--fps", "6",
+                     "--quiet"]) == 0
+    probe = subprocess.run(
+        ["ffprobe", "-v", "error", "-select_streams", "v:0", "-count_frames", "-show_entries",
+         "stream=codec_name,width,height,nb_read_frames,pix_fmt,avg_frame_rate", "-of", "json",
+         str(out / "animation.mp4")], capture_output=True, text=True, check=True)
+    st = json.loads(probe.stdout)["streams"][0]
+    assert int(st["nb_read_frames"]) == 9
+    assert st["codec_name"] == "h264" and st["pix_fmt"] == "yuv420p"
+    assert st["avg_frame_rate"] == "6/1"
+    # the spatial robot's frame: two views, 9.6 x 4.8 in at 80 dpi (even, as H.264 needs)
+    assert (int(st["width"]), int(st["height"])) == (768, 384)
 
 
 def test_backbone_from_recorded_states_ends_at_the_plant_fmus_tip(e1_run):
