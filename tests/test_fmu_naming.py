@@ -254,3 +254,71 @@ def test_libcosim_runs_the_whole_loop_like_softpcc_run(e1, tmp_path):
     print(f"libcosim whole loop vs softpcc run: tip max {dev.max():.3g} m, "
           f"rms {np.sqrt(np.mean(dev ** 2)):.3g} m")
     assert dev.max() <= 5e-5 and np.sqrt(np.mean(dev ** 2)) <= 1e-5
+
+
+# --------------------------------------------------------------------------
+# the Modelica package: arrays, mapped to the FMUs' names
+# --------------------------------------------------------------------------
+def _modelica_declarations(component: str, sizes: dict) -> dict:
+    """``{name: (dims, declaration line)}`` of a component of modelica/SoftPCC, read from its text."""
+    from softpcc.export import modelica as mo
+
+    parts = component.split(".")
+    if parts[0] == "Robots":
+        text = (mo.PACKAGE / "Robots" / f"{parts[1]}.mo").read_text()
+        text = re.search(rf"\n\s*(model|block) {parts[2]}\b(.*?)\n\s*end {parts[2]};", text, re.S)[2]
+    else:
+        text = (mo.PACKAGE.joinpath(*parts[:-1]) / f"{parts[-1]}.mo").read_text()
+    decl = {}
+    for line in text.splitlines():
+        m = re.match(r"\s*(?:(?:parameter|discrete|constant|input|output)\s+)*([\w.]+)\s+(\w+)"
+                     r"(?:\[([^\]]+)\])?", line)
+        if m and m[1] not in ("equation", "algorithm", "end", "annotation", "model", "block"):
+            try:  # sizes in N, n and literals (others, ":" or of local arrays, not needed here)
+                dims = tuple(int(eval(d, {}, dict(sizes))) for d in m[3].split(",")) if m[3] else ()
+            except (NameError, SyntaxError):
+                dims = None
+            decl[m[2]] = (dims, line)
+    return decl
+
+
+def test_modelica_names_map_onto_the_fmus_variables(e1):
+    """Each row of the mapping (and of fmus/VARIABLES.md) joins a variable that the FMU
+    has, with the causality it must have, to an element that the Modelica component
+    declares, inside its array, as an input or output connector to match."""
+    from softpcc.export import modelica as mo
+
+    rows = mo.fmu_names_in_modelica(e1["robot"])
+    N = e1["robot"].n_segments
+    fmu_vars = {role: _vars(e1["fmus"][role]) for role in ("plant", "regulator", "imu", "camera",
+                                                           "controller")}
+    sizes = {"N": N, "n": 3 * N}
+    for fmu, name, comp, mname in rows:
+        v = fmu_vars[fmu].get(name)
+        assert v is not None, (fmu, name)
+        m = re.fullmatch(r"(\w+)(?:\[([\d, ]+)\])?(\.start)?", mname)
+        assert m, mname
+        decl = _modelica_declarations(comp, {**sizes, "n": N if comp.endswith("Camera") else 3 * N})
+        assert m[1] in decl, (comp, mname)
+        dims, line = decl[m[1]]
+        idx = tuple(int(i) for i in m[2].split(",")) if m[2] else ()
+        assert dims is not None and len(idx) == len(dims) and all(1 <= i <= d for i, d in zip(idx, dims)), (mname, line)
+        if m[3]:  # an initial state: a parameter <state>_start of the FMU, the start of a state here
+            assert v.causality == "parameter" and "start" in line and "fixed=true" in line, line
+        elif v.causality == "parameter":
+            assert "parameter" in line, line
+        elif fmu == "plant" and name.startswith("q."):  # a state, read as plant.eps (no connector)
+            assert v.causality == "output" and "fixed=true" in line and "Output" not in line, line
+        elif fmu == "controller" and name.startswith("q_d."):  # the FMU computes the reference
+            assert v.causality == "output" and "Input" in line, line
+        else:
+            assert v.causality in ("input", "output"), (fmu, name, v.causality)
+            assert ("Input" if v.causality == "input" else "Output") in line, (name, line)
+    # every connected variable of the FMUs has its place in the package
+    mapped = {(f, n) for f, n, _, _ in rows}
+    for role in ("plant", "regulator", "imu", "camera"):
+        for name, v in fmu_vars[role].items():
+            if v.causality in ("input",) or (v.causality == "output" and not re.match(
+                    r"tip\.(q[wxyz]|roll|pitch|yaw)$", name)):
+                assert (role, name) in mapped, (role, name)
+    assert "## The same signals in the Modelica package" in variables.DEFAULT_PATH.read_text()

@@ -130,9 +130,11 @@ def _plant_compare(model, start, u, sess, fmus, stop=1.0):
                             stop_time=stop, output_interval=0.01, solver="CVode",
                             relative_tolerance=1e-8, input=inp,
                             output=["q.seg1.eps", "q.seg1.kx", "q.seg1.ky", "tip.x", "tip.y", "tip.z"])
-    pairs = [("q.seg1.eps", "plant.eps[1]", 1e-5), ("q.seg1.kx", "plant.kx[1]", 1e-3),
-             ("q.seg1.ky", "plant.ky[1]", 1e-3), ("tip.x", "plant.p_tip[1]", 1e-6),
-             ("tip.y", "plant.p_tip[2]", 1e-6), ("tip.z", "plant.p_tip[3]", 1e-6)]
+    # the Modelica names from the package's mapping (fmus/VARIABLES.md), not written here
+    where = {v: m for f, v, _, m in mo.fmu_names_in_modelica() if f == "plant"}
+    tols = {"q.seg1.eps": 1e-5, "q.seg1.kx": 1e-3, "q.seg1.ky": 1e-3,
+            "tip.x": 1e-6, "tip.y": 1e-6, "tip.z": 1e-6}
+    pairs = [(a, "plant." + where[a], tol) for a, tol in tols.items()]
     errs = {}
     for a, b, tol in pairs:
         yf = np.interp(res.time, ref["time"], ref[a])

@@ -603,3 +603,71 @@ def simulate(model: str, stop: float, dt: float, sess=None, m=None):
     """Simulate with Rumoca; returns the ``rumoca.Result`` (``.time``, ``result[name]``)."""
     m = m or load(model, sess)
     return m.simulate(t=(0.0, stop), dt=dt)
+
+
+# ---------------------------------------------------------------------------
+# names: the FMUs' scalar variables and the package's arrays
+# ---------------------------------------------------------------------------
+def fmu_names_in_modelica(robot: Robot | None = None) -> list[tuple[str, str, str, str]]:
+    """Where each connected variable of the FMUs is in the Modelica package.
+
+    The FMUs name every scalar as the signal it carries (``seg1.p2``, ``tip.R12``,
+    :mod:`softpcc.model.dynamics`), so that FMUs connect by name; the package's
+    components have array connectors (``u[3*N]``, ``R_tip[3, 3]``), which a Modelica
+    user connects in one ``connect`` or binding per array.  Both are derived here
+    from the same name functions and from the declarations this module writes.
+
+    Parameters
+    ----------
+    robot : Robot, optional
+        Default: the one-segment spatial robot of ``Robots.Seg1Spatial``.
+
+    Returns
+    -------
+    list of (FMU, FMU variable, Modelica component, Modelica variable)
+        E.g. ``("plant", "seg1.p2", "Robots.Seg1Spatial.Plant", "u[2]")``.
+    """
+    from softpcc.fmi.build import IMU_OUTPUTS, camera_output_names
+
+    robot = robot or layout_robot("Seg1Spatial")
+    N, layout = robot.n_segments, robot_layout_name(robot)
+    plant, ctrl = f"Robots.{layout}.Plant", f"Robots.{layout}.Controller"
+    bellows = dyn_mod.input_names(robot)
+    states = dyn_mod.state_names(robot)
+    rows = [("plant", f"seg{i}.{nm}", plant, f"{_MNAME[nm]}[{i}]")
+            for i in range(1, N + 1) for nm, *_ in dyn_mod._SEG_PARAMS]
+    rows.append(("plant", "gravity", plant, "g"))
+    arr = lambda s: f"{s.split('.', 1)[1]}[{s.split('.', 1)[0][3:]}]"  # seg2.kx_dot -> kx_dot[2]
+    rows += [("plant", f"{s}_start", plant, f"{arr(s)}.start") for s in states]
+    rows += [("plant", b, plant, f"u[{k}]") for k, b in enumerate(bellows, 1)]
+    rows += [("plant", f"q.{s}", plant, arr(s)) for s in states]
+    rows += [("plant", f"tip.{c}", plant, f"p_tip[{k}]") for k, c in enumerate("xyz", 1)]
+    R, W = dyn_mod.tip_rotation_names(), dyn_mod.tip_angular_velocity_names()
+    rows += [("plant", r, plant, f"R_tip[{r[-2]}, {r[-1]}]") for r in R]
+    rows += [("plant", w, plant, f"w_tip[{k}]") for k, w in enumerate(W, 1)]
+    ends = dyn_mod.segment_end_names(N)
+    rows += [("plant", e, plant, f"p_end[{k // 3 + 1}, {k % 3 + 1}]") for k, e in enumerate(ends)]
+    rows += [("regulator", b + "_cmd", "Regulator", f"p_cmd[{k}]") for k, b in enumerate(bellows, 1)]
+    rows += [("regulator", b, "Regulator", f"p[{k}]") for k, b in enumerate(bellows, 1)]
+    rows += [("imu", r, "Sensors.IMU", f"R[{k}]") for k, r in enumerate(R, 1)]
+    rows += [("imu", w, "Sensors.IMU", f"omega[{k}]") for k, w in enumerate(W, 1)]
+    rows += [("imu", m, "Sensors.IMU", f"{'rates' if k > 3 else 'angles'}[{(k - 1) % 3 + 1}]")
+             for k, m in enumerate(IMU_OUTPUTS, 1)]
+    meas, vis = camera_output_names(N)
+    rows += [("camera", e, "Sensors.Camera", f"marker[{k}]") for k, e in enumerate(ends, 1)]
+    rows += [("camera", m, "Sensors.Camera", f"meas[{k}]") for k, m in enumerate(meas, 1)]
+    rows += [("camera", v, "Sensors.Camera", f"visible[{k}]") for k, v in enumerate(vis, 1)]
+    q = states[:len(states) // 2]
+    rows += [("controller", f"q.{s}", ctrl, arr(s).replace("[", "_meas[")) for s in states]
+    rows += [("controller", f"q_d.{s}", ctrl, arr(s).replace("[", "_ref[")) for s in q]
+    rows += [("controller", b + "_cmd", ctrl, f"u[{k}]") for k, b in enumerate(bellows, 1)]
+    return rows
+
+
+def robot_layout_name(robot: Robot) -> str:
+    """The generated package of ``robot``'s layout (:data:`LAYOUTS`), e.g. ``"Seg1Spatial"``."""
+    for name, kw in LAYOUTS.items():
+        if kw["n_segments"] == robot.n_segments and kw["planar"] == robot.planar:
+            return name
+    raise ValueError(f"no generated Modelica package for {robot.n_segments} "
+                     f"{'planar' if robot.planar else 'spatial'} segment(s); have {', '.join(LAYOUTS)}")
