@@ -89,3 +89,21 @@ def test_a_run_draws_its_figures_without_importing_matplotlib(tmp_path):
     assert json.loads(out.stdout) is False
     for name in ("tracking", "error", "pressures", "states"):
         assert (tmp_path / f"{name}.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_the_command_ends_with_everything_written_and_its_exit_status(tmp_path):
+    """``python -m softpcc.cli`` ends with os._exit (console_main): the report on stdout,
+    the files and the exit status must all be there as with a normal exit."""
+    env = {**os.environ, "PYTHONPATH": str(ROOT / "python")}
+    out = tmp_path / "run"
+    p = subprocess.run([sys.executable, "-m", "softpcc.cli", "run", str(SCENARIOS / "e1_circle.toml"),
+                        "--out", str(out), "--set", "duration=0.4"],
+                       capture_output=True, text=True, env=env)
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.rstrip().endswith("tracking.png)") and "softpcc: writing figures" in p.stderr
+    s = json.loads((out / "summary.json").read_text())
+    assert s["sim_time_s"] == pytest.approx(0.4)
+    assert not [q for q in tmp_path.rglob(".*") if q.name != "run"]  # no staging left behind
+    bad = subprocess.run([sys.executable, "-m", "softpcc.cli", "run", str(tmp_path / "none.toml"),
+                          "--out", str(tmp_path / "x")], capture_output=True, text=True, env=env)
+    assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "none.toml" in bad.stderr

@@ -286,9 +286,18 @@ def cmd_run(args) -> int:
         raise SoftPCCError(f"{args.scenario}: duration: missing (required for 'softpcc run': "
                            f"a closed-loop scenario has a duration in s; use 'softpcc ik' "
                            f"for a kinematic one)")
-    fn = _resolve("softpcc.loop.master", "run_scenario", "run")
-    return _staged("run", args.out, fn, sc, report_quiet=args.quiet, progress=not args.quiet,
-                   quiet=args.quiet)
+    from softpcc.outputs import figure_workers
+
+    # forked before the loop's modules (CasADi, FMPy) are imported: the figure
+    # workers import matplotlib meanwhile, and run_scenario hands them the figures
+    workers = figure_workers.start(2) if sc.outputs.figures else None
+    try:
+        fn = _resolve("softpcc.loop.master", "run_scenario", "run")
+        return _staged("run", args.out, fn, sc, report_quiet=args.quiet, progress=not args.quiet,
+                       quiet=args.quiet, figure_workers=workers)
+    finally:
+        if workers is not None:
+            workers.close()
 
 
 def cmd_plot(args) -> int:
@@ -407,8 +416,8 @@ def cmd_export_ssp(args) -> int:
 
 # options of `softpcc bench`, each passed to the kinds whose run() takes it
 _BENCH_FLAGS = {
-    "--cases": dict(default=None, help="ik, cosim, study: comma-separated subset of the cases "
-                                       "(study: serial,cold,warm)"),
+    "--cases": dict(default=None, help="ik, cosim, study, first-run: comma-separated subset of "
+                                       "the cases (study: serial,cold,warm; first-run: warm,cold)"),
     "--repeats": dict(type=int, default=None,
                       help="ik, fmu, cosim, first-run: repeats (median reported)"),
     "--points": dict(type=int, default=None, help="ik: targets per case (default all)"),

@@ -76,17 +76,30 @@ def _run_cmd(scenario: str, out: Path, env: dict) -> dict:
     s = json.loads((out / "summary.json").read_text())
     r.update(process_split_s=s["process_split_s"], process_wall_time_s=s["process_wall_time_s"],
              realtime_factor=s["realtime_factor"], rms_error_m=s["rms_error_m"])
+    # what the process spent after writing summary.json (moving the files into
+    # place, the report, the exit) and before it: the wall clock seen from outside
+    # minus the process's own account
+    r["after_summary_s"] = r["wall_s"] - s["process_wall_time_s"]
     return r
 
 
-def run(repeats: int = 3) -> dict:
+CASES = ("warm", "cold")
+
+
+def run(repeats: int = 3, cases: tuple | list = CASES) -> dict:
     """Run the benchmark; returns a JSON-ready dict (see the module docstring).
 
     Parameters
     ----------
     repeats : int
         Timed warm runs (and baseline runs); the median and the best are reported.
+    cases : sequence of {"warm", "cold"}
+        Which runs (``softpcc bench first-run --cases warm`` leaves out the cold one).
     """
+    bad = [c for c in cases if c not in CASES]
+    if bad or not cases:
+        from softpcc.errors import SoftPCCError
+        raise SoftPCCError(f"bench first-run: cases {','.join(cases)}: allowed {', '.join(CASES)}")
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(
         [str(REPO_ROOT / "python")] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p])}
     e1 = str(REPO_ROOT / "scenarios" / "e1_circle.toml")
@@ -95,25 +108,35 @@ def run(repeats: int = 3) -> dict:
         tmp = Path(tmp)
         base = [_timed([sys.executable, "-c", "import softpcc.cli"], env) for _ in range(repeats)]
         _run_cmd(e1, tmp / "warmup", env)
-        warm = [_run_cmd(e1, tmp / f"warm{i}", env) for i in range(repeats)]
-        scen = tmp / "first_run_3seg.toml"
-        scen.write_text(COLD_SCENARIO)
-        cold_env = {**env, "SOFTPCC_CACHE": str(tmp / "cache"),
-                    "SOFTPCC_FMU_CACHE": str(tmp / "fmu_cache"), "SOFTPCC_FMU_DIR": str(tmp / "fmus")}
-        cold = _run_cmd(str(scen), tmp / "cold", cold_env)
+        warm = [_run_cmd(e1, tmp / f"warm{i}", env) for i in range(repeats)] \
+            if "warm" in cases else []
+        cold = _cold(tmp, env) if "cold" in cases else None
     med = lambda xs: statistics.median(xs)
     out["baseline_import"] = {"wall_s_median": med([b["wall_s"] for b in base]), "runs": base}
-    out["warm_e1"] = {"wall_s_median": med([w["wall_s"] for w in warm]),
-                      "wall_s_best": min(w["wall_s"] for w in warm), "target_s": 1.5,
-                      "ratio_to_import": med([w["wall_s"] for w in warm]) / out["baseline_import"]["wall_s_median"],
-                      "runs": warm}
-    out["cold_3seg"] = {**cold, "target_s": 15.0,
-                        "ratio_to_warm_e1": cold["wall_s"] / out["warm_e1"]["wall_s_median"]}
-    out["cases"] = [
-        {"case": "import softpcc.cli (baseline)", "wall_s": out["baseline_import"]["wall_s_median"]},
-        {"case": "warm E1 run, 10 s, figures", "wall_s": out["warm_e1"]["wall_s_median"],
-         "best_s": out["warm_e1"]["wall_s_best"], "target_s": 1.5},
-        {"case": "cold 3-segment first run", "wall_s": cold["wall_s"], "cpu_s": cold["cpu_s"],
-         "target_s": 15.0},
-    ]
+    out["cases"] = [{"case": "import softpcc.cli (baseline)",
+                     "wall_s": out["baseline_import"]["wall_s_median"]}]
+    if warm:
+        out["warm_e1"] = {"wall_s_median": med([w["wall_s"] for w in warm]),
+                          "wall_s_best": min(w["wall_s"] for w in warm), "target_s": 1.5,
+                          "cpu_s_median": med([w["cpu_s"] for w in warm]),
+                          "ratio_to_import": med([w["wall_s"] for w in warm])
+                          / out["baseline_import"]["wall_s_median"], "runs": warm}
+        out["cases"].append({"case": "warm E1 run, 10 s, figures",
+                             "wall_s": out["warm_e1"]["wall_s_median"],
+                             "best_s": out["warm_e1"]["wall_s_best"], "target_s": 1.5})
+    if cold:
+        out["cold_3seg"] = {**cold, "target_s": 15.0}
+        if warm:
+            out["cold_3seg"]["ratio_to_warm_e1"] = cold["wall_s"] / out["warm_e1"]["wall_s_median"]
+        out["cases"].append({"case": "cold 3-segment first run", "wall_s": cold["wall_s"],
+                             "cpu_s": cold["cpu_s"], "target_s": 15.0})
     return out
+
+
+def _cold(tmp: Path, env: dict) -> dict:
+    """The 3-segment first run with every cache empty."""
+    scen = tmp / "first_run_3seg.toml"
+    scen.write_text(COLD_SCENARIO)
+    cold_env = {**env, "SOFTPCC_CACHE": str(tmp / "cache"),
+                "SOFTPCC_FMU_CACHE": str(tmp / "fmu_cache"), "SOFTPCC_FMU_DIR": str(tmp / "fmus")}
+    return _run_cmd(str(scen), tmp / "cold", cold_env)

@@ -44,7 +44,7 @@ from softpcc.loop.config import LoopConfig, loop_config
 from softpcc.loop.fmus import _fmus_in_background, fmu_dir, fmus_for  # noqa: F401 (re-exported)
 from softpcc.loop.reference import Reference, build_reference
 from softpcc.model.robot import Robot, state_range
-from softpcc.outputs import figure_workers, progress as progress_mod
+from softpcc.outputs import figure_workers as figure_workers_mod, progress as progress_mod
 
 
 @lru_cache(maxsize=32)
@@ -748,7 +748,8 @@ def scenario_online_reference(sc, cfg: LoopConfig | None = None):
 
 
 def run_scenario(scenario, out_dir=None, progress: bool = False, quiet: bool = True,
-                 fmus: dict | None = None, cfg: LoopConfig | None = None) -> CosimResult:
+                 fmus: dict | None = None, cfg: LoopConfig | None = None,
+                 figure_workers: "figure_workers_mod.FigureWorkers | None" = None) -> CosimResult:
     """Run a closed-loop scenario, and write its results if ``out_dir`` is given.
 
     Four named steps, each timed in ``summary["process_split_s"]``: the FMUs
@@ -770,6 +771,10 @@ def run_scenario(scenario, out_dir=None, progress: bool = False, quiet: bool = T
         FMU paths (default: built for the scenario's robot).
     cfg : LoopConfig, optional
         Overrides the configuration derived from the scenario.
+    figure_workers : softpcc.outputs.figure_workers.FigureWorkers, optional
+        Workers the caller started earlier (``softpcc run`` does, before importing
+        this module), which draw the figures; by default they are started here
+        when there are figures to write.  Ended when this returns.
 
     Returns
     -------
@@ -785,7 +790,9 @@ def run_scenario(scenario, out_dir=None, progress: bool = False, quiet: bool = T
     cfg = cfg or loop_config(sc)
     # forked before any thread starts, they import matplotlib on the other core
     # while this process sets up and runs the loop
-    workers = figure_workers.start(2) if out_dir is not None and sc.outputs.figures else None
+    workers = figure_workers
+    if workers is None and out_dir is not None and sc.outputs.figures:
+        workers = figure_workers_mod.start(2)
     try:
         return _run(sc, robot, cfg, out_dir, fmus, progress, workers, t_start)
     finally:
