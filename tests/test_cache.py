@@ -183,3 +183,41 @@ def test_controller_fmu_key_follows_the_law_and_its_generator_source(monkeypatch
     monkeypatch.undo()
     table.u_ff[1, 0] = 1.0
     assert key() != k0
+
+
+def test_fmus_found_again_without_building_the_plant_model_while_nothing_changed(tmp_path,
+                                                                                 monkeypatch):
+    """The cross-process lookup of a robot's FMUs (softpcc.loop.fmus.lookup_key): found
+    without the symbolic model while robot, sources and files are unchanged; any change
+    to one of them misses."""
+    from softpcc.loop import fmus as loop_fmus
+    from softpcc.model.robot import make_robot
+
+    monkeypatch.setenv("SOFTPCC_FMU_CACHE", str(tmp_path / "cache"))
+    robot = make_robot(1)
+    first = loop_fmus.fmus_for(robot, tmp_path / "fmus")
+    loop_fmus._fmus_for.cache_clear()  # as in a new process
+
+    def no_build(*a, **k):
+        raise AssertionError("built the FMUs although nothing changed")
+
+    with monkeypatch.context() as m:
+        m.setattr(loop_fmus, "_fmus_for", no_build)
+        assert loop_fmus.fmus_for(robot, tmp_path / "fmus") == first
+    key = loop_fmus.lookup_key(robot, tmp_path / "fmus", 2, ("pcc", None))
+    # another robot parameter, another plant model, FMI version or folder: another key
+    assert loop_fmus.lookup_key(make_robot(1, mass=0.1), tmp_path / "fmus", 2, ("pcc", None)) != key
+    assert loop_fmus.lookup_key(robot, tmp_path / "fmus", 2, ("sections", 3)) != key
+    assert loop_fmus.lookup_key(robot, tmp_path / "fmus", 3, ("pcc", None)) != key
+    assert loop_fmus.lookup_key(robot, tmp_path / "other", 2, ("pcc", None)) != key
+    # the C layer of a model
+    models = tmp_path / "models"
+    shutil.copytree(ROOT / "fmus" / "models", models)
+    (models / "imu" / "model.c").write_text((models / "imu" / "model.c").read_text() + "\n")
+    with monkeypatch.context() as m:
+        m.setattr(fmu_build, "_MODELS", models)
+        assert loop_fmus.lookup_key(robot, tmp_path / "fmus", 2, ("pcc", None)) != key
+    # a file changed since (e.g. another build of the same name): not taken
+    assert loop_fmus._looked_up(key) is not None
+    first["imu"].write_bytes(first["imu"].read_bytes() + b"\0")
+    assert loop_fmus._looked_up(key) is None

@@ -130,6 +130,11 @@ def fmu_sources_dir() -> Path:
     return _SRC
 
 
+def fmu_models_dir() -> Path:
+    """Directory of the models' C files (``fmus/models/<kind>/model.c``)."""
+    return _MODELS
+
+
 # --------------------------------------------------------------------------
 # variables and model specification
 # --------------------------------------------------------------------------

@@ -32,9 +32,10 @@ def fmus_for(robot: Robot, out_dir: Path | None = None, fmi_version: int = 2,
     :func:`softpcc.model.sections.sections_plant_model` with ``sections``
     sections per segment (same inputs and outputs as the PCC plant).
 
-    Within a process the answer is remembered while the files exist (building
-    the plant's symbolic model and hashing it for the cache costs more than a
-    short run).
+    Within a process the answer is remembered while the files exist, and across
+    processes while the files and everything they are built from are unchanged
+    (:func:`lookup_key`): building the plant's symbolic model and hashing it for
+    the build cache costs more CPU than a short run's loop.
 
     Returns
     -------
@@ -42,12 +43,92 @@ def fmus_for(robot: Robot, out_dir: Path | None = None, fmi_version: int = 2,
         Paths of ``"plant"``, ``"regulator"``, ``"imu"``, ``"camera"``.
     """
     out = Path(out_dir) if out_dir else fmu_dir()
-    key = (plant_model, int(sections) if plant_model == "sections" else None)
+    key = _plant_key(plant_model, sections)
+    lookup = lookup_key(robot, out, fmi_version, key)
+    found = _looked_up(lookup)
+    if found is not None:
+        return found
     paths = _fmus_for(robot, str(out), fmi_version, key)
     if not all(p.exists() for p in paths.values()):
         _fmus_for.cache_clear()
         paths = _fmus_for(robot, str(out), fmi_version, key)
+    _remember(lookup, paths)
     return dict(paths)
+
+
+def _plant_key(plant_model: str, sections: int | None) -> tuple:
+    return (plant_model, int(sections) if plant_model == "sections" else None)
+
+
+def lookup_key(robot: Robot, out: Path, fmi_version: int, plant: tuple) -> str:
+    """SHA-256 of what a robot's four FMUs are built from, without building them.
+
+    A superset of the build cache's keys (``softpcc.fmi.build``): the robot's
+    every parameter, the plant model, the FMI version, the folder, the source of
+    this module and of all it imports (the symbolic models, the FMU builder), the
+    whole C layer ``fmus/``, the compiler, CasADi and the generation date; any
+    change to one of them misses, and the FMUs are found the long way.
+    """
+    import hashlib
+
+    import casadi as ca
+
+    from softpcc.fmi import build as fb
+    from softpcc.native import compiler_id, source_fingerprint
+
+    h = hashlib.sha256(repr((robot, str(Path(out).resolve()), fmi_version, plant,
+                             fb.BUILDER_VERSION, fb.CFLAGS, fb.DEFAULT_PLATFORMS,
+                             fb.generation_date(), ca.__version__, compiler_id("gcc"),
+                             source_fingerprint(__name__))).encode())
+    for d in (fb.fmu_sources_dir(), fb.fmu_models_dir()):
+        for f in sorted(p for p in Path(d).rglob("*") if p.is_file()):
+            h.update(f.relative_to(d).as_posix().encode() + b"\0" + f.read_bytes() + b"\0")
+    return h.hexdigest()
+
+
+def _lookup_file() -> Path:
+    from softpcc.native import cache_path
+
+    return cache_path("fmu_cache") / "lookup.json"
+
+
+def _digest(path: Path) -> str:
+    import hashlib
+
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def _looked_up(lookup: str) -> dict | None:
+    """The FMU paths remembered under ``lookup``, if each file is still the one remembered."""
+    import json
+
+    try:
+        entry = json.loads(_lookup_file().read_text()).get(lookup)
+        if entry and all(_digest(Path(p)) == d for p, d in entry.values()):
+            return {role: Path(p) for role, (p, _) in entry.items()}
+    except (OSError, ValueError, TypeError):
+        pass
+    return None
+
+
+def _remember(lookup: str, paths: dict) -> None:
+    """Add ``lookup -> paths`` (with each file's SHA-256) to the lookup file, atomically."""
+    import json
+    import os
+
+    f = _lookup_file()
+    try:
+        known = json.loads(f.read_text()) if f.is_file() else {}
+    except (OSError, ValueError):
+        known = {}
+    known[lookup] = {role: [str(p), _digest(p)] for role, p in paths.items()}
+    try:
+        f.parent.mkdir(parents=True, exist_ok=True)
+        tmp = f.with_name(f".{f.name}.{os.getpid()}.tmp")
+        tmp.write_text(json.dumps(known, indent=0))
+        os.replace(tmp, f)
+    except OSError:  # a read-only cache only costs the long way next time
+        pass
 
 
 def _plant_model(robot: Robot, plant: tuple):
@@ -96,6 +177,10 @@ def _fmus_in_background(robot: Robot, fmi_version: int, plant_model: str = "pcc"
     key = (robot, out, fmi_version, plant_model, sections)
     known = _KNOWN_FMUS.get(key)
     if known and all(Path(p).exists() for p in known.values()):
+        return lambda: dict(known)
+    # unchanged since an earlier process found them: a few milliseconds, no fork
+    known = _looked_up(lookup_key(robot, Path(out), fmi_version, _plant_key(plant_model, sections)))
+    if known is not None:
         return lambda: dict(known)
     import threading
 
