@@ -107,3 +107,32 @@ def test_the_command_ends_with_everything_written_and_its_exit_status(tmp_path):
     bad = subprocess.run([sys.executable, "-m", "softpcc.cli", "run", str(tmp_path / "none.toml"),
                           "--out", str(tmp_path / "x")], capture_output=True, text=True, env=env)
     assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "none.toml" in bad.stderr
+
+
+def test_a_run_that_fails_ends_its_workers_and_writes_nothing(tmp_path):
+    """A run failing after the workers were forked (here: in the IK reference) terminates
+    and reaps them; nothing is written, the error is one line, the status 2."""
+    code = f"""
+import os, sys, time
+from softpcc import cli
+from softpcc.errors import SoftPCCError
+from softpcc.loop import master
+def fail(*a, **k):
+    raise SoftPCCError("unreachable (test)")
+master._reference = fail
+t = time.perf_counter()
+rc = cli.main(["run", {str(SCENARIOS / 'e1_circle.toml')!r}, "--out", sys.argv[1]])
+try:
+    os.waitpid(-1, os.WNOHANG)
+    left = True
+except ChildProcessError:
+    left = False
+print(rc, left, time.perf_counter() - t)
+"""
+    p = subprocess.run([sys.executable, "-c", code, str(tmp_path / "out")], capture_output=True,
+                       text=True, env={**os.environ, "PYTHONPATH": str(ROOT / "python")})
+    rc, left, _ = p.stdout.split()
+    assert (rc, left) == ("2", "False"), p.stderr
+    lines = p.stderr.strip().splitlines()
+    assert lines[-1] == "softpcc: error: unreachable (test)" and sum("error" in ln for ln in lines) == 1
+    assert not (tmp_path / "out").exists()

@@ -18,6 +18,7 @@ a lock at the fork would leave the lock held in the child for ever).
 
 from __future__ import annotations
 
+import contextlib
 import os
 import pickle
 import struct
@@ -121,7 +122,17 @@ class FigureWorkers:
             fn(*args, **kwargs)
 
     def close(self) -> None:
-        """End the workers without jobs (a run that failed); a no-op after :meth:`wait`."""
+        """End the workers without jobs (a run that failed); a no-op after :meth:`wait`.
+
+        A worker still importing matplotlib is terminated rather than waited for (it
+        holds nothing but the import); one forked from it reads the end of its pipe
+        and exits.
+        """
+        import signal
+
+        if self._pid and not self._shares:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(self._pid, signal.SIGTERM)
         for fd in self._jobs_fd + self._results_fd:
             os.close(fd)
         self._jobs_fd, self._results_fd = [], []
