@@ -268,6 +268,16 @@ def _figure(w: float, h: float):
     return Figure(figsize=(w, h), layout="constrained")
 
 
+def _suptitle(fig, what: str, title: str | None) -> None:
+    """``what — title`` over the figure, wrapped to its width (a narrow planar
+    figure would clip a long scenario name: constrained layout does not wrap)."""
+    import textwrap
+
+    text = f"{what} — {title}" if title else what
+    # about 9 characters of the 12-point title font per inch of figure width
+    fig.suptitle(textwrap.fill(text, width=max(20, int(9 * fig.get_figwidth()))))
+
+
 def _lead_in(ax, transient: float | None, label: bool = False) -> None:
     """Shade the lead-in, which the error statistics leave out."""
     if transient:
@@ -320,7 +330,7 @@ def plot_tracking(t: np.ndarray, desired: np.ndarray, actual: np.ndarray,
                      ("top view (x–y)" if b == 1 else "side view (x–z)"))
     h, lab = axs[0].get_legend_handles_labels()
     fig.legend(h, lab, loc="outside lower center", ncol=len(h), fontsize=8, frameon=False)
-    fig.suptitle(f"Tip path — {title}" if title else "Tip path")
+    _suptitle(fig, "Tip path", title)
     return save_figure(fig, path_png, dpi=dpi)
 
 
@@ -353,7 +363,7 @@ def plot_error(t: np.ndarray, error: np.ndarray, path_png: str | os.PathLike, *,
     for a in axs:
         a.grid(True, lw=0.3)
     axs[-1].set_xlabel("t [s]")
-    fig.suptitle(f"Tip position error — {title}" if title else "Tip position error")
+    _suptitle(fig, "Tip position error", title)
     return save_figure(fig, path_png, dpi=dpi)
 
 
@@ -409,7 +419,7 @@ def plot_pressures(t: np.ndarray, commanded: np.ndarray, delivered: np.ndarray,
         handles.append(Patch(color="0.85", label="lead-in"))
     fig.legend(handles=handles, loc="outside lower center", ncol=len(handles), fontsize=8,
                frameon=False)
-    fig.suptitle(f"Bellow pressures — {title}" if title else "Bellow pressures")
+    _suptitle(fig, "Bellow pressures", title)
     return save_figure(fig, path_png, dpi=dpi)
 
 
@@ -456,7 +466,7 @@ def plot_states(t: np.ndarray, desired: np.ndarray, simulated: np.ndarray,
         a.set_xlabel("t [s]")
     h, lab = axs[0, 0].get_legend_handles_labels()
     fig.legend(h, lab, loc="outside lower center", ncol=len(h), fontsize=8, frameon=False)
-    fig.suptitle(f"States — {title}" if title else "States")
+    _suptitle(fig, "States", title)
     return save_figure(fig, path_png, dpi=dpi)
 
 
