@@ -63,7 +63,7 @@ class FigureWorkers:
         if pid == 0:  # the first worker; never returns
             _worker_root([(j[0], r[1]) for j, r in pipes],
                          [fd for j, r in pipes for fd in (j[1], r[0])])
-        self._pid = pid
+        self._pid, self._n = pid, n
         for j, r in pipes:
             os.close(j[0])
             os.close(r[1])
@@ -75,7 +75,7 @@ class FigureWorkers:
     @property
     def n(self) -> int:
         """Number of workers."""
-        return len(self._jobs_fd)
+        return self._n
 
     def submit(self, jobs: Sequence[Job], costs: Sequence[float] | None = None) -> None:
         """Send the jobs to the workers, each its share; returns at once.
