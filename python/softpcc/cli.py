@@ -417,7 +417,8 @@ def cmd_export_ssp(args) -> int:
 # options of `softpcc bench`, each passed to the kinds whose run() takes it
 _BENCH_FLAGS = {
     "--cases": dict(default=None, help="ik, cosim, study, first-run: comma-separated subset of "
-                                       "the cases (study: serial,cold,warm; first-run: warm,cold)"),
+                                       "the cases (study: serial,ceiling,cold,warm; first-run: "
+                                       "warm,cold)"),
     "--repeats": dict(type=int, default=None,
                       help="ik, fmu, cosim, first-run: repeats (median reported)"),
     "--points": dict(type=int, default=None, help="ik: targets per case (default all)"),
