@@ -286,9 +286,18 @@ def cmd_run(args) -> int:
         raise SoftPCCError(f"{args.scenario}: duration: missing (required for 'softpcc run': "
                            f"a closed-loop scenario has a duration in s; use 'softpcc ik' "
                            f"for a kinematic one)")
-    fn = _resolve("softpcc.loop.master", "run_scenario", "run")
-    return _staged("run", args.out, fn, sc, report_quiet=args.quiet, progress=not args.quiet,
-                   quiet=args.quiet)
+    from softpcc.outputs import figure_workers
+
+    # forked before the loop's modules (CasADi, FMPy) are imported: the figure
+    # workers import matplotlib meanwhile, and run_scenario hands them the figures
+    workers = figure_workers.start(2) if sc.outputs.figures else None
+    try:
+        fn = _resolve("softpcc.loop.master", "run_scenario", "run")
+        return _staged("run", args.out, fn, sc, report_quiet=args.quiet, progress=not args.quiet,
+                       quiet=args.quiet, figure_workers=workers)
+    finally:
+        if workers is not None:
+            workers.close()
 
 
 def cmd_plot(args) -> int:
@@ -408,9 +417,9 @@ def cmd_export_ssp(args) -> int:
 
 # options of `softpcc bench`, each passed to the kinds whose run() takes it
 _BENCH_FLAGS = {
-    "--cases": dict(default=None, help="ik, cosim, study, learn, gap: comma-separated subset "
-                                       "of the cases (study: serial,ceiling,cold,warm; gap: "
-                                       "E1,E3,E4,tune,tune_E3,tune_E4)"),
+    "--cases": dict(default=None, help="ik, cosim, study, first-run, learn, gap: comma-separated "
+                                       "subset of the cases (study: serial,ceiling,cold,warm; "
+                                       "first-run: warm,cold; gap: E1,E3,E4,tune,tune_E3,tune_E4)"),
     "--repeats": dict(type=int, default=None,
                       help="ik, fmu, cosim, first-run: repeats (median reported)"),
     "--points": dict(type=int, default=None, help="ik: targets per case (default all)"),
@@ -763,5 +772,28 @@ def main(argv: Sequence[str] | None = None) -> int:
         return EXIT_INTERRUPT
 
 
+def console_main() -> None:
+    """The ``softpcc`` console script (and ``python -m softpcc.cli``): :func:`main`, then exit.
+
+    When :func:`main` returns, every output is written, closed and renamed
+    into place; the exit handlers (``atexit``: temporary directories,
+    multiprocessing's clean-up) run here and the standard streams are flushed.
+    What is left of a normal exit is the interpreter freeing every object of
+    every module (CasADi's, NumPy's, matplotlib's), 0.1-0.2 s of a short
+    command that nothing needs, so the process ends with :func:`os._exit`.
+    """
+    import atexit
+    import os
+
+    code = main()
+    atexit._run_exitfuncs()
+    try:
+        sys.stdout.flush()
+        sys.stderr.flush()
+    except (OSError, ValueError):  # a closed pipe (``softpcc ... | head``)
+        code = code or EXIT_FAILED
+    os._exit(code)
+
+
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+    console_main()

@@ -132,7 +132,6 @@ def feedforward_function(robot: Robot, dyn, terms: tuple) -> ca.Function:
         ``(q_r, qd_r, qdd_r, p) -> (u_ff, tau_ff)``; ``u_ff = H^+ tau_ff``
         (not limited: limits apply to the total command).
     """
-    from softpcc.model.dynamics import inverse_dynamics
 
     n = dyn.n
     q, qd, qdd = (ca.SX.sym(nm, n) for nm in ("q_r", "qd_r", "qdd_r"))
@@ -145,7 +144,7 @@ def feedforward_function(robot: Robot, dyn, terms: tuple) -> ca.Function:
         # gravity is the last parameter (dynamics.param_vars)
         p_id = p if "G" in terms else ca.vertcat(p[:-1], 0)
         zero = ca.SX.zeros(n)
-        ID = inverse_dynamics(robot, dyn.quadrature, dyn.sym)
+        ID = dyn.ID
         tau += ID(q, qd if "C" in terms else zero, qdd if "M" in terms else zero, p_id)
     elif "G" in terms:
         tau += call_named(dyn.G, **kw)
@@ -165,6 +164,12 @@ def _mapped(f: ca.Function, n: int) -> ca.Function:
 FF_CHUNK = 256
 """Points per call of the compiled feedforward (one map of fixed size serves any
 length, the last chunk padded)."""
+
+FF_FLAGS = ("-Og",)
+"""gcc flags of the compiled feedforward.  It runs once per run, over the whole
+trajectory: at ``-Og`` the 3-segment map compiles in about a third of the CPU time of
+``-O1`` (1.3 against 4.3 s) and runs 10 % slower (5.7 against 5.2 us per point, i.e.
+under a millisecond for 10 s at 250 Hz; BENCHMARKS.md, "Smaller generated code")."""
 
 
 def feedforward_map(robot: Robot, dyn, config: ControllerConfig) -> ca.Function:
@@ -200,7 +205,7 @@ def feedforward_pressures(robot: Robot, dyn, config: ControllerConfig, q_ref, qd
     from softpcc.native import NativeFunction
 
     chunk = FF_CHUNK
-    f = NativeFunction(feedforward_map(robot, dyn, config))
+    f = NativeFunction(feedforward_map(robot, dyn, config), FF_FLAGS)
     f.inputs[3][:] = np.tile(p, chunk)
     n_pad = -Kn % chunk
     qs = [np.concatenate([a, np.repeat(a[-1:], n_pad, axis=0)]) for a in (q_ref, qd_ref, qdd_ref)]
@@ -234,9 +239,9 @@ def control_function(robot: Robot, dyn) -> ca.Function:
     u_ff = ca.SX.sym("u_ff", dyn.nu)
     p = ca.SX.sym("p", len(dyn.p0))
     kw = dict(q=q, qd=qd, u=ca.SX.zeros(dyn.nu), p=p)
-    M = call_named(dyn.M, **kw)
     H = call_named(dyn.H, **kw)
-    tau = ca.mtimes(M, kv * (qd_d - qd) + kp * (q_d - q)) + ca.mtimes(H, u_ff)
+    # M applied to the wanted acceleration without forming M: less code to compile
+    tau = dyn.Ma(q, kv * (qd_d - qd) + kp * (q_d - q), p) + ca.mtimes(H, u_ff)
     u = _pseudo_inverse_pressures(robot, H, tau)
     us = [limit_pressures(u[3 * i:3 * i + 3], robot.p_min, robot.p_max)
           for i in range(robot.n_segments)]
