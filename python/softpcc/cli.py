@@ -421,7 +421,7 @@ _BENCH_FLAGS = {
                                        "subset of the cases (study: serial,ceiling,cold,warm; "
                                        "first-run: warm,cold; gap: E1,E3,E4,tune,tune_E3,tune_E4)"),
     "--repeats": dict(type=int, default=None,
-                      help="ik, fmu, cosim, first-run: repeats (median reported)"),
+                      help="ik, fmu, cosim, first-run: repeats (median reported); study: rounds of the cases in alternation (each round's ratios and their median)"),
     "--points": dict(type=int, default=None, help="ik: targets per case (default all)"),
     "--baseline-points": dict(default=None, help="ik: points each baseline solves, or 'all' (default 100)"),
     "--with-scaling": dict(action="store_true", help="ik: also the segments/m scaling study"),

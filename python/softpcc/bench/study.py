@@ -1,6 +1,6 @@
 """Benchmark: a Monte Carlo study of E1 serially and on a 2-worker Dask cluster.
 
-    softpcc bench study --json [--runs 256] [--duration 10] [--workers 2] [--cases serial,cold,warm]
+    softpcc bench study --json [--runs 256] [--duration 10] [--workers 2] [--cases serial,ceiling,cold,warm] [--repeats 1]
 
 The same study (regulator delay uniform in [60, 150] ms, the paper's controller, E1
 for ``duration`` seconds, no figures) is run in this process, one case after the other:
@@ -37,6 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from softpcc.bench import machine
+from softpcc.errors import SoftPCCError
 from softpcc.paths import REPO_ROOT
 
 CASES = ("serial", "ceiling", "cold", "warm")
@@ -233,7 +234,27 @@ def _ratios(out: dict, workers: int) -> None:
                     / out["projected_idle_machine_speedup_ceiling"])
 
 
-def run(runs: int = 256, duration: float = 10.0, workers: int = 2, cases=CASES) -> dict:
+def _case(case: str, st, out: Path, workers: int) -> dict:
+    """One case of the benchmark (see the module docstring)."""
+    from softpcc.design.study_exec import connect, dask_settings
+
+    if case == "serial":
+        return _timed(st, out, scheduler="serial")
+    if case == "ceiling":
+        return _ceiling(st, workers)
+    if case == "cold":
+        return _timed(st, out, workers=workers)
+    with dask_settings():
+        client, cluster = connect(None, workers)
+        try:
+            return _timed(st, out, scheduler=cluster.scheduler_address)
+        finally:
+            client.close()
+            cluster.close()
+
+
+def run(runs: int = 256, duration: float = 10.0, workers: int = 2, cases=CASES,
+        repeats: int = 1) -> dict:
     """Time one Monte Carlo study of E1 serially and on local Dask clusters.
 
     Parameters
@@ -246,6 +267,12 @@ def run(runs: int = 256, duration: float = 10.0, workers: int = 2, cases=CASES) 
         Worker processes of the local clusters.
     cases : sequence of str
         Any of ``serial``, ``ceiling``, ``cold``, ``warm`` (see the module docstring).
+    repeats : int
+        Rounds of the cases, one after the other in alternation (serial, ceiling,
+        cold, ... serial, ceiling, cold, ...): the machine's speed drifts over
+        minutes (BENCHMARKS.md), so the ratios of each round compare cases run
+        close together; ``rounds`` lists every round's ratios and
+        ``median_over_rounds`` their medians.  The top-level figures are round 1's.
 
     Returns
     -------
@@ -254,36 +281,36 @@ def run(runs: int = 256, duration: float = 10.0, workers: int = 2, cases=CASES) 
         cluster profile and the driver's memory; ``speedup_<case>`` = serial /
         case, ``where_<case>`` (the split of its wall time) and ``<case>_over_ceiling``
         when ``serial`` (and ``ceiling``) ran;
-        ``driver_peak_rss_mb`` (the process's peak over all cases).
+        ``driver_peak_rss_mb`` (the process's peak over all cases); with
+        ``repeats > 1``, ``rounds`` and ``median_over_rounds``.
     """
     from softpcc.design.study import run_study
-    from softpcc.design.study_exec import connect, dask_settings
 
     bad = [c for c in cases if c not in CASES]
     if bad:
-        raise ValueError(f"bench study: cases {bad} unknown; allowed: {', '.join(CASES)}")
+        raise SoftPCCError(f"bench study: cases {','.join(bad)} unknown; allowed: {', '.join(CASES)}")
+    if repeats < 1:
+        raise SoftPCCError(f"bench study: --repeats {repeats}: must be >= 1")
     st = _study(runs, duration)
-    out = {"machine": machine(), "runs": runs, "duration_s": duration, "workers": workers}
+    out = {"machine": machine(), "runs": runs, "duration_s": duration, "workers": workers,
+           "repeats": repeats}
+    rounds = []
     with tempfile.TemporaryDirectory() as d:
         t = time.perf_counter()
         run_study(_study(1, 0.2), Path(d) / "prewarm", scheduler="serial")
         out["prewarm_s"] = time.perf_counter() - t
-        for case in cases:
-            if case == "serial":
-                out["serial"] = _timed(st, Path(d) / case, scheduler="serial")
-            elif case == "ceiling":
-                out["ceiling"] = _ceiling(st, workers)
-            elif case == "cold":
-                out["cold"] = _timed(st, Path(d) / case, workers=workers)
-            else:
-                with dask_settings():
-                    client, cluster = connect(None, workers)
-                    try:
-                        out["warm"] = _timed(st, Path(d) / case, scheduler=cluster.scheduler_address)
-                    finally:
-                        client.close()
-                        cluster.close()
-    if "serial" in out:
-        _ratios(out, workers)
+        for r in range(repeats):
+            one = {}
+            for case in cases:
+                one[case] = _case(case, st, Path(d) / f"{case}{r}", workers)
+            if "serial" in one:
+                _ratios(one, workers)
+            rounds.append(one)
+    out.update(rounds[0])
+    if repeats > 1:
+        out["rounds"] = [{k: v for k, v in one.items() if isinstance(v, float)}
+                         | {f"{c}_wall_s": one[c]["wall_s"] for c in cases} for one in rounds]
+        keys = out["rounds"][0].keys()
+        out["median_over_rounds"] = {k: float(np.median([x[k] for x in out["rounds"]])) for k in keys}
     out["driver_peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     return out
