@@ -7,9 +7,9 @@ for ``duration`` seconds, no figures) is run in this process, one case after the
 
 * ``serial``: one run after the other in this process (the baseline);
 * ``ceiling``: the machine's own limit, no Dask: the same runs split over ``workers``
-  processes forked from this one (each every ``workers``-th run, one after the other;
-  three floats a run back through a pipe) -- what two cores give when nothing but
-  the runs competes for them;
+  processes forked from this one when the benchmark starts, before any Dask thread
+  (each every ``workers``-th run, one after the other; three floats a run back through
+  a pipe) -- what two cores give when nothing but the runs competes for them;
 * ``cold``: on a new LocalCluster of ``workers`` processes, its start included
   (what ``softpcc sweep`` without ``--scheduler`` costs);
 * ``warm``: on a LocalCluster started beforehand and idle (what a study on a running
@@ -123,54 +123,75 @@ def _timed(st, out: Path, **kw) -> dict:
             "profile": r.summary["profile"], "driver_memory": rss.summary(len(st.runs))}
 
 
-def _half(tasks: list, fmus: dict, conn) -> None:
-    """A forked child's share of the ceiling case: its runs one after the other."""
+def _serve(tasks: list, fmus: dict, conn) -> None:
+    """A ceiling process: on each request, its share of the runs one after the other.
+
+    Replies ``(rows, cpu_s)``: three floats a run and this process's CPU time
+    for the round; ``None`` ends it.
+    """
     from softpcc.design.study_exec import run_one
 
     try:
-        out = []
-        for t in tasks:
-            row = run_one({**t, "fmus": fmus})
-            out.append((row["run_wall_s"], row["run_cpu_s"], bool(row["error"])))
-        conn.send(out)
+        while conn.recv() is not None:
+            r0 = resource.getrusage(resource.RUSAGE_SELF)
+            out = []
+            for t in tasks:
+                row = run_one({**t, "fmus": fmus})
+                out.append((row["run_wall_s"], row["run_cpu_s"], bool(row["error"])))
+            r1 = resource.getrusage(resource.RUSAGE_SELF)
+            conn.send((out, r1.ru_utime + r1.ru_stime - r0.ru_utime - r0.ru_stime))
     finally:
         conn.close()
 
 
-def _ceiling(st, workers: int) -> dict:
-    """The study's runs split over ``workers`` forked processes, no scheduler, no files.
+class _Ceiling:
+    """The ceiling case's processes: the study's runs split over ``workers`` forked processes.
 
-    The machine's own limit for the cluster cases: the same runs as ``serial``
-    (every ``workers``-th run to each child), started by ``os.fork`` from this
-    warm process, results (three floats a run) back through a pipe.
+    No scheduler, no files: every ``workers``-th run to each process, results
+    (three floats a run) back through a pipe.  The processes are forked once,
+    when the benchmark starts -- from this warm process and before any Dask
+    cluster has started threads here (a fork beside running threads can leave
+    a lock held in the child for ever) -- and serve every round.
     """
-    import multiprocessing
 
-    from softpcc.design.study import local_fmus, study_tasks
+    def __init__(self, st, workers: int):
+        import multiprocessing
 
-    tasks = list(study_tasks(st))
-    fmus = local_fmus(st)
-    ctx = multiprocessing.get_context("fork")
-    t, c = time.perf_counter(), resource.getrusage(resource.RUSAGE_CHILDREN)
-    procs, conns = [], []
-    for k in range(workers):
-        recv, send = ctx.Pipe(duplex=False)
-        p = ctx.Process(target=_half, args=(tasks[k::workers], fmus, send))
-        p.start()
-        send.close()
-        procs.append(p)
-        conns.append(recv)
-    res = [r for conn in conns for r in conn.recv()]
-    for p in procs:
-        p.join()
-    wall = time.perf_counter() - t
-    c1 = resource.getrusage(resource.RUSAGE_CHILDREN)
-    walls = sorted(r[0] for r in res)
-    cpu = sorted(r[1] for r in res)
-    return {"wall_s": wall, "failed": sum(r[2] for r in res), "run_s_sum": sum(walls),
-            "run_s_median": walls[len(walls) // 2], "run_s_max": walls[-1],
-            "run_cpu_s_sum": sum(cpu), "run_cpu_s_median": cpu[len(cpu) // 2],
-            "children_cpu_s": c1.ru_utime + c1.ru_stime - c.ru_utime - c.ru_stime}
+        from softpcc.design.study import local_fmus, study_tasks
+
+        tasks = list(study_tasks(st))
+        fmus = local_fmus(st)
+        ctx = multiprocessing.get_context("fork")
+        self.procs, self.conns = [], []
+        for k in range(workers):
+            mine, theirs = ctx.Pipe()
+            p = ctx.Process(target=_serve, args=(tasks[k::workers], fmus, theirs))
+            p.start()
+            theirs.close()
+            self.procs.append(p)
+            self.conns.append(mine)
+
+    def run(self) -> dict:
+        """One ceiling case (see the module docstring)."""
+        t = time.perf_counter()
+        for conn in self.conns:
+            conn.send(True)
+        replies = [conn.recv() for conn in self.conns]
+        wall = time.perf_counter() - t
+        res = [r for rows, _ in replies for r in rows]
+        walls = sorted(r[0] for r in res)
+        cpu = sorted(r[1] for r in res)
+        return {"wall_s": wall, "failed": sum(r[2] for r in res), "run_s_sum": sum(walls),
+                "run_s_median": walls[len(walls) // 2], "run_s_max": walls[-1],
+                "run_cpu_s_sum": sum(cpu), "run_cpu_s_median": cpu[len(cpu) // 2],
+                "children_cpu_s": sum(c for _, c in replies)}
+
+    def close(self) -> None:
+        for conn in self.conns:
+            conn.send(None)
+            conn.close()
+        for p in self.procs:
+            p.join()
 
 
 def _where(case: dict, serial: dict, workers: int) -> dict:
@@ -234,14 +255,14 @@ def _ratios(out: dict, workers: int) -> None:
                     / out["projected_idle_machine_speedup_ceiling"])
 
 
-def _case(case: str, st, out: Path, workers: int) -> dict:
+def _case(case: str, st, out: Path, workers: int, ceiling: "_Ceiling | None") -> dict:
     """One case of the benchmark (see the module docstring)."""
     from softpcc.design.study_exec import connect, dask_settings
 
     if case == "serial":
         return _timed(st, out, scheduler="serial")
     if case == "ceiling":
-        return _ceiling(st, workers)
+        return ceiling.run()
     if case == "cold":
         return _timed(st, out, workers=workers)
     with dask_settings():
@@ -299,13 +320,18 @@ def run(runs: int = 256, duration: float = 10.0, workers: int = 2, cases=CASES,
         t = time.perf_counter()
         run_study(_study(1, 0.2), Path(d) / "prewarm", scheduler="serial")
         out["prewarm_s"] = time.perf_counter() - t
-        for r in range(repeats):
-            one = {}
-            for case in cases:
-                one[case] = _case(case, st, Path(d) / f"{case}{r}", workers)
-            if "serial" in one:
-                _ratios(one, workers)
-            rounds.append(one)
+        ceiling = _Ceiling(st, workers) if "ceiling" in cases else None
+        try:
+            for r in range(repeats):
+                one = {}
+                for case in cases:
+                    one[case] = _case(case, st, Path(d) / f"{case}{r}", workers, ceiling)
+                if "serial" in one:
+                    _ratios(one, workers)
+                rounds.append(one)
+        finally:
+            if ceiling is not None:
+                ceiling.close()
     out.update(rounds[0])
     if repeats > 1:
         out["rounds"] = [{k: v for k, v in one.items() if isinstance(v, float)}
