@@ -154,6 +154,17 @@ class _Section:
             raise self.error(k, "must be a string")
         return v
 
+    def existing_file(self, k: str, base: Path | None, what: str) -> Path | None:
+        """The file named by the string ``k`` (relative to ``base``), None if absent; it must exist."""
+        if not self.has(k):
+            return None
+        path = Path(self.string(k))
+        if not path.is_absolute():
+            path = (base or Path.cwd()) / path
+        if not path.is_file():
+            raise self.error(k, f"no such file ({what})")
+        return path
+
     def numbers(self, k: str, n: int, default: Any = _REQUIRED, *, what: str = "", scalar_ok: bool = True,
                 **kw) -> Any:
         """A scalar (broadcast to n) or a list of n numbers, each checked like :meth:`number`."""
@@ -486,21 +497,8 @@ def _parse_controller(file: str, data: Any, n_q: int, base: Path | None = None) 
         if len(set(v)) != len(v):
             raise s.error("feedforward", "lists a term twice")
         ff = tuple(v)
-    program = None
-    if s.has("program"):
-        program = Path(s.string("program"))
-        if not program.is_absolute():
-            program = (base or Path.cwd()) / program
-        if not program.is_file():
-            raise s.error("program", "no such file (a pressure program CSV: t [s], "
-                                     "seg<i>.p<j> [Pa])")
-    learned = None
-    if s.has("learned_feedforward"):
-        learned = Path(s.string("learned_feedforward"))
-        if not learned.is_absolute():
-            learned = (base or Path.cwd()) / learned
-        if not learned.is_file():
-            raise s.error("learned_feedforward", "no such file (feedforward.csv of softpcc learn)")
+    program = s.existing_file("program", base, "a pressure program CSV: t [s], seg<i>.p<j> [Pa]")
+    learned = s.existing_file("learned_feedforward", base, "feedforward.csv of softpcc learn")
     repetitive = s.boolean("repetitive", False)
     period = s.number("repetitive_period", None, gt=0.0, unit="s")
     if repetitive and period is None:
