@@ -18,6 +18,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 from toy_model import built_fmu, pendulum_model  # noqa: E402
 
 from softpcc.fmi import build as fmu_build  # noqa: E402
+from softpcc.fmi import units as fmu_units  # noqa: E402
 from helpers import PLATFORM, compile_from_sources  # noqa: E402
 
 KINDS = [("plant", 1), ("regulator", 3), ("imu", 1), ("camera", 2)]
@@ -192,12 +193,12 @@ def test_bad_arguments(tmp_path):
 
 
 def test_unit_parser():
-    assert fmu_build._parse_unit("Pa") == ({"kg": 1, "m": -1, "s": -2}, 1.0)
-    assert fmu_build._parse_unit("m/s2") == ({"m": 1, "s": -2}, 1.0)
-    assert fmu_build._parse_unit("1/s") == ({"s": -1}, 1.0)
-    assert fmu_build._parse_unit("N.m") == ({"kg": 1, "m": 2, "s": -2}, 1.0)
+    assert fmu_units._parse_unit("Pa") == ({"kg": 1, "m": -1, "s": -2}, 1.0)
+    assert fmu_units._parse_unit("m/s2") == ({"m": 1, "s": -2}, 1.0)
+    assert fmu_units._parse_unit("1/s") == ({"s": -1}, 1.0)
+    assert fmu_units._parse_unit("N.m") == ({"kg": 1, "m": 2, "s": -2}, 1.0)
     with pytest.raises(ValueError):
-        fmu_build._parse_unit("furlong")
+        fmu_units._parse_unit("furlong")
 
 
 def test_build_all_with_real_plant(tmp_path):
