@@ -274,6 +274,15 @@ def _case(case: str, st, out: Path, workers: int, ceiling: "_Ceiling | None") ->
             cluster.close()
 
 
+def _round_figures(one: dict, cases) -> dict:
+    """A round's ratios, its cases' wall times and its clusters' splits (``where_cold.tail_s``, ...)."""
+    fig = {k: v for k, v in one.items() if isinstance(v, float)}
+    fig |= {f"{c}_wall_s": one[c]["wall_s"] for c in cases}
+    for c in ("cold", "warm"):
+        fig |= {f"where_{c}.{k}": v for k, v in one.get(f"where_{c}", {}).items()}
+    return fig
+
+
 def run(runs: int = 256, duration: float = 10.0, workers: int = 2, cases=CASES,
         repeats: int = 1) -> dict:
     """Time one Monte Carlo study of E1 serially and on local Dask clusters.
@@ -334,8 +343,7 @@ def run(runs: int = 256, duration: float = 10.0, workers: int = 2, cases=CASES,
                 ceiling.close()
     out.update(rounds[0])
     if repeats > 1:
-        out["rounds"] = [{k: v for k, v in one.items() if isinstance(v, float)}
-                         | {f"{c}_wall_s": one[c]["wall_s"] for c in cases} for one in rounds]
+        out["rounds"] = [_round_figures(one, cases) for one in rounds]
         keys = out["rounds"][0].keys()
         out["median_over_rounds"] = {k: float(np.median([x[k] for x in out["rounds"]])) for k in keys}
     out["driver_peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
