@@ -170,3 +170,25 @@ def test_memory_kept_by_every_run_is_growth_per_run(cheap_runs, monkeypatch, tmp
     # each bytearray's object and buffer, and the list's slot for it
     planted = sys.getsizeof(bytearray(1000)) + 8
     assert slope == pytest.approx(planted, abs=PER_RUN_LIMIT / 4), f"{slope:.0f} bytes a run, {planted} planted"
+
+
+def test_a_finished_studys_local_scheduler_is_freed(cheap_runs, monkeypatch, tmp_path):
+    """A session running study after study does not keep each one's closed scheduler
+    (Dask's handler cache did: ``study_exec.disconnect``)."""
+    import gc
+    import weakref
+
+    from softpcc.design import study_exec
+
+    schedulers, connect = [], study_exec.connect
+
+    def recording_connect(scheduler, workers):
+        client, cluster = connect(scheduler, workers)
+        schedulers.append(weakref.ref(cluster.scheduler))
+        return client, cluster
+
+    monkeypatch.setattr(cheap_runs, "connect", recording_connect)
+    for i in range(2):
+        assert cheap_runs.run_study(_study(20), tmp_path / f"c{i}", workers=2).summary["failed"] == 0
+    gc.collect()
+    assert len(schedulers) == 2 and [s() for s in schedulers] == [None, None]

@@ -71,8 +71,8 @@ from pathlib import Path
 
 import numpy as np
 
-from softpcc.design.study_exec import (Profile, connect, dask_settings, make_bundle, run_on_client,
-                                       run_one, split_params)
+from softpcc.design.study_exec import (Profile, connect, dask_settings, disconnect, make_bundle,
+                                       run_on_client, run_one, split_params)
 from softpcc.design.study_stats import StudyTable, figures, format_table, study_statistics
 from softpcc.design.study_store import RunStore, scan
 from softpcc.errors import SoftPCCError
@@ -378,9 +378,7 @@ def _run_cluster(st: Study, todo, count: int, save, scheduler, workers: int) -> 
             run_on_client(client, todo, save, bundle, prof, count=count)
         finally:
             t = time.perf_counter()
-            client.close()
-            if cluster is not None:
-                cluster.close()
+            disconnect(client, cluster)
             prof.close_s = time.perf_counter() - t
     return prof.as_dict(n_workers), n_workers
 

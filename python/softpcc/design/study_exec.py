@@ -447,3 +447,24 @@ def connect(scheduler: str | None, workers: int):
                                dashboard_address=None, worker_dashboard_address=None,
                                env={"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"})
     return Client(cluster), cluster
+
+
+def disconnect(client, cluster=None) -> None:
+    """Close what :func:`connect` opened; a local cluster's scheduler is then freed.
+
+    ``distributed.core`` remembers, for every handler its servers have called, whether
+    the handler takes a comm (``_expects_comm``, a ``functools.cache``, distributed
+    2026.11).  The handlers are bound methods of the local cluster's scheduler, which
+    runs in this process: the cache kept every study's closed scheduler alive, with
+    its task history, for the life of the process -- measured, 7 closed schedulers
+    after 7 studies and ~190 kB more held after each, 10–20 kB with the cache emptied.
+    The cache only spares an ``inspect.signature`` a handler; emptied, it fills again.
+    """
+    client.close()
+    if cluster is not None:
+        cluster.close()
+        try:
+            from distributed.core import _expects_comm
+        except ImportError:  # a distributed without the cache
+            return
+        getattr(_expects_comm, "cache_clear", lambda: None)()
