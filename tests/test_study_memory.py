@@ -27,9 +27,11 @@ of 87 000 (the table doubled at run ~2230 of 3000), and ~350 B a run alone when
 the table doubled from 2**16 slots at run 800.
 """
 import csv
+import gc
 import json
 import sys
 import tracemalloc
+import weakref
 from types import SimpleNamespace
 
 import numpy as np
@@ -175,9 +177,6 @@ def test_memory_kept_by_every_run_is_growth_per_run(cheap_runs, monkeypatch, tmp
 def test_a_finished_studys_local_scheduler_is_freed(cheap_runs, monkeypatch, tmp_path):
     """A session running study after study does not keep each one's closed scheduler
     (Dask's handler cache did: ``study_exec.disconnect``)."""
-    import gc
-    import weakref
-
     from softpcc.design import study_exec
 
     schedulers, connect = [], study_exec.connect
