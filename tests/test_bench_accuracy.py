@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from softpcc.model import dynamics as dy
+from softpcc.model import plant as plant_mod
 from softpcc.bench.accuracy import step_error
 from softpcc.bench.fmu import _plant_start
 from softpcc.fmi.build import build_plant_fmu
@@ -13,7 +13,7 @@ from softpcc.model.robot import make_robot
 
 def test_step_error_is_small_and_resolves_the_step(tmp_path):
     robot = make_robot(1)
-    fmu = build_plant_fmu(dy.plant_model(robot), tmp_path, 2)
+    fmu = build_plant_fmu(plant_mod.plant_model(robot), tmp_path, 2)
     start = _plant_start(robot)
     coarse = step_error(fmu, robot, start, 0.004, duration=0.2)      # h_max = 4 ms
     assert coarse["step_error_s"] == pytest.approx(0.2)

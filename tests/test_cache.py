@@ -79,13 +79,15 @@ def test_source_fingerprint_follows_imports_inside_functions(tmp_path):
     files = {p.relative_to(root).as_posix() for p in native.source_closure("softpcc.ik", root=root)}
     assert {"softpcc/ik.py", "softpcc/model/kinematics.py", "softpcc/model/robot.py",
             "softpcc/native.py"} <= files
-    # fmi.build imports the dynamics only inside build_all: still a dependency
+    # the plant's C code derives from model.plant (the integrator, the outputs), which
+    # derives from model.dynamics (the equations) and model.names: all in fmi.build's key
     build_files = {p.name for p in native.source_closure("softpcc.fmi.build", root=root)}
-    assert "dynamics.py" in build_files
-    before = native.source_fingerprint("softpcc.fmi.build", root=root)
-    dyn = root / "softpcc" / "model" / "dynamics.py"
-    dyn.write_text(dyn.read_text() + "\n# changed\n")
-    assert native.source_fingerprint("softpcc.fmi.build", root=root) != before
+    assert {"plant.py", "dynamics.py", "names.py"} <= build_files
+    for name in ("plant.py", "dynamics.py"):
+        before = native.source_fingerprint("softpcc.fmi.build", root=root)
+        src = root / "softpcc" / "model" / name
+        src.write_text(src.read_text() + "\n# changed\n")
+        assert native.source_fingerprint("softpcc.fmi.build", root=root) != before, name
 
 
 def _fake_gcc(tmp_path: Path) -> Path:

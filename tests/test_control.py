@@ -17,6 +17,7 @@ import pytest
 from softpcc.loop import master as cosim
 from softpcc.loop.control import control_function
 from softpcc.model import dynamics
+from softpcc.model import names as names_mod
 from softpcc.model.robot import make_robot
 from softpcc.scenario import load_scenario
 from helpers import ROOT
@@ -125,7 +126,7 @@ def test_a_saturating_run_commands_only_pressures_in_range():
     sc = load_scenario(E1, overrides={"duration": 2.0, "robot.p_min": -lim, "robot.p_max": lim,
                                       **stiffness})
     res = cosim.run_scenario(sc, None)
-    u = res.stack([c + "_cmd" for c in dynamics.input_names(sc.robot())])
+    u = res.stack([c + "_cmd" for c in names_mod.input_names(sc.robot())])
     assert u.shape[1] == 3 and np.all(np.isfinite(u))
     assert np.all(u >= -lim - 1e-6) and np.all(u <= lim + 1e-6)
     at_limit = np.isclose(np.abs(u), lim, rtol=0, atol=1e-3).any(axis=1)

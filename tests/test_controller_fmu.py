@@ -13,6 +13,7 @@ from fmpy.validation import validate_fmu
 from softpcc.export import controller_fmu as cf
 from softpcc.loop import master as cosim
 from softpcc.model import dynamics as dyn_mod
+from softpcc.model import names as names_mod
 from softpcc.scenario import load_scenario
 from helpers import ROOT, compile_from_sources
 
@@ -68,7 +69,7 @@ def _law_numpy(setup, q, qd, k):
 @pytest.mark.parametrize("version", [2, 3])
 def test_law_equals_casadi_function(setup, version):
     """The FMU's command at t0 for given inputs is control_function's (CasADi, evaluated here)."""
-    snames = dyn_mod.state_names(setup["robot"])
+    snames = names_mod.state_names(setup["robot"])
     x = np.array([0.002, 3.0, -2.0, 0.01, 0.5, -0.3])
     start = {"q." + s: v for s, v in zip(snames, x)}
     r = simulate_fmu(str(setup["fmus"][version]["controller"]), stop_time=0.0, step_size=0.004,
@@ -120,7 +121,7 @@ def test_fmu_loop_equals_python_master_cs(setup, version):
     tip = np.stack([res["x"], res["y"], res["z"]], axis=1)
     assert np.ptp(tip[:, 0]) > 5e-3                      # the robot moves
     assert np.array_equal(out["tip"], tip)
-    assert np.array_equal(out["u_cmd"], res.stack([u + "_cmd" for u in dyn_mod.input_names(robot)]))
+    assert np.array_equal(out["u_cmd"], res.stack([u + "_cmd" for u in names_mod.input_names(robot)]))
 
 
 def test_fmu_loop_equals_python_master_me(setup):
@@ -131,7 +132,7 @@ def test_fmu_loop_equals_python_master_me(setup):
     out = cf.simulate_fmu_loop(robot, cfg, fm, q_start=ref.q[0])
     tip = np.stack([res["x"], res["y"], res["z"]], axis=1)
     assert np.abs(out["tip"] - tip).max() < 1e-12
-    assert np.abs(out["u_cmd"] - res.stack([u + "_cmd" for u in dyn_mod.input_names(robot)])).max() < 1e-6
+    assert np.abs(out["u_cmd"] - res.stack([u + "_cmd" for u in names_mod.input_names(robot)])).max() < 1e-6
 
 
 @pytest.mark.parametrize("version", [2, 3])

@@ -14,6 +14,7 @@ import pytest
 
 from softpcc.loop import master as cosim
 from softpcc.model import dynamics
+from softpcc.model import names as names_mod
 from softpcc.errors import SoftPCCError
 from softpcc.loop.estimation import StateEstimator
 from softpcc.model.kinematics import kinematics
@@ -122,10 +123,10 @@ def test_open_loop_settles_at_the_model_equilibrium(tmp_path):
     sc, res = run(path, ov)
     robot = sc.robot()
     dyn = dynamics.dynamics(robot)
-    unames = dynamics.input_names(robot)
+    unames = names_mod.input_names(robot)
     u = res.stack([c + "_cmd" for c in unames])[-1]
     q_eq = dyn.equilibrium(u)
-    q_end = res.stack(["q." + s for s in dynamics.state_names(robot)[:dyn.n]])[-1]
+    q_end = res.stack(["q." + s for s in names_mod.state_names(robot)[:dyn.n]])[-1]
     np.testing.assert_allclose(q_end, q_eq, rtol=1e-5, atol=1e-6)
     # the (exact-arc) plant misses the target of the m = 6 polygon IK by the
     # polygon-arc gap of the IK configuration, and by nothing else

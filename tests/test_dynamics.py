@@ -10,6 +10,7 @@ import pytest
 from scipy.integrate import solve_ivp
 
 from softpcc.model import dynamics as dy
+from softpcc.model import plant as plant_mod
 from softpcc.model import kinematics as kin
 from softpcc.model.symbolic import SymbolicModel
 from softpcc.model.robot import make_robot
@@ -108,7 +109,7 @@ def test_plant_ode_matches_the_dynamics_forward_solve():
     # against Dynamics.ode (C q' and G from the Christoffel form, casadi.solve on M)
     robot = make_robot(3, base="down")
     d = dy.dynamics(robot)
-    ode = dy.plant_ode(robot, dy.plant_parts(robot))
+    ode = plant_mod.plant_ode(robot, plant_mod.plant_parts(robot))
     rng = np.random.default_rng(8)
     x = np.concatenate([rand_q(robot, rng), rng.normal(size=d.n) * 3])
     u = rng.uniform(-50e3, 50e3, size=d.nu)
@@ -172,7 +173,7 @@ def test_energy_conserved_implicit_midpoint():
     (~15 bending and ~90 strain oscillations; bounded O(h^2) error of a symplectic
     scheme), and the mean energy drifts by < 1e-5."""
     robot, d, p, x0 = _energy_setup()
-    step = dy.implicit_midpoint(robot, n_newton=3, jacobian="each")
+    step = plant_mod.implicit_midpoint(robot, n_newton=3, jacobian="each")
     dev, drift = _energy_run(robot, d, p, x0, step, 2e-3, 1500, 1e-10)
     assert dev < 5e-3 and drift < 1e-5
 
@@ -185,7 +186,7 @@ def test_energy_conserved_default_plant_step():
     p = no_damping(robot)
     s = robot.segments[0]
     x0 = np.concatenate([[0.02, math.radians(20) / s.L0, math.radians(-10) / s.L0], np.zeros(3)])
-    pm = dy.plant_model(robot)
+    pm = plant_mod.plant_model(robot)
     dev, drift = _energy_run(robot, d, p, x0, pm.step, pm.default_step, 750, 1e-5)
     assert dev < 5e-3 and drift < 2e-4
 
@@ -477,7 +478,7 @@ def test_regular_at_straight(planar):
 # ---------------------------------------------------------------------------
 def test_plant_model_contract_and_outputs():
     robot = make_robot(2)
-    pm = dy.plant_model(robot)
+    pm = plant_mod.plant_model(robot)
     assert isinstance(pm, SymbolicModel)
     names = [v.name for v in pm.states]
     assert names[:3] == ["seg1.eps", "seg1.kx", "seg1.ky"] and names[6] == "seg1.eps_dot"
@@ -515,7 +516,7 @@ def test_plant_model_contract_and_outputs():
     Wm = Rd @ R.T
     assert np.allclose(y[on["tip.wx"]:on["tip.wz"] + 1], [Wm[2, 1], Wm[0, 2], Wm[1, 0]], rtol=1e-5, atol=1e-8)
     # hanging, straight: quaternion of Rx(pi)
-    ph = dy.plant_model(make_robot(1, base="down"))
+    ph = plant_mod.plant_model(make_robot(1, base="down"))
     yh = np.asarray(ph.output(np.zeros(6), np.zeros(3), dy.param_values(make_robot(1, base="down")))).ravel()
     onh = {v.name: k for k, v in enumerate(ph.outputs)}
     assert np.allclose(yh[onh["tip.qw"]:onh["tip.qz"] + 1], [0, 1, 0, 0], atol=1e-15)
@@ -526,7 +527,7 @@ def test_step_matches_rk45_reference():
     regulator's lag (first order, 50 ms) from rest, input sampled at the step midpoints.
     Error per coordinate < 5e-3 of its peak value (strain, first steps), < 1e-4 after 0.5 s."""
     robot = make_robot(1)
-    pm = dy.plant_model(robot)
+    pm = plant_mod.plant_model(robot)
     d = dy.dynamics(robot)
     u_end = np.array([30e3, -10e3, 5e3])
     u_of = lambda t: u_end * (1 - math.exp(-t / 0.05))
@@ -550,7 +551,7 @@ def test_step_matches_rk45_reference():
 def test_step_converges_to_static_equilibrium():
     """Stepping the CS integrator (with damping) settles at equilibrium(u)."""
     robot = make_robot(1)
-    pm = dy.plant_model(robot)
+    pm = plant_mod.plant_model(robot)
     d = dy.dynamics(robot)
     u = np.array([25e3, -15e3, 10e3])
     q_eq = d.equilibrium(u)

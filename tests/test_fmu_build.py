@@ -202,7 +202,7 @@ def test_unit_parser():
 
 
 def test_build_all_with_real_plant(tmp_path):
-    """build_all on a one-segment robot (softpcc.model.dynamics.plant_model)."""
+    """build_all on a one-segment robot (softpcc.model.plant.plant_model)."""
     from softpcc.model.robot import make_robot
 
     paths = fmu_build.build_all([make_robot(1)], tmp_path, fmi_versions=(2,))
@@ -239,10 +239,11 @@ def test_plant_functions_in_files_of_their_own_compute_the_same_bits(tmp_path, m
     import casadi as ca
 
     from softpcc.model import dynamics as dy
+    from softpcc.model import plant as plant_mod
     from softpcc.model.robot import make_robot
 
     robot = make_robot(1)
-    model = dy.plant_model(robot)
+    model = plant_mod.plant_model(robot)
     rng = np.random.default_rng(3)
     x = np.concatenate([[0.05, 4.0, -3.0], rng.normal(size=3)])
     u = rng.uniform(-30e3, 30e3, size=3)

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from fmpy import simulate_fmu
 
-from softpcc.model import dynamics as dyn
+from softpcc.model import names as names_mod
 
 sys.path.insert(0, str(Path(__file__).parent))
 from toy_model import built_fmu  # noqa: E402
@@ -159,8 +159,8 @@ ANGLES = (0.1, -0.2, 0.3)
 
 def _imu(ft="CoSimulation", version=2, stop=20.0, dt=0.01, omega=(0, 0, 0), **params):
     R = _rot_zyx(*ANGLES).ravel()
-    start = dict(zip(dyn.tip_rotation_names(), map(float, R)))
-    start.update(zip(dyn.tip_angular_velocity_names(), map(float, omega)))
+    start = dict(zip(names_mod.tip_rotation_names(), map(float, R)))
+    start.update(zip(names_mod.tip_angular_velocity_names(), map(float, omega)))
     start.update(params)
     return _sim(built_fmu("imu", version), ft, stop=stop, dt=dt, start_values=start)
 

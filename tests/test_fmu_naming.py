@@ -26,7 +26,7 @@ from fmpy import read_model_description
 from softpcc.export import ssp, variables
 from softpcc.fmi import build as fmi_build
 from softpcc.loop import master
-from softpcc.model import dynamics as dyn_mod
+from softpcc.model import names as names_mod
 from softpcc.scenario import load_scenario
 from helpers import ROOT
 
@@ -122,7 +122,7 @@ def test_initial_states_are_parameters(e1):
 
     robot = e1["robot"]
     fv = _vars(e1["fmus"]["plant"])
-    snames = dyn_mod.state_names(robot)
+    snames = names_mod.state_names(robot)
     for s in snames:
         v = fv[fmi_build.start_parameter_name(s)]
         assert v.causality == "parameter" and v.variability == "fixed"

@@ -76,13 +76,13 @@ def fmus(tmp_path_factory):
     if missing:
         pytest.skip(f"cross compilers missing: {', '.join(missing)} (apt-get install "
                     "gcc-mingw-w64-x86-64 gcc-aarch64-linux-gnu)")
-    from softpcc.model import dynamics
+    from softpcc.model import plant as plant_mod
     from softpcc.model.robot import make_robot
 
     out = tmp_path_factory.mktemp("plat")
     robot = make_robot(1)
     res = {
-        "plant": fmu_build.build_plant_fmu(dynamics.plant_model(robot), out, 3, platforms=ALL),
+        "plant": fmu_build.build_plant_fmu(plant_mod.plant_model(robot), out, 3, platforms=ALL),
         "regulator": fmu_build.build_component_fmu("regulator", 3, out, 3, platforms=ALL),
         "imu": fmu_build.build_component_fmu("imu", 1, out, 3, platforms=ALL),
         "camera": fmu_build.build_component_fmu("camera", 1, out, 3, platforms=ALL),

@@ -14,6 +14,8 @@ import pytest
 
 from softpcc.loop import master as cosim
 from softpcc.model import dynamics as dyn_mod
+from softpcc.model import plant as plant_mod
+from softpcc.model import names as names_mod
 from softpcc.scenario import load_scenario
 from helpers import ROOT
 
@@ -88,10 +90,10 @@ def test_casadi_imports_plant_me(e1):
     equal to FMPy's and to softpcc.model.dynamics' (CasADi's own model of the plant)."""
     ca, dae = _casadi_dae(Path(e1["fmus"]["plant"]), e1["out"])
     robot = e1["robot"]
-    assert dae.x() == dyn_mod.state_names(robot)
-    assert dae.u() == dyn_mod.input_names(robot)
+    assert dae.x() == names_mod.state_names(robot)
+    assert dae.u() == names_mod.input_names(robot)
     f = dae.create("f", ["u"], ["ode", "y"])
-    model = dyn_mod.plant_model(robot)
+    model = plant_mod.plant_model(robot)
     p0 = dyn_mod.dynamics(robot).p0
     x0 = np.zeros(len(dae.x()))
     for u in U_POINTS:
@@ -113,11 +115,11 @@ def test_casadi_imports_fmi3_plant_me(e1):
     fmu3 = Path(cosim.fmus_for(robot, e1["out"], 3)["plant"])
     ca, dae3 = _casadi_dae(fmu3, e1["out"])
     _, dae2 = _casadi_dae(Path(e1["fmus"]["plant"]), e1["out"])
-    assert dae3.x() == dae2.x() == dyn_mod.state_names(robot)
-    assert dae3.u() == dae2.u() == dyn_mod.input_names(robot)
+    assert dae3.x() == dae2.x() == names_mod.state_names(robot)
+    assert dae3.u() == dae2.u() == names_mod.input_names(robot)
     f3 = dae3.create("f3", ["u"], ["ode", "y"])
     f2 = dae2.create("f2", ["u"], ["ode", "y"])
-    model = dyn_mod.plant_model(robot)
+    model = plant_mod.plant_model(robot)
     p0 = dyn_mod.dynamics(robot).p0
     x0 = np.zeros(len(dae3.x()))
     for u in U_POINTS:
@@ -145,7 +147,7 @@ def test_casadi_imports_plant_with_parameters(e1):
     u = U_POINTS[2]
     ode_ca = np.asarray(f(u=u)["ode"]).ravel()
     x0 = np.zeros(len(dae.x()))
-    ode_sym = np.asarray(dyn_mod.plant_model(robot).ode(x0, u, p)).ravel()
+    ode_sym = np.asarray(plant_mod.plant_model(robot).ode(x0, u, p)).ravel()
     np.testing.assert_allclose(ode_ca, ode_sym, rtol=1e-10, atol=1e-7)
     ode_fmpy, _ = _fmpy_me(Path(e1["fmus"]["plant"]), x0, u,
                            {"gravity": 3.0, "seg1.mass": float(p[names.index("seg1.mass")])})
@@ -171,7 +173,7 @@ def test_casadi_states_as_inputs(e1):
                     f"continuous-time mode; the FMU answers 'setFloat64: variable seg1.eps "
                     f"... cannot be set in the current state (8)' ({' '.join(str(exc).split())[:120]})")
     p0 = dyn_mod.dynamics(robot).p0
-    np.testing.assert_allclose(ode_ca, np.asarray(dyn_mod.plant_model(robot).ode(x, u, p0)).ravel(),
+    np.testing.assert_allclose(ode_ca, np.asarray(plant_mod.plant_model(robot).ode(x, u, p0)).ravel(),
                                rtol=1e-10, atol=1e-7)
 
 
@@ -206,9 +208,9 @@ def _fmpy_plant_regulator(e1, cmd, n_steps, h):
                      dict(zip([v.name for v in dyn_mod.param_vars(robot)], dyn.p0)))
     reg = Instance(e1["fmus"]["regulator"], "regulator", "cs",
                    {"p_min": robot.p_min, "p_max": robot.p_max, **cfg.regulator,
-                    **{f"{u}_cmd": c for u, c in zip(dyn_mod.input_names(robot), cmd)}})
-    r_out = reg.signals(dyn_mod.input_names(robot))
-    u_in = plant.signals(dyn_mod.input_names(robot))
+                    **{f"{u}_cmd": c for u, c in zip(names_mod.input_names(robot), cmd)}})
+    r_out = reg.signals(names_mod.input_names(robot))
+    u_in = plant.signals(names_mod.input_names(robot))
     tip = plant.signals(["tip.x", "tip.y", "tip.z"])
     rows = []
     try:
@@ -239,9 +241,9 @@ def test_libcosim_plant_and_regulator(e1):
     ir = ex.add_local_slave(CosimLocalSlave(fmu_path=str(fr), instance_name="regulator"))
     for k, v in {"p_min": robot.p_min, "p_max": robot.p_max, **cfg.regulator}.items():
         ex.real_initial_value(ir, vr[k], float(v))
-    for u, c in zip(dyn_mod.input_names(robot), cmd):
+    for u, c in zip(names_mod.input_names(robot), cmd):
         ex.real_initial_value(ir, vr[u + "_cmd"], float(c))
-    for u in dyn_mod.input_names(robot):
+    for u in names_mod.input_names(robot):
         ex.connect_real_variables(ir, vr[u], ip, vp[u])         # the same name on both
     obs = CosimObserver.create_last_value()
     ex.add_observer(obs)

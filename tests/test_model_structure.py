@@ -158,12 +158,12 @@ def test_pendulum_initial_dependencies_are_exact(version):
 
 @pytest.fixture(scope="module")
 def real_plant(tmp_path_factory):
-    from softpcc.model import dynamics as dy
+    from softpcc.model import plant as plant_mod
     from softpcc.fmi.build import build_plant_fmu
     from softpcc.model.robot import make_robot
 
     robot = make_robot(2, base="down")
-    model = dy.plant_model(robot)
+    model = plant_mod.plant_model(robot)
     out = tmp_path_factory.mktemp("ms")
     return model, {v: build_plant_fmu(model, out, v) for v in VERSIONS}
 

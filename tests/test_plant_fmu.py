@@ -33,6 +33,8 @@ from fmpy.validation import validate_fmu
 from scipy.integrate import solve_ivp
 
 from softpcc.model import dynamics as dy
+from softpcc.model import plant as plant_mod
+from softpcc.model import names as names_mod
 from softpcc.fmi.build import build_plant_fmu, start_parameter_name
 from softpcc.fmi.instance import Instance
 from softpcc.model.robot import make_robot
@@ -58,7 +60,7 @@ def plants(tmp_path_factory):
     out = tmp_path_factory.mktemp("plant_fmus")
     paths = {}
     for key, robot in ROBOTS.items():
-        model = dy.plant_model(robot)
+        model = plant_mod.plant_model(robot)
         for v in VERSIONS:
             paths[key, v] = build_plant_fmu(model, out, v)
     return paths
@@ -69,7 +71,7 @@ def plants(tmp_path_factory):
 # --------------------------------------------------------------------------
 
 def _state_outputs(robot):
-    return ["q." + s for s in dy.state_names(robot)]
+    return ["q." + s for s in names_mod.state_names(robot)]
 
 
 def _params(robot, **changes):
@@ -126,7 +128,7 @@ def _reference(key, pieces, x0=None, p=None):
 
 
 def _step_signal(robot, u, t_step=T_STEP, t_end=T_END):
-    names = dy.input_names(robot)
+    names = names_mod.input_names(robot)
     sig = np.zeros(4, dtype=[("time", float)] + [(n, float) for n in names])
     sig["time"] = [0.0, t_step, t_step, t_end]
     for j, n in enumerate(names):
@@ -176,7 +178,7 @@ def test_validate_fmu_finds_nothing(plants, key, version):
     md = read_model_description(str(fmu))
     robot = ROBOTS[key]
     names = {v.name for v in md.modelVariables}
-    assert set(dy.input_names(robot)) <= names
+    assert set(names_mod.input_names(robot)) <= names
     assert {"seg1.damping_strain", "seg1.mass", "gravity", "h_max", "step_tol"} <= names
     assert len(md.derivatives) == 2 * dy.n_dof(robot)
 
@@ -264,7 +266,7 @@ def _energy_run(plants, key, version=2, **extra):
         x0[k * i:k * i + 2] = eps, math.radians(thx) / seg.L0
         if k == 3:
             x0[k * i + 2] = math.radians(thy) / seg.L0
-    start.update(dict(zip(map(start_parameter_name, dy.state_names(robot)), x0)))
+    start.update(dict(zip(map(start_parameter_name, names_mod.state_names(robot)), x0)))
     qn = _state_outputs(robot)
     r = _sim(plants[key, version], "CoSimulation", T, 4e-3, start, outputs=qn)
     X = _matrix(r, qn)
@@ -325,7 +327,7 @@ _STATIC_CASES = {
 def _settle(fmu, robot, u, start=None, T=40.0):
     """Run to rest with constant pressures (default damping); final q and the last output row."""
     start = dict(start or {})
-    start.update(dict(zip(dy.input_names(robot), u)))
+    start.update(dict(zip(names_mod.input_names(robot), u)))
     names = _state_outputs(robot) + ["tip.x", "tip.y", "tip.z"]
     r = _sim(fmu, "CoSimulation", T, 0.5, start, outputs=names)
     n = dy.n_dof(robot)
@@ -437,7 +439,7 @@ def test_tunable_parameter_changed_during_cosimulation(plants, version):
     inst = Instance(plants[key, version], "plant", "cs", parameters={"h_max": 2.5e-4})
     try:
         sig_q = inst.signals(qn)
-        sig_u = inst.signals(dy.input_names(robot))
+        sig_u = inst.signals(names_mod.input_names(robot))
         h = 1e-3
         X = [inst.read(sig_q)[:sig_q.n].copy()]
         for k in range(int(round(T_END / h))):
@@ -539,10 +541,10 @@ def test_casadi_loads_plant_fmu_and_evaluates_derivatives(casadi_plant_dir):
     the exact one to 1e-5.  (Other states: next test.)"""
     robot = ROBOTS["1seg3d"]
     d = dy.dynamics(robot)
-    names = dy.state_names(robot)
+    names = names_mod.state_names(robot)
     dae = ca.DaeBuilder("plant", casadi_plant_dir)
     assert list(dae.x()) == names
-    assert list(dae.u()) == dy.input_names(robot)
+    assert list(dae.u()) == names_mod.input_names(robot)
     assert {v.name for v in dy.param_vars(robot)} <= set(dae.p())
     f = dae.create("f", ["u"], ["ode"])
     x0 = np.zeros(2 * d.n)

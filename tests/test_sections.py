@@ -16,6 +16,7 @@ import pytest
 
 from softpcc.errors import SoftPCCError
 from softpcc.model import dynamics as dy
+from softpcc.model import plant as plant_mod
 from softpcc.model import sections as sx
 from softpcc.model.robot import make_robot
 
@@ -35,7 +36,7 @@ def _random_state(robot, n):
                          ids=["1seg3d", "2seg2d_down"])
 def test_one_section_is_the_pcc_plant(robot):
     """n = 1: same variables, and ode, output and step agree to the last bit (round-off)."""
-    a, b = dy.plant_model(robot), sx.sections_plant_model(robot, 1)
+    a, b = plant_mod.plant_model(robot), sx.sections_plant_model(robot, 1)
     for group in ("states", "inputs", "parameters", "outputs"):
         assert getattr(a, group) == getattr(b, group), group
     assert a.name == b.name

@@ -47,7 +47,7 @@ package Seg1Spatial
     p_end = segmentEnds({eps[1], kx[1], ky[1]}, L0);
     annotation(Documentation(info="<html>
   <p>Extensible piecewise-constant-curvature soft robot of softpcc
-  (<code>softpcc.model.dynamics.plant_model(make_robot(1, planar=False))</code>), the same equations
+  (<code>softpcc.model.plant.plant_model(make_robot(1, planar=False))</code>), the same equations
   as the plant FMU <code>softpcc_plant_1seg3d</code>. The state of segment i is
   (eps[i], kx[i], ky[i]) with the curvatures per unit rest length;
   M, C q' and G are the generated functions of this package, K, D and H the hand-written

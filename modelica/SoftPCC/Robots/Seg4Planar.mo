@@ -44,7 +44,7 @@ package Seg4Planar
     p_end = segmentEnds({eps[1], kx[1], eps[2], kx[2], eps[3], kx[3], eps[4], kx[4]}, L0);
     annotation(Documentation(info="<html>
   <p>Extensible piecewise-constant-curvature soft robot of softpcc
-  (<code>softpcc.model.dynamics.plant_model(make_robot(4, planar=True))</code>), the same equations
+  (<code>softpcc.model.plant.plant_model(make_robot(4, planar=True))</code>), the same equations
   as the plant FMU <code>softpcc_plant_4seg2d</code>. The state of segment i is
   (eps[i], kx[i]) with the curvatures per unit rest length;
   M, C q' and G are the generated functions of this package, K, D and H the hand-written

@@ -11,6 +11,7 @@ import casadi as ca
 import numpy as np
 
 from softpcc.model import dynamics as dy
+from softpcc.model import names as names_mod
 
 __all__ = ["step_error"]
 
@@ -50,13 +51,13 @@ def step_error(path, robot, start: dict, step: float, duration: float = 0.5) -> 
     from scipy.integrate import solve_ivp
 
     d = dy.dynamics(robot)
-    names = dy.state_names(robot)
+    names = names_mod.state_names(robot)
     r = simulate_fmu(str(path), fmi_type="CoSimulation", stop_time=duration,
                      step_size=step, output_interval=step, start_values=start,
                      output=[f"q.{n}" for n in names])
     t = r["time"]
     X = np.stack([r[f"q.{n}"] for n in names], axis=1)
-    u = np.array([start[n] for n in dy.input_names(robot)], float)
+    u = np.array([start[n] for n in names_mod.input_names(robot)], float)
     p = np.asarray(d.p0, float)
     xs = ca.MX.sym("x", 2 * d.n)
     jac = ca.Function("J", [xs], [ca.jacobian(d.ode(xs, u, p), xs)])

@@ -47,6 +47,8 @@ from pathlib import Path
 import numpy as np
 
 from softpcc.model import dynamics as dy
+from softpcc.model import plant as plant_mod
+from softpcc.model import names as names_mod
 from softpcc.fmi.build import build_component_fmu, build_plant_fmu
 from softpcc.outputs import progress
 from softpcc.fmi.instance import Instance, _raw
@@ -108,21 +110,21 @@ def _time_fmpy_steps(inst: Instance, calls: int, h: float) -> tuple[float, float
 
 def _plant_start(robot) -> dict:
     """Constant bellow pressures: 12, -6, 3 kPa on every segment (bends ~30-60 deg)."""
-    return dict(zip(dy.input_names(robot), np.tile((12e3, -6e3, 3e3), robot.n_segments)))
+    return dict(zip(names_mod.input_names(robot), np.tile((12e3, -6e3, 3e3), robot.n_segments)))
 
 
 def _component_start(kind: str, n_seg: int) -> dict:
     if kind == "regulator":
         return {f"{u}_cmd": 10e3 * (1 + i % 3)
-                for i, u in enumerate(dy.bellow_names(3 * n_seg), start=1)}
+                for i, u in enumerate(names_mod.bellow_names(3 * n_seg), start=1)}
     if kind == "camera":
-        ends = dy.segment_end_names(n_seg)
+        ends = names_mod.segment_end_names(n_seg)
         return {nm: (0.01, -0.005, 0.06)[k % 3] * (k // 3 + 1) for k, nm in enumerate(ends)}
     # IMU: a tilted orientation and a small rate
     c, s = np.cos(0.3), np.sin(0.3)
     R = [c, 0, s, 0, 1, 0, -s, 0, c]
-    out = dict(zip(dy.tip_rotation_names(), R))
-    out.update(zip(dy.tip_angular_velocity_names(), (0.1, -0.2, 0.05)))
+    out = dict(zip(names_mod.tip_rotation_names(), R))
+    out.update(zip(names_mod.tip_angular_velocity_names(), (0.1, -0.2, 0.05)))
     return out
 
 
@@ -257,7 +259,7 @@ def run(step: float = 0.004, calls: int = 2000, repeats: int = 5,
                 progress.message(f"bench fmu: case {len(cases) + 1} of {n_cases}, plant "
                                  f"{robot.layout} (build if not cached, then {repeats} x {calls} "
                                  f"doStep and derivative calls)")
-                path = build_plant_fmu(dy.plant_model(robot), out, fmi_version)
+                path = build_plant_fmu(plant_mod.plant_model(robot), out, fmi_version)
                 start = _plant_start(robot)
                 c = {"case": f"plant {robot.layout}", "fmu": path.stem, "kind": "plant",
                      "segments": n, "planar": planar}

@@ -1,6 +1,6 @@
 """Where the plant FMU's co-simulation step spends its time.
 
-The step (``softpcc.model.dynamics.implicit_midpoint``) is an MX graph over three
+The step (``softpcc.model.plant.implicit_midpoint``) is an MX graph over three
 generated SX functions: ``factor`` (the modified Newton matrix M + h/2 R +
 h^2/4 dK/dq and its QR factors, once per step), ``resid`` (the momentum
 residual, once per Newton iteration and once more for the step's residual
@@ -22,6 +22,7 @@ import numpy as np
 
 from softpcc.bench import machine
 from softpcc.model import dynamics as dy
+from softpcc.model import plant as plant_mod
 from softpcc.model.robot import make_robot
 from softpcc.native import generate_c
 
@@ -51,7 +52,7 @@ int main(void) {
 
 def profile(n_seg: int, calls: int = 20000) -> dict:
     robot = make_robot(n_seg)
-    model = dy.plant_model(robot)
+    model = plant_mod.plant_model(robot)
     step = model.step
     funs = {f.name(): f for f in step.find_functions()}
     resid, factor, update = funs["resid"], funs["factor"], funs["update"]

@@ -91,6 +91,7 @@ def energy_drift(fmu: Path, sections: int = 5, duration: float = 2.0, h_max: flo
     """
     from softpcc.fmi.instance import Instance
     from softpcc.model import dynamics as dy
+    from softpcc.model import names as names_mod
     from softpcc.model import sections as sx
     from softpcc.model.robot import make_robot
 
@@ -104,7 +105,7 @@ def energy_drift(fmu: Path, sections: int = 5, duration: float = 2.0, h_max: flo
     if not equal:
         vals *= np.linspace(0.6, 1.4, sections)[:, None]
     q0 = sx.section_coordinates(robot, sections, vals[None])
-    names = dy.state_names(robot, sections)
+    names = names_mod.state_names(robot, sections)
     start = {**dict(zip(names, np.concatenate([q0, np.zeros(d.n)]))), "h_max": h_max,
              "seg1.damping_strain": 0.0, "seg1.damping_curvature": 0.0}
     inst = Instance(fmu, "energy", "cs", start)

@@ -153,13 +153,14 @@ def _reach(where: str, t, err, bad, n, severity: str = "error") -> list[Problem]
 def _pressures(sc, ref, cfg) -> list[Problem]:
     from softpcc.loop.control import feedforward_pressures
     from softpcc.model import dynamics as dyn_mod
+    from softpcc.model import names as names_mod
 
     robot = sc.robot()
     dyn = dyn_mod.dynamics(robot)
     u = feedforward_pressures(robot, dyn, cfg.controller, ref.q, ref.qd, ref.qdd, cfg.step, dyn.p0)
     K = int(round(sc.duration / cfg.step)) + 1
     u = u[:K]
-    names = dyn_mod.input_names(robot)
+    names = names_mod.input_names(robot)
     out = []
     for bound, sign, label in ((robot.p_max, 1.0, "p_max"), (robot.p_min, -1.0, "p_min")):
         over = sign * (u - bound)

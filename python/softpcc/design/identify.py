@@ -35,7 +35,7 @@ Levenberg-Marquardt safeguard on residuals and exact Jacobians from CasADi
   multiple shooting with one shooting interval per step: each interval
   starts at rest (the robot settled on the previous set) from a node
   configuration that is itself a decision variable, and is integrated by the
-  plant's own implicit-midpoint step (:func:`dynamics.implicit_midpoint`)
+  plant's own implicit-midpoint step (:func:`softpcc.model.plant.implicit_midpoint`)
   under the measured delivered pressures; residual: predicted minus measured
   tip positions at every control step.  Parameters: ``damping_strain`` and
   ``damping_curvature`` per segment.
@@ -66,6 +66,8 @@ import numpy as np
 
 from softpcc.errors import SoftPCCError
 from softpcc.model import dynamics as dyn_mod
+from softpcc.model import plant as plant_mod
+from softpcc.model import names as names_mod
 from softpcc.model.robot import Robot
 
 STATIC_PARAMETERS = ("bellow_area", "bellow_offset", "a1", "a2", "a4", "a5")
@@ -135,7 +137,7 @@ def read_data(path, robot: Robot) -> DataSet:
     except (OSError, UnicodeDecodeError) as e:
         raise SoftPCCError(f"{file}: cannot read the data: {getattr(e, 'strerror', None) or e}") from None
     N = robot.n_segments
-    unames = dyn_mod.input_names(robot)
+    unames = names_mod.input_names(robot)
     need = {"t": "s", "x": "m", "y": "m", "z": "m"}
     need.update({f"{u}_cmd": "Pa" for u in unames})
     need.update({u: "Pa" for u in unames})
@@ -514,7 +516,7 @@ def _step_sensitivity(robot: Robot):
 
     dyn = dyn_mod.dynamics(robot)
     n = dyn.n
-    step = dyn_mod.implicit_midpoint(robot)
+    step = plant_mod.implicit_midpoint(robot)
     x, u, p, h = (ca.MX.sym("x", 2 * n), ca.MX.sym("u", dyn.nu), ca.MX.sym("p", len(dyn.p0)),
                   ca.MX.sym("h"))
     # derivatives only with respect to the damping parameters: a quarter of the work
@@ -753,7 +755,7 @@ def write_experiment(scenario, out_dir, sets: int = 16, hold: float = 5.0,
             "controller": {"feedback": False, "program": "program.csv",
                            "rate_hz": sc.controller.rate_hz},
             "outputs": {"figures": False}}
-    names = ["t"] + dyn_mod.input_names(robot)
+    names = ["t"] + names_mod.input_names(robot)
     cols = {"t": t, **{nm: U[:, j] for j, nm in enumerate(names[1:])}}
     with StagedOutput(out_dir) as out:
         write_csv(out / "program.csv", cols, {nm: ("s" if nm == "t" else "Pa") for nm in names})

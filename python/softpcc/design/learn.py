@@ -46,6 +46,7 @@ from softpcc.design.uncertainty import (ModelUncertainty, covariance_draws,
                                         uncertainty_from_identification)
 from softpcc.loop.learning import LearningLaw, inverse_model, update
 from softpcc.model import dynamics as dyn_mod
+from softpcc.model import names as names_mod
 
 
 @dataclass
@@ -365,7 +366,7 @@ def _write(res: LearnResult, last, out: Path, robot, h: float) -> None:
         d = out / f"trial_{r['trial']:02d}"
         d.mkdir(exist_ok=True)
         write_json(d / "summary.json", r)
-    names = dyn_mod.input_names(robot)
+    names = names_mod.input_names(robot)
     t = np.arange(len(res.correction)) * h
     write_csv(out / "feedforward.csv", {"t": t, **{nm: res.correction[:, i] for i, nm in enumerate(names)}},
               {"t": "s", **{nm: "Pa" for nm in names}})

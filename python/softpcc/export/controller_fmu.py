@@ -44,6 +44,8 @@ from pathlib import Path
 import numpy as np
 
 from softpcc.model import dynamics as dyn_mod
+from softpcc.model import plant as plant_mod
+from softpcc.model import names as names_mod
 from softpcc.fmi.build import (_V, _build, _constant, _identifier, _new_spec, _param, _Spec,
                                start_parameter_name)
 
@@ -162,7 +164,7 @@ def _measured_at(robot, q) -> dict:
     x = np.asarray(q, float) * np.repeat([sg.L0 for sg in robot.segments], robot.n_ik)
     _, R, ends = kinematics(robot, "arc").pose(x)
     meas, vis = camera_output_names(robot.n_segments)
-    rpy = np.asarray(dyn_mod._rpy_from_R(R)).ravel()
+    rpy = np.asarray(plant_mod._rpy_from_R(R)).ravel()
     return {**dict(zip(meas, ends.ravel())), **{v: 1.0 for v in vis},
             **dict(zip(IMU_OUTPUTS[:3], rpy))}
 
@@ -216,8 +218,8 @@ def _controller_spec(robot, config, table: ReferenceTable, p, identifier: str,
 
     dyn = dyn_mod.dynamics(robot)
     n, nu = dyn.n, dyn.nu
-    snames = dyn_mod.state_names(robot)
-    unames = dyn_mod.input_names(robot)
+    snames = names_mod.state_names(robot)
+    unames = names_mod.input_names(robot)
     units = {"eps": ("1", "1/s"), "kx": ("1/m", "1/(m.s)"), "ky": ("1/m", "1/(m.s)")}
     pvars = dyn_mod.param_vars(robot)
     if table.q_d.shape[1] != n or table.qd_d.shape[1] != n or table.u_ff.shape[1] != nu:
@@ -423,8 +425,8 @@ def simulate_fmu_loop(robot, cfg, fmus: dict, duration: float | None = None,
     n, nu = dyn.n, dyn.nu
     h = cfg.step
     K = int(round((cfg.duration if duration is None else duration) / h)) + 1
-    snames = dyn_mod.state_names(robot)
-    unames = dyn_mod.input_names(robot)
+    snames = names_mod.state_names(robot)
+    unames = names_mod.input_names(robot)
     pnames = [v.name for v in dyn_mod.param_vars(robot)]
     plant_pars = dict(zip(pnames, dyn.p0))
     if q_start is not None:

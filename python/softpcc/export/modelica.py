@@ -37,6 +37,8 @@ import numpy as np
 
 from softpcc.paths import REPO_ROOT
 from softpcc.model import dynamics as dyn_mod
+from softpcc.model import plant as plant_mod
+from softpcc.model import names as names_mod
 from softpcc.model.robot import Robot, make_robot
 
 ROOT = REPO_ROOT / "modelica"
@@ -316,7 +318,7 @@ def robot_package(layout: str, robot: Robot | None = None, quadrature: int = 5) 
     qdn = [f"{c}_dot[{i}]" for i in range(1, N + 1) for c in comps]
     p_tip, R_tip = S.ends[-1]
     Rdot = ca.reshape(ca.jtimes(ca.vec(R_tip), S.q, S.qd), 3, 3)
-    w_world = dyn_mod._vee(Rdot @ R_tip.T)
+    w_world = plant_mod._vee(Rdot @ R_tip.T)
     ends = ca.horzcat(*[e[0] for e in S.ends]).T  # N x 3
     fns = [
         _fn(robot, "massMatrix", "Mass matrix M(q), Gauss-Legendre quadrature of the backbone Jacobians",
@@ -404,7 +406,7 @@ equation
   p_end = {call("segmentEnds", Q)};
   annotation(Documentation(info="<html>
 <p>Extensible piecewise-constant-curvature soft robot of softpcc
-(<code>softpcc.model.dynamics.plant_model(make_robot({N}, planar={planar}))</code>), the same equations
+(<code>softpcc.model.plant.plant_model(make_robot({N}, planar={planar}))</code>), the same equations
 as the plant FMU <code>softpcc_plant_{robot.layout}</code>. The state of segment i is
 (eps[i], kx[i]{'' if planar else ', ky[i]'}) with the curvatures per unit rest length;
 M, C q' and G are the generated functions of this package, K, D and H the hand-written
@@ -632,8 +634,8 @@ def fmu_names_in_modelica(robot: Robot | None = None) -> list[tuple[str, str, st
     robot = robot or layout_robot("Seg1Spatial")
     N, layout = robot.n_segments, robot_layout_name(robot)
     plant, ctrl = f"Robots.{layout}.Plant", f"Robots.{layout}.Controller"
-    bellows = dyn_mod.input_names(robot)
-    states = dyn_mod.state_names(robot)
+    bellows = names_mod.input_names(robot)
+    states = names_mod.state_names(robot)
     rows = [("plant", f"seg{i}.{nm}", plant, f"{_MNAME[nm]}[{i}]")
             for i in range(1, N + 1) for nm, *_ in dyn_mod._SEG_PARAMS]
     rows.append(("plant", "gravity", plant, "g"))
@@ -642,10 +644,10 @@ def fmu_names_in_modelica(robot: Robot | None = None) -> list[tuple[str, str, st
     rows += [("plant", b, plant, f"u[{k}]") for k, b in enumerate(bellows, 1)]
     rows += [("plant", f"q.{s}", plant, arr(s)) for s in states]
     rows += [("plant", f"tip.{c}", plant, f"p_tip[{k}]") for k, c in enumerate("xyz", 1)]
-    R, W = dyn_mod.tip_rotation_names(), dyn_mod.tip_angular_velocity_names()
+    R, W = names_mod.tip_rotation_names(), names_mod.tip_angular_velocity_names()
     rows += [("plant", r, plant, f"R_tip[{r[-2]}, {r[-1]}]") for r in R]
     rows += [("plant", w, plant, f"w_tip[{k}]") for k, w in enumerate(W, 1)]
-    ends = dyn_mod.segment_end_names(N)
+    ends = names_mod.segment_end_names(N)
     rows += [("plant", e, plant, f"p_end[{k // 3 + 1}, {k % 3 + 1}]") for k, e in enumerate(ends)]
     rows += [("regulator", b + "_cmd", "Regulator", f"p_cmd[{k}]") for k, b in enumerate(bellows, 1)]
     rows += [("regulator", b, "Regulator", f"p[{k}]") for k, b in enumerate(bellows, 1)]

@@ -50,6 +50,7 @@ import numpy as np
 
 from softpcc.fmi.build import start_parameter_name
 from softpcc.model import dynamics as dyn_mod
+from softpcc.model import names as names_mod
 
 __all__ = ["export_ssp", "simulate_ssp", "ssp_parameters", "ssp_connections", "COMPONENTS",
            "WHOLE_LOOP"]
@@ -101,7 +102,7 @@ def ssp_parameters(scenario, cfg=None, reference=None, whole_loop: bool = False,
     robot = sc.robot()
     dyn = dyn_mod.dynamics(robot)
     n = dyn.n
-    snames = dyn_mod.state_names(robot)
+    snames = names_mod.state_names(robot)
     plant = {v.name: float(x) for v, x in zip(dyn_mod.param_vars(robot), dyn.p0)}
     if reference is not None:
         plant.update({start_parameter_name(s): float(x) for s, x in zip(snames[:n], reference.q[0])})
@@ -180,7 +181,7 @@ def export_ssp(scenario, path, cfg=None, fmu_dir=None, whole_loop: bool = False)
     robot = sc.robot()
     dyn = dyn_mod.dynamics(robot)
     n = dyn.n
-    snames = dyn_mod.state_names(robot)
+    snames = names_mod.state_names(robot)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = None

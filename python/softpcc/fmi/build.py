@@ -49,7 +49,7 @@ from softpcc.fmi.components import (IMU_OUTPUTS, _camera_spec, _imu_spec, _regul
 from softpcc.fmi.spec import _V, _Spec, _constant, _identifier, _new_spec, _param
 from softpcc.fmi.units import _unit_definitions
 from softpcc.paths import REPO_ROOT
-from softpcc.model import dynamics as dyn
+from softpcc.model import plant as plant_mod
 from softpcc.model.symbolic import SymbolicModel
 from softpcc.outputs import progress
 
@@ -827,7 +827,7 @@ def build_all(robots: Sequence, out_dir: Path | str,
               platforms: Sequence[str] | None = None) -> list[Path]:
     """Build every FMU the given robots need.
 
-    For each robot: its plant (``softpcc.model.dynamics.plant_model(robot)``), a
+    For each robot: its plant (``softpcc.model.plant.plant_model(robot)``), a
     regulator with one channel per bellow (3 per segment) and a camera with
     one marker per segment tip; plus one IMU.  Each in every FMI version of
     ``fmi_versions``; FMUs shared by several robots are built once.
@@ -860,7 +860,7 @@ def build_all(robots: Sequence, out_dir: Path | str,
     paths: list[Path] = []
     for v in fmi_versions:
         for robot in robots:
-            paths.append(build_plant_fmu(dyn.plant_model(robot), out_dir, v,
+            paths.append(build_plant_fmu(plant_mod.plant_model(robot), out_dir, v,
                                          platforms=per_version[v]))
             paths.append(build_component_fmu("regulator", 3 * robot.n_segments, out_dir, v,
                                              platforms=per_version[v]))

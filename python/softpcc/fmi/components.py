@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 
 from softpcc.fmi.spec import _V, _Spec, _constant, _new_spec, _param
-from softpcc.model import dynamics as dyn
+from softpcc.model import names as names_mod
 
 # ---- components ------------------------------------------------------------
 #
@@ -28,7 +28,7 @@ IMU_OUTPUTS = ("imu.roll", "imu.pitch", "imu.yaw",
 
 def camera_output_names(n_markers: int) -> tuple[list[str], list[str]]:
     """The camera FMU's outputs: ``cam.seg<i>.end.x|y|z`` [m] and ``cam.seg<i>.visible``."""
-    return (["cam." + nm for nm in dyn.segment_end_names(n_markers)],
+    return (["cam." + nm for nm in names_mod.segment_end_names(n_markers)],
             [f"cam.seg{i}.visible" for i in range(1, n_markers + 1)])
 
 
@@ -53,7 +53,7 @@ def _regulator_spec(n: int, identifier: str) -> _Spec:
                           2e6, 1e-3, 1e12)
     m["VR_FS"] = _param(s, "sample_rate", "Hz", "Internal sample rate of the delay line",
                         1000.0, 1.0, 1e6, tunable=False)
-    chans = dyn.bellow_names(n)
+    chans = names_mod.bellow_names(n)
     vin = [s.add(_V(f"{c}_cmd", "Pa", f"Commanded gauge pressure of bellow {c} [Pa] (from the "
                     "controller)", "input", "continuous", None, 0.0)) for c in chans]
     vp = [s.add(_V(c, "Pa", f"Delivered gauge pressure of bellow {c} [Pa] (to the plant; a "
@@ -109,10 +109,10 @@ def _imu_spec(identifier: str) -> _Spec:
     eye = [1, 0, 0, 0, 1, 0, 0, 0, 1]
     vr_ = [s.add(_V(nm, "1", f"Tip rotation matrix (world from tip), row-major entry "
                     f"({nm[-2]},{nm[-1]}) [1] (the plant's {nm})", "input", "continuous", None,
-                    float(eye[k]))) for k, nm in enumerate(dyn.tip_rotation_names())]
+                    float(eye[k]))) for k, nm in enumerate(names_mod.tip_rotation_names())]
     vw = [s.add(_V(nm, "rad/s", f"Tip angular velocity, {nm[-1]} [rad/s] (frame: omega_frame; "
                    f"the plant's {nm} is world)", "input", "continuous", None, 0.0))
-          for nm in dyn.tip_angular_velocity_names()]
+          for nm in names_mod.tip_angular_velocity_names()]
     va = [s.add(_V(nm, "rad", f"Measured {nm[4:]} [rad] (ZYX: R = Rz(yaw) Ry(pitch) Rx(roll))",
                    "output", "discrete", "calculated")) for nm in IMU_OUTPUTS[:3]]
     vrt = [s.add(_V(nm, "rad/s", f"Measured rate of {nm[4:-5]} [rad/s]", "output", "discrete",
@@ -162,7 +162,7 @@ def _camera_spec(n: int, identifier: str) -> _Spec:
                                 2.0, 0.0, 1e3)
     m["VR_SEED"] = _param(s, "seed", "1", "Seed of the noise generator", 1, 0, 2.0 ** 53,
                           tunable=False)
-    ends = dyn.segment_end_names(n)
+    ends = names_mod.segment_end_names(n)
     meas, vis = camera_output_names(n)
     vpos = [s.add(_V(nm, "m", f"True position of marker {k // 3 + 1} (end of segment "
                      f"{k // 3 + 1}), world {nm[-1]} [m] (the plant's {nm})", "input",

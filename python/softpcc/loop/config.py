@@ -152,7 +152,7 @@ def read_program(path, robot, h: float, duration: float) -> np.ndarray:
     """A pressure program CSV on the control grid: row ``k`` holds the program at ``k h``.
 
     The file has a column ``t`` [s] (increasing, from 0) and one column per
-    bellow, ``seg<i>.p<j>`` [Pa] (:func:`softpcc.model.dynamics.input_names`);
+    bellow, ``seg<i>.p<j>`` [Pa] (:func:`softpcc.model.names.input_names`);
     a units line, if present, must say ``s`` and ``Pa``.  Each value holds
     from its time to the next (zero-order hold), the last one to the end.
 
@@ -162,7 +162,7 @@ def read_program(path, robot, h: float, duration: float) -> np.ndarray:
         One line naming the file, the row or column and what is wrong.
     """
     from softpcc.errors import SoftPCCError
-    from softpcc.model.dynamics import input_names
+    from softpcc.model.names import input_names
     from softpcc.outputs.results import read_csv
 
     try:

@@ -11,7 +11,7 @@ from functools import lru_cache
 from pathlib import Path
 
 from softpcc.errors import SoftPCCError
-from softpcc.model import dynamics as dyn_mod
+from softpcc.model import plant as plant_mod
 from softpcc.model.robot import Robot
 from softpcc.paths import REPO_ROOT
 
@@ -134,7 +134,7 @@ def _remember(lookup: str, paths: dict) -> None:
 def _plant_model(robot: Robot, plant: tuple):
     """The symbolic plant model of ``plant = (model, sections)``."""
     if plant[0] == "pcc":
-        return dyn_mod.plant_model(robot)
+        return plant_mod.plant_model(robot)
     if plant[0] == "sections":
         from softpcc.model.sections import sections_plant_model
         return sections_plant_model(robot, plant[1])

@@ -36,6 +36,7 @@ import numpy as np
 
 from softpcc.fmi import build as fmi_build
 from softpcc.model import dynamics as dyn_mod
+from softpcc.model import names as names_mod
 from softpcc.loop.control import control_function, feedforward_pressures
 from softpcc.errors import SoftPCCError
 from softpcc.loop.estimation import filter_function, filter_inputs
@@ -224,14 +225,14 @@ def loop_connections(robot: Robot) -> list[tuple[str, str, str, str]]:
     this list, :mod:`softpcc.export.ssp` writes it as the SSP's connections.
     """
     N = robot.n_segments
-    snames = dyn_mod.state_names(robot)
-    unames = dyn_mod.input_names(robot)
+    snames = names_mod.state_names(robot)
+    unames = names_mod.input_names(robot)
     cam_meas, cam_vis = fmi_build.camera_output_names(N)
     out = [("controller", u + "_cmd", "regulator", u + "_cmd") for u in unames]
     out += [("regulator", u, "plant", u) for u in unames]
-    out += [("plant", nm, "imu", nm) for nm in dyn_mod.tip_rotation_names()
-            + dyn_mod.tip_angular_velocity_names()]
-    out += [("plant", nm, "camera", nm) for nm in dyn_mod.segment_end_names(N)]
+    out += [("plant", nm, "imu", nm) for nm in names_mod.tip_rotation_names()
+            + names_mod.tip_angular_velocity_names()]
+    out += [("plant", nm, "camera", nm) for nm in names_mod.segment_end_names(N)]
     out += [("plant", "q." + s, "controller", "q." + s) for s in snames]
     out += [("imu", nm, "controller", nm) for nm in fmi_build.IMU_OUTPUTS[:3]]
     out += [("camera", nm, "controller", nm) for nm in cam_meas + cam_vis]
@@ -252,8 +253,8 @@ def _open_fmus(robot: Robot, dyn, reference: Reference, cfg: LoopConfig, fmus: d
     from softpcc.fmi.instance import Instance
 
     N, n = robot.n_segments, robot.n_ik * robot.n_segments
-    snames = dyn_mod.state_names(robot)
-    unames = dyn_mod.input_names(robot)
+    snames = names_mod.state_names(robot)
+    unames = names_mod.input_names(robot)
     plant_pars = dict(zip([v.name for v in dyn_mod.param_vars(robot)], dyn.p0))
     # start where the reference starts
     plant_pars.update(zip(map(fmi_build.start_parameter_name, snames[:n]), reference.q[0]))
@@ -687,7 +688,7 @@ def _units(cols) -> dict:
 def _summary(t, err, cfg: LoopConfig, wall, fmus, failed, signals, robot) -> dict:
     sim = float(t[-1]) if len(t) else 0.0
     after = err[t >= min(cfg.transient, 0.5 * sim) - 1e-9] if len(t) else err
-    u = np.stack([signals[c + "_cmd"] for c in dyn_mod.input_names(robot)], axis=1) \
+    u = np.stack([signals[c + "_cmd"] for c in names_mod.input_names(robot)], axis=1) \
         if len(t) else np.zeros((0, 1))
     sat = float(np.mean((u <= robot.p_min + 1.0) | (u >= robot.p_max - 1.0))) if u.size else 0.0
     return {

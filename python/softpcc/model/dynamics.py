@@ -60,20 +60,9 @@ bellow 2 at -120 deg, bellow 3 at +120 deg.  Planar robots drop the ky row
 ``tests/test_dynamics.py`` checks H against finite differences of the bellow
 lengths measured on the kinematic backbone.
 
-Integrator of the plant model
------------------------------
-:func:`plant_model` provides ``step(x, u, p, h)``: one implicit-midpoint step
-(symplectic, A-stable) of ``x = (q, v)``::
-
-    q1 - q0 - h v_m = 0
-    M(q_m)(v1 - v0) - h (H u - C(q_m, v_m) v_m - G(q_m) - K(q_m) - R v_m) = 0
-
-with ``q_m = (q0+q1)/2``, ``v_m = (v0+v1)/2``.  The first equation is
-eliminated exactly (``q_m = q0 + h/4 (v0 + v1)``), the second is solved for
-``v1`` by a fixed number of Newton iterations (an MX graph calling the SX
-functions of :func:`plant_parts`: inverse dynamics, mass matrix, a generic
-QR factorisation and solve of :func:`dense_solvers`: plain arithmetic, so it
-code-generates, each function once).  No ``M^-1`` is formed.
+The plant model built from these equations (its integrator, outputs and
+the FMU contract) is :mod:`softpcc.model.plant`; the names of its signals
+are :mod:`softpcc.model.names`.
 """
 
 from __future__ import annotations
@@ -87,7 +76,7 @@ import numpy as np
 
 from softpcc.model import kinematics as kin
 from softpcc.errors import SoftPCCError
-from softpcc.model.symbolic import SymbolicModel, Var
+from softpcc.model.symbolic import Var
 from softpcc.model.robot import Robot
 
 # ---------------------------------------------------------------------------
@@ -185,42 +174,6 @@ def _sqrt_reg(t2):
     return ca.sqrt(ca.if_else(t2 > 0, t2, 1.0)) * ca.if_else(t2 > 0, 1.0, 0.0)
 
 
-def _vee(S):
-    return ca.vertcat(S[2, 1], S[0, 2], S[1, 0])
-
-
-def _quat_from_R(R):
-    """Unit quaternion (w, x, y, z) of a rotation matrix, Shepperd's method, w >= 0."""
-    r00, r11, r22 = R[0, 0], R[1, 1], R[2, 2]
-    tr = r00 + r11 + r22
-    tiny = 1e-300
-
-    def s_of(a):
-        return 2 * ca.sqrt(ca.fmax(a, tiny))
-
-    s0 = s_of(1 + tr)
-    q0 = ca.vertcat(s0 / 4, (R[2, 1] - R[1, 2]) / s0, (R[0, 2] - R[2, 0]) / s0, (R[1, 0] - R[0, 1]) / s0)
-    s1 = s_of(1 + r00 - r11 - r22)
-    q1 = ca.vertcat((R[2, 1] - R[1, 2]) / s1, s1 / 4, (R[0, 1] + R[1, 0]) / s1, (R[0, 2] + R[2, 0]) / s1)
-    s2 = s_of(1 + r11 - r00 - r22)
-    q2 = ca.vertcat((R[0, 2] - R[2, 0]) / s2, (R[0, 1] + R[1, 0]) / s2, s2 / 4, (R[1, 2] + R[2, 1]) / s2)
-    s3 = s_of(1 + r22 - r00 - r11)
-    q3 = ca.vertcat((R[1, 0] - R[0, 1]) / s3, (R[0, 2] + R[2, 0]) / s3, (R[1, 2] + R[2, 1]) / s3, s3 / 4)
-    big = ca.fmax(ca.fmax(r00, r11), r22)
-    q = ca.if_else(tr >= big, q0,
-                   ca.if_else(r00 >= ca.fmax(r11, r22), q1,
-                              ca.if_else(r11 >= r22, q2, q3)))
-    return ca.if_else(q[0] < 0, -q, q)
-
-
-def _rpy_from_R(R):
-    """Roll-pitch-yaw, ZYX convention (R = Rz(yaw) Ry(pitch) Rx(roll))."""
-    roll = ca.atan2(R[2, 1], R[2, 2])
-    pitch = ca.atan2(-R[2, 0], ca.sqrt(R[0, 0] ** 2 + R[1, 0] ** 2))
-    yaw = ca.atan2(R[1, 0], R[0, 0])
-    return ca.vertcat(roll, pitch, yaw)
-
-
 # ---------------------------------------------------------------------------
 # the symbolic model
 # ---------------------------------------------------------------------------
@@ -276,7 +229,7 @@ def section_basis(sections: int) -> np.ndarray:
 def section_map(robot: Robot, sections: int = 1) -> np.ndarray:
     """Constant matrix ``T`` with ``q_sections = T q``: all sections' ``(eps, kx[, ky])``.
 
-    ``q`` is the model's coordinate vector (layout of :func:`state_names`:
+    ``q`` is the model's coordinate vector (layout of :func:`softpcc.model.names.state_names`:
     per segment, the ``k`` mean components, then ``k`` deviations per section
     but the last); ``q_sections`` lists per segment, per section, its ``k``
     components.  Built from :func:`section_basis`, one block per component.
@@ -671,60 +624,6 @@ def dynamics(robot: Robot, quadrature: int = 5, sections: int = 1) -> Dynamics:
     return Dynamics(robot, quadrature, sections)
 
 
-# ---------------------------------------------------------------------------
-# the plant model for the FMU builder
-# ---------------------------------------------------------------------------
-_COMP = ("eps", "kx", "ky")
-_COMP_UNIT = {"eps": ("1", "1/s"), "kx": ("1/m", "1/(m.s)"), "ky": ("1/m", "1/(m.s)")}
-_COMP_DESC = {"eps": "strain (L - L0)/L0", "kx": "curvature x per rest length (theta_x/L0)",
-              "ky": "curvature y per rest length (theta_y/L0)"}
-
-
-def state_names(robot: Robot, sections: int = 1) -> list[str]:
-    """``seg<i>.eps, seg<i>.kx[, seg<i>.ky]`` for q, then the same with ``_dot`` for q'.
-
-    With ``sections > 1`` these are the means over the segment's sections,
-    each followed by the deviations ``seg<i>.sec<j>.eps_dev, ...`` of its
-    sections ``j = 1 .. n-1`` (:func:`section_basis`).
-    """
-    comps = _COMP[:2] if robot.planar else _COMP
-    qn = []
-    for i in range(1, robot.n_segments + 1):
-        qn += [f"seg{i}.{c}" for c in comps]
-        qn += [f"seg{i}.sec{j}.{c}_dev" for j in range(1, sections) for c in comps]
-    return qn + [f"{s}_dot" for s in qn]
-
-
-def input_names(robot: Robot) -> list[str]:
-    """``seg<i>.p1 .. seg<i>.p3`` (bellow gauge pressures, Pa)."""
-    return bellow_names(3 * robot.n_segments)
-
-
-def bellow_names(n_bellows: int) -> list[str]:
-    """Names of the first ``n_bellows`` bellow pressures: ``seg1.p1, seg1.p2, seg1.p3, seg2.p1, ...``.
-
-    The one naming of a pressure channel: the plant's inputs, the regulator's
-    outputs (``+ "_cmd"``: its inputs and the controller's outputs) and
-    ``results.csv`` all use it.
-    """
-    return [f"seg{k // 3 + 1}.p{k % 3 + 1}" for k in range(int(n_bellows))]
-
-
-def tip_rotation_names() -> list[str]:
-    """The plant's outputs ``tip.R11 .. tip.R33`` (rotation world from tip, row-major)."""
-    return [f"tip.R{a}{b}" for a in (1, 2, 3) for b in (1, 2, 3)]
-
-
-def tip_angular_velocity_names() -> list[str]:
-    """The plant's outputs ``tip.wx, tip.wy, tip.wz`` (world frame, rad/s)."""
-    return [f"tip.w{c}" for c in "xyz"]
-
-
-def segment_end_names(n_segments: int) -> list[str]:
-    """The plant's outputs ``seg<i>.end.x/y/z`` (segment ends, the camera's markers, m)."""
-    return [f"seg{i}.end.{c}" for i in range(1, int(n_segments) + 1) for c in "xyz"]
-
-
 def inverse_dynamics(robot: Robot, quadrature: int = 5, S: Symbols | None = None) -> ca.Function:
     """``ID(q, v, a, p) -> M(q) a + C(q, v) v + G(q)`` without forming M (SX).
 
@@ -791,285 +690,3 @@ def mass_times(robot: Robot, quadrature: int = 5, S: Symbols | None = None,
     p_g0 = ca.vertcat(S.p[:-1], 0)  # gravity is the last parameter (param_vars)
     return ca.Function("Ma", [S.q, a, S.p], [ca.cse(ID(S.q, ca.SX.zeros(n), a, p_g0))],
                        ["q", "a", "p"], ["Ma"])
-
-
-def dense_solvers(n: int) -> tuple[ca.Function, ca.Function, ca.Function]:
-    """Generic ``n x n`` linear algebra as SX functions: ``(qr_factor, qr_solve, lin_solve)``.
-
-    ``qr_factor(A) -> (Q, R)`` (CasADi's symbolic QR, ``R`` upper triangular),
-    ``qr_solve(Q, R, b) -> A^-1 b`` (``Q^T b``, then back substitution) and
-    ``lin_solve(A, b) -> A^-1 b`` (``casadi.solve`` on SX: QR, then back
-    substitution).  Their entries are plain symbols, so the code is O(n^3)
-    operations whatever the model; a model calls them on its own matrices
-    from an MX graph instead of solving its (long) SX expressions
-    symbolically, which would copy the model's expressions through the
-    whole factorisation.
-    """
-    A = ca.SX.sym("A", n, n)
-    Q, R = ca.qr(A)
-    qr_factor = ca.Function("qr_factor", [A], [Q, R], ["A"], ["Q", "R"])
-    Qs, Rs, b = ca.SX.sym("Q", n, n), ca.SX.sym("R", ca.Sparsity.upper(n)), ca.SX.sym("b", n)
-    qr_solve = ca.Function("qr_solve", [Qs, Rs, b], [ca.solve(Rs, Qs.T @ b)],
-                           ["Q", "R", "b"], ["x"])
-    lin_solve = ca.Function("lin_solve", [A, b], [ca.solve(A, b)], ["A", "b"], ["x"])
-    return qr_factor, qr_solve, lin_solve
-
-
-class PlantParts(NamedTuple):
-    """The SX functions the plant's step and ODE call (each generated once in C).
-
-    ``ID(q, v, a, p)``: :func:`inverse_dynamics`; ``KD(q, v, u, p) = K + D - H u``;
-    ``Mf(q, p) -> (M, dK/dq, dD/dq')``; the solvers of :func:`dense_solvers`.
-    """
-
-    S: Symbols
-    ID: ca.Function
-    KD: ca.Function
-    Mf: ca.Function
-    qr_factor: ca.Function
-    qr_solve: ca.Function
-    lin_solve: ca.Function
-
-
-def plant_parts(robot: Robot, quadrature: int = 5, sections: int = 1,
-                cse: bool = True, dyn: "Dynamics | None" = None) -> PlantParts:
-    """Build the :class:`PlantParts` of a robot (``cse``: CasADi's common-subexpression elimination).
-
-    ``dyn``: the robot's :class:`Dynamics` (same quadrature and sections), whose
-    symbols and inverse dynamics are then reused instead of built again.
-    """
-    S = dyn.sym if dyn is not None else build_symbols(robot, quadrature, sections)
-    tidy = ca.cse if cse else (lambda e: e)
-    ID = dyn.ID if dyn is not None else inverse_dynamics(robot, quadrature, S)
-    ins = [ID.sx_in(i) for i in range(ID.n_in())]
-    ID = ca.Function("ID", ins, [tidy(ID(*ins))], ID.name_in(), ID.name_out())
-    q, v, u, p = S.q, S.qd, S.u, S.p
-    KD = ca.Function("KD", [q, v, u, p], [tidy(S.K + S.D - S.H @ u)], ["q", "v", "u", "p"], ["KD"])
-    Mf = ca.Function("Mf", [q, p], [tidy(S.M), tidy(ca.jacobian(S.K, q)),
-                                    ca.densify(ca.jacobian(S.D, v))],
-                     ["q", "p"], ["M", "dK_dq", "dD_dv"])
-    return PlantParts(S, ID, KD, Mf, *dense_solvers(n_dof(robot, sections)))
-
-
-def plant_ode(robot: Robot, parts: PlantParts) -> ca.Function:
-    """``ode(x, u, p) -> xdot``: ``q'' = M^-1 (H u - K - D - (C q' + G))`` as an MX graph.
-
-    ``C q' + G`` is :func:`inverse_dynamics` at zero acceleration and ``M`` the
-    mass matrix of ``Mf``; the solve is the generic :func:`dense_solvers` one,
-    so generated code shares ``ID``, ``KD`` and ``Mf`` with the step.
-    """
-    n = parts.S.q.numel()
-    x = ca.MX.sym("x", 2 * n)
-    u, p = ca.MX.sym("u", parts.S.u.numel()), ca.MX.sym("p", parts.S.p.numel())
-    q, v = x[:n], x[n:]
-    M = parts.Mf(q, p)[0]
-    rhs = -(parts.ID(q, v, ca.MX.zeros(n), p) + parts.KD(q, v, u, p))
-    return ca.Function("ode", [x, u, p], [ca.vertcat(v, parts.lin_solve(M, rhs))],
-                       ["x", "u", "p"], ["xdot"])
-
-
-def implicit_midpoint(robot: Robot, n_newton: int = 3, quadrature: int = 5,
-                      jacobian: str = "modified", cse: bool = True,
-                      sections: int = 1, parts: PlantParts | None = None) -> ca.Function:
-    """``step(x, u, p, h) -> (x_next, residual)``: one implicit-midpoint step (module docstring).
-
-    The momentum residual ``r(v1) = h (ID(q_m, v_m, (v1 - v0)/h) + K(q_m) +
-    R v_m - H u)`` (``= M(q_m)(v1 - v0) - h (H u - C v_m - G - K - R v_m)``)
-    is evaluated by :func:`inverse_dynamics`, never forming ``M^-1``.
-
-    The step is an MX graph over the SX functions of :class:`PlantParts` --
-    the inverse dynamics, ``K + D - H u``, the mass matrix and the generic
-    QR factorisation and solve -- so generated code holds one copy of each,
-    called once per iteration, instead of ``n_newton + 1`` inlined copies of
-    the residual and a QR factorisation written out over the mass matrix's
-    expressions (BENCHMARKS.md, "Smaller generated code").
-
-    Parameters
-    ----------
-    n_newton : int
-        Newton iterations (fixed, unrolled); start from ``v1 = v0``.
-    jacobian : {"modified", "once", "each"}
-        Newton matrix.  "modified" (default): ``M(q_m) + h/2 R +
-        h^2/4 dK/dq`` at the first iterate, i.e. the exact Jacobian without
-        the (small, O(h |v| |dM/dq| / |M|) and O(h^2 g |d2z/dq2| / |M|))
-        Coriolis and gravity-stiffness terms; factorised once (QR) and reused.
-        "once": the exact CasADi Jacobian of ``r`` at the first iterate, reused.
-        "each": the exact Jacobian at every iterate (full Newton).
-    cse : bool
-        Apply CasADi common-subexpression elimination to the SX functions.
-    sections : int
-        Sections per segment (:func:`build_symbols`).
-    parts : PlantParts, optional
-        The functions to call (:func:`plant_parts`; built here if not given).
-
-    The ``residual`` output is ``max(|q1 - q0 - h v_m|_inf, h |r_i / M_ii|_inf)``
-    at the result (``M`` at the first iterate): both in units of q; the second
-    is the position error the remaining momentum residual would cause.
-    """
-    if n_newton < 1:
-        raise SoftPCCError(f"n_newton must be >= 1, got {n_newton!r}")
-    if jacobian not in ("modified", "once", "each"):
-        raise SoftPCCError(f"jacobian must be 'modified', 'once' or 'each', got {jacobian!r}")
-    P = parts or plant_parts(robot, quadrature, sections, cse)
-    n = n_dof(robot, sections)
-    x_ = ca.MX.sym("x", 2 * n)
-    u_, p_, h_ = ca.MX.sym("u", P.S.u.numel()), ca.MX.sym("p", P.S.p.numel()), ca.MX.sym("h")
-    q0_, v0_ = x_[:n], x_[n:]
-
-    def resid(v1):
-        qm, vm = q0_ + h_ / 4 * (v0_ + v1), (v0_ + v1) / 2
-        return h_ * (P.ID(qm, vm, (v1 - v0_) / h_, p_) + P.KD(qm, vm, u_, p_))
-
-    M0_, Kq0_, Dv_ = P.Mf(q0_ + h_ / 2 * v0_, p_)
-    newton_matrix = _exact_newton_matrix(P, n) if jacobian != "modified" else None
-    vk = v0_
-    for it in range(n_newton):
-        if it == 0 or jacobian == "each":
-            Jk = (M0_ + h_ / 2 * Dv_ + h_ * h_ / 4 * Kq0_ if newton_matrix is None
-                  else newton_matrix(vk, q0_, v0_, u_, p_, h_))
-            Q_, R_ = P.qr_factor(Jk)
-        vk = vk - P.qr_solve(Q_, R_, resid(vk))
-    q_1 = q0_ + h_ / 2 * (v0_ + vk)
-    r_q = q_1 - q0_ - h_ * (v0_ + vk) / 2
-    M0_diag = ca.diag(M0_)
-    resid_norm = ca.fmax(ca.mmax(ca.fabs(r_q)), ca.mmax(ca.fabs(h_ * resid(vk) / M0_diag)))
-    return ca.Function("step", [x_, u_, p_, h_], [ca.vertcat(q_1, vk), resid_norm],
-                       ["x", "u", "p", "h"], ["x_next", "residual"])
-
-
-def _exact_newton_matrix(P: PlantParts, n: int) -> ca.Function:
-    """``J(v1, q0, v0, u, p, h) = dr/dv1``, the exact Jacobian of the momentum residual (SX)."""
-    q0, v0, u, p = P.S.q, P.S.qd, P.S.u, P.S.p
-    h, v1 = ca.SX.sym("h"), ca.SX.sym("v1", n)
-    qm, vm = q0 + h / 4 * (v0 + v1), (v0 + v1) / 2
-    r = h * (P.ID(qm, vm, (v1 - v0) / h, p) + P.KD(qm, vm, u, p))
-    return ca.Function("newton_matrix", [v1, q0, v0, u, p, h], [ca.jacobian(r, v1)])
-
-
-def _state_vars(robot: Robot, sections: int) -> list[Var]:
-    """The states' :class:`Var` in the order of :func:`state_names`."""
-    out = []
-    for name in state_names(robot, sections):
-        dot = name.endswith("_dot")
-        parts = name.removesuffix("_dot").split(".")
-        seg, comp = parts[0][3:], parts[-1].removesuffix("_dev")
-        desc = _COMP_DESC[comp]
-        if len(parts) == 3:
-            desc = f"deviation of section {parts[1][3:]}'s {desc} from the segment mean"
-        elif sections > 1:
-            desc = f"mean over the sections of the {desc}"
-        out.append(Var(name, _COMP_UNIT[comp][int(dot)],
-                       ("rate of " if dot else "") + desc + f" of segment {seg}", 0.0))
-    return out
-
-
-def _section_outputs(robot: Robot, S: Symbols) -> tuple[list[Var], list]:
-    """Extra outputs of a sectioned plant: every section's strain, curvatures and end point."""
-    n = S.sections
-    if n == 1:
-        return [], []
-    comps = _COMP[:2] if robot.planar else _COMP
-    qs = ca.mtimes(ca.DM(section_map(robot, n)), S.q)
-    names, exprs = [], [qs]
-    for i in range(1, robot.n_segments + 1):
-        for j in range(1, n + 1):
-            names += [Var(f"seg{i}.sec{j}.{c}", _COMP_UNIT[c][0],
-                          f"{_COMP_DESC[c][0].upper()}{_COMP_DESC[c][1:]} of section {j} of "
-                          f"segment {i} [{_COMP_UNIT[c][0]}]", 0.0) for c in comps]
-    for i in range(1, robot.n_segments + 1):
-        for j in range(1, n + 1):
-            names += [Var(f"seg{i}.sec{j}.end.{c}", "m",
-                          f"End of section {j} of segment {i}, world {c} [m]", 0.0) for c in "xyz"]
-    exprs += [e[0] for e in S.section_ends]
-    return names, exprs
-
-
-def plant_model(robot: Robot, n_newton: int = 3, quadrature: int = 5,
-                default_step: float = 4e-3, jacobian: str = "modified",
-                sections: int = 1) -> SymbolicModel:
-    """The PCC plant as a :class:`~softpcc.model.symbolic.SymbolicModel` (FMU builder contract).
-
-    States ``x = (q, q')`` named by :func:`state_names`; inputs the bellow
-    pressures (:func:`input_names`, Pa, 3 per segment also planar); parameters
-    :func:`param_vars`.  Outputs, in order:
-
-    * ``q.<state>`` for every state, positions and rates (copies of the states,
-      e.g. ``q.seg1.eps``, ``q.seg1.eps_dot``),
-    * ``tip.x, tip.y, tip.z`` [m] (exact arc),
-    * ``tip.R11 .. tip.R33`` rotation matrix row-major,
-    * ``tip.qw, tip.qx, tip.qy, tip.qz`` unit quaternion (w >= 0),
-    * ``tip.roll, tip.pitch, tip.yaw`` ZYX Euler angles [rad],
-    * ``tip.wx, tip.wy, tip.wz`` angular velocity in the world frame [rad/s],
-    * ``seg<i>.end.x/y/z`` every segment end (camera markers) [m].
-
-    ``sections > 1`` gives the higher-fidelity plant of
-    :func:`softpcc.model.sections.sections_plant_model` (``quadrature`` nodes
-    per section), whose ``seg<i>.eps, seg<i>.kx ..`` states are the segment
-    means (so a master sets and reads them as for the PCC plant) and which
-    also outputs ``seg<i>.sec<j>.eps/kx/ky`` and ``seg<i>.sec<j>.end.x/y/z``.
-    """
-    dyn = dynamics(robot, quadrature, sections)
-    S = dyn.sym
-    n = dyn.n
-    q, qd, u, p = S.q, S.qd, S.u, S.p
-    x = ca.vertcat(q, qd)
-    snames = state_names(robot, sections)
-    states = _state_vars(robot, sections)
-    inputs = tuple(Var(nm, "Pa", f"Gauge pressure of bellow {nm[-1]} of segment "
-                       f"{nm[3:nm.index('.')]} [Pa] (from the regulator)",
-                       0.0, robot.p_min, robot.p_max) for nm in input_names(robot))
-    params = param_vars(robot)
-    p_tip, R_tip = S.ends[-1]
-    Rdot = ca.reshape(ca.jtimes(ca.vec(R_tip), q, qd), 3, 3)
-    w_world = _vee(Rdot @ R_tip.T)
-    ends = ca.vertcat(*[e[0] for e in S.ends])
-    sec_vars, sec_exprs = _section_outputs(robot, S)
-    y = ca.vertcat(q, qd, p_tip, ca.vec(R_tip.T), _quat_from_R(R_tip), _rpy_from_R(R_tip),
-                   w_world, ends, *sec_exprs)
-    outs = [Var("q." + s, st.unit, f"{st.description[0].upper()}{st.description[1:]} "
-                f"[{st.unit}] (the state {s})", 0.0) for s, st in zip(snames, states)]
-    outs += [Var(f"tip.{c}", "m", f"Tip position, world {c} [m] (exact arc)", 0.0) for c in "xyz"]
-    outs += [Var(nm, "1", f"Tip rotation matrix (world from tip), entry ({nm[-2]},{nm[-1]}) [1]", 0.0)
-             for nm in tip_rotation_names()]
-    outs += [Var(f"tip.q{c}", "1", f"Tip orientation quaternion, {c} [1] (w >= 0)", 0.0)
-             for c in "wxyz"]
-    outs += [Var(f"tip.{c}", "rad", f"Tip {c} [rad] (ZYX: R = Rz(yaw) Ry(pitch) Rx(roll))", 0.0)
-             for c in ("roll", "pitch", "yaw")]
-    outs += [Var(nm, "rad/s", f"Tip angular velocity, world {nm[-1]} [rad/s]", 0.0)
-             for nm in tip_angular_velocity_names()]
-    outs += [Var(nm, "m", f"End of segment {nm[3:nm.index('.')]}, world {nm[-1]} [m] (camera "
-                 "marker)", 0.0) for nm in segment_end_names(robot.n_segments)]
-    outs += sec_vars
-    # start values of outputs at the straight rest pose
-    y0 = np.asarray(ca.Function("y0", [x, u, p], [y])(np.zeros(2 * n), np.zeros(3 * robot.n_segments),
-                                                        dyn.p0)).ravel()
-    outs = [Var(o.name, o.unit, o.description, float(v)) for o, v in zip(outs, y0)]
-    outs[:2 * n] = [Var(o.name, o.unit, o.description, 0.0) for o in outs[:2 * n]]
-    # the ODE and the step call the same functions (generated once in C)
-    parts = plant_parts(robot, quadrature, sections, dyn=dyn)
-    ode = plant_ode(robot, parts)
-    output = ca.Function("output", [x, u, p], [y], ["x", "u", "p"], ["y"])
-    step = implicit_midpoint(robot, n_newton=n_newton, quadrature=quadrature, jacobian=jacobian,
-                             sections=sections, parts=parts)
-    kind = "PCC" if sections == 1 else f"piecewise-constant-strain ({sections} sections per segment)"
-    return SymbolicModel(
-        name=f"softpcc_plant_{robot.layout}" + (f"_{robot.base}" if robot.base != "up" else "")
-        + (f"_s{sections}" if sections > 1 else ""),
-        description=(f"extensible {kind} soft robot, {robot.n_segments} segment(s), "
-                     f"{'planar' if robot.planar else 'spatial'}, base {robot.base}"),
-        states=tuple(states), inputs=inputs, parameters=params, outputs=tuple(outs),
-        ode=ode, output=output, step=step, output_depends_on_input=False,
-        default_step=default_step,
-        meta={"n_newton": n_newton, "quadrature": quadrature, "jacobian": jacobian,
-              **({"sections": sections} if sections > 1 else {}),
-              "integrator": "implicit midpoint, Newton (fixed iterations), QR solve",
-              "residual": "max(|q1-q0-h vm|, h |r_i/M_ii|), units of q; "
-                          "flag a failed step above ~1e-6",
-              "residual_tol": 1e-6,
-              # a step whose residual exceeds this is halved by the FMU: 1e-5 (units of
-              # q) lies well below the 4 ms midpoint step's own error, and above the
-              # worst residual of its 3 modified-Newton iterations in an undamped swing
-              # (3.4e-6; with 1e-6, 18 % of such steps were halved and energy decayed)
-              "step_tol": 1e-5,
-              "state_names": snames},
-    )

@@ -1,6 +1,6 @@
 """The higher-fidelity "sections" plant: each segment a chain of constant-strain sections.
 
-The PCC plant (:func:`softpcc.model.dynamics.plant_model`) gives every
+The PCC plant (:func:`softpcc.model.plant.plant_model`) gives every
 segment one strain and one curvature vector.  Under gravity or a tip load a
 real segment bends non-uniformly; this module's plant divides each segment
 into ``n`` sections of equal rest length, each with its own ``(eps, kx, ky)``
@@ -38,6 +38,7 @@ import numpy as np
 
 from softpcc.errors import SoftPCCError
 from softpcc.model import dynamics as dy
+from softpcc.model import plant as plant_mod
 from softpcc.model.robot import Robot
 from softpcc.model.symbolic import SymbolicModel
 
@@ -69,7 +70,7 @@ def _check(sections) -> None:
 def sections_dynamics(robot: Robot, sections: int, quadrature: int | None = None) -> dy.Dynamics:
     """The (cached) :class:`~softpcc.model.dynamics.Dynamics` of the sections plant.
 
-    Its coordinates are those of :func:`softpcc.model.dynamics.state_names`
+    Its coordinates are those of :func:`softpcc.model.names.state_names`
     with ``sections``; :func:`equal_sections` and :func:`section_values` map
     to and from the PCC coordinates and the per-section values.
     """
@@ -82,7 +83,7 @@ def sections_plant_model(robot: Robot, sections: int, n_newton: int = 3,
                          jacobian: str = "modified") -> SymbolicModel:
     """The sections plant as a :class:`~softpcc.model.symbolic.SymbolicModel`.
 
-    Same contract as :func:`softpcc.model.dynamics.plant_model` -- same
+    Same contract as :func:`softpcc.model.plant.plant_model` -- same
     inputs (bellow pressures), parameters (the segments' law, unchanged),
     tip-pose and segment-end outputs, and ``q.seg<i>.eps ..`` outputs (the
     segment means) -- plus the deviation states ``seg<i>.sec<j>.eps_dev ..``
@@ -97,10 +98,10 @@ def sections_plant_model(robot: Robot, sections: int, n_newton: int = 3,
     quadrature : int, optional
         Gauss nodes per section (default :func:`default_quadrature`).
     n_newton, default_step, jacobian
-        As for :func:`softpcc.model.dynamics.plant_model`.
+        As for :func:`softpcc.model.plant.plant_model`.
     """
     _check(sections)
-    return dy.plant_model(robot, n_newton=n_newton,
+    return plant_mod.plant_model(robot, n_newton=n_newton,
                           quadrature=quadrature or default_quadrature(sections),
                           default_step=default_step, jacobian=jacobian, sections=int(sections))
 

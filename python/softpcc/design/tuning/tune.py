@@ -245,7 +245,7 @@ def tune_scenario(scenario, out_dir, spec: Spec | None = None, method: str | Non
             result["cosim"] = _prove_in_cosim(sc, o, d, rows)
     table = _table(rows)
     result["table"] = table.splitlines()
-    from softpcc.model.dynamics import state_names
+    from softpcc.model.names import state_names
 
     kept = np.allclose(d.des.kp, d.kp0) and np.allclose(d.des.kv, d.kv0)
     result["kept_scenario_gains"] = bool(kept)

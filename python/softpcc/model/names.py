@@ -1,0 +1,62 @@
+"""The names of the plant's signals: its states, inputs and outputs.
+
+One naming for every place a signal appears: the plant FMU's variables
+(:func:`softpcc.model.plant.plant_model`), the regulator, IMU and camera FMUs
+wired to them (``softpcc.fmi.components``, ``softpcc.loop.master.loop_connections``),
+the controller and ``results.csv``.  The coordinates ``q`` of
+:mod:`softpcc.model.dynamics` are laid out as :func:`state_names` lists them.
+"""
+
+from __future__ import annotations
+
+from softpcc.model.robot import Robot
+
+_COMP = ("eps", "kx", "ky")
+_COMP_UNIT = {"eps": ("1", "1/s"), "kx": ("1/m", "1/(m.s)"), "ky": ("1/m", "1/(m.s)")}
+_COMP_DESC = {"eps": "strain (L - L0)/L0", "kx": "curvature x per rest length (theta_x/L0)",
+              "ky": "curvature y per rest length (theta_y/L0)"}
+
+
+def state_names(robot: Robot, sections: int = 1) -> list[str]:
+    """``seg<i>.eps, seg<i>.kx[, seg<i>.ky]`` for q, then the same with ``_dot`` for q'.
+
+    With ``sections > 1`` these are the means over the segment's sections,
+    each followed by the deviations ``seg<i>.sec<j>.eps_dev, ...`` of its
+    sections ``j = 1 .. n-1`` (:func:`section_basis`).
+    """
+    comps = _COMP[:2] if robot.planar else _COMP
+    qn = []
+    for i in range(1, robot.n_segments + 1):
+        qn += [f"seg{i}.{c}" for c in comps]
+        qn += [f"seg{i}.sec{j}.{c}_dev" for j in range(1, sections) for c in comps]
+    return qn + [f"{s}_dot" for s in qn]
+
+
+def input_names(robot: Robot) -> list[str]:
+    """``seg<i>.p1 .. seg<i>.p3`` (bellow gauge pressures, Pa)."""
+    return bellow_names(3 * robot.n_segments)
+
+
+def bellow_names(n_bellows: int) -> list[str]:
+    """Names of the first ``n_bellows`` bellow pressures: ``seg1.p1, seg1.p2, seg1.p3, seg2.p1, ...``.
+
+    The one naming of a pressure channel: the plant's inputs, the regulator's
+    outputs (``+ "_cmd"``: its inputs and the controller's outputs) and
+    ``results.csv`` all use it.
+    """
+    return [f"seg{k // 3 + 1}.p{k % 3 + 1}" for k in range(int(n_bellows))]
+
+
+def tip_rotation_names() -> list[str]:
+    """The plant's outputs ``tip.R11 .. tip.R33`` (rotation world from tip, row-major)."""
+    return [f"tip.R{a}{b}" for a in (1, 2, 3) for b in (1, 2, 3)]
+
+
+def tip_angular_velocity_names() -> list[str]:
+    """The plant's outputs ``tip.wx, tip.wy, tip.wz`` (world frame, rad/s)."""
+    return [f"tip.w{c}" for c in "xyz"]
+
+
+def segment_end_names(n_segments: int) -> list[str]:
+    """The plant's outputs ``seg<i>.end.x/y/z`` (segment ends, the camera's markers, m)."""
+    return [f"seg{i}.end.{c}" for i in range(1, int(n_segments) + 1) for c in "xyz"]
