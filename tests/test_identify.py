@@ -17,6 +17,7 @@ import pytest
 from helpers import ROOT, SCENARIOS
 
 from softpcc.design import identify as idf
+from softpcc.design import identify_data
 from softpcc.errors import SoftPCCError
 from softpcc.outputs.results import read_csv, write_csv
 from softpcc.scenario import load_scenario
@@ -130,13 +131,13 @@ def test_units_line_required(tmp_path):
     f.write_text("\n".join([text[0]] + text[2:]) + "\n")
     robot = load_scenario(SCENARIOS / "e1_circle.toml").robot()
     with pytest.raises(SoftPCCError, match="no units line"):
-        idf.read_data(f, robot)
+        identify_data.read_data(f, robot)
 
 
 def test_settled_sets_average_the_held_part(tmp_path):
     f = _synthetic(tmp_path / "d.csv", sets=8)
     robot = load_scenario(SCENARIOS / "e1_circle.toml").robot()
-    sets = idf.settled_sets(idf.read_data(f, robot))
+    sets = identify_data.settled_sets(identify_data.read_data(f, robot))
     assert len(sets) == 8
     assert [s.u[0] for s in sets] == [1000.0 * j for j in range(8)]
     cols, _ = read_csv(f)

@@ -11,7 +11,7 @@ returns a results object; the function does the work and writes the files:
 ``softpcc build-fmus [SCENARIO...] [--out]``  :func:`softpcc.fmi.build.build_all` ``(robots, out_dir, fmi_versions)``
 ``softpcc bench KIND [--json] [options]``    ``softpcc.bench.<kind>.run(**options)`` -> dict (kinds: ``softpcc bench --help``)
 ``softpcc check SCENARIO...``                 :func:`softpcc.design.checks.check_scenario` ``(load_scenario(f))``
-``softpcc experiment SCENARIO --out DIR``     :func:`softpcc.design.identify.write_experiment` ``(scenario, out_dir)``
+``softpcc experiment SCENARIO --out DIR``     :func:`softpcc.design.identify_experiment.write_experiment` ``(scenario, out_dir)``
 ``softpcc identify SCENARIO --data F --out``  :func:`softpcc.design.identify.identify` ``(scenario, data, out_dir)``
 ``softpcc learn SCENARIO --trials N --out``   :func:`softpcc.design.learn.learn` ``(scenario, out_dir, trials)``
 ``softpcc export-ssp SCENARIO --out FILE``    :func:`softpcc.export.ssp.export_ssp` ``(scenario, path, whole_loop=)``
@@ -326,7 +326,7 @@ def cmd_tune(args) -> int:
 def cmd_experiment(args) -> int:
     """``softpcc experiment``: the identification experiment's pressure program and scenario."""
     sc = _load(args)
-    fn = _resolve("softpcc.design.identify", "write_experiment", "experiment")
+    fn = _resolve("softpcc.design.identify_experiment", "write_experiment", "experiment")
     return _staged("experiment", args.out, lambda s, out: fn(s, out, sets=args.sets, hold=args.hold),
                    sc)
 

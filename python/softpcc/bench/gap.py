@@ -6,7 +6,7 @@ bellow area and offset, regulators 20 ms slower than the controller assumes, def
 sensor noise.  The workflow of README, per case (``--cases E1,E3,E4,tune``):
 
 * **data -> identify**: the scenario's identification experiment
-  (:func:`softpcc.design.identify.write_experiment`) played on that plant, the PCC
+  (:func:`softpcc.design.identify_experiment.write_experiment`) played on that plant, the PCC
   model and the regulators identified from it; held-out sets (another experiment)
   predicted by the nominal and the identified model;
 * **learn -> run** (E1, E3, E4): the scenario with the nominal model, with the
@@ -53,13 +53,14 @@ def identified(file: Path, tmp: Path) -> dict:
     marker errors of the nominal and the identified model.
     """
     from softpcc.design import identify as idf
+    from softpcc.design import identify_data, identify_experiment, identify_fit
     from softpcc.loop.master import run_scenario
     from softpcc.model import dynamics as dm
     from softpcc.scenario import load_scenario
 
     out = {}
     for tag, off in (("fit", 0), ("held", 40)):
-        ex = idf.write_experiment(file, tmp / f"exp_{tag}", offset=off)
+        ex = identify_experiment.write_experiment(file, tmp / f"exp_{tag}", offset=off)
         sc = load_scenario(ex["scenario"], overrides=ROBOT_NE_MODEL)
         r = run_scenario(sc, tmp / f"data_{tag}")
         if r.summary.get("failed"):
@@ -67,9 +68,9 @@ def identified(file: Path, tmp: Path) -> dict:
         out[tag] = (ex["scenario"], tmp / f"data_{tag}" / "results.csv")
     res = idf.identify(out["fit"][0], out["fit"][1], tmp / "id")
     robot = load_scenario(out["held"][0]).robot()
-    sets = idf.settled_sets(idf.read_data(out["held"][1], robot))
-    e_nom = idf.static_prediction(robot, sets, True)
-    e_id = idf.static_prediction(robot, sets, True, dm.param_values(res.robot))
+    sets = identify_data.settled_sets(identify_data.read_data(out["held"][1], robot))
+    e_nom = identify_fit.static_prediction(robot, sets, True)
+    e_id = identify_fit.static_prediction(robot, sets, True, dm.param_values(res.robot))
     rn, ri = float(np.sqrt(np.mean(e_nom ** 2))), float(np.sqrt(np.mean(e_id ** 2)))
     return {"robot_file": str(tmp / "id" / "robot.toml"),
             "identify_json": str(tmp / "id" / "identify.json"), "regulator": res.regulator_keys,

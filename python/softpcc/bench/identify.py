@@ -1,6 +1,6 @@
 """Benchmark of the identification (``softpcc bench identify``).
 
-Data: the experiment of :func:`softpcc.design.identify.write_experiment`
+Data: the experiment of :func:`softpcc.design.identify_experiment.write_experiment`
 (16 sets of 5 s and a chirp, E1's one-segment robot) played by the plant
 FMU with a hidden parameter draw and a regulator that is not the
 scenario's.  Reported: every estimate's relative error without sensor noise,
@@ -33,7 +33,7 @@ def record(tmp: Path, noise: bool, seed: int = 0, offset: int = 0, sets: int = 1
 
     Segment ``i`` of the scenario's robot carries ``draws[(i - 1) % len(draws)]``.
     """
-    from softpcc.design.identify import write_experiment
+    from softpcc.design.identify_experiment import write_experiment
     from softpcc.loop.config import loop_config
     from softpcc.loop.master import run_scenario
     from softpcc.model import dynamics as dm
@@ -61,6 +61,7 @@ def record(tmp: Path, noise: bool, seed: int = 0, offset: int = 0, sets: int = 1
 def run(seeds: int = 5) -> dict:
     """Run the benchmark; returns a JSON-ready dict."""
     from softpcc.design import identify as idf
+    from softpcc.design import identify_data, identify_fit
     from softpcc.scenario import load_scenario
 
     out = {"machine": machine(), "draw": DRAW, "regulator_truth": {"delay": DELAY, "tau": TAU}}
@@ -94,11 +95,11 @@ def run(seeds: int = 5) -> dict:
         # held-out sets: other pressures, same drawn plant, noise on
         hs, hdata, _, _ = record(d / "held", noise=True, seed=9, offset=40)
         robot = load_scenario(hs).robot()
-        hd = idf.read_data(hdata, robot)
-        sets = idf.settled_sets(hd)
+        hd = identify_data.read_data(hdata, robot)
+        sets = identify_data.settled_sets(hd)
         p_id = np.array(robot_params(res.robot))
-        e_nom = idf.static_prediction(robot, sets, True)
-        e_id = idf.static_prediction(robot, sets, True, p_id)
+        e_nom = identify_fit.static_prediction(robot, sets, True)
+        e_id = identify_fit.static_prediction(robot, sets, True, p_id)
         rn, ri = float(np.sqrt(np.mean(e_nom ** 2))), float(np.sqrt(np.mean(e_id ** 2)))
         out["held_out"] = {"sets": len(sets), "nominal_rms_m": rn, "identified_rms_m": ri,
                            "improvement": rn / ri}

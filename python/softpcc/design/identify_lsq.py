@@ -1,0 +1,142 @@
+"""Least squares for identification: Levenberg-Marquardt, standard errors, identifiability.
+
+:func:`gauss_newton` solves ``min |r(x)|^2`` from exact Jacobians and returns an
+:class:`Estimate`: the values, their standard errors ``sqrt(diag(s^2 (J^T
+J)^-1))`` (``s^2 = |r|^2 / (m - p)``) and covariance, and the directions
+the data cannot identify (singular values of ``J`` with each column scaled by
+its parameter's value below :data:`RANK_TOL` of the largest; they are held at
+their start values by a truncated SVD step).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from softpcc.errors import SoftPCCError
+
+RANK_TOL = 1e-7
+"""Relative singular value below which a direction counts as not identifiable."""
+
+
+@dataclass
+class Estimate:
+    """One least-squares fit.
+
+    Attributes
+    ----------
+    names : list of str
+    values, start, se : (p,) estimates, start values, standard errors
+    rms_residual : float
+        RMS of the residuals (their unit: ``residual_unit``).
+    residual_unit : str
+    singular_values : (p,) of the Jacobian with columns scaled by the values
+    not_identifiable : list of dict
+        Per unidentifiable direction: its relative singular value and the
+        parameters that dominate it (loadings).
+    iterations : int
+    residuals : (m,) at the optimum
+    cov : (p, p) covariance of the estimates (absolute units; the square of ``se``
+        on its diagonal), ``s^2 (J^T J)^-1`` on the identifiable part
+    """
+
+    names: list
+    values: np.ndarray
+    start: np.ndarray
+    se: np.ndarray
+    rms_residual: float
+    residual_unit: str
+    singular_values: np.ndarray
+    not_identifiable: list
+    iterations: int
+    residuals: np.ndarray = field(repr=False, default=None)
+    _weak: dict = field(repr=False, default_factory=dict)
+    cov: np.ndarray = field(repr=False, default=None)
+
+    def to_dict(self) -> dict:
+        return {
+            "parameters": {nm: {"value": float(v), "se": float(s), "start": float(s0),
+                                "relative_se": float(s / abs(v)) if v else math.inf}
+                           for nm, v, s, s0 in zip(self.names, self.values, self.se, self.start)},
+            "rms_residual": self.rms_residual, "residual_unit": self.residual_unit,
+            "singular_values_scaled": [float(x) for x in self.singular_values],
+            "condition_number": float(self.singular_values[0] / max(self.singular_values[-1], 1e-300)),
+            "not_identifiable": self.not_identifiable,
+            "weakest_direction": self.weakest_direction(), "iterations": self.iterations,
+            "covariance": None if self.cov is None else np.asarray(self.cov, float).tolist(),
+        }
+
+    def weakest_direction(self) -> dict:
+        """The least determined combination of (relative) parameters: its singular value and loadings."""
+        if self.residuals is None or not len(self.names):
+            return {}
+        return {"relative_singular_value": float(self.singular_values[-1]),
+                "direction": self._weak}
+
+
+def gauss_newton(fun, x0: np.ndarray, names: list, unit: str, max_iter: int = 40,
+                 tol: float = 1e-10, scale: np.ndarray | None = None) -> Estimate:
+    """Levenberg-Marquardt on ``fun(x) -> (r, J)``; standard errors and identifiability at the end.
+
+    Steps are taken in relative parameters ``x = x0 (1 + z)`` (``scale``
+    overrides ``|x0|``); directions whose scaled singular value is below
+    :data:`RANK_TOL` of the largest are not moved (truncated SVD).
+    """
+    x = np.array(x0, float)
+    S = np.abs(x0) if scale is None else np.asarray(scale, float)
+    S = np.where(S > 0, S, 1.0)
+    r, J = fun(x)
+    cost = float(r @ r)
+    lam = 1e-6
+    it = 0
+    for it in range(1, max_iter + 1):
+        Js = J * S
+        U, sv, Vt = np.linalg.svd(Js, full_matrices=False)
+        keep = sv > RANK_TOL * sv[0]
+        g = U[:, keep].T @ r
+        while True:
+            dz = -Vt[keep].T @ (sv[keep] * g / (sv[keep] ** 2 + lam * sv[0] ** 2))
+            xn = x + S * dz
+            try:
+                rn, Jn = fun(xn)
+                cn = float(rn @ rn)
+            except SoftPCCError:
+                cn = math.inf
+            if cn <= cost:
+                break
+            lam *= 10.0
+            if lam > 1e6:
+                break
+        if not cn <= cost:
+            break
+        rel = abs(cost - cn) / max(cost, 1e-300)
+        x, r, J, cost = xn, rn, Jn, cn
+        lam = max(lam / 10.0, 1e-12)
+        if rel < tol or np.max(np.abs(dz)) < 1e-12:
+            break
+    return _finish(x, np.array(x0, float), r, J, names, unit, it, S)
+
+
+def _finish(x, x0, r, J, names, unit, it, S) -> Estimate:
+    m, p = J.shape
+    Js = J * S
+    U, sv, Vt = np.linalg.svd(Js, full_matrices=False)
+    keep = sv > RANK_TOL * sv[0]
+    s2 = float(r @ r) / max(m - int(keep.sum()), 1)
+    # covariance of the identifiable part (pseudo-inverse): scaled back
+    cov_z = (Vt[keep].T / sv[keep] ** 2) @ Vt[keep] * s2
+    se = np.sqrt(np.maximum(np.diag(cov_z), 0.0)) * S
+    notid = []
+    for k in np.flatnonzero(~keep):
+        v = Vt[k]
+        order = np.argsort(-np.abs(v))
+        load = {names[j]: round(float(v[j]), 4) for j in order if abs(v[j]) > 0.1}
+        notid.append({"relative_singular_value": float(sv[k] / sv[0]), "direction": load})
+        se[np.abs(v) > 0.1] = math.inf
+    rms = float(np.sqrt(np.mean(r ** 2))) if m else math.nan
+    v = Vt[-1] * np.sign(Vt[-1][np.argmax(np.abs(Vt[-1]))])
+    weak = {names[j]: round(float(v[j]), 4) for j in np.argsort(-np.abs(v)) if abs(v[j]) > 0.05}
+    cov = cov_z * S[:, None] * S[None, :]
+    return Estimate(list(names), x, x0, se, rms, unit, sv / sv[0], notid, it, r, weak, cov)
