@@ -25,7 +25,7 @@ from fmpy import read_model_description
 
 from softpcc.export import ssp, variables
 from softpcc.fmi import build as fmi_build
-from softpcc.loop import master
+from softpcc.loop import master, wiring
 from softpcc.model import names as names_mod
 from softpcc.scenario import load_scenario
 from helpers import ROOT
@@ -57,7 +57,7 @@ def _check_connection(a, b, out_var, in_var):
 
 def test_master_wiring_connects_equal_names(e1):
     """Every connection of the master's loop joins an output and an input of one name."""
-    conns = master.loop_connections(e1["robot"])
+    conns = wiring.loop_connections(e1["robot"])
     fv = {role: _vars(path) for role, path in e1["fmus"].items()}
     fv["controller"] = fv["controller with estimator"]     # the loop's whole controller side
     roles = {c[0] for c in conns} | {c[2] for c in conns}
@@ -88,8 +88,8 @@ def test_ssp_connections_are_the_masters_and_connect_equal_names(e1, whole_loop)
                        r'endElement="(\w+)" endConnector="([^"]+)"/>', ssd)
     assert found and found == ssp.ssp_connections(e1["robot"], whole_loop)
     if whole_loop:
-        assert found == master.loop_connections(e1["robot"])
-    assert set(found) <= set(master.loop_connections(e1["robot"]))
+        assert found == wiring.loop_connections(e1["robot"])
+    assert set(found) <= set(wiring.loop_connections(e1["robot"]))
     for a, ac, b, bc in found:
         assert ac == bc
         _check_connection(a, b, fv[a][ac], fv[b][bc])
@@ -105,7 +105,7 @@ def _vars_from_bytes(data: bytes, path: Path) -> dict:
 def test_results_columns_carry_the_fmu_names(e1):
     """results.csv records each connected signal under its FMU name."""
     res = master.run_scenario(e1["sc"], None, fmus=e1["fmus"])
-    for a, ac, b, bc in master.loop_connections(e1["robot"]):
+    for a, ac, b, bc in wiring.loop_connections(e1["robot"]):
         if a == "plant" and b in ("imu", "camera"):
             continue                        # the true pose: recorded as the tip x, y, z
         assert ac in res.signals, ac

@@ -15,7 +15,7 @@
   also the ``imu`` and the ``camera`` (plant ``tip.R*``, ``tip.w*`` -> IMU,
   plant ``seg<i>.end.*`` -> camera, ``imu.*`` and ``cam.*`` -> controller), the
   controller FMU carrying the scenario's estimator
-  (:func:`softpcc.loop.master.loop_connections`, all of them);
+  (:func:`softpcc.loop.wiring.loop_connections`, all of them);
 
   plus ``DefaultExperiment`` (start 0, stop = the scenario's duration) and
   the communication step as annotations (``org.softpcc`` and OMSimulator's
@@ -129,7 +129,7 @@ def _initial_pose(robot, plant: dict, plant_fmu) -> dict:
     """Start values of the sensors' inputs: the plant's initial pose, as the master starts
     them (read from the plant FMU initialised with the plant's values)."""
     from softpcc.fmi.instance import Instance
-    from softpcc.loop.master import loop_connections
+    from softpcc.loop.wiring import loop_connections
 
     conns = loop_connections(robot)
     names = {role: [b for _, _, dst, b in conns if dst == role] for role in ("imu", "camera")}
@@ -161,7 +161,7 @@ def export_ssp(scenario, path, cfg=None, fmu_dir=None, whole_loop: bool = False)
         the controller FMU with the scenario's estimator
         (:func:`softpcc.export.controller_fmu.build_scenario_controller_fmu`
         with ``estimator=True``), connected as
-        :func:`softpcc.loop.master.loop_connections`.
+        :func:`softpcc.loop.wiring.loop_connections`.
 
     Returns
     -------
@@ -235,9 +235,9 @@ WHOLE_LOOP = ("plant", "regulator", "imu", "camera", "controller")
 
 
 def ssp_connections(robot, whole_loop: bool = False) -> list[tuple[str, str, str, str]]:
-    """The SSP's connections: those of :func:`softpcc.loop.master.loop_connections` among
+    """The SSP's connections: those of :func:`softpcc.loop.wiring.loop_connections` among
     its components (:data:`COMPONENTS` or :data:`WHOLE_LOOP`)."""
-    from softpcc.loop.master import loop_connections
+    from softpcc.loop.wiring import loop_connections
 
     comps = WHOLE_LOOP if whole_loop else COMPONENTS
     return [c for c in loop_connections(robot) if c[0] in comps and c[2] in comps]

@@ -2,7 +2,7 @@
 
 One naming for every place a signal appears: the plant FMU's variables
 (:func:`softpcc.model.plant.plant_model`), the regulator, IMU and camera FMUs
-wired to them (``softpcc.fmi.components``, ``softpcc.loop.master.loop_connections``),
+wired to them (``softpcc.fmi.components``, ``softpcc.loop.wiring.loop_connections``),
 the controller and ``results.csv``.  The coordinates ``q`` of
 :mod:`softpcc.model.dynamics` are laid out as :func:`state_names` lists them.
 """
