@@ -36,9 +36,10 @@ def copy_checkout(tmp_path: Path) -> Path:
 
 _IK_PROBE = """
 import json
-from softpcc import ik, native
+from softpcc import native
+from softpcc.ik import fast
 from softpcc.model.robot import make_robot
-s = ik.fast_solver(make_robot(1))
+s = fast.fast_solver(make_robot(1))
 print(json.dumps({"cached": s.cached, "library": str(s.library),
                   "fmu_cache": str(native.cache_path("fmu_cache"))}))
 """
@@ -76,9 +77,11 @@ def test_caches_default_to_the_checkout(tmp_path):
 def test_source_fingerprint_follows_imports_inside_functions(tmp_path):
     checkout = copy_checkout(tmp_path)
     root = checkout / "python"
-    files = {p.relative_to(root).as_posix() for p in native.source_closure("softpcc.ik", root=root)}
-    assert {"softpcc/ik.py", "softpcc/model/kinematics.py", "softpcc/model/robot.py",
-            "softpcc/native.py"} <= files
+    # the IK solver's key (softpcc.ik.fast): its own source, the problem it is generated
+    # over and the kinematics it is generated from
+    files = {p.relative_to(root).as_posix() for p in native.source_closure("softpcc.ik.fast", root=root)}
+    assert {"softpcc/ik/fast.py", "softpcc/ik/problem.py", "softpcc/model/kinematics.py",
+            "softpcc/model/robot.py", "softpcc/native.py"} <= files
     # the plant's C code derives from model.plant (the integrator, the outputs), which
     # derives from model.dynamics (the equations) and model.names: all in fmi.build's key
     build_files = {p.name for p in native.source_closure("softpcc.fmi.build", root=root)}

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from softpcc import ik
+from softpcc.ik import fast as ik_fast, problem as ik_problem
 from softpcc.model import kinematics as kin
 from softpcc.model.robot import make_robot
 
@@ -15,7 +16,7 @@ RNG = np.random.default_rng(7)
 def _random_config(robot, rng, shrink=0.9):
     lo, hi = kin.config_bounds(robot)
     x = rng.uniform(lo, hi) * shrink
-    return ik.project(robot, x * shrink)
+    return ik_problem.project(robot, x * shrink)
 
 
 def _in_bounds(robot, X):
@@ -252,10 +253,10 @@ def test_options_validation_and_result_fields():
 
 def test_compiled_solver_cache_on_disk(tmp_path, monkeypatch):
     robot = make_robot(1)
-    fs = ik.fast_solver(robot)
-    assert fs.library.exists() and fs.library.parent == ik.cache_dir()
+    fs = ik_fast.fast_solver(robot)
+    assert fs.library.exists() and fs.library.parent == ik_fast.cache_dir()
     o = ik.IKOptions()
-    fs2 = ik.FastSolver(ik._layout_robot(robot), "polygon", "none", "-", o.iter_per_point, o.max_iter, o.chunk)
+    fs2 = ik_fast.FastSolver(ik_fast._layout_robot(robot), "polygon", "none", "-", o.iter_per_point, o.max_iter, o.chunk)
     assert fs2.cached and fs2.library == fs.library
 
 

@@ -7,6 +7,7 @@ import pytest
 
 from softpcc.model import kinematics as kin
 from softpcc import ik
+from softpcc.ik import problem as ik_problem
 from softpcc.model.robot import make_robot
 
 RNG = np.random.default_rng(1234)
@@ -145,7 +146,7 @@ def test_orientation_accumulates_over_all_segments(N, planar, base):
     K = kin.kinematics(robot)
     lo, hi = kin.config_bounds(robot)
     for _ in range(5):
-        x = ik.project(robot, RNG.uniform(lo, hi))
+        x = ik_problem.project(robot, RNG.uniform(lo, hi))
         p, R, _ = K.pose(x)
         pr, Rr = _numpy_chain(robot, x)
         np.testing.assert_allclose(p, pr, atol=1e-14)
@@ -161,7 +162,7 @@ def test_hanging_base():
     lo, hi = kin.config_bounds(up)
     B = np.diag([1.0, -1.0, -1.0])
     for _ in range(5):
-        x = ik.project(up, RNG.uniform(lo, hi))
+        x = ik_problem.project(up, RNG.uniform(lo, hi))
         np.testing.assert_allclose(Kd.pose(x)[0], B @ Ku.pose(x)[0], atol=1e-15)
         np.testing.assert_allclose(Kd.pose(x)[1], B @ Ku.pose(x)[1], atol=1e-14)
     # the analytic IK with the base rotation inverts the hanging segment

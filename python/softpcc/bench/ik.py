@@ -24,6 +24,7 @@ import time
 import numpy as np
 
 from softpcc import ik
+from softpcc.ik import fast as ik_fast
 from softpcc.model import trajectories as tr
 from softpcc.bench import machine
 from softpcc.model.robot import make_robot
@@ -95,7 +96,7 @@ def run(cases=None, points=None, baseline_points: int | None = 100, repeats: int
         if points is not None:
             P = P[:points]
         t0 = time.perf_counter()
-        fs = ik.fast_solver(robot, opt)
+        fs = ik_fast.fast_solver(robot, opt)
         build = time.perf_counter() - t0
         res = _best_of(lambda: ik.solve_trajectory(robot, P, opt), repeats)
         entry = {"case": name, "points": int(P.shape[0]), "solvers": {"softpcc": _stats(res)},
@@ -127,7 +128,7 @@ def scaling(points: int = 1000, repeats: int = 5) -> dict:
         # the S1 flower scaled to the robot's length, so it stays reachable
         P = P1 * (N * 0.065 / 0.0644)
         opt = ik.IKOptions()
-        ik.fast_solver(robot, opt)
+        ik_fast.fast_solver(robot, opt)
         r = _best_of(lambda: ik.solve_trajectory(robot, P, opt), repeats)
         res["segments"].append({"segments": N, "ms_per_point": r.ms_per_point,
                                 "mean_error_m": r.mean_error, "max_error_m": r.max_error})

@@ -53,7 +53,7 @@ def _bad(file, row, col, problem) -> SoftPCCError:
 
 
 def read_data(path, robot: Robot) -> DataSet:
-    """Read and validate a measured data set (module docstring for the columns).
+    """Read and validate a measured data set (:mod:`softpcc.design.identify`'s docstring for the columns).
 
     Raises
     ------

@@ -146,7 +146,7 @@ def fit_regulator(data: DataSet, delay0: float = 0.1, tau0: float = 0.03,
     The regulator samples the command at ``sample_rate`` and limits the rate
     of its set point to ``rate_limit`` (both known, from its data sheet or
     the scenario's ``[regulator]``).  On that grid (``dt = 1/fs``) the lag
-    obeys ``p[i+1] = a p[i] + c1 v[i-m-1] + c2 v[i-m]`` (module docstring);
+    obeys ``p[i+1] = a p[i] + c1 v[i-m-1] + c2 v[i-m]`` (:mod:`softpcc.design.identify`);
     a data row spans ``sub = h fs`` samples, so the one-step-ahead prediction
     of a row is that recursion composed ``sub`` times from the measured
     ``p`` at the row before.
@@ -222,7 +222,7 @@ def _step_sensitivity(robot: Robot):
 
 def fit_damping(robot: Robot, p_static: np.ndarray, data: DataSet, sets: list,
                 windows_max: int = 3, length: float = 0.3) -> Estimate:
-    """Damping from the step responses (multiple shooting, module docstring)."""
+    """Damping from the step responses (multiple shooting, :mod:`softpcc.design.identify`)."""
     dyn = dyn_mod.dynamics(robot)
     wins = step_windows(data, sets, length)[:windows_max]
     if not wins:

@@ -75,7 +75,8 @@ class OnlineReference:
     def __init__(self, robot: Robot, dyn, controller: ControllerConfig, targets_at, h: float,
                  n_steps: int, ik_options, rates: bool = True, q0=None, lead_in: float = 0.0,
                  hold: float = 0.0, params=None, block: int = 25):
-        from softpcc.ik import _check_task, _task_params, _x0, fast_solver, robot_params
+        from softpcc.ik.fast import fast_solver
+        from softpcc.ik.problem import _check_task, _task_params, _x0, robot_params
 
         if ik_options.solver != "fast":
             raise SoftPCCError(f"online IK needs the fast solver, not {ik_options.solver!r} "

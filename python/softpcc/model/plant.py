@@ -157,7 +157,7 @@ def plant_ode(robot: Robot, parts: PlantParts) -> ca.Function:
 def implicit_midpoint(robot: Robot, n_newton: int = 3, quadrature: int = 5,
                       jacobian: str = "modified", cse: bool = True,
                       sections: int = 1, parts: PlantParts | None = None) -> ca.Function:
-    """``step(x, u, p, h) -> (x_next, residual)``: one implicit-midpoint step (module docstring).
+    """``step(x, u, p, h) -> (x_next, residual)``: one implicit-midpoint step (the module docstring).
 
     The momentum residual ``r(v1) = h (ID(q_m, v_m, (v1 - v0)/h) + K(q_m) +
     R v_m - H u)`` (``= M(q_m)(v1 - v0) - h (H u - C v_m - G - K - R v_m)``)
