@@ -159,28 +159,8 @@ def _iteration(robot: Robot, model: str, task: str, priority: str, n_pass: int =
     for _ in range(n_pass):
         Pm, D = saturate(dx)
         dx = step(Pm, D)
-    # cap: at most 0.5 rad on any angle, 0.5 L0 on any length per iteration
-    caps = []
-    for i in range(N):
-        caps.append(ca.fabs(dx[k * i]) / (0.5 * L0s[i]))
-        for j in range(1, k):
-            caps.append(ca.fabs(dx[k * i + j]) / 0.5)
-    c = ca.mmax(ca.vertcat(*caps))
-    dx = dx / ca.fmax(1.0, c)
-    # projection onto box and disc
-    xn = []
-    for i in range(N):
-        dLmin, dLmax, thmax = rp[_RP * i + 2], rp[_RP * i + 3], rp[_RP * i + 4]
-        xi = x[k * i:k * i + k] + dx[k * i:k * i + k]
-        dL = ca.fmin(ca.fmax(xi[0], dLmin), dLmax)
-        if k == 2:
-            xn += [dL, ca.fmin(ca.fmax(xi[1], -thmax), thmax)]
-        else:
-            t = xi[1:3]
-            nt = ca.norm_2(t)
-            s = ca.fmin(1.0, thmax / ca.fmax(nt, 1e-300))
-            xn += [dL, s * t[0], s * t[1]]
-    xn = ca.vertcat(*xn)
+    dx = _capped(dx, L0s, N, k)
+    xn = _projected(x, dx, rp, N, k)
     # accept / reject
     pn, Rn = fk(xn)
     nrn = ca.norm_2((pn - target)[rows])
@@ -201,6 +181,34 @@ def _iteration(robot: Robot, model: str, task: str, priority: str, n_pass: int =
     mu_out = ca.if_else(ok, ca.fmax(mu / 4.0, 1e-4), ca.fmin(mu * 8.0, 1e8))
     moved = ca.if_else(ca.logic_and(ok, ca.norm_inf(dx) > 1e-15), 1.0, 0.0)
     return ca.Function("ik_iter", [x, mu, target, rp, tp], [x_out, mu_out, moved, ca.norm_2(p - target)])
+
+
+def _capped(dx, L0s, N: int, k: int):
+    """The step ``dx`` scaled to at most 0.5 rad on any angle, 0.5 L0 on any length per iteration."""
+    caps = []
+    for i in range(N):
+        caps.append(ca.fabs(dx[k * i]) / (0.5 * L0s[i]))
+        for j in range(1, k):
+            caps.append(ca.fabs(dx[k * i + j]) / 0.5)
+    c = ca.mmax(ca.vertcat(*caps))
+    return dx / ca.fmax(1.0, c)
+
+
+def _projected(x, dx, rp, N: int, k: int):
+    """``x + dx`` projected onto the dL box and the bending disc (interval, planar) of each segment."""
+    xn = []
+    for i in range(N):
+        dLmin, dLmax, thmax = rp[_RP * i + 2], rp[_RP * i + 3], rp[_RP * i + 4]
+        xi = x[k * i:k * i + k] + dx[k * i:k * i + k]
+        dL = ca.fmin(ca.fmax(xi[0], dLmin), dLmax)
+        if k == 2:
+            xn += [dL, ca.fmin(ca.fmax(xi[1], -thmax), thmax)]
+        else:
+            t = xi[1:3]
+            nt = ca.norm_2(t)
+            s = ca.fmin(1.0, thmax / ca.fmax(nt, 1e-300))
+            xn += [dL, s * t[0], s * t[1]]
+    return ca.vertcat(*xn)
 
 
 def _point_function(it: ca.Function, n: int, iters: int, name: str,

@@ -270,6 +270,25 @@ def _section_outputs(robot: Robot, S: Symbols) -> tuple[list[Var], list]:
     return names, exprs
 
 
+def _output_vars(robot: Robot, snames: list, states: list, sec_vars: list) -> list[Var]:
+    """The plant's outputs as :class:`Var` (start values 0), in :func:`plant_model`'s order."""
+    outs = [Var("q." + s, st.unit, f"{st.description[0].upper()}{st.description[1:]} "
+                f"[{st.unit}] (the state {s})", 0.0) for s, st in zip(snames, states)]
+    outs += [Var(f"tip.{c}", "m", f"Tip position, world {c} [m] (exact arc)", 0.0) for c in "xyz"]
+    outs += [Var(nm, "1", f"Tip rotation matrix (world from tip), entry ({nm[-2]},{nm[-1]}) [1]", 0.0)
+             for nm in tip_rotation_names()]
+    outs += [Var(f"tip.q{c}", "1", f"Tip orientation quaternion, {c} [1] (w >= 0)", 0.0)
+             for c in "wxyz"]
+    outs += [Var(f"tip.{c}", "rad", f"Tip {c} [rad] (ZYX: R = Rz(yaw) Ry(pitch) Rx(roll))", 0.0)
+             for c in ("roll", "pitch", "yaw")]
+    outs += [Var(nm, "rad/s", f"Tip angular velocity, world {nm[-1]} [rad/s]", 0.0)
+             for nm in tip_angular_velocity_names()]
+    outs += [Var(nm, "m", f"End of segment {nm[3:nm.index('.')]}, world {nm[-1]} [m] (camera "
+                 "marker)", 0.0) for nm in segment_end_names(robot.n_segments)]
+    outs += sec_vars
+    return outs
+
+
 def plant_model(robot: Robot, n_newton: int = 3, quadrature: int = 5,
                 default_step: float = 4e-3, jacobian: str = "modified",
                 sections: int = 1) -> SymbolicModel:
@@ -312,20 +331,7 @@ def plant_model(robot: Robot, n_newton: int = 3, quadrature: int = 5,
     sec_vars, sec_exprs = _section_outputs(robot, S)
     y = ca.vertcat(q, qd, p_tip, ca.vec(R_tip.T), _quat_from_R(R_tip), _rpy_from_R(R_tip),
                    w_world, ends, *sec_exprs)
-    outs = [Var("q." + s, st.unit, f"{st.description[0].upper()}{st.description[1:]} "
-                f"[{st.unit}] (the state {s})", 0.0) for s, st in zip(snames, states)]
-    outs += [Var(f"tip.{c}", "m", f"Tip position, world {c} [m] (exact arc)", 0.0) for c in "xyz"]
-    outs += [Var(nm, "1", f"Tip rotation matrix (world from tip), entry ({nm[-2]},{nm[-1]}) [1]", 0.0)
-             for nm in tip_rotation_names()]
-    outs += [Var(f"tip.q{c}", "1", f"Tip orientation quaternion, {c} [1] (w >= 0)", 0.0)
-             for c in "wxyz"]
-    outs += [Var(f"tip.{c}", "rad", f"Tip {c} [rad] (ZYX: R = Rz(yaw) Ry(pitch) Rx(roll))", 0.0)
-             for c in ("roll", "pitch", "yaw")]
-    outs += [Var(nm, "rad/s", f"Tip angular velocity, world {nm[-1]} [rad/s]", 0.0)
-             for nm in tip_angular_velocity_names()]
-    outs += [Var(nm, "m", f"End of segment {nm[3:nm.index('.')]}, world {nm[-1]} [m] (camera "
-                 "marker)", 0.0) for nm in segment_end_names(robot.n_segments)]
-    outs += sec_vars
+    outs = _output_vars(robot, snames, states, sec_vars)
     # start values of outputs at the straight rest pose
     y0 = np.asarray(ca.Function("y0", [x, u, p], [y])(np.zeros(2 * n), np.zeros(3 * robot.n_segments),
                                                         dyn.p0)).ravel()
