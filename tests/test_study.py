@@ -151,6 +151,30 @@ def test_local_cluster_failure_reported_table_statistics_and_resume(tmp_path, ca
     assert len(_table(out / "results.csv")) == 6
 
 
+def test_a_local_cluster_beside_another_one_warns_of_no_port(recwarn):
+    """The scheduler's HTTP server (no dashboard: /health, /metrics) takes a free
+    loopback port, not 8787: beside a cluster that holds 8787 it used to warn."""
+    import socket
+
+    from softpcc.design.study_exec import connect, dask_settings
+
+    with socket.socket() as held:
+        try:
+            held.bind(("", 8787))
+            held.listen()
+        except OSError:
+            pass  # 8787 is taken already: the case this test is about
+        with dask_settings():
+            client, cluster = connect(None, 1)
+            try:
+                host, port = cluster.scheduler.http_server.address, cluster.scheduler.http_server.port
+            finally:
+                client.close()
+                cluster.close()
+    assert host == "127.0.0.1" and port != 8787
+    assert not [w for w in recwarn if "already in use" in str(w.message)]
+
+
 def test_study_declared_on_the_command_line(tmp_path, capsys):
     """``softpcc sweep --scenario ... --grid ... --sample ...``: the runs the flags ask for."""
     from softpcc import cli
@@ -334,5 +358,9 @@ def test_bench_study_rounds_alternate_the_cases_and_report_their_medians():
     for k, v in out["median_over_rounds"].items():
         assert v == pytest.approx(float(np.median([r[k] for r in rounds])))
     assert out["serial"]["wall_s"] == rounds[0]["serial_wall_s"]
+    # the order alternates, so a linear drift over two rounds slows every case alike
+    cases = ("serial", "ceiling", "cold")
+    assert [bench_study.round_order(cases, r) for r in range(3)] == [cases, cases[::-1], cases]
+    assert out["round_orders"] == [["serial"]] * 3
     with pytest.raises(SoftPCCError, match="--repeats 0: must be >= 1"):
         bench_study.run(runs=4, duration=0.2, cases=("serial",), repeats=0)

@@ -274,6 +274,17 @@ def _case(case: str, st, out: Path, workers: int, ceiling: "_Ceiling | None") ->
             cluster.close()
 
 
+def round_order(cases, r: int) -> tuple:
+    """The cases in round ``r``'s order: as given in even rounds, reversed in odd ones.
+
+    Each pair of rounds then runs every case once before and once after every
+    other (A B C C B A), so a drift of the machine's speed that is linear over
+    the pair slows each case alike; in one order only, the last case would
+    always run on the machine as it had drifted to by then.
+    """
+    return tuple(cases) if r % 2 == 0 else tuple(reversed(cases))
+
+
 def _round_figures(one: dict, cases) -> dict:
     """A round's ratios, its cases' wall times and its clusters' splits (``where_cold.tail_s``, ...)."""
     fig = {k: v for k, v in one.items() if isinstance(v, float)}
@@ -298,11 +309,12 @@ def run(runs: int = 256, duration: float = 10.0, workers: int = 2, cases=CASES,
     cases : sequence of str
         Any of ``serial``, ``ceiling``, ``cold``, ``warm`` (see the module docstring).
     repeats : int
-        Rounds of the cases, one after the other in alternation (serial, ceiling,
-        cold, ... serial, ceiling, cold, ...): the machine's speed drifts over
-        minutes (BENCHMARKS.md), so the ratios of each round compare cases run
-        close together; ``rounds`` lists every round's ratios and
-        ``median_over_rounds`` their medians.  The top-level figures are round 1's.
+        Rounds of the cases, one after the other, in the order of
+        :func:`round_order` (serial, ceiling, cold, cold, ceiling, serial, ...):
+        the machine's speed drifts over minutes (BENCHMARKS.md), so the ratios
+        of each round compare cases run close together; ``rounds`` lists every
+        round's ratios (and ``round_orders`` their orders), ``median_over_rounds``
+        their medians.  The top-level figures are round 1's.
 
     Returns
     -------
@@ -333,7 +345,7 @@ def run(runs: int = 256, duration: float = 10.0, workers: int = 2, cases=CASES,
         try:
             for r in range(repeats):
                 one = {}
-                for case in cases:
+                for case in round_order(cases, r):
                     one[case] = _case(case, st, Path(d) / f"{case}{r}", workers, ceiling)
                 if "serial" in one:
                     _ratios(one, workers)
@@ -344,6 +356,7 @@ def run(runs: int = 256, duration: float = 10.0, workers: int = 2, cases=CASES,
     out.update(rounds[0])
     if repeats > 1:
         out["rounds"] = [_round_figures(one, cases) for one in rounds]
+        out["round_orders"] = [list(round_order(cases, r)) for r in range(repeats)]
         keys = out["rounds"][0].keys()
         out["median_over_rounds"] = {k: float(np.median([x[k] for x in out["rounds"]])) for k in keys}
     out["driver_peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024

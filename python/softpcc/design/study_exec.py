@@ -445,5 +445,9 @@ def connect(scheduler: str | None, workers: int):
     with dask_settings(), dask.config.set({"distributed.worker.multiprocessing-method": method}):
         cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
                                dashboard_address=None, worker_dashboard_address=None,
+                               # without a dashboard the scheduler still serves /health
+                               # and /metrics, by default on port 8787: beside another
+                               # cluster that warned of a port in use; a free port here
+                               scheduler_kwargs={"dashboard_address": "127.0.0.1:0"},
                                env={"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"})
     return Client(cluster), cluster
