@@ -22,7 +22,8 @@ counts the study's serial fixed costs -- validation, tables -- on both sides,
 ``speedup_ceiling_runs`` the runs alone), ``<case>_over_ceiling``, where a cluster's wall time
 goes beyond the ideal ``serial compute / workers`` (cluster start, worker set-up,
 slower runs when both cores work, idle workers: scheduling, transfer and load
-imbalance, writing the tables), and the driver's memory (peak RSS, and its RSS
+imbalance, writing the tables; and for ``cold`` the CPU time Dask itself took in all
+its processes, ``dask_cpu_s``, which other load barely stretches), and the driver's memory (peak RSS, and its RSS
 sampled through the study: flat when it does not grow with the runs).
 """
 
@@ -105,13 +106,20 @@ class _RssSampler:
                 "rss_growth_bytes_per_run": slope, "samples": len(s)}
 
 
+def _children_cpu() -> float:
+    """CPU time [s] of this process's exited (and waited-for) child processes."""
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
+
+
 def _timed(st, out: Path, **kw) -> dict:
     from softpcc.design.study import run_study
 
     with _RssSampler(Path(out) / "runs.jsonl") as rss:
-        t, c = time.perf_counter(), time.process_time()
+        t, c, k = time.perf_counter(), time.process_time(), _children_cpu()
         r = run_study(st, out, **kw)
         wall, cpu_driver = time.perf_counter() - t, time.process_time() - c
+        cpu_children = _children_cpu() - k
     walls = np.sort(r.table.column("run_wall_s")[r.table.done])
     cpu = np.sort(np.nan_to_num(r.table.column("run_cpu_s")[r.table.done]))
     return {"wall_s": wall, "failed": r.summary["failed"], "run_s_sum": float(walls.sum()),
@@ -120,6 +128,8 @@ def _timed(st, out: Path, **kw) -> dict:
             # the driver's own CPU time over the study (all its threads; with a local
             # cluster: its scheduler, the result handling, the tables)
             "driver_cpu_s": cpu_driver,
+            # a local cluster's worker processes, counted once they have exited
+            "children_cpu_s": cpu_children,
             "profile": r.summary["profile"], "driver_memory": rss.summary(len(st.runs))}
 
 
@@ -213,7 +223,25 @@ def _where(case: dict, serial: dict, workers: int) -> dict:
             "finish_s": case["wall_s"] - p["connect_s"] - p["setup_s"] - p["compute_s"] - p["close_s"],
             # of slower_runs_s, what the runs' own CPU time explains (the rest: the
             # cores shared with other processes)
-            "slower_runs_cpu_s": (case["run_cpu_s_sum"] - serial["run_cpu_s_sum"]) / workers}
+            "slower_runs_cpu_s": (case["run_cpu_s_sum"] - serial["run_cpu_s_sum"]) / workers,
+            **_dask_cpu(case, serial)}
+
+
+def _dask_cpu(case: dict, serial: dict) -> dict:
+    """The CPU time Dask itself took in a cold cluster case (all its processes) [s].
+
+    Driver and workers' CPU time less the runs' own and less the study's serial
+    part (the serial case's driver CPU beyond its runs).  A sum of CPU times, it is
+    barely stretched by other processes taking turns on the cores, unlike the wall
+    times.  Only where the workers exited within the case (``cold``).
+    """
+    if not case.get("children_cpu_s"):
+        return {}
+    study = serial["driver_cpu_s"] - serial["run_cpu_s_sum"]
+    tax = case["driver_cpu_s"] + case["children_cpu_s"] - case["run_cpu_s_sum"] - study
+    tasks = case["profile"]["tasks"]
+    return {"dask_cpu_s": tax, "dask_cpu_of_runs": tax / case["run_cpu_s_sum"],
+            "dask_cpu_per_task_s": tax / tasks if tasks else None}
 
 
 def _projection(case: dict, serial: dict, workers: int) -> float:
