@@ -22,7 +22,8 @@ counts the study's serial fixed costs -- validation, tables -- on both sides,
 ``speedup_ceiling_runs`` the runs alone), ``<case>_over_ceiling``, where a cluster's wall time
 goes beyond the ideal ``serial compute / workers`` (cluster start, worker set-up,
 slower runs when both cores work, idle workers: scheduling, transfer and load
-imbalance, writing the tables), and the driver's memory (peak RSS, and its RSS
+imbalance, writing the tables; and for ``cold`` the CPU time Dask itself took in all
+its processes, ``dask_cpu_s``, which other load barely stretches), and the driver's memory (peak RSS, and its RSS
 sampled through the study: flat when it does not grow with the runs).
 """
 
@@ -105,13 +106,20 @@ class _RssSampler:
                 "rss_growth_bytes_per_run": slope, "samples": len(s)}
 
 
+def _children_cpu() -> float:
+    """CPU time [s] of this process's exited (and waited-for) child processes."""
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
+
+
 def _timed(st, out: Path, **kw) -> dict:
     from softpcc.design.study import run_study
 
     with _RssSampler(Path(out) / "runs.jsonl") as rss:
-        t, c = time.perf_counter(), time.process_time()
+        t, c, k = time.perf_counter(), time.process_time(), _children_cpu()
         r = run_study(st, out, **kw)
         wall, cpu_driver = time.perf_counter() - t, time.process_time() - c
+        cpu_children = _children_cpu() - k
     walls = np.sort(r.table.column("run_wall_s")[r.table.done])
     cpu = np.sort(np.nan_to_num(r.table.column("run_cpu_s")[r.table.done]))
     return {"wall_s": wall, "failed": r.summary["failed"], "run_s_sum": float(walls.sum()),
@@ -120,6 +128,8 @@ def _timed(st, out: Path, **kw) -> dict:
             # the driver's own CPU time over the study (all its threads; with a local
             # cluster: its scheduler, the result handling, the tables)
             "driver_cpu_s": cpu_driver,
+            # a local cluster's worker processes, counted once they have exited
+            "children_cpu_s": cpu_children,
             "profile": r.summary["profile"], "driver_memory": rss.summary(len(st.runs))}
 
 
@@ -213,7 +223,25 @@ def _where(case: dict, serial: dict, workers: int) -> dict:
             "finish_s": case["wall_s"] - p["connect_s"] - p["setup_s"] - p["compute_s"] - p["close_s"],
             # of slower_runs_s, what the runs' own CPU time explains (the rest: the
             # cores shared with other processes)
-            "slower_runs_cpu_s": (case["run_cpu_s_sum"] - serial["run_cpu_s_sum"]) / workers}
+            "slower_runs_cpu_s": (case["run_cpu_s_sum"] - serial["run_cpu_s_sum"]) / workers,
+            **_dask_cpu(case, serial)}
+
+
+def _dask_cpu(case: dict, serial: dict) -> dict:
+    """The CPU time Dask itself took in a cold cluster case (all its processes) [s].
+
+    Driver and workers' CPU time less the runs' own and less the study's serial
+    part (the serial case's driver CPU beyond its runs).  A sum of CPU times, it is
+    barely stretched by other processes taking turns on the cores, unlike the wall
+    times.  Only where the workers exited within the case (``cold``).
+    """
+    if not case.get("children_cpu_s"):
+        return {}
+    study = serial["driver_cpu_s"] - serial["run_cpu_s_sum"]
+    tax = case["driver_cpu_s"] + case["children_cpu_s"] - case["run_cpu_s_sum"] - study
+    tasks = case["profile"]["tasks"]
+    return {"dask_cpu_s": tax, "dask_cpu_of_runs": tax / case["run_cpu_s_sum"],
+            "dask_cpu_per_task_s": tax / tasks if tasks else None}
 
 
 def _projection(case: dict, serial: dict, workers: int) -> float:
@@ -274,6 +302,17 @@ def _case(case: str, st, out: Path, workers: int, ceiling: "_Ceiling | None") ->
             cluster.close()
 
 
+def round_order(cases, r: int) -> tuple:
+    """The cases in round ``r``'s order: as given in even rounds, reversed in odd ones.
+
+    Each pair of rounds then runs every case once before and once after every
+    other (A B C C B A), so a drift of the machine's speed that is linear over
+    the pair slows each case alike; in one order only, the last case would
+    always run on the machine as it had drifted to by then.
+    """
+    return tuple(cases) if r % 2 == 0 else tuple(reversed(cases))
+
+
 def _round_figures(one: dict, cases) -> dict:
     """A round's ratios, its cases' wall times and its clusters' splits (``where_cold.tail_s``, ...)."""
     fig = {k: v for k, v in one.items() if isinstance(v, float)}
@@ -298,11 +337,12 @@ def run(runs: int = 256, duration: float = 10.0, workers: int = 2, cases=CASES,
     cases : sequence of str
         Any of ``serial``, ``ceiling``, ``cold``, ``warm`` (see the module docstring).
     repeats : int
-        Rounds of the cases, one after the other in alternation (serial, ceiling,
-        cold, ... serial, ceiling, cold, ...): the machine's speed drifts over
-        minutes (BENCHMARKS.md), so the ratios of each round compare cases run
-        close together; ``rounds`` lists every round's ratios and
-        ``median_over_rounds`` their medians.  The top-level figures are round 1's.
+        Rounds of the cases, one after the other, in the order of
+        :func:`round_order` (serial, ceiling, cold, cold, ceiling, serial, ...):
+        the machine's speed drifts over minutes (BENCHMARKS.md), so the ratios
+        of each round compare cases run close together; ``rounds`` lists every
+        round's ratios (and ``round_orders`` their orders), ``median_over_rounds``
+        their medians.  The top-level figures are round 1's.
 
     Returns
     -------
@@ -333,7 +373,7 @@ def run(runs: int = 256, duration: float = 10.0, workers: int = 2, cases=CASES,
         try:
             for r in range(repeats):
                 one = {}
-                for case in cases:
+                for case in round_order(cases, r):
                     one[case] = _case(case, st, Path(d) / f"{case}{r}", workers, ceiling)
                 if "serial" in one:
                     _ratios(one, workers)
@@ -344,6 +384,7 @@ def run(runs: int = 256, duration: float = 10.0, workers: int = 2, cases=CASES,
     out.update(rounds[0])
     if repeats > 1:
         out["rounds"] = [_round_figures(one, cases) for one in rounds]
+        out["round_orders"] = [list(round_order(cases, r)) for r in range(repeats)]
         keys = out["rounds"][0].keys()
         out["median_over_rounds"] = {k: float(np.median([x[k] for x in out["rounds"]])) for k in keys}
     out["driver_peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
