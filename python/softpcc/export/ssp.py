@@ -15,7 +15,7 @@
   also the ``imu`` and the ``camera`` (plant ``tip.R*``, ``tip.w*`` -> IMU,
   plant ``seg<i>.end.*`` -> camera, ``imu.*`` and ``cam.*`` -> controller), the
   controller FMU carrying the scenario's estimator
-  (:func:`softpcc.loop.master.loop_connections`, all of them);
+  (:func:`softpcc.loop.wiring.loop_connections`, all of them);
 
   plus ``DefaultExperiment`` (start 0, stop = the scenario's duration) and
   the communication step as annotations (``org.softpcc`` and OMSimulator's
@@ -50,6 +50,7 @@ import numpy as np
 
 from softpcc.fmi.build import start_parameter_name
 from softpcc.model import dynamics as dyn_mod
+from softpcc.model import names as names_mod
 
 __all__ = ["export_ssp", "simulate_ssp", "ssp_parameters", "ssp_connections", "COMPONENTS",
            "WHOLE_LOOP"]
@@ -101,7 +102,7 @@ def ssp_parameters(scenario, cfg=None, reference=None, whole_loop: bool = False,
     robot = sc.robot()
     dyn = dyn_mod.dynamics(robot)
     n = dyn.n
-    snames = dyn_mod.state_names(robot)
+    snames = names_mod.state_names(robot)
     plant = {v.name: float(x) for v, x in zip(dyn_mod.param_vars(robot), dyn.p0)}
     if reference is not None:
         plant.update({start_parameter_name(s): float(x) for s, x in zip(snames[:n], reference.q[0])})
@@ -128,7 +129,7 @@ def _initial_pose(robot, plant: dict, plant_fmu) -> dict:
     """Start values of the sensors' inputs: the plant's initial pose, as the master starts
     them (read from the plant FMU initialised with the plant's values)."""
     from softpcc.fmi.instance import Instance
-    from softpcc.loop.master import loop_connections
+    from softpcc.loop.wiring import loop_connections
 
     conns = loop_connections(robot)
     names = {role: [b for _, _, dst, b in conns if dst == role] for role in ("imu", "camera")}
@@ -160,7 +161,7 @@ def export_ssp(scenario, path, cfg=None, fmu_dir=None, whole_loop: bool = False)
         the controller FMU with the scenario's estimator
         (:func:`softpcc.export.controller_fmu.build_scenario_controller_fmu`
         with ``estimator=True``), connected as
-        :func:`softpcc.loop.master.loop_connections`.
+        :func:`softpcc.loop.wiring.loop_connections`.
 
     Returns
     -------
@@ -180,7 +181,7 @@ def export_ssp(scenario, path, cfg=None, fmu_dir=None, whole_loop: bool = False)
     robot = sc.robot()
     dyn = dyn_mod.dynamics(robot)
     n = dyn.n
-    snames = dyn_mod.state_names(robot)
+    snames = names_mod.state_names(robot)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = None
@@ -234,9 +235,9 @@ WHOLE_LOOP = ("plant", "regulator", "imu", "camera", "controller")
 
 
 def ssp_connections(robot, whole_loop: bool = False) -> list[tuple[str, str, str, str]]:
-    """The SSP's connections: those of :func:`softpcc.loop.master.loop_connections` among
+    """The SSP's connections: those of :func:`softpcc.loop.wiring.loop_connections` among
     its components (:data:`COMPONENTS` or :data:`WHOLE_LOOP`)."""
-    from softpcc.loop.master import loop_connections
+    from softpcc.loop.wiring import loop_connections
 
     comps = WHOLE_LOOP if whole_loop else COMPONENTS
     return [c for c in loop_connections(robot) if c[0] in comps and c[2] in comps]
