@@ -285,7 +285,7 @@ def _ratios(out: dict, workers: int) -> None:
 
 def _case(case: str, st, out: Path, workers: int, ceiling: "_Ceiling | None") -> dict:
     """One case of the benchmark (see the module docstring)."""
-    from softpcc.design.study_exec import connect, dask_settings
+    from softpcc.design.study_exec import connect, dask_settings, disconnect
 
     if case == "serial":
         return _timed(st, out, scheduler="serial")
@@ -298,8 +298,7 @@ def _case(case: str, st, out: Path, workers: int, ceiling: "_Ceiling | None") ->
         try:
             return _timed(st, out, scheduler=cluster.scheduler_address)
         finally:
-            client.close()
-            cluster.close()
+            disconnect(client, cluster)
 
 
 def round_order(cases, r: int) -> tuple:
