@@ -175,6 +175,46 @@ def test_a_local_cluster_beside_another_one_warns_of_no_port(recwarn):
     assert not [w for w in recwarn if "already in use" in str(w.message)]
 
 
+def test_batches_in_flight_follow_the_clusters_threads(tmp_path, monkeypatch):
+    """A worker of 4 threads runs 4 batches at once (two per thread in flight); counting
+    workers, not threads, kept 2 in flight and left half of it idle."""
+    import multiprocessing
+    from types import SimpleNamespace
+
+    import dask
+    from dask.distributed import LocalCluster
+
+    from softpcc.design import study, study_exec
+
+    def sleeping_run(task, bundle):  # sleep: the GIL is free, the threads run at once
+        time.sleep(0.02)
+        return SimpleNamespace(summary={"rms_error_m": 1.0, "max_error_m": 1.0})
+
+    monkeypatch.setattr(study_exec, "_simulate", sleeping_run)  # before the workers fork
+    monkeypatch.setattr(study, "make_bundle", lambda scen, base: study_exec.Bundle(
+        "threads", str(scen), {scen.name: scen.read_bytes()}, None, {}, "", 2))
+    spans, done = [], study_exec.Profile.batch_done
+    monkeypatch.setattr(study_exec.Profile, "batch_done",
+                        lambda self, out: (spans.append((out["t0"], out["t1"])), done(self, out)))
+    st = study.study_from_dict({"name": "threads", "scenario": str(E1), "base": {"duration": 0.2},
+                                "monte_carlo": {"samples": 160, "seed": 1, "parameters": {
+                                    "regulator.delay": {"dist": "uniform", "low": 0.06, "high": 0.15}}},
+                                "outputs": {"figures": False, "series": False}}, ROOT)
+    if "fork" not in multiprocessing.get_all_start_methods():
+        pytest.skip("the stand-in runs reach the workers by fork")
+    with study_exec.dask_settings(), dask.config.set({"distributed.worker.multiprocessing-method": "fork"}):
+        cluster = LocalCluster(n_workers=1, threads_per_worker=4, processes=True, dashboard_address=None,
+                               scheduler_kwargs={"dashboard_address": "127.0.0.1:0"})
+        try:
+            res = study.run_study(st, tmp_path / "out", scheduler=cluster.scheduler_address)
+        finally:
+            cluster.close()
+    assert res.summary["failed"] == 0 and res.summary["executed"] == 160
+    events = sorted([(t0, 1) for t0, _ in spans] + [(t1, -1) for _, t1 in spans])
+    at_once = max(np.cumsum([e for _, e in events]))
+    assert at_once == 4, f"{at_once} batches ran at once on 4 threads"
+
+
 def test_study_declared_on_the_command_line(tmp_path, capsys):
     """``softpcc sweep --scenario ... --grid ... --sample ...``: the runs the flags ask for."""
     from softpcc import cli
@@ -263,6 +303,12 @@ def loopback_cluster(tmp_path):
                  "--local-directory", str(wdir / f"local{i}")],
                 env=wenv, cwd=wdir, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                 start_new_session=True))
+        # both workers registered before the study: a study starts with the workers
+        # there are, and a spawned worker that imports for seconds might get no run
+        from dask.distributed import Client
+
+        with Client(address, timeout="60s") as client:
+            client.wait_for_workers(2, timeout=120)
         yield address, wdir
     finally:
         for p in reversed(procs):

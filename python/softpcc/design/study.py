@@ -376,6 +376,8 @@ def _run_cluster(st: Study, todo, count: int, save, scheduler, workers: int) -> 
         try:
             n_workers = len(client.scheduler_info().get("workers", {})) or workers
             run_on_client(client, todo, save, bundle, prof, count=count)
+            # workers that joined during the study count too
+            n_workers = max(n_workers, len(prof.busy_s))
         finally:
             t = time.perf_counter()
             disconnect(client, cluster)

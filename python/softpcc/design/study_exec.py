@@ -8,8 +8,9 @@ and the compiled controller) with one short run before the first task arrives, a
 every later worker that joins gets the same.  Tasks carry only parameters.
 
 Runs go to the workers in batches of decreasing size (guided self-scheduling: a
-batch is a quarter of the remaining runs per worker, at most :data:`MAX_BATCH`),
-with two batches per worker in flight: few scheduler round trips at the start, no
+batch is a quarter of the remaining runs per worker thread, at most
+:data:`MAX_BATCH`), with two batches per worker thread in flight -- the threads
+counted again as workers join or leave: few scheduler round trips at the start, no
 worker left idle behind a long last batch at the end, and a bounded number of
 results held anywhere at once (memory stays flat however many runs a study has).
 """
@@ -332,8 +333,28 @@ class Profile:
                 "bytes_received": self.bytes_received}
 
 
-def _batch_size(remaining: int, n_workers: int) -> int:
-    return max(1, min(MAX_BATCH, math.ceil(remaining / (4 * max(n_workers, 1)))))
+def _batch_size(remaining: int, n_threads: int) -> int:
+    return max(1, min(MAX_BATCH, math.ceil(remaining / (4 * max(n_threads, 1)))))
+
+
+class _Slots:
+    """The cluster's worker threads, asked of the scheduler at most every ``refresh_s``.
+
+    A cluster's workers may have several threads each, and may join during a study
+    (``dask-jobqueue`` workers start as the batch system grants them) or leave: the
+    batches in flight follow the threads there are, not those there were at the start.
+    """
+
+    def __init__(self, client, refresh_s: float = 1.0):
+        self.client, self.refresh_s = client, refresh_s
+        self.n, self.t = 1, -math.inf
+
+    def __call__(self) -> int:
+        now = time.monotonic()
+        if now - self.t >= self.refresh_s:
+            self.n = max(1, sum(self.client.nthreads().values()))
+            self.t = now
+        return self.n
 
 
 def run_on_client(client, todo, on_row, bundle: Bundle, prof: Profile, count: int | None = None) -> None:
@@ -350,7 +371,7 @@ def run_on_client(client, todo, on_row, bundle: Bundle, prof: Profile, count: in
     it = iter(todo)
     first = next(it)
     it = itertools.chain([first], it)
-    n_workers = max(1, len(client.scheduler_info().get("workers", {})))
+    slots = _Slots(client)
     t = time.perf_counter()
     client.register_plugin(StudyPlugin(bundle, warmup_task(first)))
     prof.setup_s = time.perf_counter() - t
@@ -361,7 +382,7 @@ def run_on_client(client, todo, on_row, bundle: Bundle, prof: Profile, count: in
 
     def submit():
         nonlocal remaining
-        batch = list(itertools.islice(it, _batch_size(remaining, n_workers)))
+        batch = list(itertools.islice(it, _batch_size(remaining, slots())))
         remaining -= len(batch)
         prof.bytes_sent += len(pickle.dumps(batch))
         prof.tasks += 1
@@ -369,7 +390,7 @@ def run_on_client(client, todo, on_row, bundle: Bundle, prof: Profile, count: in
         inflight[fut.key] = batch
         return fut
 
-    ac = as_completed([submit() for _ in range(2 * n_workers) if remaining > 0])
+    ac = as_completed([submit() for _ in range(2 * slots()) if remaining > 0])
     for fut in ac:
         batch = inflight.pop(fut.key)
         try:
@@ -384,7 +405,8 @@ def run_on_client(client, todo, on_row, bundle: Bundle, prof: Profile, count: in
         fut.release()
         for row in rows:
             on_row(row)
-        if remaining > 0:
+        # two batches per thread in flight, as threads join (or leave) the cluster
+        while remaining > 0 and len(inflight) < 2 * slots():
             ac.add(submit())
     prof.compute_s = time.perf_counter() - t
     prof.driver_cpu_s = time.process_time() - c
