@@ -215,6 +215,21 @@ def test_batches_in_flight_follow_the_clusters_threads(tmp_path, monkeypatch):
     assert at_once == 4, f"{at_once} batches ran at once on 4 threads"
 
 
+def test_bench_dask_tax_separates_per_task_and_fixed_cpu(tmp_path):
+    """``bench study --cases tax``: one run a batch makes a task of every run, and costs
+    more than the default batches by Dask's CPU per task; the real runs come back after."""
+    from softpcc.bench import study as bench_study
+    from softpcc.design import study_exec
+
+    real, cap = study_exec._simulate, study_exec.MAX_BATCH
+    tax = bench_study.dask_tax(24, 2, tmp_path)
+    assert study_exec._simulate is real and study_exec.MAX_BATCH == cap
+    assert tax["tasks"][1] == 24 and tax["tasks"][0] < 24
+    assert tax["dask_cpu_s"][1] > tax["dask_cpu_s"][0] > 0
+    assert 0 < tax["per_task_cpu_s"] < 0.1 and tax["fixed_cpu_s"] > 0
+    assert tax["idle_cpu_s_per_s"]["driver"] < 0.1 and len(tax["idle_cpu_s_per_s"]["workers"]) == 2
+
+
 def test_study_declared_on_the_command_line(tmp_path, capsys):
     """``softpcc sweep --scenario ... --grid ... --sample ...``: the runs the flags ask for."""
     from softpcc import cli

@@ -140,7 +140,7 @@ def test_cluster_study_driver_memory_per_run_is_bounded(cheap_runs, monkeypatch,
     """The same through a LocalCluster: Dask's bookkeeping in the driver stays bounded too."""
     slope, res, _ = _traced_growth(monkeypatch, cheap_runs, 3000, tmp_path / "c", workers=2)
     assert slope < PER_RUN_LIMIT, f"{slope:.0f} bytes a run"
-    assert res.summary["profile"]["tasks"] > 150  # many batches went through the scheduler
+    assert res.summary["profile"]["tasks"] > 50  # many batches went through the scheduler
 
 
 def _rebuild_interned_strings_table(i, row):

@@ -418,7 +418,7 @@ def cmd_export_ssp(args) -> int:
 # options of `softpcc bench`, each passed to the kinds whose run() takes it
 _BENCH_FLAGS = {
     "--cases": dict(default=None, help="ik, cosim, study, first-run, learn, gap: comma-separated "
-                                       "subset of the cases (study: serial,ceiling,cold,warm; "
+                                       "subset of the cases (study: serial,ceiling,cold,warm,tax; "
                                        "first-run: warm,cold; gap: E1,E3,E4,tune,tune_E3,tune_E4)"),
     "--repeats": dict(type=int, default=None,
                       help="ik, fmu, cosim, first-run: repeats (median reported); study: rounds of the cases in alternation (each round's ratios and their median)"),

@@ -1,6 +1,6 @@
 """Benchmark: a Monte Carlo study of E1 serially and on a 2-worker Dask cluster.
 
-    softpcc bench study --json [--runs 256] [--duration 10] [--workers 2] [--cases serial,ceiling,cold,warm] [--repeats 1]
+    softpcc bench study --json [--runs 256] [--duration 10] [--workers 2] [--cases serial,ceiling,cold,warm,tax] [--repeats 1]
 
 The same study (regulator delay uniform in [60, 150] ms, the paper's controller, E1
 for ``duration`` seconds, no figures) is run in this process, one case after the other:
@@ -13,7 +13,9 @@ for ``duration`` seconds, no figures) is run in this process, one case after the
 * ``cold``: on a new LocalCluster of ``workers`` processes, its start included
   (what ``softpcc sweep`` without ``--scheduler`` costs);
 * ``warm``: on a LocalCluster started beforehand and idle (what a study on a running
-  cluster costs, ``softpcc sweep --scheduler ADDRESS``).
+  cluster costs, ``softpcc sweep --scheduler ADDRESS``);
+* ``tax``: once, before the rounds: Dask's own CPU time, fixed and per task, with runs
+  that return at once (:func:`dask_tax`).
 
 Before the cases, one short run in this process imports everything and loads the FMUs
 (``prewarm_s``), so that the serial case does not pay for imports the later cases
@@ -31,6 +33,7 @@ from __future__ import annotations
 
 import resource
 import tempfile
+from contextlib import contextmanager
 import threading
 import time
 from pathlib import Path
@@ -41,7 +44,8 @@ from softpcc.bench import machine
 from softpcc.errors import SoftPCCError
 from softpcc.paths import REPO_ROOT
 
-CASES = ("serial", "ceiling", "cold", "warm")
+CASES = ("serial", "ceiling", "cold", "warm", "tax")
+ROUND_CASES = CASES[:4]  # ``tax`` runs once, before the rounds
 
 
 def _study(runs: int, duration: float):
@@ -301,6 +305,82 @@ def _case(case: str, st, out: Path, workers: int, ceiling: "_Ceiling | None") ->
             disconnect(client, cluster)
 
 
+def _instant_run(task, bundle):
+    """A stand-in for a run's co-simulation that returns at once (``tax``)."""
+    from types import SimpleNamespace
+
+    return SimpleNamespace(summary={"rms_error_m": 0.0, "max_error_m": 0.0})
+
+
+@contextmanager
+def _instant_runs():
+    """Within: every run returns at once, also in local workers forked meanwhile."""
+    from softpcc.design import study_exec
+
+    real, study_exec._simulate = study_exec._simulate, _instant_run
+    try:
+        yield
+    finally:
+        study_exec._simulate = real
+
+
+def _cpu_of_study(st, out: Path, **kw) -> tuple:
+    """``(CPU time [s] of this process and the workers it reaped, number of tasks)`` of a study."""
+    from softpcc.design.study import run_study
+
+    c, k = time.process_time(), _children_cpu()
+    r = run_study(st, out, **kw)
+    return time.process_time() - c + _children_cpu() - k, (r.summary["profile"] or {}).get("tasks", 0)
+
+
+def _idle_cpu_per_s(workers: int, seconds: float = 5.0) -> dict:
+    """CPU time a second [s/s] an idle local cluster takes: this process, each worker."""
+    import psutil
+
+    from softpcc.design.study_exec import connect, dask_settings, disconnect
+
+    with dask_settings():
+        client, cluster = connect(None, workers)
+        try:
+            procs = [psutil.Process()] + psutil.Process().children(recursive=True)
+            t0 = [sum(p.cpu_times()[:2]) for p in procs]
+            time.sleep(seconds)
+            used = [(sum(p.cpu_times()[:2]) - a) / seconds for p, a in zip(procs, t0)]
+        finally:
+            disconnect(client, cluster)
+    return {"driver": used[0], "workers": used[1:]}
+
+
+def dask_tax(runs: int, workers: int, out: Path) -> dict:
+    """What Dask itself costs in CPU time: the cold case's study with runs that return at once.
+
+    The study's whole path -- cluster start, plugin, batches, results, ``runs.jsonl``,
+    tables, shutdown -- with each run's co-simulation replaced by a stand-in that
+    returns at once (in the driver and in the workers forked from it).  Run serially,
+    that leaves the study's own CPU; on a cold cluster, at the default batch cap and at
+    one run a batch, the study plus Dask's.  The two cluster studies differ only in
+    their number of tasks: their difference gives Dask's CPU time per task, the rest
+    its fixed cost (the cluster's start and shutdown, the set-up).  Also the CPU time
+    an idle cluster takes a second.  CPU times: barely stretched by other load.
+    """
+    from softpcc.design import study_exec
+
+    st = _study(runs, 10.0)
+    with _instant_runs():
+        study, _ = _cpu_of_study(st, out / "serial", scheduler="serial")
+        default, n_default = _cpu_of_study(st, out / "default", workers=workers)
+        cap, study_exec.MAX_BATCH = study_exec.MAX_BATCH, 1
+        try:
+            single, n_single = _cpu_of_study(st, out / "single", workers=workers)
+        finally:
+            study_exec.MAX_BATCH = cap
+    per_task = (single - default) / (n_single - n_default)
+    return {"runs": runs, "study_cpu_s": study, "tasks": [n_default, n_single],
+            "dask_cpu_s": [default - study, single - study], "per_task_cpu_s": per_task,
+            "fixed_cpu_s": default - study - per_task * n_default,
+            "idle_cpu_s_per_s": _idle_cpu_per_s(workers)}
+
+
 def round_order(cases, r: int) -> tuple:
     """The cases in round ``r``'s order: as given in even rounds, reversed in odd ones.
 
@@ -369,8 +449,11 @@ def run(runs: int = 256, duration: float = 10.0, workers: int = 2, cases=CASES,
         run_study(_study(1, 0.2), Path(d) / "prewarm", scheduler="serial")
         out["prewarm_s"] = time.perf_counter() - t
         ceiling = _Ceiling(st, workers) if "ceiling" in cases else None
+        if "tax" in cases:
+            out["tax"] = dask_tax(runs, workers, Path(d) / "tax")
+        cases = tuple(c for c in cases if c in ROUND_CASES)
         try:
-            for r in range(repeats):
+            for r in range(repeats if cases else 0):
                 one = {}
                 for case in round_order(cases, r):
                     one[case] = _case(case, st, Path(d) / f"{case}{r}", workers, ceiling)
@@ -380,8 +463,8 @@ def run(runs: int = 256, duration: float = 10.0, workers: int = 2, cases=CASES,
         finally:
             if ceiling is not None:
                 ceiling.close()
-    out.update(rounds[0])
-    if repeats > 1:
+    out.update(rounds[0] if rounds else {})
+    if repeats > 1 and rounds:
         out["rounds"] = [_round_figures(one, cases) for one in rounds]
         out["round_orders"] = [list(round_order(cases, r)) for r in range(repeats)]
         keys = out["rounds"][0].keys()

@@ -8,11 +8,13 @@ and the compiled controller) with one short run before the first task arrives, a
 every later worker that joins gets the same.  Tasks carry only parameters.
 
 Runs go to the workers in batches of decreasing size (guided self-scheduling: a
-batch is a quarter of the remaining runs per worker thread, at most
-:data:`MAX_BATCH`), with two batches per worker thread in flight -- the threads
-counted again as workers join or leave: few scheduler round trips at the start, no
-worker left idle behind a long last batch at the end, and a bounded number of
-results held anywhere at once (memory stays flat however many runs a study has).
+batch is half the remaining runs per worker thread, at most about
+:data:`BATCH_TARGET_S` of work once the runs' times are known), with two batches per
+worker thread in flight -- the threads counted again as workers join or leave: few
+scheduler round trips (Dask takes ~8 ms of CPU a task, BENCHMARKS.md), no worker
+left idle behind a long last batch at the end, rows on disk every second or so, and
+a bounded number of results held anywhere at once (memory stays flat however many
+runs a study has).
 """
 
 from __future__ import annotations
@@ -30,7 +32,9 @@ from pathlib import Path
 
 from softpcc.errors import SoftPCCError
 
-MAX_BATCH = 16
+MAX_BATCH = 64          # runs a batch, at most
+FIRST_BATCH = 16        # ... before any run's time is known
+BATCH_TARGET_S = 1.0    # a batch's work once it is
 WARMUP_DURATION_S = 0.1
 
 # digest -> (scenario path, fmu paths, extra overrides) on this process
@@ -333,8 +337,11 @@ class Profile:
                 "bytes_received": self.bytes_received}
 
 
-def _batch_size(remaining: int, n_threads: int) -> int:
-    return max(1, min(MAX_BATCH, math.ceil(remaining / (4 * max(n_threads, 1)))))
+def _batch_size(remaining: int, n_threads: int, run_s: float | None = None) -> int:
+    """Runs in the next batch: half the remaining runs per thread, about
+    :data:`BATCH_TARGET_S` of work for runs of ``run_s`` seconds (unknown: :data:`FIRST_BATCH`)."""
+    cap = FIRST_BATCH if not run_s else int(BATCH_TARGET_S / run_s)
+    return max(1, min(MAX_BATCH, cap, math.ceil(remaining / (2 * max(n_threads, 1)))))
 
 
 class _Slots:
@@ -379,10 +386,12 @@ def run_on_client(client, todo, on_row, bundle: Bundle, prof: Profile, count: in
     prof.t_submit = time.time()
     remaining = count
     inflight: dict = {}
+    ran, ran_s = 0, 0.0  # runs back with their times, and the sum of these [s]
 
     def submit():
         nonlocal remaining
-        batch = list(itertools.islice(it, _batch_size(remaining, slots())))
+        run_s = ran_s / ran if ran else None
+        batch = list(itertools.islice(it, _batch_size(remaining, slots(), run_s)))
         remaining -= len(batch)
         prof.bytes_sent += len(pickle.dumps(batch))
         prof.tasks += 1
@@ -405,6 +414,8 @@ def run_on_client(client, todo, on_row, bundle: Bundle, prof: Profile, count: in
         fut.release()
         for row in rows:
             on_row(row)
+            if row.get("run_wall_s") is not None:
+                ran, ran_s = ran + 1, ran_s + row["run_wall_s"]
         # two batches per thread in flight, as threads join (or leave) the cluster
         while remaining > 0 and len(inflight) < 2 * slots():
             ac.add(submit())
