@@ -15,7 +15,7 @@ Why a step: CPython keeps one process-wide table of interned strings, and msgpac
 interns every string key of the dicts it decodes -- Dask's messages are such dicts,
 many keyed by task names -- so the driver's scheduler and client insert ~19
 short-lived strings a task (a batch of runs; measured: 3 848 of a 3000-run study's
-3 852 insertions, 205 tasks, inside distributed's ``msgpack.loads``), which die soon
+3 852 insertions, 205 tasks with the batches of 16 then, inside distributed's ``msgpack.loads``), which die soon
 but use up the table's free slots (a deleted entry's slot is not reused).  When none is left the table is rebuilt at the size its live strings need: at most
 once in a study (a rebuilt table has free slots for as many strings as it holds, tens
 of thousands; a 3000-run study uses ~4000), at a run that depends on everything the
