@@ -11,7 +11,7 @@ Runs go to the workers in batches of decreasing size (guided self-scheduling: a
 batch is half the remaining runs per worker thread, at most about
 :data:`BATCH_TARGET_S` of work once the runs' times are known), with two batches per
 worker thread in flight -- the threads counted again as workers join or leave: few
-scheduler round trips (Dask takes ~8 ms of CPU a task, BENCHMARKS.md), no worker
+scheduler round trips (Dask takes ~7 ms of CPU a task, BENCHMARKS.md), no worker
 left idle behind a long last batch at the end, rows on disk every second or so, and
 a bounded number of results held anywhere at once (memory stays flat however many
 runs a study has).
