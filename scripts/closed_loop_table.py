@@ -5,7 +5,7 @@ Usage (from the repository root)::
     python scripts/closed_loop_table.py [--out out/closed_loop_table] [SCENARIO ...]
 
 For every closed-loop scenario it runs two co-simulations with
-:func:`softpcc.loop.master.run_scenario` and prints a Markdown table of the
+:func:`softpcc.loop.scenario_run.run_scenario` and prints a Markdown table of the
 RMS / max tip error after the lead-in:
 
 * **model = robot**: the scenario as it is (the PCC plant of ``[robot]``,
@@ -49,7 +49,7 @@ SCENARIOS = ("e1_circle", "e1_circle_paper_controller", "e2_flower", "e3_spiral_
 
 def run_pair(path: Path, out: Path) -> dict:
     """Both runs of one scenario; their summaries."""
-    from softpcc.loop.master import run_scenario
+    from softpcc.loop.scenario_run import run_scenario
     from softpcc.scenario import load_scenario
 
     rows = {}

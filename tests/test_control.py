@@ -14,7 +14,8 @@ import dataclasses
 import numpy as np
 import pytest
 
-from softpcc.loop import master as cosim
+from softpcc.loop.config import loop_config
+from softpcc.loop import scenario_run
 from softpcc.loop.control import control_function
 from softpcc.model import dynamics
 from softpcc.model import names as names_mod
@@ -100,9 +101,9 @@ def mismatched_hold(tmp_path_factory):
         sc = load_scenario(path, overrides={"duration": 4.0, "controller.feedforward": ["K", "G"],
                                             **overrides})
         seg = sc.robot().segments[0]
-        cfg = dataclasses.replace(cosim.loop_config(sc), plant_parameters={
+        cfg = dataclasses.replace(loop_config(sc), plant_parameters={
             "seg1.a1": 1.3 * seg.a1, "seg1.a4": 1.3 * seg.a4})
-        res = cosim.run_scenario(sc, None, cfg=cfg)
+        res = scenario_run.run_scenario(sc, None, cfg=cfg)
         return res, float(np.mean(res["err"][res.t >= 3.0]))
     return run
 
@@ -125,7 +126,7 @@ def test_a_saturating_run_commands_only_pressures_in_range():
     lim = 15e3
     sc = load_scenario(E1, overrides={"duration": 2.0, "robot.p_min": -lim, "robot.p_max": lim,
                                       **stiffness})
-    res = cosim.run_scenario(sc, None)
+    res = scenario_run.run_scenario(sc, None)
     u = res.stack([c + "_cmd" for c in names_mod.input_names(sc.robot())])
     assert u.shape[1] == 3 and np.all(np.isfinite(u))
     assert np.all(u >= -lim - 1e-6) and np.all(u <= lim + 1e-6)

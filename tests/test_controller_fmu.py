@@ -12,6 +12,8 @@ from fmpy.validation import validate_fmu
 
 from softpcc.export import controller_fmu as cf
 from softpcc.loop import master as cosim
+from softpcc.loop.fmus import fmus_for
+from softpcc.loop.config import loop_config
 from softpcc.model import dynamics as dyn_mod
 from softpcc.model import names as names_mod
 from softpcc.scenario import load_scenario
@@ -25,10 +27,10 @@ DURATION = 1.0
 def setup(tmp_path_factory):
     out = tmp_path_factory.mktemp("ctrl")
     sc = load_scenario(E1, overrides={"duration": DURATION, "estimator.kind": "true"})
-    cfg = cosim.loop_config(sc)
+    cfg = loop_config(sc)
     robot = sc.robot()
     ref = cf.scenario_reference(sc, cfg)
-    fmus = {v: {**cosim.fmus_for(robot, out, v),
+    fmus = {v: {**fmus_for(robot, out, v),
                 "controller": cf.build_scenario_controller_fmu(sc, out, v, cfg=cfg, reference=ref)}
             for v in (2, 3)}
     return dict(sc=sc, cfg=cfg, robot=robot, ref=ref, fmus=fmus, out=out)

@@ -13,6 +13,8 @@ import numpy as np
 import pytest
 
 from softpcc.loop import master as cosim
+from softpcc.loop.config import loop_config
+from softpcc.loop import scenario_run
 from softpcc.model import dynamics
 from softpcc.model import names as names_mod
 from softpcc.errors import SoftPCCError
@@ -28,8 +30,8 @@ S3 = ROOT / "scenarios" / "s3_circle_4seg_tip30_closed_loop.toml"
 
 def run(path, overrides=None, **cfg_changes):
     sc = load_scenario(path, overrides=overrides or {})
-    cfg = dataclasses.replace(cosim.loop_config(sc), **cfg_changes)
-    return sc, cosim.run_scenario(sc, None, cfg=cfg)
+    cfg = dataclasses.replace(loop_config(sc), **cfg_changes)
+    return sc, scenario_run.run_scenario(sc, None, cfg=cfg)
 
 
 def constant_target(tmp_path, x, y, z) -> Path:
@@ -170,7 +172,7 @@ def test_unreachable_trajectory_is_a_clear_error(tmp_path):
     path = constant_target(tmp_path, 0.0, 0.0, 200.0)
     sc = load_scenario(path, overrides={"duration": 1.0})
     with pytest.raises(SoftPCCError, match=r"out of the robot's reach"):
-        cosim.run_scenario(sc, None)
+        scenario_run.run_scenario(sc, None)
     out = tmp_path / "out"
     proc = subprocess.run([sys.executable, "-m", "softpcc.cli", "run", str(path), "--out", str(out)],
                           capture_output=True, text=True, cwd=ROOT)
@@ -183,16 +185,16 @@ def test_missing_and_incompatible_fmus_are_clear_errors(tmp_path, e1_short):
     sc, res = e1_short
     fm = dict((k, Path(v["file"])) for k, v in res.summary["fmus"].items())
     with pytest.raises(SoftPCCError, match="FMU not found"):
-        cosim.run_scenario(sc, None, fmus={**fm, "plant": tmp_path / "nope.fmu"})
+        scenario_run.run_scenario(sc, None, fmus={**fm, "plant": tmp_path / "nope.fmu"})
     with pytest.raises(SoftPCCError, match="no variable named"):
-        cosim.run_scenario(sc, None, fmus={**fm, "plant": fm["camera"]})
+        scenario_run.run_scenario(sc, None, fmus={**fm, "plant": fm["camera"]})
 
 
 def test_failing_fmu_keeps_the_record_and_says_so(tmp_path):
     """A step the plant cannot take (tolerance 0): error message, partial results written."""
     sc = load_scenario(E1, overrides={"duration": 2.0})
-    cfg = dataclasses.replace(cosim.loop_config(sc), plant_parameters={"step_tol": 0.0})
-    res = cosim.run_scenario(sc, tmp_path, cfg=cfg)
+    cfg = dataclasses.replace(loop_config(sc), plant_parameters={"step_tol": 0.0})
+    res = scenario_run.run_scenario(sc, tmp_path, cfg=cfg)
     failed = res.summary["failed"]
     assert "softpcc_plant_1seg3d" in failed and "residual" in failed
     t_fail = float(re.search(r"doStep failed at t = (\S+) s", failed).group(1))

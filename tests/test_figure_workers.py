@@ -119,7 +119,7 @@ from softpcc.errors import SoftPCCError
 from softpcc.loop import master
 def fail(*a, **k):
     raise SoftPCCError("unreachable (test)")
-master._reference = fail
+scenario_run._reference = fail
 t = time.perf_counter()
 rc = cli.main(["run", {str(SCENARIOS / 'e1_circle.toml')!r}, "--out", sys.argv[1]])
 try:

@@ -181,12 +181,12 @@ def test_backbone_from_recorded_states_ends_at_the_plant_fmus_tip(e1_run):
 
 
 def test_animation_option_in_the_scenario_file(tmp_path):
-    from softpcc.loop import master
+    from softpcc.loop import scenario_run
     from softpcc.scenario import load_scenario
 
     sc = load_scenario(E1, overrides={"duration": 0.3, "outputs.animation": True,
                                       "outputs.animation_frames": 4, "outputs.figures": False})
-    master.run_scenario(sc, tmp_path)
+    scenario_run.run_scenario(sc, tmp_path)
     from PIL import Image
 
     with Image.open(tmp_path / "animation.gif") as im:

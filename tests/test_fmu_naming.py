@@ -25,7 +25,10 @@ from fmpy import read_model_description
 
 from softpcc.export import ssp, variables
 from softpcc.fmi import build as fmi_build
-from softpcc.loop import master, wiring
+from softpcc.loop import wiring
+from softpcc.loop.fmus import fmus_for
+from softpcc.loop.config import loop_config
+from softpcc.loop import scenario_run
 from softpcc.model import names as names_mod
 from softpcc.scenario import load_scenario
 from helpers import ROOT
@@ -104,7 +107,7 @@ def _vars_from_bytes(data: bytes, path: Path) -> dict:
 
 def test_results_columns_carry_the_fmu_names(e1):
     """results.csv records each connected signal under its FMU name."""
-    res = master.run_scenario(e1["sc"], None, fmus=e1["fmus"])
+    res = scenario_run.run_scenario(e1["sc"], None, fmus=e1["fmus"])
     for a, ac, b, bc in wiring.loop_connections(e1["robot"]):
         if a == "plant" and b in ("imu", "camera"):
             continue                        # the true pose: recorded as the tip x, y, z
@@ -192,7 +195,7 @@ def test_libcosim_logs_no_error_or_warning(e1, tmp_path):
     for key in ("ssp", "whole"):
         dirs.append(tmp_path / key)
         zipfile.ZipFile(e1[key]).extractall(dirs[-1])
-    h = int(round(master.loop_config(e1["sc"]).step * 1e9))
+    h = int(round(loop_config(e1["sc"]).step * 1e9))
     fmus = [str(p) for p in e1["fmus"].values()]
     proc = subprocess.run([sys.executable, "-c", _LOADER, str(h), ",".join(map(str, dirs)),
                            *fmus],
@@ -232,7 +235,7 @@ def test_libcosim_runs_the_whole_loop_like_softpcc_run(e1, tmp_path):
     from libcosimpy.CosimObserver import CosimObserver
 
     log_output_level(CosimLogLevel.ERROR)
-    sc, cfg = e1["sc_w"], master.loop_config(e1["sc_w"])
+    sc, cfg = e1["sc_w"], loop_config(e1["sc_w"])
     assert cfg.estimator == "kalman"
     d = tmp_path / "whole"
     zipfile.ZipFile(e1["whole"]).extractall(d)
@@ -247,7 +250,7 @@ def test_libcosim_runs_the_whole_loop_like_softpcc_run(e1, tmp_path):
     for _ in range(int(round(cfg.duration / h))):
         assert ex.step()
         rows.append(obs.last_real_values(idx["plant"], [vp["tip.x"], vp["tip.y"], vp["tip.z"]]))
-    res = master.run_scenario(sc, None, fmus=master.fmus_for(sc.robot(), e1["out"], 2))
+    res = scenario_run.run_scenario(sc, None, fmus=fmus_for(sc.robot(), e1["out"], 2))
     tip = np.stack([res["x"], res["y"], res["z"]], axis=1)[1:]
     assert np.ptp(tip[:, 0]) > 0.03                       # it tracks the circle
     dev = np.linalg.norm(np.array(rows) - tip, axis=1)

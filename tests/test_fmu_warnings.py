@@ -32,17 +32,18 @@ def real_fmus(tmp_path_factory):
     FMU cache serves both.
     """
     from softpcc.export import controller_fmu as cf
-    from softpcc.loop import master as cosim
+    from softpcc.loop.fmus import fmus_for
+    from softpcc.loop.config import loop_config
     from softpcc.scenario import load_scenario
 
     out = tmp_path_factory.mktemp("warn")
     sc = load_scenario(Path(__file__).resolve().parents[1] / "scenarios" / "e1_circle.toml",
                        overrides={"duration": 1.0, "estimator.kind": "true"})
-    cfg = cosim.loop_config(sc)
+    cfg = loop_config(sc)
     ref = cf.scenario_reference(sc, cfg)
     res = {}
     for v in (2, 3):
-        res[("plant", v)] = cosim.fmus_for(sc.robot(), out, v)["plant"]
+        res[("plant", v)] = fmus_for(sc.robot(), out, v)["plant"]
         res[("controller", v)] = cf.build_scenario_controller_fmu(sc, out, v, cfg=cfg,
                                                                   reference=ref)
     return res

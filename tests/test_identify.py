@@ -17,7 +17,7 @@ import pytest
 from helpers import ROOT, SCENARIOS
 
 from softpcc.design import identify as idf
-from softpcc.design import identify_data
+from softpcc.design.identify import data as identify_data
 from softpcc.errors import SoftPCCError
 from softpcc.outputs.results import read_csv, write_csv
 from softpcc.scenario import load_scenario

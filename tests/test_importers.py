@@ -12,7 +12,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from softpcc.loop import master as cosim
+from softpcc.loop.fmus import fmus_for
+from softpcc.loop.config import loop_config
+from softpcc.loop import scenario_run
 from softpcc.model import dynamics as dyn_mod
 from softpcc.model import plant as plant_mod
 from softpcc.model import names as names_mod
@@ -27,8 +29,8 @@ def e1(tmp_path_factory):
     out = tmp_path_factory.mktemp("imp")
     sc = load_scenario(E1, overrides={"duration": 1.0, "estimator.kind": "true"})
     robot = sc.robot()
-    return dict(sc=sc, robot=robot, cfg=cosim.loop_config(sc), out=out,
-                fmus=cosim.fmus_for(robot, out, 2))
+    return dict(sc=sc, robot=robot, cfg=loop_config(sc), out=out,
+                fmus=fmus_for(robot, out, 2))
 
 
 # ---------------------------------------------------------------------------
@@ -112,7 +114,7 @@ def test_casadi_imports_fmi3_plant_me(e1):
     states and inputs, and derivatives and outputs equal to the FMI 2.0 import's and
     to softpcc.model.dynamics'."""
     robot = e1["robot"]
-    fmu3 = Path(cosim.fmus_for(robot, e1["out"], 3)["plant"])
+    fmu3 = Path(fmus_for(robot, e1["out"], 3)["plant"])
     ca, dae3 = _casadi_dae(fmu3, e1["out"])
     _, dae2 = _casadi_dae(Path(e1["fmus"]["plant"]), e1["out"])
     assert dae3.x() == dae2.x() == names_mod.state_names(robot)
@@ -282,7 +284,7 @@ def test_libcosim_runs_the_ssp(e1, tmp_path):
     # the bindings were applied (FMU defaults: delay 0.125 s, tau 0.02 s)
     assert obs.last_real_values(idx["regulator"], [vr["delay"], vr["tau"]]) == \
         pytest.approx([sc.regulator.delay, sc.regulator.tau])
-    res = cosim.run_scenario(sc, None, fmus=e1["fmus"])
+    res = scenario_run.run_scenario(sc, None, fmus=e1["fmus"])
     tip = np.stack([res["x"], res["y"], res["z"]], axis=1)[1:]
     dev = np.linalg.norm(np.array(rows) - tip, axis=1)
     print(f"libcosim SSP vs run_scenario: tip max {dev.max():.3g} m, "

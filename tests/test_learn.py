@@ -18,7 +18,7 @@ from helpers import SCENARIOS
 
 from softpcc.design import learn as ln
 from softpcc.loop.config import loop_config
-from softpcc.loop.master import run_scenario
+from softpcc.loop.scenario_run import run_scenario
 from softpcc.model import dynamics as dm
 from softpcc.outputs.results import read_csv
 from softpcc.scenario import load_scenario

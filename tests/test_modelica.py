@@ -25,7 +25,7 @@ def sess():
 
 @pytest.fixture(scope="module")
 def fmus():
-    from softpcc.loop.master import fmus_for
+    from softpcc.loop.fmus import fmus_for
 
     return fmus_for(make_robot(1))
 

@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from softpcc.loop import master as cosim
+from softpcc.loop.config import loop_config
+from softpcc.loop import scenario_run
 from softpcc.errors import SoftPCCError
 from softpcc.scenario import load_scenario
 from helpers import ROOT
@@ -17,8 +18,8 @@ SC = ROOT / "scenarios"
     ("s3_circle_4seg_tip30_closed_loop.toml", 1.5),   # 4 planar segments, lexicographic tip angle
 ])
 def test_online_ik_reproduces_the_offline_run(file, duration):
-    off = cosim.run_scenario(load_scenario(SC / file, overrides={"duration": duration}))
-    on = cosim.run_scenario(load_scenario(SC / file, overrides={"duration": duration,
+    off = scenario_run.run_scenario(load_scenario(SC / file, overrides={"duration": duration}))
+    on = scenario_run.run_scenario(load_scenario(SC / file, overrides={"duration": duration,
                                                                 "ik.online": True}))
     assert off.summary["failed"] is None and on.summary["failed"] is None
     assert on.summary["ik_online"] and not off.summary["ik_online"]
@@ -37,8 +38,8 @@ def test_online_reference_rows_equal_the_offline_reference():
     from softpcc.loop.online import OnlineReference
 
     sc = load_scenario(SC / "e1_circle.toml", overrides={"duration": 1.5})
-    cfg = cosim.loop_config(sc)
-    ref = cosim.scenario_reference(sc, cfg)
+    cfg = loop_config(sc)
+    ref = scenario_run.scenario_reference(sc, cfg)
     robot = sc.robot()
     dyn = dynamics.dynamics(robot)
     u_ff = feedforward_pressures(robot, dyn, cfg.controller, ref.q, ref.qd, ref.qdd, cfg.step)
@@ -62,8 +63,8 @@ def test_online_ik_fails_part_way_at_an_unreachable_target(tmp_path):
     path.write_text(text[:a] + '[trajectory]\nkind = "expr"\nx = 0\ny = 0\n'
                     'z = "60 + 100 * (t - 1.5 + abs(t - 1.5))"\n\n' + text[b:])
     with pytest.raises(SoftPCCError, match="out of the robot's reach"):
-        cosim.run_scenario(load_scenario(path, overrides={"duration": 3.0}))
-    res = cosim.run_scenario(load_scenario(path, overrides={"duration": 3.0, "ik.online": True}))
+        scenario_run.run_scenario(load_scenario(path, overrides={"duration": 3.0}))
+    res = scenario_run.run_scenario(load_scenario(path, overrides={"duration": 3.0, "ik.online": True}))
     failed = res.summary["failed"]
     assert failed and "online IK" in failed and "out of the robot's reach" in failed
     t_fail = float(failed.split("t = ")[1].split(" s")[0])
@@ -76,4 +77,4 @@ def test_online_ik_needs_the_fast_solver():
     sc = load_scenario(SC / "e1_circle.toml", overrides={"duration": 0.5, "ik.online": True,
                                                          "ik.solver": "slsqp"})
     with pytest.raises(SoftPCCError, match="online IK needs the fast solver"):
-        cosim.run_scenario(sc)
+        scenario_run.run_scenario(sc)

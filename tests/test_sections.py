@@ -126,7 +126,7 @@ def test_bad_number_of_sections(bad):
 @pytest.fixture(scope="module")
 def sections_fmus(tmp_path_factory):
     from softpcc.fmi.build import build_plant_fmu
-    from softpcc.loop.master import fmus_for
+    from softpcc.loop.fmus import fmus_for
 
     out = tmp_path_factory.mktemp("sections_fmus")
     robot = make_robot(1)
@@ -153,13 +153,14 @@ def test_sections_plant_in_the_closed_loop(sections_fmus):
     sections' non-uniform bending under gravity (< 2 mm), i.e. the loop tracks."""
     import dataclasses
 
-    from softpcc.loop import master
+    from softpcc.loop.config import loop_config
+    from softpcc.loop import scenario_run
     from softpcc.paths import REPO_ROOT
     from softpcc.scenario import load_scenario
 
     sc = load_scenario(REPO_ROOT / "scenarios" / "e1_circle.toml", overrides={"duration": 3.0})
-    cfg = master.loop_config(sc)
-    res = master.run_scenario(sc, None, fmus=sections_fmus, cfg=dataclasses.replace(cfg))
+    cfg = loop_config(sc)
+    res = scenario_run.run_scenario(sc, None, fmus=sections_fmus, cfg=dataclasses.replace(cfg))
     s = res.summary
     assert not s["failed"], s["failed"]
     assert s["max_error_m"] < 2e-3, s["max_error_m"]

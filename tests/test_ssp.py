@@ -16,7 +16,8 @@ import zipfile
 import numpy as np
 import pytest
 
-from softpcc.loop import master as cosim
+from softpcc.loop.fmus import fmus_for
+from softpcc.loop import scenario_run
 from softpcc.export import ssp
 from softpcc.cli import main
 from softpcc.scenario import load_scenario
@@ -32,7 +33,7 @@ def exported(tmp_path_factory):
     out = tmp_path_factory.mktemp("ssp")
     sc = load_scenario(E1, overrides={"duration": DURATION, "estimator.kind": "true"})
     path = ssp.export_ssp(sc, out / "e1.ssp", fmu_dir=out / "fmus")
-    res = cosim.run_scenario(sc, None, fmus=cosim.fmus_for(sc.robot(), out / "fmus", 2))
+    res = scenario_run.run_scenario(sc, None, fmus=fmus_for(sc.robot(), out / "fmus", 2))
     return sc, path, res
 
 

@@ -62,7 +62,7 @@ def test_statistics_match_numpy_and_scipy():
     from scipy import stats as sps
 
     from softpcc.design.study import study_from_dict
-    from softpcc.design.study_stats import study_statistics
+    from softpcc.design.study.stats import study_statistics
 
     st = study_from_dict({"scenario": "x.toml", "grid": {"g": [0.0, 1.0]},
                           "monte_carlo": {"samples": 150, "seed": 2, "parameters": {
@@ -99,7 +99,7 @@ def test_statistics_match_numpy_and_scipy():
 
 
 def test_store_cuts_a_torn_last_line_and_last_line_wins(tmp_path):
-    from softpcc.design.study_store import RunStore
+    from softpcc.design.study.store import RunStore
 
     st = RunStore(tmp_path)
     st.add({"key": "a", "index": 0, "error": "x"})
@@ -156,7 +156,7 @@ def test_a_local_cluster_beside_another_one_warns_of_no_port(recwarn):
     loopback port, not 8787: beside a cluster that holds 8787 it used to warn."""
     import socket
 
-    from softpcc.design.study_exec import connect, dask_settings
+    from softpcc.design.study.execution import connect, dask_settings
 
     with socket.socket() as held:
         try:
@@ -184,7 +184,8 @@ def test_batches_in_flight_follow_the_clusters_threads(tmp_path, monkeypatch):
     import dask
     from dask.distributed import LocalCluster
 
-    from softpcc.design import study, study_exec
+    from softpcc.design import study
+    from softpcc.design.study import execution as study_exec
 
     def sleeping_run(task, bundle):  # sleep: the GIL is free, the threads run at once
         time.sleep(0.02)
@@ -219,7 +220,7 @@ def test_bench_dask_tax_separates_per_task_and_fixed_cpu(tmp_path):
     """``bench study --cases tax``: one run a batch makes a task of every run, and costs
     more than the default batches by Dask's CPU per task; the real runs come back after."""
     from softpcc.bench import study as bench_study
-    from softpcc.design import study_exec
+    from softpcc.design.study import execution as study_exec
 
     real, cap = study_exec._simulate, study_exec.MAX_BATCH
     tax = bench_study.dask_tax(24, 2, tmp_path)

@@ -51,7 +51,8 @@ def _fake_simulate(task, bundle):
 
 @pytest.fixture
 def cheap_runs(monkeypatch):
-    from softpcc.design import study, study_exec
+    from softpcc.design import study
+    from softpcc.design.study import execution as study_exec
 
     monkeypatch.setattr(study_exec, "_simulate", _fake_simulate)
     monkeypatch.setattr(study, "local_fmus", lambda st: None)
@@ -99,7 +100,7 @@ def _traced_growth(monkeypatch, study, n, out, plant=None, **kw):
     ``plant(i, row)``, if given, runs in the driver as run ``i`` is stored.  Returns
     ``(bytes a run, study result, the samples)``.
     """
-    from softpcc.design import study_store
+    from softpcc.design.study import store as study_store
 
     # the record is allocated up front: it does not grow with the runs it records
     add, samples, stored = study_store.RunStore.add, np.zeros(n), [0]
@@ -177,7 +178,7 @@ def test_memory_kept_by_every_run_is_growth_per_run(cheap_runs, monkeypatch, tmp
 def test_a_finished_studys_local_scheduler_is_freed(cheap_runs, monkeypatch, tmp_path):
     """A session running study after study does not keep each one's closed scheduler
     (Dask's handler cache did: ``study_exec.disconnect``)."""
-    from softpcc.design import study_exec
+    from softpcc.design.study import execution as study_exec
 
     schedulers, connect = [], study_exec.connect
 

@@ -12,7 +12,7 @@ E1_PAPER = ROOT / "scenarios" / "e1_circle_paper_controller.toml"
 @pytest.fixture(scope="module")
 def e1():
     from softpcc.design import tuning as tu
-    from softpcc.loop.master import loop_config
+    from softpcc.loop.config import loop_config
     from softpcc.scenario import load_scenario
 
     sc = load_scenario(E1, overrides={"duration": 1.0})
@@ -164,7 +164,8 @@ def test_performance_design_beats_scenario_gains_on_mismatched_s3(tmp_path):
     assert {"tuned.toml", "gains.json", "bode.png", "step.png"} <= set(r.files)
     # the paper's S3 gains kp = 80, kv = 3: unstable in the linear analysis (with the
     # regulator delay and the sensors) and divergent in co-simulation
-    from softpcc.loop.master import loop_config, run_scenario
+    from softpcc.loop.config import loop_config
+    from softpcc.loop.scenario_run import run_scenario
     from softpcc.scenario import load_scenario
 
     sc = load_scenario(S3, overrides={"duration": 8.0, "controller.kp": 80.0, "controller.kv": 3.0})
@@ -181,7 +182,8 @@ def test_refinement_picks_the_best_robust_candidate_and_its_figures_reproduce():
     import dataclasses
 
     from softpcc.design import tuning as tu
-    from softpcc.loop.master import loop_config, run_scenario
+    from softpcc.loop.config import loop_config
+    from softpcc.loop.scenario_run import run_scenario
     from softpcc.scenario import load_scenario
 
     sc = load_scenario(E1_PAPER, overrides={"duration": 1.0})

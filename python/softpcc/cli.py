@@ -5,13 +5,13 @@ returns a results object; the function does the work and writes the files:
 
 ============================================  =====================================================
 ``softpcc ik SCENARIO --out DIR``             :func:`softpcc.ik.run_ik_scenario` ``(scenario, out_dir)``
-``softpcc run SCENARIO --out DIR [--quiet]``  :func:`softpcc.loop.master.run_scenario` ``(scenario, out_dir, progress=...)``
+``softpcc run SCENARIO --out DIR [--quiet]``  :func:`softpcc.loop.scenario_run.run_scenario` ``(scenario, out_dir, progress=...)``
 ``softpcc tune SCENARIO --out DIR``           :func:`softpcc.design.tuning.tune_scenario` ``(scenario, out_dir)``
 ``softpcc sweep [STUDY] --out DIR``           :func:`softpcc.design.study.run_study` ``(study, out_dir, scheduler=...)``
 ``softpcc build-fmus [SCENARIO...] [--out]``  :func:`softpcc.fmi.build.build_all` ``(robots, out_dir, fmi_versions)``
 ``softpcc bench KIND [--json] [options]``    ``softpcc.bench.<kind>.run(**options)`` -> dict (kinds: ``softpcc bench --help``)
 ``softpcc check SCENARIO...``                 :func:`softpcc.design.checks.check_scenario` ``(load_scenario(f))``
-``softpcc experiment SCENARIO --out DIR``     :func:`softpcc.design.identify_experiment.write_experiment` ``(scenario, out_dir)``
+``softpcc experiment SCENARIO --out DIR``     :func:`softpcc.design.identify.experiment.write_experiment` ``(scenario, out_dir)``
 ``softpcc identify SCENARIO --data F --out``  :func:`softpcc.design.identify.identify` ``(scenario, data, out_dir)``
 ``softpcc learn SCENARIO --trials N --out``   :func:`softpcc.design.learn.learn` ``(scenario, out_dir, trials)``
 ``softpcc export-ssp SCENARIO --out FILE``    :func:`softpcc.export.ssp.export_ssp` ``(scenario, path, whole_loop=)``
@@ -229,9 +229,55 @@ def _staged(cmd: str, out: str, fn: Callable[..., Any], scenario: Any, *,
 
 
 # --------------------------------------------------------------------------
+# the commands: each handler registered with the function adding its arguments
+# --------------------------------------------------------------------------
+
+_COMMANDS: dict = {}
+COMMAND_ORDER = ('ik', 'run', 'experiment', 'identify', 'learn', 'tune', 'sweep', 'build-fmus', 'bench', 'export-ssp', 'plot', 'animate', 'check', 'cache')
+"""The commands in the order ``softpcc --help`` lists them."""
+
+
+def _command(name: str, arguments: Callable[[argparse.ArgumentParser], None], **parser_kw):
+    """Register the decorated handler as ``softpcc NAME``.
+
+    ``arguments(sp)`` adds the command's arguments to its sub-parser ``sp``;
+    ``parser_kw`` are ``add_parser``'s (help, description, epilog ...).
+    """
+    def register(handler):
+        _COMMANDS[name] = (arguments, parser_kw, handler)
+        return handler
+    return register
+
+
+def _scenario_args(sp: argparse.ArgumentParser, out: bool = True) -> None:
+    """SCENARIO, ``--out DIR`` (when ``out``) and ``--set KEY=VALUE``: every scenario command's."""
+    sp.add_argument("scenario", metavar="SCENARIO", help="scenario TOML file")
+    if out:
+        sp.add_argument("--out", metavar="DIR", required=True, help="output directory")
+    sp.add_argument("--set", metavar="KEY=VALUE", action="append", default=[],
+                    help="override a scenario key, e.g. controller.kv=0.2 (repeatable)")
+
+
+# --------------------------------------------------------------------------
 # subcommands
 # --------------------------------------------------------------------------
 
+def _args_check(sp: argparse.ArgumentParser) -> None:
+    """``softpcc check``'s arguments."""
+    sp.add_argument("scenarios", nargs="+", metavar="SCENARIO", help="scenario TOML files")
+    sp.add_argument("--set", metavar="KEY=VALUE", action="append", default=[],
+                    help="override a scenario key before checking (repeatable)")
+
+
+@_command('check', _args_check,
+          help="check scenario files: schema, magnitudes, reachability, pressures, "
+               "static stability",
+          description="Check what can be known before running: the schema (every key, type, "
+                      "range and unit against softpcc.scenario.schema), physically implausible "
+                      "magnitudes (with a hint about [units]), reachability of the whole "
+                      "trajectory by the IK, the feedforward pressures against the regulator "
+                      "limits and the static stability of the robot.  One line per problem, "
+                      "warnings marked; exit status 2 on an error, 0 with warnings only.")
 def cmd_check(args) -> int:
     """Check scenario files: the schema, then :func:`softpcc.design.checks.check_scenario`.
 
@@ -272,6 +318,13 @@ def cmd_check(args) -> int:
     return EXIT_INPUT if errors else EXIT_OK
 
 
+def _args_ik(sp: argparse.ArgumentParser) -> None:
+    """``softpcc ik``'s arguments."""
+    _scenario_args(sp)
+
+
+@_command('ik', _args_ik,
+          help="trajectory IK of a scenario: ik.csv, summary.json, figures")
 def cmd_ik(args) -> int:
     """``softpcc ik``: trajectory IK of a scenario."""
     sc = _load(args)
@@ -279,6 +332,14 @@ def cmd_ik(args) -> int:
     return _staged("ik", args.out, fn, sc)
 
 
+def _args_run(sp: argparse.ArgumentParser) -> None:
+    """``softpcc run``'s arguments."""
+    _scenario_args(sp)
+    sp.add_argument("--quiet", action="store_true", help="no progress messages, no summary")
+
+
+@_command('run', _args_run,
+          help="closed-loop co-simulation: results.csv, summary.json, figures")
 def cmd_run(args) -> int:
     """``softpcc run``: closed-loop co-simulation of a scenario."""
     sc = _load(args)
@@ -292,7 +353,7 @@ def cmd_run(args) -> int:
     # workers import matplotlib meanwhile, and run_scenario hands them the figures
     workers = figure_workers.start(2) if sc.outputs.figures else None
     try:
-        fn = _resolve("softpcc.loop.master", "run_scenario", "run")
+        fn = _resolve("softpcc.loop.scenario_run", "run_scenario", "run")
         return _staged("run", args.out, fn, sc, report_quiet=args.quiet, progress=not args.quiet,
                        quiet=args.quiet, figure_workers=workers)
     finally:
@@ -300,6 +361,18 @@ def cmd_run(args) -> int:
             workers.close()
 
 
+def _args_plot(sp: argparse.ArgumentParser) -> None:
+    """``softpcc plot``'s arguments."""
+    sp.add_argument("dir", metavar="DIR", help="output directory of 'softpcc run'")
+    sp.add_argument("--format", choices=("png", "pdf", "svg"), default="png",
+                    help="figure format (default png)")
+
+
+@_command('plot', _args_plot,
+          help="redraw a run's figures from its results.csv",
+          description="Redraw the figures of a 'softpcc run' output directory "
+                      "(tracking, error, pressures, states) from its results.csv "
+                      "and summary.json, e.g. as PDF for a paper.")
 def cmd_plot(args) -> int:
     """``softpcc plot``: redraw a run's figures from its ``results.csv``."""
     fn = _resolve("softpcc.outputs.plots", "replot_run", "plot")
@@ -308,6 +381,20 @@ def cmd_plot(args) -> int:
     return EXIT_OK
 
 
+def _args_animate(sp: argparse.ArgumentParser) -> None:
+    """``softpcc animate``'s arguments."""
+    sp.add_argument("dir", metavar="DIR", help="output directory of 'softpcc run'")
+    sp.add_argument("--frames", type=int, default=60, help="number of frames (default 60)")
+    sp.add_argument("--fps", type=float, default=15.0, help="frames per second (default 15)")
+    sp.add_argument("--format", choices=("gif", "mp4"), default="gif",
+                    help="gif (Pillow) or mp4 (needs ffmpeg on PATH); default gif")
+
+
+@_command('animate', _args_animate,
+          help="animation of the robot's backbone over a run (GIF/MP4)",
+          description="The robot's shape (from the recorded states), the desired "
+                      "and the reached tip path over a 'softpcc run', written to "
+                      "DIR/animation.gif (Pillow) or .mp4 (ffmpeg).")
 def cmd_animate(args) -> int:
     """``softpcc animate``: the robot's backbone over a run, as GIF or MP4."""
     fn = _resolve("softpcc.loop.replay", "animate_run", "animate")
@@ -316,6 +403,32 @@ def cmd_animate(args) -> int:
     return EXIT_OK
 
 
+def _args_tune(sp: argparse.ArgumentParser) -> None:
+    """``softpcc tune``'s arguments."""
+    _scenario_args(sp)
+    sp.add_argument("--uncertainty", metavar="IDENTIFY.json", default=None,
+                    help="the identify.json of the scenario's (identified) robot: the design "
+                         "plants are its 3-sigma covariance draws instead of +-20 %% mass, a1, a4")
+
+
+@_command('tune', _args_tune,
+          help="controller design (linearised loop, margins) for a scenario",
+          formatter_class=argparse.RawDescriptionHelpFormatter,
+          description="Design the feedback gains kp, kv of a closed-loop scenario on models "
+                      "linearised from the plant (python-control), check them in co-simulation, "
+                      "and write DIR/gains.json (scenario vs designed gains, margins, damping, "
+                      "bandwidth, co-simulated errors), DIR/bode.png, DIR/step.png and "
+                      "DIR/tuned.toml (the scenario with the designed gains).",
+          epilog="The method and specification come from the scenario's [tuning] section or "
+                 "--set:\n"
+                 "  --set tuning.method='\"pole\"'     performance (default) | pole | lqr\n"
+                 "  --set tuning.zeta_min=0.6        damping >= 0.5 by default\n"
+                 "  --set tuning.pm_min_deg=50       phase margin >= 45 deg\n"
+                 "  --set tuning.gm_min_db=6         gain margin >= 6 dB\n"
+                 "  --set tuning.cosim=false         skip the co-simulation proof\n"
+                 "(all keys and defaults: softpcc.scenario.schema's docstring).  When no design "
+                 "beats the scenario's gains in co-simulation, the scenario's are kept and "
+                 "'gains unchanged' is printed.")
 def cmd_tune(args) -> int:
     """``softpcc tune``: controller design for a scenario."""
     sc = _load(args)
@@ -323,14 +436,34 @@ def cmd_tune(args) -> int:
     return _staged("tune", args.out, lambda s, out: fn(s, out, uncertainty=args.uncertainty), sc)
 
 
+def _args_experiment(sp: argparse.ArgumentParser) -> None:
+    """``softpcc experiment``'s arguments."""
+    _scenario_args(sp)
+    sp.add_argument("--sets", type=int, default=16, help="quasi-static sets (default 16)")
+    sp.add_argument("--hold", type=float, default=5.0, help="hold time per set [s] (default 5)")
+
+
+@_command('experiment', _args_experiment,
+          help="identification experiment: program.csv (pressures to "
+               "play) and experiment.toml (plays it on the plant)")
 def cmd_experiment(args) -> int:
     """``softpcc experiment``: the identification experiment's pressure program and scenario."""
     sc = _load(args)
-    fn = _resolve("softpcc.design.identify_experiment", "write_experiment", "experiment")
+    fn = _resolve("softpcc.design.identify.experiment", "write_experiment", "experiment")
     return _staged("experiment", args.out, lambda s, out: fn(s, out, sets=args.sets, hold=args.hold),
                    sc)
 
 
+def _args_identify(sp: argparse.ArgumentParser) -> None:
+    """``softpcc identify``'s arguments."""
+    _scenario_args(sp)
+    sp.add_argument("--data", metavar="FILE.csv", required=True,
+                    help="measured record (results.csv columns with a units line)")
+
+
+@_command('identify', _args_identify,
+          help="identify the robot's model from measured data: "
+               "robot.toml, identify.json, figures")
 def cmd_identify(args) -> int:
     """``softpcc identify``: the robot's model and the regulators from measured data."""
     sc = _load(args)
@@ -338,6 +471,20 @@ def cmd_identify(args) -> int:
     return _staged("identify", args.out, lambda s, out: fn(s, args.data, out), sc)
 
 
+def _args_learn(sp: argparse.ArgumentParser) -> None:
+    """``softpcc learn``'s arguments."""
+    _scenario_args(sp)
+    sp.add_argument("--trials", type=int, default=10, help="number of runs (default 10)")
+    sp.add_argument("--uncertainty", metavar="IDENTIFY.json", default=None,
+                    help="the identify.json of the scenario's (identified) robot: the learning "
+                         "filter is designed for its 3-sigma covariance ellipsoid instead of "
+                         "+-20 %% stiffness")
+    sp.add_argument("--quiet", action="store_true", help="no progress, no summary")
+
+
+@_command('learn', _args_learn,
+          help="iterative learning control of the feedforward over "
+               "repeated runs: per-trial summaries, learned feedforward")
 def cmd_learn(args) -> int:
     """``softpcc learn``: iterative learning of the feedforward over repeated runs."""
     sc = _load(args)
@@ -348,6 +495,35 @@ def cmd_learn(args) -> int:
                    sc, report_quiet=args.quiet)
 
 
+def _args_sweep(sp: argparse.ArgumentParser) -> None:
+    """``softpcc sweep``'s arguments."""
+    sp.add_argument("study", metavar="STUDY", nargs="?", default=None,
+                    help="study TOML file (optional with --scenario)")
+    sp.add_argument("--scenario", metavar="FILE", default=None, help="closed-loop scenario to vary")
+    sp.add_argument("--grid", metavar="KEY=V1,V2,...", action="append", default=[],
+                    help="grid values of a parameter (repeatable; full factorial)")
+    sp.add_argument("--sample", metavar="KEY=DIST:A:B", action="append", default=[],
+                    help="Monte-Carlo parameter: uniform:LOW:HIGH, normal:MEAN:STD, "
+                         "lognormal:MEDIAN:SIGMA or choice:V1,V2,... (repeatable)")
+    sp.add_argument("--samples", type=int, default=None, help="Monte-Carlo samples per grid point")
+    sp.add_argument("--seed", type=int, default=None, help="Monte-Carlo seed")
+    sp.add_argument("--set", metavar="KEY=VALUE", action="append", default=[],
+                    help="override applied to every run, e.g. duration=3 (repeatable)")
+    sp.add_argument("--out", metavar="DIR", required=True, help="output directory (resumed if present)")
+    sp.add_argument("--scheduler", metavar="ADDRESS", default=None,
+                    help="existing Dask scheduler, e.g. tcp://host:8786, or 'serial' "
+                         "(default: a local cluster)")
+    sp.add_argument("--workers", type=int, default=2, help="local cluster processes (default 2)")
+    sp.add_argument("--retry-failed", action="store_true", help="redo runs recorded as failed")
+    sp.add_argument("--quiet", action="store_true", help="no line per run")
+
+
+@_command('sweep', _args_sweep,
+          help="parameter study (grid / Monte Carlo) of co-simulations on Dask",
+          description="A study from a TOML file, from the command line, or both: "
+                      "softpcc sweep --scenario scenarios/e1_circle.toml "
+                      "--grid regulator.delay=0.08,0.12,0.16 "
+                      "--sample plant_scale.mass=normal:1:0.1 --samples 8 --out DIR")
 def cmd_sweep(args) -> int:
     """``softpcc sweep``: a parameter study on Dask (resumes finished runs found in DIR)."""
     fn = _resolve("softpcc.design.study", "run_study", "sweep")
@@ -375,6 +551,22 @@ def cmd_sweep(args) -> int:
     return EXIT_OK
 
 
+def _args_build_fmus(sp: argparse.ArgumentParser) -> None:
+    """``softpcc build-fmus``'s arguments."""
+    sp.add_argument("scenarios", nargs="*", metavar="SCENARIO",
+                    help="scenarios whose robots to build for (default: every closed-loop "
+                         "scenario in ./scenarios)")
+    sp.add_argument("--out", metavar="DIR", default="fmus", help="output directory (default: fmus)")
+    sp.add_argument("--fmi", type=int, choices=(2, 3), action="append",
+                    help="FMI version (repeatable; default both)")
+    sp.add_argument("--platforms", action="append", metavar="P1,P2",
+                    help="binary platforms: x86_64-linux, x86_64-windows, aarch64-linux "
+                         "(comma separated or repeated; default x86_64-linux only; "
+                         "aarch64-linux goes into FMI 3 FMUs only)")
+
+
+@_command('build-fmus', _args_build_fmus,
+          help="build the plant, regulator and sensor FMUs")
 def cmd_build_fmus(args) -> int:
     """``softpcc build-fmus``: build the FMUs of the given (or all closed-loop) scenarios."""
     from softpcc.scenario import load_scenario
@@ -403,6 +595,21 @@ def cmd_build_fmus(args) -> int:
     return EXIT_OK
 
 
+def _args_export_ssp(sp: argparse.ArgumentParser) -> None:
+    """``softpcc export-ssp``'s arguments."""
+    sp.add_argument("scenario", metavar="SCENARIO", help="scenario TOML file")
+    sp.add_argument("--out", metavar="FILE.ssp", required=True, help="the .ssp file to write")
+    sp.add_argument("--whole-loop", action="store_true",
+                    help="the whole loop of 'softpcc run': also the IMU and camera FMUs, and "
+                         "the scenario's estimator in the controller FMU (default: plant, "
+                         "regulator and controller reading the plant's state)")
+    sp.add_argument("--set", metavar="KEY=VALUE", action="append", default=[],
+                    help="override a scenario key, e.g. duration=2 (repeatable)")
+
+
+@_command('export-ssp', _args_export_ssp,
+          help="the closed loop (plant, regulator, controller FMUs) "
+               "as an SSP 1.0 package")
 def cmd_export_ssp(args) -> int:
     """``softpcc export-ssp``: the closed loop of a scenario as an SSP 1.0 package."""
     sc = _load(args)
@@ -513,6 +720,39 @@ def bench_lines(result: Any) -> list[str]:
     return lines
 
 
+def _args_bench(sp: argparse.ArgumentParser) -> None:
+    """``softpcc bench``'s arguments."""
+    sp.add_argument("kind", choices=("ik", "fmu", "cosim", "study", "plant_step", "first-run",
+                                       "sections", "elastica", "learn", "identify", "gap"),
+                    help="which benchmark")
+    sp.add_argument("--json", action="store_true", help="print the full JSON")
+    for flag, kw in _BENCH_FLAGS.items():
+        sp.add_argument(flag, **kw)
+
+
+@_command('bench', _args_bench,
+          help="benchmarks: ik, fmu, cosim, study, ... (figures in BENCHMARKS.md)",
+          formatter_class=argparse.RawDescriptionHelpFormatter,
+          description="Run a benchmark and print one line per case (--json: everything, with "
+                      "the machine's description and load).  Each is softpcc.bench.KIND.run(...).",
+          epilog="kinds:\n"
+                 "  ik     trajectory IK of S1/S2/S3: softpcc vs SciPy SLSQP vs CasADi+IPOPT\n"
+                 "         (same points, same warm start; baselines on --baseline-points)\n"
+                 "  fmu    doStep and derivative calls of the plant/regulator/IMU/camera FMUs,\n"
+                 "         1-4 segments (builds the FMUs it lacks first: minutes when uncached)\n"
+                 "  cosim  closed-loop real-time factors of E1, E3, E4, S3 (offline and online IK)\n"
+                 "  study  a Dask parameter study against the same runs in series\n"
+                 "  plant_step  where the plant FMU's co-simulation step spends its time\n"
+                 "  first-run  whole 'softpcc run' commands: warm E1 and a cold 3-segment\n"
+                 "         first run (empty caches), wall clock and CPU\n"
+                 "  sections  the sections plant against the PCC plant: doStep, E1 loop, energy\n"
+                 "  elastica  PCC and sections plants against PyElastica (statics, frequency)\n"
+                 "  identify  parameter recovery from synthetic data (PCC, sections plants)\n"
+                 "  learn  ILC over trials on mismatched plants (E1, E3, E4)\n"
+                 "  gap   data -> identify -> tune -> learn -> run on the robot != model plant\n"
+                 "         (--cases E1,E3,E4,tune,tune_E3,tune_E4; tune is E1; a tune case reuses\n"
+                 "         its scenario's identification when both run)\n"
+                 "options apply to the kinds listed in their help; others are refused.")
 def cmd_bench(args) -> int:
     """``softpcc bench``: run a benchmark, print its JSON (``--json``) or a summary."""
     fn = _resolve(f"softpcc.bench.{args.kind.replace('-', '_')}", "run", f"bench {args.kind}")
@@ -525,6 +765,14 @@ def cmd_bench(args) -> int:
     return EXIT_OK
 
 
+def _args_cache(sp: argparse.ArgumentParser) -> None:
+    """``softpcc cache``'s arguments."""
+    sp.add_argument("action", choices=("clear", "dirs"))
+
+
+@_command('cache', _args_cache,
+          help="the build caches (compiled functions, IK, FMUs): "
+               "clear them, or print their folders")
 def cmd_cache(args) -> int:
     """``softpcc cache {clear,dirs}``: empty the build caches, or print where they are."""
     from softpcc import native
@@ -545,203 +793,19 @@ def cmd_cache(args) -> int:
 # --------------------------------------------------------------------------
 
 def build_parser() -> argparse.ArgumentParser:
-    """The argument parser of ``softpcc``."""
+    """The argument parser of ``softpcc``: each command's arguments from its ``_args_*``."""
     p = _Parser(prog="softpcc", description="Soft PCC robots: geometric IK and FMI co-simulation "
                                             "(Keyvanara et al., Sensors 2023, reimplemented).")
     p.add_argument("--version", action="version", version=f"softpcc {__version__}")
     sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     sub.required = True
-
-    def scen(sp, out=True):
-        sp.add_argument("scenario", metavar="SCENARIO", help="scenario TOML file")
-        if out:
-            sp.add_argument("--out", metavar="DIR", required=True, help="output directory")
-        sp.add_argument("--set", metavar="KEY=VALUE", action="append", default=[],
-                        help="override a scenario key, e.g. controller.kv=0.2 (repeatable)")
-
-    sp = sub.add_parser("ik", help="trajectory IK of a scenario: ik.csv, summary.json, figures")
-    scen(sp)
-    sp.set_defaults(func=cmd_ik)
-
-    sp = sub.add_parser("run", help="closed-loop co-simulation: results.csv, summary.json, figures")
-    scen(sp)
-    sp.add_argument("--quiet", action="store_true", help="no progress messages, no summary")
-    sp.set_defaults(func=cmd_run)
-
-    sp = sub.add_parser("experiment", help="identification experiment: program.csv (pressures to "
-                                           "play) and experiment.toml (plays it on the plant)")
-    scen(sp)
-    sp.add_argument("--sets", type=int, default=16, help="quasi-static sets (default 16)")
-    sp.add_argument("--hold", type=float, default=5.0, help="hold time per set [s] (default 5)")
-    sp.set_defaults(func=cmd_experiment)
-
-    sp = sub.add_parser("identify", help="identify the robot's model from measured data: "
-                                         "robot.toml, identify.json, figures")
-    scen(sp)
-    sp.add_argument("--data", metavar="FILE.csv", required=True,
-                    help="measured record (results.csv columns with a units line)")
-    sp.set_defaults(func=cmd_identify)
-
-    sp = sub.add_parser("learn", help="iterative learning control of the feedforward over "
-                                      "repeated runs: per-trial summaries, learned feedforward")
-    scen(sp)
-    sp.add_argument("--trials", type=int, default=10, help="number of runs (default 10)")
-    sp.add_argument("--uncertainty", metavar="IDENTIFY.json", default=None,
-                    help="the identify.json of the scenario's (identified) robot: the learning "
-                         "filter is designed for its 3-sigma covariance ellipsoid instead of "
-                         "+-20 %% stiffness")
-    sp.add_argument("--quiet", action="store_true", help="no progress, no summary")
-    sp.set_defaults(func=cmd_learn)
-
-    sp = sub.add_parser(
-        "tune", help="controller design (linearised loop, margins) for a scenario",
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-        description="Design the feedback gains kp, kv of a closed-loop scenario on models "
-                    "linearised from the plant (python-control), check them in co-simulation, "
-                    "and write DIR/gains.json (scenario vs designed gains, margins, damping, "
-                    "bandwidth, co-simulated errors), DIR/bode.png, DIR/step.png and "
-                    "DIR/tuned.toml (the scenario with the designed gains).",
-        epilog="The method and specification come from the scenario's [tuning] section or "
-               "--set:\n"
-               "  --set tuning.method='\"pole\"'     performance (default) | pole | lqr\n"
-               "  --set tuning.zeta_min=0.6        damping >= 0.5 by default\n"
-               "  --set tuning.pm_min_deg=50       phase margin >= 45 deg\n"
-               "  --set tuning.gm_min_db=6         gain margin >= 6 dB\n"
-               "  --set tuning.cosim=false         skip the co-simulation proof\n"
-               "(all keys and defaults: softpcc.scenario.schema's docstring).  When no design "
-               "beats the scenario's gains in co-simulation, the scenario's are kept and "
-               "'gains unchanged' is printed.")
-    scen(sp)
-    sp.add_argument("--uncertainty", metavar="IDENTIFY.json", default=None,
-                    help="the identify.json of the scenario's (identified) robot: the design "
-                         "plants are its 3-sigma covariance draws instead of +-20 %% mass, a1, a4")
-    sp.set_defaults(func=cmd_tune)
-
-    sp = sub.add_parser("sweep", help="parameter study (grid / Monte Carlo) of co-simulations on Dask",
-                        description="A study from a TOML file, from the command line, or both: "
-                                    "softpcc sweep --scenario scenarios/e1_circle.toml "
-                                    "--grid regulator.delay=0.08,0.12,0.16 "
-                                    "--sample plant_scale.mass=normal:1:0.1 --samples 8 --out DIR")
-    sp.add_argument("study", metavar="STUDY", nargs="?", default=None,
-                    help="study TOML file (optional with --scenario)")
-    sp.add_argument("--scenario", metavar="FILE", default=None, help="closed-loop scenario to vary")
-    sp.add_argument("--grid", metavar="KEY=V1,V2,...", action="append", default=[],
-                    help="grid values of a parameter (repeatable; full factorial)")
-    sp.add_argument("--sample", metavar="KEY=DIST:A:B", action="append", default=[],
-                    help="Monte-Carlo parameter: uniform:LOW:HIGH, normal:MEAN:STD, "
-                         "lognormal:MEDIAN:SIGMA or choice:V1,V2,... (repeatable)")
-    sp.add_argument("--samples", type=int, default=None, help="Monte-Carlo samples per grid point")
-    sp.add_argument("--seed", type=int, default=None, help="Monte-Carlo seed")
-    sp.add_argument("--set", metavar="KEY=VALUE", action="append", default=[],
-                    help="override applied to every run, e.g. duration=3 (repeatable)")
-    sp.add_argument("--out", metavar="DIR", required=True, help="output directory (resumed if present)")
-    sp.add_argument("--scheduler", metavar="ADDRESS", default=None,
-                    help="existing Dask scheduler, e.g. tcp://host:8786, or 'serial' "
-                         "(default: a local cluster)")
-    sp.add_argument("--workers", type=int, default=2, help="local cluster processes (default 2)")
-    sp.add_argument("--retry-failed", action="store_true", help="redo runs recorded as failed")
-    sp.add_argument("--quiet", action="store_true", help="no line per run")
-    sp.set_defaults(func=cmd_sweep)
-
-    sp = sub.add_parser("build-fmus", help="build the plant, regulator and sensor FMUs")
-    sp.add_argument("scenarios", nargs="*", metavar="SCENARIO",
-                    help="scenarios whose robots to build for (default: every closed-loop "
-                         "scenario in ./scenarios)")
-    sp.add_argument("--out", metavar="DIR", default="fmus", help="output directory (default: fmus)")
-    sp.add_argument("--fmi", type=int, choices=(2, 3), action="append",
-                    help="FMI version (repeatable; default both)")
-    sp.add_argument("--platforms", action="append", metavar="P1,P2",
-                    help="binary platforms: x86_64-linux, x86_64-windows, aarch64-linux "
-                         "(comma separated or repeated; default x86_64-linux only; "
-                         "aarch64-linux goes into FMI 3 FMUs only)")
-    sp.set_defaults(func=cmd_build_fmus)
-
-    sp = sub.add_parser(
-        "bench", help="benchmarks: ik, fmu, cosim, study, ... (figures in BENCHMARKS.md)",
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-        description="Run a benchmark and print one line per case (--json: everything, with "
-                    "the machine's description and load).  Each is softpcc.bench.KIND.run(...).",
-        epilog="kinds:\n"
-               "  ik     trajectory IK of S1/S2/S3: softpcc vs SciPy SLSQP vs CasADi+IPOPT\n"
-               "         (same points, same warm start; baselines on --baseline-points)\n"
-               "  fmu    doStep and derivative calls of the plant/regulator/IMU/camera FMUs,\n"
-               "         1-4 segments (builds the FMUs it lacks first: minutes when uncached)\n"
-               "  cosim  closed-loop real-time factors of E1, E3, E4, S3 (offline and online IK)\n"
-               "  study  a Dask parameter study against the same runs in series\n"
-               "  plant_step  where the plant FMU's co-simulation step spends its time\n"
-               "  first-run  whole 'softpcc run' commands: warm E1 and a cold 3-segment\n"
-               "         first run (empty caches), wall clock and CPU\n"
-               "  sections  the sections plant against the PCC plant: doStep, E1 loop, energy\n"
-               "  elastica  PCC and sections plants against PyElastica (statics, frequency)\n"
-               "  identify  parameter recovery from synthetic data (PCC, sections plants)\n"
-               "  learn  ILC over trials on mismatched plants (E1, E3, E4)\n"
-               "  gap   data -> identify -> tune -> learn -> run on the robot != model plant\n"
-               "         (--cases E1,E3,E4,tune,tune_E3,tune_E4; tune is E1; a tune case reuses\n"
-               "         its scenario's identification when both run)\n"
-               "options apply to the kinds listed in their help; others are refused.")
-    sp.add_argument("kind", choices=("ik", "fmu", "cosim", "study", "plant_step", "first-run",
-                                       "sections", "elastica", "learn", "identify", "gap"),
-                    help="which benchmark")
-    sp.add_argument("--json", action="store_true", help="print the full JSON")
-    for flag, kw in _BENCH_FLAGS.items():
-        sp.add_argument(flag, **kw)
-    sp.set_defaults(func=cmd_bench)
-
-    sp = sub.add_parser("export-ssp", help="the closed loop (plant, regulator, controller FMUs) "
-                                           "as an SSP 1.0 package")
-    sp.add_argument("scenario", metavar="SCENARIO", help="scenario TOML file")
-    sp.add_argument("--out", metavar="FILE.ssp", required=True, help="the .ssp file to write")
-    sp.add_argument("--whole-loop", action="store_true",
-                    help="the whole loop of 'softpcc run': also the IMU and camera FMUs, and "
-                         "the scenario's estimator in the controller FMU (default: plant, "
-                         "regulator and controller reading the plant's state)")
-    sp.add_argument("--set", metavar="KEY=VALUE", action="append", default=[],
-                    help="override a scenario key, e.g. duration=2 (repeatable)")
-    sp.set_defaults(func=cmd_export_ssp)
-
-    sp = sub.add_parser("plot", help="redraw a run's figures from its results.csv",
-                        description="Redraw the figures of a 'softpcc run' output directory "
-                                    "(tracking, error, pressures, states) from its results.csv "
-                                    "and summary.json, e.g. as PDF for a paper.")
-    sp.add_argument("dir", metavar="DIR", help="output directory of 'softpcc run'")
-    sp.add_argument("--format", choices=("png", "pdf", "svg"), default="png",
-                    help="figure format (default png)")
-    sp.set_defaults(func=cmd_plot)
-
-    sp = sub.add_parser("animate", help="animation of the robot's backbone over a run (GIF/MP4)",
-                        description="The robot's shape (from the recorded states), the desired "
-                                    "and the reached tip path over a 'softpcc run', written to "
-                                    "DIR/animation.gif (Pillow) or .mp4 (ffmpeg).")
-    sp.add_argument("dir", metavar="DIR", help="output directory of 'softpcc run'")
-    sp.add_argument("--frames", type=int, default=60, help="number of frames (default 60)")
-    sp.add_argument("--fps", type=float, default=15.0, help="frames per second (default 15)")
-    sp.add_argument("--format", choices=("gif", "mp4"), default="gif",
-                    help="gif (Pillow) or mp4 (needs ffmpeg on PATH); default gif")
-    sp.set_defaults(func=cmd_animate)
-
-    sp = sub.add_parser(
-        "check", help="check scenario files: schema, magnitudes, reachability, pressures, "
-                      "static stability",
-        description="Check what can be known before running: the schema (every key, type, "
-                    "range and unit against softpcc.scenario.schema), physically implausible "
-                    "magnitudes (with a hint about [units]), reachability of the whole "
-                    "trajectory by the IK, the feedforward pressures against the regulator "
-                    "limits and the static stability of the robot.  One line per problem, "
-                    "warnings marked; exit status 2 on an error, 0 with warnings only.")
-    sp.add_argument("scenarios", nargs="+", metavar="SCENARIO", help="scenario TOML files")
-    sp.add_argument("--set", metavar="KEY=VALUE", action="append", default=[],
-                    help="override a scenario key before checking (repeatable)")
-    sp.set_defaults(func=cmd_check)
-
-    sp = sub.add_parser("cache", help="the build caches (compiled functions, IK, FMUs): "
-                                      "clear them, or print their folders")
-    sp.add_argument("action", choices=("clear", "dirs"))
-    sp.set_defaults(func=cmd_cache)
-
-    for name, sp in sub.choices.items():
+    for name in COMMAND_ORDER:
+        arguments, parser_kw, handler = _COMMANDS[name]
+        sp = sub.add_parser(name, **parser_kw)
+        arguments(sp)
         if not any("--quiet" in a.option_strings for a in sp._actions):
-            sp.add_argument("--quiet", action="store_true",
-                            help="no progress messages on stderr")
+            sp.add_argument("--quiet", action="store_true", help="no progress messages on stderr")
+        sp.set_defaults(func=handler)
     return p
 
 

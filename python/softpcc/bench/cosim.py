@@ -41,7 +41,8 @@ def run(cases=None, repeats: int = 2) -> dict:
     repeats : int
         Timed runs per case (the fastest is reported).
     """
-    from softpcc.loop import master as cosim
+    from softpcc.loop.config import loop_config
+    from softpcc.loop import scenario_run
     from softpcc.outputs import progress
     from softpcc.scenario import load_scenario
 
@@ -55,14 +56,14 @@ def run(cases=None, repeats: int = 2) -> dict:
             over["ik.online"] = True
         progress.message(f"bench cosim: {name} ({repeats} timed runs of {duration:g} s)")
         sc = load_scenario(root / file, overrides=over)
-        cfg = cosim.loop_config(sc)
-        cosim.run_scenario(sc, None, cfg=dataclasses.replace(cfg, duration=1.0))  # build + warm up
+        cfg = loop_config(sc)
+        scenario_run.run_scenario(sc, None, cfg=dataclasses.replace(cfg, duration=1.0))  # build + warm up
         best = None
         for _ in range(repeats):
-            res = cosim.run_scenario(sc, None, cfg=cfg)
+            res = scenario_run.run_scenario(sc, None, cfg=cfg)
             if best is None or res.summary["wall_time_s"] < best.summary["wall_time_s"]:
                 best = res
-        base = cosim.run_scenario(sc, None, cfg=dataclasses.replace(cfg, multirate=False))
+        base = scenario_run.run_scenario(sc, None, cfg=dataclasses.replace(cfg, multirate=False))
         s = best.summary
         steps = s["steps"]
         out["cases"].append({

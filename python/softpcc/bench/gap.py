@@ -6,7 +6,7 @@ bellow area and offset, regulators 20 ms slower than the controller assumes, def
 sensor noise.  The workflow of README, per case (``--cases E1,E3,E4,tune``):
 
 * **data -> identify**: the scenario's identification experiment
-  (:func:`softpcc.design.identify_experiment.write_experiment`) played on that plant, the PCC
+  (:func:`softpcc.design.identify.experiment.write_experiment`) played on that plant, the PCC
   model and the regulators identified from it; held-out sets (another experiment)
   predicted by the nominal and the identified model;
 * **learn -> run** (E1, E3, E4): the scenario with the nominal model, with the
@@ -53,8 +53,8 @@ def identified(file: Path, tmp: Path) -> dict:
     marker errors of the nominal and the identified model.
     """
     from softpcc.design import identify as idf
-    from softpcc.design import identify_data, identify_experiment, identify_fit
-    from softpcc.loop.master import run_scenario
+    from softpcc.design.identify import data as identify_data, experiment as identify_experiment, fit as identify_fit
+    from softpcc.loop.scenario_run import run_scenario
     from softpcc.model import dynamics as dm
     from softpcc.scenario import load_scenario
 
@@ -113,7 +113,7 @@ def identified_scenario(file: Path, ident: dict, overrides: dict | None = None):
 
 def _learning(sc, cfg, trials, period, uncertainty=None, fmus=None) -> dict:
     from softpcc.design.learn import learn
-    from softpcc.loop.master import run_scenario
+    from softpcc.loop.scenario_run import run_scenario
 
     lr = learn(sc, None, trials=trials, cfg=cfg, uncertainty=uncertainty, fmus=fmus)
     out = {"per_trial_m": lr.summary["rms_error_m_per_trial"],
@@ -127,7 +127,7 @@ def _learning(sc, cfg, trials, period, uncertainty=None, fmus=None) -> dict:
 
 
 def _plain(sc, cfg, period, fmus=None) -> dict:
-    from softpcc.loop.master import run_scenario
+    from softpcc.loop.scenario_run import run_scenario
 
     r = run_scenario(sc, cfg=cfg, fmus=fmus)
     out = {"rms_m": r.summary["rms_error_m"]}
@@ -166,7 +166,7 @@ def tune_case(tmp: Path, ident: dict | None = None, name: str = "E1") -> dict:
     controller, same seeds.
     """
     from softpcc.design.tuning.tune import tune_scenario
-    from softpcc.loop.master import run_scenario
+    from softpcc.loop.scenario_run import run_scenario
 
     file = REPO_ROOT / "scenarios" / FILES[name]
     ident = ident or identified(file, tmp / name)

@@ -1,6 +1,6 @@
 """Benchmark of the identification (``softpcc bench identify``).
 
-Data: the experiment of :func:`softpcc.design.identify_experiment.write_experiment`
+Data: the experiment of :func:`softpcc.design.identify.experiment.write_experiment`
 (16 sets of 5 s and a chirp, E1's one-segment robot) played by the plant
 FMU with a hidden parameter draw and a regulator that is not the
 scenario's.  Reported: every estimate's relative error without sensor noise,
@@ -33,9 +33,9 @@ def record(tmp: Path, noise: bool, seed: int = 0, offset: int = 0, sets: int = 1
 
     Segment ``i`` of the scenario's robot carries ``draws[(i - 1) % len(draws)]``.
     """
-    from softpcc.design.identify_experiment import write_experiment
+    from softpcc.design.identify.experiment import write_experiment
     from softpcc.loop.config import loop_config
-    from softpcc.loop.master import run_scenario
+    from softpcc.loop.scenario_run import run_scenario
     from softpcc.model import dynamics as dm
     from softpcc.scenario import load_scenario
 
@@ -61,7 +61,7 @@ def record(tmp: Path, noise: bool, seed: int = 0, offset: int = 0, sets: int = 1
 def run(seeds: int = 5) -> dict:
     """Run the benchmark; returns a JSON-ready dict."""
     from softpcc.design import identify as idf
-    from softpcc.design import identify_data, identify_fit
+    from softpcc.design.identify import data as identify_data, fit as identify_fit
     from softpcc.scenario import load_scenario
 
     out = {"machine": machine(), "draw": DRAW, "regulator_truth": {"delay": DELAY, "tau": TAU}}

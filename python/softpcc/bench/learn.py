@@ -43,7 +43,7 @@ def mismatched_config(sc, delay_error: float = 0.02):
 def run(cases=None, trials: int = 10) -> dict:
     """Run the benchmark; returns a JSON-ready dict."""
     from softpcc.design.learn import learn
-    from softpcc.loop.master import run_scenario
+    from softpcc.loop.scenario_run import run_scenario
     from softpcc.scenario import load_scenario
 
     out = {"machine": machine(), "trials": trials, "draw": DRAW, "delay_error_s": 0.02, "cases": []}

@@ -57,18 +57,19 @@ def _do_step(paths: dict, robot, calls: int, repeats: int) -> dict:
 
 
 def _closed_loop(paths: dict, duration: float, repeats: int) -> dict:
-    from softpcc.loop import master
+    from softpcc.loop.config import loop_config
+    from softpcc.loop import scenario_run
     from softpcc.paths import REPO_ROOT
     from softpcc.scenario import load_scenario
 
     sc = load_scenario(REPO_ROOT / "scenarios" / "e1_circle.toml", overrides={"duration": duration})
-    cfg = master.loop_config(sc)
+    cfg = loop_config(sc)
     out = {}
     for key, fm in paths.items():
-        master.run_scenario(sc, None, fmus=fm, cfg=dataclasses.replace(cfg, duration=0.5))  # warm up
+        scenario_run.run_scenario(sc, None, fmus=fm, cfg=dataclasses.replace(cfg, duration=0.5))  # warm up
         best = None
         for _ in range(repeats):
-            res = master.run_scenario(sc, None, fmus=fm, cfg=cfg)
+            res = scenario_run.run_scenario(sc, None, fmus=fm, cfg=cfg)
             if best is None or res.summary["wall_time_s"] < best.summary["wall_time_s"]:
                 best = res
         s = best.summary

@@ -143,7 +143,7 @@ def _serve(tasks: list, fmus: dict, conn) -> None:
     Replies ``(rows, cpu_s)``: three floats a run and this process's CPU time
     for the round; ``None`` ends it.
     """
-    from softpcc.design.study_exec import run_one
+    from softpcc.design.study.execution import run_one
 
     try:
         while conn.recv() is not None:
@@ -289,7 +289,7 @@ def _ratios(out: dict, workers: int) -> None:
 
 def _case(case: str, st, out: Path, workers: int, ceiling: "_Ceiling | None") -> dict:
     """One case of the benchmark (see the module docstring)."""
-    from softpcc.design.study_exec import connect, dask_settings, disconnect
+    from softpcc.design.study.execution import connect, dask_settings, disconnect
 
     if case == "serial":
         return _timed(st, out, scheduler="serial")
@@ -315,7 +315,7 @@ def _instant_run(task, bundle):
 @contextmanager
 def _instant_runs():
     """Within: every run returns at once, also in local workers forked meanwhile."""
-    from softpcc.design import study_exec
+    from softpcc.design.study import execution as study_exec
 
     real, study_exec._simulate = study_exec._simulate, _instant_run
     try:
@@ -337,7 +337,7 @@ def _idle_cpu_per_s(workers: int, seconds: float = 5.0) -> dict:
     """CPU time a second [s/s] an idle local cluster takes: this process, each worker."""
     import psutil
 
-    from softpcc.design.study_exec import connect, dask_settings, disconnect
+    from softpcc.design.study.execution import connect, dask_settings, disconnect
 
     with dask_settings():
         client, cluster = connect(None, workers)
@@ -363,7 +363,7 @@ def dask_tax(runs: int, workers: int, out: Path) -> dict:
     its fixed cost (the cluster's start and shutdown, the set-up).  Also the CPU time
     an idle cluster takes a second.  CPU times: barely stretched by other load.
     """
-    from softpcc.design import study_exec
+    from softpcc.design.study import execution as study_exec
 
     st = _study(runs, 10.0)
     with _instant_runs():

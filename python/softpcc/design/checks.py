@@ -237,7 +237,7 @@ def _trajectory(sc) -> list[Problem]:
         # 'softpcc ik' reports unreachable targets (nearest pose) rather than failing: a warning
         return _reach("target", t, res.err, res.unreachable, len(t), "warning")
     from softpcc.loop.config import loop_config
-    from softpcc.loop.master import scenario_reference
+    from softpcc.loop.scenario_run import scenario_reference
 
     cfg = loop_config(sc)
     ref = scenario_reference(sc, cfg)

@@ -200,7 +200,7 @@ def design_learning(sc, cfg, gain: float = 0.5, mismatch: float = 0.2, delay_err
     (:func:`reference_band`, at least 1 Hz): learning beyond the reference's
     content only learns the noise.
     """
-    from softpcc.loop.master import scenario_reference
+    from softpcc.loop.scenario_run import scenario_reference
 
     robot = sc.robot()
     h = cfg.step
@@ -267,7 +267,8 @@ def learn(scenario, out_dir=None, trials: int = 10, quiet: bool = True, cfg=None
     """
     from softpcc.loop.config import loop_config
     from softpcc.loop.fmus import fmus_for
-    from softpcc.loop.master import scenario_reference, simulate
+    from softpcc.loop.master import simulate
+    from softpcc.loop.scenario_run import scenario_reference
     from softpcc.scenario import load_scenario
 
     sc = scenario if hasattr(scenario, "robot") else load_scenario(scenario)

@@ -90,8 +90,8 @@ def controller_law(robot, dyn, config=None):
 
 
 def scenario_reference(sc, cfg=None):
-    """The IK reference a closed-loop run of ``sc`` uses (:func:`softpcc.loop.master.scenario_reference`)."""
-    from softpcc.loop.master import scenario_reference as reference
+    """The IK reference a closed-loop run of ``sc`` uses (:func:`softpcc.loop.scenario_run.scenario_reference`)."""
+    from softpcc.loop.scenario_run import scenario_reference as reference
 
     return reference(sc, cfg)
 

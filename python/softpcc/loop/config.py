@@ -43,7 +43,7 @@ class LoopConfig:
     plant_parameters : dict
         Plant FMU parameter overrides (model mismatch), by name.
     plant_model : {"pcc", "sections"}
-        The plant FMU's model (:func:`softpcc.loop.master.fmus_for`).
+        The plant FMU's model (:func:`softpcc.loop.fmus.fmus_for`).
     plant_sections : int or None
         Sections per segment of the "sections" plant.
     regulator_gain : float

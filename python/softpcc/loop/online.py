@@ -1,6 +1,6 @@
 """The reference computed during the run (``[ik] online = true``).
 
-Offline, :func:`softpcc.loop.master.build_reference` solves the IK of the whole
+Offline, :func:`softpcc.loop.reference.build_reference` solves the IK of the whole
 path before the run and :func:`softpcc.loop.control.feedforward_pressures` turns it
 into the feedforward command.  :class:`OnlineReference` does the same work
 inside the loop, one grid point at a time, as a controller on the hardware
@@ -57,7 +57,7 @@ class OnlineReference:
     rates : bool
         Reference rates and accelerations by central differences (else zero).
     q0, lead_in, hold
-        As :func:`softpcc.loop.master.build_reference`.
+        As :func:`softpcc.loop.reference.build_reference`.
     params : array, optional
         Model parameters of the feedforward (default the robot's); not to be
         confused with the attribute ``p``, the desired tip positions.

@@ -76,7 +76,7 @@ def error_model(sc, cfg, ops, lm: LoopModel, cases=None, decimate: int = 2,
 
     from softpcc.loop.control import feedforward_function
     from softpcc.loop.reference import build_reference
-    from softpcc.loop.master import run_scenario
+    from softpcc.loop.scenario_run import run_scenario
     from softpcc.model.dynamics import dynamics
     from softpcc.ik import IKOptions
     from softpcc.model.kinematics import kinematics

@@ -13,7 +13,7 @@ def _cosim_summary(sc, cfg, kp, kv, plant_parameters=None) -> dict:
     """Co-simulate ``sc`` with gains ``kp, kv`` (on a plant with ``plant_parameters`` overrides)."""
     import dataclasses
 
-    from softpcc.loop.master import run_scenario
+    from softpcc.loop.scenario_run import run_scenario
 
     c = dataclasses.replace(cfg, controller=dataclasses.replace(
         cfg.controller, kp=np.asarray(kp, float), kv=np.asarray(kv, float)),

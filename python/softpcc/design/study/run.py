@@ -31,27 +31,27 @@ Parameter keys:
   ``<name>`` is an FMU parameter (``seg1.a4``) or a per-segment name applied
   to every segment (``mass``, ``a4`` …).
 
-Every run is a full co-simulation of the FMUs (:func:`softpcc.loop.master.run_scenario`),
+Every run is a full co-simulation of the FMUs (:func:`softpcc.loop.scenario_run.run_scenario`),
 keyed by a hash of its parameters and the scenario file's content.  Each finished
-run is appended to ``DIR/runs.jsonl`` at once (:mod:`softpcc.design.study_store`),
+run is appended to ``DIR/runs.jsonl`` at once (:mod:`softpcc.design.study.store`),
 so a study that is killed, or run again on the same ``DIR``, skips finished runs
 (resume).  A failing run is recorded with its reason and does not stop the study;
 :func:`run_study` reports it (``softpcc sweep`` then exits non-zero).  Outputs:
 ``results.csv`` (parameters, summary metrics, error), ``summary.json`` (counts,
 failures, statistics, where the time went), the figures ``error_distribution.png``,
 ``error_vs_<param>.png`` and ``heatmap.png`` (first two grid parameters) of
-:mod:`softpcc.design.study_stats`, and, for studies of at most
+:mod:`softpcc.design.study.stats`, and, for studies of at most
 :data:`SERIES_AUTO_MAX_RUNS` runs (``[outputs] series = true/false`` to choose),
 each run's signals in ``runs/<key>.npz``.
 
 Memory: the driver keeps no run's row.  The runs are made on demand from the stored
 draws (:class:`Runs`), each finished run's numbers go into NumPy columns
-(:class:`~softpcc.design.study_stats.StudyTable`: 8 bytes a value, the least that exact
+(:class:`~softpcc.design.study.stats.StudyTable`: 8 bytes a value, the least that exact
 percentiles need) beside where its line is in ``runs.jsonl``, and ``results.csv`` is
 written from ``runs.jsonl`` in run order, one row at a time: about 100 bytes a run
 (BENCHMARKS.md "Parameter studies").
 
-Execution (:mod:`softpcc.design.study_exec`): a :class:`dask.distributed.LocalCluster`
+Execution (:mod:`softpcc.design.study.execution`): a :class:`dask.distributed.LocalCluster`
 (processes, 2 workers, 1 thread each) by default, or any Dask scheduler by address;
 ``"serial"`` runs in this process (the benchmark's baseline).  The workers get the
 scenario and the FMUs from the driver through Dask, not through the file system.
@@ -71,10 +71,10 @@ from pathlib import Path
 
 import numpy as np
 
-from softpcc.design.study_exec import (Profile, connect, dask_settings, disconnect, make_bundle,
+from softpcc.design.study.execution import (Profile, connect, dask_settings, disconnect, make_bundle,
                                        run_on_client, run_one, split_params)
-from softpcc.design.study_stats import StudyTable, figures, format_table, study_statistics
-from softpcc.design.study_store import RunStore, scan
+from softpcc.design.study.stats import StudyTable, figures, format_table, study_statistics
+from softpcc.design.study.store import RunStore, scan
 from softpcc.errors import SoftPCCError
 
 __all__ = ["Study", "StudyResult", "load_study", "study_from_dict", "study_from_options",
@@ -99,7 +99,7 @@ class Study:
     path: Path | None = None
     series: bool | None = None  # keep each run's time series (None: only for small studies)
     sources: dict = field(default_factory=dict)
-    """Where each parameter key was given (:func:`softpcc.design.study_check.key_sources`)."""
+    """Where each parameter key was given (:func:`softpcc.design.study.check.key_sources`)."""
 
     @property
     def parameters(self) -> list:
@@ -214,7 +214,7 @@ def _read_study(p: Path) -> dict:
 
 def load_study(path) -> Study:
     """Read a study TOML file."""
-    from softpcc.design.study_check import key_sources
+    from softpcc.design.study.check import key_sources
 
     p = Path(path)
     data = _read_study(p)
@@ -272,7 +272,7 @@ def study_from_options(study_file=None, scenario=None, grid: dict | None = None,
     data["monte_carlo"] = mc
     if "scenario" not in data:
         raise SoftPCCError("a study needs a scenario: give a study file or --scenario FILE")
-    from softpcc.design.study_check import key_sources
+    from softpcc.design.study.check import key_sources
 
     st = study_from_dict(data, base_dir, path)
     st.sources = key_sources(study_file, base, grid, sample, file_data)
@@ -292,7 +292,7 @@ class StudyResult:
 
     Attributes
     ----------
-    table : softpcc.design.study_stats.StudyTable
+    table : softpcc.design.study.stats.StudyTable
         The runs' parameters and metrics as NumPy columns (``table.column("rms_error_m")``).
     summary : dict
         What ``summary.json`` holds.
@@ -438,12 +438,12 @@ def run_study(study, out_dir, scheduler: str | None = None, workers: int = 2,
     """Run a study (path or :class:`Study`) into ``out_dir``; resumes finished runs.
 
     Every finished run is appended to ``out_dir/runs.jsonl`` at once
-    (:class:`~softpcc.design.study_store.RunStore`); at the end come
+    (:class:`~softpcc.design.study.store.RunStore`); at the end come
     ``results.csv`` (one row per run: parameters, metrics, error),
     ``summary.json`` (counts, failures with their reasons, the statistics of
-    :func:`~softpcc.design.study_stats.study_statistics`, where the time went)
+    :func:`~softpcc.design.study.stats.study_statistics`, where the time went)
     and the figures.  The driver keeps no run's row: only its numbers (a
-    :class:`~softpcc.design.study_stats.StudyTable`) and where its line is in
+    :class:`~softpcc.design.study.stats.StudyTable`) and where its line is in
     ``runs.jsonl``, from which ``results.csv`` is then written in run order --
     a study's memory grows by about 100 bytes a run, whatever the runs hold.
 
@@ -463,7 +463,7 @@ def run_study(study, out_dir, scheduler: str | None = None, workers: int = 2,
         ``summary["failed"]`` counts the runs that failed (``summary["failures"]``
         says why); the caller decides what that means for its exit status.
     """
-    from softpcc.design.study_check import validate_study
+    from softpcc.design.study.check import validate_study
 
     st = study if isinstance(study, Study) else load_study(study)
     validate_study(st, st.sources)

@@ -168,7 +168,7 @@ def _where(task: dict, bundle: Bundle | None):
 
 def _simulate(task: dict, bundle: Bundle | None):
     from softpcc.loop.config import loop_config
-    from softpcc.loop.master import run_scenario
+    from softpcc.loop.scenario_run import run_scenario
     from softpcc.scenario import load_scenario
 
     scen, fmus, extra = _where(task, bundle)
@@ -206,7 +206,7 @@ def run_one(task: dict, bundle: Bundle | None = None) -> dict:
         if res.summary.get("failed"):
             row["error"] = str(res.summary["failed"])
         if task.get("series"):
-            from softpcc.design.study_store import pack_series
+            from softpcc.design.study.store import pack_series
 
             row["series"] = pack_series(res)
     except Exception as e:  # a failing run is recorded, the study goes on

@@ -130,7 +130,7 @@ def write_experiment(scenario, out_dir, sets: int = 16, hold: float = 5.0,
     z = robot.total_length * (-1 if robot.base == "down" else 1) / ls
     data = {"name": f"identification experiment for {sc.name}",
             "description": f"{sets} quasi-static sets of {hold} s, a {chirp} s chirp "
-                           "(softpcc.design.identify_experiment.experiment_program)",
+                           "(softpcc.design.identify.experiment.experiment_program)",
             "duration": float(t[-1]), **raw,
             "trajectory": {"kind": "expr", "x": 0.0, "y": 0.0, "z": z},
             "controller": {"feedback": False, "program": "program.csv",

@@ -51,7 +51,7 @@ def validate_study(st, sources: dict | None = None) -> None:
         One line: where the key was given (``sources``), the run, and the
         scenario's own message (file, key, value, allowed range).
     """
-    from softpcc.design.study_exec import split_params
+    from softpcc.design.study.execution import split_params
     from softpcc.scenario import load_scenario
 
     sources = sources or {}

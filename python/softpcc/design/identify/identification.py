@@ -5,7 +5,7 @@ the columns ``t`` [s], the commanded and delivered bellow pressures
 ``seg<i>.p<j>_cmd``, ``seg<i>.p<j>`` [Pa], the tip position ``x, y, z``
 [m] and, optionally, the camera's segment-end markers
 ``cam.seg<i>.end.{x,y,z}`` [m]).  Any run of ``softpcc run`` is valid input;
-:func:`softpcc.design.identify_experiment.experiment_program` writes the
+:func:`softpcc.design.identify.experiment.experiment_program` writes the
 pressure program of an identification experiment (quasi-static sets spanning
 the workspace, then a dynamic excitation) that a robot, or ``softpcc run`` on
 the simulated plant, plays.
@@ -14,7 +14,7 @@ Three least-squares problems, each solved by Gauss-Newton with a
 Levenberg-Marquardt safeguard on residuals and exact Jacobians from CasADi
 (the model's equations are :mod:`softpcc.model.dynamics`, nothing is copied):
 
-* **statics** (:func:`softpcc.design.identify_fit.fit_statics`): the
+* **statics** (:func:`softpcc.design.identify.fit.fit_statics`): the
   quasi-static sets.  A set is a stretch of constant command held until the
   robot settles; its delivered pressures and marker positions are averaged
   over the settled part.  For
@@ -25,7 +25,7 @@ Levenberg-Marquardt safeguard on residuals and exact Jacobians from CasADi
   Parameters: per segment the bellows map (``bellow_area``, ``bellow_offset``:
   the paper's alpha_1 = A L0 and alpha_2 = A L0 r_b) and the stiffness law
   (``a1, a2`` elongation, ``a4, a5`` bending).
-* **regulator** (:func:`softpcc.design.identify_fit.fit_regulator`): delay
+* **regulator** (:func:`softpcc.design.identify.fit.fit_regulator`): delay
   ``d`` and lag ``tau`` from commanded vs delivered pressure.  With the command held over each control
   step ``h``, the delivered pressure of a first-order lag obeys exactly
   ``p[k+1] = a p[k] + c1 u[k-m-1] + c2 u[k-m]``, ``m = floor(d/h)``,
@@ -33,7 +33,7 @@ Levenberg-Marquardt safeguard on residuals and exact Jacobians from CasADi
   ``c1 = 1 - a - c2``: a one-step-ahead (equation-error) residual, exact for
   noise-free delivered pressures, smooth in ``(d, tau)`` between grid points
   and continuous across them.
-* **damping** (:func:`softpcc.design.identify_fit.fit_damping`): the step
+* **damping** (:func:`softpcc.design.identify.fit.fit_damping`): the step
   responses between the sets,
   multiple shooting with one shooting interval per step: each interval
   starts at rest (the robot settled on the previous set) from a node
@@ -57,10 +57,10 @@ stiffness are identified relative to the weight (see :func:`identify`'s
 report).
 
 The rooms: this module runs the whole identification (:func:`identify`) and
-writes its files; :mod:`~softpcc.design.identify_data` reads and cuts the
-record, :mod:`~softpcc.design.identify_fit` holds the three fits,
-:mod:`~softpcc.design.identify_lsq` the least squares and their statistics,
-:mod:`~softpcc.design.identify_experiment` the experiment's program.
+writes its files; :mod:`~softpcc.design.identify.data` reads and cuts the
+record, :mod:`~softpcc.design.identify.fit` holds the three fits,
+:mod:`~softpcc.design.identify.lsq` the least squares and their statistics,
+:mod:`~softpcc.design.identify.experiment` the experiment's program.
 """
 
 from __future__ import annotations
@@ -69,10 +69,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from softpcc.design.identify_data import read_data, settled_sets
-from softpcc.design.identify_fit import (DAMPING_PARAMETERS, STATIC_PARAMETERS, fit_damping,
+from softpcc.design.identify.data import read_data, settled_sets
+from softpcc.design.identify.fit import (DAMPING_PARAMETERS, STATIC_PARAMETERS, fit_damping,
                                          fit_regulator, fit_statics, static_prediction)
-from softpcc.design.identify_lsq import Estimate
+from softpcc.design.identify.lsq import Estimate
 from softpcc.errors import SoftPCCError
 from softpcc.model import dynamics as dyn_mod
 from softpcc.model.robot import Robot

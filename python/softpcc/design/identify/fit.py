@@ -1,6 +1,6 @@
 """The fits of an identification: statics, regulator and damping (:mod:`softpcc.design.identify`).
 
-Each is a least-squares problem solved by :func:`softpcc.design.identify_lsq.gauss_newton`
+Each is a least-squares problem solved by :func:`softpcc.design.identify.lsq.gauss_newton`
 on residuals and exact Jacobians from CasADi (the model's equations are
 :mod:`softpcc.model.dynamics`, nothing is copied): :func:`fit_statics` on the
 quasi-static sets, :func:`fit_regulator` on commanded vs delivered pressure,
@@ -17,8 +17,8 @@ from functools import lru_cache
 import casadi as ca
 import numpy as np
 
-from softpcc.design.identify_data import DataSet, step_windows
-from softpcc.design.identify_lsq import Estimate, gauss_newton
+from softpcc.design.identify.data import DataSet, step_windows
+from softpcc.design.identify.lsq import Estimate, gauss_newton
 from softpcc.errors import SoftPCCError
 from softpcc.model import dynamics as dyn_mod
 from softpcc.model import plant as plant_mod
