@@ -77,7 +77,7 @@ def test_closed_without_jobs_the_workers_end(tmp_path):
 
 def test_a_run_draws_its_figures_without_importing_matplotlib(tmp_path):
     """The process of ``softpcc run`` leaves matplotlib to the forked workers."""
-    code = ("import sys; from softpcc.loop.master import run_scenario; "
+    code = ("import sys; from softpcc.loop.scenario_run import run_scenario; "
             "from softpcc.scenario import load_scenario; "
             f"run_scenario(load_scenario({str(SCENARIOS / 'e1_circle.toml')!r}, "
             "overrides={'duration': 0.4}), sys.argv[1]); "
@@ -116,7 +116,7 @@ def test_a_run_that_fails_ends_its_workers_and_writes_nothing(tmp_path):
 import os, sys, time
 from softpcc import cli
 from softpcc.errors import SoftPCCError
-from softpcc.loop import master
+from softpcc.loop import scenario_run
 def fail(*a, **k):
     raise SoftPCCError("unreachable (test)")
 scenario_run._reference = fail

@@ -184,7 +184,7 @@ def test_batches_in_flight_follow_the_clusters_threads(tmp_path, monkeypatch):
     import dask
     from dask.distributed import LocalCluster
 
-    from softpcc.design import study
+    from softpcc.design.study import run as study  # the module run_study looks its helpers up in
     from softpcc.design.study import execution as study_exec
 
     def sleeping_run(task, bundle):  # sleep: the GIL is free, the threads run at once

@@ -51,7 +51,7 @@ def _fake_simulate(task, bundle):
 
 @pytest.fixture
 def cheap_runs(monkeypatch):
-    from softpcc.design import study
+    from softpcc.design.study import run as study  # the module run_study looks its helpers up in
     from softpcc.design.study import execution as study_exec
 
     monkeypatch.setattr(study_exec, "_simulate", _fake_simulate)
