@@ -178,7 +178,6 @@ def test_a_local_cluster_beside_another_one_warns_of_no_port(recwarn):
 def test_batches_in_flight_follow_the_clusters_threads(tmp_path, monkeypatch):
     """A worker of 4 threads runs 4 batches at once (two per thread in flight); counting
     workers, not threads, kept 2 in flight and left half of it idle."""
-    import multiprocessing
     from types import SimpleNamespace
 
     import dask
@@ -190,7 +189,7 @@ def test_batches_in_flight_follow_the_clusters_threads(tmp_path, monkeypatch):
         time.sleep(0.02)
         return SimpleNamespace(summary={"rms_error_m": 1.0, "max_error_m": 1.0})
 
-    monkeypatch.setattr(study_exec, "_simulate", sleeping_run)  # before the workers fork
+    monkeypatch.setattr(study_exec, "_simulate", sleeping_run)  # to the workers by StandIn
     monkeypatch.setattr(study, "make_bundle", lambda scen, base: study_exec.Bundle(
         "threads", str(scen), {scen.name: scen.read_bytes()}, None, {}, "", 2))
     spans, done = [], study_exec.Profile.batch_done
@@ -200,9 +199,10 @@ def test_batches_in_flight_follow_the_clusters_threads(tmp_path, monkeypatch):
                                 "monte_carlo": {"samples": 160, "seed": 1, "parameters": {
                                     "regulator.delay": {"dist": "uniform", "low": 0.06, "high": 0.15}}},
                                 "outputs": {"figures": False, "series": False}}, ROOT)
-    if "fork" not in multiprocessing.get_all_start_methods():
-        pytest.skip("the stand-in runs reach the workers by fork")
-    with study_exec.dask_settings(), dask.config.set({"distributed.worker.multiprocessing-method": "fork"}):
+    method = study_exec._start_method()  # never a fork of this multi-threaded process
+    with study_exec.dask_settings(), dask.config.set({"distributed.worker.multiprocessing-method": method}):
+        if method == "forkserver":
+            study_exec._preload_forkserver()
         cluster = LocalCluster(n_workers=1, threads_per_worker=4, processes=True, dashboard_address=None,
                                scheduler_kwargs={"dashboard_address": "127.0.0.1:0"})
         try:

@@ -2,7 +2,7 @@
 
 The runs are cheap stand-ins (``study_exec._simulate`` replaced by a function returning
 a summary), so many of them go through the real code path -- study, tasks, validation,
-the Dask client and local cluster (its workers are forked and inherit the stand-in),
+the Dask client and local cluster (its workers get the stand-in by `study_exec.StandIn`),
 ``runs.jsonl``, the table, ``results.csv``, the statistics -- in seconds.  Python's
 allocations in the driver (all its threads: the local scheduler too) are traced with
 ``tracemalloc`` as the rows arrive; the growth per run is the slope of a straight

@@ -31,6 +31,7 @@ sampled through the study: flat when it does not grow with the runs).
 
 from __future__ import annotations
 
+import os
 import resource
 import tempfile
 from contextlib import contextmanager
@@ -111,9 +112,23 @@ class _RssSampler:
 
 
 def _children_cpu() -> float:
-    """CPU time [s] of this process's exited (and waited-for) child processes."""
+    """CPU time [s] of this process's exited (and waited-for) child processes.
+
+    A local cluster's workers are children of multiprocessing's forkserver
+    (``study_exec.connect``), which reaps them: its reaped children count too.
+    """
+    import psutil
+
     r = resource.getrusage(resource.RUSAGE_CHILDREN)
-    return r.ru_utime + r.ru_stime
+    total = r.ru_utime + r.ru_stime
+    for p in psutil.Process().children():
+        try:
+            if "forkserver" in " ".join(p.cmdline()):
+                c = p.cpu_times()
+                total += c.children_user + c.children_system
+        except psutil.Error:  # it ended meanwhile
+            pass
+    return total
 
 
 def _timed(st, out: Path, **kw) -> dict:
@@ -342,7 +357,8 @@ def _idle_cpu_per_s(workers: int, seconds: float = 5.0) -> dict:
     with dask_settings():
         client, cluster = connect(None, workers)
         try:
-            procs = [psutil.Process()] + psutil.Process().children(recursive=True)
+            # the workers, not the forkserver they are forked from
+            procs = [psutil.Process()] + [psutil.Process(pid) for pid in client.run(os.getpid).values()]
             t0 = [sum(p.cpu_times()[:2]) for p in procs]
             time.sleep(seconds)
             used = [(sum(p.cpu_times()[:2]) - a) / seconds for p, a in zip(procs, t0)]

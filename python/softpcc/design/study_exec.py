@@ -186,6 +186,9 @@ def _simulate(task: dict, bundle: Bundle | None):
     return run_scenario(sc, cfg=cfg, fmus=fmus)
 
 
+_COSIMULATE = _simulate  # a replacement in this process is a stand-in (:class:`StandIn`)
+
+
 def run_one(task: dict, bundle: Bundle | None = None) -> dict:
     """One study run: a full co-simulation; never raises (a failure is recorded in the row).
 
@@ -284,6 +287,31 @@ class StudyPlugin(WorkerPlugin):
         if self.warmup is not None:
             worker.softpcc_warmup_error = run_one(self.warmup, self.bundle)["error"]
         worker.softpcc_setup_s = time.perf_counter() - t0
+
+
+class StandIn(WorkerPlugin):
+    """Gives every worker the stand-in for a run's co-simulation that replaced :func:`_simulate` here.
+
+    Benchmarks and tests time or test the study's machinery with runs that cost
+    nothing (``study_exec._simulate`` replaced in the driver).  Local workers are
+    not forked from the driver (:func:`connect`), so they do not inherit the
+    replacement: :func:`connect` registers this plugin, before any study's own
+    (whose warm-up run calls it), and :func:`disconnect` removes it again
+    (``teardown`` puts the co-simulation back on a worker that outlives the study).
+    """
+
+    name = "softpcc-stand-in"
+
+    def __init__(self, simulate):
+        self.simulate = simulate
+
+    def setup(self, worker):
+        global _simulate
+        _simulate = self.simulate
+
+    def teardown(self, worker):
+        global _simulate
+        _simulate = _COSIMULATE
 
 
 def warmup_task(task: dict) -> dict:
@@ -455,27 +483,31 @@ def dask_settings():
 def connect(scheduler: str | None, workers: int):
     """A Dask client: to ``scheduler`` (an address), or to a new LocalCluster of ``workers`` processes.
 
-    The local cluster's worker processes are forked from this one where the
-    platform can (POSIX): they inherit the modules already imported (CasADi,
-    FMPy, softpcc), which a spawned worker imports again — measured here, fork
-    cuts the cluster's start from 3–6 s to under 1 s and its shutdown from 1–3 s
-    to 0.1–0.3 s on two busy cores (BENCHMARKS.md).  Call it from the main thread
-    with no other thread of this process busy, within :func:`dask_settings` for
-    the client's whole life (its comms read the settings when they open).
+    The local cluster's worker processes are never forked from this one: it
+    runs threads (the cluster's event loop, the FMU builds, Dask's own), and a
+    child forked beside them can inherit a lock held for ever -- seen as study
+    tests hung at 0 % CPU, a worker's main thread waiting on a file-write lock.
+    They are forked by multiprocessing's forkserver (where the platform has one,
+    else spawned), a single-threaded process started once, which has imported
+    :data:`WORKER_PRELOAD` (CasADi, FMPy, softpcc's loop): every worker after the
+    first cluster of a process starts without importing them again.  A stand-in
+    for the runs set in this process reaches the workers by :class:`StandIn`.
+    Call it within :func:`dask_settings` for the client's whole life (its comms
+    read the settings when they open).
 
     Returns ``(client, cluster or None)``.
     """
-    import multiprocessing
-
     import dask
     from dask.distributed import Client, LocalCluster
 
     if scheduler:
         client = Client(scheduler, timeout="30s")
         client.wait_for_workers(1, timeout=60)
-        return client, None
-    method = "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
+        return _with_stand_in(client), None
+    method = _start_method()
     with dask_settings(), dask.config.set({"distributed.worker.multiprocessing-method": method}):
+        if method == "forkserver":
+            _preload_forkserver()
         cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
                                dashboard_address=None, worker_dashboard_address=None,
                                # without a dashboard the scheduler still serves /health
@@ -483,7 +515,38 @@ def connect(scheduler: str | None, workers: int):
                                # cluster that warned of a port in use; a free port here
                                scheduler_kwargs={"dashboard_address": "127.0.0.1:0"},
                                env={"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"})
-    return Client(cluster), cluster
+    return _with_stand_in(Client(cluster)), cluster
+
+
+WORKER_PRELOAD = ("distributed", "numpy", "casadi", "fmpy", "softpcc.design.study_exec",
+                  "softpcc.loop.master")
+"""What the forkserver imports once, so that local workers forked from it start warm."""
+
+
+def _start_method() -> str:
+    """``forkserver`` where the platform has it (POSIX), else ``spawn``: never ``fork``."""
+    import multiprocessing
+
+    return "forkserver" if "forkserver" in multiprocessing.get_all_start_methods() else "spawn"
+
+
+def _preload_forkserver() -> None:
+    """Have the forkserver import :data:`WORKER_PRELOAD` (once, before it starts).
+
+    Dask sets its own list the first time it asks for the forkserver context;
+    asked first here, it keeps ours, which starts with its ``distributed``.
+    """
+    from distributed.utils import get_mp_context
+
+    get_mp_context().set_forkserver_preload(list(WORKER_PRELOAD))
+
+
+def _with_stand_in(client):
+    """``client``, with :class:`StandIn` registered when :func:`_simulate` is replaced here."""
+    if _simulate is not _COSIMULATE:
+        client.register_plugin(StandIn(_simulate))
+        client._softpcc_stand_in = True
+    return client
 
 
 def disconnect(client, cluster=None) -> None:
@@ -497,6 +560,8 @@ def disconnect(client, cluster=None) -> None:
     after 7 studies and ~190 kB more held after each, 10–20 kB with the cache emptied.
     The cache only spares an ``inspect.signature`` a handler; emptied, it fills again.
     """
+    if getattr(client, "_softpcc_stand_in", False):
+        client.unregister_worker_plugin(StandIn.name)
     client.close()
     if cluster is not None:
         cluster.close()
