@@ -175,7 +175,7 @@ def _check(tmp_path, text, capsys):
     f.write_text(text)
     rc = cli.main(["check", str(f)])
     out = capsys.readouterr()
-    return rc, out.out + out.err
+    return rc, out.out + out.err, out.out
 
 
 CIRCLE = """
@@ -199,19 +199,49 @@ z = {z}
     (CIRCLE.format(r=0.02, z=0.06) + "[sensors.imu]\nnoise_std = 0.2\n", 0, "did you mean deg"),
 ])
 def test_check_catches_each_case(tmp_path, capsys, text, rc, words):
-    got, out = _check(tmp_path, text, capsys)
+    got, out, result = _check(tmp_path, text, capsys)
     assert got == rc and words in out, out
-    for line in out.strip().splitlines():
+    # the result lines on stdout, whatever the caches held (progress goes to stderr)
+    for line in result.strip().splitlines():
         assert ": ok — " in line or ": error: " in line or ": warning: " in line, line
+
+
+@pytest.mark.parametrize("quiet", [False, True])
+def test_check_on_a_cold_cache_keeps_progress_off_its_result_lines(tmp_path, quiet):
+    """A fresh process and an empty cache: the IK and the feedforward are compiled on
+    the way, announced on stderr (closed by the file's done line; nothing with
+    ``--quiet``); stdout holds the result line alone."""
+    import os
+    import subprocess
+    import sys
+
+    from helpers import ROOT
+
+    f = tmp_path / "s.toml"
+    f.write_text(CIRCLE.format(r=0.02, z=0.06))
+    env = {**os.environ, "SOFTPCC_CACHE": str(tmp_path / "cache"),
+           "PYTHONPATH": str(ROOT / "python") + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    p = subprocess.run([sys.executable, "-m", "softpcc.cli", "check", str(f)] + ["--quiet"] * quiet,
+                       env=env, capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.splitlines() == [p.stdout.strip()] and p.stdout.startswith(f"{f}: ok — ")
+    assert any((tmp_path / "cache").rglob("*.so"))  # the cache was cold: the check compiled
+    if quiet:
+        assert p.stderr == ""
+        return
+    err = p.stderr.splitlines()
+    assert all(line.startswith("softpcc: ") for line in err), err
+    assert any("compiling" in line for line in err), err
+    assert err[0] == f"softpcc: checking {f} ..." and err[-1].startswith(f"softpcc: checking {f}: done in ")
 
 
 def test_check_reports_an_unstable_ik_only_chain_as_a_warning(tmp_path, capsys):
     text = ('[robot]\nsegments = 2\ncalibration = "segment"\n[trajectory]\nkind = "expr"\n'
             'x = "0.02 * cos(t)"\ny = "0.02 * sin(t)"\nz = 0.12\nt_end = 6.0\npoints = 50\n')
-    rc, out = _check(tmp_path, text, capsys)
+    rc, out, _ = _check(tmp_path, text, capsys)
     assert rc == 0 and "warning: [robot] a4: the upright robot is statically unstable" in out
     assert "statically UNSTABLE when straight" in out  # the ok line says it too
-    rc, out = _check(tmp_path, text.replace('calibration = "segment"', 'calibration = "chain"'), capsys)
+    rc, out, _ = _check(tmp_path, text.replace('calibration = "segment"', 'calibration = "chain"'), capsys)
     assert rc == 0 and "warning" not in out and "statically stable upright (gravity leaves" in out
 
 

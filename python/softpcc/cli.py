@@ -236,40 +236,48 @@ def cmd_check(args) -> int:
     """Check scenario files: the schema, then :func:`softpcc.design.checks.check_scenario`.
 
     One line per problem (``FILE: error: KEY: ...`` or ``FILE: warning: ...``)
-    and an ``ok`` line for a file without errors; exit 2 if any file has an
-    error, else 0 (warnings alone do not fail).
+    and an ``ok`` line for a file without errors, on stdout; exit 2 if any file
+    has an error, else 0 (warnings alone do not fail).  What a check does on the
+    way (compiling the IK or a function on a cold cache) goes to stderr as
+    progress, each file closed by a ``checking FILE: done`` line (none with
+    ``--quiet``).
     """
-    from softpcc.scenario import load_scenario
     check = _resolve("softpcc.design.checks", "check_scenario", "check")
     stability = _resolve("softpcc.design.checks", "stability_summary", "check")
     overrides = parse_set(args.set)
     errors = 0
     for f in args.scenarios:
-        try:
-            sc = load_scenario(f, overrides=overrides)
-            problems = check(sc)
-        except SoftPCCError as e:
-            print(f"softpcc: error: {e}", file=sys.stderr)
-            errors += 1
-            continue
-        for pr in problems:
-            print(pr.line(f))
-        n_err = sum(pr.severity == "error" for pr in problems)
-        errors += n_err > 0
-        if n_err:
-            continue
-        r = sc.robot()
-        t, P = sc.targets()
-        if sc.closed_loop:
-            loop = "closed loop" if sc.controller.feedback else "open loop"
-            kind = f"co-simulation of {sc.duration:g} s, {loop}"
-        else:
-            kind = "IK only"
-        n_warn = len(problems)
-        print(f"{f}: ok — {sc.name}: {r.n_segments} segment(s) {'planar' if r.planar else '3D'}, "
-              f"base {r.base}, {len(t)} targets, {kind}, {stability(sc)}"
-              + (f", {n_warn} warning(s)" if n_warn else ""))
+        with progress.step(f"checking {f}", min_report_s=0.0):
+            errors += _check_file(f, overrides, check, stability)
     return EXIT_INPUT if errors else EXIT_OK
+
+
+def _check_file(f, overrides, check, stability) -> int:
+    """:func:`cmd_check` for one file: its result lines; 1 if it has an error, else 0."""
+    from softpcc.scenario import load_scenario
+
+    try:
+        sc = load_scenario(f, overrides=overrides)
+        problems = check(sc)
+    except SoftPCCError as e:
+        print(f"softpcc: error: {e}", file=sys.stderr)
+        return 1
+    for pr in problems:
+        print(pr.line(f))
+    if any(pr.severity == "error" for pr in problems):
+        return 1
+    r = sc.robot()
+    t, P = sc.targets()
+    if sc.closed_loop:
+        loop = "closed loop" if sc.controller.feedback else "open loop"
+        kind = f"co-simulation of {sc.duration:g} s, {loop}"
+    else:
+        kind = "IK only"
+    n_warn = len(problems)
+    print(f"{f}: ok — {sc.name}: {r.n_segments} segment(s) {'planar' if r.planar else '3D'}, "
+          f"base {r.base}, {len(t)} targets, {kind}, {stability(sc)}"
+          + (f", {n_warn} warning(s)" if n_warn else ""))
+    return 0
 
 
 def cmd_ik(args) -> int:
