@@ -133,9 +133,50 @@ def test_actual_regulator_delay_and_gain_are_what_the_plant_receives(tmp_path):
 
 def test_a_diverging_run_stops_keeps_its_records_and_exits_nonzero(tmp_path, capsys):
     rc, s, r = _run(tmp_path, "div", {"duration": 3.0, "plant.scale.mass": 30.0})
-    assert rc == 1 and s["failed"] and "diverged" in s["failed"] or "range" in s["failed"]
+    assert rc == 1 and s["failed"] and ("diverged" in s["failed"] or "range" in s["failed"])
     assert 1 < s["steps"] < 3.0 * 250 and len(r["t"]) == s["steps"]
     assert "partial results kept" in capsys.readouterr().err
+
+
+# open loop, a tip 68 mm above the base (strain +5.6 %): on a plant with a tenth of the
+# axial stiffness the segment stretches past the model's range (strain > 0.3) while its
+# tip stays ~20 mm from the desired point, well within the robot's 64.4 mm length
+STRETCH = """
+duration = 2.0
+[trajectory]
+kind = "expr"
+x = "0.01 * cos(6 * t)"
+y = "0.01 * sin(6 * t)"
+z = 0.068
+[controller]
+feedback = false
+"""
+
+
+def test_a_run_stopped_by_its_bounds_check_is_marked_failed(tmp_path, capsys):
+    """A segment leaves the model's range with a tip error the after-run divergence check
+    (``divergent``) does not see: only the loop's bounds check stops it.  The run exits 1
+    with ``failed`` and its reason, its records end there, and every figure marks it."""
+    from softpcc.loop.master import divergent
+    from softpcc.model.robot import state_range
+    from softpcc.outputs.plots import replot_run
+
+    f = tmp_path / "stretch.toml"
+    f.write_text(STRETCH)
+    rc, s, r = _run(tmp_path, "stretch", {"duration": 2.0, "outputs.figures": True,
+                                          "plant.scale.a1": 0.1, "plant.scale.a2": 0.1}, scenario=f)
+    robot = load_scenario(f).robot()
+    assert not divergent({"max_error_m": float(np.max(r["err"]))}, robot)  # < 64.4 mm
+    assert rc == 1 and s["failed"] and "segment 1 left the model's range" in s["failed"], s["failed"]
+    assert "partial results kept" in capsys.readouterr().err
+    # stopped at a bounds check (every 0.5 s), where the recorded strain is out of range
+    assert 1 < s["steps"] < 2.0 * 250 and len(r["t"]) == s["steps"] and (s["steps"] - 1) % 125 == 0
+    assert r["q.seg1.eps"][-1] > state_range(robot)[1][0] >= np.max(r["q.seg1.eps"][:-125])
+    out = tmp_path / "stretch"
+    assert all((out / f"{n}.png").is_file() for n in ("tracking", "states", "error", "pressures"))
+    mark = f"run failed: stopped at t = {r['t'][-1]:.4g} s"
+    for svg in replot_run(out, "svg"):  # the same figures, their text legible in the SVG
+        assert mark in svg.read_text(), svg.name
 
 
 # --- upright chains ----------------------------------------------------------

@@ -285,10 +285,22 @@ def _lead_in(ax, transient: float | None, label: bool = False) -> None:
                    label="lead-in (not in RMS)" if label else None)
 
 
+def _stopped(ax, stopped: float | None, label: bool = False) -> None:
+    """Mark where a failed run stopped: its records end there (``summary.json``'s ``failed``)."""
+    if stopped is not None:
+        ax.axvline(stopped, color="tab:red", ls="-.", lw=1.2, zorder=3,
+                   label=_stopped_text(stopped) if label else None)
+
+
+def _stopped_text(stopped: float) -> str:
+    return f"run failed: stopped at t = {stopped:.4g} s"
+
+
 def plot_tracking(t: np.ndarray, desired: np.ndarray, actual: np.ndarray,
                   path_png: str | os.PathLike, *, estimated: np.ndarray | None = None,
                   planar: bool = False, transient: float | None = None,
-                  title: str | None = None, dpi: int = 100) -> Path:
+                  title: str | None = None, stopped: float | None = None,
+                  dpi: int = 100) -> Path:
     """Desired vs simulated tip path in mm, in the robot's plane(s).
 
     Parameters
@@ -304,6 +316,8 @@ def plot_tracking(t: np.ndarray, desired: np.ndarray, actual: np.ndarray,
         otherwise top view x-y and side view x-z.
     transient : float, optional
         Lead-in [s]: the simulated path during it is drawn grey.
+    stopped : float, optional
+        A failed run's last time [s]: its last point is marked.
     """
     t = np.asarray(t, float)
     D = np.asarray(desired, float).reshape(-1, 3) * _MM
@@ -322,6 +336,9 @@ def plot_tracking(t: np.ndarray, desired: np.ndarray, actual: np.ndarray,
             ax.plot(E[:, a], E[:, b], label="estimated", **_EST)
         ax.plot(D[:, a], D[:, b], label="desired", **_DES)
         ax.plot(*A[0, [a, b]], "o", color="tab:green", ms=5, zorder=4, label="start")
+        if stopped is not None:
+            ax.plot(*A[-1, [a, b]], "X", color="tab:red", ms=8, zorder=4,
+                    label=_stopped_text(stopped))
         ax.set_xlabel(f"{'xyz'[a]} [mm]")
         ax.set_ylabel(f"{'xyz'[b]} [mm]")
         ax.set_aspect("equal", adjustable="datalim")
@@ -336,11 +353,12 @@ def plot_tracking(t: np.ndarray, desired: np.ndarray, actual: np.ndarray,
 
 def plot_error(t: np.ndarray, error: np.ndarray, path_png: str | os.PathLike, *,
                reference: np.ndarray | None = None, transient: float | None = None,
-               title: str | None = None, dpi: int = 100) -> Path:
+               title: str | None = None, stopped: float | None = None, dpi: int = 100) -> Path:
     """Tip position error over time [mm]; with ``reference`` (N, 3) also as % of |x_d|.
 
     ``transient`` [s]: the lead-in, shaded; the RMS and maximum in the
-    legend are those after it (as in ``summary.json``).
+    legend are those after it (as in ``summary.json``).  ``stopped`` [s]: where
+    a failed run stopped, marked.
     """
     t = np.asarray(t, float)
     e = np.asarray(error, float).reshape(-1)
@@ -354,6 +372,8 @@ def plot_error(t: np.ndarray, error: np.ndarray, path_png: str | os.PathLike, *,
     axs[0].plot(t, e * _MM, color="tab:red", lw=0.9,
                 label=f"after lead-in: RMS {rms * _MM:.3g} mm, max {mx * _MM:.3g} mm")
     axs[0].set_ylabel("‖x − x_d‖ [mm]")
+    for i, a in enumerate(axs):
+        _stopped(a, stopped, label=i == 0)
     axs[0].legend(fontsize=8, loc="upper right")
     if reference is not None:
         ref = np.linalg.norm(np.asarray(reference, float).reshape(-1, 3), axis=1)
@@ -370,7 +390,7 @@ def plot_error(t: np.ndarray, error: np.ndarray, path_png: str | os.PathLike, *,
 def plot_pressures(t: np.ndarray, commanded: np.ndarray, delivered: np.ndarray,
                    path_png: str | os.PathLike, *, labels: Sequence[str] | None = None,
                    limits: tuple[float, float] | None = None, transient: float | None = None,
-                   title: str | None = None, dpi: int = 100) -> Path:
+                   title: str | None = None, stopped: float | None = None, dpi: int = 100) -> Path:
     """Commanded vs delivered pressure per bellow [kPa], one panel per segment.
 
     Parameters
@@ -385,6 +405,8 @@ def plot_pressures(t: np.ndarray, commanded: np.ndarray, delivered: np.ndarray,
         Regulator range [Pa], drawn dotted.
     transient : float, optional
         Lead-in [s], shaded.
+    stopped : float, optional
+        A failed run's last time [s], marked.
     """
     from matplotlib.lines import Line2D
 
@@ -403,6 +425,7 @@ def plot_pressures(t: np.ndarray, commanded: np.ndarray, delivered: np.ndarray,
         a.plot(t, U[:, c] / 1e3, "--", color=cols[c % 3], lw=0.9)
     for s, a in enumerate(axs):
         _lead_in(a, transient)
+        _stopped(a, stopped)
         if limits is not None:
             for b in limits:
                 a.axhline(b / 1e3, color="gray", ls=":", lw=0.8)
@@ -417,8 +440,11 @@ def plot_pressures(t: np.ndarray, commanded: np.ndarray, delivered: np.ndarray,
     if transient:
         from matplotlib.patches import Patch
         handles.append(Patch(color="0.85", label="lead-in"))
-    fig.legend(handles=handles, loc="outside lower center", ncol=len(handles), fontsize=8,
-               frameon=False)
+    if stopped is not None:
+        handles.append(Line2D([], [], color="tab:red", ls="-.", lw=1.2, label=_stopped_text(stopped)))
+    # seven entries fit the width in one row; more in two
+    fig.legend(handles=handles, loc="outside lower center", fontsize=8, frameon=False,
+               ncol=len(handles) if len(handles) <= 7 else (len(handles) + 1) // 2)
     _suptitle(fig, "Bellow pressures", title)
     return save_figure(fig, path_png, dpi=dpi)
 
@@ -426,7 +452,7 @@ def plot_pressures(t: np.ndarray, commanded: np.ndarray, delivered: np.ndarray,
 def plot_states(t: np.ndarray, desired: np.ndarray, simulated: np.ndarray,
                 path_png: str | os.PathLike, *, estimated: np.ndarray | None = None,
                 labels: Sequence[str] | None = None, transient: float | None = None,
-                title: str | None = None, dpi: int = 100) -> Path:
+                title: str | None = None, stopped: float | None = None, dpi: int = 100) -> Path:
     """State variables over time: desired, simulated and (optionally) estimated.
 
     Parameters
@@ -440,6 +466,8 @@ def plot_states(t: np.ndarray, desired: np.ndarray, simulated: np.ndarray,
         ``"seg1.eps [1]"``.
     transient : float, optional
         Lead-in [s], shaded.
+    stopped : float, optional
+        A failed run's last time [s], marked.
     """
     t = np.asarray(t, float)
     Qd = np.atleast_2d(np.asarray(desired, float))
@@ -454,6 +482,7 @@ def plot_states(t: np.ndarray, desired: np.ndarray, simulated: np.ndarray,
     for i in range(nq):
         a = axs[i // ncol, i % ncol]
         _lead_in(a, transient, label=i == 0)
+        _stopped(a, stopped, label=i == 0)
         a.plot(t, Qs[:, i], label="simulated", **_SIM)
         if Qe is not None:
             a.plot(t, Qe[:, i], label="estimated", **_EST)
@@ -560,7 +589,9 @@ def run_figure_jobs(columns: Mapping[str, np.ndarray], units: Mapping[str, str],
     stack = lambda names: np.stack([np.asarray(c[k], float) for k in names], axis=1)
     block = lambda pre: stack([k for k in c if k.startswith(pre)])
     des, act = stack(["x_d", "y_d", "z_d"]), stack(["x", "y", "z"])
-    kw = dict(title=info.get("scenario"), transient=info.get("transient_s"))
+    # a failed run's records end where it stopped: every figure marks the place
+    stopped = float(t[-1]) if info.get("failed") and t.size else None
+    kw = dict(title=info.get("scenario"), transient=info.get("transient_s"), stopped=stopped)
     lim = info.get("pressure_range_pa")
     planar = bool(info.get("planar"))
     snames = [k[2:] for k in c if k.startswith("q.") and not k.endswith("_dot")]
