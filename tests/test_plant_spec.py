@@ -131,6 +131,41 @@ def test_actual_regulator_delay_and_gain_are_what_the_plant_receives(tmp_path):
     assert g == pytest.approx(0.9, rel=1e-3)
 
 
+def _step_response(tmp_path, name, lag_scale, amplitude=20e3, t_step=0.2):
+    """A 20 kPa step on bellow 1 (open loop, a pressure program) through the plant's regulator:
+    ``(gain, dead time, lag)`` [-, s, s] of the delivered pressure, fitted to the first-order
+    step response ``A g (1 - exp(-(t - t_step - dead) / lag))`` (``ln`` of the distance
+    to the end value is a straight line in ``t``), and the largest misfit [Pa]."""
+    prog = tmp_path / "step.csv"
+    prog.write_text(f"t,seg1.p1,seg1.p2,seg1.p3\n0,0,0,0\n{t_step},{amplitude},0,0\n")
+    rc, s, r = _run(tmp_path, name, {"controller.feedback": False, "controller.program": str(prog),
+                                     "plant.regulator.lag_scale": lag_scale})
+    assert rc == 0 and np.all(r["seg1.p1_cmd"] == np.where(r["t"] >= t_step - 1e-12, amplitude, 0.0))
+    t, p = r["t"], r["seg1.p1"]
+    first = np.flatnonzero(p > 1e-9 * amplitude)[0]
+    assert np.all(p[:first] == 0.0)
+    gain = p[-1] / amplitude
+    y = 1.0 - p / p[-1]
+    fit = (t >= t[first]) & (y > 0.05) & (y < 0.9)
+    slope, icpt = np.polyfit(t[fit], np.log(y[fit]), 1)
+    lag, start = -1.0 / slope, icpt * -1.0 / slope  # ln y = -(t - start) / lag
+    model = np.where(t > start, amplitude * gain * (1.0 - np.exp(-(t - start) / lag)), 0.0)
+    return gain, start - t_step, lag, float(np.max(np.abs(p - model)[t > start + 0.01]))
+
+
+def test_lag_scale_scales_the_regulators_lag_and_nothing_else(tmp_path):
+    """``[plant.regulator] lag_scale = 3``: the delivered pressure's step response has three
+    times the lag (tau 30 -> 90 ms), the same dead time and the same gain as the nominal
+    regulator's own step response; each is a first-order response after its dead time."""
+    g1, d1, lag1, miss1 = _step_response(tmp_path, "lag1", 1.0)
+    g3, d3, lag3, miss3 = _step_response(tmp_path, "lag3", 3.0)
+    assert lag1 == pytest.approx(0.03, rel=1e-3) and lag3 == pytest.approx(3 * lag1, rel=1e-3)
+    # the regulator's delay (120 ms) plus the loop's hold of a step (4 ms), in both
+    assert d1 == pytest.approx(0.124, abs=2e-3) and d3 == pytest.approx(d1, abs=2e-4)
+    assert g1 == pytest.approx(1.0, rel=1e-4) and g3 == pytest.approx(g1, rel=1e-4)
+    assert miss1 < 20.0 and miss3 < 20.0  # Pa of 20 kPa: first order, nothing else
+
+
 def test_a_diverging_run_stops_keeps_its_records_and_exits_nonzero(tmp_path, capsys):
     rc, s, r = _run(tmp_path, "div", {"duration": 3.0, "plant.scale.mass": 30.0})
     assert rc == 1 and s["failed"] and ("diverged" in s["failed"] or "range" in s["failed"])
