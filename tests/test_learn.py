@@ -84,6 +84,37 @@ def test_learned_feedforward_goes_into_the_controller_fmu_table(tmp_path):
     assert np.array_equal(learnt.u_ff[100:], plain.u_ff[100:])
 
 
+def test_after_a_rejected_trial_the_next_starts_from_the_best_correction(monkeypatch):
+    """The trial guard: a trial worse than the best is rejected, and the next trial's
+    correction is the learning step from the *best* trial with half the gain.  The law is
+    linear, ``du' = Q[du_b] + gamma Q[C e_b]``, so each trial after a rejected one carries
+    ``(du_rejected + Q[du_b]) / 2``: compared as arrays (a guard that halves the gain but
+    keeps the rejected correction gives ``Q[du_r] + gamma/2 Q[C e_r]``)."""
+    from softpcc.loop import master
+    from softpcc.loop.learning import LearningLaw, q_filter
+
+    sc = load_scenario(SCENARIOS / "e1_circle.toml", overrides={"duration": 2.0})
+    cfg = _mismatched(sc)
+    hand = lambda g: ln.LearningDesign(LearningLaw(g, 35, 4.5, cfg.step), np.array([1.0]),
+                                       np.array([[0.5]]), ["set by hand"])
+    start = ln.learn(sc, None, trials=2, cfg=cfg, design=hand(1.0)).correction  # a correction != 0
+    tried, simulate = [], master.simulate
+    monkeypatch.setattr(master, "simulate", lambda robot, ref, c, fm, **kw: (
+        tried.append(c.feedforward_correction.copy()), simulate(robot, ref, c, fm, **kw))[1])
+    # gamma = 4 overshoots: trials 2 and 3 are worse than trial 1 (on this plant)
+    res = ln.learn(sc, None, trials=4, cfg=replace(cfg, feedforward_correction=start),
+                   design=hand(4.0))
+    rms, rejected = res.summary["rms_error_m_per_trial"], res.summary["rejected_trials"]
+    assert rejected == [2, 3] and rms[3] < rms[0] < min(rms[1], rms[2]), (rms, rejected)
+    assert np.array_equal(tried[0], start)
+    q_best = q_filter(tried[0], hand(1.0).law)  # trial 1 is the best throughout
+    for r in rejected:  # 1-based trial numbers: tried[r] is the trial after r
+        assert not np.allclose(tried[r], tried[r - 1], rtol=0.05)
+        np.testing.assert_allclose(tried[r], (tried[r - 1] + q_best) / 2, rtol=0,
+                                   atol=1e-9 * np.abs(q_best).max())
+    assert [row["gain"] for row in res.trials] == [4.0, 2.0, 1.0, 1.0]
+
+
 @pytest.mark.slow
 def test_learning_trials_meet_the_plant_of_the_plant_section():
     """A trial with no correction is the scenario's own run, on the sections plant too."""
