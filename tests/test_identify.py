@@ -58,6 +58,59 @@ def test_statics_and_regulator_recovered_without_noise(clean, tmp_path):
     seg = sc2.robot().segments[0]
     assert seg.a4 == pytest.approx(res.robot.segments[0].a4, rel=1e-12)
     assert (tmp_path / "id" / "identify.json").is_file()
+    # identify.json's standard errors are the square roots of its covariance's diagonal
+    import json
+
+    summary = json.loads((tmp_path / "id" / "identify.json").read_text())
+    for fit in ("statics", "regulator", "damping"):
+        se = [p["se"] for p in summary[fit]["parameters"].values()]
+        cov = np.array(summary[fit]["covariance"])
+        assert np.allclose(se, np.sqrt(np.diag(cov)), rtol=1e-12, atol=0), fit
+
+
+def _linear_fit(X, y):
+    """The identification's estimator (Gauss-Newton, standard errors) on ``X theta = y``."""
+    from softpcc.design.identify_lsq import gauss_newton
+
+    p = X.shape[1]
+    return gauss_newton(lambda th: (X @ th - y, X), np.full(p, 0.5), [f"t{i}" for i in range(p)], "m")
+
+
+def test_standard_errors_cover_the_truth_at_their_nominal_rate():
+    """The estimator's standard errors against the textbook least-squares ones and the truth.
+
+    A linear model the size of the default experiment's statics (17 sets x 3 marker
+    coordinates = 51 residuals, 6 parameters), 600 seeded noise draws: the estimates fall
+    within one and two standard errors of the truth as often as Student's t with 45 degrees
+    of freedom says (67.7 %, 94.8 %), and doubling the data shrinks the standard errors
+    by sqrt(2).  (Planted: the errors divided by sqrt(number of residuals), ~7x too small.)"""
+    from scipy import stats
+
+    rng = np.random.default_rng(7)
+    m, p, sigma = 51, 6, 1e-4
+    x = np.linspace(-1.0, 1.0, m)
+    X = np.column_stack([np.cos(k * np.arccos(x)) for k in range(p)]) * [1, 2, 0.5, 1, 3, 1]
+    theta = np.array([1.0, -0.4, 0.25, 2.0, 0.1, -1.2])
+    # one draw against the textbook formulas: s^2 (X^T X)^-1, s^2 = |r|^2 / (m - p)
+    y = X @ theta + sigma * rng.standard_normal(m)
+    est = _linear_fit(X, y)
+    coef, rss, *_ = np.linalg.lstsq(X, y, rcond=None)
+    cov = rss[0] / (m - p) * np.linalg.inv(X.T @ X)
+    assert np.allclose(est.values, coef, rtol=1e-9, atol=1e-12)
+    assert np.allclose(est.cov, cov, rtol=1e-8) and np.allclose(est.se, np.sqrt(np.diag(cov)), rtol=1e-8)
+    z, ratio = [], []
+    X2 = np.vstack([X, X])
+    for _ in range(600):
+        y = X @ theta + sigma * rng.standard_normal(m)
+        est = _linear_fit(X, y)
+        z.append((est.values - theta) / est.se)
+        y2 = np.r_[y, X @ theta + sigma * rng.standard_normal(m)]
+        ratio.append(_linear_fit(X2, y2).se / est.se)
+    z = np.abs(np.array(z))
+    for k in (1.0, 2.0):
+        nominal = 1 - 2 * stats.t.sf(k, m - p)
+        assert np.mean(z <= k) == pytest.approx(nominal, abs=0.035 if k == 1 else 0.02), (k, np.mean(z <= k))
+    assert np.mean(ratio) == pytest.approx(1 / np.sqrt(2), rel=0.02), np.mean(ratio)
 
 
 @pytest.mark.slow
@@ -73,6 +126,39 @@ def test_standard_errors_cover_the_truth_over_noisy_repeats(tmp_path):
     assert misses == 0, z
     # and the standard errors are not vacuous: the estimates scatter on their scale
     assert 0.1 < np.sqrt(np.mean(np.square(z))) < 3.0, z
+
+
+@pytest.mark.slow  # 30 statics fits of the real model (~10 s each on a loaded machine)
+def test_statics_standard_errors_cover_the_truth_at_the_default_data_size(tmp_path):
+    """The statics fit of the real model on the default experiment's sets (16 sets, their
+    delivered pressures as played), the positions the model's equilibria under the hidden
+    draw plus seeded noise (0.1 mm): ten repeats within their standard errors at the
+    nominal rate (mean z^2 ~ 1), and the same sets twice (new noise) halve the variance."""
+    from dataclasses import replace
+
+    from softpcc.bench.identify import DRAW
+    from softpcc.design.identify_fit import fit_statics
+    from softpcc.model import dynamics as dm
+
+    scen, data, _truth, _ = record(tmp_path, noise=False)  # the default data size
+    robot = load_scenario(scen).robot()
+    sets = identify_data.settled_sets(identify_data.read_data(data, robot))
+    dyn = dm.dynamics(robot)
+    p = dyn.p0.copy()
+    for k, f in DRAW.items():
+        p[dm.param_index(robot, "seg1." + k)] *= f
+    exact = [replace(s, y=np.asarray(dyn.tip(dyn.equilibrium(s.u, p), p)[2]).ravel()) for s in sets]
+    z, ratio = [], []
+    for seed in range(10):
+        rng = np.random.default_rng(seed)
+        noisy = lambda: [replace(s, y=s.y + 1e-4 * rng.standard_normal(s.y.shape)) for s in exact]
+        one = noisy()
+        est, _ = fit_statics(robot, one, True, p0=p)
+        z.append((est.values - p[[dm.param_index(robot, n) for n in est.names]]) / est.se)
+        ratio.append(fit_statics(robot, one + noisy(), True, p0=p)[0].se / est.se)
+    z = np.array(z)
+    assert 0.5 < np.mean(z ** 2) < 1.8 and np.mean(np.abs(z) <= 2) >= 0.85, z
+    assert np.median(ratio) == pytest.approx(1 / np.sqrt(2), rel=0.08), ratio
 
 
 # ---------------------------------------------------------------------------
