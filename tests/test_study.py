@@ -215,6 +215,24 @@ def test_batches_in_flight_follow_the_clusters_threads(tmp_path, monkeypatch):
     assert at_once == 4, f"{at_once} batches ran at once on 4 threads"
 
 
+def test_a_hung_test_fails_with_the_stacks_of_its_threads(tmp_path):
+    """The suite's time bound (pytest-timeout, pyproject's settings): a test that waits for
+    ever on a lock held by another thread fails, the waiting thread's stack printed."""
+    f = tmp_path / "test_hang.py"
+    f.write_text("import threading\n\ndef test_hang():\n    held = threading.Lock()\n"
+                 "    held.acquire()\n    threading.Thread(target=held.acquire, daemon=True).start()\n"
+                 "    held.acquire()\n")
+    p = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-c",
+                        str(ROOT / "pyproject.toml"), "--rootdir", str(tmp_path), "-o", "timeout=3",
+                        str(f)], capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert p.returncode == 1 and "1 failed" in p.stdout, p.stdout + p.stderr
+    assert "Timeout" in p.stdout and "held.acquire()" in p.stdout, p.stdout
+    import tomllib
+
+    ini = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["pytest"]["ini_options"]
+    assert 0 < ini["timeout"] <= 1800 and ini["timeout_method"] == "signal"
+
+
 def test_bench_dask_tax_separates_per_task_and_fixed_cpu(tmp_path):
     """``bench study --cases tax``: one run a batch makes a task of every run, and costs
     more than the default batches by Dask's CPU per task; the real runs come back after."""
