@@ -131,11 +131,87 @@ def test_actual_regulator_delay_and_gain_are_what_the_plant_receives(tmp_path):
     assert g == pytest.approx(0.9, rel=1e-3)
 
 
+def _step_response(tmp_path, name, lag_scale, amplitude=20e3, t_step=0.2):
+    """A 20 kPa step on bellow 1 (open loop, a pressure program) through the plant's regulator:
+    ``(gain, dead time, lag)`` [-, s, s] of the delivered pressure, fitted to the first-order
+    step response ``A g (1 - exp(-(t - t_step - dead) / lag))`` (``ln`` of the distance
+    to the end value is a straight line in ``t``), and the largest misfit [Pa]."""
+    prog = tmp_path / "step.csv"
+    prog.write_text(f"t,seg1.p1,seg1.p2,seg1.p3\n0,0,0,0\n{t_step},{amplitude},0,0\n")
+    rc, s, r = _run(tmp_path, name, {"controller.feedback": False, "controller.program": str(prog),
+                                     "plant.regulator.lag_scale": lag_scale})
+    assert rc == 0 and np.all(r["seg1.p1_cmd"] == np.where(r["t"] >= t_step - 1e-12, amplitude, 0.0))
+    t, p = r["t"], r["seg1.p1"]
+    first = np.flatnonzero(p > 1e-9 * amplitude)[0]
+    assert np.all(p[:first] == 0.0)
+    gain = p[-1] / amplitude
+    y = 1.0 - p / p[-1]
+    fit = (t >= t[first]) & (y > 0.05) & (y < 0.9)
+    slope, icpt = np.polyfit(t[fit], np.log(y[fit]), 1)
+    lag, start = -1.0 / slope, icpt * -1.0 / slope  # ln y = -(t - start) / lag
+    model = np.where(t > start, amplitude * gain * (1.0 - np.exp(-(t - start) / lag)), 0.0)
+    return gain, start - t_step, lag, float(np.max(np.abs(p - model)[t > start + 0.01]))
+
+
+def test_lag_scale_scales_the_regulators_lag_and_nothing_else(tmp_path):
+    """``[plant.regulator] lag_scale = 3``: the delivered pressure's step response has three
+    times the lag (tau 30 -> 90 ms), the same dead time and the same gain as the nominal
+    regulator's own step response; each is a first-order response after its dead time."""
+    g1, d1, lag1, miss1 = _step_response(tmp_path, "lag1", 1.0)
+    g3, d3, lag3, miss3 = _step_response(tmp_path, "lag3", 3.0)
+    assert lag1 == pytest.approx(0.03, rel=1e-3) and lag3 == pytest.approx(3 * lag1, rel=1e-3)
+    # the regulator's delay (120 ms) plus the loop's hold of a step (4 ms), in both
+    assert d1 == pytest.approx(0.124, abs=2e-3) and d3 == pytest.approx(d1, abs=2e-4)
+    assert g1 == pytest.approx(1.0, rel=1e-4) and g3 == pytest.approx(g1, rel=1e-4)
+    assert miss1 < 20.0 and miss3 < 20.0  # Pa of 20 kPa: first order, nothing else
+
+
 def test_a_diverging_run_stops_keeps_its_records_and_exits_nonzero(tmp_path, capsys):
     rc, s, r = _run(tmp_path, "div", {"duration": 3.0, "plant.scale.mass": 30.0})
-    assert rc == 1 and s["failed"] and "diverged" in s["failed"] or "range" in s["failed"]
+    assert rc == 1 and s["failed"] and ("diverged" in s["failed"] or "range" in s["failed"])
     assert 1 < s["steps"] < 3.0 * 250 and len(r["t"]) == s["steps"]
     assert "partial results kept" in capsys.readouterr().err
+
+
+# open loop, a tip 68 mm above the base (strain +5.6 %): on a plant with a tenth of the
+# axial stiffness the segment stretches past the model's range (strain > 0.3) while its
+# tip stays ~20 mm from the desired point, well within the robot's 64.4 mm length
+STRETCH = """
+duration = 2.0
+[trajectory]
+kind = "expr"
+x = "0.01 * cos(6 * t)"
+y = "0.01 * sin(6 * t)"
+z = 0.068
+[controller]
+feedback = false
+"""
+
+
+def test_a_run_stopped_by_its_bounds_check_is_marked_failed(tmp_path, capsys):
+    """A segment leaves the model's range with a tip error the after-run divergence check
+    (``divergent``) does not see: only the loop's bounds check stops it.  The run exits 1
+    with ``failed`` and its reason, its records end there, and every figure marks it."""
+    from softpcc.loop.master import divergent
+    from softpcc.model.robot import state_range
+    from softpcc.outputs.plots import replot_run
+
+    f = tmp_path / "stretch.toml"
+    f.write_text(STRETCH)
+    rc, s, r = _run(tmp_path, "stretch", {"duration": 2.0, "outputs.figures": True,
+                                          "plant.scale.a1": 0.1, "plant.scale.a2": 0.1}, scenario=f)
+    robot = load_scenario(f).robot()
+    assert not divergent({"max_error_m": float(np.max(r["err"]))}, robot)  # < 64.4 mm
+    assert rc == 1 and s["failed"] and "segment 1 left the model's range" in s["failed"], s["failed"]
+    assert "partial results kept" in capsys.readouterr().err
+    # stopped at a bounds check (every 0.5 s), where the recorded strain is out of range
+    assert 1 < s["steps"] < 2.0 * 250 and len(r["t"]) == s["steps"] and (s["steps"] - 1) % 125 == 0
+    assert r["q.seg1.eps"][-1] > state_range(robot)[1][0] >= np.max(r["q.seg1.eps"][:-125])
+    out = tmp_path / "stretch"
+    assert all((out / f"{n}.png").is_file() for n in ("tracking", "states", "error", "pressures"))
+    mark = f"run failed: stopped at t = {r['t'][-1]:.4g} s"
+    for svg in replot_run(out, "svg"):  # the same figures, their text legible in the SVG
+        assert mark in svg.read_text(), svg.name
 
 
 # --- upright chains ----------------------------------------------------------
@@ -175,7 +251,7 @@ def _check(tmp_path, text, capsys):
     f.write_text(text)
     rc = cli.main(["check", str(f)])
     out = capsys.readouterr()
-    return rc, out.out + out.err
+    return rc, out.out + out.err, out.out
 
 
 CIRCLE = """
@@ -199,19 +275,49 @@ z = {z}
     (CIRCLE.format(r=0.02, z=0.06) + "[sensors.imu]\nnoise_std = 0.2\n", 0, "did you mean deg"),
 ])
 def test_check_catches_each_case(tmp_path, capsys, text, rc, words):
-    got, out = _check(tmp_path, text, capsys)
+    got, out, result = _check(tmp_path, text, capsys)
     assert got == rc and words in out, out
-    for line in out.strip().splitlines():
+    # the result lines on stdout, whatever the caches held (progress goes to stderr)
+    for line in result.strip().splitlines():
         assert ": ok — " in line or ": error: " in line or ": warning: " in line, line
+
+
+@pytest.mark.parametrize("quiet", [False, True])
+def test_check_on_a_cold_cache_keeps_progress_off_its_result_lines(tmp_path, quiet):
+    """A fresh process and an empty cache: the IK and the feedforward are compiled on
+    the way, announced on stderr (closed by the file's done line; nothing with
+    ``--quiet``); stdout holds the result line alone."""
+    import os
+    import subprocess
+    import sys
+
+    from helpers import ROOT
+
+    f = tmp_path / "s.toml"
+    f.write_text(CIRCLE.format(r=0.02, z=0.06))
+    env = {**os.environ, "SOFTPCC_CACHE": str(tmp_path / "cache"),
+           "PYTHONPATH": str(ROOT / "python") + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    p = subprocess.run([sys.executable, "-m", "softpcc.cli", "check", str(f)] + ["--quiet"] * quiet,
+                       env=env, capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.splitlines() == [p.stdout.strip()] and p.stdout.startswith(f"{f}: ok — ")
+    assert any((tmp_path / "cache").rglob("*.so"))  # the cache was cold: the check compiled
+    if quiet:
+        assert p.stderr == ""
+        return
+    err = p.stderr.splitlines()
+    assert all(line.startswith("softpcc: ") for line in err), err
+    assert any("compiling" in line for line in err), err
+    assert err[0] == f"softpcc: checking {f} ..." and err[-1].startswith(f"softpcc: checking {f}: done in ")
 
 
 def test_check_reports_an_unstable_ik_only_chain_as_a_warning(tmp_path, capsys):
     text = ('[robot]\nsegments = 2\ncalibration = "segment"\n[trajectory]\nkind = "expr"\n'
             'x = "0.02 * cos(t)"\ny = "0.02 * sin(t)"\nz = 0.12\nt_end = 6.0\npoints = 50\n')
-    rc, out = _check(tmp_path, text, capsys)
+    rc, out, _ = _check(tmp_path, text, capsys)
     assert rc == 0 and "warning: [robot] a4: the upright robot is statically unstable" in out
     assert "statically UNSTABLE when straight" in out  # the ok line says it too
-    rc, out = _check(tmp_path, text.replace('calibration = "segment"', 'calibration = "chain"'), capsys)
+    rc, out, _ = _check(tmp_path, text.replace('calibration = "segment"', 'calibration = "chain"'), capsys)
     assert rc == 0 and "warning" not in out and "statically stable upright (gravity leaves" in out
 
 

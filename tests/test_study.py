@@ -178,7 +178,6 @@ def test_a_local_cluster_beside_another_one_warns_of_no_port(recwarn):
 def test_batches_in_flight_follow_the_clusters_threads(tmp_path, monkeypatch):
     """A worker of 4 threads runs 4 batches at once (two per thread in flight); counting
     workers, not threads, kept 2 in flight and left half of it idle."""
-    import multiprocessing
     from types import SimpleNamespace
 
     import dask
@@ -191,7 +190,7 @@ def test_batches_in_flight_follow_the_clusters_threads(tmp_path, monkeypatch):
         time.sleep(0.02)
         return SimpleNamespace(summary={"rms_error_m": 1.0, "max_error_m": 1.0})
 
-    monkeypatch.setattr(study_exec, "_simulate", sleeping_run)  # before the workers fork
+    monkeypatch.setattr(study_exec, "_simulate", sleeping_run)  # to the workers by StandIn
     monkeypatch.setattr(study, "make_bundle", lambda scen, base: study_exec.Bundle(
         "threads", str(scen), {scen.name: scen.read_bytes()}, None, {}, "", 2))
     spans, done = [], study_exec.Profile.batch_done
@@ -201,9 +200,10 @@ def test_batches_in_flight_follow_the_clusters_threads(tmp_path, monkeypatch):
                                 "monte_carlo": {"samples": 160, "seed": 1, "parameters": {
                                     "regulator.delay": {"dist": "uniform", "low": 0.06, "high": 0.15}}},
                                 "outputs": {"figures": False, "series": False}}, ROOT)
-    if "fork" not in multiprocessing.get_all_start_methods():
-        pytest.skip("the stand-in runs reach the workers by fork")
-    with study_exec.dask_settings(), dask.config.set({"distributed.worker.multiprocessing-method": "fork"}):
+    method = study_exec._start_method()  # never a fork of this multi-threaded process
+    with study_exec.dask_settings(), dask.config.set({"distributed.worker.multiprocessing-method": method}):
+        if method == "forkserver":
+            study_exec._preload_forkserver()
         cluster = LocalCluster(n_workers=1, threads_per_worker=4, processes=True, dashboard_address=None,
                                scheduler_kwargs={"dashboard_address": "127.0.0.1:0"})
         try:
@@ -214,6 +214,24 @@ def test_batches_in_flight_follow_the_clusters_threads(tmp_path, monkeypatch):
     events = sorted([(t0, 1) for t0, _ in spans] + [(t1, -1) for _, t1 in spans])
     at_once = max(np.cumsum([e for _, e in events]))
     assert at_once == 4, f"{at_once} batches ran at once on 4 threads"
+
+
+def test_a_hung_test_fails_with_the_stacks_of_its_threads(tmp_path):
+    """The suite's time bound (pytest-timeout, pyproject's settings): a test that waits for
+    ever on a lock held by another thread fails, the waiting thread's stack printed."""
+    f = tmp_path / "test_hang.py"
+    f.write_text("import threading\n\ndef test_hang():\n    held = threading.Lock()\n"
+                 "    held.acquire()\n    threading.Thread(target=held.acquire, daemon=True).start()\n"
+                 "    held.acquire()\n")
+    p = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-c",
+                        str(ROOT / "pyproject.toml"), "--rootdir", str(tmp_path), "-o", "timeout=3",
+                        str(f)], capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert p.returncode == 1 and "1 failed" in p.stdout, p.stdout + p.stderr
+    assert "Timeout" in p.stdout and "held.acquire()" in p.stdout, p.stdout
+    import tomllib
+
+    ini = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["pytest"]["ini_options"]
+    assert 0 < ini["timeout"] <= 1800 and ini["timeout_method"] == "signal"
 
 
 def test_bench_dask_tax_separates_per_task_and_fixed_cpu(tmp_path):
