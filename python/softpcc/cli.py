@@ -384,18 +384,21 @@ def cmd_build_fmus(args) -> int:
         files = sorted(str(p) for p in Path("scenarios").glob("*.toml"))
         if not files:
             raise SoftPCCError("build-fmus: no scenarios given and none found in ./scenarios")
-    robots = []
+    robots, sections = [], []      # the plant each loop meets: [plant] model, sections
     for f in files:
         sc = load_scenario(f)
-        if args.scenarios or sc.closed_loop:
-            if sc.robot() not in robots:
-                robots.append(sc.robot())
+        n_sec = sc.plant.sections if sc.plant.model == "sections" else None
+        if (args.scenarios or sc.closed_loop) and (sc.robot(), n_sec) not in zip(robots, sections):
+            robots.append(sc.robot())
+            sections.append(n_sec)
     versions = tuple(args.fmi) if args.fmi else (2, 3)
     Path(args.out).mkdir(parents=True, exist_ok=True)
     kw = {}
     if args.platforms:      # only when asked for: the default is build_all's
         kw["platforms"] = [p.strip() for item in args.platforms for p in item.split(",")
                            if p.strip()]
+    if any(n is not None for n in sections):
+        kw["plant_sections"] = sections
     paths = fn(robots, args.out, fmi_versions=versions, **kw)
     for p in paths or ():
         print(p)

@@ -68,15 +68,37 @@ def _num(x: float) -> str:
     return repr(float(x))
 
 
+def _units(prefix: str, units, indent: str) -> list[str]:
+    """An SSP ``Units`` element (``<prefix>:Units`` of ``ssc:Unit``) defining ``units``:
+    every unit a connector or parameter names must be defined in the file (SSP 1.0, 5.3.4)."""
+    from softpcc.fmi.units import _BASE, _parse_unit
+
+    units = sorted({u for u in units if u})
+    if not units:
+        return []
+    out = [f"{indent}<{prefix}:Units>"]
+    for u in units:
+        exps, factor = _parse_unit(u)
+        attrs = "".join(f' {b}="{exps[b]}"' for b in _BASE if b in exps)
+        if factor != 1.0:
+            attrs += f' factor="{factor!r}"'
+        out.append(f"{indent}  <ssc:Unit name={quoteattr(u)}><ssc:BaseUnit{attrs}/></ssc:Unit>")
+    out.append(f"{indent}</{prefix}:Units>")
+    return out
+
+
 def _ssv(name: str, values: dict, units: dict) -> str:
     lines = ['<?xml version="1.0" encoding="UTF-8"?>',
-             f'<ssv:ParameterSet xmlns:ssv="{_NS["ssv"]}" version="1.0" name={quoteattr(name)}>',
+             f'<ssv:ParameterSet xmlns:ssv="{_NS["ssv"]}" xmlns:ssc="{_NS["ssc"]}" version="1.0" '
+             f'name={quoteattr(name)}>',
              "  <ssv:Parameters>"]
     for k, v in values.items():
         u = f" unit={quoteattr(units[k])}" if units.get(k) else ""
         lines.append(f"    <ssv:Parameter name={quoteattr(k)}><ssv:Real value=\"{_num(v)}\"{u}/>"
                      "</ssv:Parameter>")
-    lines += ["  </ssv:Parameters>", "</ssv:ParameterSet>"]
+    lines.append("  </ssv:Parameters>")
+    lines += _units("ssv", units.values(), "  ")
+    lines.append("</ssv:ParameterSet>")
     return "\n".join(lines) + "\n"
 
 
@@ -191,7 +213,9 @@ def export_ssp(scenario, path, cfg=None, fmu_dir=None, whole_loop: bool = False)
     try:
         ref = scenario_reference(sc, cfg)
         comps = WHOLE_LOOP if whole_loop else COMPONENTS
-        fm = fmus_for(robot, Path(fmu_dir), fmi_version=2)
+        # the plant the loop meets ([plant] model = "sections" included), as softpcc run
+        fm = fmus_for(robot, Path(fmu_dir), fmi_version=2, plant_model=cfg.plant_model,
+                      sections=cfg.plant_sections)
         files = {c: Path(fm[c]) for c in comps if c != "controller"}
         files["controller"] = build_scenario_controller_fmu(sc, fmu_dir, 2, cfg=cfg,
                                                             reference=ref, estimator=whole_loop)
@@ -261,7 +285,10 @@ def _connectors(connections, snames, n) -> dict:
 def _ssd(sc, cfg, variables, params, connections, snames, n) -> str:
     h = cfg.step
     conns = _connectors(connections, snames, n)
-    descr = {"plant": "PCC soft robot (CasADi model, implicit midpoint)",
+    plant = ("PCC soft robot" if cfg.plant_model != "sections" else
+             f"soft robot, {cfg.plant_sections} constant-strain sections per segment (stiff: "
+             "implicit solver)")
+    descr = {"plant": f"{plant} (CasADi model, implicit midpoint)",
              "regulator": "pressure regulators: delay, rate limit, lag, saturation",
              "imu": "IMU at the tip: sampled, biased, noisy, quantised ZYX angles",
              "camera": "camera tracking the segment ends: frame rate, latency, noise, FOV",
@@ -311,6 +338,9 @@ def _ssd(sc, cfg, variables, params, connections, snames, n) -> str:
     out.append("      </ssc:Annotation>")
     out.append("    </ssd:Annotations>")
     out.append("  </ssd:System>")
+    used = [getattr(variables[c][nm], "unit", None) for c in conns for nm, _ in conns[c]]
+    used += [getattr(variables[c][nm], "unit", None) for c in conns for nm in params[c]]
+    out += _units("ssd", used, "  ")
     out.append(f'  <ssd:DefaultExperiment startTime="0" stopTime="{_num(cfg.duration)}"/>')
     out.append("</ssd:SystemStructureDescription>")
     return "\n".join(out) + "\n"

@@ -311,12 +311,25 @@ def _generate_casadi(spec: _Spec, workdir: Path) -> None:
 
 
 def _der_unit(unit: str) -> str:
+    """The unit of the time derivative of a quantity in ``unit``, in Modelica syntax.
+
+    Modelica (and FMI) allow one ``/`` with a single factor or a parenthesised
+    product after it (``1/(m.s)``, not ``1/m/s``): the ``s`` joins the
+    denominator, whose ``s`` exponent grows (``m/s`` -> ``m/s2``,
+    ``1/(m.s)`` -> ``1/(m.s2)``).
+    """
     if unit in ("", "1"):
         return "1/s"
-    m = re.fullmatch(r"(.*)/s(\d*)", unit)
-    if m:
-        return f"{m.group(1)}/s{int(m.group(2) or 1) + 1}"
-    return f"{unit}/s"
+    num, _, den = unit.partition("/")
+    factors = [f for f in den.strip("()").split(".") if f] if den else []
+    for i, f in enumerate(factors):
+        m = re.fullmatch(r"s(\d*)", f)
+        if m:
+            factors[i] = f"s{int(m.group(1) or 1) + 1}"
+            break
+    else:
+        factors.append("s")
+    return f"{num}/{factors[0]}" if len(factors) == 1 else f"{num}/({'.'.join(factors)})"
 
 
 # --------------------------------------------------------------------------
@@ -824,13 +837,16 @@ def build_component_fmu(kind: str, n_channels: int, out_dir: Path | str,
 
 def build_all(robots: Sequence, out_dir: Path | str,
               fmi_versions: Sequence[int] = (2, 3),
-              platforms: Sequence[str] | None = None) -> list[Path]:
+              platforms: Sequence[str] | None = None,
+              plant_sections: Sequence[int | None] | None = None) -> list[Path]:
     """Build every FMU the given robots need.
 
-    For each robot: its plant (``softpcc.model.plant.plant_model(robot)``), a
-    regulator with one channel per bellow (3 per segment) and a camera with
-    one marker per segment tip; plus one IMU.  Each in every FMI version of
-    ``fmi_versions``; FMUs shared by several robots are built once.
+    For each robot: its plant (``softpcc.model.plant.plant_model(robot)``, or
+    the sections plant :func:`softpcc.model.sections.sections_plant_model`
+    where ``plant_sections`` asks for it), a regulator with one channel per
+    bellow (3 per segment) and a camera with one marker per segment tip; plus
+    one IMU.  Each in every FMI version of ``fmi_versions``; FMUs shared by
+    several robots are built once.
 
     Parameters
     ----------
@@ -844,6 +860,11 @@ def build_all(robots: Sequence, out_dir: Path | str,
         Binary platforms of every FMU (see :func:`build_plant_fmu`).  FMI 2
         FMUs get those FMI 2 can name (``aarch64-linux`` only goes into FMI 3);
         every toolchain is checked before the first FMU is built.
+    plant_sections : sequence of (int or None), optional
+        One per robot: the sections per segment of its plant (a scenario's
+        ``[plant] model = "sections"``, ``sections``), None for the PCC plant
+        (the default for every robot).  The sections plant's FMU is named
+        ``<plant>_s<sections>_fmi<v>.fmu``.
 
     Returns
     -------
@@ -857,10 +878,16 @@ def build_all(robots: Sequence, out_dir: Path | str,
         # nothing FMI 2 can name: let the check say so for the platforms asked for
         per_version[v] = _check_platforms(plats or platforms, v)
 
+    sections = list(plant_sections) if plant_sections is not None else [None] * len(robots)
+    if len(sections) != len(robots):
+        raise ValueError(f"plant_sections: {len(sections)} entries for {len(robots)} robots")
+    models: dict = {}
     paths: list[Path] = []
     for v in fmi_versions:
-        for robot in robots:
-            paths.append(build_plant_fmu(plant_mod.plant_model(robot), out_dir, v,
+        for robot, n_sec in zip(robots, sections):
+            if (robot, n_sec) not in models:
+                models[robot, n_sec] = _plant_of(robot, n_sec)
+            paths.append(build_plant_fmu(models[robot, n_sec], out_dir, v,
                                          platforms=per_version[v]))
             paths.append(build_component_fmu("regulator", 3 * robot.n_segments, out_dir, v,
                                              platforms=per_version[v]))
@@ -869,3 +896,12 @@ def build_all(robots: Sequence, out_dir: Path | str,
         paths.append(build_component_fmu("imu", 1, out_dir, v, platforms=per_version[v]))
     seen: set[Path] = set()
     return [p for p in paths if not (p in seen or seen.add(p))]
+
+
+def _plant_of(robot, sections: int | None) -> SymbolicModel:
+    """The plant model a loop meets: the PCC plant, or the sections plant with ``sections``."""
+    if sections is None:
+        return plant_mod.plant_model(robot)
+    from softpcc.model.sections import sections_plant_model
+
+    return sections_plant_model(robot, int(sections))

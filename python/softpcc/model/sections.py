@@ -33,6 +33,7 @@ the sections' angles in space).
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 
@@ -101,9 +102,31 @@ def sections_plant_model(robot: Robot, sections: int, n_newton: int = 3,
         As for :func:`softpcc.model.plant.plant_model`.
     """
     _check(sections)
-    return plant_mod.plant_model(robot, n_newton=n_newton,
-                          quadrature=quadrature or default_quadrature(sections),
-                          default_step=default_step, jacobian=jacobian, sections=int(sections))
+    model = plant_mod.plant_model(robot, n_newton=n_newton,
+                                  quadrature=quadrature or default_quadrature(sections),
+                                  default_step=default_step, jacobian=jacobian,
+                                  sections=int(sections))
+    if sections == 1:
+        return model
+    lam = fastest_eigenvalue(model)
+    note = (f"; stiff: fastest eigenvalue {lam:.2g} /s at rest (the sections' deviation "
+            f"modes), so model exchange needs an implicit solver (CVODE BDF) -- explicit "
+            f"Euler is stable only for h < {2 / abs(lam):.1e} s; co-simulation integrates "
+            f"with its implicit midpoint step at h_max = {default_step:g} s")
+    return replace(model, description=model.description + note,
+                   meta={**model.meta, "fastest_eigenvalue": lam})
+
+
+def fastest_eigenvalue(model) -> float:
+    """The most negative real part of the eigenvalues of ``d ode / d x`` at the rest state
+    (zero states and pressures, the nominal parameters) [1/s]: the plant's stiffness."""
+    import casadi as ca
+
+    nx, nu = len(model.states), len(model.inputs)
+    x = ca.MX.sym("x", nx)
+    p0 = np.array([v.start for v in model.parameters])
+    jac = ca.Function("jac_x", [x], [ca.jacobian(model.ode(x, np.zeros(nu), p0), x)])
+    return float(np.linalg.eigvals(np.array(jac(np.zeros(nx)))).real.min())
 
 
 def embedding(robot: Robot, sections: int) -> np.ndarray:
