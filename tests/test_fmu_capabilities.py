@@ -96,9 +96,14 @@ def test_unit_grammar_itself():
 
 @pytest.fixture(scope="module")
 def e1_fmus(tmp_path_factory):
+    from softpcc.export.controller_fmu import build_scenario_controller_fmu
+
     out = tmp_path_factory.mktemp("cap")
-    sc = load_scenario(E1)
-    return {v: cosim.fmus_for(sc.robot(), out, v) for v in (2, 3)}
+    sc = load_scenario(E1, overrides={"duration": 0.5})
+    fmus = {v: dict(cosim.fmus_for(sc.robot(), out, v)) for v in (2, 3)}
+    for v in (2, 3):
+        fmus[v]["controller"] = build_scenario_controller_fmu(sc, out, v, estimator=True)
+    return fmus
 
 
 @pytest.mark.parametrize("version", (2, 3))
@@ -142,3 +147,144 @@ def test_ssp_defines_the_units_it_references(tmp_path):
             d = {u.get("name") for u in ssv.findall("ssv:Units/ssc:Unit", ns)}
             u = {r.get("unit") for r in ssv.iter(f"{{{ns['ssv']}}}Real") if r.get("unit")}
             assert d == u, name
+
+
+# ---------------------------------------------------------------------------
+# FMU state: restoring a saved state and stepping reproduces the trajectory bit for bit
+# ---------------------------------------------------------------------------
+H, N_STEPS, K_SAVE = 4e-3, 40, 15
+
+
+def _inputs(md, k: int) -> dict:
+    """Deterministic, changing inputs at step k (a rotation for the IMU's tip.R)."""
+    vals = {}
+    a = 0.1 * k
+    R = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+    for i, v in enumerate(x for x in md.modelVariables if x.causality == "input"):
+        if v.name.startswith("tip.R"):
+            vals[v.name] = float(R[int(v.name[-2]) - 1, int(v.name[-1]) - 1])
+        else:
+            amp = {"Pa": 2e4, "m": 0.03, "rad/s": 0.5}.get(v.unit, 0.1)
+            vals[v.name] = amp * np.sin(0.37 * k + i) + (0.06 if v.name.endswith(".z") else 0)
+    return vals
+
+
+class _Run:
+    """An FMPy co-simulation or model-exchange instance of one FMU, stepped with _inputs."""
+
+    def __init__(self, fmu: Path, version: int, me: bool):
+        from fmpy import extract, read_model_description
+        from fmpy.fmi2 import FMU2Model, FMU2Slave
+        from fmpy.fmi3 import FMU3Model, FMU3Slave
+
+        self.md = md = read_model_description(str(fmu))
+        self.version, self.me = version, me
+        cls = {(2, 0): FMU2Slave, (2, 1): FMU2Model, (3, 0): FMU3Slave, (3, 1): FMU3Model}
+        ident = (md.modelExchange if me else md.coSimulation).modelIdentifier
+        self.f = cls[version, int(me)](guid=md.guid, unzipDirectory=extract(str(fmu)),
+                                       modelIdentifier=ident, instanceName="state")
+        self.f.instantiate()
+        self.vr = {v.name: v.valueReference for v in md.modelVariables}
+        self.reals = [v.valueReference for v in md.modelVariables
+                      if v.type in ("Real", "Float64") and v.causality in ("output", "local")]
+        if version == 2:
+            self.f.setupExperiment(startTime=0.0)
+            self.f.enterInitializationMode()
+        else:
+            self.f.enterInitializationMode(startTime=0.0)
+        self.f.exitInitializationMode()
+        self.nx = md.numberOfContinuousStates if me else 0
+        if me:
+            self._events()
+
+    def _set(self, vals):
+        vrs = [self.vr[k] for k in vals]
+        (self.f.setReal if self.version == 2 else self.f.setFloat64)(vrs, list(vals.values()))
+
+    def _get(self):
+        return np.array((self.f.getReal if self.version == 2 else self.f.getFloat64)(self.reals))
+
+    def _events(self):
+        # event iteration, then continuous-time mode; returns the next time event
+        update = self.f.newDiscreteStates if self.version == 2 else self.f.updateDiscreteStates
+        r = update()
+        while r[0]:
+            r = update()
+        self.next = r[5] if r[4] else np.inf
+        self.f.enterContinuousTimeMode()
+
+    def step(self, k: int) -> np.ndarray:
+        self._set(_inputs(self.md, k))
+        t = k * H
+        if not self.me:
+            self.f.doStep(t, H)
+            return self._get()
+        from ctypes import c_double
+        # explicit Euler sub-steps of model exchange, stopping at time events
+        x, dx = (c_double * self.nx)(), (c_double * self.nx)()
+        t_end = t + H
+        while t < t_end - 1e-12:
+            h = min(t_end, self.next, t + 5e-4) - t     # explicit Euler: PCC needs < 3 ms
+            self.f.getContinuousStates(x, self.nx)
+            (self.f.getDerivatives if self.version == 2 else
+             self.f.getContinuousStateDerivatives)(dx, self.nx)
+            for i in range(self.nx):
+                x[i] += h * dx[i]
+            t += h
+            self.f.setTime(t)
+            self.f.setContinuousStates(x, self.nx)
+            if t >= self.next - 1e-12:
+                self.f.enterEventMode()
+                self._events()
+        return self._get()
+
+    def get_state(self):
+        # the importer's own state (its next time event) goes with the FMU's
+        return self.f.getFMUState(), getattr(self, "next", None)
+
+    def set_state(self, s):
+        self.f.setFMUState(s[0])
+        self.next = s[1]
+
+    def serialize(self, s) -> tuple:
+        return bytes(self.f.serializeFMUState(s[0])), s[1]
+
+    def deserialize(self, b: tuple):
+        return self.f.deserializeFMUState(b[0]), b[1]
+
+
+@pytest.mark.parametrize("version", (2, 3))
+@pytest.mark.parametrize("kind,me", [("plant", False), ("plant", True), ("regulator", False),
+                                     ("regulator", True), ("imu", False), ("camera", False),
+                                     ("controller", False)])
+def test_restored_state_reproduces_the_trajectory(e1_fmus, kind, me, version):
+    """Steps after fmi*SetFMUState(saved) equal the first run's bit for bit, also in a
+    second instance that deserialises the saved bytes (the regulator's delay line, the
+    sensors' noise generators and latency queues are part of the state)."""
+    run = _Run(e1_fmus[version][kind], version, me)
+    for k in range(K_SAVE):
+        run.step(k)
+    saved = run.get_state()
+    data = run.serialize(saved)
+    first = np.array([run.step(k) for k in range(K_SAVE, N_STEPS)])
+    assert np.ptp(first, axis=0).max() > 0, "nothing moved: the test would prove nothing"
+    run.set_state(saved)
+    again = np.array([run.step(k) for k in range(K_SAVE, N_STEPS)])
+    np.testing.assert_array_equal(again, first)
+    other = _Run(e1_fmus[version][kind], version, me)
+    other.set_state(other.deserialize(data))
+    np.testing.assert_array_equal(np.array([other.step(k) for k in range(K_SAVE, N_STEPS)]),
+                                  first)
+
+
+@pytest.mark.parametrize("version", (2, 3))
+def test_foreign_state_is_refused(e1_fmus, version):
+    """A state serialised by another FMU (or cut short) is refused, never restored."""
+    from fmpy.fmi1 import FMICallException
+
+    plant, reg = (_Run(e1_fmus[version][k], version, False) for k in ("plant", "regulator"))
+    data, _ = plant.serialize(plant.get_state())
+    with pytest.raises(FMICallException):
+        reg.deserialize((data, None))
+    with pytest.raises(FMICallException):
+        plant.set_state(plant.deserialize((data[:-3], None)))

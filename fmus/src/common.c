@@ -310,3 +310,181 @@ Status checkEventCount(ModelInstance *comp, const char *who, double nEvents) {
     }
     return ST_OK;
 }
+
+/* ---- FMU state ------------------------------------------------------------ */
+
+typedef struct {
+    size_t n;
+    unsigned char bytes[];
+} Snapshot;
+
+static const char STATE_MAGIC[8] = "SPCCST1";
+
+static void putBool(StateWriter *w, bool b) { unsigned char c = b ? 1 : 0; putBytes(w, &c, 1); }
+static bool getBool(StateReader *r) { unsigned char c = 0; getBytes(r, &c, 1); return c != 0; }
+
+/* the layer's part of a snapshot: the FMU's identity, then the instance */
+static void saveInstance(ModelInstance *comp, StateWriter *w) {
+    const uint32_t tokenLen = (uint32_t)strlen(INSTANTIATION_TOKEN);
+    const int32_t type = (int32_t)comp->type, state = (int32_t)comp->state;
+    putBytes(w, STATE_MAGIC, sizeof(STATE_MAGIC));
+    putBytes(w, &tokenLen, sizeof(tokenLen));
+    putBytes(w, INSTANTIATION_TOKEN, tokenLen);
+    putBytes(w, &type, sizeof(type));
+    putBytes(w, &state, sizeof(state));
+    putBytes(w, &comp->startTime, sizeof(double));
+    putBytes(w, &comp->stopTime, sizeof(double));
+    putBool(w, comp->stopTimeDefined);
+    putBytes(w, &comp->tolerance, sizeof(double));
+    putBytes(w, comp->v, sizeof(comp->v));
+    putBool(w, comp->isDirty);
+    putBool(w, comp->nextEventTimeDefined);
+    putBytes(w, &comp->nextEventTime, sizeof(double));
+    putBool(w, comp->valuesOfContinuousStatesChanged);
+    putBool(w, comp->terminateSimulation);
+    putBytes(w, &comp->nSteps, sizeof(comp->nSteps));
+    model_saveState(comp, w);
+}
+
+/* the identity of a snapshot: this FMU's, and an instance of the same interface */
+static Status checkIdentity(ModelInstance *comp, StateReader *r, const char *f) {
+    char magic[sizeof(STATE_MAGIC)];
+    uint32_t tokenLen = 0;
+    int32_t type = -1;
+    getBytes(r, magic, sizeof(magic));
+    getBytes(r, &tokenLen, sizeof(tokenLen));
+    if (!r->ok || memcmp(magic, STATE_MAGIC, sizeof(magic)) != 0 ||
+        tokenLen != strlen(INSTANTIATION_TOKEN) || r->n - r->pos < tokenLen ||
+        memcmp(r->buf + r->pos, INSTANTIATION_TOKEN, tokenLen) != 0) {
+        logError(comp, "%s: the FMU state was not saved by this FMU (instantiation token %s).",
+                 f, INSTANTIATION_TOKEN);
+        return ST_ERR;
+    }
+    r->pos += tokenLen;
+    getBytes(r, &type, sizeof(type));
+    if (!r->ok || type != (int32_t)comp->type) {
+        logError(comp, "%s: the FMU state belongs to a %s instance, this one is %s.", f,
+                 type == IF_CO_SIMULATION ? "co-simulation" : "model-exchange",
+                 comp->type == IF_CO_SIMULATION ? "co-simulation" : "model exchange");
+        return ST_ERR;
+    }
+    return ST_OK;
+}
+
+static Status restoreInstance(ModelInstance *comp, const unsigned char *bytes, size_t n,
+                              const char *f) {
+    StateReader r = {bytes, 0, n, true};
+    if (checkIdentity(comp, &r, f) != ST_OK) return ST_ERR;
+    int32_t state = 0;
+    double startTime = 0, stopTime = 0, tolerance = 0, nextEventTime = 0;
+    uint64_t nSteps = 0;
+    double *v = (double *)malloc(sizeof(comp->v));   /* read whole before anything changes */
+    if (!v) { logError(comp, "%s: out of memory.", f); return ST_ERR; }
+    getBytes(&r, &state, sizeof(state));
+    getBytes(&r, &startTime, sizeof(double));
+    getBytes(&r, &stopTime, sizeof(double));
+    const bool stopTimeDefined = getBool(&r);
+    getBytes(&r, &tolerance, sizeof(double));
+    getBytes(&r, v, sizeof(comp->v));
+    const bool isDirty = getBool(&r);
+    const bool nextEventTimeDefined = getBool(&r);
+    getBytes(&r, &nextEventTime, sizeof(double));
+    const bool changed = getBool(&r);
+    const bool terminate = getBool(&r);
+    getBytes(&r, &nSteps, sizeof(nSteps));
+    Status st = ST_OK;
+    if (!r.ok || !(state & ST_ANY)) {
+        logError(comp, "%s: the FMU state is truncated or corrupt.", f);
+        st = ST_ERR;
+    } else if (model_restoreState(comp, &r) != ST_OK) {
+        st = ST_ERR;
+    } else if (!r.ok || r.pos != r.n) {
+        logError(comp, "%s: the FMU state has %zu bytes, expected %zu.", f, r.n, r.pos);
+        st = ST_ERR;
+    }
+    if (st != ST_OK) { free(v); return st; }
+    comp->state = (ModelState)state;
+    comp->startTime = startTime;
+    comp->stopTime = stopTime;
+    comp->stopTimeDefined = stopTimeDefined;
+    comp->tolerance = tolerance;
+    memcpy(comp->v, v, sizeof(comp->v));
+    free(v);
+    comp->isDirty = isDirty;
+    comp->nextEventTimeDefined = nextEventTimeDefined;
+    comp->nextEventTime = nextEventTime;
+    comp->valuesOfContinuousStatesChanged = changed;
+    comp->terminateSimulation = terminate;
+    comp->nSteps = nSteps;
+    return ST_OK;
+}
+
+Status getState(ModelInstance *comp, void **state) {
+    if (!state) { logError(comp, "getFMUState: FMUState is NULL."); return ST_ERR; }
+    StateWriter count = {NULL, 0};
+    saveInstance(comp, &count);
+    Snapshot *s = (Snapshot *)*state;
+    if (!s || s->n != count.pos) {      /* FMI: a given state is overwritten */
+        Snapshot *t = (Snapshot *)realloc(s, sizeof(Snapshot) + count.pos);
+        if (!t) { logError(comp, "getFMUState: out of memory."); return ST_ERR; }
+        s = t;
+        s->n = count.pos;
+    }
+    StateWriter w = {s->bytes, 0};
+    saveInstance(comp, &w);
+    *state = s;
+    return ST_OK;
+}
+
+Status setState(ModelInstance *comp, const void *state) {
+    const Snapshot *s = (const Snapshot *)state;
+    if (!s) { logError(comp, "setFMUState: FMUState is NULL."); return ST_ERR; }
+    return restoreInstance(comp, s->bytes, s->n, "setFMUState");
+}
+
+Status freeState(ModelInstance *comp, void **state) {
+    if (!state) { logError(comp, "freeFMUState: FMUState is NULL."); return ST_ERR; }
+    free(*state);
+    *state = NULL;
+    return ST_OK;
+}
+
+Status serializedStateSize(ModelInstance *comp, const void *state, size_t *size) {
+    if (!state || !size) {
+        logError(comp, "serializedFMUStateSize: NULL argument.");
+        return ST_ERR;
+    }
+    *size = ((const Snapshot *)state)->n;
+    return ST_OK;
+}
+
+Status serializeState(ModelInstance *comp, const void *state, unsigned char bytes[],
+                      size_t size) {
+    const Snapshot *s = (const Snapshot *)state;
+    if (!s || (size > 0 && !bytes)) {
+        logError(comp, "serializeFMUState: NULL argument.");
+        return ST_ERR;
+    }
+    if (size != s->n) {
+        logError(comp, "serializeFMUState: size %zu, the state has %zu bytes.", size, s->n);
+        return ST_ERR;
+    }
+    memcpy(bytes, s->bytes, s->n);
+    return ST_OK;
+}
+
+Status deserializeState(ModelInstance *comp, const unsigned char bytes[], size_t size,
+                        void **state) {
+    if (!state || (size > 0 && !bytes)) {
+        logError(comp, "deserializeFMUState: NULL argument.");
+        return ST_ERR;
+    }
+    StateReader r = {bytes, 0, size, true};
+    if (checkIdentity(comp, &r, "deserializeFMUState") != ST_OK) return ST_ERR;
+    Snapshot *s = (Snapshot *)malloc(sizeof(Snapshot) + size);
+    if (!s) { logError(comp, "deserializeFMUState: out of memory."); return ST_ERR; }
+    s->n = size;
+    memcpy(s->bytes, bytes, size);
+    *state = s;
+    return ST_OK;
+}

@@ -146,24 +146,31 @@ fmi2Status fmi2SetString(fmi2Component c, const fmi2ValueReference vr[], size_t 
     (void)vr; (void)value; return noVariables(c, "fmi2SetString", nvr);
 }
 
+/* FMU state (FMI 2.0 2.1.8): a snapshot of the whole instance (common.c) */
 fmi2Status fmi2GetFMUstate(fmi2Component c, fmi2FMUstate *s) {
-    (void)s; return notSupported(c, "fmi2GetFMUstate");
+    CHECK("fmi2GetFMUstate", ST_ANY);
+    RET(getState(C, (void **)s));
 }
 fmi2Status fmi2SetFMUstate(fmi2Component c, fmi2FMUstate s) {
-    (void)s; return notSupported(c, "fmi2SetFMUstate");
+    CHECK("fmi2SetFMUstate", ST_ANY);
+    RET(setState(C, s));
 }
 fmi2Status fmi2FreeFMUstate(fmi2Component c, fmi2FMUstate *s) {
-    (void)s; return notSupported(c, "fmi2FreeFMUstate");
+    CHECK("fmi2FreeFMUstate", ST_ANY);
+    RET(freeState(C, (void **)s));
 }
 fmi2Status fmi2SerializedFMUstateSize(fmi2Component c, fmi2FMUstate s, size_t *n) {
-    (void)s; (void)n; return notSupported(c, "fmi2SerializedFMUstateSize");
+    CHECK("fmi2SerializedFMUstateSize", ST_ANY);
+    RET(serializedStateSize(C, s, n));
 }
 fmi2Status fmi2SerializeFMUstate(fmi2Component c, fmi2FMUstate s, fmi2Byte b[], size_t n) {
-    (void)s; (void)b; (void)n; return notSupported(c, "fmi2SerializeFMUstate");
+    CHECK("fmi2SerializeFMUstate", ST_ANY);
+    RET(serializeState(C, s, (unsigned char *)b, n));
 }
 fmi2Status fmi2DeSerializeFMUstate(fmi2Component c, const fmi2Byte b[], size_t n,
                                    fmi2FMUstate *s) {
-    (void)s; (void)b; (void)n; return notSupported(c, "fmi2DeSerializeFMUstate");
+    CHECK("fmi2DeSerializeFMUstate", ST_ANY);
+    RET(deserializeState(C, (const unsigned char *)b, n, (void **)s));
 }
 fmi2Status fmi2GetDirectionalDerivative(fmi2Component c, const fmi2ValueReference u[],
                                         size_t nu, const fmi2ValueReference z[], size_t nz,

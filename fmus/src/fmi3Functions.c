@@ -227,25 +227,32 @@ fmi3Status fmi3GetVariableDependencies(fmi3Instance instance, fmi3ValueReference
     (void)elementIndicesOfIndependents; (void)dependencyKinds; (void)n;
     return notSupported(instance, "fmi3GetVariableDependencies");
 }
+/* FMU state (FMI 3.0 2.2.6.4): a snapshot of the whole instance (common.c) */
 fmi3Status fmi3GetFMUState(fmi3Instance instance, fmi3FMUState *s) {
-    (void)s; return notSupported(instance, "fmi3GetFMUState");
+    CHECK("fmi3GetFMUState", ST_ANY);
+    RET(getState(C, (void **)s));
 }
 fmi3Status fmi3SetFMUState(fmi3Instance instance, fmi3FMUState s) {
-    (void)s; return notSupported(instance, "fmi3SetFMUState");
+    CHECK("fmi3SetFMUState", ST_ANY);
+    RET(setState(C, s));
 }
 fmi3Status fmi3FreeFMUState(fmi3Instance instance, fmi3FMUState *s) {
-    (void)s; return notSupported(instance, "fmi3FreeFMUState");
+    CHECK("fmi3FreeFMUState", ST_ANY);
+    RET(freeState(C, (void **)s));
 }
 fmi3Status fmi3SerializedFMUStateSize(fmi3Instance instance, fmi3FMUState s, size_t *size) {
-    (void)s; (void)size; return notSupported(instance, "fmi3SerializedFMUStateSize");
+    CHECK("fmi3SerializedFMUStateSize", ST_ANY);
+    RET(serializedStateSize(C, s, size));
 }
 fmi3Status fmi3SerializeFMUState(fmi3Instance instance, fmi3FMUState s, fmi3Byte b[],
                                  size_t size) {
-    (void)s; (void)b; (void)size; return notSupported(instance, "fmi3SerializeFMUState");
+    CHECK("fmi3SerializeFMUState", ST_ANY);
+    RET(serializeState(C, s, (unsigned char *)b, size));
 }
 fmi3Status fmi3DeserializeFMUState(fmi3Instance instance, const fmi3Byte b[], size_t size,
                                    fmi3FMUState *s) {
-    (void)s; (void)b; (void)size; return notSupported(instance, "fmi3DeserializeFMUState");
+    CHECK("fmi3DeserializeFMUState", ST_ANY);
+    RET(deserializeState(C, (const unsigned char *)b, size, (void **)s));
 }
 fmi3Status fmi3GetDirectionalDerivative(fmi3Instance instance, const fmi3ValueReference u[],
                                         size_t nu, const fmi3ValueReference k[], size_t nk,

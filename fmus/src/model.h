@@ -16,6 +16,7 @@
 #include <stdbool.h>
 #include <stddef.h>
 #include <stdint.h>
+#include <string.h>
 
 /* ---- variable table (filled in by the generated config.h) -------------- */
 
@@ -146,6 +147,36 @@ Status checkEventCount(ModelInstance *comp, const char *who, double nEvents);
 /* shared co-simulation driver (cosimulation.c) */
 Status doStep(ModelInstance *comp, double currentCommunicationPoint, double h);
 
+/* FMU state (fmi2GetFMUstate / fmi3GetFMUState, their serialisation): a
+ * snapshot is the instance's variables, mode and event data followed by the
+ * model's own part (model_saveState), all as plain bytes -- the in-memory
+ * FMUstate and its serialisation are the same bytes, so a state serialised by
+ * one instance restores into another of the same FMU (checked by its token). */
+Status getState(ModelInstance *comp, void **state);
+Status setState(ModelInstance *comp, const void *state);
+Status freeState(ModelInstance *comp, void **state);
+Status serializedStateSize(ModelInstance *comp, const void *state, size_t *size);
+Status serializeState(ModelInstance *comp, const void *state, unsigned char bytes[], size_t size);
+Status deserializeState(ModelInstance *comp, const unsigned char bytes[], size_t size,
+                        void **state);
+
+/* a model writes its part through a StateWriter (which only counts while its
+ * buffer is NULL) and reads it back through a StateReader, which refuses to
+ * read past the end (ok becomes false) */
+typedef struct { unsigned char *buf; size_t pos; } StateWriter;
+typedef struct { const unsigned char *buf; size_t pos, n; bool ok; } StateReader;
+
+static inline void putBytes(StateWriter *w, const void *src, size_t n) {
+    if (w->buf && n) memcpy(w->buf + w->pos, src, n);
+    w->pos += n;
+}
+static inline bool getBytes(StateReader *r, void *dst, size_t n) {
+    if (!r->ok || r->n - r->pos < n) { r->ok = false; return false; }
+    if (n) memcpy(dst, r->buf + r->pos, n);
+    r->pos += n;
+    return true;
+}
+
 /* small numeric helpers */
 static inline double clampd(double x, double lo, double hi) {
     return x < lo ? lo : (x > hi ? hi : x);
@@ -177,5 +208,12 @@ Status model_prepareGet(ModelInstance *comp, const unsigned vr[], size_t nvr);
  * refuse (log and return ST_ERR) a step whose work would exceed
  * MAX_SUBSTEPS_PER_STEP / MAX_EVENTS_PER_STEP or the time resolution. */
 Status model_checkStep(ModelInstance *comp, double h);
+/* FMU state: write the model's data that a snapshot must restore (not what is
+ * recomputed from comp->v or loaded at instantiation) through w; called once
+ * to count (w->buf NULL) and once to write. */
+void model_saveState(ModelInstance *comp, StateWriter *w);
+/* Read back what model_saveState wrote; validate everything before changing
+ * the instance, and return ST_ERR (logged) for data that does not fit. */
+Status model_restoreState(ModelInstance *comp, StateReader *r);
 
 #endif

@@ -175,3 +175,53 @@ Status model_prepareGet(ModelInstance *comp, const unsigned vr[], size_t nvr) {
     (void)comp; (void)vr; (void)nvr;    /* every variable is computed eagerly */
     return ST_OK;
 }
+
+/* FMU state: the noise generator, the capture index and the frames in flight
+ * (the latency queue: its capacity, head, count, release times and frames) */
+void model_saveState(ModelInstance *comp, StateWriter *w) {
+    const CamData *d = CD;
+    const uint64_t cap = d->release ? (uint64_t)d->cap : 0, head = d->head, count = d->count;
+    putBytes(w, &d->rng, sizeof(d->rng));
+    putBytes(w, &d->k, sizeof(d->k));
+    putBytes(w, &cap, sizeof(cap));
+    putBytes(w, &head, sizeof(head));
+    putBytes(w, &count, sizeof(count));
+    if (cap) {
+        putBytes(w, d->release, (size_t)cap * sizeof(double));
+        putBytes(w, d->frames, (size_t)cap * FRAME_LEN * sizeof(double));
+    }
+}
+
+Status model_restoreState(ModelInstance *comp, StateReader *r) {
+    CamData *d = CD;
+    Rng rng;
+    int64_t k = 0;
+    uint64_t cap = 0, head = 0, count = 0;
+    getBytes(r, &rng, sizeof(rng));
+    getBytes(r, &k, sizeof(k));
+    getBytes(r, &cap, sizeof(cap));
+    getBytes(r, &head, sizeof(head));
+    getBytes(r, &count, sizeof(count));
+    if (!r->ok || cap > 100000000 || (cap && (head >= cap || count > cap)) ||
+        r->n - r->pos != (size_t)cap * (1 + FRAME_LEN) * sizeof(double)) {
+        logError(comp, "camera: the FMU state's frame queue does not fit.");
+        return ST_ERR;
+    }
+    double *release = NULL, *frames = NULL;
+    if (cap) {
+        release = (double *)malloc((size_t)cap * sizeof(double));
+        frames = (double *)malloc((size_t)cap * FRAME_LEN * sizeof(double));
+        if (!release || !frames) {
+            free(release); free(frames);
+            logError(comp, "camera: out of memory.");
+            return ST_ERR;
+        }
+        getBytes(r, release, (size_t)cap * sizeof(double));
+        getBytes(r, frames, (size_t)cap * FRAME_LEN * sizeof(double));
+    }
+    free(d->release); free(d->frames);
+    d->release = release; d->frames = frames;
+    d->rng = rng; d->k = k;
+    d->cap = (size_t)cap; d->head = (size_t)head; d->count = (size_t)count;
+    return ST_OK;
+}

@@ -341,3 +341,40 @@ Status model_prepareGet(ModelInstance *comp, const unsigned vr[], size_t nvr) {
     (void)comp; (void)vr; (void)nvr;    /* every variable is computed eagerly */
     return ST_OK;
 }
+
+/* FMU state: the sample index and, with the estimator, the filter's state
+ * around its last sample (the reference table is loaded at instantiation) */
+void model_saveState(ModelInstance *comp, StateWriter *w) {
+    const CtrlData *d = CD;
+    putBytes(w, &d->k, sizeof(d->k));
+#ifdef CTRL_ESTIMATOR
+    const int64_t kx = d->kx;
+    putBytes(w, d->xin, sizeof(d->xin));
+    putBytes(w, d->xout, sizeof(d->xout));
+    putBytes(w, &kx, sizeof(kx));
+    putBytes(w, d->flags, sizeof(d->flags));
+#endif
+}
+
+Status model_restoreState(ModelInstance *comp, StateReader *r) {
+    CtrlData *d = CD;
+    int64_t k = 0;
+    getBytes(r, &k, sizeof(k));
+#ifdef CTRL_ESTIMATOR
+    double xin[N_XF], xout[N_XF], flags[3];
+    int64_t kx = 0;
+    getBytes(r, xin, sizeof(xin));
+    getBytes(r, xout, sizeof(xout));
+    getBytes(r, &kx, sizeof(kx));
+    getBytes(r, flags, sizeof(flags));
+#endif
+    if (!r->ok) { logError(comp, "controller: the FMU state is truncated."); return ST_ERR; }
+    d->k = k;
+#ifdef CTRL_ESTIMATOR
+    memcpy(d->xin, xin, sizeof(xin));
+    memcpy(d->xout, xout, sizeof(xout));
+    d->kx = (long)kx;
+    memcpy(d->flags, flags, sizeof(flags));
+#endif
+    return ST_OK;
+}

@@ -121,3 +121,18 @@ Status model_prepareGet(ModelInstance *comp, const unsigned vr[], size_t nvr) {
     (void)comp; (void)vr; (void)nvr;    /* every variable is computed eagerly */
     return ST_OK;
 }
+
+/* FMU state: the noise generator and the sample index */
+void model_saveState(ModelInstance *comp, StateWriter *w) {
+    putBytes(w, ID, sizeof(ImuData));
+}
+
+Status model_restoreState(ModelInstance *comp, StateReader *r) {
+    ImuData d;
+    if (!getBytes(r, &d, sizeof(d))) {
+        logError(comp, "imu: the FMU state is truncated.");
+        return ST_ERR;
+    }
+    *ID = d;
+    return ST_OK;
+}

@@ -181,3 +181,24 @@ Status model_advance(ModelInstance *comp, double h) {
     }
     return ST_OK;
 }
+
+/* FMU state: the states, inputs and derivatives are in comp->v; the plant adds
+ * whether der(x) is stale and the last step's residual */
+void model_saveState(ModelInstance *comp, StateWriter *w) {
+    const unsigned char stale = D->dxStale ? 1 : 0;
+    putBytes(w, &stale, 1);
+    putBytes(w, &D->residual, sizeof(double));
+}
+
+Status model_restoreState(ModelInstance *comp, StateReader *r) {
+    unsigned char stale = 0;
+    double residual = 0;
+    getBytes(r, &stale, 1);
+    if (!getBytes(r, &residual, sizeof(double))) {
+        logError(comp, "plant: the FMU state is truncated.");
+        return ST_ERR;
+    }
+    D->dxStale = stale != 0;
+    D->residual = residual;
+    return ST_OK;
+}

@@ -189,3 +189,40 @@ Status model_prepareGet(ModelInstance *comp, const unsigned vr[], size_t nvr) {
     (void)comp; (void)vr; (void)nvr;    /* every variable is computed eagerly */
     return ST_OK;
 }
+
+/* FMU state: the delay line (its length, write index and samples) and the
+ * held, rate-limited commands */
+void model_saveState(ModelInstance *comp, StateWriter *w) {
+    const RegData *d = RD;
+    const int64_t D = d->buf ? (int64_t)d->D : -1;     /* -1: no delay line yet */
+    putBytes(w, &D, sizeof(D));
+    putBytes(w, &d->k, sizeof(d->k));
+    putBytes(w, d->r, sizeof(d->r));
+    if (d->buf) putBytes(w, d->buf, (size_t)N_CH * (size_t)(d->D + 1) * sizeof(double));
+}
+
+Status model_restoreState(ModelInstance *comp, StateReader *r) {
+    RegData *d = RD;
+    int64_t D = 0, k = 0;
+    double rr[N_CH];
+    getBytes(r, &D, sizeof(D));
+    getBytes(r, &k, sizeof(k));
+    getBytes(r, rr, sizeof(rr));
+    const size_t n = D >= 0 ? (size_t)N_CH * (size_t)(D + 1) : 0;
+    if (!r->ok || D < -1 || D > 100000000 || r->n - r->pos != n * sizeof(double)) {
+        logError(comp, "regulator: the FMU state's delay line does not fit.");
+        return ST_ERR;
+    }
+    double *buf = NULL;
+    if (D >= 0) {
+        buf = (double *)malloc(n * sizeof(double));
+        if (!buf) { logError(comp, "regulator: out of memory (delay buffer)."); return ST_ERR; }
+        getBytes(r, buf, n * sizeof(double));
+    }
+    free(d->buf);
+    d->buf = buf;
+    d->D = D >= 0 ? (long)D : 0;
+    d->k = k;
+    memcpy(d->r, rr, sizeof(rr));
+    return ST_OK;
+}

@@ -381,8 +381,8 @@ def _model_description(spec: _Spec, fmi_version: int) -> str:
                    f'generationDateAndTime="{generation_date()}" '
                    f'variableNamingConvention="structured" numberOfEventIndicators="0">')
         files = "".join(f'\n      <File name="{f}"/>' for f in _source_files(spec, 2))
-        common = ('canNotUseMemoryManagementFunctions="true" canGetAndSetFMUstate="false" '
-                  'canSerializeFMUstate="false" providesDirectionalDerivative="false" '
+        common = ('canNotUseMemoryManagementFunctions="true" canGetAndSetFMUstate="true" '
+                  'canSerializeFMUstate="true" providesDirectionalDerivative="false" '
                   'canBeInstantiatedOnlyOncePerProcess="false"')
         out.append(f'  <ModelExchange modelIdentifier="{ident}" '
                    f'completedIntegratorStepNotNeeded="true" {common}>\n'
@@ -398,11 +398,11 @@ def _model_description(spec: _Spec, fmi_version: int) -> str:
                    f'generationDateAndTime="{generation_date()}" '
                    f'variableNamingConvention="structured">')
         out.append(f'  <ModelExchange modelIdentifier="{ident}" '
-                   f'needsCompletedIntegratorStep="false" canGetAndSetFMUState="false" '
-                   f'canSerializeFMUState="false" providesDirectionalDerivatives="false"/>')
+                   f'needsCompletedIntegratorStep="false" canGetAndSetFMUState="true" '
+                   f'canSerializeFMUState="true" providesDirectionalDerivatives="false"/>')
         out.append(f'  <CoSimulation modelIdentifier="{ident}" '
                    f'canHandleVariableCommunicationStepSize="true" hasEventMode="false" '
-                   f'canGetAndSetFMUState="false" canSerializeFMUState="false" '
+                   f'canGetAndSetFMUState="true" canSerializeFMUState="true" '
                    f'providesDirectionalDerivatives="false"/>')
     out.append(_unit_definitions(units))
     out.append('  <LogCategories>\n'
