@@ -288,3 +288,115 @@ def test_foreign_state_is_refused(e1_fmus, version):
         reg.deserialize((data, None))
     with pytest.raises(FMICallException):
         plant.set_state(plant.deserialize((data[:-3], None)))
+
+
+# ---------------------------------------------------------------------------
+# directional derivatives: CasADi's Jacobian to 1e-12, the FMU's own differences to 1e-6
+# ---------------------------------------------------------------------------
+X_TEST = np.array([0.01, 2.0, -1.0, 0.1, 0.5, -0.3])
+U_TEST = np.array([1e4, -5e3, 2e4])
+
+
+def _casadi_jacobian(robot, x, u, p):
+    """d(der(x), y) / d(x, u, p) of softpcc's CasADi model (the FMU's source), evaluated."""
+    import casadi as ca
+
+    from softpcc.model.plant import plant_model
+
+    m = plant_model(robot)
+    nx, nu = len(m.states), len(m.inputs)
+    z = ca.MX.sym("z", nx + nu + len(m.parameters))
+    a = (z[:nx], z[nx:nx + nu], z[nx + nu:])
+    e = ca.vertcat(m.ode(*a), m.output(*a))
+    return m, np.array(ca.Function("jac_plant", [z], [ca.jacobian(e, z)])(np.r_[x, u, p]))
+
+
+def _fmu_point(run: "_Run", m, x, u):
+    """Put the FMU at (x, u): the states by fmi*SetContinuousStates (ME) or, in
+    co-simulation, left where initialisation put them (returned)."""
+    from ctypes import c_double
+
+    run._set({v.name: float(val) for v, val in zip(m.inputs, u)})
+    if run.me:
+        run.f.setContinuousStates((c_double * len(x))(*x), len(x))
+        return np.asarray(x, float)
+    return np.array((run.f.getReal if run.version == 2 else run.f.getFloat64)(
+        [run.vr[v.name] for v in m.states]))
+
+
+@pytest.mark.parametrize("version", (2, 3))
+@pytest.mark.parametrize("me", (True, False), ids=("me", "cs"))
+def test_directional_derivatives_are_casadis_jacobian(e1_fmus, version, me):
+    """The plant FMU's fmi*GetDirectionalDerivative, column by column, equals CasADi's
+    Jacobian of the model's ODE and outputs to 1e-12 (relative to each row's largest
+    entry) and the FMU's own central differences to 1e-6; FMI 3's adjoint derivative
+    is the transposed product.  Knowns: states, inputs, parameters; unknowns: der(x), y."""
+    from softpcc.model import dynamics as dy
+
+    robot = load_scenario(E1).robot()
+    p0 = dy.dynamics(robot).p0
+    run = _Run(e1_fmus[version]["plant"], version, me)
+    m, _ = _casadi_jacobian(robot, X_TEST, U_TEST, p0)
+    x = _fmu_point(run, m, X_TEST, U_TEST)
+    _, J_ca = _casadi_jacobian(robot, x, U_TEST, p0)
+    knowns = [run.vr[v.name] for v in (*m.states, *m.inputs, *m.parameters)]
+    unknowns = [run.vr[f"der({v.name})"] for v in m.states] + [run.vr[v.name] for v in m.outputs]
+    dd = run.f.getDirectionalDerivative
+    J = np.array([dd(unknowns, knowns, list(e)) for e in np.eye(len(knowns))]).T
+    scale = np.abs(J_ca).max(axis=1, keepdims=True)
+    scale[scale == 0] = 1.0
+    assert np.abs(J_ca).max() > 1e3                # a Jacobian worth the name
+    assert (np.abs(J - J_ca) / scale).max() <= 1e-12
+    # the FMU's own central differences, for the knowns an importer may set here
+    settable = [j for j, k in enumerate(knowns)
+                if j >= len(m.states) or run.me]   # CS: states are not settable
+    z0 = np.r_[x, U_TEST, p0]
+    names = [v.name for v in (*m.states, *m.inputs, *m.parameters)]
+    J_fd = np.zeros((len(unknowns), len(settable)))
+    get = run.f.getReal if version == 2 else run.f.getFloat64
+    for c, j in enumerate(settable):
+        h = 1e-6 * max(abs(z0[j]), 1e-2 if names[j].endswith(("eps", "eps_dot")) else 1.0)
+        vals = []
+        for s in (1, -1):
+            z = z0.copy()
+            z[j] += s * h
+            _fmu_point(run, m, z[:len(x)], z[len(x):len(x) + len(U_TEST)]) if run.me else \
+                run._set({v.name: float(val) for v, val in zip(m.inputs, z[len(x):len(x) + 3])})
+            if j >= len(x) + len(U_TEST):
+                run._set({names[j]: float(z[j])})
+            vals.append(np.array(get(unknowns)))
+        run._set({names[j]: float(z0[j])}) if j >= len(x) else None
+        _fmu_point(run, m, z0[:len(x)], U_TEST)
+        J_fd[:, c] = (vals[0] - vals[1]) / (2 * h)
+    err = np.abs(J[:, settable] - J_fd) / scale
+    assert err.max() <= 1e-6, f"largest relative difference {err.max():.2e}"
+    if version == 3:
+        rng = np.random.default_rng(3)
+        w = rng.standard_normal(len(unknowns))
+        adj = np.array(run.f.getAdjointDerivative(unknowns, knowns, list(w), len(knowns)))
+        np.testing.assert_allclose(adj, J.T @ w, rtol=1e-12,
+                                   atol=1e-12 * np.abs(J.T @ w).max())
+
+
+@pytest.mark.parametrize("version", (2, 3))
+def test_derivatives_are_declared(e1_fmus, version):
+    """The plant declares its directional (and, FMI 3, adjoint) derivatives, both
+    interfaces; the components, which have none, say so."""
+    md = _md(e1_fmus[version]["plant"])
+    attr = "providesDirectionalDerivative" if version == 2 else "providesDirectionalDerivatives"
+    for kind in ("ModelExchange", "CoSimulation"):
+        el = md.find(kind)
+        assert el.get(attr) == "true"
+        assert el.get("canGetAndSetFMUstate" if version == 2 else "canGetAndSetFMUState") == "true"
+        if version == 3:
+            assert el.get("providesAdjointDerivatives") == "true"
+    assert _md(e1_fmus[version]["regulator"]).find("CoSimulation").get(attr) == "false"
+
+
+def test_unknown_derivative_variable_is_refused(e1_fmus):
+    """A known that is not a state, input or parameter is refused with the FMI 2 name."""
+    from fmpy.fmi1 import FMICallException
+
+    run = _Run(e1_fmus[2]["plant"], 2, True)
+    with pytest.raises(FMICallException):
+        run.f.getDirectionalDerivative([run.vr["tip.x"]], [run.vr["tip.y"]], [1.0])

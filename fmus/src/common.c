@@ -11,10 +11,59 @@
 
 #include "model.h"
 
+/* the layer's functions name themselves generically ("setFloat64: ..."); the
+ * importer reads the name of the FMI function it called, in its FMI version */
+static const char *const API_NAMES[][3] = {
+    {"setFloat64", "fmi2SetReal", "fmi3SetFloat64"},
+    {"getFloat64", "fmi2GetReal", "fmi3GetFloat64"},
+    {"getContinuousStates", "fmi2GetContinuousStates", "fmi3GetContinuousStates"},
+    {"setContinuousStates", "fmi2SetContinuousStates", "fmi3SetContinuousStates"},
+    {"getDerivatives", "fmi2GetDerivatives", "fmi3GetContinuousStateDerivatives"},
+    {"setTime", "fmi2SetTime", "fmi3SetTime"},
+    {"enterInitializationMode", "fmi2EnterInitializationMode", "fmi3EnterInitializationMode"},
+    {"doStep", "fmi2DoStep", "fmi3DoStep"},
+    {"instantiate", "fmi2Instantiate", "fmi3Instantiate"},
+    {"getFMUState", "fmi2GetFMUstate", "fmi3GetFMUState"},
+    {"setFMUState", "fmi2SetFMUstate", "fmi3SetFMUState"},
+    {"freeFMUState", "fmi2FreeFMUstate", "fmi3FreeFMUState"},
+    {"serializedFMUStateSize", "fmi2SerializedFMUstateSize", "fmi3SerializedFMUStateSize"},
+    {"serializeFMUState", "fmi2SerializeFMUstate", "fmi3SerializeFMUState"},
+    {"deserializeFMUState", "fmi2DeSerializeFMUstate", "fmi3DeserializeFMUState"},
+};
+
+static void apiName(ModelInstance *comp, char *buf, size_t n) {
+    const int col = comp->fmiVersion == 2 ? 1 : 2;
+    for (size_t i = 0; i < sizeof(API_NAMES) / sizeof(API_NAMES[0]); i++) {
+        const size_t len = strlen(API_NAMES[i][0]);
+        if (strncmp(buf, API_NAMES[i][0], len) == 0 && buf[len] == ':') {
+            char rest[1024];
+            snprintf(rest, sizeof(rest), "%s", buf + len);
+            snprintf(buf, n, "%s%s", API_NAMES[i][col], rest);
+            return;
+        }
+    }
+}
+
+/* the instance's state by the standard's name (FMI 2.0 and 3.0 name Step Mode differently) */
+const char *stateName(ModelInstance *comp) {
+    switch (comp->state) {
+    case ST_INSTANTIATED: return "Instantiated";
+    case ST_INIT: return "Initialization Mode";
+    case ST_EVENT: return "Event Mode";
+    case ST_CONTINUOUS: return "Continuous-Time Mode";
+    case ST_STEP: return comp->fmiVersion == 2 ? "Step Complete" : "Step Mode";
+    case ST_STEP_FAILED: return "Step Failed";
+    case ST_TERMINATED: return "Terminated";
+    case ST_ERROR: return "Error";
+    default: return "an unknown state";
+    }
+}
+
 static void logMessage(ModelInstance *comp, int status, const char *category,
                        const char *fmt, va_list args) {
     char buf[1024];
     vsnprintf(buf, sizeof(buf), fmt, args);
+    apiName(comp, buf, sizeof(buf));
     /* the message is passed pre-formatted: never let '%' reach a printf-style logger */
     for (char *c = buf; *c; c++) if (*c == '%') *c = ' ';
     if (comp->fmiVersion == 2 && comp->logger2) {
@@ -39,10 +88,21 @@ void logEvent(ModelInstance *comp, const char *fmt, ...) {
     va_end(args);
 }
 
+/* one line per evaluation (category logEvaluations), only with logging on: lets
+ * an importer count the model's evaluations (softpcc bench ocp) */
+void logEvaluation(ModelInstance *comp, const char *what) {
+    if (!comp->loggingOn) return;
+    if (comp->fmiVersion == 2 && comp->logger2) {
+        comp->logger2(comp->env, comp->instanceName, ST_OK, "logEvaluations", what);
+    } else if (comp->fmiVersion == 3 && comp->logger3) {
+        comp->logger3(comp->env, ST_OK, "logEvaluations", what);
+    }
+}
+
 bool invalidState(ModelInstance *comp, const char *f, int allowed) {
     if (!comp) return true;
     if (!(comp->state & allowed)) {
-        logError(comp, "%s: not allowed in the current state (%d).", f, (int)comp->state);
+        logError(comp, "%s: not allowed in %s.", f, stateName(comp));
         return true;
     }
     return false;
@@ -122,7 +182,12 @@ Status resetInstance(ModelInstance *comp) {
     return ST_OK;
 }
 
-static bool mayBeSet(ModelInstance *comp, const VarInfo *vi) {
+static bool isContinuousState(unsigned vr) {
+    for (size_t i = 0; i < N_STATES; i++) if (STATE_VRS[i] == vr) return true;
+    return false;
+}
+
+static bool mayBeSet(ModelInstance *comp, unsigned vr, const VarInfo *vi) {
     int before = ST_INSTANTIATED | ST_INIT;
     switch (vi->causality) {
     case CAUS_INDEPENDENT:
@@ -132,13 +197,34 @@ static bool mayBeSet(ModelInstance *comp, const VarInfo *vi) {
         return comp->state & (before | ST_EVENT | ST_CONTINUOUS | ST_STEP);
     case CAUS_PARAMETER:
         if (vi->variability == VARI_CONSTANT) return false;
-        if (vi->variability == VARI_TUNABLE)
+        if (vi->variability == VARI_TUNABLE) {
+#ifdef TUNABLE_IN_CONTINUOUS_TIME
+            /* a model without discrete states or events (the plant): a tunable
+             * parameter changed in Continuous-Time Mode acts as at an event with
+             * nothing to update; CasADi's FMU import sets parameters there */
+            if (comp->type == IF_MODEL_EXCHANGE && (comp->state & ST_CONTINUOUS)) return true;
+#endif
             return comp->state & (before | ST_EVENT | ST_STEP);
+        }
         return comp->state & before;
-    default: /* outputs and locals: only start values (initial="exact") before init */
+    default:
+        /* outputs and locals: only start values (initial="exact") before init;
+         * the continuous states of model exchange also in Event and
+         * Continuous-Time Mode, as fmi*SetContinuousStates does (FMI 3.0.2,
+         * fmi-standard#1952: fmi3Set{VariableType} may set continuous states;
+         * the FMI 2 layer accepts the same, as CasADi's FMU import expects) */
+        if (comp->type == IF_MODEL_EXCHANGE && (comp->state & (ST_EVENT | ST_CONTINUOUS)) &&
+            isContinuousState(vr))
+            return true;
         return vi->settable && vi->variability != VARI_CONSTANT && (comp->state & before);
     }
 }
+
+static const char *const CAUSALITY_NAMES[] = {"independent", "parameter",
+                                              "calculatedParameter", "input", "output",
+                                              "local"};
+static const char *const VARIABILITY_NAMES[] = {"constant", "fixed", "tunable", "discrete",
+                                                "continuous"};
 
 Status setFloat64(ModelInstance *comp, const unsigned vr[], size_t nvr, const double value[]) {
     if (nvr > 0 && (!vr || !value)) { logError(comp, "setFloat64: NULL argument."); return ST_ERR; }
@@ -148,9 +234,11 @@ Status setFloat64(ModelInstance *comp, const unsigned vr[], size_t nvr, const do
             return ST_ERR;
         }
         const VarInfo *vi = &VARS[vr[i]];
-        if (!mayBeSet(comp, vi)) {
-            logError(comp, "setFloat64: variable %s (value reference %u) cannot be set in the "
-                     "current state (%d).", vi->name, vr[i], (int)comp->state);
+        if (!mayBeSet(comp, vr[i], vi)) {
+            logError(comp, "setFloat64: variable %s (value reference %u, causality %s, "
+                     "variability %s) cannot be set in %s.", vi->name, vr[i],
+                     CAUSALITY_NAMES[vi->causality], VARIABILITY_NAMES[vi->variability],
+                     stateName(comp));
             return ST_ERR;
         }
         if (!isfinite(value[i])) {

@@ -172,11 +172,20 @@ fmi2Status fmi2DeSerializeFMUstate(fmi2Component c, const fmi2Byte b[], size_t n
     CHECK("fmi2DeSerializeFMUstate", ST_ANY);
     RET(deserializeState(C, (const unsigned char *)b, n, (void **)s));
 }
-fmi2Status fmi2GetDirectionalDerivative(fmi2Component c, const fmi2ValueReference u[],
-                                        size_t nu, const fmi2ValueReference z[], size_t nz,
+/* FMI 2.0 2.1.9: dz = J dv for the unknowns z (outputs, derivatives) w.r.t. the
+ * knowns v (states, inputs, parameters), from CasADi's AD of the model */
+fmi2Status fmi2GetDirectionalDerivative(fmi2Component c, const fmi2ValueReference z[],
+                                        size_t nz, const fmi2ValueReference v[], size_t nv,
                                         const fmi2Real dv[], fmi2Real dz[]) {
-    (void)u; (void)nu; (void)z; (void)nz; (void)dv; (void)dz;
+#ifdef PROVIDES_DIRECTIONAL_DERIVATIVES
+    CHECK("fmi2GetDirectionalDerivative", ST_INIT | ST_EVENT | ST_CONTINUOUS | ST_STEP |
+          ST_STEP_FAILED | ST_TERMINATED);
+    RET(model_directionalDerivative(C, "fmi2GetDirectionalDerivative", false, z, nz, v, nv,
+                                    dv, dz));
+#else
+    (void)z; (void)nz; (void)v; (void)nv; (void)dv; (void)dz;
     return notSupported(c, "fmi2GetDirectionalDerivative");
+#endif
 }
 
 /* ---- model exchange ------------------------------------------------------ */

@@ -254,19 +254,44 @@ fmi3Status fmi3DeserializeFMUState(fmi3Instance instance, const fmi3Byte b[], si
     CHECK("fmi3DeserializeFMUState", ST_ANY);
     RET(deserializeState(C, (const unsigned char *)b, size, (void **)s));
 }
+/* FMI 3.0 2.2.11: J seed (directional) and seed^T J (adjoint) for the unknowns
+ * (outputs, derivatives) w.r.t. the knowns (states, inputs, parameters), from
+ * CasADi's AD of the model; all variables are scalars, so nSeed = nKnowns
+ * (directional) or nUnknowns (adjoint) */
+static fmi3Status derivative(fmi3Instance instance, const char *f, bool adjoint,
+                             const fmi3ValueReference u[], size_t nu,
+                             const fmi3ValueReference k[], size_t nk,
+                             const fmi3Float64 seed[], size_t ns, fmi3Float64 sens[],
+                             size_t nsens) {
+#ifdef PROVIDES_DIRECTIONAL_DERIVATIVES
+    CHECK(f, ST_INIT | ST_EVENT | ST_CONTINUOUS | ST_STEP | ST_STEP_FAILED | ST_TERMINATED);
+    const size_t wantSeed = adjoint ? nu : nk, wantSens = adjoint ? nk : nu;
+    if (ns != wantSeed || nsens != wantSens) {
+        logError(C, "%s: nSeed = %zu and nSensitivity = %zu, expected %zu and %zu (all "
+                 "variables are scalars).", f, ns, nsens, wantSeed, wantSens);
+        return fmi3Error;
+    }
+    RET(model_directionalDerivative(C, f, adjoint, u, nu, k, nk, seed, sens));
+#else
+    (void)adjoint; (void)u; (void)nu; (void)k; (void)nk; (void)seed; (void)ns; (void)sens;
+    (void)nsens;
+    return notSupported(instance, f);
+#endif
+}
+
 fmi3Status fmi3GetDirectionalDerivative(fmi3Instance instance, const fmi3ValueReference u[],
                                         size_t nu, const fmi3ValueReference k[], size_t nk,
                                         const fmi3Float64 seed[], size_t ns,
                                         fmi3Float64 sens[], size_t nsens) {
-    (void)u; (void)nu; (void)k; (void)nk; (void)seed; (void)ns; (void)sens; (void)nsens;
-    return notSupported(instance, "fmi3GetDirectionalDerivative");
+    return derivative(instance, "fmi3GetDirectionalDerivative", false, u, nu, k, nk, seed, ns,
+                      sens, nsens);
 }
 fmi3Status fmi3GetAdjointDerivative(fmi3Instance instance, const fmi3ValueReference u[],
                                     size_t nu, const fmi3ValueReference k[], size_t nk,
                                     const fmi3Float64 seed[], size_t ns, fmi3Float64 sens[],
                                     size_t nsens) {
-    (void)u; (void)nu; (void)k; (void)nk; (void)seed; (void)ns; (void)sens; (void)nsens;
-    return notSupported(instance, "fmi3GetAdjointDerivative");
+    return derivative(instance, "fmi3GetAdjointDerivative", true, u, nu, k, nk, seed, ns,
+                      sens, nsens);
 }
 fmi3Status fmi3EnterConfigurationMode(fmi3Instance instance) {
     return notSupported(instance, "fmi3EnterConfigurationMode");

@@ -128,7 +128,9 @@ Status resetInstance(ModelInstance *comp);
 void setStartValues(ModelInstance *comp);
 void logError(ModelInstance *comp, const char *fmt, ...);
 void logEvent(ModelInstance *comp, const char *fmt, ...);
+void logEvaluation(ModelInstance *comp, const char *what);
 bool invalidState(ModelInstance *comp, const char *f, int allowed);
+const char *stateName(ModelInstance *comp);
 Status getFloat64(ModelInstance *comp, const unsigned vr[], size_t nvr, double value[]);
 Status setFloat64(ModelInstance *comp, const unsigned vr[], size_t nvr, const double value[]);
 Status enterInitialization(ModelInstance *comp, double startTime, bool stopTimeDefined,
@@ -208,6 +210,17 @@ Status model_prepareGet(ModelInstance *comp, const unsigned vr[], size_t nvr);
  * refuse (log and return ST_ERR) a step whose work would exceed
  * MAX_SUBSTEPS_PER_STEP / MAX_EVENTS_PER_STEP or the time resolution. */
 Status model_checkStep(ModelInstance *comp, double h);
+#ifdef PROVIDES_DIRECTIONAL_DERIVATIVES
+/* Partial derivatives at the current point (fmi*GetDirectionalDerivative):
+ * sens[i] = sum_j d unknown[i] / d known[j] * seed[j]; adjoint = 0 gives the
+ * forward product, adjoint = 1 the adjoint one (fmi3GetAdjointDerivative:
+ * sens[j] = sum_i seed[i] * d unknown[i] / d known[j], seeds on the unknowns).
+ * Unknowns and knowns the model cannot differentiate are refused (logged). */
+Status model_directionalDerivative(ModelInstance *comp, const char *f, bool adjoint,
+                                   const unsigned unknowns[], size_t nUnknowns,
+                                   const unsigned knowns[], size_t nKnowns,
+                                   const double seed[], double sens[]);
+#endif
 /* FMU state: write the model's data that a snapshot must restore (not what is
  * recomputed from comp->v or loaded at instantiation) through w; called once
  * to count (w->buf NULL) and once to write. */

@@ -424,14 +424,14 @@ _BENCH_FLAGS = {
                                        "subset of the cases (study: serial,ceiling,cold,warm,tax; "
                                        "first-run: warm,cold; gap: E1,E3,E4,tune,tune_E3,tune_E4)"),
     "--repeats": dict(type=int, default=None,
-                      help="ik, fmu, cosim, first-run: repeats (median reported); study: rounds of the cases in alternation (each round's ratios and their median)"),
+                      help="ik, fmu, cosim, first-run, ocp: repeats (median reported); study: rounds of the cases in alternation (each round's ratios and their median)"),
     "--points": dict(type=int, default=None, help="ik: targets per case (default all)"),
     "--baseline-points": dict(default=None, help="ik: points each baseline solves, or 'all' (default 100)"),
     "--with-scaling": dict(action="store_true", help="ik: also the segments/m scaling study"),
     "--calls": dict(type=int, default=None, help="fmu: calls per repeat (default 2000)"),
     "--step": dict(type=float, default=None, help="fmu: communication step [s] (default 0.004)"),
     "--segments": dict(default=None, help="fmu, plant_step: robot sizes, e.g. 1,2,3,4"),
-    "--fmi": dict(type=int, choices=(2, 3), default=None, help="fmu: FMI version (default 2)"),
+    "--fmi": dict(type=int, choices=(2, 3), default=None, help="fmu, ocp: FMI version (default 2)"),
     "--runs": dict(type=int, default=None, help="study: number of runs (default 256)"),
     "--duration": dict(type=float, default=None, help="study: simulated time per run [s] (default 10)"),
     "--workers": dict(type=int, default=None, help="study: Dask workers (default 2)"),
@@ -678,12 +678,14 @@ def build_parser() -> argparse.ArgumentParser:
                "  elastica  PCC and sections plants against PyElastica (statics, frequency)\n"
                "  identify  parameter recovery from synthetic data (PCC, sections plants)\n"
                "  learn  ILC over trials on mismatched plants (E1, E3, E4)\n"
+               "  ocp   CasADi's optimal control through the plant FMU: its exact derivatives\n"
+               "         against finite differences (IPOPT iterations, FMU evaluations)\n"
                "  gap   data -> identify -> tune -> learn -> run on the robot != model plant\n"
                "         (--cases E1,E3,E4,tune,tune_E3,tune_E4; tune is E1; a tune case reuses\n"
                "         its scenario's identification when both run)\n"
                "options apply to the kinds listed in their help; others are refused.")
     sp.add_argument("kind", choices=("ik", "fmu", "cosim", "study", "plant_step", "first-run",
-                                       "sections", "elastica", "learn", "identify", "gap"),
+                                       "sections", "elastica", "learn", "identify", "gap", "ocp"),
                     help="which benchmark")
     sp.add_argument("--json", action="store_true", help="print the full JSON")
     for flag, kw in _BENCH_FLAGS.items():

@@ -29,6 +29,10 @@ typedef struct {
     double xnext[NX > 0 ? NX : 1];
     double residual;
     bool dxStale;       /* co-simulation: der(x) not computed since the states changed */
+    /* directional derivatives: seeds (or weights) and results by block */
+    double sx[NX > 0 ? NX : 1], su[NU > 0 ? NU : 1], sp[NP > 0 ? NP : 1];
+    double rx[NX > 0 ? NX : 1], ru[NU > 0 ? NU : 1], rp[NP > 0 ? NP : 1];
+    double ry[NY > 0 ? NY : 1], rdx[NX > 0 ? NX : 1];
 } PlantData;
 
 #define D ((PlantData *)comp->data)
@@ -62,6 +66,7 @@ static Status evalDerivatives(ModelInstance *comp) {
     d->arg[1] = &comp->v[VR_U0];
     d->arg[2] = &comp->v[VR_P0];
     d->res[0] = &comp->v[VR_DX0];
+    logEvaluation(comp, "ode");
     if (PLANT_ODE(d->arg, d->res, d->iw, d->w, 0)) {
         logError(comp, "plant: evaluation of the ode function failed at t = %g.", TIME);
         return ST_ERR;
@@ -201,4 +206,183 @@ Status model_restoreState(ModelInstance *comp, StateReader *r) {
     D->dxStale = stale != 0;
     D->residual = residual;
     return ST_OK;
+}
+
+
+/* ---- directional derivatives (CasADi's forward and reverse AD) --------------- */
+
+/* B_SOLVER: the integrator's parameters h_max, step_tol (no equation depends on them) */
+typedef enum { B_NONE, B_STATE, B_INPUT, B_PARAM, B_START, B_SOLVER, B_DER, B_OUTPUT } Block;
+
+static Block blockOf(unsigned vr, int *k) {
+    if (vr >= VR_X0 && vr < VR_X0 + NX) { *k = (int)(vr - VR_X0); return B_STATE; }
+    if (vr >= VR_U0 && vr < VR_U0 + NU) { *k = (int)(vr - VR_U0); return B_INPUT; }
+    if (NP > 0 && vr >= VR_P0 && vr < VR_P0 + NP) { *k = (int)(vr - VR_P0); return B_PARAM; }
+    if (vr >= VR_XS0 && vr < VR_XS0 + NX) { *k = (int)(vr - VR_XS0); return B_START; }
+    if (vr == VR_H_MAX || vr == VR_STEP_TOL) { *k = 0; return B_SOLVER; }
+    if (vr >= VR_DX0 && vr < VR_DX0 + NX) { *k = (int)(vr - VR_DX0); return B_DER; }
+    if (vr >= VR_Y0 && vr < VR_Y0 + NY) { *k = (int)(vr - VR_Y0); return B_OUTPUT; }
+    return B_NONE;
+}
+
+/* the states equal their start parameters until initialisation ends */
+static bool startsAreStates(ModelInstance *comp) {
+    return (comp->state & (ST_INSTANTIATED | ST_INIT)) != 0;
+}
+
+static Status checkVariables(ModelInstance *comp, const char *f, const unsigned unknowns[],
+                             size_t nUnknowns, const unsigned knowns[], size_t nKnowns,
+                             bool *ode, bool *out) {
+    int k;
+    *ode = *out = false;
+    if ((nUnknowns > 0 && !unknowns) || (nKnowns > 0 && !knowns)) {
+        logError(comp, "%s: NULL argument.", f);
+        return ST_ERR;
+    }
+    for (size_t i = 0; i < nUnknowns; i++) {
+        const Block b = blockOf(unknowns[i], &k);
+        if (b == B_DER) *ode = true;
+        else if (b == B_OUTPUT) *out = true;
+        else if (b != B_STATE) {
+            logError(comp, "%s: value reference %u (%s) is not an unknown (an output, a state "
+                     "derivative or a state).", f, unknowns[i],
+                     unknowns[i] < N_VARS ? VARS[unknowns[i]].name : "unknown");
+            return ST_ERR;
+        }
+    }
+    for (size_t j = 0; j < nKnowns; j++) {
+        const Block b = blockOf(knowns[j], &k);
+        if (b != B_STATE && b != B_INPUT && b != B_PARAM && b != B_START && b != B_SOLVER) {
+            logError(comp, "%s: value reference %u (%s) is not a known (a state, an input or "
+                     "a model parameter).", f, knowns[j],
+                     knowns[j] < N_VARS ? VARS[knowns[j]].name : "unknown");
+            return ST_ERR;
+        }
+    }
+    return ST_OK;
+}
+
+static Status callDerivative(ModelInstance *comp, const char *f,
+                             int (*fun)(const double **, double **, casadi_int *, double *, int),
+                             const double *a3, double *r0, double *r1, double *r2) {
+    PlantData *d = D;
+    d->arg[0] = &comp->v[VR_X0];
+    d->arg[1] = &comp->v[VR_U0];
+    d->arg[2] = &comp->v[VR_P0];
+    d->arg[3] = a3;
+    d->arg[4] = d->su;
+    d->arg[5] = d->sp;
+    d->res[0] = r0;
+    if (r1) d->res[1] = r1;
+    if (r2) d->res[2] = r2;
+    if (fun(d->arg, d->res, d->iw, d->w, 0)) {
+        logError(comp, "%s: evaluation of the derivative failed at t = %g.", f, TIME);
+        return ST_ERR;
+    }
+    return ST_OK;
+}
+
+static Status forward(ModelInstance *comp, const char *f, const unsigned unknowns[],
+                      size_t nUnknowns, const unsigned knowns[], size_t nKnowns,
+                      const double seed[], double sens[], bool ode, bool out) {
+    PlantData *d = D;
+    int k;
+    memset(d->sx, 0, sizeof(d->sx));
+    memset(d->su, 0, sizeof(d->su));
+    memset(d->sp, 0, sizeof(d->sp));
+    for (size_t j = 0; j < nKnowns; j++) {
+        switch (blockOf(knowns[j], &k)) {
+        case B_STATE: d->sx[k] += seed[j]; break;
+        case B_INPUT: d->su[k] += seed[j]; break;
+        case B_PARAM: d->sp[k] += seed[j]; break;
+        case B_START: if (startsAreStates(comp)) d->sx[k] += seed[j]; break;
+        default: break;
+        }
+    }
+    if (ode && callDerivative(comp, f, PLANT_ODE_FWD, d->sx, d->rdx, NULL, NULL) != ST_OK)
+        return ST_ERR;
+    if (out && callDerivative(comp, f, PLANT_OUTPUT_FWD, d->sx, d->ry, NULL, NULL) != ST_OK)
+        return ST_ERR;
+    for (size_t i = 0; i < nUnknowns; i++) {
+        switch (blockOf(unknowns[i], &k)) {
+        case B_DER: sens[i] = d->rdx[k]; break;
+        case B_OUTPUT: sens[i] = d->ry[k]; break;
+        default: sens[i] = d->sx[k]; break;       /* a state: the identity */
+        }
+    }
+    return ST_OK;
+}
+
+static void accumulate(double *acc, const double *add, size_t n) {
+    for (size_t i = 0; i < n; i++) acc[i] += add[i];
+}
+
+static Status adjoint(ModelInstance *comp, const char *f, const unsigned unknowns[],
+                      size_t nUnknowns, const unsigned knowns[], size_t nKnowns,
+                      const double seed[], double sens[], bool ode, bool out) {
+    PlantData *d = D;
+    int k;
+    /* weights on der(x) in rdx, on y in ry; the gradient gathers in sx, su, sp */
+    double gx[NX > 0 ? NX : 1], gu[NU > 0 ? NU : 1], gp[NP > 0 ? NP : 1];
+    memset(gx, 0, sizeof(gx));
+    memset(gu, 0, sizeof(gu));
+    memset(gp, 0, sizeof(gp));
+    memset(d->rdx, 0, sizeof(d->rdx));
+    memset(d->ry, 0, sizeof(d->ry));
+    for (size_t i = 0; i < nUnknowns; i++) {
+        switch (blockOf(unknowns[i], &k)) {
+        case B_DER: d->rdx[k] += seed[i]; break;
+        case B_OUTPUT: d->ry[k] += seed[i]; break;
+        default: gx[k] += seed[i]; break;
+        }
+    }
+    const double *w[2] = {d->rdx, d->ry};
+    int (*funs[2])(const double **, double **, casadi_int *, double *, int) =
+        {PLANT_ODE_ADJ, PLANT_OUTPUT_ADJ};
+    const bool need[2] = {ode, out};
+    for (int m = 0; m < 2; m++) {
+        if (!need[m]) continue;
+        if (callDerivative(comp, f, funs[m], w[m], d->rx, d->ru, d->rp) != ST_OK) return ST_ERR;
+        accumulate(gx, d->rx, NX);
+        accumulate(gu, d->ru, NU);
+        accumulate(gp, d->rp, NP);
+    }
+    for (size_t j = 0; j < nKnowns; j++) {
+        switch (blockOf(knowns[j], &k)) {
+        case B_STATE: sens[j] = gx[k]; break;
+        case B_INPUT: sens[j] = gu[k]; break;
+        case B_PARAM: sens[j] = gp[k]; break;
+        case B_START: sens[j] = startsAreStates(comp) ? gx[k] : 0.0; break;
+        default: sens[j] = 0.0; break;
+        }
+    }
+    return ST_OK;
+}
+
+Status model_directionalDerivative(ModelInstance *comp, const char *f, bool adj,
+                                   const unsigned unknowns[], size_t nUnknowns,
+                                   const unsigned knowns[], size_t nKnowns,
+                                   const double seed[], double sens[]) {
+    bool ode, out;
+    if (checkVariables(comp, f, unknowns, nUnknowns, knowns, nKnowns, &ode, &out) != ST_OK)
+        return ST_ERR;
+    const size_t nSeed = adj ? nUnknowns : nKnowns, nSens = adj ? nKnowns : nUnknowns;
+    if ((nSeed > 0 && !seed) || (nSens > 0 && !sens)) {
+        logError(comp, "%s: NULL seed or sensitivity.", f);
+        return ST_ERR;
+    }
+    if (!allFinite(seed, nSeed)) { logError(comp, "%s: a seed is not finite.", f); return ST_ERR; }
+    /* in initialisation the states follow their start parameters (model_initialize) */
+    if (!(comp->state & (ST_STEP_FAILED | ST_TERMINATED | ST_ERROR))) {
+        Status s = updateIfDirty(comp);
+        if (s != ST_OK) return s;
+    }
+    logEvaluation(comp, adj ? "adjoint derivative" : "directional derivative");
+    Status s = adj ? adjoint(comp, f, unknowns, nUnknowns, knowns, nKnowns, seed, sens, ode, out)
+                   : forward(comp, f, unknowns, nUnknowns, knowns, nKnowns, seed, sens, ode, out);
+    if (s == ST_OK && !allFinite(sens, nSens)) {
+        logError(comp, "%s: the derivatives are not finite at t = %g.", f, TIME);
+        return ST_ERR;
+    }
+    return s;
 }

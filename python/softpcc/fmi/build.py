@@ -222,11 +222,15 @@ def _plant_spec(model: SymbolicModel, identifier: str) -> _Spec:
     funs = {}
     for key, fun in (("ode", model.ode), ("output", model.output), ("step", model.step)):
         syms = [ca.MX.sym(fun.name_in(i), fun.sparsity_in(i)) for i in range(fun.n_in())]
-        funs[key] = ca.Function(f"{identifier}_{key}", syms, fun.call(syms),
+        funs[key] = ca.Function(f"{identifier}_{key}", syms,
+                                [ca.densify(r) for r in fun.call(syms)],
                                 [f"i{i}" for i in range(fun.n_in())],
                                 [f"o{i}" for i in range(fun.n_out())])
-    for key in ("ode", "output", "step"):
+    funs.update(_derivative_functions(model, identifier))
+    for key in funs:
         m[f"PLANT_{key.upper()}"] = f"{identifier}_{key}"     # type: ignore[assignment]
+    s.directional_derivatives = True
+    m["TUNABLE_IN_CONTINUOUS_TIME"] = 1     # no events: see fmus/src/common.c, mayBeSet
     m["PLANT_SZ_ARG"] = max(f.sz_arg() for f in funs.values())
     m["PLANT_SZ_RES"] = max(f.sz_res() for f in funs.values())
     m["PLANT_SZ_IW"] = max(f.sz_iw() for f in funs.values())
@@ -236,6 +240,37 @@ def _plant_spec(model: SymbolicModel, identifier: str) -> _Spec:
     s.extra_c = ("plant_casadi.c",)
     s.step_size = model.default_step
     return s
+
+
+def _derivative_functions(model: SymbolicModel, identifier: str) -> dict:
+    """CasADi's AD of the ODE and the outputs, for the FMU's directional derivatives.
+
+    Forward mode (``<id>_ode_fwd``, ``<id>_output_fwd``): ``(x, u, p, dx, du,
+    dp) -> J (dx; du; dp)``, one call per fmi*GetDirectionalDerivative;
+    reverse mode (``<id>_ode_adj``, ``<id>_output_adj``): ``(x, u, p, w) ->
+    J^T w`` split into its x, u and p parts, for fmi3GetAdjointDerivative.
+    Derived from the same expressions as ``ode`` and ``output`` (no second
+    copy of the equations); ``jtimes`` of a call uses the callee's own
+    forward/reverse functions, so the C is of the size of a few evaluations.
+    """
+    import casadi as ca
+
+    nx, nu, np_ = len(model.states), len(model.inputs), len(model.parameters)
+    x, u, p = ca.MX.sym("x", nx), ca.MX.sym("u", nu), ca.MX.sym("p", np_)
+    d = [ca.MX.sym("dx", nx), ca.MX.sym("du", nu), ca.MX.sym("dp", np_)]
+    z, dz = ca.vertcat(x, u, p), ca.vertcat(*d)
+    out = {}
+    for key, fun in (("ode", model.ode), ("output", model.output)):
+        y = fun(x, u, p)
+        w = ca.MX.sym("w", y.shape[0])
+        adj = ca.jtimes(y, z, w, True)
+        # dense results: the C writes every entry (a structural zero as 0), read by index
+        out[f"{key}_fwd"] = ca.Function(f"{identifier}_{key}_fwd", [x, u, p, *d],
+                                        [ca.densify(ca.jtimes(y, z, dz))])
+        out[f"{key}_adj"] = ca.Function(f"{identifier}_{key}_adj", [x, u, p, w],
+                                        [ca.densify(adj[:nx]), ca.densify(adj[nx:nx + nu]),
+                                         ca.densify(adj[nx + nu:])])
+    return out
 
 
 SPLIT_MIN_INSTRUCTIONS = 5000
@@ -381,8 +416,9 @@ def _model_description(spec: _Spec, fmi_version: int) -> str:
                    f'generationDateAndTime="{generation_date()}" '
                    f'variableNamingConvention="structured" numberOfEventIndicators="0">')
         files = "".join(f'\n      <File name="{f}"/>' for f in _source_files(spec, 2))
+        dd = "true" if spec.directional_derivatives else "false"
         common = ('canNotUseMemoryManagementFunctions="true" canGetAndSetFMUstate="true" '
-                  'canSerializeFMUstate="true" providesDirectionalDerivative="false" '
+                  f'canSerializeFMUstate="true" providesDirectionalDerivative="{dd}" '
                   'canBeInstantiatedOnlyOncePerProcess="false"')
         out.append(f'  <ModelExchange modelIdentifier="{ident}" '
                    f'completedIntegratorStepNotNeeded="true" {common}>\n'
@@ -392,6 +428,8 @@ def _model_description(spec: _Spec, fmi_version: int) -> str:
                    f'maxOutputDerivativeOrder="0" canRunAsynchronuously="false" {common}>\n'
                    f'    <SourceFiles>{files}\n    </SourceFiles>\n  </CoSimulation>')
     else:
+        dd3 = ('providesDirectionalDerivatives="{0}" providesAdjointDerivatives="{0}"'
+               .format("true" if spec.directional_derivatives else "false"))
         out.append(f'<fmiModelDescription fmiVersion="3.0" modelName={quoteattr(ident)} '
                    f'instantiationToken="{guid}" description={quoteattr(spec.description)} '
                    f'generationTool="{GENERATION_TOOL}" '
@@ -399,14 +437,17 @@ def _model_description(spec: _Spec, fmi_version: int) -> str:
                    f'variableNamingConvention="structured">')
         out.append(f'  <ModelExchange modelIdentifier="{ident}" '
                    f'needsCompletedIntegratorStep="false" canGetAndSetFMUState="true" '
-                   f'canSerializeFMUState="true" providesDirectionalDerivatives="false"/>')
+                   f'canSerializeFMUState="true" {dd3}/>')
         out.append(f'  <CoSimulation modelIdentifier="{ident}" '
                    f'canHandleVariableCommunicationStepSize="true" hasEventMode="false" '
-                   f'canGetAndSetFMUState="true" canSerializeFMUState="true" '
-                   f'providesDirectionalDerivatives="false"/>')
+                   f'canGetAndSetFMUState="true" canSerializeFMUState="true" {dd3}/>')
     out.append(_unit_definitions(units))
+    evals = ('    <Category name="logEvaluations" description="Log each evaluation of the '
+             'derivatives and each directional derivative (to count them)"/>\n'
+             if spec.directional_derivatives else "")
     out.append('  <LogCategories>\n'
                '    <Category name="logEvents" description="Log events"/>\n'
+               f'{evals}'
                '    <Category name="logStatusError" description="Log error messages"/>\n'
                '  </LogCategories>')
     out.append(f'  <DefaultExperiment startTime="0" stopTime="{_num(spec.stop_time)}" '
@@ -522,6 +563,8 @@ def _config_h(spec: _Spec, fmi_version: int) -> str:
              f"#define N_STATES {len(spec.states)}", ""]
     for k, v in spec.macros.items():
         lines.append(f"#define {k} {v}")
+    if spec.directional_derivatives:
+        lines.append("#define PROVIDES_DIRECTIONAL_DERIVATIVES 1")
     lines.append("")
     nst = max(1, len(spec.states))
     sv = ", ".join(str(x) for x, _ in spec.states) or "0"

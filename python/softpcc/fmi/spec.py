@@ -47,6 +47,9 @@ class _Spec:
     stop_time: float = 1.0
     step_size: float = 1e-3
     key_material: bytes = b""
+    # fmi2GetDirectionalDerivative / fmi3GetDirectionalDerivative and GetAdjointDerivative
+    # (the model's C implements them: the plant, from CasADi's AD of its equations)
+    directional_derivatives: bool = False
 
     def add(self, v: _V) -> int:
         v.vr = len(self.variables)
