@@ -400,3 +400,75 @@ def test_unknown_derivative_variable_is_refused(e1_fmus):
     run = _Run(e1_fmus[2]["plant"], 2, True)
     with pytest.raises(FMICallException):
         run.f.getDirectionalDerivative([run.vr["tip.x"]], [run.vr["tip.y"]], [1.0])
+
+
+# ---------------------------------------------------------------------------
+# CasADi as an importer that optimises
+# ---------------------------------------------------------------------------
+def test_casadi_solves_a_point_to_point_move(e1_fmus, tmp_path):
+    """CasADi imports the plant FMU (DaeBuilder), finds the equilibrium under 20 kPa in
+    bellow 1 by Newton on the FMU's derivatives, and IPOPT moves the robot there in
+    0.3 s with the FMU's exact derivatives.  Checked independently: the FMU's
+    derivatives vanish at the goal (FMPy), and the FMU's own co-simulation, driven by
+    the optimal inputs, arrives there."""
+    from softpcc.fmi.optimal_control import point_to_point, unzipped
+
+    fmu = e1_fmus[2]["plant"]
+    u_goal = np.array([2e4, 0.0, 0.0])
+    r = point_to_point(unzipped(fmu, tmp_path), np.zeros(6), u_goal, horizon=0.3,
+                       intervals=30, exact=True, count=True)
+    assert r["success"] and r["defect"] < 1e-6
+    assert r["derivative_calls"] > 0                    # the FMU's derivatives were used
+    assert abs(r["x_goal"][1]) > 1.0                    # a real bend (kx [1/m])
+    run = _Run(fmu, 2, True)
+    from softpcc.model.plant import plant_model
+
+    m = plant_model(load_scenario(E1).robot())
+    _fmu_point(run, m, r["x_goal"], u_goal)
+    from ctypes import c_double
+    dx = (c_double * 6)()
+    run.f.getDerivatives(dx, 6)
+    assert np.abs(np.array(dx[:])).max() < 1e-6
+    # the co-simulation (implicit midpoint, 1 ms steps) under the optimal inputs,
+    # linearly interpolated, ends at the goal; the collocation's own error is O(h^2)
+    cs = _Run(fmu, 2, False)
+    t_nodes = np.linspace(0.0, 0.3, 31)
+    h = 1e-3
+    for k in range(300):
+        t = (k + 0.5) * h
+        u = [np.interp(t, t_nodes, r["u"][:, i]) for i in range(3)]
+        cs._set({v.name: float(val) for v, val in zip(m.inputs, u)})
+        cs.f.doStep(k * h, h)
+    x_end = np.array(cs.f.getReal([cs.vr[v.name] for v in m.states]))
+    scale = np.abs(r["x_goal"]).max()
+    assert np.abs(x_end[:3] - r["x_goal"][:3]).max() < 0.02 * scale
+
+
+def test_fmi2_log_names_fmi2_functions_and_states(e1_fmus):
+    """An FMI 2 FMU's messages name the FMI 2 function and the state by name (they said
+    'setFloat64 ... in the current state (8)')."""
+    from fmpy.fmi1 import FMICallException
+
+    from toy_model import LogRecorder
+    from fmpy import extract, read_model_description
+    from fmpy.fmi2 import FMU2Model
+
+    fmu = e1_fmus[2]["plant"]
+    md = read_model_description(str(fmu))
+    log = LogRecorder()
+    f = FMU2Model(guid=md.guid, unzipDirectory=extract(str(fmu)),
+                  modelIdentifier=md.modelExchange.modelIdentifier, instanceName="log")
+    f.instantiate(callbacks=log.fmi2_callbacks())
+    f.setupExperiment(startTime=0.0)
+    f.enterInitializationMode()
+    f.exitInitializationMode()
+    f.newDiscreteStates()
+    f.enterContinuousTimeMode()
+    vr = {v.name: v.valueReference for v in md.modelVariables}
+    with pytest.raises(FMICallException):
+        f.setReal([vr["tip.x"]], [1.0])
+    msg = log.errors()[-1]
+    assert "fmi2SetReal" in msg and "Continuous-Time Mode" in msg and "Float64" not in msg
+    with pytest.raises(FMICallException):
+        f.doStep(0.0, 0.1) if hasattr(f, "doStep") else f.enterInitializationMode()
+    assert "fmi2EnterInitializationMode: not allowed in Continuous-Time Mode" in log.errors()[-1]

@@ -51,27 +51,33 @@ def unzipped(fmu: Path | str, where: Path | str) -> Path:
 
 @contextmanager
 def _stdout_lines(active: bool):
-    """The lines written to file descriptor 1 (the FMU's log through CasADi) while active."""
+    """The lines written to standard output (the FMU's log through CasADi) while active.
+
+    CasADi's Python module prints through ``sys.stdout``; anything written to
+    file descriptor 1 directly is caught too."""
     lines: list[str] = []
     if not active:
         yield lines
         return
+    import ctypes
+    import io
     import sys
 
     sys.stdout.flush()
-    saved = os.dup(1)
+    saved_fd, saved_py, buf = os.dup(1), sys.stdout, io.StringIO()
     with tempfile.TemporaryFile(mode="w+b") as tmp:
         os.dup2(tmp.fileno(), 1)
+        sys.stdout = buf
         try:
             yield lines
         finally:
-            import ctypes
-
-            ctypes.CDLL(None).fflush(None)      # C++ streams and stdio to the file
-            os.dup2(saved, 1)
-            os.close(saved)
+            sys.stdout = saved_py
+            ctypes.CDLL(None).fflush(None)
+            os.dup2(saved_fd, 1)
+            os.close(saved_fd)
             tmp.seek(0)
             lines.extend(tmp.read().decode(errors="replace").splitlines())
+            lines.extend(buf.getvalue().splitlines())
 
 
 def point_to_point(fmu_dir: Path | str, x0, u_goal, horizon: float = 0.3,
