@@ -472,3 +472,106 @@ def test_fmi2_log_names_fmi2_functions_and_states(e1_fmus):
     with pytest.raises(FMICallException):
         f.doStep(0.0, 0.1) if hasattr(f, "doStep") else f.enterInitializationMode()
     assert "fmi2EnterInitializationMode: not allowed in Continuous-Time Mode" in log.errors()[-1]
+
+
+# ---------------------------------------------------------------------------
+# types and metadata
+# ---------------------------------------------------------------------------
+TYPED = {"plant": {"n_states": "Integer"},
+         "regulator": {"n_channels": "Integer", "order": "Integer"},
+         "imu": {"seed": "Integer", "omega_frame": "Enumeration"},
+         "camera": {"n_markers": "Integer", "seed": "Integer", "fov_type": "Enumeration"}}
+
+
+@pytest.mark.parametrize("version", (2, 3))
+def test_whole_quantities_have_whole_types(e1_fmus, version):
+    """Counts, orders, seeds and choices are Integer / Enumeration (FMI 3: Int32), not Real."""
+    from fmpy import read_model_description
+
+    fmi3 = {"Integer": "Int32", "Enumeration": "Enumeration"}
+    for kind, want in TYPED.items():
+        md = read_model_description(str(e1_fmus[version][kind]))     # FMPy validates
+        types = {v.name: v.type for v in md.modelVariables}
+        for name, t in want.items():
+            assert types[name] == (t if version == 2 else fmi3[t]), (kind, name)
+    md = read_model_description(str(e1_fmus[version]["camera"]))
+    fov = next(v for v in md.modelVariables if v.name == "fov_type")
+    assert [i.name for i in fov.declaredType.items] == ["box", "cone"]
+
+
+@pytest.mark.parametrize("version", (2, 3))
+def test_seed_one_and_a_half_is_refused(e1_fmus, version):
+    """``seed = 1.5`` is refused (it was accepted as a Real): by the FMU through the
+    Real setter, and by softpcc's importer before it reaches the FMU."""
+    from fmpy.fmi1 import FMICallException
+
+    from softpcc.errors import SoftPCCError
+    from softpcc.fmi.instance import Instance
+
+    run = _Run.__new__(_Run)
+    from fmpy import extract, read_model_description
+    from fmpy.fmi2 import FMU2Slave
+    from fmpy.fmi3 import FMU3Slave
+
+    fmu = e1_fmus[version]["imu"]
+    md = read_model_description(str(fmu))
+    f = (FMU2Slave if version == 2 else FMU3Slave)(
+        guid=md.guid, unzipDirectory=extract(str(fmu)),
+        modelIdentifier=md.coSimulation.modelIdentifier, instanceName="seed")
+    f.instantiate()
+    vr = {v.name: v.valueReference for v in md.modelVariables}
+    with pytest.raises(FMICallException):
+        (f.setReal if version == 2 else f.setFloat64)([vr["seed"]], [1.5])
+    (f.setInteger if version == 2 else f.setInt32)([vr["seed"]], [7])
+    assert (f.getInteger if version == 2 else f.getInt32)([vr["seed"]]) == [7]
+    f.freeInstance()
+    with pytest.raises(SoftPCCError, match="seed = 1.5"):
+        Instance(fmu, "imu", "cs", {"seed": 1.5})
+    inst = Instance(fmu, "imu", "cs", {"seed": 3, "omega_frame": 0})
+    assert list(inst.get_by_name(["seed", "omega_frame"])) == [3.0, 0.0]
+    inst.free()
+    del run
+
+
+@pytest.mark.parametrize("version", (2, 3))
+def test_metadata_importers_read(e1_fmus, version):
+    """version, author, license, a versioned generationTool; a DefaultExperiment with a
+    tolerance and a stop time of its own per FMU (no 10.136000000000001); nominal on the
+    states and pressures; mm, deg and kPa as display units."""
+    from softpcc import __version__
+
+    stops = set()
+    for kind, fmu in e1_fmus[version].items():
+        md = _md(fmu)
+        assert md.get("version") == __version__ and md.get("license") == "MIT"
+        assert md.get("author") and re.search(r"softpcc \d+\.\d+", md.get("generationTool"))
+        de = md.find("DefaultExperiment")
+        assert float(de.get("tolerance")) > 0 and float(de.get("stepSize")) > 0
+        assert len(de.get("stopTime")) <= 12, de.get("stopTime")
+        stops.add((kind, float(de.get("stopTime"))))
+    assert len({s for _, s in stops}) >= 3, stops
+    md = _md(e1_fmus[version]["plant"])
+    tag = "ScalarVariable" if version == 2 else "Float64"
+    nominal = {}
+    for v in md.iter(tag):
+        el = v.find("Real") if version == 2 else v
+        if el is not None and el.get("nominal"):
+            nominal[v.get("name")] = float(el.get("nominal"))
+    assert nominal["seg1.eps"] == pytest.approx(0.01)
+    assert nominal["seg1.kx"] > 1 and nominal["seg1.p1"] == pytest.approx(1e4)
+    display = {u.get("name"): u.find("DisplayUnit").get("name")
+               for u in md.iter("Unit") if u.find("DisplayUnit") is not None}
+    assert display == {"m": "mm", "rad": "deg", "rad/s": "deg/s", "Pa": "kPa"}
+
+
+def test_fmpy_validates_and_simulates_every_fmu(e1_fmus):
+    """FMPy's validation of every modelDescription (both versions) finds nothing, and FMPy
+    simulates each FMU from its DefaultExperiment (co-simulation)."""
+    from fmpy import simulate_fmu
+    from fmpy.validation import validate_fmu
+
+    for version in (2, 3):
+        for kind, fmu in e1_fmus[version].items():
+            assert validate_fmu(str(fmu)) == [], (version, kind)
+            res = simulate_fmu(str(fmu), fmi_type="CoSimulation")
+            assert len(res) > 1 and np.isfinite(res["time"]).all()

@@ -226,28 +226,52 @@ static const char *const CAUSALITY_NAMES[] = {"independent", "parameter",
 static const char *const VARIABILITY_NAMES[] = {"constant", "fixed", "tunable", "discrete",
                                                 "continuous"};
 
+static const char *const TYPE_NAMES[] = {"Float64", "Int32", "Boolean", "Enumeration"};
+
+/* the FMI 2 names of the types (Real, Integer; an enumeration is set as an Integer) */
+static const char *typeName(ModelInstance *comp, VarType t) {
+    if (comp->fmiVersion == 2) return t == T_FLOAT64 ? "Real" : t == T_BOOLEAN ? "Boolean"
+                                                                               : "Integer";
+    return TYPE_NAMES[t];
+}
+
+static bool checkType(ModelInstance *comp, const char *f, VarType type, unsigned vr) {
+    if (VARS[vr].type == type) return true;
+    /* FMI 2 sets and gets an enumeration with fmi2SetInteger / fmi2GetInteger */
+    if (comp->fmiVersion == 2 && type == T_INT32 && VARS[vr].type == T_ENUMERATION) return true;
+    logError(comp, "%s: variable %s (value reference %u) is of type %s, not %s.", f,
+             VARS[vr].name, vr, typeName(comp, VARS[vr].type), typeName(comp, type));
+    return false;
+}
+
 Status setFloat64(ModelInstance *comp, const unsigned vr[], size_t nvr, const double value[]) {
-    if (nvr > 0 && (!vr || !value)) { logError(comp, "setFloat64: NULL argument."); return ST_ERR; }
+    return setValues(comp, "setFloat64", T_FLOAT64, vr, nvr, value);
+}
+
+Status setValues(ModelInstance *comp, const char *f, VarType type, const unsigned vr[],
+                 size_t nvr, const double value[]) {
+    if (nvr > 0 && (!vr || !value)) { logError(comp, "%s: NULL argument.", f); return ST_ERR; }
     for (size_t i = 0; i < nvr; i++) {
         if (vr[i] >= N_VARS) {
-            logError(comp, "setFloat64: unknown value reference %u.", vr[i]);
+            logError(comp, "%s: unknown value reference %u.", f, vr[i]);
             return ST_ERR;
         }
+        if (!checkType(comp, f, type, vr[i])) return ST_ERR;
         const VarInfo *vi = &VARS[vr[i]];
         if (!mayBeSet(comp, vr[i], vi)) {
-            logError(comp, "setFloat64: variable %s (value reference %u, causality %s, "
-                     "variability %s) cannot be set in %s.", vi->name, vr[i],
+            logError(comp, "%s: variable %s (value reference %u, causality %s, "
+                     "variability %s) cannot be set in %s.", f, vi->name, vr[i],
                      CAUSALITY_NAMES[vi->causality], VARIABILITY_NAMES[vi->variability],
                      stateName(comp));
             return ST_ERR;
         }
         if (!isfinite(value[i])) {
-            logError(comp, "setFloat64: value of %s (value reference %u) is not finite.",
+            logError(comp, "%s: value of %s (value reference %u) is not finite.", f,
                      vi->name, vr[i]);
             return ST_ERR;
         }
         if (vi->causality == CAUS_PARAMETER && (value[i] < vi->min || value[i] > vi->max)) {
-            logError(comp, "setFloat64: value %g of parameter %s is outside [%g, %g].",
+            logError(comp, "%s: value %.17g of parameter %s is outside [%.17g, %.17g].", f,
                      value[i], vi->name, vi->min, vi->max);
             return ST_ERR;
         }
@@ -270,12 +294,18 @@ Status updateIfDirty(ModelInstance *comp) {
 }
 
 Status getFloat64(ModelInstance *comp, const unsigned vr[], size_t nvr, double value[]) {
-    if (nvr > 0 && (!vr || !value)) { logError(comp, "getFloat64: NULL argument."); return ST_ERR; }
+    return getValues(comp, "getFloat64", T_FLOAT64, vr, nvr, value);
+}
+
+Status getValues(ModelInstance *comp, const char *f, VarType type, const unsigned vr[],
+                 size_t nvr, double value[]) {
+    if (nvr > 0 && (!vr || !value)) { logError(comp, "%s: NULL argument.", f); return ST_ERR; }
     for (size_t i = 0; i < nvr; i++) {
         if (vr[i] >= N_VARS) {
-            logError(comp, "getFloat64: unknown value reference %u.", vr[i]);
+            logError(comp, "%s: unknown value reference %u.", f, vr[i]);
             return ST_ERR;
         }
+        if (!checkType(comp, f, type, vr[i])) return ST_ERR;
     }
     if (!(comp->state & (ST_ERROR | ST_STEP_FAILED | ST_TERMINATED))) {
         Status s = updateIfDirty(comp);

@@ -113,7 +113,54 @@ fmi2Status fmi2SetReal(fmi2Component c, const fmi2ValueReference vr[], size_t nv
     RET(setFloat64(C, vr, nvr, value));
 }
 
-/* This FMU has only Real variables. */
+/* Integer (and enumeration) and Boolean variables, stored as doubles */
+static fmi2Status getTyped(fmi2Component c, const char *f, VarType t, const fmi2ValueReference vr[],
+                           size_t nvr, fmi2Integer *ival, fmi2Boolean *bval) {
+    CHECK(f, GETSET_ALLOWED);
+    if (nvr == 0) return fmi2OK;
+    if (!vr || (!ival && !bval)) { logError(C, "%s: NULL argument.", f); return fmi2Error; }
+    double *tmp = (double *)malloc(nvr * sizeof(double));
+    if (!tmp) { logError(C, "%s: out of memory.", f); return fmi2Error; }
+    Status s = getValues(C, f, t, vr, nvr, tmp);
+    for (size_t i = 0; s == ST_OK && i < nvr; i++) {
+        if (ival) ival[i] = (fmi2Integer)tmp[i];
+        else bval[i] = tmp[i] != 0.0 ? fmi2True : fmi2False;
+    }
+    free(tmp);
+    RET(s);
+}
+
+static fmi2Status setTyped(fmi2Component c, const char *f, VarType t, const fmi2ValueReference vr[],
+                           size_t nvr, const fmi2Integer *ival, const fmi2Boolean *bval) {
+    CHECK(f, ST_INSTANTIATED | ST_INIT | ST_EVENT | ST_CONTINUOUS | ST_STEP);
+    if (nvr == 0) return fmi2OK;
+    if (!vr || (!ival && !bval)) { logError(C, "%s: NULL argument.", f); return fmi2Error; }
+    double *tmp = (double *)malloc(nvr * sizeof(double));
+    if (!tmp) { logError(C, "%s: out of memory.", f); return fmi2Error; }
+    for (size_t i = 0; i < nvr; i++) tmp[i] = ival ? (double)ival[i] : (bval[i] ? 1.0 : 0.0);
+    Status s = setValues(C, f, t, vr, nvr, tmp);
+    free(tmp);
+    RET(s);
+}
+
+fmi2Status fmi2GetInteger(fmi2Component c, const fmi2ValueReference vr[], size_t nvr,
+                          fmi2Integer value[]) {
+    return getTyped(c, "fmi2GetInteger", T_INT32, vr, nvr, value, NULL);
+}
+fmi2Status fmi2GetBoolean(fmi2Component c, const fmi2ValueReference vr[], size_t nvr,
+                          fmi2Boolean value[]) {
+    return getTyped(c, "fmi2GetBoolean", T_BOOLEAN, vr, nvr, NULL, value);
+}
+fmi2Status fmi2SetInteger(fmi2Component c, const fmi2ValueReference vr[], size_t nvr,
+                          const fmi2Integer value[]) {
+    return setTyped(c, "fmi2SetInteger", T_INT32, vr, nvr, value, NULL);
+}
+fmi2Status fmi2SetBoolean(fmi2Component c, const fmi2ValueReference vr[], size_t nvr,
+                          const fmi2Boolean value[]) {
+    return setTyped(c, "fmi2SetBoolean", T_BOOLEAN, vr, nvr, NULL, value);
+}
+
+/* This FMU has no String variables. */
 static fmi2Status noVariables(fmi2Component c, const char *f, size_t nvr) {
     if (!c) return fmi2Error;
     if (nvr == 0) return fmi2OK;
@@ -121,25 +168,9 @@ static fmi2Status noVariables(fmi2Component c, const char *f, size_t nvr) {
     return fmi2Error;
 }
 
-fmi2Status fmi2GetInteger(fmi2Component c, const fmi2ValueReference vr[], size_t nvr,
-                          fmi2Integer value[]) {
-    (void)vr; (void)value; return noVariables(c, "fmi2GetInteger", nvr);
-}
-fmi2Status fmi2GetBoolean(fmi2Component c, const fmi2ValueReference vr[], size_t nvr,
-                          fmi2Boolean value[]) {
-    (void)vr; (void)value; return noVariables(c, "fmi2GetBoolean", nvr);
-}
 fmi2Status fmi2GetString(fmi2Component c, const fmi2ValueReference vr[], size_t nvr,
                          fmi2String value[]) {
     (void)vr; (void)value; return noVariables(c, "fmi2GetString", nvr);
-}
-fmi2Status fmi2SetInteger(fmi2Component c, const fmi2ValueReference vr[], size_t nvr,
-                          const fmi2Integer value[]) {
-    (void)vr; (void)value; return noVariables(c, "fmi2SetInteger", nvr);
-}
-fmi2Status fmi2SetBoolean(fmi2Component c, const fmi2ValueReference vr[], size_t nvr,
-                          const fmi2Boolean value[]) {
-    (void)vr; (void)value; return noVariables(c, "fmi2SetBoolean", nvr);
 }
 fmi2Status fmi2SetString(fmi2Component c, const fmi2ValueReference vr[], size_t nvr,
                          const fmi2String value[]) {
@@ -264,7 +295,7 @@ fmi2Status fmi2GetNominalsOfContinuousStates(fmi2Component c, fmi2Real x_nominal
         logError(C, "fmi2GetNominalsOfContinuousStates: nx = %zu, expected %d.", nx, (int)N_STATES);
         return fmi2Error;
     }
-    for (size_t i = 0; i < nx; i++) x_nominal[i] = 1.0;
+    for (size_t i = 0; i < nx; i++) x_nominal[i] = STATE_NOMINALS[i];
     return fmi2OK;
 }
 

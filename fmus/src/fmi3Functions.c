@@ -149,7 +149,7 @@ fmi3Status fmi3SetFloat64(fmi3Instance instance, const fmi3ValueReference valueR
     RET(setFloat64(C, valueReferences, nValueReferences, values));
 }
 
-/* This FMU has only Float64 variables: every other type has no value references. */
+/* The other types have no variables in these FMUs: no value reference is theirs. */
 static fmi3Status noVariables(fmi3Instance instance, const char *f, size_t nvr) {
     if (!instance) return fmi3Error;
     if (nvr == 0) return fmi3OK;
@@ -170,27 +170,66 @@ static fmi3Status noVariables(fmi3Instance instance, const char *f, size_t nvr) 
         return noVariables(instance, #NAME, nvr);                                              \
     }
 
+/* Int32, Int64 (enumerations) and Boolean variables, stored as doubles */
+#define TYPED_GETTER(NAME, T, VT)                                                              \
+    fmi3Status NAME(fmi3Instance instance, const fmi3ValueReference vr[], size_t nvr,          \
+                    T values[], size_t nValues) {                                              \
+        CHECK(#NAME, GET_ALLOWED);                                                             \
+        if (nValues != nvr) {                                                                  \
+            logError(C, "%s: nValues = %zu, expected %zu (all variables are scalars).", #NAME, \
+                     nValues, nvr);                                                            \
+            return fmi3Error;                                                                  \
+        }                                                                                      \
+        if (nvr == 0) return fmi3OK;                                                           \
+        if (!vr || !values) { logError(C, "%s: NULL argument.", #NAME); return fmi3Error; }    \
+        double *tmp = (double *)malloc(nvr * sizeof(double));                                  \
+        if (!tmp) { logError(C, "%s: out of memory.", #NAME); return fmi3Error; }              \
+        Status s = getValues(C, #NAME, VT, vr, nvr, tmp);                                      \
+        for (size_t i = 0; s == ST_OK && i < nvr; i++) values[i] = (T)tmp[i];                  \
+        free(tmp);                                                                             \
+        RET(s);                                                                                \
+    }
+#define TYPED_SETTER(NAME, T, VT)                                                              \
+    fmi3Status NAME(fmi3Instance instance, const fmi3ValueReference vr[], size_t nvr,          \
+                    const T values[], size_t nValues) {                                        \
+        CHECK(#NAME, SET_ALLOWED);                                                             \
+        if (nValues != nvr) {                                                                  \
+            logError(C, "%s: nValues = %zu, expected %zu (all variables are scalars).", #NAME, \
+                     nValues, nvr);                                                            \
+            return fmi3Error;                                                                  \
+        }                                                                                      \
+        if (nvr == 0) return fmi3OK;                                                           \
+        if (!vr || !values) { logError(C, "%s: NULL argument.", #NAME); return fmi3Error; }    \
+        double *tmp = (double *)malloc(nvr * sizeof(double));                                  \
+        if (!tmp) { logError(C, "%s: out of memory.", #NAME); return fmi3Error; }              \
+        for (size_t i = 0; i < nvr; i++) tmp[i] = (double)values[i];                           \
+        Status s = setValues(C, #NAME, VT, vr, nvr, tmp);                                      \
+        free(tmp);                                                                             \
+        RET(s);                                                                                \
+    }
+
+TYPED_GETTER(fmi3GetInt32, fmi3Int32, T_INT32)
+TYPED_GETTER(fmi3GetInt64, fmi3Int64, T_ENUMERATION)
+TYPED_GETTER(fmi3GetBoolean, fmi3Boolean, T_BOOLEAN)
+TYPED_SETTER(fmi3SetInt32, fmi3Int32, T_INT32)
+TYPED_SETTER(fmi3SetInt64, fmi3Int64, T_ENUMERATION)
+TYPED_SETTER(fmi3SetBoolean, fmi3Boolean, T_BOOLEAN)
+
 NO_GETTER(fmi3GetFloat32, fmi3Float32)
 NO_GETTER(fmi3GetInt8, fmi3Int8)
 NO_GETTER(fmi3GetUInt8, fmi3UInt8)
 NO_GETTER(fmi3GetInt16, fmi3Int16)
 NO_GETTER(fmi3GetUInt16, fmi3UInt16)
-NO_GETTER(fmi3GetInt32, fmi3Int32)
 NO_GETTER(fmi3GetUInt32, fmi3UInt32)
-NO_GETTER(fmi3GetInt64, fmi3Int64)
 NO_GETTER(fmi3GetUInt64, fmi3UInt64)
-NO_GETTER(fmi3GetBoolean, fmi3Boolean)
 NO_GETTER(fmi3GetString, fmi3String)
 NO_SETTER(fmi3SetFloat32, fmi3Float32)
 NO_SETTER(fmi3SetInt8, fmi3Int8)
 NO_SETTER(fmi3SetUInt8, fmi3UInt8)
 NO_SETTER(fmi3SetInt16, fmi3Int16)
 NO_SETTER(fmi3SetUInt16, fmi3UInt16)
-NO_SETTER(fmi3SetInt32, fmi3Int32)
 NO_SETTER(fmi3SetUInt32, fmi3UInt32)
-NO_SETTER(fmi3SetInt64, fmi3Int64)
 NO_SETTER(fmi3SetUInt64, fmi3UInt64)
-NO_SETTER(fmi3SetBoolean, fmi3Boolean)
 NO_SETTER(fmi3SetString, fmi3String)
 
 fmi3Status fmi3GetBinary(fmi3Instance instance, const fmi3ValueReference vr[], size_t nvr,
@@ -430,7 +469,7 @@ fmi3Status fmi3GetNominalsOfContinuousStates(fmi3Instance instance, fmi3Float64 
         logError(C, "fmi3GetNominalsOfContinuousStates: nx = %zu, expected %d.", nx, (int)N_STATES);
         return fmi3Error;
     }
-    for (size_t i = 0; i < nx; i++) nominals[i] = 1.0;
+    for (size_t i = 0; i < nx; i++) nominals[i] = STATE_NOMINALS[i];
     return fmi3OK;
 }
 

@@ -27,8 +27,13 @@ typedef enum {
 
 typedef enum { VARI_CONSTANT, VARI_FIXED, VARI_TUNABLE, VARI_DISCRETE, VARI_CONTINUOUS } Variability;
 
+/* the variable's FMI type; every value is stored as a double in comp->v (an
+ * integer, boolean or enumeration holds a whole number; 0 or 1 for a boolean) */
+typedef enum { T_FLOAT64, T_INT32, T_BOOLEAN, T_ENUMERATION } VarType;
+
 typedef struct {
     const char *name;
+    VarType type;
     Causality causality;
     Variability variability;
     bool settable;      /* initial="exact" (start value may be set before init) */
@@ -133,6 +138,12 @@ bool invalidState(ModelInstance *comp, const char *f, int allowed);
 const char *stateName(ModelInstance *comp);
 Status getFloat64(ModelInstance *comp, const unsigned vr[], size_t nvr, double value[]);
 Status setFloat64(ModelInstance *comp, const unsigned vr[], size_t nvr, const double value[]);
+/* the same for variables of type `type` (values as doubles), called by the typed
+ * getters and setters of fmi2Functions.c / fmi3Functions.c named `f` */
+Status getValues(ModelInstance *comp, const char *f, VarType type, const unsigned vr[],
+                 size_t nvr, double value[]);
+Status setValues(ModelInstance *comp, const char *f, VarType type, const unsigned vr[],
+                 size_t nvr, const double value[]);
 Status enterInitialization(ModelInstance *comp, double startTime, bool stopTimeDefined,
                            double stopTime);
 Status exitInitialization(ModelInstance *comp);

@@ -87,15 +87,31 @@ def _units(prefix: str, units, indent: str) -> list[str]:
     return out
 
 
-def _ssv(name: str, values: dict, units: dict) -> str:
+def _ssp_type(variable) -> str:
+    """The SSP type of an FMU variable: Real, Integer or Boolean (an FMU enumeration is
+    given as its Integer value, which FMPy's SSP master sets with fmi2SetInteger)."""
+    t = getattr(variable, "type", "Real")
+    return {"Boolean": "Boolean", "Integer": "Integer", "Enumeration": "Integer",
+            "Int32": "Integer"}.get(t, "Real")
+
+
+def _ssv_value(kind: str, v) -> str:
+    if kind == "Boolean":
+        return "true" if v else "false"
+    return str(int(v)) if kind == "Integer" else _num(v)
+
+
+def _ssv(name: str, values: dict, units: dict, kinds: dict | None = None) -> str:
+    kinds = kinds or {}
     lines = ['<?xml version="1.0" encoding="UTF-8"?>',
              f'<ssv:ParameterSet xmlns:ssv="{_NS["ssv"]}" xmlns:ssc="{_NS["ssc"]}" version="1.0" '
              f'name={quoteattr(name)}>',
              "  <ssv:Parameters>"]
     for k, v in values.items():
-        u = f" unit={quoteattr(units[k])}" if units.get(k) else ""
-        lines.append(f"    <ssv:Parameter name={quoteattr(k)}><ssv:Real value=\"{_num(v)}\"{u}/>"
-                     "</ssv:Parameter>")
+        kind = kinds.get(k, "Real")
+        u = f" unit={quoteattr(units[k])}" if units.get(k) and kind == "Real" else ""
+        lines.append(f"    <ssv:Parameter name={quoteattr(k)}><ssv:{kind} "
+                     f"value=\"{_ssv_value(kind, v)}\"{u}/></ssv:Parameter>")
     lines.append("  </ssv:Parameters>")
     lines += _units("ssv", units.values(), "  ")
     lines.append("</ssv:ParameterSet>")
@@ -238,7 +254,8 @@ def export_ssp(scenario, path, cfg=None, fmu_dir=None, whole_loop: bool = False)
                 put(f"resources/{comp}.fmu", files[comp].read_bytes())
             for comp, vals in params.items():
                 units = {k: getattr(variables[comp][k], "unit", None) for k in vals}
-                put(f"resources/{comp}.ssv", _ssv(f"{comp} parameters", vals, units))
+                kinds = {k: _ssp_type(variables[comp][k]) for k in vals}
+                put(f"resources/{comp}.ssv", _ssv(f"{comp} parameters", vals, units, kinds))
         tmpf.replace(path)
     finally:
         if tmp:
@@ -246,10 +263,10 @@ def export_ssp(scenario, path, cfg=None, fmu_dir=None, whole_loop: bool = False)
     return path
 
 
-def _connector(name: str, kind: str, unit: str | None) -> str:
-    u = f" unit={quoteattr(unit)}" if unit else ""
+def _connector(name: str, kind: str, unit: str | None, ssp_type: str = "Real") -> str:
+    u = f" unit={quoteattr(unit)}" if unit and ssp_type == "Real" else ""
     return (f"          <ssd:Connector name={quoteattr(name)} kind=\"{kind}\">"
-            f"<ssc:Real{u}/></ssd:Connector>")
+            f"<ssc:{ssp_type}{u}/></ssd:Connector>")
 
 
 COMPONENTS = ("plant", "regulator", "controller")
@@ -310,7 +327,7 @@ def _ssd(sc, cfg, variables, params, connections, snames, n) -> str:
         for name in params[comp]:
             v = variables[comp][name]
             if v.causality == "parameter":
-                out.append(_connector(name, "parameter", getattr(v, "unit", None)))
+                out.append(_connector(name, "parameter", getattr(v, "unit", None), _ssp_type(v)))
         out.append("        </ssd:Connectors>")
         out.append("        <ssd:ParameterBindings>")
         out.append(f'          <ssd:ParameterBinding source="resources/{comp}.ssv"/>')
@@ -339,7 +356,8 @@ def _ssd(sc, cfg, variables, params, connections, snames, n) -> str:
     out.append("    </ssd:Annotations>")
     out.append("  </ssd:System>")
     used = [getattr(variables[c][nm], "unit", None) for c in conns for nm, _ in conns[c]]
-    used += [getattr(variables[c][nm], "unit", None) for c in conns for nm in params[c]]
+    used += [getattr(variables[c][nm], "unit", None) for c in conns for nm in params[c]
+             if _ssp_type(variables[c][nm]) == "Real"]
     out += _units("ssd", used, "  ")
     out.append(f'  <ssd:DefaultExperiment startTime="0" stopTime="{_num(cfg.duration)}"/>')
     out.append("</ssd:SystemStructureDescription>")

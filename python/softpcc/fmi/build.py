@@ -47,7 +47,7 @@ from xml.sax.saxutils import quoteattr
 from softpcc.fmi.components import (IMU_OUTPUTS, _camera_spec, _imu_spec, _regulator_spec,
                                     camera_output_names)
 from softpcc.fmi.spec import _V, _Spec, _constant, _identifier, _new_spec, _param
-from softpcc.fmi.units import _unit_definitions
+from softpcc.fmi.units import _unit_definitions, display_unit
 from softpcc.paths import REPO_ROOT
 from softpcc.model import plant as plant_mod
 from softpcc.model.symbolic import SymbolicModel
@@ -164,7 +164,7 @@ def _plant_spec(model: SymbolicModel, identifier: str) -> _Spec:
     nx, nu, np_, ny = (len(model.states), len(model.inputs), len(model.parameters),
                        len(model.outputs))
     m.update(NX=nx, NU=nu, NP=np_, NY=ny)
-    _constant(s, "n_states", "Number of continuous states", nx)
+    _constant(s, "n_states", "Number of continuous states", nx, type="Integer")
     vp = [s.add(_V(v.name, v.unit, v.description, "parameter", "tunable", "exact",
                    float(v.start), v.min, v.max)) for v in model.parameters]
     tol = float(model.meta.get("step_tol", 1e-6))
@@ -177,13 +177,15 @@ def _plant_spec(model: SymbolicModel, identifier: str) -> _Spec:
     vxs = [_param(s, start_parameter_name(v.name), v.unit, f"Initial value of {v.name} "
                   f"[{v.unit}] ({v.description})", v.start, v.min, v.max, tunable=False)
            for v in model.states]
+    for vr, v in zip(vxs, model.states):
+        s.variables[vr].nominal = v.nominal
     vu = [s.add(_V(v.name, v.unit, v.description, "input", "continuous", None,
                    float(v.start), v.min, v.max)) for v in model.inputs]
     vy = [s.add(_V(v.name, v.unit, v.description, "output", "continuous", "calculated",
                    None, v.min, v.max)) for v in model.outputs]
     vx = [s.add(_V(v.name, v.unit, f"{v.description} [{v.unit}] (continuous state; initial "
                    f"value {start_parameter_name(v.name)})", "local", "continuous",
-                   "calculated", None, v.min, v.max)) for v in model.states]
+                   "calculated", None, v.min, v.max, nominal=v.nominal)) for v in model.states]
     vdx = [s.add(_V(f"der({v.name})", _der_unit(v.unit), f"Derivative of {v.name} "
                     f"[{_der_unit(v.unit)}]", "local", "continuous", "calculated",
                     derivative=vx[i]))
@@ -239,6 +241,8 @@ def _plant_spec(model: SymbolicModel, identifier: str) -> _Spec:
     s._casadi_funs = funs                                     # type: ignore[attr-defined]
     s.extra_c = ("plant_casadi.c",)
     s.step_size = model.default_step
+    s.stop_time = float(model.meta.get("stop_time", 2.0))
+    s.tolerance = 1e-6
     return s
 
 
@@ -375,12 +379,52 @@ def _num(x: float) -> str:
     return repr(float(x))
 
 
+def _short(x: float) -> str:
+    """A time or tolerance as written by a person: 12 significant digits (10.136, not
+    10.136000000000001, the sum of the reference's time steps)."""
+    return repr(float(f"{float(x):.12g}"))
+
+
+FMU_AUTHOR = "the softpcc authors"
+FMU_LICENSE = "MIT"
+
+
+def _about() -> str:
+    """``version``, ``author``, ``license`` and ``copyright`` of every FMU built here."""
+    from softpcc import __version__
+
+    return (f'version="{__version__}" author="{FMU_AUTHOR}" license="{FMU_LICENSE}" '
+            f'copyright="Copyright (c) {FMU_AUTHOR}, {FMU_LICENSE} license"')
+
+
+def _generation_tool() -> str:
+    """The tool and its version: ``softpcc <version> (softpcc.fmi.build <builder>, CasADi ..)``."""
+    import casadi as ca
+
+    from softpcc import __version__
+
+    return (f"softpcc {__version__} ({GENERATION_TOOL} {BUILDER_VERSION}, "
+            f"CasADi {ca.__version__})")
+
+
+NOMINAL_BY_UNIT = {"Pa": 1e4, "Pa/s": 1e5, "Pa/s2": 1e7}
+"""Default ``nominal`` of the large-magnitude units (pressures of tens of kPa beside
+strains of 1e-2): an integrator's error control and CasADi's finite differences
+scale by it."""
+
+
+def _nominal(v: _V) -> float | None:
+    if v.nominal is not None:
+        return v.nominal
+    return NOMINAL_BY_UNIT.get(v.unit)
+
+
 def _guid(spec: _Spec, fmi_version: int) -> str:
     h = hashlib.sha256()
     h.update(f"{spec.identifier}|{fmi_version}|".encode())
     for v in spec.variables:
         h.update(repr((v.name, v.unit, v.causality, v.variability, v.initial, v.start,
-                       v.min, v.max)).encode())
+                       v.min, v.max) + ((v.type, v.items) if v.type != "Real" else ())).encode())
     h.update(spec.key_material)
     return "{" + str(uuid.UUID(bytes=h.digest()[:16])) + "}"
 
@@ -411,8 +455,8 @@ def _model_description(spec: _Spec, fmi_version: int) -> str:
     out = ['<?xml version="1.0" encoding="UTF-8"?>']
     if fmi_version == 2:
         out.append(f'<fmiModelDescription fmiVersion="2.0" modelName={quoteattr(ident)} '
-                   f'guid="{guid}" description={quoteattr(spec.description)} '
-                   f'generationTool="{GENERATION_TOOL}" '
+                   f'guid="{guid}" description={quoteattr(spec.description)} {_about()} '
+                   f'generationTool="{_generation_tool()}" '
                    f'generationDateAndTime="{generation_date()}" '
                    f'variableNamingConvention="structured" numberOfEventIndicators="0">')
         files = "".join(f'\n      <File name="{f}"/>' for f in _source_files(spec, 2))
@@ -432,7 +476,7 @@ def _model_description(spec: _Spec, fmi_version: int) -> str:
                .format("true" if spec.directional_derivatives else "false"))
         out.append(f'<fmiModelDescription fmiVersion="3.0" modelName={quoteattr(ident)} '
                    f'instantiationToken="{guid}" description={quoteattr(spec.description)} '
-                   f'generationTool="{GENERATION_TOOL}" '
+                   f'{_about()} generationTool="{_generation_tool()}" '
                    f'generationDateAndTime="{generation_date()}" '
                    f'variableNamingConvention="structured">')
         out.append(f'  <ModelExchange modelIdentifier="{ident}" '
@@ -442,6 +486,9 @@ def _model_description(spec: _Spec, fmi_version: int) -> str:
                    f'canHandleVariableCommunicationStepSize="true" hasEventMode="false" '
                    f'canGetAndSetFMUState="true" canSerializeFMUState="true" {dd3}/>')
     out.append(_unit_definitions(units))
+    types = _type_definitions(spec, fmi_version)
+    if types:
+        out.append(types)
     evals = ('    <Category name="logEvaluations" description="Log each evaluation of the '
              'derivatives and each directional derivative (to count them)"/>\n'
              if spec.directional_derivatives else "")
@@ -450,12 +497,15 @@ def _model_description(spec: _Spec, fmi_version: int) -> str:
                f'{evals}'
                '    <Category name="logStatusError" description="Log error messages"/>\n'
                '  </LogCategories>')
-    out.append(f'  <DefaultExperiment startTime="0" stopTime="{_num(spec.stop_time)}" '
-               f'stepSize="{_num(spec.step_size)}"/>')
+    out.append(f'  <DefaultExperiment startTime="0" stopTime="{_short(spec.stop_time)}" '
+               f'tolerance="{_short(spec.tolerance)}" stepSize="{_short(spec.step_size)}"/>')
     out.append("  <ModelVariables>")
     for v in spec.variables:
         if fmi_version == 2 and v.causality == "independent":
             continue        # implicit in FMI 2 (see _index)
+        if v.type != "Real":
+            out.append(_typed_variable(v, fmi_version))
+            continue
         attrs = (f'name={quoteattr(v.name)} valueReference="{v.vr}" '
                  f'description={quoteattr(v.description)} causality="{v.causality}" '
                  f'variability="{v.variability}"')
@@ -473,6 +523,10 @@ def _model_description(spec: _Spec, fmi_version: int) -> str:
             tattrs += f' max="{_num(v.max)}"'
         if v.start is not None and v.initial != "calculated":
             tattrs += f' start="{_num(v.start)}"'
+        if _nominal(v) is not None and v.variability == "continuous":
+            tattrs += f' nominal="{_num(_nominal(v))}"'
+        if v.unit and display_unit(v.unit):
+            tattrs += f' displayUnit="{display_unit(v.unit)}"'
         if fmi_version == 2:
             out.append(f"    <!-- index {_index(v.vr)} -->")
             out.append(f"    <ScalarVariable {attrs}>\n      <Real{tattrs}/>\n"
@@ -483,6 +537,49 @@ def _model_description(spec: _Spec, fmi_version: int) -> str:
     out.append(_model_structure(spec, fmi_version))
     out.append("</fmiModelDescription>")
     return "\n".join(out) + "\n"
+
+
+_FMI3_TYPE = {"Real": "Float64", "Integer": "Int32", "Boolean": "Boolean",
+              "Enumeration": "Enumeration"}
+
+
+def _typed_variable(v: _V, fmi_version: int) -> str:
+    """An Integer, Boolean or Enumeration variable (whole-number min, max and start)."""
+    attrs = (f'name={quoteattr(v.name)} valueReference="{v.vr}" '
+             f'description={quoteattr(v.description)} causality="{v.causality}" '
+             f'variability="{v.variability}"')
+    if v.initial:
+        attrs += f' initial="{v.initial}"'
+    tattrs = f' declaredType="{v.declared_type}"' if v.type == "Enumeration" else ""
+    if v.type != "Boolean":
+        for key, x in (("min", v.min), ("max", v.max)):
+            if x is not None:
+                tattrs += f' {key}="{int(x)}"'
+    if v.start is not None and v.initial != "calculated":
+        start = ("true" if v.start else "false") if v.type == "Boolean" else str(int(v.start))
+        tattrs += f' start="{start}"'
+    if fmi_version == 2:
+        return (f"    <!-- index {_index(v.vr)} -->\n    <ScalarVariable {attrs}>\n"
+                f"      <{v.type}{tattrs}/>\n    </ScalarVariable>")
+    return f"    <{_FMI3_TYPE[v.type]} {attrs}{tattrs}/>"
+
+
+def _type_definitions(spec: _Spec, fmi_version: int) -> str:
+    """The enumerations' types (FMI 2: SimpleType/Enumeration; FMI 3: EnumerationType)."""
+    enums = {v.declared_type: v.items for v in spec.variables if v.type == "Enumeration"}
+    if not enums:
+        return ""
+    lines = ["  <TypeDefinitions>"]
+    for name, items in sorted(enums.items()):
+        its = [f'      <Item name="{n}" value="{k}" description={quoteattr(d)}/>'
+               for k, (n, d) in enumerate(items)]
+        if fmi_version == 2:
+            lines += [f'    <SimpleType name="{name}">', "      <Enumeration>",
+                      *("  " + i for i in its), "      </Enumeration>", "    </SimpleType>"]
+        else:
+            lines += [f'    <EnumerationType name="{name}">', *its, "    </EnumerationType>"]
+    lines.append("  </TypeDefinitions>")
+    return "\n".join(lines)
 
 
 def _model_structure(spec: _Spec, fmi_version: int) -> str:
@@ -539,6 +636,8 @@ def _model_structure(spec: _Spec, fmi_version: int) -> str:
     return "\n".join(lines)
 
 
+_TYPE_C = {"Real": "T_FLOAT64", "Integer": "T_INT32", "Boolean": "T_BOOLEAN",
+           "Enumeration": "T_ENUMERATION"}
 _CAUS_C = {"independent": "CAUS_INDEPENDENT", "parameter": "CAUS_PARAMETER",
            "calculatedParameter": "CAUS_CALCULATED_PARAMETER", "input": "CAUS_INPUT",
            "output": "CAUS_OUTPUT", "local": "CAUS_LOCAL"}
@@ -571,11 +670,14 @@ def _config_h(spec: _Spec, fmi_version: int) -> str:
     dv = ", ".join(str(d) for _, d in spec.states) or "0"
     lines.append(f"static const unsigned STATE_VRS[{nst}] = {{{sv}}};")
     lines.append(f"static const unsigned DERIVATIVE_VRS[{nst}] = {{{dv}}};")
+    nom = ", ".join(_num(_nominal(spec.variables[x]) or 1.0) for x, _ in spec.states) or "1.0"
+    lines.append(f"static const double STATE_NOMINALS[{nst}] = {{{nom}}};")
     lines.append("")
     lines.append("static const VarInfo VARS[N_VARS] = {")
     for v in spec.variables:
         settable = "true" if v.initial == "exact" else "false"
-        lines.append(f'    {{"{v.name}", {_CAUS_C[v.causality]}, {_VARI_C[v.variability]}, '
+        lines.append(f'    {{"{v.name}", {_TYPE_C[v.type]}, {_CAUS_C[v.causality]}, '
+                     f'{_VARI_C[v.variability]}, '
                      f"{settable}, {_c_double(v.start, '0.0')}, {_c_double(v.min, '-HUGE_VAL')}, "
                      f"{_c_double(v.max, 'HUGE_VAL')}}},  /* vr {v.vr} */")
     lines.append("};")

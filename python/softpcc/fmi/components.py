@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 
-from softpcc.fmi.spec import _V, _Spec, _constant, _new_spec, _param
+from softpcc.fmi.spec import _V, _Spec, _constant, _enum_param, _int_param, _new_spec, _param
 from softpcc.model import names as names_mod
 
 # ---- components ------------------------------------------------------------
@@ -25,6 +25,9 @@ IMU_OUTPUTS = ("imu.roll", "imu.pitch", "imu.yaw",
                "imu.roll_rate", "imu.pitch_rate", "imu.yaw_rate")
 """The IMU FMU's outputs: measured ZYX angles [rad], then their rates [rad/s]."""
 
+SEED_MAX = 2 ** 31 - 1
+"""Largest seed of the sensors' noise generators (an FMI Integer, 32 bits)."""
+
 
 def camera_output_names(n_markers: int) -> tuple[list[str], list[str]]:
     """The camera FMU's outputs: ``cam.seg<i>.end.x|y|z`` [m] and ``cam.seg<i>.visible``."""
@@ -38,10 +41,10 @@ def _regulator_spec(n: int, identifier: str) -> _Spec:
                   "sampled transport delay, rate limit, 1st/2nd-order lag")
     m = s.macros
     m["N_CH"] = n
-    _constant(s, "n_channels", "Number of channels (bellows)", n)
+    _constant(s, "n_channels", "Number of channels (bellows)", n, type="Integer")
     m["VR_DELAY"] = _param(s, "delay", "s", "Transport delay (rounded to whole samples)",
                            0.125, 0.0, 10.0, tunable=False)
-    m["VR_ORDER"] = _param(s, "order", "1", "Order of the lag (1 or 2)", 1, 1, 2, tunable=False)
+    m["VR_ORDER"] = _int_param(s, "order", "Order of the lag (1 or 2)", 1, 1, 2, tunable=False)
     m["VR_TAU"] = _param(s, "tau", "s", "Lag time constant (2nd order: 1/natural frequency)",
                          0.02, 1e-6, 100.0)
     m["VR_ZETA"] = _param(s, "zeta", "1", "Damping ratio of the 2nd-order lag", 0.7, 0.01, 100.0)
@@ -79,7 +82,10 @@ def _regulator_spec(n: int, identifier: str) -> _Spec:
         # from the rest pressure p[i]), so the derivatives depend on it there
         for d in (vderp[i], vderdp[i]):
             s.initial_deps[d] = sorted([vp[i], vdp[i], vin[i], *params])
-    s.stop_time = 1.0
+    # DefaultExperiment: a command step's whole response at the defaults (the delay,
+    # then ten lag time constants); the delay line's 1 ms sample as the step
+    s.stop_time = 0.125 + 10 * 0.02
+    s.step_size = 1e-3
     return s
 
 
@@ -102,10 +108,12 @@ def _imu_spec(identifier: str) -> _Spec:
                                     "white noise on each Euler rate", 0.0025, 0.0, 100.0)
     m["VR_RATE_QUANT"] = _param(s, "rate_quant_step", "rad/s", "Quantisation step of the "
                                 "rates (BNO055 gyro LSB 1/16 deg/s; 0 disables)", lsb, 0.0, 10.0)
-    m["VR_SEED"] = _param(s, "seed", "1", "Seed of the noise generator", 1, 0, 2.0 ** 53,
-                          tunable=False)
-    m["VR_OMEGA_FRAME"] = _param(s, "omega_frame", "1", "Frame of the input omega: 1 world "
-                                 "(as the plant's tip.w*), 0 tip (gyroscope)", 1, 0, 1)
+    m["VR_SEED"] = _int_param(s, "seed", "Seed of the noise generator", 1, 0, SEED_MAX,
+                              tunable=False)
+    m["VR_OMEGA_FRAME"] = _enum_param(s, "omega_frame", "Frame of the input omega: world "
+                                      "(as the plant's tip.w*) or tip (gyroscope)", 1,
+                                      "OmegaFrame", (("tip", "the tip's frame (gyroscope)"),
+                                                     ("world", "the world frame")))
     eye = [1, 0, 0, 0, 1, 0, 0, 0, 1]
     vr_ = [s.add(_V(nm, "1", f"Tip rotation matrix (world from tip), row-major entry "
                     f"({nm[-2]},{nm[-1]}) [1] (the plant's {nm})", "input", "continuous", None,
@@ -129,6 +137,7 @@ def _imu_spec(identifier: str) -> _Spec:
     for v in vrt:
         s.output_deps[v] = (vr_ + vw, "discrete")
         s.initial_deps[v] = sorted(vr_ + vw + rate_noise)
+    s.stop_time, s.step_size = 0.5, 0.01      # 50 samples at the default 100 Hz
     return s
 
 
@@ -138,14 +147,15 @@ def _camera_spec(n: int, identifier: str) -> _Spec:
                   "noise, field of view (box or cone), lost-marker flag")
     m = s.macros
     m["N_MK"] = n
-    _constant(s, "n_markers", "Number of tracked markers", n)
+    _constant(s, "n_markers", "Number of tracked markers", n, type="Integer")
     m["VR_FPS"] = _param(s, "frame_rate", "Hz", "Frame rate", 30.0, 0.1, 1e4, tunable=False)
     m["VR_LATENCY"] = _param(s, "latency", "s", "Delay from capture to delivery of a frame",
                              1.0 / 30.0, 0.0, 10.0, tunable=False)
     m["VR_NOISE_STD"] = _param(s, "noise_std", "m", "Standard deviation of the measurement "
                                "noise per coordinate (pixel equivalent)", 3e-4, 0.0, 1.0)
-    m["VR_FOV_TYPE"] = _param(s, "fov_type", "1", "Field of view: 0 axis-aligned box, 1 cone",
-                              0, 0, 1)
+    m["VR_FOV_TYPE"] = _enum_param(s, "fov_type", "Field of view: an axis-aligned box or a cone",
+                                   0, "FovType", (("box", "axis-aligned box"),
+                                                  ("cone", "cone from cam_pos along cam_axis")))
     box = []
     for ax in "xyz":
         box.append(_param(s, f"box_{ax}min", "m", f"Field-of-view box, lower {ax}", -1.0))
@@ -160,8 +170,8 @@ def _camera_spec(n: int, identifier: str) -> _Spec:
                                      "cone", math.radians(35.0), 0.0, math.pi)
     m["VR_CONE_RANGE"] = _param(s, "cone_range", "m", "Largest distance seen by the camera",
                                 2.0, 0.0, 1e3)
-    m["VR_SEED"] = _param(s, "seed", "1", "Seed of the noise generator", 1, 0, 2.0 ** 53,
-                          tunable=False)
+    m["VR_SEED"] = _int_param(s, "seed", "Seed of the noise generator", 1, 0, SEED_MAX,
+                              tunable=False)
     ends = names_mod.segment_end_names(n)
     meas, vis = camera_output_names(n)
     vpos = [s.add(_V(nm, "m", f"True position of marker {k // 3 + 1} (end of segment "
@@ -185,4 +195,5 @@ def _camera_spec(n: int, identifier: str) -> _Spec:
             s.initial_deps[vmeas[3 * i + j]] = sorted(own + params)
         s.output_deps[vvis[i]] = (own, "discrete")
         s.initial_deps[vvis[i]] = sorted(own + params)
+    s.stop_time, s.step_size = 2.0, 1.0 / 30  # 60 frames at the default 30 Hz
     return s

@@ -178,17 +178,53 @@ class Instance:
         """A preallocated group of variables (values in ``out`` if given)."""
         return Signals([self.vr(n) for n in names], self.fmi_version, out)
 
+    def _typed(self, names) -> tuple[list, dict]:
+        """The Real (FMI 3: Float64) names, and the others by their FMI type."""
+        reals, other = [], {}
+        for n in names:
+            t = self.vars[n].type if n in self.vars else "Real"
+            if t in ("Real", "Float64"):
+                reals.append(n)
+            else:
+                other.setdefault(t, []).append(n)
+        return reals, other
+
     def set_by_name(self, values: dict) -> None:
-        """Set variables by name (slow path, for parameters)."""
-        sig = self.signals(list(values))
-        sig.values[: sig.n] = [float(v) for v in values.values()]
+        """Set variables by name (slow path, for parameters): Integer, Boolean and
+        Enumeration variables with their own setters, refusing a value that is not a
+        whole number (``seed = 1.5``) or, for a Boolean, not 0 or 1."""
+        reals, other = self._typed(values)
+        sig = self.signals(reals)
+        sig.values[: sig.n] = [float(values[n]) for n in reals]
         self.write(sig)
+        for t, names in other.items():
+            vals = []
+            for n in names:
+                x = float(values[n])
+                if x != round(x) or (t == "Boolean" and x not in (0.0, 1.0)):
+                    raise SoftPCCError(f"{self.path.name}: {n} = {values[n]!r}: must be "
+                                       f"{'0 or 1' if t == 'Boolean' else 'a whole number'} "
+                                       f"(an FMI {t} variable)")
+                vals.append(bool(x) if t == "Boolean" else int(x))
+            setter = {"Boolean": "setBoolean", "Int32": "setInt32", "Integer": "setInteger",
+                      "Enumeration": "setInteger" if self.fmi_version == 2 else "setInt64"}[t]
+            try:
+                getattr(self.fmu, setter)([self.vr(n) for n in names], vals)
+            except Exception:
+                self._fail("set", 3)
 
     def get_by_name(self, names) -> np.ndarray:
-        """Read variables by name (slow path)."""
-        sig = self.signals(list(names))
+        """Read variables by name (slow path), every type as a float."""
+        names = list(names)
+        reals, other = self._typed(names)
+        sig = self.signals(reals)
         self.read(sig)
-        return sig.values[: sig.n].copy()
+        got = dict(zip(reals, sig.values[: sig.n]))
+        for t, ns in other.items():
+            getter = {"Boolean": "getBoolean", "Int32": "getInt32", "Integer": "getInteger",
+                      "Enumeration": "getInteger" if self.fmi_version == 2 else "getInt64"}[t]
+            got.update(zip(ns, map(float, getattr(self.fmu, getter)([self.vr(n) for n in ns]))))
+        return np.array([got[n] for n in names], float)
 
     def write(self, sig: Signals) -> None:
         """Write a group's ``values`` to the FMU."""

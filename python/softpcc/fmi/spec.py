@@ -12,7 +12,10 @@ from dataclasses import dataclass, field
 
 @dataclass
 class _V:
-    """A scalar Float64 FMU variable (value reference = position in the list)."""
+    """A scalar FMU variable (value reference = position in the list).
+
+    ``type`` is the FMI 2 name (Real, Integer, Boolean, Enumeration; FMI 3:
+    Float64, Int32, Boolean, Enumeration); every value is a double in the C layer."""
 
     name: str
     unit: str
@@ -25,6 +28,10 @@ class _V:
     max: float | None = None
     derivative: int | None = None       # vr of the state this is the derivative of
     vr: int = -1
+    nominal: float | None = None        # magnitude (solvers' scaling); default by unit
+    type: str = "Real"                  # Real, Integer, Boolean or Enumeration
+    items: tuple[tuple[str, str], ...] = ()     # Enumeration: (name, description), value = index
+    declared_type: str | None = None    # Enumeration: the name of its type
 
 
 @dataclass
@@ -46,6 +53,7 @@ class _Spec:
     resources: dict[str, bytes] = field(default_factory=dict)     # files for resources/
     stop_time: float = 1.0
     step_size: float = 1e-3
+    tolerance: float = 1e-6             # DefaultExperiment: a model-exchange solver's tolerance
     key_material: bytes = b""
     # fmi2GetDirectionalDerivative / fmi3GetDirectionalDerivative and GetAdjointDerivative
     # (the model's C implements them: the plant, from CasADi's AD of its equations)
@@ -63,13 +71,28 @@ def _new_spec(kind: str, identifier: str, description: str) -> _Spec:
     return spec
 
 
-def _param(spec: _Spec, name, unit, desc, start, lo=None, hi=None, tunable=True) -> int:
+def _param(spec: _Spec, name, unit, desc, start, lo=None, hi=None, tunable=True,
+           type: str = "Real", items: tuple = (), declared_type: str | None = None) -> int:
     return spec.add(_V(name, unit, desc, "parameter", "tunable" if tunable else "fixed",
-                       "exact", float(start), lo, hi))
+                       "exact", float(start), lo, hi, type=type, items=items,
+                       declared_type=declared_type))
 
 
-def _constant(spec: _Spec, name, desc, value, unit: str = "1") -> int:
-    return spec.add(_V(name, unit, desc, "local", "constant", "exact", float(value)))
+def _int_param(spec: _Spec, name, desc, start, lo, hi, tunable=True) -> int:
+    """An Integer parameter (FMI 3: Int32): whole numbers in [lo, hi] only."""
+    return _param(spec, name, "", desc, start, lo, hi, tunable, type="Integer")
+
+
+def _enum_param(spec: _Spec, name, desc, start, type_name: str, items, tunable=True) -> int:
+    """An Enumeration parameter of the type ``type_name`` with ``items`` ((name, description),
+    values 0, 1, ...)."""
+    return _param(spec, name, "", desc, start, 0, len(items) - 1, tunable, type="Enumeration",
+                  items=tuple(items), declared_type=type_name)
+
+
+def _constant(spec: _Spec, name, desc, value, unit: str = "1", type: str = "Real") -> int:
+    return spec.add(_V(name, "" if type != "Real" else unit, desc, "local", "constant",
+                       "exact", float(value), type=type))
 
 
 def _identifier(name: str) -> str:

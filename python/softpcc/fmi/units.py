@@ -73,6 +73,17 @@ def _parse_unit(unit: str) -> tuple[dict[str, int], float]:
     return {b: e for b, e in exps.items() if e}, fac
 
 
+DISPLAY_UNITS = {"m": ("mm", 1e3), "rad": ("deg", 180.0 / math.pi),
+                 "rad/s": ("deg/s", 180.0 / math.pi), "Pa": ("kPa", 1e-3)}
+"""Display unit of an SI unit (the scenarios' mm, deg, kPa) and its factor:
+value in the display unit = factor * value in the unit (FMI 2.0 2.2.2, FMI 3.0 2.4.3)."""
+
+
+def display_unit(unit: str) -> str | None:
+    """The display unit of ``unit`` (:data:`DISPLAY_UNITS`), or None."""
+    return DISPLAY_UNITS.get(unit, (None, 1.0))[0]
+
+
 def _unit_definitions(units: Iterable[str]) -> str:
     lines = ["  <UnitDefinitions>"]
     for u in sorted(set(units)):
@@ -82,6 +93,9 @@ def _unit_definitions(units: Iterable[str]) -> str:
             attrs += f' factor="{factor!r}"'
         lines.append(f"    <Unit name={quoteattr(u)}>")
         lines.append(f"      <BaseUnit{attrs}/>")
+        if u in DISPLAY_UNITS:
+            name, f = DISPLAY_UNITS[u]
+            lines.append(f'      <DisplayUnit name="{name}" factor="{f!r}"/>')
         lines.append("    </Unit>")
     lines.append("  </UnitDefinitions>")
     return "\n".join(lines)

@@ -18,6 +18,9 @@ from softpcc.scenario.plant import plant_factors
 REPETITIVE_BANDWIDTH_HZ = 4.0
 """Default cut-off of the repetitive controller's Q filter [Hz] (E1's robust design, softpcc learn)."""
 
+SEED_RANGE = 2 ** 31
+"""The sensor FMUs' seeds are FMI Integers (32 bits): a larger scenario seed is taken modulo this."""
+
 
 @dataclass
 class LoopConfig:
@@ -113,11 +116,11 @@ def loop_config(sc) -> LoopConfig:
     im, cm = sc.sensors.imu, sc.sensors.camera
     imu = {"sample_rate": im.rate_hz, "noise_std": im.noise_std, "quant_step": im.quantisation,
            "bias_roll": im.bias[0], "bias_pitch": im.bias[1], "bias_yaw": im.bias[2],
-           "seed": im.seed}
+           "seed": im.seed % SEED_RANGE}
     # camera on the robot's axis, 0.6 m from the base, looking at it
     down = robot.base == "down"
     camera = {"frame_rate": cm.rate_hz, "latency": cm.latency, "noise_std": cm.noise_std,
-              "seed": cm.seed, "fov_type": 1, "cone_half_angle": cm.fov / 2,
+              "seed": cm.seed % SEED_RANGE, "fov_type": 1, "cone_half_angle": cm.fov / 2,
               "cam_pos[3]": -0.6 if down else 0.6, "cam_axis[3]": 1.0 if down else -1.0}
     comp = c.delay_compensation
     lag = reg.tau if reg.order == 1 else 2.0 * reg.zeta * reg.tau

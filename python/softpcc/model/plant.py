@@ -245,8 +245,16 @@ def _state_vars(robot: Robot, sections: int) -> list[Var]:
         elif sections > 1:
             desc = f"mean over the sections of the {desc}"
         out.append(Var(name, _COMP_UNIT[comp][int(dot)],
-                       ("rate of " if dot else "") + desc + f" of segment {seg}", 0.0))
+                       ("rate of " if dot else "") + desc + f" of segment {seg}", 0.0,
+                       nominal=_state_nominal(robot, int(seg), comp, dot)))
     return out
+
+
+def _state_nominal(robot: Robot, seg: int, comp: str, dot: bool) -> float:
+    """Typical magnitude of a state: a strain of 1 %, a bend of 1 rad over the segment's
+    rest length, and their rates over 0.1 s (the plant's settling time scale)."""
+    x = 0.01 if comp == "eps" else 1.0 / robot.segments[seg - 1].L0
+    return x / 0.1 if dot else x
 
 
 def _section_outputs(robot: Robot, S: Symbols) -> tuple[list[Var], list]:

@@ -42,6 +42,9 @@ class Var:
         Start value.
     min, max : float or None
         Allowed range (parameters outside it are rejected by the FMU).
+    nominal : float or None
+        Typical magnitude (the FMU's ``nominal``: integrators' error scaling,
+        finite-difference steps); None: the builder's default for the unit.
     """
 
     name: str
@@ -50,6 +53,7 @@ class Var:
     start: float = 0.0
     min: float | None = None
     max: float | None = None
+    nominal: float | None = None
 
 
 @dataclass(frozen=True)
