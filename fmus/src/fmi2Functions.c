@@ -113,7 +113,54 @@ fmi2Status fmi2SetReal(fmi2Component c, const fmi2ValueReference vr[], size_t nv
     RET(setFloat64(C, vr, nvr, value));
 }
 
-/* This FMU has only Real variables. */
+/* Integer (and enumeration) and Boolean variables, stored as doubles */
+static fmi2Status getTyped(fmi2Component c, const char *f, VarType t, const fmi2ValueReference vr[],
+                           size_t nvr, fmi2Integer *ival, fmi2Boolean *bval) {
+    CHECK(f, GETSET_ALLOWED);
+    if (nvr == 0) return fmi2OK;
+    if (!vr || (!ival && !bval)) { logError(C, "%s: NULL argument.", f); return fmi2Error; }
+    double *tmp = (double *)malloc(nvr * sizeof(double));
+    if (!tmp) { logError(C, "%s: out of memory.", f); return fmi2Error; }
+    Status s = getValues(C, f, t, vr, nvr, tmp);
+    for (size_t i = 0; s == ST_OK && i < nvr; i++) {
+        if (ival) ival[i] = (fmi2Integer)tmp[i];
+        else bval[i] = tmp[i] != 0.0 ? fmi2True : fmi2False;
+    }
+    free(tmp);
+    RET(s);
+}
+
+static fmi2Status setTyped(fmi2Component c, const char *f, VarType t, const fmi2ValueReference vr[],
+                           size_t nvr, const fmi2Integer *ival, const fmi2Boolean *bval) {
+    CHECK(f, ST_INSTANTIATED | ST_INIT | ST_EVENT | ST_CONTINUOUS | ST_STEP);
+    if (nvr == 0) return fmi2OK;
+    if (!vr || (!ival && !bval)) { logError(C, "%s: NULL argument.", f); return fmi2Error; }
+    double *tmp = (double *)malloc(nvr * sizeof(double));
+    if (!tmp) { logError(C, "%s: out of memory.", f); return fmi2Error; }
+    for (size_t i = 0; i < nvr; i++) tmp[i] = ival ? (double)ival[i] : (bval[i] ? 1.0 : 0.0);
+    Status s = setValues(C, f, t, vr, nvr, tmp);
+    free(tmp);
+    RET(s);
+}
+
+fmi2Status fmi2GetInteger(fmi2Component c, const fmi2ValueReference vr[], size_t nvr,
+                          fmi2Integer value[]) {
+    return getTyped(c, "fmi2GetInteger", T_INT32, vr, nvr, value, NULL);
+}
+fmi2Status fmi2GetBoolean(fmi2Component c, const fmi2ValueReference vr[], size_t nvr,
+                          fmi2Boolean value[]) {
+    return getTyped(c, "fmi2GetBoolean", T_BOOLEAN, vr, nvr, NULL, value);
+}
+fmi2Status fmi2SetInteger(fmi2Component c, const fmi2ValueReference vr[], size_t nvr,
+                          const fmi2Integer value[]) {
+    return setTyped(c, "fmi2SetInteger", T_INT32, vr, nvr, value, NULL);
+}
+fmi2Status fmi2SetBoolean(fmi2Component c, const fmi2ValueReference vr[], size_t nvr,
+                          const fmi2Boolean value[]) {
+    return setTyped(c, "fmi2SetBoolean", T_BOOLEAN, vr, nvr, NULL, value);
+}
+
+/* This FMU has no String variables. */
 static fmi2Status noVariables(fmi2Component c, const char *f, size_t nvr) {
     if (!c) return fmi2Error;
     if (nvr == 0) return fmi2OK;
@@ -121,55 +168,55 @@ static fmi2Status noVariables(fmi2Component c, const char *f, size_t nvr) {
     return fmi2Error;
 }
 
-fmi2Status fmi2GetInteger(fmi2Component c, const fmi2ValueReference vr[], size_t nvr,
-                          fmi2Integer value[]) {
-    (void)vr; (void)value; return noVariables(c, "fmi2GetInteger", nvr);
-}
-fmi2Status fmi2GetBoolean(fmi2Component c, const fmi2ValueReference vr[], size_t nvr,
-                          fmi2Boolean value[]) {
-    (void)vr; (void)value; return noVariables(c, "fmi2GetBoolean", nvr);
-}
 fmi2Status fmi2GetString(fmi2Component c, const fmi2ValueReference vr[], size_t nvr,
                          fmi2String value[]) {
     (void)vr; (void)value; return noVariables(c, "fmi2GetString", nvr);
-}
-fmi2Status fmi2SetInteger(fmi2Component c, const fmi2ValueReference vr[], size_t nvr,
-                          const fmi2Integer value[]) {
-    (void)vr; (void)value; return noVariables(c, "fmi2SetInteger", nvr);
-}
-fmi2Status fmi2SetBoolean(fmi2Component c, const fmi2ValueReference vr[], size_t nvr,
-                          const fmi2Boolean value[]) {
-    (void)vr; (void)value; return noVariables(c, "fmi2SetBoolean", nvr);
 }
 fmi2Status fmi2SetString(fmi2Component c, const fmi2ValueReference vr[], size_t nvr,
                          const fmi2String value[]) {
     (void)vr; (void)value; return noVariables(c, "fmi2SetString", nvr);
 }
 
+/* FMU state (FMI 2.0 2.1.8): a snapshot of the whole instance (common.c) */
 fmi2Status fmi2GetFMUstate(fmi2Component c, fmi2FMUstate *s) {
-    (void)s; return notSupported(c, "fmi2GetFMUstate");
+    CHECK("fmi2GetFMUstate", ST_ANY);
+    RET(getState(C, (void **)s));
 }
 fmi2Status fmi2SetFMUstate(fmi2Component c, fmi2FMUstate s) {
-    (void)s; return notSupported(c, "fmi2SetFMUstate");
+    CHECK("fmi2SetFMUstate", ST_ANY);
+    RET(setState(C, s));
 }
 fmi2Status fmi2FreeFMUstate(fmi2Component c, fmi2FMUstate *s) {
-    (void)s; return notSupported(c, "fmi2FreeFMUstate");
+    CHECK("fmi2FreeFMUstate", ST_ANY);
+    RET(freeState(C, (void **)s));
 }
 fmi2Status fmi2SerializedFMUstateSize(fmi2Component c, fmi2FMUstate s, size_t *n) {
-    (void)s; (void)n; return notSupported(c, "fmi2SerializedFMUstateSize");
+    CHECK("fmi2SerializedFMUstateSize", ST_ANY);
+    RET(serializedStateSize(C, s, n));
 }
 fmi2Status fmi2SerializeFMUstate(fmi2Component c, fmi2FMUstate s, fmi2Byte b[], size_t n) {
-    (void)s; (void)b; (void)n; return notSupported(c, "fmi2SerializeFMUstate");
+    CHECK("fmi2SerializeFMUstate", ST_ANY);
+    RET(serializeState(C, s, (unsigned char *)b, n));
 }
 fmi2Status fmi2DeSerializeFMUstate(fmi2Component c, const fmi2Byte b[], size_t n,
                                    fmi2FMUstate *s) {
-    (void)s; (void)b; (void)n; return notSupported(c, "fmi2DeSerializeFMUstate");
+    CHECK("fmi2DeSerializeFMUstate", ST_ANY);
+    RET(deserializeState(C, (const unsigned char *)b, n, (void **)s));
 }
-fmi2Status fmi2GetDirectionalDerivative(fmi2Component c, const fmi2ValueReference u[],
-                                        size_t nu, const fmi2ValueReference z[], size_t nz,
+/* FMI 2.0 2.1.9: dz = J dv for the unknowns z (outputs, derivatives) w.r.t. the
+ * knowns v (states, inputs, parameters), from CasADi's AD of the model */
+fmi2Status fmi2GetDirectionalDerivative(fmi2Component c, const fmi2ValueReference z[],
+                                        size_t nz, const fmi2ValueReference v[], size_t nv,
                                         const fmi2Real dv[], fmi2Real dz[]) {
-    (void)u; (void)nu; (void)z; (void)nz; (void)dv; (void)dz;
+#ifdef PROVIDES_DIRECTIONAL_DERIVATIVES
+    CHECK("fmi2GetDirectionalDerivative", ST_INIT | ST_EVENT | ST_CONTINUOUS | ST_STEP |
+          ST_STEP_FAILED | ST_TERMINATED);
+    RET(model_directionalDerivative(C, "fmi2GetDirectionalDerivative", false, z, nz, v, nv,
+                                    dv, dz));
+#else
+    (void)z; (void)nz; (void)v; (void)nv; (void)dv; (void)dz;
     return notSupported(c, "fmi2GetDirectionalDerivative");
+#endif
 }
 
 /* ---- model exchange ------------------------------------------------------ */
@@ -248,7 +295,7 @@ fmi2Status fmi2GetNominalsOfContinuousStates(fmi2Component c, fmi2Real x_nominal
         logError(C, "fmi2GetNominalsOfContinuousStates: nx = %zu, expected %d.", nx, (int)N_STATES);
         return fmi2Error;
     }
-    for (size_t i = 0; i < nx; i++) x_nominal[i] = 1.0;
+    for (size_t i = 0; i < nx; i++) x_nominal[i] = STATE_NOMINALS[i];
     return fmi2OK;
 }
 

@@ -149,7 +149,7 @@ fmi3Status fmi3SetFloat64(fmi3Instance instance, const fmi3ValueReference valueR
     RET(setFloat64(C, valueReferences, nValueReferences, values));
 }
 
-/* This FMU has only Float64 variables: every other type has no value references. */
+/* The other types have no variables in these FMUs: no value reference is theirs. */
 static fmi3Status noVariables(fmi3Instance instance, const char *f, size_t nvr) {
     if (!instance) return fmi3Error;
     if (nvr == 0) return fmi3OK;
@@ -170,27 +170,66 @@ static fmi3Status noVariables(fmi3Instance instance, const char *f, size_t nvr) 
         return noVariables(instance, #NAME, nvr);                                              \
     }
 
+/* Int32, Int64 (enumerations) and Boolean variables, stored as doubles */
+#define TYPED_GETTER(NAME, T, VT)                                                              \
+    fmi3Status NAME(fmi3Instance instance, const fmi3ValueReference vr[], size_t nvr,          \
+                    T values[], size_t nValues) {                                              \
+        CHECK(#NAME, GET_ALLOWED);                                                             \
+        if (nValues != nvr) {                                                                  \
+            logError(C, "%s: nValues = %zu, expected %zu (all variables are scalars).", #NAME, \
+                     nValues, nvr);                                                            \
+            return fmi3Error;                                                                  \
+        }                                                                                      \
+        if (nvr == 0) return fmi3OK;                                                           \
+        if (!vr || !values) { logError(C, "%s: NULL argument.", #NAME); return fmi3Error; }    \
+        double *tmp = (double *)malloc(nvr * sizeof(double));                                  \
+        if (!tmp) { logError(C, "%s: out of memory.", #NAME); return fmi3Error; }              \
+        Status s = getValues(C, #NAME, VT, vr, nvr, tmp);                                      \
+        for (size_t i = 0; s == ST_OK && i < nvr; i++) values[i] = (T)tmp[i];                  \
+        free(tmp);                                                                             \
+        RET(s);                                                                                \
+    }
+#define TYPED_SETTER(NAME, T, VT)                                                              \
+    fmi3Status NAME(fmi3Instance instance, const fmi3ValueReference vr[], size_t nvr,          \
+                    const T values[], size_t nValues) {                                        \
+        CHECK(#NAME, SET_ALLOWED);                                                             \
+        if (nValues != nvr) {                                                                  \
+            logError(C, "%s: nValues = %zu, expected %zu (all variables are scalars).", #NAME, \
+                     nValues, nvr);                                                            \
+            return fmi3Error;                                                                  \
+        }                                                                                      \
+        if (nvr == 0) return fmi3OK;                                                           \
+        if (!vr || !values) { logError(C, "%s: NULL argument.", #NAME); return fmi3Error; }    \
+        double *tmp = (double *)malloc(nvr * sizeof(double));                                  \
+        if (!tmp) { logError(C, "%s: out of memory.", #NAME); return fmi3Error; }              \
+        for (size_t i = 0; i < nvr; i++) tmp[i] = (double)values[i];                           \
+        Status s = setValues(C, #NAME, VT, vr, nvr, tmp);                                      \
+        free(tmp);                                                                             \
+        RET(s);                                                                                \
+    }
+
+TYPED_GETTER(fmi3GetInt32, fmi3Int32, T_INT32)
+TYPED_GETTER(fmi3GetInt64, fmi3Int64, T_ENUMERATION)
+TYPED_GETTER(fmi3GetBoolean, fmi3Boolean, T_BOOLEAN)
+TYPED_SETTER(fmi3SetInt32, fmi3Int32, T_INT32)
+TYPED_SETTER(fmi3SetInt64, fmi3Int64, T_ENUMERATION)
+TYPED_SETTER(fmi3SetBoolean, fmi3Boolean, T_BOOLEAN)
+
 NO_GETTER(fmi3GetFloat32, fmi3Float32)
 NO_GETTER(fmi3GetInt8, fmi3Int8)
 NO_GETTER(fmi3GetUInt8, fmi3UInt8)
 NO_GETTER(fmi3GetInt16, fmi3Int16)
 NO_GETTER(fmi3GetUInt16, fmi3UInt16)
-NO_GETTER(fmi3GetInt32, fmi3Int32)
 NO_GETTER(fmi3GetUInt32, fmi3UInt32)
-NO_GETTER(fmi3GetInt64, fmi3Int64)
 NO_GETTER(fmi3GetUInt64, fmi3UInt64)
-NO_GETTER(fmi3GetBoolean, fmi3Boolean)
 NO_GETTER(fmi3GetString, fmi3String)
 NO_SETTER(fmi3SetFloat32, fmi3Float32)
 NO_SETTER(fmi3SetInt8, fmi3Int8)
 NO_SETTER(fmi3SetUInt8, fmi3UInt8)
 NO_SETTER(fmi3SetInt16, fmi3Int16)
 NO_SETTER(fmi3SetUInt16, fmi3UInt16)
-NO_SETTER(fmi3SetInt32, fmi3Int32)
 NO_SETTER(fmi3SetUInt32, fmi3UInt32)
-NO_SETTER(fmi3SetInt64, fmi3Int64)
 NO_SETTER(fmi3SetUInt64, fmi3UInt64)
-NO_SETTER(fmi3SetBoolean, fmi3Boolean)
 NO_SETTER(fmi3SetString, fmi3String)
 
 fmi3Status fmi3GetBinary(fmi3Instance instance, const fmi3ValueReference vr[], size_t nvr,
@@ -227,39 +266,71 @@ fmi3Status fmi3GetVariableDependencies(fmi3Instance instance, fmi3ValueReference
     (void)elementIndicesOfIndependents; (void)dependencyKinds; (void)n;
     return notSupported(instance, "fmi3GetVariableDependencies");
 }
+/* FMU state (FMI 3.0 2.2.6.4): a snapshot of the whole instance (common.c) */
 fmi3Status fmi3GetFMUState(fmi3Instance instance, fmi3FMUState *s) {
-    (void)s; return notSupported(instance, "fmi3GetFMUState");
+    CHECK("fmi3GetFMUState", ST_ANY);
+    RET(getState(C, (void **)s));
 }
 fmi3Status fmi3SetFMUState(fmi3Instance instance, fmi3FMUState s) {
-    (void)s; return notSupported(instance, "fmi3SetFMUState");
+    CHECK("fmi3SetFMUState", ST_ANY);
+    RET(setState(C, s));
 }
 fmi3Status fmi3FreeFMUState(fmi3Instance instance, fmi3FMUState *s) {
-    (void)s; return notSupported(instance, "fmi3FreeFMUState");
+    CHECK("fmi3FreeFMUState", ST_ANY);
+    RET(freeState(C, (void **)s));
 }
 fmi3Status fmi3SerializedFMUStateSize(fmi3Instance instance, fmi3FMUState s, size_t *size) {
-    (void)s; (void)size; return notSupported(instance, "fmi3SerializedFMUStateSize");
+    CHECK("fmi3SerializedFMUStateSize", ST_ANY);
+    RET(serializedStateSize(C, s, size));
 }
 fmi3Status fmi3SerializeFMUState(fmi3Instance instance, fmi3FMUState s, fmi3Byte b[],
                                  size_t size) {
-    (void)s; (void)b; (void)size; return notSupported(instance, "fmi3SerializeFMUState");
+    CHECK("fmi3SerializeFMUState", ST_ANY);
+    RET(serializeState(C, s, (unsigned char *)b, size));
 }
 fmi3Status fmi3DeserializeFMUState(fmi3Instance instance, const fmi3Byte b[], size_t size,
                                    fmi3FMUState *s) {
-    (void)s; (void)b; (void)size; return notSupported(instance, "fmi3DeserializeFMUState");
+    CHECK("fmi3DeserializeFMUState", ST_ANY);
+    RET(deserializeState(C, (const unsigned char *)b, size, (void **)s));
 }
+/* FMI 3.0 2.2.11: J seed (directional) and seed^T J (adjoint) for the unknowns
+ * (outputs, derivatives) w.r.t. the knowns (states, inputs, parameters), from
+ * CasADi's AD of the model; all variables are scalars, so nSeed = nKnowns
+ * (directional) or nUnknowns (adjoint) */
+static fmi3Status derivative(fmi3Instance instance, const char *f, bool adjoint,
+                             const fmi3ValueReference u[], size_t nu,
+                             const fmi3ValueReference k[], size_t nk,
+                             const fmi3Float64 seed[], size_t ns, fmi3Float64 sens[],
+                             size_t nsens) {
+#ifdef PROVIDES_DIRECTIONAL_DERIVATIVES
+    CHECK(f, ST_INIT | ST_EVENT | ST_CONTINUOUS | ST_STEP | ST_STEP_FAILED | ST_TERMINATED);
+    const size_t wantSeed = adjoint ? nu : nk, wantSens = adjoint ? nk : nu;
+    if (ns != wantSeed || nsens != wantSens) {
+        logError(C, "%s: nSeed = %zu and nSensitivity = %zu, expected %zu and %zu (all "
+                 "variables are scalars).", f, ns, nsens, wantSeed, wantSens);
+        return fmi3Error;
+    }
+    RET(model_directionalDerivative(C, f, adjoint, u, nu, k, nk, seed, sens));
+#else
+    (void)adjoint; (void)u; (void)nu; (void)k; (void)nk; (void)seed; (void)ns; (void)sens;
+    (void)nsens;
+    return notSupported(instance, f);
+#endif
+}
+
 fmi3Status fmi3GetDirectionalDerivative(fmi3Instance instance, const fmi3ValueReference u[],
                                         size_t nu, const fmi3ValueReference k[], size_t nk,
                                         const fmi3Float64 seed[], size_t ns,
                                         fmi3Float64 sens[], size_t nsens) {
-    (void)u; (void)nu; (void)k; (void)nk; (void)seed; (void)ns; (void)sens; (void)nsens;
-    return notSupported(instance, "fmi3GetDirectionalDerivative");
+    return derivative(instance, "fmi3GetDirectionalDerivative", false, u, nu, k, nk, seed, ns,
+                      sens, nsens);
 }
 fmi3Status fmi3GetAdjointDerivative(fmi3Instance instance, const fmi3ValueReference u[],
                                     size_t nu, const fmi3ValueReference k[], size_t nk,
                                     const fmi3Float64 seed[], size_t ns, fmi3Float64 sens[],
                                     size_t nsens) {
-    (void)u; (void)nu; (void)k; (void)nk; (void)seed; (void)ns; (void)sens; (void)nsens;
-    return notSupported(instance, "fmi3GetAdjointDerivative");
+    return derivative(instance, "fmi3GetAdjointDerivative", true, u, nu, k, nk, seed, ns,
+                      sens, nsens);
 }
 fmi3Status fmi3EnterConfigurationMode(fmi3Instance instance) {
     return notSupported(instance, "fmi3EnterConfigurationMode");
@@ -398,7 +469,7 @@ fmi3Status fmi3GetNominalsOfContinuousStates(fmi3Instance instance, fmi3Float64 
         logError(C, "fmi3GetNominalsOfContinuousStates: nx = %zu, expected %d.", nx, (int)N_STATES);
         return fmi3Error;
     }
-    for (size_t i = 0; i < nx; i++) nominals[i] = 1.0;
+    for (size_t i = 0; i < nx; i++) nominals[i] = STATE_NOMINALS[i];
     return fmi3OK;
 }
 

@@ -584,18 +584,21 @@ def cmd_build_fmus(args) -> int:
         files = sorted(str(p) for p in Path("scenarios").glob("*.toml"))
         if not files:
             raise SoftPCCError("build-fmus: no scenarios given and none found in ./scenarios")
-    robots = []
+    robots, sections = [], []      # the plant each loop meets: [plant] model, sections
     for f in files:
         sc = load_scenario(f)
-        if args.scenarios or sc.closed_loop:
-            if sc.robot() not in robots:
-                robots.append(sc.robot())
+        n_sec = sc.plant.sections if sc.plant.model == "sections" else None
+        if (args.scenarios or sc.closed_loop) and (sc.robot(), n_sec) not in zip(robots, sections):
+            robots.append(sc.robot())
+            sections.append(n_sec)
     versions = tuple(args.fmi) if args.fmi else (2, 3)
     Path(args.out).mkdir(parents=True, exist_ok=True)
     kw = {}
     if args.platforms:      # only when asked for: the default is build_all's
         kw["platforms"] = [p.strip() for item in args.platforms for p in item.split(",")
                            if p.strip()]
+    if any(n is not None for n in sections):
+        kw["plant_sections"] = sections
     paths = fn(robots, args.out, fmi_versions=versions, **kw)
     for p in paths or ():
         print(p)
@@ -636,14 +639,14 @@ _BENCH_FLAGS = {
                                        "subset of the cases (study: serial,ceiling,cold,warm,tax; "
                                        "first-run: warm,cold; gap: E1,E3,E4,tune,tune_E3,tune_E4)"),
     "--repeats": dict(type=int, default=None,
-                      help="ik, fmu, cosim, first-run: repeats (median reported); study: rounds of the cases in alternation (each round's ratios and their median)"),
+                      help="ik, fmu, cosim, first-run, ocp: repeats (median reported); study: rounds of the cases in alternation (each round's ratios and their median)"),
     "--points": dict(type=int, default=None, help="ik: targets per case (default all)"),
     "--baseline-points": dict(default=None, help="ik: points each baseline solves, or 'all' (default 100)"),
     "--with-scaling": dict(action="store_true", help="ik: also the segments/m scaling study"),
     "--calls": dict(type=int, default=None, help="fmu: calls per repeat (default 2000)"),
     "--step": dict(type=float, default=None, help="fmu: communication step [s] (default 0.004)"),
     "--segments": dict(default=None, help="fmu, plant_step: robot sizes, e.g. 1,2,3,4"),
-    "--fmi": dict(type=int, choices=(2, 3), default=None, help="fmu: FMI version (default 2)"),
+    "--fmi": dict(type=int, choices=(2, 3), default=None, help="fmu, ocp: FMI version (default 2)"),
     "--runs": dict(type=int, default=None, help="study: number of runs (default 256)"),
     "--duration": dict(type=float, default=None, help="study: simulated time per run [s] (default 10)"),
     "--workers": dict(type=int, default=None, help="study: Dask workers (default 2)"),
@@ -731,7 +734,7 @@ def bench_lines(result: Any) -> list[str]:
 def _args_bench(sp: argparse.ArgumentParser) -> None:
     """``softpcc bench``'s arguments."""
     sp.add_argument("kind", choices=("ik", "fmu", "cosim", "study", "plant_step", "first-run",
-                                       "sections", "elastica", "learn", "identify", "gap"),
+                                       "sections", "elastica", "learn", "identify", "gap", "ocp"),
                     help="which benchmark")
     sp.add_argument("--json", action="store_true", help="print the full JSON")
     for flag, kw in _BENCH_FLAGS.items():
@@ -757,6 +760,8 @@ def _args_bench(sp: argparse.ArgumentParser) -> None:
                  "  elastica  PCC and sections plants against PyElastica (statics, frequency)\n"
                  "  identify  parameter recovery from synthetic data (PCC, sections plants)\n"
                  "  learn  ILC over trials on mismatched plants (E1, E3, E4)\n"
+                 "  ocp   CasADi's optimal control through the plant FMU: its exact derivatives\n"
+                 "         against finite differences (IPOPT iterations, FMU evaluations)\n"
                  "  gap   data -> identify -> tune -> learn -> run on the robot != model plant\n"
                  "         (--cases E1,E3,E4,tune,tune_E3,tune_E4; tune is E1; a tune case reuses\n"
                  "         its scenario's identification when both run)\n"

@@ -68,15 +68,53 @@ def _num(x: float) -> str:
     return repr(float(x))
 
 
-def _ssv(name: str, values: dict, units: dict) -> str:
+def _units(prefix: str, units, indent: str) -> list[str]:
+    """An SSP ``Units`` element (``<prefix>:Units`` of ``ssc:Unit``) defining ``units``:
+    every unit a connector or parameter names must be defined in the file (SSP 1.0, 5.3.4)."""
+    from softpcc.fmi.units import _BASE, _parse_unit
+
+    units = sorted({u for u in units if u})
+    if not units:
+        return []
+    out = [f"{indent}<{prefix}:Units>"]
+    for u in units:
+        exps, factor = _parse_unit(u)
+        attrs = "".join(f' {b}="{exps[b]}"' for b in _BASE if b in exps)
+        if factor != 1.0:
+            attrs += f' factor="{factor!r}"'
+        out.append(f"{indent}  <ssc:Unit name={quoteattr(u)}><ssc:BaseUnit{attrs}/></ssc:Unit>")
+    out.append(f"{indent}</{prefix}:Units>")
+    return out
+
+
+def _ssp_type(variable) -> str:
+    """The SSP type of an FMU variable: Real, Integer or Boolean (an FMU enumeration is
+    given as its Integer value, which FMPy's SSP master sets with fmi2SetInteger)."""
+    t = getattr(variable, "type", "Real")
+    return {"Boolean": "Boolean", "Integer": "Integer", "Enumeration": "Integer",
+            "Int32": "Integer"}.get(t, "Real")
+
+
+def _ssv_value(kind: str, v) -> str:
+    if kind == "Boolean":
+        return "true" if v else "false"
+    return str(int(v)) if kind == "Integer" else _num(v)
+
+
+def _ssv(name: str, values: dict, units: dict, kinds: dict | None = None) -> str:
+    kinds = kinds or {}
     lines = ['<?xml version="1.0" encoding="UTF-8"?>',
-             f'<ssv:ParameterSet xmlns:ssv="{_NS["ssv"]}" version="1.0" name={quoteattr(name)}>',
+             f'<ssv:ParameterSet xmlns:ssv="{_NS["ssv"]}" xmlns:ssc="{_NS["ssc"]}" version="1.0" '
+             f'name={quoteattr(name)}>',
              "  <ssv:Parameters>"]
     for k, v in values.items():
-        u = f" unit={quoteattr(units[k])}" if units.get(k) else ""
-        lines.append(f"    <ssv:Parameter name={quoteattr(k)}><ssv:Real value=\"{_num(v)}\"{u}/>"
-                     "</ssv:Parameter>")
-    lines += ["  </ssv:Parameters>", "</ssv:ParameterSet>"]
+        kind = kinds.get(k, "Real")
+        u = f" unit={quoteattr(units[k])}" if units.get(k) and kind == "Real" else ""
+        lines.append(f"    <ssv:Parameter name={quoteattr(k)}><ssv:{kind} "
+                     f"value=\"{_ssv_value(kind, v)}\"{u}/></ssv:Parameter>")
+    lines.append("  </ssv:Parameters>")
+    lines += _units("ssv", units.values(), "  ")
+    lines.append("</ssv:ParameterSet>")
     return "\n".join(lines) + "\n"
 
 
@@ -191,7 +229,9 @@ def export_ssp(scenario, path, cfg=None, fmu_dir=None, whole_loop: bool = False)
     try:
         ref = scenario_reference(sc, cfg)
         comps = WHOLE_LOOP if whole_loop else COMPONENTS
-        fm = fmus_for(robot, Path(fmu_dir), fmi_version=2)
+        # the plant the loop meets ([plant] model = "sections" included), as softpcc run
+        fm = fmus_for(robot, Path(fmu_dir), fmi_version=2, plant_model=cfg.plant_model,
+                      sections=cfg.plant_sections)
         files = {c: Path(fm[c]) for c in comps if c != "controller"}
         files["controller"] = build_scenario_controller_fmu(sc, fmu_dir, 2, cfg=cfg,
                                                             reference=ref, estimator=whole_loop)
@@ -214,7 +254,8 @@ def export_ssp(scenario, path, cfg=None, fmu_dir=None, whole_loop: bool = False)
                 put(f"resources/{comp}.fmu", files[comp].read_bytes())
             for comp, vals in params.items():
                 units = {k: getattr(variables[comp][k], "unit", None) for k in vals}
-                put(f"resources/{comp}.ssv", _ssv(f"{comp} parameters", vals, units))
+                kinds = {k: _ssp_type(variables[comp][k]) for k in vals}
+                put(f"resources/{comp}.ssv", _ssv(f"{comp} parameters", vals, units, kinds))
         tmpf.replace(path)
     finally:
         if tmp:
@@ -222,10 +263,10 @@ def export_ssp(scenario, path, cfg=None, fmu_dir=None, whole_loop: bool = False)
     return path
 
 
-def _connector(name: str, kind: str, unit: str | None) -> str:
-    u = f" unit={quoteattr(unit)}" if unit else ""
+def _connector(name: str, kind: str, unit: str | None, ssp_type: str = "Real") -> str:
+    u = f" unit={quoteattr(unit)}" if unit and ssp_type == "Real" else ""
     return (f"          <ssd:Connector name={quoteattr(name)} kind=\"{kind}\">"
-            f"<ssc:Real{u}/></ssd:Connector>")
+            f"<ssc:{ssp_type}{u}/></ssd:Connector>")
 
 
 COMPONENTS = ("plant", "regulator", "controller")
@@ -261,7 +302,10 @@ def _connectors(connections, snames, n) -> dict:
 def _ssd(sc, cfg, variables, params, connections, snames, n) -> str:
     h = cfg.step
     conns = _connectors(connections, snames, n)
-    descr = {"plant": "PCC soft robot (CasADi model, implicit midpoint)",
+    plant = ("PCC soft robot" if cfg.plant_model != "sections" else
+             f"soft robot, {cfg.plant_sections} constant-strain sections per segment (stiff: "
+             "implicit solver)")
+    descr = {"plant": f"{plant} (CasADi model, implicit midpoint)",
              "regulator": "pressure regulators: delay, rate limit, lag, saturation",
              "imu": "IMU at the tip: sampled, biased, noisy, quantised ZYX angles",
              "camera": "camera tracking the segment ends: frame rate, latency, noise, FOV",
@@ -283,7 +327,7 @@ def _ssd(sc, cfg, variables, params, connections, snames, n) -> str:
         for name in params[comp]:
             v = variables[comp][name]
             if v.causality == "parameter":
-                out.append(_connector(name, "parameter", getattr(v, "unit", None)))
+                out.append(_connector(name, "parameter", getattr(v, "unit", None), _ssp_type(v)))
         out.append("        </ssd:Connectors>")
         out.append("        <ssd:ParameterBindings>")
         out.append(f'          <ssd:ParameterBinding source="resources/{comp}.ssv"/>')
@@ -311,6 +355,10 @@ def _ssd(sc, cfg, variables, params, connections, snames, n) -> str:
     out.append("      </ssc:Annotation>")
     out.append("    </ssd:Annotations>")
     out.append("  </ssd:System>")
+    used = [getattr(variables[c][nm], "unit", None) for c in conns for nm, _ in conns[c]]
+    used += [getattr(variables[c][nm], "unit", None) for c in conns for nm in params[c]
+             if _ssp_type(variables[c][nm]) == "Real"]
+    out += _units("ssd", used, "  ")
     out.append(f'  <ssd:DefaultExperiment startTime="0" stopTime="{_num(cfg.duration)}"/>')
     out.append("</ssd:SystemStructureDescription>")
     return "\n".join(out) + "\n"
