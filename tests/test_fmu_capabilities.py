@@ -19,7 +19,7 @@ import pytest
 
 from softpcc.cli import main
 from softpcc.fmi import build
-from softpcc.loop import master as cosim
+from softpcc.loop.fmus import fmus_for
 from softpcc.scenario import load_scenario
 from helpers import ROOT
 
