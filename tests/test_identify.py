@@ -103,14 +103,16 @@ def _synthetic(path, sets=8, hold=1.5, h=0.004, drop=None, unit=None, nan_at=Non
 
 @pytest.mark.parametrize("kind, expect", [
     ("missing", ["column seg1.p2:", "missing"]),
-    ("unit", ["column x", "'mm'", "expected 'm'"]),
-    ("nan", ["row 17, column y", "not a finite number"]),
+    ("unit", ["column x", "'inch'", "expected one of 'm', 'cm', 'mm'"]),
+    ("magnitude", ["column seg1.p1_cmd", "7e+06 Pa", "units line"]),
+    ("nan", ["row 17, column seg1.p1_cmd", "not a finite number"]),
     ("few", ["columns seg<i>.p<j>_cmd", "3 settled", "at least 6"]),
 ])
 def test_identify_rejects_bad_data_and_writes_nothing(tmp_path, kind, expect):
     f = tmp_path / "data.csv"
-    opts = {"missing": dict(drop="seg1.p2"), "unit": dict(unit=("x", "mm")),
-            "nan": dict(nan_at=(17, "y")), "few": dict(sets=3)}[kind]
+    opts = {"missing": dict(drop="seg1.p2"), "unit": dict(unit=("x", "inch")),
+            "magnitude": dict(unit=("seg1.p1_cmd", "kPa")),
+            "nan": dict(nan_at=(17, "seg1.p1_cmd")), "few": dict(sets=3)}[kind]
     _synthetic(f, **opts)
     out = tmp_path / "out"
     proc = subprocess.run([sys.executable, "-m", "softpcc.cli", "identify",

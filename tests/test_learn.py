@@ -45,7 +45,7 @@ def test_ilc_error_non_increasing_on_the_mismatched_plant(tmp_path):
     assert rms[-1] < 0.35 * rms[0], rms
     # the design's promise on the linearised mismatch set
     assert res.design.rho.max() < 1.0
-    # the learnt correction replays: a scenario naming feedforward.csv gets the last error back
+    # the learnt correction replays: a scenario naming feedforward.csv gets the best trial back
     sc2 = sc.with_overrides({"controller.learned_feedforward": str(tmp_path / "learn" / "feedforward.csv")})
     cfg2 = _mismatched(sc2)
     again = run_scenario(sc2, cfg=cfg2)
@@ -53,7 +53,7 @@ def test_ilc_error_non_increasing_on_the_mismatched_plant(tmp_path):
                         design=res.design)
     assert again.summary["rms_error_m"] == pytest.approx(one_more.summary["rms_error_m_per_trial"][0], rel=1e-9)
     cols, units = read_csv(tmp_path / "learn" / "feedforward.csv")
-    assert units["seg1.p1"] == "Pa" and len(cols["t"]) == len(res.correction)
+    assert units["seg1.p1_corr"] == "Pa" and len(cols["t"]) == len(res.correction)
     for j in range(1, 6):
         assert (tmp_path / "learn" / f"trial_{j:02d}" / "summary.json").is_file()
 

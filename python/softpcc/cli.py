@@ -14,6 +14,7 @@ returns a results object; the function does the work and writes the files:
 ``softpcc experiment SCENARIO --out DIR``     :func:`softpcc.design.identify.experiment.write_experiment` ``(scenario, out_dir)``
 ``softpcc identify SCENARIO --data F --out``  :func:`softpcc.design.identify.identify` ``(scenario, data, out_dir)``
 ``softpcc learn SCENARIO --trials N --out``   :func:`softpcc.design.learn.learn` ``(scenario, out_dir, trials)``
+``softpcc learn-step SCENARIO --out DIR``     :func:`softpcc.design.learn.learn_step` ``(scenario, out_dir, record, state)``
 ``softpcc export-ssp SCENARIO --out FILE``    :func:`softpcc.export.ssp.export_ssp` ``(scenario, path, whole_loop=)``
 ============================================  =====================================================
 
@@ -233,7 +234,7 @@ def _staged(cmd: str, out: str, fn: Callable[..., Any], scenario: Any, *,
 # --------------------------------------------------------------------------
 
 _COMMANDS: dict = {}
-COMMAND_ORDER = ('ik', 'run', 'experiment', 'identify', 'learn', 'tune', 'sweep', 'build-fmus', 'bench', 'export-ssp', 'plot', 'animate', 'check', 'cache')
+COMMAND_ORDER = ('ik', 'run', 'experiment', 'identify', 'learn', 'learn-step', 'tune', 'sweep', 'build-fmus', 'bench', 'export-ssp', 'plot', 'animate', 'check', 'cache')
 """The commands in the order ``softpcc --help`` lists them."""
 
 
@@ -479,6 +480,8 @@ def _args_learn(sp: argparse.ArgumentParser) -> None:
                     help="the identify.json of the scenario's (identified) robot: the learning "
                          "filter is designed for its 3-sigma covariance ellipsoid instead of "
                          "+-20 %% stiffness")
+    sp.add_argument("--records", action="store_true",
+                    help="also write each trial's results.csv (trial_<j>/)")
     sp.add_argument("--quiet", action="store_true", help="no progress, no summary")
 
 
@@ -491,8 +494,42 @@ def cmd_learn(args) -> int:
     fn = _resolve("softpcc.design.learn", "learn", "learn")
     return _staged("learn", args.out, lambda s, out: fn(s, out, trials=args.trials,
                                                         quiet=args.quiet,
-                                                        uncertainty=args.uncertainty),
+                                                        uncertainty=args.uncertainty,
+                                                        records=args.records),
                    sc, report_quiet=args.quiet)
+
+
+def _args_learn_step(sp: argparse.ArgumentParser) -> None:
+    """``softpcc learn-step``'s arguments."""
+    _scenario_args(sp)
+    sp.add_argument("--record", metavar="TRIAL.csv", default=None,
+                    help="the trial just played from the state's program.csv, logged as the "
+                         "documented CSV (results.csv's columns, a units line)")
+    sp.add_argument("--state", metavar="DIR", default=None,
+                    help="the folder of the previous step (omit both to start: the program of "
+                         "trial 1)")
+    sp.add_argument("--uncertainty", metavar="IDENTIFY.json", default=None,
+                    help="when starting: design the learning filter for this identification's "
+                         "covariance instead of +-20 %% stiffness")
+
+
+@_command('learn-step', _args_learn_step,
+          help="one learning step from a trial run outside (hardware, another tool): "
+               "the next program.csv and the learning state",
+          description="Learning with trials run outside softpcc. Start: softpcc learn-step "
+                      "SCENARIO --out S1 writes S1/program.csv (commanded pressures at the "
+                      "control rate). Play it, log the trial, then softpcc learn-step SCENARIO "
+                      "--state S1 --record trial1.csv --out S2, and so on. "
+                      "S<j>/best_correction.csv is the best trial's correction, for "
+                      "[controller] learned_feedforward. softpcc learn takes the same step "
+                      "after each simulated trial.")
+def cmd_learn_step(args) -> int:
+    """``softpcc learn-step``: one learning step from a logged trial."""
+    sc = _load(args)
+    fn = _resolve("softpcc.design.learn", "learn_step", "learn-step")
+    return _staged("learn-step", args.out,
+                   lambda s, out: fn(s, out, record=args.record, state=args.state,
+                                     uncertainty=args.uncertainty), sc)
 
 
 def _args_sweep(sp: argparse.ArgumentParser) -> None:

@@ -44,9 +44,8 @@ import numpy as np
 from softpcc.errors import SoftPCCError
 from softpcc.design.uncertainty import (ModelUncertainty, covariance_draws,
                                         uncertainty_from_identification)
-from softpcc.loop.learning import LearningLaw, inverse_model, update
+from softpcc.loop.learning import LearningLaw, inverse_model
 from softpcc.model import dynamics as dyn_mod
-from softpcc.model import names as names_mod
 
 
 @dataclass
@@ -234,28 +233,58 @@ def design_learning(sc, cfg, gain: float = 0.5, mismatch: float = 0.2, delay_err
 
 @dataclass
 class LearnResult:
-    """Result of :func:`learn`: per-trial summaries, the learnt correction, the design."""
+    """Result of :func:`learn`: per-trial summaries, the learnt correction, the design.
+
+    ``correction`` is the correction of the best trial run (the one
+    ``feedforward.csv`` holds: replaying it gives the best trial's error);
+    ``next_correction`` the update after the last trial, not yet tried
+    (``state/correction.csv``: where a step-by-step learning would go on).
+    """
 
     trials: list
     correction: np.ndarray
     design: LearningDesign
     summary: dict
     failed: str | None = None
+    next_correction: np.ndarray | None = None
+    state: object = None
+
+
+def plant_label(cfg) -> str:
+    """What the trials run on, in words (for the figures and ``learn.json``)."""
+    rec = cfg.plant or {}
+    if rec.get("fmu"):
+        return f"plant FMU {Path(str(rec['fmu'])).name}"
+    model = rec.get("model", cfg.plant_model or "pcc")
+    what = f"{model} plant" + (f", {rec['sections']} sections" if rec.get("sections") else "")
+    changed = len(cfg.plant_parameters or {})
+    if changed or (cfg.regulator_gain not in (None, 1.0)):
+        return f"{what} != model ({changed} parameters changed)"
+    return f"{what} = model"
 
 
 def learn(scenario, out_dir=None, trials: int = 10, quiet: bool = True, cfg=None, fmus=None,
-          design: LearningDesign | None = None, uncertainty=None) -> LearnResult:
+          design: LearningDesign | None = None, uncertainty=None,
+          records: bool = False) -> LearnResult:
     """Run a scenario ``trials`` times, learning the feedforward between the runs.
+
+    Each trial is simulated and then given to the learning step that a robot's
+    logged trial gets (:func:`softpcc.design.trials.learning_step`, its record
+    read by :func:`softpcc.design.trials.read_trial`): the simulator is the robot.
 
     Parameters
     ----------
     scenario : Scenario or path
     out_dir : path, optional
-        ``trial_<j>/summary.json`` per trial, ``feedforward.csv`` (the
-        learnt correction, ``t`` [s], ``seg<i>.p<j>`` [Pa]: a scenario uses
-        it as ``[controller] learned_feedforward``, which also exports it into
-        the controller FMU / SSP), ``learn.json``, ``summary.json`` (the last
-        trial), ``rms_vs_trial.png`` and ``convergence.png``.
+        ``trial_<j>/summary.json`` per trial (``kept`` or ``rejected``; with
+        ``records`` also its ``results.csv``), ``feedforward.csv`` (the
+        correction of the best trial run, kind "correction" of
+        :mod:`softpcc.loop.programs`: a scenario uses it as ``[controller]
+        learned_feedforward``, which also exports it into the controller FMU
+        / SSP), ``state/`` (the learning state after the last trial, from
+        which ``softpcc learn-step`` goes on), ``learn.json``,
+        ``summary.json`` (the last trial), ``rms_vs_trial.png`` and
+        ``convergence.png``.
     trials : int
     cfg : LoopConfig, optional
         E.g. with ``plant_parameters`` (a robot that is not the model).
@@ -264,7 +293,10 @@ def learn(scenario, out_dir=None, trials: int = 10, quiet: bool = True, cfg=None
     uncertainty : ModelUncertainty, or path of an ``identify.json``, optional
         The controller's model is an identified one: the design's mismatch
         set is its covariance (:func:`design_learning`), not +-20 %.
+    records : bool
+        Write each trial's ``results.csv`` too.
     """
+    from softpcc.design import trials as tr
     from softpcc.loop.config import loop_config
     from softpcc.loop.fmus import fmus_for
     from softpcc.loop.master import simulate
@@ -274,9 +306,7 @@ def learn(scenario, out_dir=None, trials: int = 10, quiet: bool = True, cfg=None
     sc = scenario if hasattr(scenario, "robot") else load_scenario(scenario)
     if trials < 1:
         raise SoftPCCError(f"--trials {trials}: must be >= 1")
-    if sc.ik.online or sc.controller.repetitive:
-        raise SoftPCCError(f"{sc.path}: [controller]/[ik]: learn needs the IK up front and no "
-                           "repetitive control (both learn the same feedforward)")
+    check_learnable(sc)
     robot = sc.robot()
     cfg = cfg or loop_config(sc)
     ref = scenario_reference(sc, cfg)
@@ -285,92 +315,73 @@ def learn(scenario, out_dir=None, trials: int = 10, quiet: bool = True, cfg=None
     if uncertainty is not None and not isinstance(uncertainty, ModelUncertainty):
         uncertainty = uncertainty_from_identification(uncertainty)
     design = design or design_learning(sc, cfg, ref=ref, uncertainty=uncertainty)
-    L = inverse_model(robot, dyn_mod.dynamics(robot), ref.q)
-    K = int(round(cfg.duration / cfg.step)) + 1
-    du = np.zeros((K, dyn_mod.dynamics(robot).nu)) if cfg.feedforward_correction is None \
-        else np.asarray(cfg.feedforward_correction, float)[:K].copy()
-    rows, failed, last = [], None, None
-    law, best = design.law, None
-    n = dyn_mod.dynamics(robot).n
+    ctx = tr.context(sc, cfg, ref)
+    state = tr.start(sc, cfg, design, cfg.feedforward_correction, plant=plant_label(cfg))
+    rows, failed, last, runs = [], None, None, []
     for j in range(trials):
         t0 = time.perf_counter()
-        res = simulate(robot, ref, replace(cfg, feedforward_correction=du.copy()), fm)
-        s = dict(res.summary, trial=j + 1, correction_rms_pa=float(np.sqrt(np.mean(du ** 2))),
-                 trial_wall_s=time.perf_counter() - t0)
-        rows.append(s)
-        last = res
-        if not quiet:
-            print(f"softpcc learn: trial {j + 1}/{trials}: RMS tip error "
-                  f"{s['rms_error_m'] * 1e3:.4g} mm")
-        if s.get("failed"):
+        res = simulate(robot, ref, replace(cfg, feedforward_correction=state.correction.copy()), fm)
+        wall = {"trial_wall_s": time.perf_counter() - t0}
+        if res.summary.get("failed"):
+            s = dict(res.summary, trial=j + 1, **wall)
+            rows.append(s)
             failed = f"trial {j + 1}: {s['failed']}"
             break
-        if j > 0 and s["rms_error_m"] > best[0]:
-            # the trial got worse (the linear design's promise broken by saturation or
-            # nonlinearity): back to the best correction, half the gain
-            law = replace(law, gain=law.gain / 2)
-            s["rejected"] = True
-            du, e = best[1], best[2]
-        else:
-            e = res.block("q_d.")[:, :n] - measured_states(res, robot, cfg)
-            e[np.isnan(e)] = 0.0  # unobserved rows teach nothing
-            best = (s["rms_error_m"], du, e)
-        s["gain"] = law.gain
-        du = update(du, e, (L[0][:K], L[1]), law)
-    if best is not None and rows[-1].get("rejected"):
-        du = best[1]  # what the learning ends with: the best correction found
-    summary = {"scenario": sc.name, "trials": len(rows), "final_gain": law.gain,
-               "rejected_trials": [r["trial"] for r in rows if r.get("rejected")],
+        rec = tr.read_trial({"t": res.t, **res.signals}, robot, cfg, file=f"trial {j + 1}")
+        state, s = tr.learning_step(state, rec, ctx, extra=dict(res.summary, **wall))
+        rows.append(s)
+        last = res
+        runs.append(res if records else None)
+        if not quiet:
+            print(f"softpcc learn: trial {j + 1}/{trials}: RMS tip error "
+                  f"{s['rms_error_m'] * 1e3:.4g} mm ({'kept' if s['kept'] else 'rejected'})")
+    ok = [r for r in rows if "kept" in r]
+    best = state.best_trial
+    summary = {"scenario": sc.name, "plant": state.plant, "trials": len(rows),
+               "final_gain": state.law.gain,
+               "best_trial": best,
+               "kept_trials": [r["trial"] for r in ok if r["kept"]],
+               "rejected_trials": [r["trial"] for r in ok if r["rejected"]],
                "rms_error_m_per_trial": [r["rms_error_m"] for r in rows],
                "max_error_m_per_trial": [r["max_error_m"] for r in rows],
-               "rms_error_m": min(r["rms_error_m"] for r in rows),
+               "rms_error_m": state.best_rms if best is not None else math.nan,
+               "feedforward_csv": (f"the correction of trial {best}, the best run"
+                                   if best is not None else None),
                "learning": design.to_dict(), "failed": failed}
-    out = LearnResult(rows, du, design, summary, failed)
+    corr = state.best_correction if best is not None else state.correction
+    out = LearnResult(rows, corr, design, summary, failed, state.correction, state)
     if out_dir is not None:
-        _write(out, last, Path(out_dir), robot, cfg.step)
+        _write(out, last, Path(out_dir), robot, cfg, ref, runs)
     return out
 
 
-def measured_states(res, robot, cfg) -> np.ndarray:
-    """The trial's configurations from the camera frames, realigned to their capture times (K, n).
-
-    Between trials the whole record is at hand, so the learning need not
-    use the run's causal estimate, which lags a moving robot: each frame's
-    markers give ``q`` (:func:`softpcc.loop.estimation.reconstruct`), placed
-    at the frame's capture time (arrival minus the latency, on the camera's
-    clock) and interpolated linearly onto the control grid.
-    """
-    from softpcc.loop.estimation import reconstruct
-
-    N = robot.n_segments
-    M = np.stack([res[f"cam.seg{i}.end.{c}"] for i in range(1, N + 1) for c in "xyz"], axis=1)
-    fps = float(cfg.camera.get("frame_rate", 30.0))
-    lat = float(cfg.camera.get("latency", 1.0 / 30.0))
-    new = np.r_[True, np.any(M[1:] != M[:-1], axis=1)]
-    rows = np.flatnonzero(new)
-    t_cap = np.floor((res.t[rows] - lat) * fps + 1e-6) / fps
-    keep = t_cap >= 0
-    rows, t_cap = rows[keep], t_cap[keep]
-    Q = np.array([reconstruct(robot, M[r].reshape(N, 3))[0] for r in rows])
-    if len(rows) < 2:
-        return res.block("q_hat.")
-    out = np.stack([np.interp(res.t, t_cap, Q[:, j]) for j in range(Q.shape[1])], axis=1)
-    out[res.t > t_cap[-1] + 1e-9] = np.nan  # after the last frame's capture: not observed
-    return out
+def check_learnable(sc) -> None:
+    """Refuse a scenario whose feedforward cannot be learnt over trials (online IK, repetitive control)."""
+    if sc.ik.online or sc.controller.repetitive:
+        raise SoftPCCError(f"{sc.path}: [controller]/[ik]: learn needs the IK up front and no "
+                           "repetitive control (both learn the same feedforward)")
 
 
-def _write(res: LearnResult, last, out: Path, robot, h: float) -> None:
+def _write(res: LearnResult, last, out: Path, robot, cfg, ref, runs) -> None:
+    from softpcc.design import trials as tr
+    from softpcc.loop.programs import write_program
     from softpcc.outputs.results import write_csv, write_json
 
     out.mkdir(parents=True, exist_ok=True)
-    for r in res.trials:
+    for r, run in zip(res.trials, runs + [None] * len(res.trials)):
         d = out / f"trial_{r['trial']:02d}"
         d.mkdir(exist_ok=True)
         write_json(d / "summary.json", r)
-    names = names_mod.input_names(robot)
-    t = np.arange(len(res.correction)) * h
-    write_csv(out / "feedforward.csv", {"t": t, **{nm: res.correction[:, i] for i, nm in enumerate(names)}},
-              {"t": "s", **{nm: "Pa" for nm in names}})
+        if run is not None:
+            write_csv(d / "results.csv", {"t": run.t, **run.signals}, {"t": "s", **run.units})
+    best = res.summary["best_trial"]
+    write_program(out / "feedforward.csv", res.correction, cfg.step, robot, "correction",
+                  res.summary["scenario"], trial=best,
+                  note=(f"the correction of trial {best}, the best run "
+                        f"({res.summary['rms_error_m'] * 1e3:.6g} mm RMS)") if best else "")
+    if res.state is not None:
+        tr.write_state(res.state, out / "state", robot,
+                       tr.command_program(robot, cfg, ref, res.state.correction))
     _figures(res, out)
     write_json(out / "learn.json", res.summary)
     if last is not None:
@@ -385,17 +396,8 @@ def _figures(res: LearnResult, out: Path) -> None:
 
     from softpcc.outputs.results import save_figure
 
-    j = np.arange(1, len(res.trials) + 1)
     fig, ax = plt.subplots(figsize=(6.5, 3.8))
-    ax.semilogy(j, np.array(res.summary["rms_error_m_per_trial"]) * 1e3, "o-", label="RMS tip error")
-    ax.semilogy(j, np.array(res.summary["max_error_m_per_trial"]) * 1e3, "s--", color="tab:gray",
-                label="max tip error")
-    ax.set_xlabel("trial")
-    ax.set_ylabel("tip error after the lead-in [mm]")
-    ax.set_xticks(j)
-    ax.grid(True, which="both", lw=0.3)
-    ax.legend(fontsize=8)
-    ax.set_title(f"iterative learning: {res.summary['scenario']}", fontsize=10)
+    _rms_axes(ax, res.trials, res.summary)
     save_figure(fig, out / "rms_vs_trial.png")
     d = res.design
     fig, ax = plt.subplots(figsize=(6.5, 3.8))
@@ -409,3 +411,141 @@ def _figures(res: LearnResult, out: Path) -> None:
     ax.grid(True, which="both", lw=0.3)
     ax.legend(fontsize=8)
     save_figure(fig, out / "convergence.png")
+
+
+def _rms_axes(ax, rows: list, summary: dict) -> None:
+    """RMS and max tip error per trial, kept and rejected trials marked, the best ringed."""
+    from matplotlib.ticker import FuncFormatter, MaxNLocator
+
+    j = np.array([r["trial"] for r in rows])
+    rms = np.array([r["rms_error_m"] for r in rows]) * 1e3
+    mx = np.array([r["max_error_m"] for r in rows]) * 1e3
+    kept = np.array([bool(r.get("kept")) for r in rows])
+    ax.plot(j, mx, "s--", color="tab:gray", ms=4, lw=0.8, label="max tip error")
+    ax.plot(j, rms, "-", color="tab:blue", lw=1.0)
+    ax.plot(j[kept], rms[kept], "o", color="tab:blue", label="RMS tip error, trial kept")
+    if (~kept).any():
+        ax.plot(j[~kept], rms[~kept], "x", color="tab:red", ms=8, mew=2,
+                label="RMS, trial rejected (back to the best, gain halved)")
+    b = summary.get("best_trial")
+    if b is not None:
+        ax.plot([b], [rms[j == b][0]], "o", ms=13, mfc="none", color="k",
+                label=f"best: trial {b}, in feedforward.csv")
+    vals = np.r_[rms, mx]
+    vals = vals[np.isfinite(vals) & (vals > 0)]
+    if vals.size and vals.max() / vals.min() > 20:  # a log axis only for a wide range
+        ax.set_yscale("log")
+        ax.yaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
+        ax.yaxis.set_minor_formatter(FuncFormatter(lambda v, _: ""))
+    else:
+        ax.set_ylim(0.0, 1.15 * vals.max() if vals.size else 1.0)
+        ax.yaxis.set_major_locator(MaxNLocator(6))
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+    ax.set_xlabel("trial")
+    ax.set_ylabel("tip error after the lead-in [mm]")
+    ax.grid(True, which="both", lw=0.3)
+    ax.legend(fontsize=7, loc="best")
+    ax.set_title(f"iterative learning: {summary['scenario']}\non the {summary.get('plant', 'plant')}",
+                 fontsize=9)
+
+
+# ---------------------------------------------------------------------------
+# learning from trials run outside: one step at a time
+# ---------------------------------------------------------------------------
+@dataclass
+class StepResult:
+    """Result of :func:`learn_step`: the new state and the trial's summary (None when starting)."""
+
+    state: object
+    trial: dict | None
+    summary: dict
+
+
+def learn_step(scenario, out_dir=None, record=None, state=None, cfg=None,
+               uncertainty=None) -> StepResult:
+    """One learning step from one trial run outside (``softpcc learn-step``).
+
+    Without ``state``: start a learning (the design of :func:`design_learning`,
+    no correction) and write the program of trial 1.  With ``state`` (the
+    folder a previous step wrote) and ``record`` (the trial played from its
+    ``program.csv``, logged as the documented CSV): the step of
+    :func:`softpcc.design.trials.learning_step`, the one ``softpcc learn``
+    takes after each simulated trial.
+
+    Parameters
+    ----------
+    scenario : Scenario or path
+        The scenario the learning is for (its reference, controller, camera).
+    out_dir : path, optional
+        The new state's folder (:mod:`softpcc.design.trials`): ``program.csv``
+        (commanded pressures to play next), ``correction.csv``,
+        ``best_correction.csv`` (for ``[controller] learned_feedforward``),
+        ``learning.json``, ``trial.json`` (the trial's summary) and
+        ``rms_vs_trial.png``.
+    record : path
+        The trial's log.
+    state : path
+        The folder of the previous step.
+    uncertainty : ModelUncertainty or path of an ``identify.json``, optional
+        For the design when starting (:func:`design_learning`).
+
+    Raises
+    ------
+    SoftPCCError
+        A record of another rate, length or scenario than the state's, a
+        foreign state folder, a bad log (one line each).
+    """
+    from softpcc.design import trials as tr
+    from softpcc.loop.config import loop_config
+    from softpcc.loop.scenario_run import scenario_reference
+    from softpcc.scenario import load_scenario
+
+    sc = scenario if hasattr(scenario, "robot") else load_scenario(scenario)
+    check_learnable(sc)
+    robot = sc.robot()
+    cfg = cfg or loop_config(sc)
+    ref = scenario_reference(sc, cfg)
+    s = None
+    if state is None:
+        if record is not None:
+            raise SoftPCCError(f"{record}: a trial's record needs --state, the folder of the "
+                               "step that wrote the program it played")
+        if uncertainty is not None and not isinstance(uncertainty, ModelUncertainty):
+            uncertainty = uncertainty_from_identification(uncertainty)
+        design = design_learning(sc, cfg, ref=ref, uncertainty=uncertainty)
+        st = tr.start(sc, cfg, design, cfg.feedforward_correction, plant="outside softpcc")
+    else:
+        if record is None:
+            raise SoftPCCError(f"{state}: --state needs --record, the trial played from its program.csv")
+        st = tr.read_state(state, sc, cfg)
+        rec = tr.read_trial(record, robot, cfg, file=str(record))
+        st, s = tr.learning_step(st, rec, tr.context(sc, cfg, ref),
+                                 extra={"record": str(record), "notes": rec.notes})
+    summary = {"scenario": sc.name, "next_trial": len(st.trials) + 1,
+               "best_trial": st.best_trial,
+               "best_rms_error_m": st.best_rms if st.best_trial is not None else None,
+               "gain": st.law.gain}
+    if s is not None:
+        summary.update(trial=s["trial"], rms_error_m=s["rms_error_m"],
+                       max_error_m=s["max_error_m"], kept=s["kept"], notes=s["notes"])
+    if out_dir is not None:
+        _write_step(st, s, Path(out_dir), robot, cfg, ref)
+    return StepResult(st, s, summary)
+
+
+def _write_step(st, s, out: Path, robot, cfg, ref) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from softpcc.design import trials as tr
+    from softpcc.outputs.results import save_figure, write_json
+
+    tr.write_state(st, out, robot, tr.command_program(robot, cfg, ref, st.correction))
+    if s is not None:
+        write_json(out / "trial.json", s)
+        fig, ax = plt.subplots(figsize=(6.5, 3.8))
+        _rms_axes(ax, st.trials, {"scenario": st.scenario, "plant": "robot (trials logged)",
+                                  "best_trial": st.best_trial})
+        save_figure(fig, out / "rms_vs_trial.png")

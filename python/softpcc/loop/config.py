@@ -130,10 +130,10 @@ def loop_config(sc) -> LoopConfig:
                             preview=dead if comp else 0.0, lag=lag if comp else 0.0,
                             rate_hz=c.rate_hz,
                             use_reference_rates=bool({"M", "C", "D"} & set(c.feedforward)))
-    program = read_program(c.program, robot, 1.0 / c.rate_hz, sc.duration) \
+    program = read_program(c.program, robot, 1.0 / c.rate_hz, sc.duration, "program") \
         if c.program is not None else None
-    learned = read_program(c.learned_feedforward, robot, 1.0 / c.rate_hz, sc.duration) \
-        if c.learned_feedforward is not None else None
+    learned = read_program(c.learned_feedforward, robot, 1.0 / c.rate_hz, sc.duration,
+                           "correction", sc.name) if c.learned_feedforward is not None else None
     rep = {"period": c.repetitive_period, "gain": c.repetitive_gain,
            "bandwidth_hz": c.repetitive_bandwidth or REPETITIVE_BANDWIDTH_HZ} \
         if c.repetitive else None
@@ -148,43 +148,12 @@ def loop_config(sc) -> LoopConfig:
                       transient=reg.delay + sc.simulation.lead_in)
 
 
-def read_program(path, robot, h: float, duration: float) -> np.ndarray:
-    """A pressure program CSV on the control grid: row ``k`` holds the program at ``k h``.
+def read_program(path, robot, h: float, duration: float, kind: str = "program",
+                 scenario: str | None = None) -> np.ndarray:
+    """A program or correction CSV on the control grid (:func:`softpcc.loop.programs.read_program`)."""
+    from softpcc.loop.programs import read_program as read
 
-    The file has a column ``t`` [s] (increasing, from 0) and one column per
-    bellow, ``seg<i>.p<j>`` [Pa] (:func:`softpcc.model.names.input_names`);
-    a units line, if present, must say ``s`` and ``Pa``.  Each value holds
-    from its time to the next (zero-order hold), the last one to the end.
-
-    Raises
-    ------
-    SoftPCCError
-        One line naming the file, the row or column and what is wrong.
-    """
-    from softpcc.errors import SoftPCCError
-    from softpcc.model.names import input_names
-    from softpcc.outputs.results import read_csv
-
-    try:
-        cols, units = read_csv(path)
-    except OSError as e:
-        raise SoftPCCError(f"{path}: cannot read the pressure program: {e.strerror or e}") from None
-    names = ["t"] + input_names(robot)
-    for nm in names:
-        if nm not in cols:
-            raise SoftPCCError(f"{path}: column {nm}: missing (a program needs {', '.join(names)})")
-        want = "s" if nm == "t" else "Pa"
-        if units and units.get(nm, want) != want:
-            raise SoftPCCError(f"{path}: column {nm}: unit {units[nm]!r}, expected {want!r}")
-        bad = np.flatnonzero(~np.isfinite(np.asarray(cols[nm], float)))
-        if bad.size:
-            raise SoftPCCError(f"{path}: row {bad[0] + 1}, column {nm}: not a finite number")
-    t = np.asarray(cols["t"], float)
-    if t.size == 0 or t[0] != 0.0 or np.any(np.diff(t) <= 0):
-        raise SoftPCCError(f"{path}: column t: must start at 0 and increase")
-    U = np.stack([np.asarray(cols[nm], float) for nm in names[1:]], axis=1)
-    grid = np.arange(int(round(duration / h)) + 1) * h
-    return U[np.searchsorted(t, grid + 1e-9, side="right") - 1]
+    return read(path, robot, h, duration, kind, scenario)
 
 
 def plant_setup(sc) -> tuple[dict, float, float, float, dict]:

@@ -12,7 +12,6 @@ from pathlib import Path
 
 import numpy as np
 
-from softpcc.model import names as names_mod
 from softpcc.model.robot import Robot
 
 
@@ -102,8 +101,8 @@ def write_experiment(scenario, out_dir, sets: int = 16, hold: float = 5.0,
                      chirp: float = 4.0, offset: int = 0) -> dict:
     """Write an identification experiment for a scenario's robot.
 
-    ``DIR/program.csv`` is the pressure program (``t`` [s], ``seg<i>.p<j>``
-    [Pa], a units line): play it on the hardware's regulators and log
+    ``DIR/program.csv`` is the pressure program (``t`` [s], ``seg<i>.p<j>_cmd``
+    [Pa], a units line, its metadata: :mod:`softpcc.loop.programs`): play it on the hardware's regulators and log
     ``results.csv``-style columns.  ``DIR/experiment.toml`` is a scenario
     that plays it on the simulated plant (``softpcc run DIR/experiment.toml
     --out DATA``): the scenario's robot, regulators and sensors, feedback off,
@@ -114,7 +113,8 @@ def write_experiment(scenario, out_dir, sets: int = 16, hold: float = 5.0,
     dict
         ``{"program": path, "scenario": path, "duration": s, "sets": n}``.
     """
-    from softpcc.outputs.results import StagedOutput, atomic_write_text, write_csv
+    from softpcc.loop.programs import write_program
+    from softpcc.outputs.results import StagedOutput, atomic_write_text
     from softpcc.scenario import load_scenario
 
     sc = scenario if hasattr(scenario, "robot") else load_scenario(scenario)
@@ -136,10 +136,9 @@ def write_experiment(scenario, out_dir, sets: int = 16, hold: float = 5.0,
             "controller": {"feedback": False, "program": "program.csv",
                            "rate_hz": sc.controller.rate_hz},
             "outputs": {"figures": False}}
-    names = ["t"] + names_mod.input_names(robot)
-    cols = {"t": t, **{nm: U[:, j] for j, nm in enumerate(names[1:])}}
     with StagedOutput(out_dir) as out:
-        write_csv(out / "program.csv", cols, {nm: ("s" if nm == "t" else "Pa") for nm in names})
+        write_program(out / "program.csv", U, h, robot, "program", data["name"],
+                      note=data["description"])
         atomic_write_text(out / "experiment.toml", "\n".join(_toml_tables(data)) + "\n")
     out = Path(out_dir)
     return {"program": out / "program.csv", "scenario": out / "experiment.toml",

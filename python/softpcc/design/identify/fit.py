@@ -19,6 +19,7 @@ import numpy as np
 
 from softpcc.design.identify.data import DataSet, step_windows
 from softpcc.design.identify.lsq import Estimate, gauss_newton
+from softpcc.design.identify.regulator import _lag_coefficients, rate_limited, regulator_response  # noqa: F401
 from softpcc.errors import SoftPCCError
 from softpcc.model import dynamics as dyn_mod
 from softpcc.model import plant as plant_mod
@@ -111,34 +112,6 @@ def static_prediction(robot: Robot, sets: list, use_markers: bool, p=None) -> np
 # ---------------------------------------------------------------------------
 # regulator
 # ---------------------------------------------------------------------------
-def _lag_coefficients() -> ca.Function:
-    """One regulator sample ``1/fs`` of the lag: ``p+ = a p + c1 v_old + c2 v_new`` and d/d(d, tau)."""
-    d, tau, dt, m = ca.SX.sym("d"), ca.SX.sym("tau"), ca.SX.sym("dt"), ca.SX.sym("m")
-    delta = d - m * dt  # m = floor(d/dt) is given: its derivative is zero
-    a = ca.exp(-dt / tau)
-    c2 = 1 - ca.exp(-(dt - delta) / tau)
-    c = ca.vertcat(a, 1 - a - c2, c2)
-    th = ca.vertcat(d, tau)
-    return ca.Function("lag", [th, dt, m], [c, ca.jacobian(c, th)])
-
-
-def rate_limited(u: np.ndarray, sub: int, rate: float, fs: float) -> np.ndarray:
-    """The command on the regulator's sample grid (``sub`` samples per row), rate-limited.
-
-    The regulator limits the rate of its delayed set point; a delay and a
-    rate limiter on the same sample grid commute, so the limited command is
-    computed once, before the delay (which is what is estimated).
-    """
-    v = np.repeat(u, sub, axis=0)
-    dmax = rate / fs
-    out = np.empty_like(v)
-    r = v[0].copy()
-    for i in range(len(v)):
-        r += np.clip(v[i] - r, -dmax, dmax)
-        out[i] = r
-    return out
-
-
 def fit_regulator(data: DataSet, delay0: float = 0.1, tau0: float = 0.03,
                   sample_rate: float = 1000.0, rate_limit: float = 2e6) -> Estimate:
     """Regulator delay and first-order lag from commanded vs delivered pressure.

@@ -172,7 +172,11 @@ def identify(scenario, data, out_dir=None, dynamics: bool = True,
 
     sc = scenario if hasattr(scenario, "robot") else load_scenario(scenario)
     robot = sc.robot()
-    d = read_data(data, robot)
+    fs = sc.regulator.sample_rate or 1000.0
+    rate = sc.regulator.rate_limit or 2e6
+    d = read_data(data, robot, regulator={"delay": sc.regulator.delay + 1.0 / fs,
+                                          "tau": sc.regulator.tau, "sample_rate": fs,
+                                          "rate_limit": rate})
     sets = settled_sets(d)
     if len(sets) < min_sets:
         raise SoftPCCError(f"{d.file}: columns seg<i>.p<j>_cmd: {len(sets)} settled quasi-static sets "
@@ -182,10 +186,9 @@ def identify(scenario, data, out_dir=None, dynamics: bool = True,
     reg = dmp = None
     keys = {}
     if dynamics:
-        fs = sc.regulator.sample_rate or 1000.0
-        rate = sc.regulator.rate_limit or 2e6
-        reg = fit_regulator(d, sample_rate=fs, rate_limit=rate)
-        keys = {"delay": float(reg.values[0] - 1.0 / fs), "tau": float(reg.values[1])}
+        if not d.p_modelled:  # modelled delivered pressures would only return the model
+            reg = fit_regulator(d, sample_rate=fs, rate_limit=rate)
+            keys = {"delay": float(reg.values[0] - 1.0 / fs), "tau": float(reg.values[1])}
         dmp = fit_damping(robot, p, d, sets)
         for nm, v in zip(dmp.names, dmp.values):
             p[dyn_mod.param_index(robot, nm)] = v
@@ -196,7 +199,8 @@ def identify(scenario, data, out_dir=None, dynamics: bool = True,
             "identified_rms_m": float(np.sqrt(np.mean(e_id ** 2))), "sets": len(sets),
             "positions": "segment-end markers" if use_m else "tip"}
     summary = {"data": d.file, "scenario": str(sc.path) if sc.path else sc.name,
-               "settled_sets": len(sets), "statics": st.to_dict(),
+               "settled_sets": len(sets), "data_notes": list(d.notes or []),
+               "statics": st.to_dict(),
                "regulator": reg.to_dict() if reg else None,
                "regulator_scenario_keys": keys,
                "damping": dmp.to_dict() if dmp else None, "prediction": pred,
