@@ -143,6 +143,9 @@ def tracking_error(rec: TrialRecord, ctx: Context) -> dict:
     err = np.linalg.norm(rec.tip - ctx.ref_p[:len(rec.t)], axis=1)
     sim = float(rec.t[-1])
     after = err[rec.t >= min(ctx.transient, 0.5 * sim) - 1e-9]
+    after = after[np.isfinite(after)]  # rows a slower tracker did not reach (a log's ends)
+    if not after.size:
+        raise SoftPCCError(f"{rec.file}: columns x, y, z: no tip position after the lead-in")
     return {"rms_error_m": float(np.sqrt(np.mean(after ** 2))),
             "max_error_m": float(np.max(after)), "final_error_m": float(err[-1])}
 

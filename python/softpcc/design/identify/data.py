@@ -149,7 +149,12 @@ def read_log(source, robot: Robot, h: float | None = None, file: str | None = No
         if nm not in cols:
             raise _bad(file, None, nm, f"missing (needed: t, x, y, z, seg<i>.p<j>_cmd, seg<i>.p<j> "
                                        f"for {N} segment(s))")
-    si = {nm: _si_column(file, nm, cols[nm], units, need[nm], notes) for nm in need}
+    conv = []
+    si = {nm: _si_column(file, nm, cols[nm], units, need[nm], conv) for nm in need}
+    for a, b in sorted({(a, b) for a, b, _ in conv}):
+        which = [nm for x, y, nm in conv if (x, y) == (a, b)]
+        notes.append(f"{a} converted to {b}: column{'s' if len(which) > 1 else ''} "
+                     f"{', '.join(which[:4])}{', ...' if len(which) > 4 else ''}")
     _check_magnitudes(file, si, robot, cmd + [u for u in unames if u in si], ["x", "y", "z"] + mk)
     t = _check_time(file, si["t"])
     for nm in cmd + [u for u in unames if u in si]:
@@ -227,7 +232,7 @@ def _si_column(file, nm, v, units, quantity, notes) -> np.ndarray:
         allowed = ", ".join(repr(u) for u in table)
         raise _bad(file, None, nm, f"unit {unit!r} in the units line, expected one of {allowed}")
     if unit != quantity:
-        notes.append(f"column {nm}: {unit} converted to {quantity}")
+        notes.append((unit, quantity, nm))
     return v * table[unit]
 
 
@@ -282,7 +287,7 @@ def _grid(file, t, h) -> tuple[np.ndarray, str | None]:
     uniform = np.max(np.abs(dt - step)) <= 1e-6 * step + 1e-12
     if uniform:
         return t, None
-    K = int(np.floor((t[-1] - t[0]) / step + 1e-9)) + 1
+    K = int(np.floor((t[-1] - t[0]) / step + 0.5)) + 1  # to the grid point nearest the last row
     grid = t[0] + np.arange(K) * step
     gaps = int(np.sum(dt > 1.5 * step))
     return grid, (f"column t: rows not uniformly spaced (steps {float(dt.min()):.4g} to "
@@ -291,23 +296,28 @@ def _grid(file, t, h) -> tuple[np.ndarray, str | None]:
 
 
 def _held(t, v, grid) -> np.ndarray:
-    """Zero-order hold: at each grid time the last logged value (commands are piecewise constant)."""
+    """At each grid time the value of the nearest logged row: commands are piecewise constant,
+    switched at control instants that a jittered time stamp moves by less than half a step."""
     if len(grid) == len(t) and np.array_equal(grid, t):
         return v
-    return v[np.clip(np.searchsorted(t, grid + 1e-9, side="right") - 1, 0, len(t) - 1)]
+    i = np.clip(np.searchsorted(t, grid), 1, len(t) - 1)
+    nearer_left = grid - t[i - 1] <= t[i] - grid
+    return v[np.where(nearer_left, i - 1, i)]
 
 
 def _interpolated(X, t, grid) -> np.ndarray:
-    """Linear interpolation of each column over its finite samples (NaN outside them)."""
+    """Linear interpolation of each column over its finite samples (NaN more than half a
+    grid step outside them; within it, the end value)."""
     if X is None:
         return None
     if len(grid) == len(t) and np.array_equal(grid, t) and np.all(np.isfinite(X)):
         return X
+    half = 0.5 * (grid[1] - grid[0]) if len(grid) > 1 else 0.0
     out = np.full((len(grid), X.shape[1]), np.nan)
     for j in range(X.shape[1]):
         ok = np.isfinite(X[:, j])
         if ok.sum() >= 2:
-            inside = (grid >= t[ok][0] - 1e-12) & (grid <= t[ok][-1] + 1e-12)
+            inside = (grid >= t[ok][0] - half) & (grid <= t[ok][-1] + half)
             out[inside, j] = np.interp(grid[inside], t[ok], X[ok, j])
     return out
 
