@@ -469,7 +469,23 @@ def cmd_identify(args) -> int:
     """``softpcc identify``: the robot's model and the regulators from measured data."""
     sc = _load(args)
     fn = _resolve("softpcc.design.identify", "identify", "identify")
-    return _staged("identify", args.out, lambda s, out: fn(s, args.data, out), sc)
+    code = _staged("identify", args.out, lambda s, out: fn(s, args.data, out), sc)
+    _print_identify_notes(Path(args.out) / "identify.json")
+    return code
+
+
+def _print_identify_notes(path: Path) -> None:
+    """identify.json's notes on the data and warnings on the parameters, one line each."""
+    import json
+
+    try:
+        s = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return
+    for n in s.get("data_notes", []):
+        print(f"softpcc identify: data: {n}")
+    for w in s.get("warnings", []):
+        print(f"softpcc identify: warning: {w}")
 
 
 def _args_learn(sp: argparse.ArgumentParser) -> None:

@@ -82,10 +82,40 @@ def fit_statics(robot: Robot, sets: list, use_markers: bool, p0: np.ndarray | No
             J.append(yq @ dq + yp[:, idx])
         return np.concatenate(r) - Y, np.vstack(J)
 
-    est = gauss_newton(fun, base[idx], names, "m")
+    groups = np.concatenate([np.full(len(s.y), j) for j, s in enumerate(sets)])
+    est = gauss_newton(fun, base[idx], names, "m", groups=groups)
     p = base.copy()
     p[idx] = est.values
     return est, p
+
+
+def prediction_band(robot: Robot, est: Estimate, sets: list, use_markers: bool,
+                    p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Predicted minus measured positions (S, 3 or 3N) under ``p``, and their 1-sigma band.
+
+    The band of a position is ``sqrt(j C j^T + s_m^2)``: ``j`` its sensitivity
+    to the estimated parameters (implicit function theorem at the
+    equilibrium), ``C`` the estimate's covariance (``est.cov``, which covers
+    the misfit: :func:`softpcc.design.identify.lsq.misfit_covariance`) and
+    ``s_m`` the fit's residual standard deviation (what the model cannot
+    fit: a new set misses by as much as the fitted ones did).
+    """
+    dyn = dyn_mod.dynamics(robot)
+    _, idx = _free_indices(robot, tuple(nm.split(".", 1)[1] for nm in est.names[:len(est.names)
+                                                                            // robot.n_segments]))
+    f = _static_functions(robot, use_markers)
+    m = len(est.residuals)
+    k = int(np.sum(np.isfinite(est.se)))
+    s_m2 = float(est.residuals @ est.residuals) / max(m - k, 1)
+    C = np.where(np.isfinite(est.cov), est.cov, 0.0)
+    err, sig = [], []
+    for st in sets:
+        q = dyn.equilibrium(st.u, p)
+        F, Fq, Fp, y, yq, yp = (np.asarray(a) for a in f(q, st.u, p))
+        Jy = yq @ -np.linalg.solve(Fq, Fp[:, idx]) + yp[:, idx]
+        err.append(y.ravel() - st.y)
+        sig.append(np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", Jy, C, Jy), 0.0) + s_m2))
+    return np.array(err), np.array(sig)
 
 
 def _equilibrium(dyn, u, p, q_warm):

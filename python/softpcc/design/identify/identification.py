@@ -71,7 +71,8 @@ import numpy as np
 
 from softpcc.design.identify.data import read_data, settled_sets
 from softpcc.design.identify.fit import (DAMPING_PARAMETERS, STATIC_PARAMETERS, fit_damping,
-                                         fit_regulator, fit_statics, static_prediction)
+                                         fit_regulator, fit_statics, prediction_band,
+                                         static_prediction)
 from softpcc.design.identify.lsq import Estimate
 from softpcc.errors import SoftPCCError
 from softpcc.model import dynamics as dyn_mod
@@ -195,15 +196,23 @@ def identify(scenario, data, out_dir=None, dynamics: bool = True,
     ident = robot_with(robot, p)
     e_nom = static_prediction(robot, sets, use_m)
     e_id = static_prediction(robot, sets, use_m, p)
+    _, band = prediction_band(robot, st, sets, use_m, p)
     pred = {"nominal_rms_m": float(np.sqrt(np.mean(e_nom ** 2))),
             "identified_rms_m": float(np.sqrt(np.mean(e_id ** 2))), "sets": len(sets),
-            "positions": "segment-end markers" if use_m else "tip"}
+            "positions": "segment-end markers" if use_m else "tip",
+            "model_error_m": float(np.sqrt(float(st.residuals @ st.residuals)
+                                           / max(len(st.residuals) - len(st.names), 1))),
+            "band_1sigma_m_median": float(np.median(band)),
+            "band": "a static prediction's 1-sigma band: sqrt(j C j^T + model_error^2) "
+                    "(softpcc.design.identify.fit.prediction_band)"}
+    warnings = parameter_warnings(robot, st)
     summary = {"data": d.file, "scenario": str(sc.path) if sc.path else sc.name,
                "settled_sets": len(sets), "data_notes": list(d.notes or []),
                "statics": st.to_dict(),
                "regulator": reg.to_dict() if reg else None,
                "regulator_scenario_keys": keys,
                "damping": dmp.to_dict() if dmp else None, "prediction": pred,
+               "warnings": warnings,
                "fixed": ["mass", "L0", "radius", "a3", "a6"],
                "how_to_use": "robot_file = \"robot.toml\" in a scenario (instead of its "
                              "[robot]); --set regulator.delay=... regulator.tau=... from "
@@ -212,6 +221,64 @@ def identify(scenario, data, out_dir=None, dynamics: bool = True,
     if out_dir is not None:
         write_identification(res, robot, sets, e_nom, e_id, out_dir)
     return res
+
+
+WEAK_MOVE = 0.2
+"""A move along the weakest direction beyond this (relative, ~ the +-20 % known before
+identifying) is reported."""
+
+
+def parameter_warnings(robot: Robot, est: Estimate) -> list[str]:
+    """What the identified values say about the model, in words (``identify.json["warnings"]``).
+
+    * a value outside the physical range of :func:`softpcc.model.dynamics.param_vars`,
+      a stiffness at rest ``a1 - a2`` or ``a4 - a5`` that is not positive, or
+      bellows (``bellow_offset / bellow_area``) outside the cross-section:
+      the values are effective ones, fitted to a robot the model does not describe;
+    * a move of more than :data:`WEAK_MOVE` from the start values along the
+      weakest direction (the combination the data determine least): the data
+      hardly fix it, so the fit may have spent it on absorbing the model's misfit;
+    * a covariance the misfit widened (the grouped jackknife against the noise alone).
+    """
+    out = []
+    val = dict(zip(est.names, est.values))
+    pv = {v.name: v for v in dyn_mod.param_vars(robot)}
+    full = dict(zip([v.name for v in dyn_mod.param_vars(robot)], dyn_mod.param_values(robot)))
+    full.update(val)
+    for nm, v in val.items():
+        var = pv[nm]
+        if not var.min <= v <= var.max:
+            out.append(f"{nm} = {v:.4g} {var.unit} is outside its physical range "
+                       f"[{var.min:g}, {var.max:g}]: an effective value, not the robot's")
+    for i in range(1, robot.n_segments + 1):
+        g = lambda k: full[f"seg{i}.{k}"]  # noqa: E731
+        for c0, c1, what in (("a1", "a2", "elongation"), ("a4", "a5", "bending")):
+            if not g(c0) - g(c1) > 0:
+                out.append(f"segment {i}: {what} stiffness at rest {c0} - {c1} = "
+                           f"{g(c0) - g(c1):.4g} is not positive: the fitted law is unphysical "
+                           "near the straight pose")
+        off = g("bellow_offset")
+        if not 0 <= off <= 1.5 * g("radius") and g("radius") > 0:
+            out.append(f"segment {i}: bellow_offset = {off * 1e3:.4g} mm lies outside the "
+                       f"cross-section (radius {g('radius') * 1e3:.4g} mm): an effective value")
+    z = {nm: float(np.log(v / s0)) for nm, v, s0 in zip(est.names, est.values, est.start)
+         if v > 0 and s0 > 0}
+    w = est.weakest_direction().get("direction", {})
+    move = sum(load * z.get(nm, 0.0) for nm, load in w.items())
+    if abs(move) > WEAK_MOVE:
+        top = ", ".join(f"{nm} {100 * (np.exp(z[nm]) - 1):+.0f} %" for nm in list(w)[:4] if nm in z)
+        out.append(f"the parameters moved {abs(move):.0%} from the start values along the weakest "
+                   f"direction ({top}): the data hardly determine this combination, so its values "
+                   "are effective ones that absorb what the model lacks; trust the predictions "
+                   "inside the identified workspace, not these parameters one by one")
+    if est.cov_noise is not None and est.cov is not est.cov_noise:
+        se0 = np.sqrt(np.maximum(np.diag(est.cov_noise), 1e-300))
+        grow = float(np.max(est.se[np.isfinite(est.se)] / se0[np.isfinite(est.se)]))
+        if grow > 2.0:
+            out.append(f"the standard errors are up to {grow:.3g} x those of the noise alone: "
+                       "the residuals are mostly the model's misfit, which the covariance "
+                       "(grouped jackknife over the sets) now covers")
+    return out
 
 
 def write_identification(res: IdentifyResult, nominal: Robot, sets, e_nom, e_id, out_dir) -> None:

@@ -2,7 +2,8 @@
 
 :func:`gauss_newton` solves ``min |r(x)|^2`` from exact Jacobians and returns an
 :class:`Estimate`: the values, their standard errors ``sqrt(diag(s^2 (J^T
-J)^-1))`` (``s^2 = |r|^2 / (m - p)``) and covariance, and the directions
+J)^-1))`` (``s^2 = |r|^2 / (m - p)``) and covariance (with residual groups
+also covering the model's misfit: :func:`misfit_covariance`), and the directions
 the data cannot identify (singular values of ``J`` with each column scaled by
 its parameter's value below :data:`RANK_TOL` of the largest; they are held at
 their start values by a truncated SVD step).
@@ -54,6 +55,9 @@ class Estimate:
     residuals: np.ndarray = field(repr=False, default=None)
     _weak: dict = field(repr=False, default_factory=dict)
     cov: np.ndarray = field(repr=False, default=None)
+    cov_noise: np.ndarray = field(repr=False, default=None)
+    """``s^2 (J^T J)^-1`` alone (independent residuals); ``cov`` covers the misfit too
+    where the fit was given groups (:func:`misfit_covariance`)."""
 
     def to_dict(self) -> dict:
         return {
@@ -66,6 +70,11 @@ class Estimate:
             "not_identifiable": self.not_identifiable,
             "weakest_direction": self.weakest_direction(), "iterations": self.iterations,
             "covariance": None if self.cov is None else np.asarray(self.cov, float).tolist(),
+            "covariance_kind": ("noise and misfit (grouped jackknife, the larger per direction)"
+                                if self.cov_noise is not None and self.cov is not self.cov_noise
+                                else "noise: s^2 (J^T J)^-1"),
+            "se_noise_only": None if self.cov_noise is None else
+            [float(x) for x in np.sqrt(np.maximum(np.diag(self.cov_noise), 0.0))],
         }
 
     def weakest_direction(self) -> dict:
@@ -77,12 +86,16 @@ class Estimate:
 
 
 def gauss_newton(fun, x0: np.ndarray, names: list, unit: str, max_iter: int = 40,
-                 tol: float = 1e-10, scale: np.ndarray | None = None) -> Estimate:
+                 tol: float = 1e-10, scale: np.ndarray | None = None,
+                 groups: np.ndarray | None = None) -> Estimate:
     """Levenberg-Marquardt on ``fun(x) -> (r, J)``; standard errors and identifiability at the end.
 
     Steps are taken in relative parameters ``x = x0 (1 + z)`` (``scale``
     overrides ``|x0|``); directions whose scaled singular value is below
     :data:`RANK_TOL` of the largest are not moved (truncated SVD).
+    ``groups`` (one label per residual: e.g. the quasi-static set it
+    belongs to) makes the covariance cover the model's misfit too
+    (:func:`misfit_covariance`).
     """
     x = np.array(x0, float)
     S = np.abs(x0) if scale is None else np.asarray(scale, float)
@@ -116,10 +129,39 @@ def gauss_newton(fun, x0: np.ndarray, names: list, unit: str, max_iter: int = 40
         lam = max(lam / 10.0, 1e-12)
         if rel < tol or np.max(np.abs(dz)) < 1e-12:
             break
-    return _finish(x, np.array(x0, float), r, J, names, unit, it, S)
+    return _finish(x, np.array(x0, float), r, J, names, unit, it, S, groups)
 
 
-def _finish(x, x0, r, J, names, unit, it, S) -> Estimate:
+def misfit_covariance(J: np.ndarray, r: np.ndarray, groups: np.ndarray, keep_dirs: np.ndarray) -> np.ndarray:
+    """Covariance of the (scaled) estimate that covers the model's misfit: the grouped jackknife.
+
+    ``s^2 (J^T J)^-1`` holds if the residuals were independent noise.  Where
+    the model cannot fit the robot (the PCC model on a rod), they are mostly
+    structural: correlated within a group (the coordinates of one set) and
+    varying over the workspace, so the effective parameters depend on which
+    sets were measured.  The jackknife measures exactly that: each group ``g``
+    left out in turn moves the linearised estimate by ``d_g = -(A - J_g^T
+    J_g)^+ J_g^T r_g`` (``A = J^T J`` on the identifiable directions
+    ``keep_dirs``), and ``cov = (G - 1)/G sum_g (d_g - mean d)(d_g - mean d)^T``.
+    For independent noise it tends to ``s^2 A^-1``; for a structural misfit
+    it is as large as the spread the misfit causes.
+    """
+    labels = np.unique(groups)
+    G = len(labels)
+    A = J.T @ J
+    V = keep_dirs
+    Ak = V @ A @ V.T  # on the identifiable subspace
+    D = []
+    for g in labels:
+        Jg, rg = J[groups == g], r[groups == g]
+        Mk = Ak - V @ Jg.T @ Jg @ V.T
+        D.append(-V.T @ np.linalg.lstsq(Mk, V @ (Jg.T @ rg), rcond=None)[0])
+    D = np.array(D)
+    Dc = D - D.mean(axis=0)
+    return (G - 1) / G * Dc.T @ Dc
+
+
+def _finish(x, x0, r, J, names, unit, it, S, groups=None) -> Estimate:
     m, p = J.shape
     Js = J * S
     U, sv, Vt = np.linalg.svd(Js, full_matrices=False)
@@ -138,5 +180,15 @@ def _finish(x, x0, r, J, names, unit, it, S) -> Estimate:
     rms = float(np.sqrt(np.mean(r ** 2))) if m else math.nan
     v = Vt[-1] * np.sign(Vt[-1][np.argmax(np.abs(Vt[-1]))])
     weak = {names[j]: round(float(v[j]), 4) for j in np.argsort(-np.abs(v)) if abs(v[j]) > 0.05}
-    cov = cov_z * S[:, None] * S[None, :]
-    return Estimate(list(names), x, x0, se, rms, unit, sv / sv[0], notid, it, r, weak, cov)
+    cov_noise = cov_z * S[:, None] * S[None, :]
+    cov = cov_noise
+    if groups is not None and len(np.unique(groups)) > int(keep.sum()) + 1:
+        # the larger of the two in every direction (noise-only and misfit jackknife)
+        Dz = misfit_covariance(Js, r, np.asarray(groups), Vt[keep]) - cov_z
+        lam, W = np.linalg.eigh(0.5 * (Dz + Dz.T))
+        cz = cov_z + (W * np.maximum(lam, 0.0)) @ W.T
+        se = np.where(np.isfinite(se), np.sqrt(np.maximum(np.diag(cz), 0.0)) * S, se)
+        cov = cz * S[:, None] * S[None, :]
+    est = Estimate(list(names), x, x0, se, rms, unit, sv / sv[0], notid, it, r, weak, cov)
+    est.cov_noise = cov_noise
+    return est
