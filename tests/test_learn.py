@@ -136,7 +136,8 @@ def _random_models(sc, cfg, robot, names, spread, count, seed=0):
 def test_weighted_norm_design_learns_e4_in_its_band_where_the_2_norm_cannot():
     """E4 (two hanging segments): the nominal static map is non-normal.
 
-    In the 2-norm the +-20 % stiffness set leaves no cut-off above 0.05 Hz;
+    In the 2-norm the +-20 % stiffness set leaves no cut-off at all (rho >= 1
+    at the lowest frequency, where no Q filter helps: the design refuses);
     in the norm of the static map's eigenvectors the same set contracts up to
     twice the reference's band.  The promise is checked beyond the models it
     was designed on: plants with every stiffness and bellows parameter of each
@@ -145,9 +146,9 @@ def test_weighted_norm_design_learns_e4_in_its_band_where_the_2_norm_cannot():
     sc = load_scenario(SCENARIOS / "e4_saddle_hanging_closed_loop.toml")
     cfg = loop_config(sc)
     robot = sc.robot()
-    two = ln.design_learning(sc, cfg, weighted=False)
+    with pytest.raises(ln.SoftPCCError, match="no learning filter keeps the learning convergent"):
+        ln.design_learning(sc, cfg, weighted=False)
     wtd = ln.design_learning(sc, cfg)
-    assert two.weight is None and two.law.cutoff_hz < 0.05
     assert wtd.weight is not None and wtd.law.cutoff_hz > 0.6  # the saddle: 0.064 Hz fundamental
     assert wtd.rho.max() < 1.0
     names = [f"seg{i}.{k}" for i in (1, 2) for k in ("a1", "a2", "a4", "a5", "bellow_area")]

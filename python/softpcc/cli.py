@@ -527,6 +527,8 @@ def _args_learn_step(sp: argparse.ArgumentParser) -> None:
     sp.add_argument("--uncertainty", metavar="IDENTIFY.json", default=None,
                     help="when starting: design the learning filter for this identification's "
                          "covariance instead of +-20 %% stiffness")
+    sp.add_argument("--gain", type=float, default=0.5,
+                    help="when starting: the learning gain (default 0.5; the design checks it)")
 
 
 @_command('learn-step', _args_learn_step,
@@ -545,7 +547,7 @@ def cmd_learn_step(args) -> int:
     fn = _resolve("softpcc.design.learn", "learn_step", "learn-step")
     return _staged("learn-step", args.out,
                    lambda s, out: fn(s, out, record=args.record, state=args.state,
-                                     uncertainty=args.uncertainty), sc)
+                                     uncertainty=args.uncertainty, gain=args.gain), sc)
 
 
 def _args_sweep(sp: argparse.ArgumentParser) -> None:

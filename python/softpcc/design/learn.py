@@ -217,8 +217,17 @@ def design_learning(sc, cfg, gain: float = 0.5, mismatch: float = 0.2, delay_err
             need = raw / (1.0 - 1e-3) - 1.0  # (f/fc)^4 must exceed this where positive
             bad = need > 0
             fc = 0.25 / h if not bad.any() else float(np.min(f[bad] / need[bad] ** 0.25))
+            if bad[0]:  # no filter helps where |Q| = 1: the static error itself would grow
+                fc = 0.0
             if best is None or fc > best[1] * (1 + 1e-9):
                 best = (int(lead), fc, W)
+    if not best[1] > 0:
+        what = (f"{uncertainty.sigmas:g}-sigma identification uncertainty" if uncertainty else
+                f"+-{mismatch:.0%} stiffness, +-{delay_error * 1e3:.0f} ms")
+        raise SoftPCCError(f"{sc.path}: no learning filter keeps the learning convergent on the "
+                           f"mismatch set ({what}): the static error itself would grow on some "
+                           "model of the set (an upright robot near its gravity limit?); learn "
+                           "with --uncertainty identify.json or a lower gain")
     ref = ref if ref is not None else scenario_reference(sc, cfg)
     band = max(2.0 * reference_band(ref, cfg), 1.0)
     law = LearningLaw(gain, best[0], min(best[1], band) * (1 - 1e-6), h)
@@ -430,7 +439,7 @@ def _rms_axes(ax, rows: list, summary: dict) -> None:
     b = summary.get("best_trial")
     if b is not None:
         ax.plot([b], [rms[j == b][0]], "o", ms=13, mfc="none", color="k",
-                label=f"best: trial {b}, in feedforward.csv")
+                label=f"best: trial {b}, in {summary.get('best_file', 'feedforward.csv')}")
     vals = np.r_[rms, mx]
     vals = vals[np.isfinite(vals) & (vals > 0)]
     if vals.size and vals.max() / vals.min() > 20:  # a log axis only for a wide range
@@ -462,7 +471,7 @@ class StepResult:
 
 
 def learn_step(scenario, out_dir=None, record=None, state=None, cfg=None,
-               uncertainty=None) -> StepResult:
+               uncertainty=None, gain: float = 0.5) -> StepResult:
     """One learning step from one trial run outside (``softpcc learn-step``).
 
     Without ``state``: start a learning (the design of :func:`design_learning`,
@@ -488,6 +497,8 @@ def learn_step(scenario, out_dir=None, record=None, state=None, cfg=None,
         The folder of the previous step.
     uncertainty : ModelUncertainty or path of an ``identify.json``, optional
         For the design when starting (:func:`design_learning`).
+    gain : float
+        The learning gain ``gamma`` of the design when starting (checked by it).
 
     Raises
     ------
@@ -512,7 +523,7 @@ def learn_step(scenario, out_dir=None, record=None, state=None, cfg=None,
                                "step that wrote the program it played")
         if uncertainty is not None and not isinstance(uncertainty, ModelUncertainty):
             uncertainty = uncertainty_from_identification(uncertainty)
-        design = design_learning(sc, cfg, ref=ref, uncertainty=uncertainty)
+        design = design_learning(sc, cfg, gain=gain, ref=ref, uncertainty=uncertainty)
         st = tr.start(sc, cfg, design, cfg.feedforward_correction, plant="outside softpcc")
     else:
         if record is None:
@@ -547,5 +558,5 @@ def _write_step(st, s, out: Path, robot, cfg, ref) -> None:
         write_json(out / "trial.json", s)
         fig, ax = plt.subplots(figsize=(6.5, 3.8))
         _rms_axes(ax, st.trials, {"scenario": st.scenario, "plant": "robot (trials logged)",
-                                  "best_trial": st.best_trial})
+                                  "best_trial": st.best_trial, "best_file": "best_correction.csv"})
         save_figure(fig, out / "rms_vs_trial.png")
