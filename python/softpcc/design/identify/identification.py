@@ -328,3 +328,58 @@ def _plot_fit(sets, e_nom, e_id, path_fit, path_res) -> None:
     ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.2), ncol=2)
     fig.tight_layout()
     save_figure(fig, path_res)
+
+
+def held_out(res: IdentifyResult, nominal: Robot, data, figure=None) -> dict:
+    """An identification checked on sets it did not fit: tips vs nominal, errors vs the 3-sigma band.
+
+    ``data`` is another record (e.g. ``experiment_program(..., offset=40)``
+    played on the robot); its settled sets are predicted by the nominal and
+    by the identified model, the latter with its band
+    (:func:`softpcc.design.identify.fit.prediction_band`).  With ``figure``
+    (a path): each held-out coordinate's error against its 3-sigma band.
+    """
+    d = read_data(data, nominal)
+    sets = settled_sets(d)
+    use_m = d.markers is not None
+    p = dyn_mod.param_values(res.robot)
+    e_id, sig = prediction_band(nominal, res.statics, sets, use_m, p)
+    e_nom = static_prediction(nominal, sets, use_m)
+    tip = np.linalg.norm(e_id[:, -3:], axis=1), np.linalg.norm(e_nom[:, -3:], axis=1)
+    z = np.abs(e_id) / sig
+    out = {"data": d.file, "sets": len(sets),
+           "nominal_tip_rms_m": float(np.sqrt(np.mean(tip[1] ** 2))),
+           "identified_tip_rms_m": float(np.sqrt(np.mean(tip[0] ** 2))),
+           "inside_3_sigma": float(np.mean(z <= 3.0)), "max_error_over_sigma": float(z.max())}
+    out["tip_improvement"] = out["nominal_tip_rms_m"] / out["identified_tip_rms_m"]
+    if figure is not None:
+        _plot_held_out(e_id, sig, figure)
+    return out
+
+
+def _plot_held_out(e, sig, path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from softpcc.outputs.results import save_figure
+
+    fig, ax = plt.subplots(figsize=(8, 3.6))
+    S, C = e.shape
+    x = np.arange(S)
+    for c in range(C):
+        xs = x + (c - (C - 1) / 2) * 0.8 / C
+        ax.bar(xs, 3 * sig[:, c] * 1e3, width=0.8 / C, color="0.85", edgecolor="0.6", lw=0.5,
+               label="3-sigma band" if c == 0 else None)
+        ax.plot(xs, np.abs(e[:, c]) * 1e3, "o", ms=4, color=("tab:red", "tab:green", "tab:blue")[c % 3],
+                label=f"|error| {'xyz'[c % 3]}" if c < 3 else None)
+    ax.set_ylim(0.0, 1.3 * max(3 * sig.max(), np.abs(e).max()) * 1e3)
+    ax.set_xticks(x, [str(i + 1) for i in x])
+    ax.set_xlabel("held-out quasi-static set")
+    ax.set_ylabel("identified model's |error| [mm]")
+    ax.legend(fontsize=8, ncol=4, loc="upper left")
+    ax.grid(True, axis="y", lw=0.3)
+    ax.set_title("held-out sets: prediction errors inside the reported 3-sigma band", fontsize=10)
+    fig.tight_layout()
+    save_figure(fig, path)
