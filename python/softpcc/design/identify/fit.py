@@ -19,7 +19,7 @@ import numpy as np
 
 from softpcc.design.identify.data import DataSet, step_windows
 from softpcc.design.identify.lsq import Estimate, gauss_newton
-from softpcc.design.identify.regulator import _lag_coefficients, rate_limited, regulator_response  # noqa: F401
+from softpcc.design.identify.regulator import _lag_coefficients, rate_limited
 from softpcc.errors import SoftPCCError
 from softpcc.model import dynamics as dyn_mod
 from softpcc.model import plant as plant_mod
