@@ -158,3 +158,11 @@ def test_programs_and_corrections_are_checked_when_read(tmp_path):
     # the experiment's own scenario still plays its program
     exp = load_scenario(tmp_path / "exp" / "experiment.toml")
     assert loop_config(exp).program.shape[1] == 3
+
+
+def test_learn_step_refuses_the_trials_own_scenario(tmp_path):
+    """The scenario that plays program.csv is not the learning's (the program would count twice)."""
+    sc = _state(tmp_path, 1.0)
+    trial = sc.with_overrides({"controller.program": str(tmp_path / "S0" / "program.csv")})
+    with pytest.raises(SoftPCCError, match="learn-step writes the program"):
+        ln.learn_step(trial, tmp_path / "S1")

@@ -169,8 +169,10 @@ def reference_band(ref, cfg, energy: float = 0.999) -> float:
     """Frequency [Hz] below which ``energy`` of the reference's variation (after the lead-in) lies."""
     k0 = int(np.ceil(cfg.transient / cfg.step))
     K = int(round(cfg.duration / cfg.step)) + 1
+    if K - k0 < 8:
+        return 0.0
     q = ref.q[k0:K] - ref.q[k0:K].mean(axis=0)
-    if len(q) < 8 or not np.any(q):
+    if not np.any(q):
         return 0.0
     q = q * np.hanning(len(q))[:, None]  # no leakage from the window's ends
     P = (np.abs(np.fft.rfft(q, axis=0)) ** 2).sum(axis=1)
@@ -513,6 +515,10 @@ def learn_step(scenario, out_dir=None, record=None, state=None, cfg=None,
 
     sc = scenario if hasattr(scenario, "robot") else load_scenario(scenario)
     check_learnable(sc)
+    if sc.controller.program is not None:
+        raise SoftPCCError(f"{sc.path}: [controller] program = {str(sc.controller.program)!r}: "
+                           "learn-step writes the program; give it the scenario without one "
+                           "(the trial's scenario plays it)")
     robot = sc.robot()
     cfg = cfg or loop_config(sc)
     ref = scenario_reference(sc, cfg)
