@@ -36,6 +36,7 @@ def run(scenario, out, plant_fmu=None, trials: int = 10, duration: float = 4.0,
     (E1: 2 pi / 6) for the last-period RMS.
     """
     from softpcc.design.learn import learn_step
+    from softpcc.design.trials import PROGRAM_TAIL
     from softpcc.loop.scenario_run import run_scenario
     from softpcc.scenario import load_scenario
 
@@ -45,7 +46,10 @@ def run(scenario, out, plant_fmu=None, trials: int = 10, duration: float = 4.0,
     learn_step(sc, out / "S00", uncertainty=uncertainty, gain=gain)
     rows = []
     for j in range(1, trials + 1):
-        over = {"controller.program": str(out / f"S{j - 1:02d}" / "program.csv")}
+        # the trial is logged to the program's end (PROGRAM_TAIL past the learnt part): the
+        # camera's last frames of the learnt part arrive within it
+        over = {"controller.program": str(out / f"S{j - 1:02d}" / "program.csv"),
+                "duration": float(duration) + PROGRAM_TAIL}
         if plant_fmu is not None:
             over["plant.fmu"] = str(Path(plant_fmu).resolve())
         t0 = time.perf_counter()
@@ -53,9 +57,10 @@ def run(scenario, out, plant_fmu=None, trials: int = 10, duration: float = 4.0,
         wall = time.perf_counter() - t0
         step = learn_step(sc, out / f"S{j:02d}", record=out / f"T{j:02d}" / "results.csv",
                           state=out / f"S{j - 1:02d}")
-        last = res.t >= res.t[-1] - period - 1e-9
+        err = _learnt_error(sc, res, duration)
+        last = res.t[:len(err)] >= duration - period - 1e-9
         row = {"trial": j, "rms_error_mm": step.trial["rms_error_m"] * 1e3,
-               "last_period_rms_mm": float(np.sqrt(np.mean(res["err"][last] ** 2))) * 1e3,
+               "last_period_rms_mm": float(np.sqrt(np.mean(err[last] ** 2))) * 1e3,
                "max_error_mm": step.trial["max_error_m"] * 1e3, "kept": step.trial["kept"],
                "gain": step.trial["gain"], "trial_wall_s": wall,
                "realtime_factor": res.summary.get("realtime_factor")}
@@ -70,6 +75,17 @@ def run(scenario, out, plant_fmu=None, trials: int = 10, duration: float = 4.0,
             "best_last_period_rms_mm": best["last_period_rms_mm"],
             "min_last_period_rms_mm": min(r["last_period_rms_mm"] for r in rows),
             "machine": machine()}
+
+
+def _learnt_error(sc, res, duration) -> np.ndarray:
+    """The trial's tip error against the learning's reference, over the learnt part [m]."""
+    from softpcc.loop.config import loop_config
+    from softpcc.loop.scenario_run import scenario_reference
+
+    ref = scenario_reference(sc, loop_config(sc))
+    K = len(np.flatnonzero(res.t <= duration + 1e-9))
+    tip = np.stack([res["x"], res["y"], res["z"]], axis=1)[:K]
+    return np.linalg.norm(tip - ref.p[:K], axis=1)
 
 
 def main(argv=None) -> None:

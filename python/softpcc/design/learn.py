@@ -392,7 +392,8 @@ def _write(res: LearnResult, last, out: Path, robot, cfg, ref, runs) -> None:
                         f"({res.summary['rms_error_m'] * 1e3:.6g} mm RMS)") if best else "")
     if res.state is not None:
         tr.write_state(res.state, out / "state", robot,
-                       tr.command_program(robot, cfg, ref, res.state.correction))
+                       tr.command_program(robot, cfg, ref, res.state.correction,
+                                          tail=tr.PROGRAM_TAIL))
     _figures(res, out)
     write_json(out / "learn.json", res.summary)
     if last is not None:
@@ -559,7 +560,8 @@ def _write_step(st, s, out: Path, robot, cfg, ref) -> None:
     from softpcc.design import trials as tr
     from softpcc.outputs.results import save_figure, write_json
 
-    tr.write_state(st, out, robot, tr.command_program(robot, cfg, ref, st.correction))
+    tr.write_state(st, out, robot, tr.command_program(robot, cfg, ref, st.correction,
+                                                      tail=tr.PROGRAM_TAIL))
     if s is not None:
         write_json(out / "trial.json", s)
         fig, ax = plt.subplots(figsize=(6.5, 3.8))

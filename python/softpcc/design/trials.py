@@ -274,14 +274,22 @@ def _frames(log, robot, cfg) -> tuple[np.ndarray, np.ndarray]:
 # ---------------------------------------------------------------------------
 # the program to play
 # ---------------------------------------------------------------------------
-def command_program(robot, cfg, ref, correction: np.ndarray) -> np.ndarray:
+PROGRAM_TAIL = 0.1
+"""How long a learning's program runs past the trial [s]: the camera's last frames of the
+trial (captured up to its end, arriving a latency later) are then in the trial's log."""
+
+
+def command_program(robot, cfg, ref, correction: np.ndarray, tail: float = 0.0) -> np.ndarray:
     """The commanded pressures of a trial (K, 3N) [Pa]: feedforward plus correction, within range.
 
     What the loop commands with ``[controller] feedback = false``
     (:func:`softpcc.loop.control.feedforward_pressures`, previewed and
     lag-compensated as the scenario says, then limited per segment by
     :func:`softpcc.loop.control.limit_pressures`); with feedback, a
-    controller on the robot adds its feedback to it.
+    controller on the robot adds its feedback to it.  With ``tail`` [s]
+    the program goes on that long after the trial (the feedforward alone,
+    as far as the reference reaches, then held): play and log it to the
+    end, so that the trial's last camera frames are recorded.
     """
     import casadi as ca
 
@@ -289,12 +297,14 @@ def command_program(robot, cfg, ref, correction: np.ndarray) -> np.ndarray:
 
     dyn = dyn_mod.dynamics(robot)
     K = len(correction)
-    u = feedforward_pressures(robot, dyn, cfg.controller, ref.q, ref.qd, ref.qdd, cfg.step)[:K]
+    n = K + int(round(tail / cfg.step))
+    u = feedforward_pressures(robot, dyn, cfg.controller, ref.q, ref.qd, ref.qdd, cfg.step)
     if cfg.program is not None:
-        u = cfg.program[np.minimum(np.arange(K), len(cfg.program) - 1)]
-    u = u + correction
+        u = cfg.program
+    u = u[np.minimum(np.arange(n), len(u) - 1)].copy()
+    u[:K] += correction
     x = ca.SX.sym("u", 3)
-    lim = ca.Function("limit", [x], [limit_pressures(x, robot.p_min, robot.p_max)]).map(K)
+    lim = ca.Function("limit", [x], [limit_pressures(x, robot.p_min, robot.p_max)]).map(n)
     return np.hstack([np.asarray(lim(u[:, 3 * i:3 * i + 3].T)).T
                       for i in range(robot.n_segments)])
 
