@@ -45,7 +45,7 @@ def test_ilc_error_non_increasing_on_the_mismatched_plant(tmp_path):
     assert rms[-1] < 0.35 * rms[0], rms
     # the design's promise on the linearised mismatch set
     assert res.design.rho.max() < 1.0
-    # the learnt correction replays: a scenario naming feedforward.csv gets the last error back
+    # the learnt correction replays: a scenario naming feedforward.csv gets the best trial back
     sc2 = sc.with_overrides({"controller.learned_feedforward": str(tmp_path / "learn" / "feedforward.csv")})
     cfg2 = _mismatched(sc2)
     again = run_scenario(sc2, cfg=cfg2)
@@ -53,7 +53,7 @@ def test_ilc_error_non_increasing_on_the_mismatched_plant(tmp_path):
                         design=res.design)
     assert again.summary["rms_error_m"] == pytest.approx(one_more.summary["rms_error_m_per_trial"][0], rel=1e-9)
     cols, units = read_csv(tmp_path / "learn" / "feedforward.csv")
-    assert units["seg1.p1"] == "Pa" and len(cols["t"]) == len(res.correction)
+    assert units["seg1.p1_corr"] == "Pa" and len(cols["t"]) == len(res.correction)
     for j in range(1, 6):
         assert (tmp_path / "learn" / f"trial_{j:02d}" / "summary.json").is_file()
 
@@ -167,7 +167,8 @@ def _random_models(sc, cfg, robot, names, spread, count, seed=0):
 def test_weighted_norm_design_learns_e4_in_its_band_where_the_2_norm_cannot():
     """E4 (two hanging segments): the nominal static map is non-normal.
 
-    In the 2-norm the +-20 % stiffness set leaves no cut-off above 0.05 Hz;
+    In the 2-norm the +-20 % stiffness set leaves no cut-off at all (rho >= 1
+    at the lowest frequency, where no Q filter helps: the design refuses);
     in the norm of the static map's eigenvectors the same set contracts up to
     twice the reference's band.  The promise is checked beyond the models it
     was designed on: plants with every stiffness and bellows parameter of each
@@ -176,9 +177,9 @@ def test_weighted_norm_design_learns_e4_in_its_band_where_the_2_norm_cannot():
     sc = load_scenario(SCENARIOS / "e4_saddle_hanging_closed_loop.toml")
     cfg = loop_config(sc)
     robot = sc.robot()
-    two = ln.design_learning(sc, cfg, weighted=False)
+    with pytest.raises(ln.SoftPCCError, match="no learning filter keeps the learning convergent"):
+        ln.design_learning(sc, cfg, weighted=False)
     wtd = ln.design_learning(sc, cfg)
-    assert two.weight is None and two.law.cutoff_hz < 0.05
     assert wtd.weight is not None and wtd.law.cutoff_hz > 0.6  # the saddle: 0.064 Hz fundamental
     assert wtd.rho.max() < 1.0
     names = [f"seg{i}.{k}" for i in (1, 2) for k in ("a1", "a2", "a4", "a5", "bellow_area")]

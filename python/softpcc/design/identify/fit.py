@@ -19,6 +19,7 @@ import numpy as np
 
 from softpcc.design.identify.data import DataSet, step_windows
 from softpcc.design.identify.lsq import Estimate, gauss_newton
+from softpcc.design.identify.regulator import _lag_coefficients, rate_limited
 from softpcc.errors import SoftPCCError
 from softpcc.model import dynamics as dyn_mod
 from softpcc.model import plant as plant_mod
@@ -81,10 +82,40 @@ def fit_statics(robot: Robot, sets: list, use_markers: bool, p0: np.ndarray | No
             J.append(yq @ dq + yp[:, idx])
         return np.concatenate(r) - Y, np.vstack(J)
 
-    est = gauss_newton(fun, base[idx], names, "m")
+    groups = np.concatenate([np.full(len(s.y), j) for j, s in enumerate(sets)])
+    est = gauss_newton(fun, base[idx], names, "m", groups=groups)
     p = base.copy()
     p[idx] = est.values
     return est, p
+
+
+def prediction_band(robot: Robot, est: Estimate, sets: list, use_markers: bool,
+                    p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Predicted minus measured positions (S, 3 or 3N) under ``p``, and their 1-sigma band.
+
+    The band of a position is ``sqrt(j C j^T + s_m^2)``: ``j`` its sensitivity
+    to the estimated parameters (implicit function theorem at the
+    equilibrium), ``C`` the estimate's covariance (``est.cov``, which covers
+    the misfit: :func:`softpcc.design.identify.lsq.misfit_covariance`) and
+    ``s_m`` the fit's residual standard deviation (what the model cannot
+    fit: a new set misses by as much as the fitted ones did).
+    """
+    dyn = dyn_mod.dynamics(robot)
+    _, idx = _free_indices(robot, tuple(nm.split(".", 1)[1] for nm in est.names[:len(est.names)
+                                                                            // robot.n_segments]))
+    f = _static_functions(robot, use_markers)
+    m = len(est.residuals)
+    k = int(np.sum(np.isfinite(est.se)))
+    s_m2 = float(est.residuals @ est.residuals) / max(m - k, 1)
+    C = np.where(np.isfinite(est.cov), est.cov, 0.0)
+    err, sig = [], []
+    for st in sets:
+        q = dyn.equilibrium(st.u, p)
+        F, Fq, Fp, y, yq, yp = (np.asarray(a) for a in f(q, st.u, p))
+        Jy = yq @ -np.linalg.solve(Fq, Fp[:, idx]) + yp[:, idx]
+        err.append(y.ravel() - st.y)
+        sig.append(np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", Jy, C, Jy), 0.0) + s_m2))
+    return np.array(err), np.array(sig)
 
 
 def _equilibrium(dyn, u, p, q_warm):
@@ -111,34 +142,6 @@ def static_prediction(robot: Robot, sets: list, use_markers: bool, p=None) -> np
 # ---------------------------------------------------------------------------
 # regulator
 # ---------------------------------------------------------------------------
-def _lag_coefficients() -> ca.Function:
-    """One regulator sample ``1/fs`` of the lag: ``p+ = a p + c1 v_old + c2 v_new`` and d/d(d, tau)."""
-    d, tau, dt, m = ca.SX.sym("d"), ca.SX.sym("tau"), ca.SX.sym("dt"), ca.SX.sym("m")
-    delta = d - m * dt  # m = floor(d/dt) is given: its derivative is zero
-    a = ca.exp(-dt / tau)
-    c2 = 1 - ca.exp(-(dt - delta) / tau)
-    c = ca.vertcat(a, 1 - a - c2, c2)
-    th = ca.vertcat(d, tau)
-    return ca.Function("lag", [th, dt, m], [c, ca.jacobian(c, th)])
-
-
-def rate_limited(u: np.ndarray, sub: int, rate: float, fs: float) -> np.ndarray:
-    """The command on the regulator's sample grid (``sub`` samples per row), rate-limited.
-
-    The regulator limits the rate of its delayed set point; a delay and a
-    rate limiter on the same sample grid commute, so the limited command is
-    computed once, before the delay (which is what is estimated).
-    """
-    v = np.repeat(u, sub, axis=0)
-    dmax = rate / fs
-    out = np.empty_like(v)
-    r = v[0].copy()
-    for i in range(len(v)):
-        r += np.clip(v[i] - r, -dmax, dmax)
-        out[i] = r
-    return out
-
-
 def fit_regulator(data: DataSet, delay0: float = 0.1, tau0: float = 0.03,
                   sample_rate: float = 1000.0, rate_limit: float = 2e6) -> Estimate:
     """Regulator delay and first-order lag from commanded vs delivered pressure.

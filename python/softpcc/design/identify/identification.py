@@ -71,7 +71,8 @@ import numpy as np
 
 from softpcc.design.identify.data import read_data, settled_sets
 from softpcc.design.identify.fit import (DAMPING_PARAMETERS, STATIC_PARAMETERS, fit_damping,
-                                         fit_regulator, fit_statics, static_prediction)
+                                         fit_regulator, fit_statics, prediction_band,
+                                         static_prediction)
 from softpcc.design.identify.lsq import Estimate
 from softpcc.errors import SoftPCCError
 from softpcc.model import dynamics as dyn_mod
@@ -172,7 +173,11 @@ def identify(scenario, data, out_dir=None, dynamics: bool = True,
 
     sc = scenario if hasattr(scenario, "robot") else load_scenario(scenario)
     robot = sc.robot()
-    d = read_data(data, robot)
+    fs = sc.regulator.sample_rate or 1000.0
+    rate = sc.regulator.rate_limit or 2e6
+    d = read_data(data, robot, regulator={"delay": sc.regulator.delay + 1.0 / fs,
+                                          "tau": sc.regulator.tau, "sample_rate": fs,
+                                          "rate_limit": rate})
     sets = settled_sets(d)
     if len(sets) < min_sets:
         raise SoftPCCError(f"{d.file}: columns seg<i>.p<j>_cmd: {len(sets)} settled quasi-static sets "
@@ -182,24 +187,32 @@ def identify(scenario, data, out_dir=None, dynamics: bool = True,
     reg = dmp = None
     keys = {}
     if dynamics:
-        fs = sc.regulator.sample_rate or 1000.0
-        rate = sc.regulator.rate_limit or 2e6
-        reg = fit_regulator(d, sample_rate=fs, rate_limit=rate)
-        keys = {"delay": float(reg.values[0] - 1.0 / fs), "tau": float(reg.values[1])}
+        if not d.p_modelled:  # modelled delivered pressures would only return the model
+            reg = fit_regulator(d, sample_rate=fs, rate_limit=rate)
+            keys = {"delay": float(reg.values[0] - 1.0 / fs), "tau": float(reg.values[1])}
         dmp = fit_damping(robot, p, d, sets)
         for nm, v in zip(dmp.names, dmp.values):
             p[dyn_mod.param_index(robot, nm)] = v
     ident = robot_with(robot, p)
     e_nom = static_prediction(robot, sets, use_m)
     e_id = static_prediction(robot, sets, use_m, p)
+    _, band = prediction_band(robot, st, sets, use_m, p)
     pred = {"nominal_rms_m": float(np.sqrt(np.mean(e_nom ** 2))),
             "identified_rms_m": float(np.sqrt(np.mean(e_id ** 2))), "sets": len(sets),
-            "positions": "segment-end markers" if use_m else "tip"}
+            "positions": "segment-end markers" if use_m else "tip",
+            "model_error_m": float(np.sqrt(float(st.residuals @ st.residuals)
+                                           / max(len(st.residuals) - len(st.names), 1))),
+            "band_1sigma_m_median": float(np.median(band)),
+            "band": "a static prediction's 1-sigma band: sqrt(j C j^T + model_error^2) "
+                    "(softpcc.design.identify.fit.prediction_band)"}
+    warnings = parameter_warnings(robot, st)
     summary = {"data": d.file, "scenario": str(sc.path) if sc.path else sc.name,
-               "settled_sets": len(sets), "statics": st.to_dict(),
+               "settled_sets": len(sets), "data_notes": list(d.notes or []),
+               "statics": st.to_dict(),
                "regulator": reg.to_dict() if reg else None,
                "regulator_scenario_keys": keys,
                "damping": dmp.to_dict() if dmp else None, "prediction": pred,
+               "warnings": warnings,
                "fixed": ["mass", "L0", "radius", "a3", "a6"],
                "how_to_use": "robot_file = \"robot.toml\" in a scenario (instead of its "
                              "[robot]); --set regulator.delay=... regulator.tau=... from "
@@ -208,6 +221,64 @@ def identify(scenario, data, out_dir=None, dynamics: bool = True,
     if out_dir is not None:
         write_identification(res, robot, sets, e_nom, e_id, out_dir)
     return res
+
+
+WEAK_MOVE = 0.2
+"""A move along the weakest direction beyond this (relative, ~ the +-20 % known before
+identifying) is reported."""
+
+
+def parameter_warnings(robot: Robot, est: Estimate) -> list[str]:
+    """What the identified values say about the model, in words (``identify.json["warnings"]``).
+
+    * a value outside the physical range of :func:`softpcc.model.dynamics.param_vars`,
+      a stiffness at rest ``a1 - a2`` or ``a4 - a5`` that is not positive, or
+      bellows (``bellow_offset / bellow_area``) outside the cross-section:
+      the values are effective ones, fitted to a robot the model does not describe;
+    * a move of more than :data:`WEAK_MOVE` from the start values along the
+      weakest direction (the combination the data determine least): the data
+      hardly fix it, so the fit may have spent it on absorbing the model's misfit;
+    * a covariance the misfit widened (the grouped jackknife against the noise alone).
+    """
+    out = []
+    val = dict(zip(est.names, est.values))
+    pv = {v.name: v for v in dyn_mod.param_vars(robot)}
+    full = dict(zip([v.name for v in dyn_mod.param_vars(robot)], dyn_mod.param_values(robot)))
+    full.update(val)
+    for nm, v in val.items():
+        var = pv[nm]
+        if not var.min <= v <= var.max:
+            out.append(f"{nm} = {v:.4g} {var.unit} is outside its physical range "
+                       f"[{var.min:g}, {var.max:g}]: an effective value, not the robot's")
+    for i in range(1, robot.n_segments + 1):
+        g = lambda k: full[f"seg{i}.{k}"]  # noqa: E731
+        for c0, c1, what in (("a1", "a2", "elongation"), ("a4", "a5", "bending")):
+            if not g(c0) - g(c1) > 0:
+                out.append(f"segment {i}: {what} stiffness at rest {c0} - {c1} = "
+                           f"{g(c0) - g(c1):.4g} is not positive: the fitted law is unphysical "
+                           "near the straight pose")
+        off = g("bellow_offset")
+        if not 0 <= off <= 1.5 * g("radius") and g("radius") > 0:
+            out.append(f"segment {i}: bellow_offset = {off * 1e3:.4g} mm lies outside the "
+                       f"cross-section (radius {g('radius') * 1e3:.4g} mm): an effective value")
+    z = {nm: float(np.log(v / s0)) for nm, v, s0 in zip(est.names, est.values, est.start)
+         if v > 0 and s0 > 0}
+    w = est.weakest_direction().get("direction", {})
+    move = sum(load * z.get(nm, 0.0) for nm, load in w.items())
+    if abs(move) > WEAK_MOVE:
+        top = ", ".join(f"{nm} {100 * (np.exp(z[nm]) - 1):+.0f} %" for nm in list(w)[:4] if nm in z)
+        out.append(f"the parameters moved {abs(move):.0%} from the start values along the weakest "
+                   f"direction ({top}): the data hardly determine this combination, so its values "
+                   "are effective ones that absorb what the model lacks; trust the predictions "
+                   "inside the identified workspace, not these parameters one by one")
+    if est.cov_noise is not None and est.cov is not est.cov_noise:
+        se0 = np.sqrt(np.maximum(np.diag(est.cov_noise), 1e-300))
+        grow = float(np.max(est.se[np.isfinite(est.se)] / se0[np.isfinite(est.se)]))
+        if grow > 2.0:
+            out.append(f"the standard errors are up to {grow:.3g} x those of the noise alone: "
+                       "the residuals are mostly the model's misfit, which the covariance "
+                       "(grouped jackknife over the sets) now covers")
+    return out
 
 
 def write_identification(res: IdentifyResult, nominal: Robot, sets, e_nom, e_id, out_dir) -> None:
@@ -257,3 +328,58 @@ def _plot_fit(sets, e_nom, e_id, path_fit, path_res) -> None:
     ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.2), ncol=2)
     fig.tight_layout()
     save_figure(fig, path_res)
+
+
+def held_out(res: IdentifyResult, nominal: Robot, data, figure=None) -> dict:
+    """An identification checked on sets it did not fit: tips vs nominal, errors vs the 3-sigma band.
+
+    ``data`` is another record (e.g. ``experiment_program(..., offset=40)``
+    played on the robot); its settled sets are predicted by the nominal and
+    by the identified model, the latter with its band
+    (:func:`softpcc.design.identify.fit.prediction_band`).  With ``figure``
+    (a path): each held-out coordinate's error against its 3-sigma band.
+    """
+    d = read_data(data, nominal)
+    sets = settled_sets(d)
+    use_m = d.markers is not None
+    p = dyn_mod.param_values(res.robot)
+    e_id, sig = prediction_band(nominal, res.statics, sets, use_m, p)
+    e_nom = static_prediction(nominal, sets, use_m)
+    tip = np.linalg.norm(e_id[:, -3:], axis=1), np.linalg.norm(e_nom[:, -3:], axis=1)
+    z = np.abs(e_id) / sig
+    out = {"data": d.file, "sets": len(sets),
+           "nominal_tip_rms_m": float(np.sqrt(np.mean(tip[1] ** 2))),
+           "identified_tip_rms_m": float(np.sqrt(np.mean(tip[0] ** 2))),
+           "inside_3_sigma": float(np.mean(z <= 3.0)), "max_error_over_sigma": float(z.max())}
+    out["tip_improvement"] = out["nominal_tip_rms_m"] / out["identified_tip_rms_m"]
+    if figure is not None:
+        _plot_held_out(e_id, sig, figure)
+    return out
+
+
+def _plot_held_out(e, sig, path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from softpcc.outputs.results import save_figure
+
+    fig, ax = plt.subplots(figsize=(8, 3.6))
+    S, C = e.shape
+    x = np.arange(S)
+    for c in range(C):
+        xs = x + (c - (C - 1) / 2) * 0.8 / C
+        ax.bar(xs, 3 * sig[:, c] * 1e3, width=0.8 / C, color="0.85", edgecolor="0.6", lw=0.5,
+               label="3-sigma band" if c == 0 else None)
+        ax.plot(xs, np.abs(e[:, c]) * 1e3, "o", ms=4, color=("tab:red", "tab:green", "tab:blue")[c % 3],
+                label=f"|error| {'xyz'[c % 3]}" if c < 3 else None)
+    ax.set_ylim(0.0, 1.3 * max(3 * sig.max(), np.abs(e).max()) * 1e3)
+    ax.set_xticks(x, [str(i + 1) for i in x])
+    ax.set_xlabel("held-out quasi-static set")
+    ax.set_ylabel("identified model's |error| [mm]")
+    ax.legend(fontsize=8, ncol=4, loc="upper left")
+    ax.grid(True, axis="y", lw=0.3)
+    ax.set_title("held-out sets: prediction errors inside the reported 3-sigma band", fontsize=10)
+    fig.tight_layout()
+    save_figure(fig, path)
