@@ -85,3 +85,18 @@ def _unit_definitions(units: Iterable[str]) -> str:
         lines.append("    </Unit>")
     lines.append("  </UnitDefinitions>")
     return "\n".join(lines)
+
+
+def same_unit(a: str | None, b: str | None) -> bool:
+    """True when two unit strings denote the same unit (``"m/s2"`` and ``"m.s-2"``; None is ``"1"``).
+
+    An unknown unit is the same only as the identical string.
+    """
+    a, b = a or "1", b or "1"
+    if a == b:
+        return True
+    try:
+        (ea, fa), (eb, fb) = _parse_unit(a), _parse_unit(b)
+    except ValueError:
+        return False
+    return ea == eb and math.isclose(fa, fb, rel_tol=1e-12)

@@ -7,6 +7,7 @@ regulators', sensors' and estimator's settings, the feedforward's preview).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -42,8 +43,9 @@ class LoopConfig:
     interface : {"cs", "me"}
     plant_parameters : dict
         Plant FMU parameter overrides (model mismatch), by name.
-    plant_model : {"pcc", "sections"}
-        The plant FMU's model (:func:`softpcc.loop.fmus.fmus_for`).
+    plant_model : {"pcc", "sections", "external"}
+        The plant FMU's model (:func:`softpcc.loop.fmus.fmus_for`); "external":
+        the FMU ``plant_fmu`` (``[plant] fmu``).
     plant_sections : int or None
         Sections per segment of the "sections" plant.
     regulator_gain : float
@@ -65,6 +67,13 @@ class LoopConfig:
         correction, :mod:`softpcc.design.learn`); rows past its end add 0.
     repetitive : softpcc.loop.learning.Repetitive, optional
         Repetitive control: the correction learnt across the periods of the run.
+    plant_fmu : Path, optional
+        An external plant FMU (``[plant] fmu``): the loop's plant, connected
+        by name (:func:`softpcc.loop.wiring.check_plant_interface`); it has no
+        PCC states, its parameters are its own (``plant_parameters`` sets
+        variables of its own by name).
+    plant_map : dict
+        ``[plant.map]``: our signal name -> the external FMU's variable name.
     """
 
     duration: float
@@ -89,6 +98,13 @@ class LoopConfig:
     program: np.ndarray | None = None
     feedforward_correction: np.ndarray | None = None
     repetitive: object | None = None
+    plant_fmu: Path | None = None
+    plant_map: dict = field(default_factory=dict)
+
+    @property
+    def external_plant(self) -> bool:
+        """True when the plant is an external FMU (no PCC states, the Python master's path)."""
+        return self.plant_fmu is not None
 
 
 def loop_config(sc) -> LoopConfig:
@@ -143,9 +159,11 @@ def loop_config(sc) -> LoopConfig:
                       estimator=sc.estimator.kind, process_noise=50.0 * sc.estimator.process_noise,
                       camera_std=cm.noise_std, imu_std=im.noise_std,
                       fmi_version=sc.simulation.fmi_version, interface=sc.simulation.interface,
-                      plant_parameters=pars, plant_model=sc.plant.model,
+                      plant_parameters=pars,
+                      plant_model="external" if sc.plant.fmu is not None else sc.plant.model,
                       plant_sections=sc.plant.sections, regulator_gain=gain, plant=record,
-                      transient=reg.delay + sc.simulation.lead_in)
+                      transient=reg.delay + sc.simulation.lead_in, plant_fmu=sc.plant.fmu,
+                      plant_map=dict(sc.plant.map))
 
 
 def read_program(path, robot, h: float, duration: float) -> np.ndarray:
@@ -234,4 +252,6 @@ def plant_setup(sc) -> tuple[dict, float, float, float, dict]:
               "regulator": {"delay": delay, "tau": tau, "gain": fac.gain,
                             "nominal_delay": sc.regulator.delay, "nominal_tau": sc.regulator.tau},
               "parameters": dict(pars)}
+    if spec.fmu is not None:
+        record.update({"model": "external", "fmu": str(spec.fmu), "map": dict(spec.map)})
     return pars, delay, tau, fac.gain, record

@@ -37,6 +37,9 @@ def fmus_for(robot: Robot, out_dir: Path | None = None, fmi_version: int = 2,
     (:func:`lookup_key`): building the plant's symbolic model and hashing it for
     the build cache costs more CPU than a short run's loop.
 
+    ``plant_model = "external"`` (``[plant] fmu``) builds only the components:
+    the plant is the caller's FMU.
+
     Returns
     -------
     dict
@@ -150,6 +153,8 @@ def _fmus_for(robot: Robot, out: str, fmi_version: int, plant: tuple = ("pcc", N
     out = Path(out).resolve()
     N = robot.n_segments
     comps = {"regulator": 3 * N, "imu": 1, "camera": N}
+    if plant[0] == "external":  # [plant] fmu: the caller has the plant, only the components
+        return {k: build_component_fmu(k, n, out, fmi_version) for k, n in comps.items()}
     # the components (no CasADi, absolute paths) build in threads while this one
     # builds the plant's symbolic model; the plant's C generation changes the
     # working directory, so it starts only once they are done

@@ -335,23 +335,31 @@ def _bounds_check(robot: Robot, reference: Reference, w: _Wiring):
     # (OnlineReference.finish): the tip error counts from the end of the lead-in
     k_err = getattr(reference, "n_lead", 0) if getattr(reference, "fill", None) is not None else 0
 
+    y0 = 0 if w.plant_states else 2 * n  # an external plant may give no states
+
     def check(y, k, t):
-        if not np.isfinite(y).all():
+        if not np.isfinite(y[y0:]).all():
             return f"plant outputs are not finite at t = {t:.6g} s (the loop diverged)"
-        q = y[:n].reshape(N, k_ik)
-        theta = L0 * np.sqrt(np.sum(q[:, 1:] ** 2, axis=1))
-        bad = np.flatnonzero((q[:, 0] < lo) | (q[:, 0] > hi) | (theta > th))
-        if bad.size:
-            i = int(bad[0])
-            return (f"segment {i + 1} left the model's range at t = {t:.6g} s (strain "
-                    f"{q[i, 0]:.3g}, allowed [{lo[i]:.3g}, {hi[i]:.3g}]; bending "
-                    f"{math.degrees(theta[i]):.4g} deg, allowed <= {math.degrees(th[i]):.4g} deg): "
-                    f"the robot buckled or the loop diverged")
+        bad = _out_of_range(y[:n], t) if not y0 else None
+        if bad:
+            return bad
         err = float(np.linalg.norm(y[o_tip:o_tip + 3] - P[k])) if k >= k_err else 0.0
         if err > length:
             return (f"the loop diverged: tip error {err:.3g} m at t = {t:.6g} s, more than the "
                     f"robot's length {length:.3g} m")
         return None
+
+    def _out_of_range(q, t):
+        q = q.reshape(N, k_ik)
+        theta = L0 * np.sqrt(np.sum(q[:, 1:] ** 2, axis=1))
+        bad = np.flatnonzero((q[:, 0] < lo) | (q[:, 0] > hi) | (theta > th))
+        if not bad.size:
+            return None
+        i = int(bad[0])
+        return (f"segment {i + 1} left the model's range at t = {t:.6g} s (strain "
+                f"{q[i, 0]:.3g}, allowed [{lo[i]:.3g}, {hi[i]:.3g}]; bending "
+                f"{math.degrees(theta[i]):.4g} deg, allowed <= {math.degrees(th[i]):.4g} deg): "
+                f"the robot buckled or the loop diverged")
     return check
 
 
@@ -380,7 +388,8 @@ def _run_loop(w: _Wiring, step_fn, S: dict, sched: _Schedule, reference: Referen
     wr_imu, wr_cam = imu.bind_write(w.imu_in), cam.bind_write(w.cam_in)
     st_plant, st_reg = plant.bind_step(), reg.bind_step()
     st_imu, st_cam = imu.bind_step(), cam.bind_step()
-    y, p_del, ang, cm = w.y_sig.values, w.reg_out.values, w.imu_out.values, w.cam_out.values
+    # the whole plant block of the frame (w.y_sig may fill only its part after the states)
+    y, p_del, ang, cm = w.frame[w.at["y"]], w.reg_out.values, w.imu_out.values, w.cam_out.values
     reg_v, u_v, imu_v, cam_v = w.reg_in.values, w.u_sig.values, w.imu_in.values, w.cam_in.values
     o_q, o_R, o_w, o_end = 0, 2 * n + 3, 2 * n + 12, 2 * n + 15
     sl_R, sl_w, sl_e = slice(o_R, o_R + 9), slice(o_w, o_w + 3), slice(o_end, o_end + 3 * N)
@@ -525,6 +534,8 @@ def _result(robot: Robot, reference: Reference, cfg: LoopConfig, w: _Wiring, run
               ([u + "_cmd" for u in unames], rec[:kd, at["u"]]), (unames, rec[:kd, at["p"]]),
               (list(fmi_build.IMU_OUTPUTS[:3]), rec[:kd, at["imu"]]),
               (cam_meas + cam_vis, rec[:kd, at["cam"]])]
+    if not w.plant_states:  # an external plant FMU without PCC states: no q.* columns
+        blocks = [b for b in blocks if not b[0] or not b[0][0].startswith("q.")]
     for names, arr in blocks:
         for j, nm in enumerate(names):
             signals[nm] = arr[:, j]

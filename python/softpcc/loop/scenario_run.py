@@ -20,6 +20,7 @@ from softpcc.loop.config import LoopConfig, loop_config
 from softpcc.loop.fmus import _fmus_in_background
 from softpcc.loop.master import CosimResult, loop_step_function, simulate
 from softpcc.loop.reference import Reference, build_reference
+from softpcc.loop.wiring import check_plant_interface
 from softpcc.model import dynamics as dyn_mod
 from softpcc.model.robot import Robot
 from softpcc.outputs import figure_workers as figure_workers_mod, progress as progress_mod
@@ -121,6 +122,8 @@ def _run(sc, robot: Robot, cfg: LoopConfig, out_dir, fmus, progress: bool, worke
     """:func:`run_scenario`'s steps, timed."""
     clock = time.perf_counter
     c0 = clock()
+    if cfg.plant_fmu is not None:  # an external plant: its interface before anything else
+        check_plant_interface(robot, cfg)
     pending = None if fmus else _fmus_in_background(robot, cfg.fmi_version, cfg.plant_model,
                                                        cfg.plant_sections)
     c1 = clock()
@@ -131,7 +134,9 @@ def _run(sc, robot: Robot, cfg: LoopConfig, out_dir, fmus, progress: bool, worke
     c3 = clock()
     compiled()
     c4 = clock()
-    fm = fmus or pending()
+    fm = dict(fmus or pending())
+    if cfg.plant_fmu is not None:
+        fm["plant"] = cfg.plant_fmu
     c5 = clock()
     res = simulate(robot, ref, cfg, fm, progress=progress)
     c6 = clock()

@@ -32,6 +32,13 @@ def state_names(robot: Robot, sections: int = 1) -> list[str]:
     return qn + [f"{s}_dot" for s in qn]
 
 
+def state_unit(name: str) -> str:
+    """The unit of a state of :func:`state_names` (``seg1.kx`` -> ``1/m``, ``seg1.eps_dot`` -> ``1/s``)."""
+    comp = name.rsplit(".", 1)[-1]
+    rate = comp.endswith("_dot")
+    return _COMP_UNIT[comp.removesuffix("_dot").removesuffix("_dev")][1 if rate else 0]
+
+
 def input_names(robot: Robot) -> list[str]:
     """``seg<i>.p1 .. seg<i>.p3`` (bellow gauge pressures, Pa)."""
     return bellow_names(3 * robot.n_segments)

@@ -426,7 +426,8 @@ def plot_pressures(t: np.ndarray, commanded: np.ndarray, delivered: np.ndarray,
 def plot_states(t: np.ndarray, desired: np.ndarray, simulated: np.ndarray,
                 path_png: str | os.PathLike, *, estimated: np.ndarray | None = None,
                 labels: Sequence[str] | None = None, transient: float | None = None,
-                title: str | None = None, dpi: int = 100) -> Path:
+                title: str | None = None, dpi: int = 100,
+                simulated_label: str = "simulated") -> Path:
     """State variables over time: desired, simulated and (optionally) estimated.
 
     Parameters
@@ -440,6 +441,8 @@ def plot_states(t: np.ndarray, desired: np.ndarray, simulated: np.ndarray,
         ``"seg1.eps [1]"``.
     transient : float, optional
         Lead-in [s], shaded.
+    simulated_label : str
+        Legend of ``simulated`` ("estimated" for a plant without PCC states).
     """
     t = np.asarray(t, float)
     Qd = np.atleast_2d(np.asarray(desired, float))
@@ -454,7 +457,8 @@ def plot_states(t: np.ndarray, desired: np.ndarray, simulated: np.ndarray,
     for i in range(nq):
         a = axs[i // ncol, i % ncol]
         _lead_in(a, transient, label=i == 0)
-        a.plot(t, Qs[:, i], label="simulated", **_SIM)
+        a.plot(t, Qs[:, i], label=simulated_label, **(_EST if simulated_label == "estimated"
+                                                       else _SIM))
         if Qe is not None:
             a.plot(t, Qe[:, i], label="estimated", **_EST)
         a.plot(t, Qd[:, i], label="desired", **_DES)
@@ -566,11 +570,18 @@ def run_figure_jobs(columns: Mapping[str, np.ndarray], units: Mapping[str, str],
     snames = [k[2:] for k in c if k.startswith("q.") and not k.endswith("_dot")]
     pressures = [k for k in c if re.fullmatch(r"seg\d+\.p\d+", k)]
     p = lambda name: out_path(out, name, fmt)
+    if snames:
+        states = dict(estimated=block("q_hat."), labels=[state_label(nm, units.get("q." + nm, ""))
+                                                         for nm in snames], **kw)
+        actual = stack(["q." + nm for nm in snames])
+    else:  # an external plant has no PCC states: the estimate is all there is
+        snames = [k[6:] for k in c if k.startswith("q_hat.")]
+        states = dict(labels=[state_label(nm, units.get("q_hat." + nm, "")) for nm in snames],
+                      simulated_label="estimated", **kw)
+        actual = block("q_hat.")
     jobs = [
         (plot_tracking, (t, des, act, p("tracking")), dict(planar=planar, **kw)),
-        (plot_states, (t, block("q_d."), stack(["q." + nm for nm in snames]), p("states")),
-         dict(estimated=block("q_hat."),
-              labels=[state_label(nm, units.get("q." + nm, "")) for nm in snames], **kw)),
+        (plot_states, (t, block("q_d."), actual, p("states")), states),
         (plot_error, (t, np.asarray(c["err"], float), p("error")), dict(reference=des, **kw)),
         (plot_pressures, (t, stack([k + "_cmd" for k in pressures]), stack(pressures),
                           p("pressures")), dict(limits=tuple(lim) if lim else None, **kw)),

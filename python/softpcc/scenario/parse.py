@@ -302,11 +302,13 @@ def _require_stable(file: str, rspec: RobotSpec, robot: Robot) -> None:
                         f"it with a margin of 2); {how}, or hang it (base = \"down\")")
 
 
-_PLANT_KEYS = ("model", "sections", "scale", "regulator", "uncertainty")
+_PLANT_KEYS = ("model", "sections", "scale", "regulator", "uncertainty", "fmu", "map")
 
 
-def _parse_plant(file: str, data: Any, n: int) -> PlantSpec:
+def _parse_plant(file: str, data: Any, n: int, base: Path) -> PlantSpec:
     s = _Section(file, "[plant]", data, _PLANT_KEYS)
+    if s.has("fmu") or s.has("map"):
+        return _parse_external_plant(file, s, base)
     model = s.string("model", "pcc", ("pcc", "sections"))
     if s.has("sections") and model != "sections":
         raise s.error("sections", 'only with model = "sections"')
@@ -336,6 +338,38 @@ def _parse_plant(file: str, data: Any, n: int) -> PlantSpec:
                      uncertainty=UncertaintySpec(seed=un.number("seed", 0, integer=True, ge=0),
                                                  distribution=dist,
                                                  spreads=tuple((g, v) for g, v in spreads if v > 0)))
+
+
+def _parse_external_plant(file: str, s: _Section, base: Path) -> PlantSpec:
+    """``[plant] fmu`` (an external plant FMU) and ``[plant.map]``; softpcc's model keys refused."""
+    if not s.has("fmu"):
+        raise ScenarioError(file, "[plant.map]", NO_VALUE,
+                            "only with [plant] fmu (an external plant FMU)")
+    for k in ("model", "sections", "scale", "uncertainty"):
+        if s.has(k):
+            table = isinstance(s.data[k], dict)
+            raise ScenarioError(file, f"[plant.{k}]" if table else f"[plant] {k}",
+                                NO_VALUE if table else s.data[k],
+                                "does not apply to an external plant FMU ([plant] fmu): "
+                                "it changes softpcc's own model")
+    name = s.string("fmu")
+    path = Path(name) if Path(name).is_absolute() else base / name
+    if not path.is_file():
+        raise s.error("fmu", f"file not found ({path})")
+    mp = s.data.get("map", {})
+    if not isinstance(mp, dict):
+        raise ScenarioError(file, "[plant.map]", NO_VALUE,
+                            'must be a table of "our name" = "their name"')
+    for k, v in mp.items():
+        if not isinstance(v, str) or not v:
+            raise ScenarioError(file, f"[plant.map] {k}", v,
+                                "must be the external FMU's variable name (a string)")
+    rg = _Section(file, "[plant.regulator]", s.data.get("regulator", {}),
+                  ("delay_offset", "lag_scale", "gain"))
+    return PlantSpec(fmu=path.resolve(), map=tuple(sorted(mp.items())),
+                     delay_offset=rg.number("delay_offset", 0.0, ge=-10.0, le=10.0, unit="s"),
+                     lag_scale=rg.number("lag_scale", 1.0, gt=0.0, le=100.0),
+                     gain=rg.number("gain", 1.0, gt=0.0, le=10.0))
 
 
 _TRAJ_COMMON = ("kind", "time_scale")
@@ -661,7 +695,7 @@ def scenario_from_dict(data: Mapping[str, Any], *, file: str | os.PathLike = "<s
     tuning = _parse_tuning(file, top.data.get("tuning", {}))
     if top.has("plant") and duration is None:
         raise ScenarioError(file, "[plant]", NO_VALUE, "only for a closed-loop run (give a duration)")
-    plant = _parse_plant(file, top.data.get("plant", {}), rspec.segments)
+    plant = _parse_plant(file, top.data.get("plant", {}), rspec.segments, base)
     if plant.delay_offset + reg.delay < 0:
         raise ScenarioError(file, "[plant.regulator] delay_offset", plant.delay_offset,
                             f"must be >= -[regulator] delay = {-reg.delay:g} s (the actual delay is >= 0)")

@@ -143,6 +143,21 @@ top level ``robot_file``
     strain, :func:`softpcc.model.sections.sections_plant_model`],
     ``sections`` (int in [1, 50], only with "sections") [5].  The
     controller, IK and estimator keep the PCC model of ``[robot]``.
+    ``fmu`` (path of an FMI 2.0 or 3.0 co-simulation FMU, relative to the
+    scenario) [none]: the plant is that FMU, e.g. another tool's model of the
+    robot (``examples/elastica_robot``); it is connected by the plant's signal
+    names (``fmus/VARIABLES.md``: inputs ``seg<i>.p<j>`` [Pa], outputs
+    ``tip.x|y|z`` [m], ``tip.R11 .. tip.R33`` [1], ``tip.wx|wy|wz`` [rad/s],
+    ``seg<i>.end.x|y|z`` [m]), checked by name, causality and unit before the
+    run (:func:`softpcc.loop.wiring.check_plant_interface`).  Such a plant has
+    no PCC states: the loop runs from its sensors (``[estimator] kind =
+    "true"`` needs the plant's outputs ``q.<state>``: refused without them); its
+    parameters are its own (not set from ``[robot]``), and ``model``,
+    ``sections``, ``[plant.scale]`` and ``[plant.uncertainty]`` (which change
+    softpcc's model) do not apply.  ``[plant.regulator]`` still does.
+``[plant.map]``
+    With ``fmu``: the external FMU's variable names, ``"our name" = "their
+    name"`` (``"seg1.p1" = "u[1]"``), for the signals it names differently.
 ``[plant.scale]``
     Factors actual / nominal on ``[robot]``'s segment parameters, each a
     number or a list of n (one per segment) in (0, 100] [1]: ``mass``,
@@ -472,12 +487,17 @@ class PlantSpec:
     lag_scale: float = 1.0
     gain: float = 1.0
     uncertainty: UncertaintySpec = field(default_factory=UncertaintySpec)
+    fmu: Path | None = None
+    """An external plant FMU (absolute path), or None: softpcc's model."""
+    map: tuple[tuple[str, str], ...] = ()
+    """``[plant.map]``: (our name, the external FMU's name) pairs, sorted."""
 
     @property
     def nominal(self) -> bool:
         """True when the plant is ``[robot]``'s PCC model with the nominal regulators."""
-        return (self.model == "pcc" and not any(self.scale) and self.delay_offset == 0.0
-                and self.lag_scale == 1.0 and self.gain == 1.0 and not self.uncertainty.active)
+        return (self.model == "pcc" and self.fmu is None and not any(self.scale)
+                and self.delay_offset == 0.0 and self.lag_scale == 1.0 and self.gain == 1.0
+                and not self.uncertainty.active)
 
 
 @dataclass(frozen=True)
