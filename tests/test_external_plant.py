@@ -142,6 +142,9 @@ def test_missing_signal_one_line_nothing_written(tmp_path, rod_fmu, capsys):
     assert "rod_missing.fmu" in line and "'tip.wz'" in line and "missing" in line, err
     assert len(err.strip().splitlines()) == 1, err
     assert not out.exists()
+    rc = cli.main(["check", str(sc)])  # softpcc check finds it too, before any run
+    got = capsys.readouterr()
+    assert rc != 0 and "[plant] fmu" in got.out + got.err and "'tip.wz'" in got.out + got.err
 
 
 def test_wrong_unit_one_line_nothing_written(tmp_path, rod_fmu, capsys):
@@ -253,10 +256,79 @@ def test_short_closed_loop_e1_on_the_rod(tmp_path, rod_fmu, capsys):
 @pytest.mark.slow
 def test_e1_closed_loop_on_the_rod_4s(tmp_path, rod_fmu):
     """E1 for 4 s on the rod (the issue's target: the nominal RMS reported; BENCHMARKS.md):
-    the loop holds the circle (RMS after the lead-in under 15 mm; 6.5 mm measured) and does
+    the loop holds the circle (RMS after the lead-in under 15 mm; 8.2 mm measured) and does
     not fail."""
     from softpcc.loop.scenario_run import run_scenario
 
     res = run_scenario(_scenario(tmp_path, rod_fmu, 4.0))
     assert res.summary["failed"] is None
     assert res.summary["rms_error_m"] < 15e-3, res.summary["rms_error_m"]
+
+
+# ---------------------------------------------------------------------------
+# the other commands on an external plant
+# ---------------------------------------------------------------------------
+def test_sweep_ships_the_external_fmu_to_workers(tmp_path, rod_fmu, capsys):
+    """The study's bundle carries the external FMU's bytes, a worker's copy is what its
+    scenario names (``plant.fmu`` override), and ``softpcc sweep`` on a local Dask
+    cluster runs the rod for each grid value."""
+    from softpcc.design.study.execution import make_bundle, materialise
+    from softpcc.scenario import load_scenario
+
+    sc = _scenario(tmp_path, rod_fmu, 0.2)
+    bundle = make_bundle(sc, {})
+    assert bundle.external_plant and bundle.fmus["plant"][1] == rod_fmu.read_bytes()
+    scen, fmus, extra = materialise(bundle, tmp_path / "worker")
+    assert load_scenario(scen, overrides=extra).plant.fmu == Path(fmus["plant"]).resolve()
+    assert Path(fmus["plant"]).read_bytes() == rod_fmu.read_bytes()
+    out = tmp_path / "sweep"
+    rc = cli.main(["sweep", "--scenario", str(sc), "--grid", "regulator.delay=0.08,0.12",
+                   "--workers", "1", "--quiet", "--out", str(out)])
+    assert rc == 0, capsys.readouterr().err
+    rows = read_csv(out / "results.csv")[0]
+    assert list(rows["error"]) == ["", ""], rows["error"]
+    assert len(set(np.asarray(rows["rms_error_m"], float))) == 2
+
+
+def test_learn_on_the_rod(tmp_path, rod_fmu, capsys):
+    """``softpcc learn`` on the rod: two trials of 1.5 s, the second better than the first
+    (measured 11.8 -> 2.6 mm)."""
+    sc = _scenario(tmp_path, rod_fmu, 1.5)
+    out = tmp_path / "learn"
+    rc = cli.main(["learn", str(sc), "--trials", "2", "--quiet", "--out", str(out)])
+    assert rc == 0, capsys.readouterr().err
+    res = json.loads((out / "learn.json").read_text())
+    rms = res["rms_error_m_per_trial"]
+    assert rms[1] < rms[0], rms
+
+
+def test_export_ssp_has_the_external_plant(tmp_path, rod_fmu, capsys):
+    """``export-ssp --whole-loop``: the rod FMU is the plant component (its bytes), the
+    controller's q.* inputs are not connected (the rod has none); without --whole-loop
+    (the controller would read q.*) refused in one line."""
+    sc = _scenario(tmp_path, rod_fmu, 0.5)
+    ssp = tmp_path / "loop.ssp"
+    rc = cli.main(["export-ssp", str(sc), "--whole-loop", "--out", str(ssp)])
+    assert rc == 0, capsys.readouterr().err
+    with zipfile.ZipFile(ssp) as z:
+        assert z.read("resources/plant.fmu") == rod_fmu.read_bytes()
+        ssd = z.read("SystemStructure.ssd").decode()
+    assert 'startConnector="tip.R11"' in ssd and 'startConnector="q.seg1.eps"' not in ssd
+    rc = cli.main(["export-ssp", str(sc), "--out", str(tmp_path / "no.ssp")])
+    err = capsys.readouterr().err
+    assert rc == 2 and "q.seg1.eps" in err and "--whole-loop" in err and err.count("\n") == 1
+    assert not (tmp_path / "no.ssp").exists()
+
+
+@pytest.mark.slow
+def test_tune_on_the_rod(tmp_path, rod_fmu, capsys):
+    """``softpcc tune`` on the rod: designed on the PCC model, refined and proven by
+    co-simulation on the rod (1.5 s: paper gains 11.8 mm, tuned 3.6 mm measured)."""
+    sc = _scenario(tmp_path, rod_fmu, 1.5)
+    out = tmp_path / "tune"
+    rc = cli.main(["tune", str(sc), "--quiet", "--out", str(out)])
+    assert rc == 0, capsys.readouterr().err
+    g = json.loads((out / "gains.json").read_text())
+    cs = g["cosim"]
+    assert set(cs["paper"]) == {"nominal"}
+    assert cs["tuned"]["nominal"]["rms_error_m"] < cs["paper"]["nominal"]["rms_error_m"]

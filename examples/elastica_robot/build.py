@@ -50,10 +50,11 @@ def rod_parameters(robot, elements: int = 10) -> dict:
     is the small-strain limit of the segment's law, ``EA = k_e(0) / L0``,
     ``EI = k_b(0) L0`` (the rod is linear elastic: the law's stiffening,
     ``a2 .. a3``, ``a5 .. a6`` away from rest, is a difference the rod keeps);
-    ``GA = SHEAR_RATIO EA``, ``GJ = TORSION_RATIO EI``.  The damping rate
-    (uniform, on every velocity) gives the rod's first bending mode the
-    decay rate of the PCC model's slowest bending mode at rest
-    (:func:`bending_damping`).  The integrator's step is 0.4 of the stability
+    ``GA = SHEAR_RATIO EA``, ``GJ = TORSION_RATIO EI``.  The bellows' lags
+    are the PCC model's bending and axial time constants at rest
+    (:func:`bellows_lags`: the segment answers a pressure change as the PCC
+    model does); the rod's own damping rate (uniform, on every velocity)
+    gives its first bending mode the damping ratio :data:`ROD_DAMPING_RATIO`.  The integrator's step is 0.4 of the stability
     limit ``2 / omega_max`` of its stiffest element mode; it settles at
     initialisation with critical damping of its first bending mode.
 
@@ -71,6 +72,7 @@ def rod_parameters(robot, elements: int = 10) -> dict:
     mu = seg.mass / seg.L0
     EA, EI = seg.k_e(0.0) / seg.L0, seg.k_b(0.0) * seg.L0
     GA, GJ = SHEAR_RATIO * EA, TORSION_RATIO * EI
+    lag_b, lag_a = bellows_lags(robot)
     ell = seg.L0 / elements
     J = mu * seg.radius ** 2 / 4.0  # rotational inertia per length about a diameter
     omega_max = max(2.0 * math.sqrt(max(EA, GA) / mu) / ell,
@@ -78,7 +80,9 @@ def rod_parameters(robot, elements: int = 10) -> dict:
     R = np.asarray(robot.base_rotation, float)
     params = {"L0": seg.L0, "mass": seg.mass, "radius": seg.radius, "EA": EA, "EI": EI,
               "GA": GA, "GJ": GJ, "bellow_area": seg.bellow_area,
-              "bellow_offset": seg.bellow_offset, "damping": bending_damping(robot, EI, mu),
+              "bellow_offset": seg.bellow_offset,
+              "damping": 2.0 * ROD_DAMPING_RATIO * first_bending_frequency(seg.L0, EI, mu),
+              "lag_bending": lag_b, "lag_axial": lag_a,
               "gravity": robot.gravity, "elements": float(elements),
               "dt_max": 0.4 * 2.0 / omega_max, "settle_time": SETTLE_TIME,
               "settle_damping": 2.0 * first_bending_frequency(seg.L0, EI, mu)}
@@ -86,16 +90,14 @@ def rod_parameters(robot, elements: int = 10) -> dict:
             "base_normal": R[:, 0].tolist()}
 
 
-def bending_damping(robot, EI: float, mu: float) -> float:
-    """The damping rate [1/s] that gives the rod's first bending mode the PCC model's slowest decay.
+def bellows_lags(robot) -> tuple[float, float]:
+    """The bellows' lags [s]: the PCC model's slowest bending and axial time constants at rest.
 
-    The PCC model linearised at rest has a slowest bending root ``-sigma``
-    (real: its bending is overdamped with the default parameters, sigma =
-    1.28 1/s; or a complex pair of real part ``-sigma``).  A uniform
-    damping rate ``nu`` on the first cantilever mode ``omega_1 = 3.516
-    sqrt(EI / (mu L0^4))`` gives roots of ``s^2 + nu s + omega_1^2``; their
-    slow one is ``-sigma`` when ``nu = sigma + omega_1^2 / sigma``
-    (overdamped) or ``nu = 2 sigma`` (underdamped).
+    The PCC model linearised at rest (default segment: roots -1.28 1/s for
+    bending, -137 1/s axial, both overdamped) relaxes to a pressure change
+    as ``D q' + K q = H u``: a first-order lag ``D / K`` per mode.  The rod
+    gets the same lag between the pressures and the rest curvature /
+    extension they set; its own (light) damping is :data:`ROD_DAMPING_RATIO`.
     """
     import numpy as np
 
@@ -103,11 +105,17 @@ def bending_damping(robot, EI: float, mu: float) -> float:
 
     d = dyn_mod.dynamics(robot)
     A, _ = d.linearise(np.zeros(d.n), np.zeros(d.n), np.zeros(d.nu))
-    lam = np.linalg.eigvals(A)
-    sigma = float(np.min(-lam.real))
-    w1 = first_bending_frequency(robot.segments[0].L0, EI, mu)
-    overdamped = np.all(np.abs(lam[np.argsort(-lam.real)][:2].imag) < 1e-9)
-    return sigma + w1 ** 2 / sigma if overdamped else 2.0 * sigma
+    lam, vec = np.linalg.eig(A)
+    # each root's mode: the coordinate its eigenvector moves most, in position or
+    # rate (0: the strain, else a curvature)
+    k = 2 if robot.planar else 3
+    coord = np.argmax(np.abs(vec[:k, :]) + np.abs(vec[d.n:d.n + k, :]), axis=0)
+    slow = lambda sel: 1.0 / float(np.min(-lam.real[sel]))
+    return slow(coord != 0), slow(coord == 0)
+
+
+ROD_DAMPING_RATIO = 0.5
+"""Damping ratio of the rod's first bending mode from its uniform damping rate (2 zeta omega_1)."""
 
 
 def first_bending_frequency(L0: float, EI: float, mu: float) -> float:

@@ -9,7 +9,13 @@ set the rod's rest strain and rest curvature along the whole segment,
     rest_sigma_3 = A_b (p1 + p2 + p3) / EA                       (extension)
     rest_kappa   = A_b r_b sum_j p_j (sin psi_j, -cos psi_j) / EI  (bending, d1 and d2)
 
-(the rest curvature scaled by n / (n - 1) on the rod's n elements: see ``_build``)
+(the rest curvature scaled by n / (n - 1) on the rod's n elements: see ``_build``).
+The bellows are viscoelastic: the rest curvature and extension the pressures set
+are reached through first-order lags (``lag_bending``, ``lag_axial`` [s]; a
+standard-linear-solid bellows wall), so that the segment's response to pressure
+is that of an overdamped bending mode, while the rod itself is only lightly
+damped (``damping``, a uniform rate on every velocity): a heavy damping on the
+rod's velocities would act as a drag that bends the moving rod out of shape.
 
 with bellow ``j`` at angle ``psi_j = -(j - 1) 120 deg`` on the cross-section
 (bellow 1 on the material d1 = base +X side), ``A_b`` the bellow area and
@@ -55,6 +61,8 @@ PARAMETERS = (
     ("bellow_area", "m2", "effective area of one bellow"),
     ("bellow_offset", "m", "distance of the bellow axes from the backbone"),
     ("damping", "1/s", "uniform linear damping rate of every node's and element's velocity"),
+    ("lag_bending", "s", "time constant of the bellows' rest curvature following the pressures"),
+    ("lag_axial", "s", "time constant of the bellows' rest extension following the pressures"),
     ("gravity", "m/s2", "gravity magnitude along world -Z"),
     ("elements", "1", "number of rod elements"),
     ("dt_max", "s", "largest time step of the rod's integrator (each doStep takes equal steps)"),
@@ -63,7 +71,8 @@ PARAMETERS = (
 )
 """The rod's parameters: ``seg1.<name>`` for segment quantities, the rest global."""
 
-GLOBAL = ("damping", "gravity", "elements", "dt_max", "settle_time", "settle_damping")
+GLOBAL = ("damping", "gravity", "elements", "dt_max", "settle_time", "settle_damping",
+          "lag_bending", "lag_axial")
 
 UNITS = {"m": dict(m=1), "kg": dict(kg=1), "N": dict(kg=1, m=1, s=-2),
          "N.m2": dict(kg=1, m=3, s=-2), "m2": dict(m=2), "1/s": dict(s=-1),
@@ -183,20 +192,31 @@ class ElasticaRod(Fmi3Slave):
         ab, rb = P["bellow_area"], P["bellow_offset"]
         k = ab * rb / P["EI"] * n_el / (n_el - 1)
         self._act = np.array([k * np.sin(psi), -k * np.cos(psi), np.full(3, ab / P["EA"])])
+        self._rest = np.zeros(3)  # the lagged rest curvature (d1, d2) and extension
+        self._lags = np.maximum(np.array([P["lag_bending"], P["lag_bending"], P["lag_axial"]]),
+                                1e-12)
 
-    def _advance(self, duration: float) -> None:
-        """Integrate the rod over ``duration`` in equal steps no longer than ``dt_max``."""
+    def _advance(self, duration: float, lagged: bool = True) -> None:
+        """Integrate the rod over ``duration`` in equal steps no longer than ``dt_max``.
+
+        The rest curvature and extension (``self._rest``) follow the pressures'
+        targets through their lags, exactly for the pressures held over the
+        step (``lagged`` false: set to the targets at once, as when settling).
+        """
         if duration <= 0.0:
             return
-        a = self._act @ self.p
-        self._rod.rest_kappa[0, :] = a[0]
-        self._rod.rest_kappa[1, :] = a[1]
-        self._rod.rest_sigma[2, :] = a[2]
+        target = self._act @ self.p
         n = max(1, int(math.ceil(duration / self.par["dt_max"] - 1e-9)))
         dt = np.float64(duration / n)
         self._damper["dt"] = float(dt)
+        decay = np.exp(-float(dt) / self._lags) if lagged else np.zeros(3)
+        rest, rod = self._rest, self._rod
         step, sim, t = self._stepper.step, self._sim, self._time
         for _ in range(n):
+            rest[:] = target + (rest - target) * decay
+            rod.rest_kappa[0, :] = rest[0]
+            rod.rest_kappa[1, :] = rest[1]
+            rod.rest_sigma[2, :] = rest[2]
             t = step(sim, t, dt)
         self._time = t
 
@@ -231,7 +251,7 @@ class ElasticaRod(Fmi3Slave):
     # --- FMI ---------------------------------------------------------------
     def exit_initialization_mode(self):
         self._build()
-        self._advance(self.par["settle_time"])
+        self._advance(self.par["settle_time"], lagged=False)
         self._damper["rate"] = self.par["damping"]
         self._time = np.float64(0.0)
         self._read_outputs()

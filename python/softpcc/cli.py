@@ -637,7 +637,8 @@ _BENCH_FLAGS = {
     "--segments": dict(default=None, help="fmu, plant_step: robot sizes, e.g. 1,2,3,4"),
     "--fmi": dict(type=int, choices=(2, 3), default=None, help="fmu: FMI version (default 2)"),
     "--runs": dict(type=int, default=None, help="study: number of runs (default 256)"),
-    "--duration": dict(type=float, default=None, help="study: simulated time per run [s] (default 10)"),
+    "--duration": dict(type=float, default=None, help="study: simulated time per run [s] (default 10); "
+                                                            "external: E1's duration (default 4)"),
     "--workers": dict(type=int, default=None, help="study: Dask workers (default 2)"),
     "--trials": dict(type=int, default=None, help="learn, gap: trials per case (default 10)"),
     "--seeds": dict(type=int, default=None, help="identify: noisy repeats (default 5)"),
@@ -723,7 +724,8 @@ def bench_lines(result: Any) -> list[str]:
 def _args_bench(sp: argparse.ArgumentParser) -> None:
     """``softpcc bench``'s arguments."""
     sp.add_argument("kind", choices=("ik", "fmu", "cosim", "study", "plant_step", "first-run",
-                                       "sections", "elastica", "learn", "identify", "gap"),
+                                       "sections", "elastica", "learn", "identify", "gap",
+                                       "external"),
                     help="which benchmark")
     sp.add_argument("--json", action="store_true", help="print the full JSON")
     for flag, kw in _BENCH_FLAGS.items():

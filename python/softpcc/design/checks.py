@@ -14,7 +14,9 @@ schema), each one line:
 * the pressures the feedforward needs (closed loop) against the regulators'
   ``[p_min, p_max]``;
 * the static stability of the robot's straight pose
-  (:func:`softpcc.model.stability.static_stability`).
+  (:func:`softpcc.model.stability.static_stability`);
+* an external plant FMU's interface (``[plant] fmu``:
+  :func:`softpcc.loop.wiring.check_plant_interface`).
 
 Errors make a run meaningless (or impossible); warnings are worth a look.
 """
@@ -221,10 +223,25 @@ def check_scenario(sc) -> list[Problem]:
     list of Problem
         Errors first; empty when nothing was found.
     """
-    problems = _magnitudes(sc) + _stability(sc)
+    problems = _magnitudes(sc) + _stability(sc) + _external_plant(sc)
     if not any(p.severity == "error" and p.key == "[robot] L0" for p in problems):
         problems += _trajectory(sc)
     return sorted(problems, key=lambda p: p.severity != "error")
+
+
+def _external_plant(sc) -> list[Problem]:
+    """``[plant] fmu``: the signals the loop connects, by name, causality and unit."""
+    if sc.plant.fmu is None:
+        return []
+    from softpcc.errors import SoftPCCError
+    from softpcc.loop.config import loop_config
+    from softpcc.loop.wiring import check_plant_interface
+
+    try:
+        check_plant_interface(sc.robot(), loop_config(sc))
+    except SoftPCCError as exc:
+        return [Problem("error", "[plant] fmu", str(exc))]
+    return []
 
 
 def _trajectory(sc) -> list[Problem]:

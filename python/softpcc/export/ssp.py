@@ -103,9 +103,13 @@ def ssp_parameters(scenario, cfg=None, reference=None, whole_loop: bool = False,
     dyn = dyn_mod.dynamics(robot)
     n = dyn.n
     snames = names_mod.state_names(robot)
-    plant = {v.name: float(x) for v, x in zip(dyn_mod.param_vars(robot), dyn.p0)}
-    if reference is not None:
-        plant.update({start_parameter_name(s): float(x) for s, x in zip(snames[:n], reference.q[0])})
+    if cfg.plant_fmu is not None:  # an external plant: its own parameters
+        plant = {}
+    else:
+        plant = {v.name: float(x) for v, x in zip(dyn_mod.param_vars(robot), dyn.p0)}
+        if reference is not None:
+            plant.update({start_parameter_name(s): float(x)
+                          for s, x in zip(snames[:n], reference.q[0])})
     plant.update({k: float(v) for k, v in cfg.plant_parameters.items()})
     regulator = {"p_min": robot.p_min, "p_max": robot.p_max,
                  **{k: float(v) for k, v in cfg.regulator.items()}}
@@ -119,23 +123,26 @@ def ssp_parameters(scenario, cfg=None, reference=None, whole_loop: bool = False,
                        for v, x in zip(dyn_mod.param_vars(robot), dyn.p0)})
     out = {"plant": plant, "regulator": regulator, "controller": controller}
     if whole_loop:
-        pose = _initial_pose(robot, plant, plant_fmu)
+        pose = _initial_pose(robot, plant, plant_fmu, cfg.plant_map)
         out["imu"] = {**pose["imu"], **{k: float(v) for k, v in cfg.imu.items()}}
         out["camera"] = {**pose["camera"], **{k: float(v) for k, v in cfg.camera.items()}}
     return out
 
 
-def _initial_pose(robot, plant: dict, plant_fmu) -> dict:
+def _initial_pose(robot, plant: dict, plant_fmu, plant_map=None) -> dict:
     """Start values of the sensors' inputs: the plant's initial pose, as the master starts
-    them (read from the plant FMU initialised with the plant's values)."""
+    them (read from the plant FMU initialised with the plant's values; an external plant's
+    variables by their ``[plant.map]`` names)."""
     from softpcc.fmi.instance import Instance
     from softpcc.loop.wiring import loop_connections
 
     conns = loop_connections(robot)
     names = {role: [b for _, _, dst, b in conns if dst == role] for role in ("imu", "camera")}
+    pm = plant_map or {}
     inst = Instance(plant_fmu, "plant", "cs", plant)
     try:
-        return {role: dict(zip(nm, map(float, inst.get_by_name(nm)))) for role, nm in names.items()}
+        return {role: dict(zip(nm, map(float, inst.get_by_name([pm.get(x, x) for x in nm]))))
+                for role, nm in names.items()}
     finally:
         inst.free()
 
@@ -147,6 +154,10 @@ def export_ssp(scenario, path, cfg=None, fmu_dir=None, whole_loop: bool = False)
     ----------
     scenario : softpcc.scenario.Scenario or path
         A closed-loop scenario; the FMUs are FMI 2.0 co-simulation (SSP 1.0).
+        With ``[plant] fmu`` the external FMU is the plant component as it is
+        (an FMI 3.0 one, like the PyElastica rod's, needs an SSP tool that
+        loads FMI 3.0), connected by its ``[plant.map]`` names; without
+        ``whole_loop`` it must have the PCC states ``q.*`` the controller reads.
         Without ``whole_loop`` its estimator is taken as ``"true"`` (the
         controller reads the plant's state).
     path : path-like
@@ -182,6 +193,8 @@ def export_ssp(scenario, path, cfg=None, fmu_dir=None, whole_loop: bool = False)
     dyn = dyn_mod.dynamics(robot)
     n = dyn.n
     snames = names_mod.state_names(robot)
+    if cfg.plant_fmu is not None:  # [plant] fmu: its interface, before anything is built
+        _check_external_plant(robot, cfg, whole_loop)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = None
@@ -191,7 +204,9 @@ def export_ssp(scenario, path, cfg=None, fmu_dir=None, whole_loop: bool = False)
     try:
         ref = scenario_reference(sc, cfg)
         comps = WHOLE_LOOP if whole_loop else COMPONENTS
-        fm = fmus_for(robot, Path(fmu_dir), fmi_version=2)
+        fm = fmus_for(robot, Path(fmu_dir), fmi_version=2, plant_model=cfg.plant_model)
+        if cfg.plant_fmu is not None:  # [plant] fmu: the external FMU is the plant component
+            fm["plant"] = cfg.plant_fmu
         files = {c: Path(fm[c]) for c in comps if c != "controller"}
         files["controller"] = build_scenario_controller_fmu(sc, fmu_dir, 2, cfg=cfg,
                                                             reference=ref, estimator=whole_loop)
@@ -201,7 +216,15 @@ def export_ssp(scenario, path, cfg=None, fmu_dir=None, whole_loop: bool = False)
             missing = [k for k in vals if k not in variables[comp]]
             if missing:
                 raise SoftPCCError(f"export-ssp: {comp} FMU has no variables {missing}")
-        ssd = _ssd(sc, cfg, variables, params, ssp_connections(robot, whole_loop), snames, n)
+        conns = ssp_connections(robot, whole_loop)
+        if cfg.plant_fmu is not None:  # the controller's q.* inputs stay open without states
+            pm = cfg.plant_map
+            conns = [c for c in conns if c[0] != "plant" or pm.get(c[1], c[1]) in variables["plant"]]
+        if cfg.plant_map:  # the external plant's connectors carry its own names
+            pm = cfg.plant_map
+            conns = [(a, pm.get(ac, ac) if a == "plant" else ac, b,
+                      pm.get(bc, bc) if b == "plant" else bc) for a, ac, b, bc in conns]
+        ssd = _ssd(sc, cfg, variables, params, conns, snames, n)
         tmpf = path.with_suffix(path.suffix + ".tmp")
         with zipfile.ZipFile(tmpf, "w", zipfile.ZIP_DEFLATED) as z:
             def put(name, data):
@@ -220,6 +243,22 @@ def export_ssp(scenario, path, cfg=None, fmu_dir=None, whole_loop: bool = False)
         if tmp:
             shutil.rmtree(tmp, ignore_errors=True)
     return path
+
+
+def _check_external_plant(robot, cfg, whole_loop: bool) -> None:
+    """:func:`softpcc.loop.wiring.check_plant_interface` for the SSP: without the whole
+    loop the controller reads the plant's PCC states, so they are needed."""
+    from dataclasses import replace
+
+    from softpcc.errors import SoftPCCError
+    from softpcc.loop.wiring import check_plant_interface
+
+    try:
+        check_plant_interface(robot, cfg if whole_loop else replace(cfg, estimator="true"))
+    except SoftPCCError as exc:
+        raise SoftPCCError(f"export-ssp: {exc}" + ("" if whole_loop else
+                           " (without --whole-loop the controller reads the plant's "
+                           "PCC states: export the whole loop, whole_loop=True)")) from None
 
 
 def _connector(name: str, kind: str, unit: str | None) -> str:
@@ -243,15 +282,16 @@ def ssp_connections(robot, whole_loop: bool = False) -> list[tuple[str, str, str
     return [c for c in loop_connections(robot) if c[0] in comps and c[2] in comps]
 
 
-def _connectors(connections, snames, n) -> dict:
+def _connectors(connections, snames, n, plant_map: dict | None = None) -> dict:
     """Each component's connectors ``(name, kind)``: its connected variables, plus the
     outputs worth recording (the plant's tip, the controller's reference)."""
+    plant_map = plant_map or {}
     conns = {c: [] for c in WHOLE_LOOP if any(c in (a, b) for a, _, b, _ in connections)}
     for a, ac, b, bc in connections:
         conns[b].append((bc, "input"))
         if (ac, "output") not in conns[a]:
             conns[a].append((ac, "output"))
-    conns["plant"] += [(f"tip.{c}", "output") for c in "xyz"]
+    conns["plant"] += [(plant_map.get(f"tip.{c}", f"tip.{c}"), "output") for c in "xyz"]
     conns["controller"] += [("q_d." + s, "output") for s in snames[:n]]
     if "imu" in conns:
         conns["controller"] += [("q_hat." + s, "output") for s in snames[:n]]
@@ -260,8 +300,9 @@ def _connectors(connections, snames, n) -> dict:
 
 def _ssd(sc, cfg, variables, params, connections, snames, n) -> str:
     h = cfg.step
-    conns = _connectors(connections, snames, n)
-    descr = {"plant": "PCC soft robot (CasADi model, implicit midpoint)",
+    conns = _connectors(connections, snames, n, cfg.plant_map)
+    descr = {"plant": "PCC soft robot (CasADi model, implicit midpoint)" if cfg.plant_fmu is None
+             else f"external plant FMU {Path(cfg.plant_fmu).name} ([plant] fmu)",
              "regulator": "pressure regulators: delay, rate limit, lag, saturation",
              "imu": "IMU at the tip: sampled, biased, noisy, quantised ZYX angles",
              "camera": "camera tracking the segment ends: frame rate, latency, noise, FOV",

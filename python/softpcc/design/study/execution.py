@@ -56,7 +56,8 @@ class Bundle:
     trajectory : str or None
         File name of the CSV trajectory within ``files``.
     fmus : dict
-        Role (``plant``, ``regulator``, ``imu``, ``camera``) -> (file name, content).
+        Role (``plant``, ``regulator``, ``imu``, ``camera``) -> (file name, content);
+        the plant is the scenario's own with ``[plant] fmu``.
     robot : str
         ``repr`` of the robot the FMUs were built for (runs that change the
         robot build their own).
@@ -70,6 +71,8 @@ class Bundle:
     fmus: dict
     robot: str
     fmi_version: int
+    external_plant: bool = False
+    """The plant is the scenario's ``[plant] fmu`` (its copy is named by an override)."""
 
 
 def split_params(params: dict):
@@ -93,8 +96,12 @@ def make_bundle(scenario: Path, base: dict) -> Bundle:
 
     over, _, _ = split_params(base)
     sc = load_scenario(scenario, overrides=over)
-    v = loop_config(sc).fmi_version
-    paths = fmus_for(sc.robot(), fmi_version=v)
+    cfg = loop_config(sc)
+    v = cfg.fmi_version
+    # an external plant ([plant] fmu) travels with the built components
+    paths = fmus_for(sc.robot(), fmi_version=v, plant_model=cfg.plant_model)
+    if cfg.plant_fmu is not None:
+        paths["plant"] = cfg.plant_fmu
     files = {scenario.name: scenario.read_bytes()}
     traj = None
     tfile = getattr(sc.trajectory, "file", None)
@@ -106,7 +113,8 @@ def make_bundle(scenario: Path, base: dict) -> Bundle:
     for name, blob in sorted(files.items()) + sorted((r, b) for r, (_, b) in fmus.items()):
         h.update(name.encode() + b"\0" + blob)
     h.update(repr(sc.robot()).encode())
-    return Bundle(h.hexdigest()[:16], str(scenario), files, traj, fmus, repr(sc.robot()), v)
+    return Bundle(h.hexdigest()[:16], str(scenario), files, traj, fmus, repr(sc.robot()), v,
+                  external_plant=cfg.plant_fmu is not None)
 
 
 def materialise(bundle: Bundle, root=None) -> tuple:
@@ -129,6 +137,8 @@ def materialise(bundle: Bundle, root=None) -> tuple:
         (d / "fmus" / name).write_bytes(blob)
         fmus[role] = d / "fmus" / name
     extra = {"trajectory.file": bundle.trajectory} if bundle.trajectory else {}
+    if bundle.external_plant:  # the scenario's relative path does not hold here
+        extra["plant.fmu"] = str(fmus["plant"])
     scen = d / Path(bundle.scenario).name
     _LOCAL[bundle.digest] = (scen, fmus, extra)
     return _LOCAL[bundle.digest]

@@ -359,7 +359,10 @@ def local_fmus(st: Study) -> dict | None:
 
     over, _, _ = split_params(st.base)
     sc = load_scenario(st.scenario, overrides=over)
-    paths = fmus_for(sc.robot(), fmi_version=loop_config(sc).fmi_version)
+    cfg = loop_config(sc)
+    paths = fmus_for(sc.robot(), fmi_version=cfg.fmi_version, plant_model=cfg.plant_model)
+    if cfg.plant_fmu is not None:  # [plant] fmu: the external plant
+        paths["plant"] = cfg.plant_fmu
     return {"robot": repr(sc.robot()), "paths": {k: str(p) for k, p in paths.items()}}
 
 

@@ -359,9 +359,14 @@ def _design_gains(sc, o: _Options) -> _Designed:
     sc_d = sc.with_overrides({"duration": dd}) if dd else sc
     cfg_d = loop_config(sc_d)
     cases = _design_cases(robot, o.mismatch, mis, o.uncertainty)
+    # an external plant ([plant] fmu) has no PCC states and no PCC parameters to
+    # mismatch: the error model is calibrated on the controller's model, and the
+    # co-simulations that choose and prove the gains run on the external plant itself
+    external = cfg.plant_fmu is not None
+    sc_m = _model_scenario(sc_d) if external else sc_d
     em = None
     if o.method == "performance":
-        em = error_model(sc_d, cfg_d, ops, lm, cases=cases)
+        em = error_model(sc_m, loop_config(sc_m) if external else cfg_d, ops, lm, cases=cases)
         des = design_performance(em, o.spec, robot=robot, maxiter=o.maxiter)
     else:
         des = design(ops, lm, o.spec, o.method)
@@ -370,11 +375,24 @@ def _design_gains(sc, o: _Options) -> _Designed:
                                                   times=[op.t for op in ops])) if mis else None
     refinement = None
     if o.refine:
-        refinement = refine_in_cosim(sc_d, cfg_d, (kp0, kv0), (des.kp, des.kv), cases,
+        refinement = refine_in_cosim(sc_d, cfg_d, (kp0, kv0), (des.kp, des.kv),
+                                     [("external plant", 1.0, {})] if external else cases,
                                      [ops] + ([ops_mis] if ops_mis is not None else []), lm, o.spec)
         if refinement["chosen"] != 1.0:
             des = _refined_design(des, refinement, ops, lm, o.spec, em)
     return _Designed(cfg, lm, ops, ops_mis, mis, kp0, kv0, paper, des, em, refinement)
+
+
+def _model_scenario(sc):
+    """The scenario with softpcc's PCC plant of ``[robot]`` in place of an external plant FMU
+    (its ``[plant.regulator]`` kept)."""
+    import dataclasses
+
+    from softpcc.scenario.schema import PlantSpec
+
+    p = sc.plant
+    return dataclasses.replace(sc, plant=PlantSpec(delay_offset=p.delay_offset,
+                                                   lag_scale=p.lag_scale, gain=p.gain))
 
 
 def _refined_design(des: Design, refinement: dict, ops, lm, spec: Spec, em) -> Design:
@@ -434,7 +452,7 @@ def _prove_in_cosim(sc, o: _Options, d: _Designed, rows: dict) -> dict:
     sc_c = sc.with_overrides({"duration": o.cosim_duration}) if o.cosim_duration else sc
     cfg_c = loop_config(sc_c)
     plants = {"nominal": {}}
-    if d.mis:
+    if d.mis and cfg_c.plant_fmu is None:  # an external plant has no PCC parameters to mismatch
         plants["mismatched"] = d.mis
         plants["mismatched_minus"] = mismatch_parameters(sc.robot(), -o.mismatch)
     cs = {"duration_s": sc_c.duration}
@@ -444,7 +462,7 @@ def _prove_in_cosim(sc, o: _Options, d: _Designed, rows: dict) -> dict:
                          for pl in plants}
     for label in ("paper", "tuned"):
         rows[label]["rms_error_m"] = cs[label]["nominal"]["rms_error_m"]
-        if d.mis:
+        if "mismatched" in plants:
             rows[label]["rms_mismatch_m"] = cs[label]["mismatched"]["rms_error_m"]
             rows[label]["rms_mismatch_minus_m"] = cs[label]["mismatched_minus"]["rms_error_m"]
     return cs
