@@ -122,7 +122,7 @@ def test_rod_statics_are_the_analytic_arc(rod_fmu):
     theta, n_el = math.hypot(tx, ty), cfg["elements"]
     assert theta > 0.3  # a real bend, not the straight rod
     # the discrete rod's element angles i theta / (n - 1) against the arc's (i + 1/2) theta / n:
-    # a tip error of about L0 theta^2 / (12 n); allowed twice that (measured 0.33 mm, 0.21 mm)
+    # a tip error of about L0 theta^2 / (12 n); allowed twice that (0.37 mm; measured 0.21 mm)
     err = np.linalg.norm(got[:3] - tip.ravel())
     assert err < L0 * theta ** 2 / (6 * n_el), (got[:3], tip.ravel())
     assert np.max(np.abs(got[3:].reshape(3, 3) - R)) < 1e-3, got[3:].reshape(3, 3) - R
@@ -292,7 +292,7 @@ def test_sweep_ships_the_external_fmu_to_workers(tmp_path, rod_fmu, capsys):
 
 def test_learn_on_the_rod(tmp_path, rod_fmu, capsys):
     """``softpcc learn`` on the rod: two trials of 1.5 s, the second better than the first
-    (measured 11.8 -> 2.6 mm)."""
+    (measured 7.9 -> 4.4 mm)."""
     sc = _scenario(tmp_path, rod_fmu, 1.5)
     out = tmp_path / "learn"
     rc = cli.main(["learn", str(sc), "--trials", "2", "--quiet", "--out", str(out)])
@@ -323,7 +323,7 @@ def test_export_ssp_has_the_external_plant(tmp_path, rod_fmu, capsys):
 @pytest.mark.slow
 def test_tune_on_the_rod(tmp_path, rod_fmu, capsys):
     """``softpcc tune`` on the rod: designed on the PCC model, refined and proven by
-    co-simulation on the rod (1.5 s: paper gains 11.8 mm, tuned 3.6 mm measured)."""
+    co-simulation on the rod (1.5 s: paper gains 7.9 mm, tuned 7.4 mm measured)."""
     sc = _scenario(tmp_path, rod_fmu, 1.5)
     out = tmp_path / "tune"
     rc = cli.main(["tune", str(sc), "--quiet", "--out", str(out)])
