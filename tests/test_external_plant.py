@@ -193,6 +193,16 @@ def test_true_state_estimation_refused_without_states(tmp_path, rod_fmu, capsys)
     assert not (tmp_path / "out").exists()
 
 
+def test_animation_refused_without_states(tmp_path, rod_fmu, capsys):
+    """The animation draws the robot from q.*: refused before the run on the rod, nothing written
+    (before, the whole run went through, then failed with '0 state columns q.*')."""
+    sc = _scenario(tmp_path, rod_fmu, 0.2, "")
+    sc.write_text(sc.read_text().replace("[outputs]", "[outputs]\nanimation = true"))
+    rc, err = _run_cli(capsys, ["run", str(sc), "--out", str(tmp_path / "out")])
+    assert rc == 2 and "[outputs] animation" in err and "q.*" in err, err
+    assert not (tmp_path / "out").exists()
+
+
 def test_map_of_an_unknown_signal_refused(tmp_path, rod_fmu, capsys):
     sc = _scenario(tmp_path, rod_fmu, 0.2, '\n[plant.map]\n"seg1.p9" = "u9"\n')
     rc, err = _run_cli(capsys, ["run", str(sc), "--out", str(tmp_path / "out")])

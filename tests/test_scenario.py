@@ -435,3 +435,32 @@ def test_controller_program_learned_and_repetitive_keys(tmp_path):
     msg = error_of(tmp_path, MINIMAL + "[controller]\nrepetitive = true\nrepetitive_period = 1.0\n"
                    "repetitive_gain = 1.5\n")
     assert "[controller] repetitive_gain = 1.5: must be in (0, 1]" in msg
+
+
+# ---------------------------------------------------------------- [plant] fmu (issue 22)
+
+CLOSED = MINIMAL + "duration = 0.5\n"
+
+
+def test_plant_fmu_path_relative_to_the_scenario_and_map(tmp_path):
+    """``[plant] fmu`` resolves against the scenario's folder; ``[plant.map]`` pairs kept sorted."""
+    (tmp_path / "sub").mkdir()
+    (tmp_path / "sub" / "robot.fmu").write_bytes(b"not checked here")
+    f = write(tmp_path, 'duration = 0.5\n' + MINIMAL + '[plant]\nfmu = "sub/robot.fmu"\n'
+              '[plant.map]\n"seg1.p2" = "u2"\n"seg1.p1" = "u1"\n')
+    sc = load_scenario(f)
+    assert sc.plant.fmu == (tmp_path / "sub" / "robot.fmu").resolve()
+    assert sc.plant.map == (("seg1.p1", "u1"), ("seg1.p2", "u2"))
+    assert not sc.plant.nominal
+
+
+@pytest.mark.parametrize("extra, words", [
+    ('[plant.map]\n"seg1.p1" = "u1"\n', "[plant.map]: only with [plant] fmu"),
+    ('[plant]\nfmu = "missing.fmu"\n', '[plant] fmu = "missing.fmu": file not found'),
+    ('[plant]\nfmu = "r.fmu"\nmodel = "sections"\n', '[plant] model = "sections": does not apply'),
+    ('[plant]\nfmu = "r.fmu"\n[plant.map]\n"seg1.p1" = 3\n', "[plant.map] seg1.p1 = 3: must be"),
+])
+def test_plant_fmu_errors(tmp_path, extra, words):
+    (tmp_path / "r.fmu").write_bytes(b"")
+    msg = error_of(tmp_path, "duration = 0.5\n" + MINIMAL + extra)
+    assert words in msg, msg

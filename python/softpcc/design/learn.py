@@ -279,6 +279,10 @@ def learn(scenario, out_dir=None, trials: int = 10, quiet: bool = True, cfg=None
                            "repetitive control (both learn the same feedforward)")
     robot = sc.robot()
     cfg = cfg or loop_config(sc)
+    if cfg.plant_fmu is not None:  # an external plant: its interface before any work
+        from softpcc.loop.wiring import check_plant_interface
+
+        check_plant_interface(robot, cfg)
     ref = scenario_reference(sc, cfg)
     fm = fmus or fmus_for(robot, fmi_version=cfg.fmi_version, plant_model=cfg.plant_model,
                           sections=cfg.plant_sections)  # the plant [plant] says

@@ -20,7 +20,7 @@ from softpcc.loop.config import LoopConfig, loop_config
 from softpcc.loop.fmus import _fmus_in_background
 from softpcc.loop.master import CosimResult, loop_step_function, simulate
 from softpcc.loop.reference import Reference, build_reference
-from softpcc.loop.wiring import check_plant_interface
+from softpcc.loop.wiring import check_plant_interface, plant_has_states
 from softpcc.model import dynamics as dyn_mod
 from softpcc.model.robot import Robot
 from softpcc.outputs import figure_workers as figure_workers_mod, progress as progress_mod
@@ -124,6 +124,10 @@ def _run(sc, robot: Robot, cfg: LoopConfig, out_dir, fmus, progress: bool, worke
     c0 = clock()
     if cfg.plant_fmu is not None:  # an external plant: its interface before anything else
         check_plant_interface(robot, cfg)
+        if out_dir is not None and sc.outputs.animation and not plant_has_states(robot, cfg):
+            raise SoftPCCError(f"{sc.path}: [outputs] animation: the animation draws the robot "
+                               f"from the plant's PCC states q.*, which {cfg.plant_fmu.name} "
+                               f"does not give; set animation = false")
     pending = None if fmus else _fmus_in_background(robot, cfg.fmi_version, cfg.plant_model,
                                                        cfg.plant_sections)
     c1 = clock()

@@ -128,7 +128,7 @@ def check_plant_interface(robot: Robot, cfg: LoopConfig) -> None:
                            f"the loop needs an FMI 2.0 or 3.0 co-simulation plant")
     found = {v.name: v for v in md.modelVariables}
     need = plant_signals(robot, states=cfg.estimator == "true")
-    ours = {nm for nm, _, _ in need}
+    ours = {nm for nm, _, _ in plant_signals(robot, states=True)}  # q.* it may have, mapped
     for k in cfg.plant_map:
         if k not in ours:
             raise SoftPCCError(f"[plant.map] {k}: not a plant signal the loop connects "
@@ -156,6 +156,19 @@ def check_plant_interface(robot: Robot, cfg: LoopConfig) -> None:
         if not same_unit(got, unit):
             raise SoftPCCError(f"{path}: variable {label}: unit {got or 'none'!r}, "
                                f"expected {unit!r}")
+
+
+def plant_has_states(robot: Robot, cfg: LoopConfig) -> bool:
+    """True when the loop's plant gives the PCC states ``q.*`` (softpcc's plants always do;
+    an external FMU when it has them as outputs, by their ``[plant.map]`` names)."""
+    if cfg.plant_fmu is None:
+        return True
+    from fmpy import read_model_description
+
+    found = {v.name: v.causality for v in
+             read_model_description(str(cfg.plant_fmu), validate=False).modelVariables}
+    return all(found.get(cfg.plant_map.get(nm, nm)) == "output"
+               for nm, _, _ in plant_signals(robot, states=True) if nm.startswith("q."))
 
 
 def _inputs_of(conns, role: str) -> list[str]:

@@ -349,6 +349,10 @@ def _design_gains(sc, o: _Options) -> _Designed:
     from softpcc.loop.config import loop_config
 
     cfg = loop_config(sc)
+    if cfg.plant_fmu is not None:  # an external plant: its interface before any work
+        from softpcc.loop.wiring import check_plant_interface
+
+        check_plant_interface(sc.robot(), cfg)
     lm = loop_model_of(cfg, o.pade_order, o.estimator_delay)
     ops = scenario_operating_points(sc, o.n_points, cfg)
     robot = sc.robot()
