@@ -279,9 +279,9 @@ def test_e1_closed_loop_on_the_rod_4s(tmp_path, rod_fmu):
 # the other commands on an external plant
 # ---------------------------------------------------------------------------
 def test_sweep_ships_the_external_fmu_to_workers(tmp_path, rod_fmu, capsys):
-    """The study's bundle carries the external FMU's bytes, a worker's copy is what its
-    scenario names (``plant.fmu`` override), and ``softpcc sweep`` on a local Dask
-    cluster runs the rod for each grid value."""
+    """The study's bundle carries the external FMU's bytes and a worker's copy is what its
+    scenario names (``plant.fmu`` override); ``plant.NAME`` the FMU does not have is refused
+    before any run, in one line."""
     from softpcc.design.study.execution import make_bundle, materialise
     from softpcc.scenario import load_scenario
 
@@ -291,8 +291,21 @@ def test_sweep_ships_the_external_fmu_to_workers(tmp_path, rod_fmu, capsys):
     scen, fmus, extra = materialise(bundle, tmp_path / "worker")
     assert load_scenario(scen, overrides=extra).plant.fmu == Path(fmus["plant"]).resolve()
     assert Path(fmus["plant"]).read_bytes() == rod_fmu.read_bytes()
+    rc = cli.main(["sweep", "--scenario", str(sc), "--grid", "plant.seg1.a4=1,2",
+                   "--scheduler", "serial", "--out", str(tmp_path / "bad")])
+    err = capsys.readouterr().err
+    assert rc == 2 and "plant.seg1.a4: not a parameter of" in err and err.count("\n") == 1, err
+    assert not (tmp_path / "bad").exists()
+
+
+@pytest.mark.slow
+def test_sweep_on_a_local_cluster_sets_the_rods_own_parameter(tmp_path, rod_fmu, capsys):
+    """``softpcc sweep`` on a local Dask cluster (the bundle's FMU on the worker) runs the rod
+    for each value of its own parameter ``plant.seg1.EI`` (35 s under load: slow)."""
+    sc = _scenario(tmp_path, rod_fmu, 0.2)
     out = tmp_path / "sweep"
-    rc = cli.main(["sweep", "--scenario", str(sc), "--grid", "regulator.delay=0.08,0.12",
+    # plant.NAME sets the external FMU's own parameter NAME (here the rod's bending stiffness)
+    rc = cli.main(["sweep", "--scenario", str(sc), "--grid", "plant.seg1.EI=0.0002,0.0003",
                    "--workers", "1", "--quiet", "--out", str(out)])
     assert rc == 0, capsys.readouterr().err
     rows = read_csv(out / "results.csv")[0]

@@ -9,6 +9,8 @@ scenario's one-line error and where the key was given.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import json
 
 from softpcc.errors import SoftPCCError
@@ -75,7 +77,10 @@ def validate_study(st, sources: dict | None = None) -> None:
             if not sc.closed_loop:
                 raise SoftPCCError(f"{st.scenario}: duration: missing (a study runs closed-loop "
                                    f"scenarios)")
-            _check_plant_keys(sc.robot(), plant, scale)
+            if sc.plant.fmu is not None:
+                _check_external_plant_keys(sc.plant.fmu, plant, scale)
+            else:
+                _check_plant_keys(sc.robot(), plant, scale)
         except SoftPCCError as e:
             key = _culprit(str(e), merged)
             where = sources.get(key, str(st.path or "study")) if key else str(st.path or "study")
@@ -89,6 +94,21 @@ def _is_number(v) -> bool:
         return True
     except (TypeError, ValueError):
         return False
+
+
+def _check_external_plant_keys(fmu, plant: dict, scale: dict) -> None:
+    """An external plant FMU's ``plant.NAME`` must be one of its parameters; no ``plant_scale``."""
+    from fmpy import read_model_description
+
+    if scale:
+        raise SoftPCCError(f"plant_scale.{next(iter(scale))}: scales softpcc's model parameters; "
+                           f"an external plant FMU's are set by plant.NAME")
+    pars = sorted(v.name for v in read_model_description(str(fmu), validate=False).modelVariables
+                  if v.causality == "parameter")
+    for k in plant:
+        if k not in pars:
+            raise SoftPCCError(f"plant.{k}: not a parameter of {Path(fmu).name}; its parameters: "
+                               f"{', '.join(pars)}")
 
 
 def _check_plant_keys(robot, plant: dict, scale: dict) -> None:

@@ -148,6 +148,11 @@ def _plant_parameters(sc, cfg, plant: dict, scale: dict) -> dict:
     """The plant FMU's parameters with a run's ``plant.*`` values and ``plant_scale.*`` factors."""
     from softpcc.model import dynamics as dyn_mod
 
+    if cfg.plant_fmu is not None:  # an external plant: plant.NAME sets its own variable NAME
+        if scale:
+            raise SoftPCCError(f"plant_scale.{next(iter(scale))}: scales softpcc's model "
+                               f"parameters; an external plant FMU's are set by plant.NAME")
+        return {**cfg.plant_parameters, **plant}
     robot = sc.robot()
     names = [v.name for v in dyn_mod.param_vars(robot)]
     nominal = dict(zip(names, dyn_mod.param_values(robot)))
