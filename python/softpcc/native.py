@@ -463,6 +463,13 @@ class NativeFunction:
         if self._call():
             raise SoftPCCError(f"native function {self.name} failed")
 
+    def raw_pointers(self) -> tuple[int, int, int, int, int]:
+        """``(function, arg, res, iw, w)`` addresses: the call a C caller makes,
+        ``function(arg, res, iw, w, 0)``, on this object's buffers (kept alive by it)."""
+        fn = ctypes.cast(self._lib[self.name], ctypes.c_void_p).value
+        return (fn, ctypes.addressof(self._arg), ctypes.addressof(self._res),
+                ctypes.addressof(self._iw), self._w.ctypes.data)
+
     def bind_output(self, i: int, buffer: np.ndarray) -> None:
         """Write output ``i`` into ``buffer`` (contiguous float64 of its size) from now on."""
         if (buffer.dtype != np.float64 or buffer.shape != self.outputs[i].shape

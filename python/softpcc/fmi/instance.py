@@ -274,6 +274,11 @@ class Instance:
             return f(hd, ct, ch, yes, *flags)
         return step3
 
+    def function_address(self, name: str) -> int:
+        """Address of one of the FMU's exported C functions (e.g. ``fmi2DoStep``), for a
+        caller in C (:mod:`softpcc.loop.compiled`); valid while the instance lives."""
+        return ctypes.cast(getattr(self.fmu.dll, name), c_void_p).value
+
     def check(self, what: str, status: int, t: float | None = None) -> None:
         """Raise :class:`SoftPCCError` with the FMU's last message if ``status`` is an error."""
         if status > 1:

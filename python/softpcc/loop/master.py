@@ -125,7 +125,8 @@ class CosimResult:
 # the loop
 # ---------------------------------------------------------------------------
 def simulate(robot: Robot, reference: Reference, cfg: LoopConfig, fmus: dict,
-             progress: bool = False, logger=None) -> CosimResult:
+             progress: bool = False, logger=None, master: str | None = None,
+             profile: bool = False) -> CosimResult:
     """Run the closed loop.
 
     Four named steps: open and wire the FMUs (:func:`softpcc.loop.wiring._open_fmus`), build the
@@ -145,6 +146,14 @@ def simulate(robot: Robot, reference: Reference, cfg: LoopConfig, fmus: dict,
         Paths of the ``"plant"``, ``"regulator"``, ``"imu"``, ``"camera"`` FMUs.
     progress : bool
         Print a progress bar on stderr.
+    master : {"auto", "compiled", "python"}, optional
+        Who runs the steps (default ``$SOFTPCC_MASTER`` or ``auto``): the C driver
+        (:mod:`softpcc.loop.compiled`, the same results bit for bit) wherever it can,
+        always (an error where it cannot), or the Python loop (:func:`_run_loop`).
+        ``summary["master"]`` says which ran, ``summary["master_fallback"]`` why not C.
+    profile : bool
+        The C driver times every FMU call and part of the step
+        (``summary["time_split_s"]["compiled_profile"]``).
 
     Returns
     -------
@@ -152,6 +161,9 @@ def simulate(robot: Robot, reference: Reference, cfg: LoopConfig, fmus: dict,
         If a step fails part-way, the result holds everything up to the
         failure and ``summary["failed"]`` says why.
     """
+    from softpcc.loop import compiled as compiled_mod
+
+    choice = compiled_mod.master_choice(master)
     h = cfg.step
     K = int(round(cfg.duration / h)) + 1
     n_pre = int(round(cfg.controller.preview / h))
@@ -164,22 +176,39 @@ def simulate(robot: Robot, reference: Reference, cfg: LoopConfig, fmus: dict,
     if online is not None:
         online(0)  # the points the first step needs (the start state among them)
 
-    wall0 = time.perf_counter()
+    clock = time.perf_counter
+    wall0 = clock()
     opened: list = []
     try:
         w = _open_fmus(robot, dyn, reference, cfg, fmus, logger, opened)
+        c1 = clock()
         step_fn, S = _loop_step(robot, dyn, reference, cfg, w)
+        c2 = clock()
         sched = _sensor_schedule(cfg, K)
         bounds = _bounds_check(robot, reference, w)
-        run = _run_loop(w, step_fn, S, sched, reference, cfg, K, progress, time.perf_counter() - wall0,
-                        bounds)
+        why = compiled_mod.fallback_reason(w, cfg, reference, S) if choice != "python" \
+            else "asked for (master = python)"
+        if why is not None and choice == "compiled":
+            raise SoftPCCError(f"the compiled loop cannot run this loop: {why}")
+        setup = {"fmus": c1 - wall0, "loop_step_and_feedforward": c2 - c1,
+                 "schedule_and_bounds": clock() - c2}
+        if why is None:
+            run = _Run(*compiled_mod.run_loop(w, step_fn, S, sched, cfg, K, progress,
+                                              clock() - wall0, bounds, BOUNDS_EVERY, profile))
+        else:
+            run = _run_loop(w, step_fn, S, sched, reference, cfg, K, progress, clock() - wall0,
+                            bounds)
     finally:
         for inst in opened:
             inst.free()
-    wall = time.perf_counter() - wall0
+    wall = clock() - wall0
     if hasattr(reference, "finish"):
         reference.finish(run.k_done)
-    return _result(robot, reference, cfg, w, run, wall)
+    res = _result(robot, reference, cfg, w, run, wall)
+    res.summary["master"] = "python" if why is not None else "compiled"
+    res.summary["master_fallback"] = why
+    res.summary["setup_split_s"] = setup
+    return res
 
 
 def _loop_step(robot: Robot, dyn, reference: Reference, cfg: LoopConfig, w: _Wiring):
