@@ -109,14 +109,15 @@ class Instance:
             raise SoftPCCError(f"{self.path}: FMU has no {'co-simulation' if interface == 'cs' else 'model-exchange'} interface")
         self.vars = {v.name: v for v in md.modelVariables}
         self._messages = []
+        self._logger = logger  # replaced by reset()
 
         def log(*args):
             # fmi2: (env, instanceName, status, category, message); fmi3: (env, status, category, message)
             msg = args[-1]
             text = msg.decode(errors="replace") if isinstance(msg, bytes) else str(msg)
             self._messages.append(text)
-            if logger:
-                logger(f"{name}: {text}")
+            if self._logger:
+                self._logger(f"{name}: {text}")
 
         args = dict(guid=md.guid, unzipDirectory=self.unzipdir,
                     modelIdentifier=kind.modelIdentifier, instanceName=name)
@@ -157,14 +158,29 @@ class Instance:
             self._last = c_double(0.0)
         self._h = self.handle if isinstance(self.handle, int) else \
             ctypes.cast(self.handle, c_void_p).value
+        self._initialize(parameters, start_time)
+
+    def _initialize(self, parameters: dict | None, start_time: float) -> None:
+        """Parameters, then initialisation (an instance just instantiated or reset)."""
         if parameters:
             self.set_by_name(parameters)
         if self.fmi_version == 2:
             self.fmu.setupExperiment(startTime=start_time)
         self.fmu.enterInitializationMode(**({} if self.fmi_version == 2 else {"startTime": start_time}))
         self.fmu.exitInitializationMode()
-        if interface == "me":
+        if self.interface == "me":
             self.me = MEStepper(self, start_time)
+
+    def reset(self, parameters: dict | None = None, start_time: float = 0.0, logger=None) -> None:
+        """Back to a just-instantiated instance (FMI ``Reset``), then initialised as a new one.
+
+        The run that follows is the run of a freshly instantiated FMU, bit for bit
+        (``tests/test_compiled_loop.py``), without loading and instantiating it again.
+        """
+        self.fmu.reset()  # FMPy raises on an error status
+        self._messages.clear()
+        self._logger = logger
+        self._initialize(parameters, start_time)
 
     # --- variables ---------------------------------------------------------
     def vr(self, name: str) -> int:
@@ -296,6 +312,87 @@ class Instance:
         except Exception:
             pass
         self.fmu.freeInstance()
+
+
+class InstancePool:
+    """FMU instances kept between runs and reset (FMI ``Reset``) rather than loaded again.
+
+    :meth:`acquire` hands out an idle instance of the same FMU file (same path, size
+    and modification time), interface and instance name, reset and initialised with
+    the run's parameters, or a new :class:`Instance`; :meth:`release` keeps it for the
+    next run (at most ``max_idle`` per kind) or frees it.  Thread-safe: an instance is
+    used by one run at a time.  ``$SOFTPCC_FMU_REUSE=0`` (or ``enabled = False``) makes
+    every run instantiate its FMUs afresh.
+    """
+
+    def __init__(self, max_idle: int = 4):
+        import os
+        import threading
+
+        self.max_idle = max_idle
+        self.enabled = os.environ.get("SOFTPCC_FMU_REUSE", "1") != "0"
+        self._idle: dict = {}
+        self._lock = threading.Lock()
+        self.reused = self.created = 0
+
+    @staticmethod
+    def _key(path: Path, name: str, interface: str):
+        st = Path(path).stat()
+        return (str(Path(path).resolve()), st.st_mtime_ns, st.st_size, name, interface)
+
+    def acquire(self, path: Path, name: str, interface: str = "cs",
+                parameters: dict | None = None, logger=None) -> Instance:
+        """An initialised instance of ``path`` (reset if it ran before), as :class:`Instance` takes."""
+        if not Path(path).exists():  # Instance's message
+            return Instance(path, name, interface, parameters, logger=logger)
+        key = self._key(path, name, interface) if self.enabled else None
+        inst = None
+        if key is not None:
+            with self._lock:
+                idle = self._idle.get(key)
+                inst = idle.pop() if idle else None
+        if inst is not None:
+            try:
+                inst.reset(parameters, logger=logger)
+                self.reused += 1
+                return inst
+            except Exception:  # a reset that fails: start afresh
+                inst.free()
+        inst = Instance(path, name, interface, parameters, logger=logger)
+        inst._pool_key = key
+        self.created += 1
+        return inst
+
+    def release(self, inst: Instance, healthy: bool = True) -> None:
+        """Keep ``inst`` for the next run (``healthy``: its run ended without an FMU error), or free it."""
+        key = getattr(inst, "_pool_key", None)
+        if key is None or not healthy or not self.enabled:
+            inst.free()
+            return
+        try:
+            inst.fmu.terminate()
+        except Exception:
+            inst.free()
+            return
+        inst._logger = None
+        with self._lock:
+            idle = self._idle.setdefault(key, [])
+            if len(idle) < self.max_idle:
+                idle.append(inst)
+                return
+        inst.free()
+
+    def clear(self) -> None:
+        """Free every idle instance."""
+        with self._lock:
+            idle, self._idle = self._idle, {}
+        for lst in idle.values():
+            for inst in lst:
+                inst.free()
+
+
+POOL = InstancePool()
+"""The process's pool (the master's FMUs: :func:`softpcc.loop.wiring._open_fmus`)."""
 
 
 class MEStepper:

@@ -176,9 +176,12 @@ def simulate(robot: Robot, reference: Reference, cfg: LoopConfig, fmus: dict,
     if online is not None:
         online(0)  # the points the first step needs (the start state among them)
 
+    from softpcc.fmi.instance import POOL
+
     clock = time.perf_counter
     wall0 = clock()
     opened: list = []
+    healthy = False
     try:
         w = _open_fmus(robot, dyn, reference, cfg, fmus, logger, opened)
         c1 = clock()
@@ -198,9 +201,11 @@ def simulate(robot: Robot, reference: Reference, cfg: LoopConfig, fmus: dict,
         else:
             run = _run_loop(w, step_fn, S, sched, reference, cfg, K, progress, clock() - wall0,
                             bounds)
+        healthy = run.failed is None
     finally:
+        # kept for the next run of this process (reset then), unless the run failed
         for inst in opened:
-            inst.free()
+            POOL.release(inst, healthy)
     wall = clock() - wall0
     if hasattr(reference, "finish"):
         reference.finish(run.k_done)

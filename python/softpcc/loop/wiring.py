@@ -87,7 +87,7 @@ def _outputs_of(conns, role: str, to: str) -> list[str]:
 def _open_fmus(robot: Robot, dyn, reference: Reference, cfg: LoopConfig, fmus: dict,
                logger, opened: list) -> _Wiring:
     """Instantiate the four FMUs (each appended to ``opened`` at once) and resolve their signals."""
-    from softpcc.fmi.instance import Instance
+    from softpcc.fmi.instance import POOL
 
     N, n = robot.n_segments, robot.n_ik * robot.n_segments
     snames = names_mod.state_names(robot)
@@ -99,7 +99,8 @@ def _open_fmus(robot: Robot, dyn, reference: Reference, cfg: LoopConfig, fmus: d
     itf = cfg.interface
 
     def open_one(role, params):
-        inst = Instance(fmus[role], role, itf, params, logger=logger)
+        # reset and reused when this process ran the same FMU before (FMI Reset)
+        inst = POOL.acquire(fmus[role], role, itf, params, logger=logger)
         opened.append(inst)
         return inst
 

@@ -1,0 +1,112 @@
+"""FMUs instantiated once per process and reset between runs (issue 26).
+
+A reset instance (FMI ``Reset``, then its parameters and initialisation) must give the
+run of a freshly instantiated one, bit for bit, even when the run before it had other
+parameters and left the FMU in another state; the master's runs reuse them
+(:class:`softpcc.fmi.instance.InstancePool`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from softpcc.fmi.instance import POOL, Instance, InstancePool
+from softpcc.loop import master
+from softpcc.loop import scenario_run
+from softpcc.loop.config import loop_config
+from softpcc.loop.fmus import fmus_for
+from softpcc.scenario import load_scenario
+from helpers import SCENARIOS
+from test_compiled_loop import assert_bit_identical
+
+
+@pytest.fixture(scope="module")
+def e1():
+    sc = load_scenario(SCENARIOS / "e1_circle.toml", overrides={"duration": 1.2})
+    cfg = loop_config(sc)
+    robot = sc.robot()
+    return sc, robot, cfg, fmus_for(robot, fmi_version=cfg.fmi_version)
+
+
+def _drive(inst: Instance, steps: int = 200, h: float = 0.004) -> np.ndarray:
+    """A pressure ramp into the plant; every output at every step."""
+    outs = [v.name for v in inst.md.modelVariables if v.causality == "output"]
+    ins = [v.name for v in inst.md.modelVariables if v.causality == "input"]
+    rows = []
+    for k in range(steps):
+        inst.set_by_name({nm: 2000.0 + 40.0 * k * (j + 1) for j, nm in enumerate(ins)})
+        inst.do_step(k * h, h)
+        rows.append(inst.get_by_name(outs))
+    return np.array(rows)
+
+
+@pytest.mark.parametrize("version", [2, 3])
+def test_a_reset_plant_runs_as_a_fresh_one(e1, version):
+    sc, robot, cfg, _ = e1
+    path = fmus_for(robot, fmi_version=version)["plant"]
+    first = {"seg1.eps_start": 0.02, "seg1.kx_start": 3.0}  # another start, other parameters
+    used = Instance(path, "plant", parameters=first)
+    _drive(used, 150)
+    used.reset({"seg1.eps_start": 0.01})
+    again = _drive(used)
+    fresh = Instance(path, "plant", parameters={"seg1.eps_start": 0.01})
+    ref = _drive(fresh)
+    used.free()
+    fresh.free()
+    assert np.array_equal(again.view(np.uint64), ref.view(np.uint64))
+    assert np.ptp(ref[:, 0]) > 0  # the run moved
+
+
+def test_a_reset_camera_draws_the_fresh_ones_noise(e1):
+    """The camera's noise generator starts again from the new run's seed."""
+    sc, robot, cfg, fm = e1
+    pars = {**cfg.camera, "noise_std": 1e-3, "seed": 2}
+    used = Instance(fm["camera"], "camera", parameters={**pars, "seed": 5})
+    other = _drive(used, 90)
+    used.reset(pars)
+    again = _drive(used, 90)
+    used.free()
+    fresh = Instance(fm["camera"], "camera", parameters=pars)
+    ref = _drive(fresh, 90)
+    fresh.free()
+    assert np.array_equal(again.view(np.uint64), ref.view(np.uint64))
+    assert not np.array_equal(other, ref)  # the seed matters: the noise is there
+
+
+def test_the_masters_reused_fmus_give_the_fresh_run(e1):
+    """simulate with fresh FMUs, then with FMUs reset after a run of a different plant
+    (30 % heavier, a different start): the same record, bit for bit; the pool reused them."""
+    sc, robot, cfg, fm = e1
+    ref = scenario_run._reference(sc, cfg)
+    POOL.clear()
+    POOL.enabled = False
+    try:
+        fresh = master.simulate(robot, ref, cfg, fm)
+    finally:
+        POOL.enabled = True
+    other = dataclasses.replace(cfg, plant_parameters={"seg1.eps_start": 0.015})
+    master.simulate(robot, ref, other, fm)
+    reused0 = POOL.reused
+    again = master.simulate(robot, ref, cfg, fm)
+    assert POOL.reused - reused0 == 4  # plant, regulator, IMU, camera
+    assert_bit_identical(fresh, again)
+    py = master.simulate(robot, ref, cfg, fm, master="python")
+    assert_bit_identical(fresh, py)
+
+
+def test_the_pool_frees_what_it_does_not_keep(e1):
+    sc, robot, cfg, fm = e1
+    pool = InstancePool(max_idle=1)
+    a = pool.acquire(fm["regulator"], "regulator")
+    b = pool.acquire(fm["regulator"], "regulator")
+    assert a is not b
+    pool.release(a)
+    pool.release(b)  # one idle at most: freed
+    c = pool.acquire(fm["regulator"], "regulator")
+    assert c is a and pool.reused == 1
+    pool.release(c, healthy=False)  # a failed run's instance is not kept
+    assert pool.acquire(fm["regulator"], "regulator") is not a
+    pool.clear()
