@@ -110,3 +110,33 @@ def test_the_pool_frees_what_it_does_not_keep(e1):
     pool.release(c, healthy=False)  # a failed run's instance is not kept
     assert pool.acquire(fm["regulator"], "regulator") is not a
     pool.clear()
+
+
+def test_the_ik_of_a_path_is_solved_once_per_process(e1, monkeypatch):
+    """A second run of the same path reuses its IK (the same numbers bit for bit, a copy
+    the caller may change); another path, or another robot, is solved afresh."""
+    from softpcc.loop import reference as ref_mod
+
+    sc, robot, cfg, _ = e1
+    calls = []
+    real = ref_mod.solve_trajectory
+    monkeypatch.setattr(ref_mod, "solve_trajectory", lambda *a: calls.append(1) or real(*a))
+    monkeypatch.setattr(ref_mod, "_SOLVED", None)
+    a = scenario_run.scenario_reference(sc, cfg)
+    a.ik.x[:] = 0.0  # the caller's copy
+    b = scenario_run.scenario_reference(sc, cfg)
+    assert len(calls) == 1
+    monkeypatch.setattr(ref_mod, "_SOLVED", None)
+    fresh = scenario_run.scenario_reference(sc, cfg)
+    assert len(calls) == 2
+    for k in ("t", "p", "q", "qd", "qdd"):
+        assert np.array_equal(getattr(b, k).view(np.uint64), getattr(fresh, k).view(np.uint64))
+    assert np.array_equal(b.ik.x, fresh.ik.x)
+    held = load_scenario(SCENARIOS / "e1_circle.toml", overrides={"duration": 1.2,
+                                                                  "regulator.delay": 0.1})
+    c = scenario_run.scenario_reference(held, cfg)  # same path, another hold: same IK
+    assert len(calls) == 2 and not np.array_equal(c.q, b.q)
+    other = load_scenario(SCENARIOS / "e1_circle.toml", overrides={"duration": 1.2,
+                                                                   "robot.L0": 0.11})
+    scenario_run.scenario_reference(other, loop_config(other))
+    assert len(calls) == 3

@@ -8,7 +8,11 @@ Both start at the robot's initial state and blend into the path with
 
 from __future__ import annotations
 
+import collections
+import copy
 import dataclasses
+import hashlib
+import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -51,6 +55,38 @@ def smoothstep(s):
     return s * s * s * (10.0 - 15.0 * s + 6.0 * s * s)
 
 
+_SOLVED: "collections.OrderedDict" = None
+_SOLVED_MAX = 8
+_SOLVED_LOCK = threading.Lock()
+
+
+def solved_trajectory(robot: Robot, P: np.ndarray, options):
+    """:func:`softpcc.ik.solve_trajectory` of ``P``, solved once per process.
+
+    The IK is deterministic: the same robot, targets (compared bit for bit) and
+    options give the same solution, so the runs of a study that share a path (every
+    run but those that change the robot or the path) solve it once.  A copy is
+    returned; the last :data:`_SOLVED_MAX` paths are kept.
+    """
+    global _SOLVED
+    key = hashlib.sha256(b"\0".join((repr(robot).encode(), repr(options).encode(),
+                                      str(P.shape).encode(),
+                                      np.ascontiguousarray(P).tobytes()))).digest()
+    with _SOLVED_LOCK:
+        if _SOLVED is None:
+            _SOLVED = collections.OrderedDict()
+        hit = _SOLVED.get(key)
+        if hit is not None:
+            _SOLVED.move_to_end(key)
+            return copy.deepcopy(hit)
+    res = solve_trajectory(robot, P, options)
+    with _SOLVED_LOCK:
+        _SOLVED[key] = copy.deepcopy(res)
+        while len(_SOLVED) > _SOLVED_MAX:
+            _SOLVED.popitem(last=False)
+    return res
+
+
 def build_reference(robot: Robot, targets_at, h: float, n_steps: int, ik_options,
                     rates: bool = True, q0=None, lead_in: float = 0.0,
                     hold: float = 0.0) -> Reference:
@@ -85,7 +121,7 @@ def build_reference(robot: Robot, targets_at, h: float, n_steps: int, ik_options
     t = np.arange(n_steps) * h
     opts = dataclasses.replace(ik_options, x0=tuple(q0 * L0))
     P = np.asarray(targets_at(t), float)
-    res = solve_trajectory(robot, P, opts)
+    res = solved_trajectory(robot, P, opts)
     X = res.x.copy()
     n_lead = min(int(round((hold + lead_in) / h)), n_steps - 1)
     if n_lead:
