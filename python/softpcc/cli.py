@@ -187,7 +187,8 @@ def _summary_of(result: Any) -> dict:
 
 
 _SUMMARY_KEYS = ("solver", "mean_error_m", "max_error_m", "ms_per_point", "unreachable_points",
-                 "rms_error_m", "final_error_m", "sim_time_s", "wall_time_s", "realtime_factor")
+                 "rms_error_m", "final_error_m", "sim_time_s", "wall_time_s", "realtime_factor",
+                 "loop_realtime_factor", "process_realtime_factor")
 
 
 def _report(cmd: str, out: Path, result: Any, quiet: bool = False) -> None:

@@ -210,6 +210,7 @@ def simulate(robot: Robot, reference: Reference, cfg: LoopConfig, fmus: dict,
     if hasattr(reference, "finish"):
         reference.finish(run.k_done)
     res = _result(robot, reference, cfg, w, run, wall)
+    _loop_factor(res.summary, run.time_split)
     res.summary["master"] = "python" if why is not None else "compiled"
     res.summary["master_fallback"] = why
     res.summary["setup_split_s"] = setup
@@ -571,6 +572,18 @@ def _result(robot: Robot, reference: Reference, cfg: LoopConfig, w: _Wiring, run
             f"the loop diverged: tip error {summary['max_error_m']:.3g} m, more than the "
             f"robot's length {robot.total_length:.3g} m")
     return CosimResult(tt, signals, units, summary)
+
+
+def _loop_factor(summary: dict, split: dict) -> None:
+    """``loop_wall_time_s`` and ``loop_realtime_factor``: the communication steps alone.
+
+    ``wall_time_s`` (and ``realtime_factor``) count the whole :func:`simulate`: the
+    FMUs' loading or reset, the feedforward, the result; the loop's figure counts only
+    the steps (every part of ``time_split_s`` but ``setup``).
+    """
+    loop = sum(v for k, v in split.items() if k != "setup" and isinstance(v, float))
+    summary["loop_wall_time_s"] = loop
+    summary["loop_realtime_factor"] = summary["sim_time_s"] / loop if loop > 0 else math.inf
 
 
 def divergent(summary: dict, robot: Robot) -> bool:

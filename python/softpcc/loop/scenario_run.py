@@ -10,6 +10,7 @@ files or outputs.
 
 from __future__ import annotations
 
+import math
 import time
 from pathlib import Path
 
@@ -148,11 +149,21 @@ def _run(sc, robot: Robot, cfg: LoopConfig, out_dir, fmus, progress: bool, worke
                                       "ik": c3 - c2, "setup": (c2 - c1) + (c4 - c3),
                                       "loop": c6 - c5}
     res.summary["plant"] = cfg.plant or {"model": cfg.plant_model, "sections": cfg.plant_sections}
+    _process_factor(res.summary)
     if out_dir is not None:
         write_outputs(res, Path(out_dir), robot, figures=sc.outputs.figures,
                       animation=sc.outputs.animation and sc.outputs.animation_frames,
                       workers=workers)
     return res
+
+
+def _process_factor(summary: dict) -> None:
+    """``process_realtime_factor``: simulated time over the process's age so far
+    (interpreter start, imports, FMU builds or lookup, IK, set-up, loop and, once
+    :func:`write_outputs` has run, the files) -- what a user waits for, beside the
+    master's ``realtime_factor`` and the steps' ``loop_realtime_factor``."""
+    age = progress_mod.process_elapsed()
+    summary["process_realtime_factor"] = summary["sim_time_s"] / age if age > 0 else math.inf
 
 
 def robot_summary(robot: Robot) -> dict:
@@ -224,6 +235,8 @@ def write_outputs(res: CosimResult, out: Path, robot: Robot, figures: bool = Tru
     split = res.summary.setdefault("process_split_s", {})
     split["outputs"] = time.perf_counter() - t0
     res.summary["process_wall_time_s"] = progress_mod.process_elapsed()
+    res.summary["process_realtime_factor"] = (res.summary["sim_time_s"]
+                                              / max(res.summary["process_wall_time_s"], 1e-9))
     write_json(out / "summary.json", res.summary)
 
 
