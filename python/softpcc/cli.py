@@ -629,7 +629,7 @@ _BENCH_FLAGS = {
                                        "subset of the cases (study: serial,ceiling,cold,warm,tax; "
                                        "first-run: warm,cold; gap: E1,E3,E4,tune,tune_E3,tune_E4)"),
     "--repeats": dict(type=int, default=None,
-                      help="ik, fmu, cosim, first-run: repeats (median reported); study: rounds of the cases in alternation (each round's ratios and their median)"),
+                      help="ik, fmu, cosim, first-run, peers: repeats (median reported; cosim, peers: best); study: rounds of the cases in alternation (each round's ratios and their median)"),
     "--points": dict(type=int, default=None, help="ik: targets per case (default all)"),
     "--baseline-points": dict(default=None, help="ik: points each baseline solves, or 'all' (default 100)"),
     "--with-scaling": dict(action="store_true", help="ik: also the segments/m scaling study"),
@@ -638,7 +638,7 @@ _BENCH_FLAGS = {
     "--segments": dict(default=None, help="fmu, plant_step: robot sizes, e.g. 1,2,3,4"),
     "--fmi": dict(type=int, choices=(2, 3), default=None, help="fmu: FMI version (default 2)"),
     "--runs": dict(type=int, default=None, help="study: number of runs (default 256)"),
-    "--duration": dict(type=float, default=None, help="study: simulated time per run [s] (default 10)"),
+    "--duration": dict(type=float, default=None, help="study: simulated time per run [s] (default 10); peers: simulated time (default 10 and 60)"),
     "--workers": dict(type=int, default=None, help="study: Dask workers (default 2)"),
     "--trials": dict(type=int, default=None, help="learn, gap: trials per case (default 10)"),
     "--seeds": dict(type=int, default=None, help="identify: noisy repeats (default 5)"),
@@ -724,7 +724,8 @@ def bench_lines(result: Any) -> list[str]:
 def _args_bench(sp: argparse.ArgumentParser) -> None:
     """``softpcc bench``'s arguments."""
     sp.add_argument("kind", choices=("ik", "fmu", "cosim", "study", "plant_step", "first-run",
-                                       "sections", "elastica", "learn", "identify", "gap"),
+                                       "sections", "elastica", "learn", "identify", "gap",
+                                       "peers"),
                     help="which benchmark")
     sp.add_argument("--json", action="store_true", help="print the full JSON")
     for flag, kw in _BENCH_FLAGS.items():
@@ -753,6 +754,8 @@ def _args_bench(sp: argparse.ArgumentParser) -> None:
                  "  gap   data -> identify -> tune -> learn -> run on the robot != model plant\n"
                  "         (--cases E1,E3,E4,tune,tune_E3,tune_E4; tune is E1; a tune case reuses\n"
                  "         its scenario's identification when both run)\n"
+                 "  peers  E1's loop in softpcc against libcosim and FMPy's SSP master on the\n"
+                 "         exported SSP, one process, 10 s and 60 s (--duration: one of them)\n"
                  "options apply to the kinds listed in their help; others are refused.")
 def cmd_bench(args) -> int:
     """``softpcc bench``: run a benchmark, print its JSON (``--json``) or a summary."""
