@@ -89,11 +89,59 @@ def test_compiled_loop_stops_where_the_python_master_does():
     """A loop driven unstable leaves its bounds: same step, same message, same record."""
     # a plant 30 times heavier than the model (as tests/test_plant_spec.py)
     sc, robot, cfg, ref = _setup("e1_circle.toml", duration=3.0, **{"plant.scale.mass": 30.0})
-    py, c = _both(robot, ref, cfg, _fmus(robot, cfg))
+    fm = _fmus(robot, cfg)
+    py, c = _both(robot, ref, cfg, fm)
     assert py.summary["failed"], "the planted instability did not end the run"
+    assert "range" in py.summary["failed"] or "diverged" in py.summary["failed"]
+    assert 1 < py.summary["steps"] < 3.0 * 250
     assert c.summary["master"] == "compiled"
     assert c.summary["failed"] == py.summary["failed"]
     assert_bit_identical(py, c)
+    # in blocks of the progress bar's length: the same
+    bar = master.simulate(robot, ref, cfg, fm, master="compiled", progress=True)
+    assert_bit_identical(py, bar)
+
+
+def test_the_bounds_screen_flags_every_row_the_check_refuses():
+    """``bounds.screen`` (all rows at once) is a superset of ``bounds`` (row by row) on
+    rows pushed across every threshold, by a little and by much."""
+    from softpcc.loop.wiring import _open_fmus
+    from softpcc.model import dynamics as dyn_mod
+    from softpcc.model.robot import state_range
+
+    sc, robot, cfg, ref = _setup("e1_circle.toml")
+    fm = _fmus(robot, cfg)
+    res = master.simulate(robot, ref, cfg, fm)
+    opened = []
+    try:
+        w = _open_fmus(robot, dyn_mod.dynamics(robot), ref, cfg, fm, None, opened)
+        check = master._bounds_check(robot, ref, w)
+    finally:
+        for i in opened:
+            i.free()
+    K = res.summary["steps"]
+    rng = np.random.default_rng(3)
+    ks = rng.integers(0, K, 400)
+    Y = np.stack([res.signals[f"q.{s}"] for s in w.snames], axis=1)[ks]
+    Y = np.hstack([Y, np.stack([res["x"], res["y"], res["z"]], axis=1)[ks],
+                   np.zeros((len(ks), w.frame[w.at["y"]].size - Y.shape[1] - 3))])
+    lo, hi, th = state_range(robot)
+    n = len(w.snames) // 2
+    for i in range(len(ks)):
+        kind, scale = i % 5, 10.0 ** rng.uniform(-12, 0)
+        if kind == 0:
+            Y[i, 0] = lo[0] * (1 + scale) if i % 2 else hi[0] * (1 + scale)
+        elif kind == 1:
+            Y[i, 1] = th[0] / robot.segments[0].L0 * (1 + scale)
+        elif kind == 2:
+            Y[i, 2 * n:2 * n + 3] = ref.p[ks[i]] + robot.total_length * (1 + scale) / np.sqrt(3)
+        elif kind == 3:
+            Y[i, rng.integers(0, Y.shape[1])] = [np.nan, np.inf, -np.inf][i % 3]
+    refused = np.array([check(Y[i], int(ks[i]), ks[i] * cfg.step) is not None
+                        for i in range(len(ks))])
+    flagged = check.screen(Y, ks)
+    assert refused.sum() > 100 and (~refused).sum() > 50
+    assert not np.any(refused & ~flagged)
 
 
 def test_compiled_loop_reports_a_failing_fmu_call_like_the_python_master():

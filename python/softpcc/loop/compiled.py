@@ -12,9 +12,10 @@ libraries' pointers).  It works on the very buffers the Python master uses, with
 same floating-point operations in the same order, so both give the same results
 bit for bit (``tests/test_compiled_loop.py``, every scenario in ``scenarios/``).
 
-Python keeps what is not a step: the blocks end where the Python master checks the
-run's bounds (every :data:`softpcc.loop.master.BOUNDS_EVERY` steps), so the check,
-the progress bar and the failure messages are the master's own.
+Python keeps what is not a step: the run's bounds check (the master's own, on the
+outputs recorded at every :data:`softpcc.loop.master.BOUNDS_EVERY`-th step, after each
+block: the whole run without a progress bar, :data:`BLOCK_PROGRESS` steps with one),
+the progress bar and the failure messages.
 
 What the C driver does not do, the Python master does (:func:`fallback_reason` says
 why, ``summary["master"]`` which one ran): an IK reference solved during the run,
@@ -52,6 +53,9 @@ PROFILE_SLOTS = ("fmu_get.plant", "fmu_get.regulator", "fmu_get.imu", "fmu_get.c
                  "fmu_set.regulator", "fmu_set.plant", "fmu_step.plant", "fmu_step.regulator",
                  "fmu_set.imu", "fmu_step.imu", "fmu_set.camera", "fmu_step.camera", "routing")
 """The C driver's profile, in the order of its ``times`` (seconds, summed over the run)."""
+
+BLOCK_PROGRESS = 1250
+"""Steps between two updates of the progress bar (5 s at 250 Hz); without a bar, one block."""
 
 _ERR_WHAT = {1: "get", 2: "set", 3: "doStep", 4: "set/doStep", 5: "set/doStep"}
 
@@ -234,34 +238,50 @@ def clock_cost() -> float:
 
 def run_loop(w, step_fn, S: dict, sched, cfg, K: int, progress: bool, t_setup: float,
              bounds, bounds_every: int, profile: bool = False) -> tuple:
-    """The hot loop in C, in blocks between the bounds checks.
+    """The hot loop in C, in blocks, the bounds checked after each.
 
     The same steps, checks and failures as :func:`softpcc.loop.master._run_loop`: a
     failed ``get`` (or a failing loop step) raises, a failed ``set``/``doStep`` ends
-    the run with ``failed`` set, ``bounds(y, k, t)`` is called after step ``k`` when
-    ``k % bounds_every == 0`` on the outputs read at ``t_k``.
+    the run with ``failed`` set, and the run ends at the first step ``k`` with
+    ``k % bounds_every == 0`` whose recorded outputs ``bounds(y, k, t)`` refuses
+    (``bounds.screen`` finds the candidates of a block at once).
 
     Returns
     -------
     tuple
         ``(record, steps recorded, failed or None, time split)``.
     """
-    BOUNDS_EVERY = bounds_every
     clock = time.perf_counter
     c0 = clock()
     loop = CompiledLoop(w, step_fn, S, sched, cfg, K, profile)
     c1 = clock()
     h = cfg.step
     bar = progress_mod.Bar(f"simulating {cfg.duration:g} s", K - 1) if progress else (lambda k: None)
-    y = w.y_sig.values
+    # long blocks (the progress bar's, when there is one); the bounds are checked after
+    # each block on the recorded outputs (``bounds.screen`` at once, then ``bounds`` on
+    # the rows it flags): the same steps and messages as checking between the steps,
+    # the record cut after the failing one (the FMUs' steps past it are discarded)
+    block = BLOCK_PROGRESS if progress else K
+    y_cols = w.at["y"]
     failed = None
     t_c = 0.0
     k0 = 0
     while k0 < K:
-        k1 = min(K, (k0 // BOUNDS_EVERY + 1) * BOUNDS_EVERY + 1 if k0 else 1)
+        k1 = min(K, k0 + block)
         c_a = clock()
         err = loop.steps(k0, k1)
         t_c += clock() - c_a
+        limit = int(loop.L.err_k) if err else k1  # the steps whose set + doStep succeeded
+        checks = np.arange(-(-k0 // bounds_every) * bounds_every, min(limit, K - 1), bounds_every)
+        if bounds is not None and checks.size:
+            flagged = checks[bounds.screen(loop.rec[checks, y_cols], checks)]
+            for k in flagged:
+                failed = bounds(np.ascontiguousarray(loop.rec[k, y_cols]), int(k), int(k) * h)
+                if failed:
+                    loop.L.k_done = int(k) + 1
+                    break
+            if failed:
+                break
         if err:
             k = int(loop.L.err_k)
             if err in (1, 6):
@@ -271,14 +291,7 @@ def run_loop(w, step_fn, S: dict, sched, cfg, K: int, progress: bool, t_setup: f
             except SoftPCCError as exc:
                 failed = str(exc)
             break
-        k_last = k1 - 1
-        if k_last == K - 1:
-            break
-        # k_last % BOUNDS_EVERY == 0: y holds the outputs read at t_k (recorded)
-        failed = bounds(y, k_last, k_last * h) if bounds is not None else None
-        if failed:
-            break
-        bar(k_last)
+        bar(k1 - 1)
         k0 = k1
     if progress:
         bar.close()

@@ -387,6 +387,22 @@ def _bounds_check(robot: Robot, reference: Reference, w: _Wiring):
             return (f"the loop diverged: tip error {err:.3g} m at t = {t:.6g} s, more than the "
                     f"robot's length {length:.3g} m")
         return None
+
+    def screen(Y, ks):
+        """The rows of ``Y`` (outputs at steps ``ks``) that ``check`` may refuse, at once.
+
+        A superset (every threshold loosened by 1e-9 of itself): ``check`` itself
+        decides on the rows flagged, so that its message and step are the same.
+        """
+        tol = 1e-9
+        bad = ~np.isfinite(Y).all(axis=1)
+        q = Y[:, :n].reshape(len(Y), N, k_ik)
+        theta = L0 * np.sqrt(np.sum(q[:, :, 1:] ** 2, axis=2))
+        bad |= ((q[:, :, 0] < lo + tol * np.abs(lo)) | (q[:, :, 0] > hi - tol * np.abs(hi))
+                | (theta > th * (1 - tol))).any(axis=1)
+        err = np.linalg.norm(Y[:, o_tip:o_tip + 3] - P[ks], axis=1)
+        return bad | ((err > length * (1 - tol)) & (ks >= k_err))
+    check.screen = screen
     return check
 
 
