@@ -19,7 +19,9 @@ that alternate, in this process, each of these runs ``duration`` seconds:
 
 Real-time factors count loading and running for every tool (softpcc: its ``simulate``,
 from resetting the FMUs to the recorded result); the ratios are softpcc's factor over
-each peer's, best of ``repeats`` rounds each.
+each peer's, best of ``repeats`` rounds each (``softpcc_over``), and the same by the
+process's CPU time, every thread counted (``softpcc_over_by_cpu``: on a shared machine,
+less stretched by the other processes than the wall time).
 """
 
 from __future__ import annotations
@@ -115,7 +117,7 @@ def run(duration: float | None = None, repeats: int = 3, cases=None) -> dict:
             def soft(m):
                 r = master.simulate(robot, ref, cfg, fm, master=m)
                 return {"wall_s": r.summary["wall_time_s"], "loop_s": r.summary["loop_wall_time_s"],
-                        "master": r.summary["master"]}
+                        "cpu_s": r.summary["cpu_time_s"], "master": r.summary["master"]}
 
             run_tool = {
                 "softpcc": lambda: soft("auto"), "softpcc_python": lambda: soft("python"),
@@ -127,7 +129,10 @@ def run(duration: float | None = None, repeats: int = 3, cases=None) -> dict:
             for r in range(repeats):
                 progress.message(f"bench peers: E1, {T:g} s: round {r + 1} of {repeats}")
                 for k in (tools if r % 2 == 0 else list(reversed(tools))):
-                    rows[k].append(run_tool[k]())
+                    c = time.process_time()  # every thread of the process (libcosim's too)
+                    row = run_tool[k]()
+                    row["process_cpu_s"] = time.process_time() - c
+                    rows[k].append(row)
             best = {k: {**_best(v), "realtime_factor": T / _best(v)["wall_s"],
                         "walls_s": [x["wall_s"] for x in v]} for k, v in rows.items()}
             entry = {"sim_time_s": T, "steps": int(round(T / h)), "ik_reference_s": ik_s,
@@ -136,6 +141,10 @@ def run(duration: float | None = None, repeats: int = 3, cases=None) -> dict:
                 f0 = best["softpcc"]["realtime_factor"]
                 entry["softpcc_over"] = {k: f0 / v["realtime_factor"] for k, v in best.items()
                                          if k != "softpcc"}
+                # by CPU time (all threads), less stretched by other processes on a shared machine
+                c0 = min(x["process_cpu_s"] for x in rows["softpcc"])
+                entry["softpcc_over_by_cpu"] = {k: min(x["process_cpu_s"] for x in v) / c0
+                                                for k, v in rows.items() if k != "softpcc"}
                 # the steps alone: softpcc's loop against libcosim's simulate_until
                 loop = best["softpcc"]["loop_s"]
                 entry["softpcc_steps_over"] = {k: v["run_s"] / loop for k, v in best.items()

@@ -179,7 +179,7 @@ def simulate(robot: Robot, reference: Reference, cfg: LoopConfig, fmus: dict,
     from softpcc.fmi.instance import POOL
 
     clock = time.perf_counter
-    wall0 = clock()
+    wall0, cpu0 = clock(), time.thread_time()
     opened: list = []
     healthy = False
     try:
@@ -206,11 +206,15 @@ def simulate(robot: Robot, reference: Reference, cfg: LoopConfig, fmus: dict,
         # kept for the next run of this process (reset then), unless the run failed
         for inst in opened:
             POOL.release(inst, healthy)
-    wall = clock() - wall0
+    wall, cpu = clock() - wall0, time.thread_time() - cpu0
     if hasattr(reference, "finish"):
         reference.finish(run.k_done)
     res = _result(robot, reference, cfg, w, run, wall)
     _loop_factor(res.summary, run.time_split)
+    # this thread's CPU time: unlike the wall time, not stretched by other processes
+    # taking turns on the cores (a shared machine)
+    res.summary["cpu_time_s"] = cpu
+    res.summary["cpu_realtime_factor"] = res.summary["sim_time_s"] / cpu if cpu > 0 else math.inf
     res.summary["master"] = "python" if why is not None else "compiled"
     res.summary["master_fallback"] = why
     res.summary["setup_split_s"] = setup
