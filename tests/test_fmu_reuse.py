@@ -9,6 +9,7 @@ parameters and left the FMU in another state; the master's runs reuse them
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -140,3 +141,35 @@ def test_the_ik_of_a_path_is_solved_once_per_process(e1, monkeypatch):
                                                                    "robot.L0": 0.11})
     scenario_run.scenario_reference(other, loop_config(other))
     assert len(calls) == 3
+
+
+def test_an_fmu_of_the_cache_is_unpacked_once_on_disk(e1, monkeypatch, tmp_path):
+    """A new process (here: an empty in-process table) finds the extracted FMU and its
+    parsed description on disk; an FMU elsewhere is extracted into a temporary folder."""
+    import shutil
+
+    from softpcc import native
+    from softpcc.fmi import instance as inst_mod
+
+    sc, robot, cfg, fm = e1
+    monkeypatch.setattr(inst_mod, "_UNPACKED", {})
+    md, d = inst_mod._unpacked(fm["plant"])
+    cache = native.cache_path("fmu_cache").resolve()
+    assert cache / "unpacked" in Path(d).parents
+    assert (Path(d) / "softpcc_model_description.pickle").is_file()
+    monkeypatch.setattr(inst_mod, "_UNPACKED", {})
+    md2, d2 = inst_mod._unpacked(fm["plant"])
+    assert d2 == d
+    assert [(v.name, v.valueReference, v.causality, v.start) for v in md2.modelVariables] == \
+        [(v.name, v.valueReference, v.causality, v.start) for v in md.modelVariables]
+
+    # beyond UNPACKED_KEEP, the folders of FMU files that are gone go first
+    monkeypatch.setattr(inst_mod, "UNPACKED_KEEP", 1)
+    gone = tmp_path / fm["regulator"].name
+    shutil.copy(fm["regulator"], gone)
+    _, d_gone = inst_mod._unpacked(gone)
+    gone.unlink()
+    elsewhere = tmp_path / ("x" + fm["imu"].name)
+    shutil.copy(fm["imu"], elsewhere)
+    _, d3 = inst_mod._unpacked(elsewhere)
+    assert not Path(d_gone).exists() and Path(d).exists() and Path(d3).exists()

@@ -15,6 +15,7 @@ from __future__ import annotations
 import atexit
 import ctypes
 import functools
+import os
 import shutil
 from ctypes import CFUNCTYPE, POINTER, c_bool, c_double, c_int, c_size_t, c_uint, c_void_p
 from pathlib import Path
@@ -38,26 +39,101 @@ _UNPACKED: dict = {}
 
 
 def _unpacked(path: Path):
-    """Model description and extracted directory of an FMU (once per process and file version)."""
-    from fmpy import extract, read_model_description
+    """Model description and extracted directory of an FMU (once per process and file version).
 
+    Extracted once per file version on disk too (:func:`_unpacked_on_disk`): a new
+    process finds the folder and the parsed description of an FMU it ran before.
+    """
     st = path.stat()
     key = (str(path.resolve()), st.st_mtime_ns, st.st_size)
     if key not in _UNPACKED:
         try:
-            md = read_model_description(str(path), validate=False)
-            unzipdir = extract(str(path))
+            hit = _unpacked_on_disk(path, key)
         except Exception as exc:  # fmpy raises many kinds
             raise SoftPCCError(f"{path}: not a readable FMU ({exc})") from None
         if not _UNPACKED:
             atexit.register(_cleanup)
-        _UNPACKED[key] = (md, unzipdir)
-    return _UNPACKED[key]
+        _UNPACKED[key] = hit
+    return _UNPACKED[key][:2]
+
+
+def _unpacked_on_disk(path: Path, key: tuple):
+    """``(model description, folder, temporary?)``.
+
+    Extracted once per file version into ``<fmu_cache>/unpacked/<name>_<key>/``
+    (``softpcc.native.cache_path``) with its parsed description: into a temporary
+    folder renamed at once, so that processes racing for it find a whole one.  Beyond
+    :data:`UNPACKED_KEEP` folders, those of FMU versions that are gone are removed
+    (:func:`_evict_unpacked`).  When the cache cannot be written, a
+    temporary folder removed at exit.
+    """
+    import hashlib
+    import json
+    import pickle
+    import tempfile
+
+    from fmpy import extract, read_model_description
+
+    from softpcc import native
+
+    digest = hashlib.sha256(repr(key).encode()).hexdigest()[:20]
+    try:
+        root = native.cache_path("fmu_cache") / "unpacked"
+        root.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        return read_model_description(str(path), validate=False), extract(str(path)), True
+    final = root / f"{path.stem}_{digest}"
+    pick = final / "softpcc_model_description.pickle"
+    if pick.is_file():
+        try:
+            return pickle.loads(pick.read_bytes()), str(final), False
+        except Exception:  # unreadable: extract again below
+            pass
+    _evict_unpacked(root)
+    md = read_model_description(str(path), validate=False)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.", dir=root))
+    extract(str(path), unzipdir=str(tmp))
+    (tmp / "softpcc_source.json").write_text(json.dumps(list(key[:3])))
+    (tmp / pick.name).write_bytes(pickle.dumps(md))
+    try:
+        os.rename(tmp, final)
+    except OSError:  # another process was first (or a stale, broken folder is there)
+        shutil.rmtree(tmp, ignore_errors=True)
+        if not pick.is_file():
+            return md, extract(str(path)), True
+    return md, str(final), False
+
+
+UNPACKED_KEEP = 64
+"""Extracted FMU folders kept on disk before unused ones are removed."""
+
+
+def _evict_unpacked(root: Path) -> None:
+    """Beyond :data:`UNPACKED_KEEP` folders, remove those whose FMU version is gone:
+    the file deleted (a test's temporary FMU) or rebuilt since (another size or time)."""
+    import json
+
+    try:
+        dirs = [d for d in root.iterdir() if d.is_dir() and not d.name.startswith(".")]
+        if len(dirs) < UNPACKED_KEEP:
+            return
+        for d in dirs:
+            try:
+                src, mtime, size = json.loads((d / "softpcc_source.json").read_text())
+                st = Path(src).stat()
+                stale = (st.st_mtime_ns, st.st_size) != (mtime, size)
+            except (OSError, ValueError):
+                stale = True
+            if stale:
+                shutil.rmtree(d, ignore_errors=True)
+    except OSError:  # another process cleaning at the same time
+        pass
 
 
 def _cleanup():
-    for _, d in _UNPACKED.values():
-        shutil.rmtree(d, ignore_errors=True)
+    for _, d, temporary in _UNPACKED.values():
+        if temporary:
+            shutil.rmtree(d, ignore_errors=True)
 
 
 class Signals:
