@@ -175,3 +175,13 @@ def test_compiled_profile_accounts_for_the_steps():
     steps = c.summary["steps"]
     assert split["compiled_calls"]["imu"] == pytest.approx(100 * DURATION, abs=2)
     assert split["compiled_calls"]["camera"] < steps / 3
+
+
+@pytest.mark.slow
+def test_compiled_loop_equals_python_master_on_the_sections_plant():
+    """Another plant FMU behind the same wiring (3 constant-strain sections): the same."""
+    sc, robot, cfg, ref = _setup("e1_circle.toml", **{"plant.model": "sections",
+                                                      "plant.sections": 3})
+    py, c = _both(robot, ref, cfg, _fmus(robot, cfg))
+    assert c.summary["master"] == "compiled"
+    assert_bit_identical(py, c)
