@@ -129,10 +129,11 @@ def simulate(robot: Robot, reference: Reference, cfg: LoopConfig, fmus: dict,
              profile: bool = False) -> CosimResult:
     """Run the closed loop.
 
-    Four named steps: open and wire the FMUs (:func:`softpcc.loop.wiring._open_fmus`), build the
-    per-period native call (:func:`_loop_step`) and the sensors' event
-    schedule (:func:`_sensor_schedule`), run the loop (:func:`_run_loop`),
-    and turn the recorded frames into a result (:func:`_result`).
+    Four named steps: open and wire the FMUs (:func:`softpcc.loop.wiring._open_fmus`:
+    reset ones this process ran before), build the per-period native call
+    (:func:`_loop_step`) and the sensors' event schedule (:func:`_sensor_schedule`),
+    run the steps (:func:`_steps`: in C, or :func:`_run_loop`), and turn the recorded
+    frames into a result (:func:`_result`).
 
     Parameters
     ----------
@@ -189,18 +190,10 @@ def simulate(robot: Robot, reference: Reference, cfg: LoopConfig, fmus: dict,
         c2 = clock()
         sched = _sensor_schedule(cfg, K)
         bounds = _bounds_check(robot, reference, w)
-        why = compiled_mod.fallback_reason(w, cfg, reference, S) if choice != "python" \
-            else "asked for (master = python)"
-        if why is not None and choice == "compiled":
-            raise SoftPCCError(f"the compiled loop cannot run this loop: {why}")
         setup = {"fmus": c1 - wall0, "loop_step_and_feedforward": c2 - c1,
                  "schedule_and_bounds": clock() - c2}
-        if why is None:
-            run = _Run(*compiled_mod.run_loop(w, step_fn, S, sched, cfg, K, progress,
-                                              clock() - wall0, bounds, BOUNDS_EVERY, profile))
-        else:
-            run = _run_loop(w, step_fn, S, sched, reference, cfg, K, progress, clock() - wall0,
-                            bounds)
+        run, why = _steps(w, step_fn, S, sched, reference, cfg, K, progress, clock() - wall0,
+                          bounds, choice, profile)
         healthy = run.failed is None
     finally:
         # kept for the next run of this process (reset then), unless the run failed
@@ -215,10 +208,25 @@ def simulate(robot: Robot, reference: Reference, cfg: LoopConfig, fmus: dict,
     # taking turns on the cores (a shared machine)
     res.summary["cpu_time_s"] = cpu
     res.summary["cpu_realtime_factor"] = res.summary["sim_time_s"] / cpu if cpu > 0 else math.inf
-    res.summary["master"] = "python" if why is not None else "compiled"
-    res.summary["master_fallback"] = why
-    res.summary["setup_split_s"] = setup
+    res.summary.update(master="python" if why is not None else "compiled",
+                       master_fallback=why, setup_split_s=setup)
     return res
+
+
+def _steps(w: _Wiring, step_fn, S: dict, sched, reference, cfg: LoopConfig, K: int,
+           progress: bool, t_setup: float, bounds, choice: str, profile: bool):
+    """The communication steps, in C (:func:`softpcc.loop.compiled.run_loop`) or here
+    (:func:`_run_loop`); returns the :class:`_Run` and why not C (None: C ran)."""
+    from softpcc.loop import compiled as compiled_mod
+
+    why = compiled_mod.fallback_reason(w, cfg, reference, S) if choice != "python" \
+        else "asked for (master = python)"
+    if why is not None and choice == "compiled":
+        raise SoftPCCError(f"the compiled loop cannot run this loop: {why}")
+    if why is None:
+        return _Run(*compiled_mod.run_loop(w, step_fn, S, sched, cfg, K, progress, t_setup,
+                                           bounds, BOUNDS_EVERY, profile)), None
+    return _run_loop(w, step_fn, S, sched, reference, cfg, K, progress, t_setup, bounds), why
 
 
 def _loop_step(robot: Robot, dyn, reference: Reference, cfg: LoopConfig, w: _Wiring):
