@@ -154,8 +154,7 @@ def test_an_fmu_of_the_cache_is_unpacked_once_on_disk(e1, monkeypatch, tmp_path)
     sc, robot, cfg, fm = e1
     monkeypatch.setattr(inst_mod, "_UNPACKED", {})
     md, d = inst_mod._unpacked(fm["plant"])
-    cache = native.cache_path("fmu_cache").resolve()
-    assert cache / "unpacked" in Path(d).parents
+    assert native.cache_path("unpacked").resolve() in Path(d).resolve().parents
     assert (Path(d) / "softpcc_model_description.pickle").is_file()
     monkeypatch.setattr(inst_mod, "_UNPACKED", {})
     md2, d2 = inst_mod._unpacked(fm["plant"])

@@ -18,9 +18,11 @@ ik_cache   the compiled IK solvers            source of ``softpcc.ik`` and all i
                                               imports, options, compiler, CasADi
 fmu_cache  built FMUs (plant, components,     every file of the FMU, C layer,
            controller)                        generator sources, compiler, CasADi
+unpacked   FMUs extracted for loading, with   the FMU file's path, size and time
+           their parsed descriptions          (``softpcc.fmi.instance``)
 ========== ================================== ===================================
 
-``$SOFTPCC_CACHE`` moves the three folders, ``$SOFTPCC_FMU_CACHE`` the FMU
+``$SOFTPCC_CACHE`` moves the four folders, ``$SOFTPCC_FMU_CACHE`` the FMU
 cache alone; :func:`clear_caches` (``softpcc cache clear``) empties them.
 """
 
@@ -44,7 +46,7 @@ from softpcc.paths import REPO_ROOT
 from softpcc.errors import SoftPCCError
 
 
-CACHE_NAMES = ("native", "ik_cache", "fmu_cache")
+CACHE_NAMES = ("native", "ik_cache", "fmu_cache", "unpacked")
 """The build caches, as folder names under :func:`cache_root`."""
 
 

@@ -60,13 +60,14 @@ def _unpacked(path: Path):
 def _unpacked_on_disk(path: Path, key: tuple):
     """``(model description, folder, temporary?)``.
 
-    Extracted once per file version into ``<fmu_cache>/unpacked/<name>_<key>/``
-    (``softpcc.native.cache_path``) with its parsed description: into a temporary
-    folder renamed at once, so that processes racing for it find a whole one.  Beyond
-    :data:`UNPACKED_KEEP` folders, those of FMU versions that are gone are removed
-    (:func:`_evict_unpacked`).  When the cache cannot be written, a
-    temporary folder removed at exit.
+    Extracted once per file version into ``<unpacked>/<name>_<key>/`` (the build cache
+    ``softpcc.native.cache_path("unpacked")``) with its parsed description: into a
+    temporary folder renamed at once, so that processes racing for it find a whole
+    one.  Beyond :data:`UNPACKED_KEEP` folders, those of FMU versions that are gone are
+    removed (:func:`_evict_unpacked`).  When the cache cannot be written, a temporary
+    folder removed at exit.
     """
+"""
     import hashlib
     import json
     import pickle
@@ -78,8 +79,7 @@ def _unpacked_on_disk(path: Path, key: tuple):
 
     digest = hashlib.sha256(repr(key).encode()).hexdigest()[:20]
     try:
-        root = native.cache_path("fmu_cache") / "unpacked"
-        root.mkdir(parents=True, exist_ok=True)
+        root = native.cache_dir("unpacked")
     except OSError:
         return read_model_description(str(path), validate=False), extract(str(path)), True
     final = root / f"{path.stem}_{digest}"
