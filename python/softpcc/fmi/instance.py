@@ -67,7 +67,6 @@ def _unpacked_on_disk(path: Path, key: tuple):
     removed (:func:`_evict_unpacked`).  When the cache cannot be written, a temporary
     folder removed at exit.
     """
-"""
     import hashlib
     import json
     import pickle
