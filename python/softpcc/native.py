@@ -18,9 +18,11 @@ ik_cache   the compiled IK solvers            source of ``softpcc.ik`` and all i
                                               imports, options, compiler, CasADi
 fmu_cache  built FMUs (plant, components,     every file of the FMU, C layer,
            controller)                        generator sources, compiler, CasADi
+unpacked   FMUs extracted for loading, with   the FMU file's path, size and time
+           their parsed descriptions          (``softpcc.fmi.instance``)
 ========== ================================== ===================================
 
-``$SOFTPCC_CACHE`` moves the three folders, ``$SOFTPCC_FMU_CACHE`` the FMU
+``$SOFTPCC_CACHE`` moves the four folders, ``$SOFTPCC_FMU_CACHE`` the FMU
 cache alone; :func:`clear_caches` (``softpcc cache clear``) empties them.
 """
 
@@ -44,7 +46,7 @@ from softpcc.paths import REPO_ROOT
 from softpcc.errors import SoftPCCError
 
 
-CACHE_NAMES = ("native", "ik_cache", "fmu_cache")
+CACHE_NAMES = ("native", "ik_cache", "fmu_cache", "unpacked")
 """The build caches, as folder names under :func:`cache_root`."""
 
 
@@ -462,6 +464,13 @@ class NativeFunction:
         """Evaluate with whatever is in :attr:`inputs` (fastest path)."""
         if self._call():
             raise SoftPCCError(f"native function {self.name} failed")
+
+    def raw_pointers(self) -> tuple[int, int, int, int, int]:
+        """``(function, arg, res, iw, w)`` addresses: the call a C caller makes,
+        ``function(arg, res, iw, w, 0)``, on this object's buffers (kept alive by it)."""
+        fn = ctypes.cast(self._lib[self.name], ctypes.c_void_p).value
+        return (fn, ctypes.addressof(self._arg), ctypes.addressof(self._res),
+                ctypes.addressof(self._iw), self._w.ctypes.data)
 
     def bind_output(self, i: int, buffer: np.ndarray) -> None:
         """Write output ``i`` into ``buffer`` (contiguous float64 of its size) from now on."""

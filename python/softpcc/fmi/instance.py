@@ -15,6 +15,7 @@ from __future__ import annotations
 import atexit
 import ctypes
 import functools
+import os
 import shutil
 from ctypes import CFUNCTYPE, POINTER, c_bool, c_double, c_int, c_size_t, c_uint, c_void_p
 from pathlib import Path
@@ -38,26 +39,100 @@ _UNPACKED: dict = {}
 
 
 def _unpacked(path: Path):
-    """Model description and extracted directory of an FMU (once per process and file version)."""
-    from fmpy import extract, read_model_description
+    """Model description and extracted directory of an FMU (once per process and file version).
 
+    Extracted once per file version on disk too (:func:`_unpacked_on_disk`): a new
+    process finds the folder and the parsed description of an FMU it ran before.
+    """
     st = path.stat()
     key = (str(path.resolve()), st.st_mtime_ns, st.st_size)
     if key not in _UNPACKED:
         try:
-            md = read_model_description(str(path), validate=False)
-            unzipdir = extract(str(path))
+            hit = _unpacked_on_disk(path, key)
         except Exception as exc:  # fmpy raises many kinds
             raise SoftPCCError(f"{path}: not a readable FMU ({exc})") from None
         if not _UNPACKED:
             atexit.register(_cleanup)
-        _UNPACKED[key] = (md, unzipdir)
-    return _UNPACKED[key]
+        _UNPACKED[key] = hit
+    return _UNPACKED[key][:2]
+
+
+def _unpacked_on_disk(path: Path, key: tuple):
+    """``(model description, folder, temporary?)``.
+
+    Extracted once per file version into ``<unpacked>/<name>_<key>/`` (the build cache
+    ``softpcc.native.cache_path("unpacked")``) with its parsed description: into a
+    temporary folder renamed at once, so that processes racing for it find a whole
+    one.  Beyond :data:`UNPACKED_KEEP` folders, those of FMU versions that are gone are
+    removed (:func:`_evict_unpacked`).  When the cache cannot be written, a temporary
+    folder removed at exit.
+    """
+    import hashlib
+    import json
+    import pickle
+    import tempfile
+
+    from fmpy import extract, read_model_description
+
+    from softpcc import native
+
+    digest = hashlib.sha256(repr(key).encode()).hexdigest()[:20]
+    try:
+        root = native.cache_dir("unpacked")
+    except OSError:
+        return read_model_description(str(path), validate=False), extract(str(path)), True
+    final = root / f"{path.stem}_{digest}"
+    pick = final / "softpcc_model_description.pickle"
+    if pick.is_file():
+        try:
+            return pickle.loads(pick.read_bytes()), str(final), False
+        except Exception:  # unreadable: extract again below
+            pass
+    _evict_unpacked(root)
+    md = read_model_description(str(path), validate=False)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.", dir=root))
+    extract(str(path), unzipdir=str(tmp))
+    (tmp / "softpcc_source.json").write_text(json.dumps(list(key[:3])))
+    (tmp / pick.name).write_bytes(pickle.dumps(md))
+    try:
+        os.rename(tmp, final)
+    except OSError:  # another process was first (or a stale, broken folder is there)
+        shutil.rmtree(tmp, ignore_errors=True)
+        if not pick.is_file():
+            return md, extract(str(path)), True
+    return md, str(final), False
+
+
+UNPACKED_KEEP = 64
+"""Extracted FMU folders kept on disk before unused ones are removed."""
+
+
+def _evict_unpacked(root: Path) -> None:
+    """Beyond :data:`UNPACKED_KEEP` folders, remove those whose FMU version is gone:
+    the file deleted (a test's temporary FMU) or rebuilt since (another size or time)."""
+    import json
+
+    try:
+        dirs = [d for d in root.iterdir() if d.is_dir() and not d.name.startswith(".")]
+        if len(dirs) < UNPACKED_KEEP:
+            return
+        for d in dirs:
+            try:
+                src, mtime, size = json.loads((d / "softpcc_source.json").read_text())
+                st = Path(src).stat()
+                stale = (st.st_mtime_ns, st.st_size) != (mtime, size)
+            except (OSError, ValueError):
+                stale = True
+            if stale:
+                shutil.rmtree(d, ignore_errors=True)
+    except OSError:  # another process cleaning at the same time
+        pass
 
 
 def _cleanup():
-    for _, d in _UNPACKED.values():
-        shutil.rmtree(d, ignore_errors=True)
+    for _, d, temporary in _UNPACKED.values():
+        if temporary:
+            shutil.rmtree(d, ignore_errors=True)
 
 
 class Signals:
@@ -109,14 +184,15 @@ class Instance:
             raise SoftPCCError(f"{self.path}: FMU has no {'co-simulation' if interface == 'cs' else 'model-exchange'} interface")
         self.vars = {v.name: v for v in md.modelVariables}
         self._messages = []
+        self._logger = logger  # replaced by reset()
 
         def log(*args):
             # fmi2: (env, instanceName, status, category, message); fmi3: (env, status, category, message)
             msg = args[-1]
             text = msg.decode(errors="replace") if isinstance(msg, bytes) else str(msg)
             self._messages.append(text)
-            if logger:
-                logger(f"{name}: {text}")
+            if self._logger:
+                self._logger(f"{name}: {text}")
 
         args = dict(guid=md.guid, unzipDirectory=self.unzipdir,
                     modelIdentifier=kind.modelIdentifier, instanceName=name)
@@ -157,14 +233,29 @@ class Instance:
             self._last = c_double(0.0)
         self._h = self.handle if isinstance(self.handle, int) else \
             ctypes.cast(self.handle, c_void_p).value
+        self._initialize(parameters, start_time)
+
+    def _initialize(self, parameters: dict | None, start_time: float) -> None:
+        """Parameters, then initialisation (an instance just instantiated or reset)."""
         if parameters:
             self.set_by_name(parameters)
         if self.fmi_version == 2:
             self.fmu.setupExperiment(startTime=start_time)
         self.fmu.enterInitializationMode(**({} if self.fmi_version == 2 else {"startTime": start_time}))
         self.fmu.exitInitializationMode()
-        if interface == "me":
+        if self.interface == "me":
             self.me = MEStepper(self, start_time)
+
+    def reset(self, parameters: dict | None = None, start_time: float = 0.0, logger=None) -> None:
+        """Back to a just-instantiated instance (FMI ``Reset``), then initialised as a new one.
+
+        The run that follows is the run of a freshly instantiated FMU, bit for bit
+        (``tests/test_compiled_loop.py``), without loading and instantiating it again.
+        """
+        self.fmu.reset()  # FMPy raises on an error status
+        self._messages.clear()
+        self._logger = logger
+        self._initialize(parameters, start_time)
 
     # --- variables ---------------------------------------------------------
     def vr(self, name: str) -> int:
@@ -310,6 +401,11 @@ class Instance:
             return f(hd, ct, ch, yes, *flags)
         return step3
 
+    def function_address(self, name: str) -> int:
+        """Address of one of the FMU's exported C functions (e.g. ``fmi2DoStep``), for a
+        caller in C (:mod:`softpcc.loop.compiled`); valid while the instance lives."""
+        return ctypes.cast(getattr(self.fmu.dll, name), c_void_p).value
+
     def check(self, what: str, status: int, t: float | None = None) -> None:
         """Raise :class:`SoftPCCError` with the FMU's last message if ``status`` is an error."""
         if status > 1:
@@ -327,6 +423,87 @@ class Instance:
         except Exception:
             pass
         self.fmu.freeInstance()
+
+
+class InstancePool:
+    """FMU instances kept between runs and reset (FMI ``Reset``) rather than loaded again.
+
+    :meth:`acquire` hands out an idle instance of the same FMU file (same path, size
+    and modification time), interface and instance name, reset and initialised with
+    the run's parameters, or a new :class:`Instance`; :meth:`release` keeps it for the
+    next run (at most ``max_idle`` per kind) or frees it.  Thread-safe: an instance is
+    used by one run at a time.  ``$SOFTPCC_FMU_REUSE=0`` (or ``enabled = False``) makes
+    every run instantiate its FMUs afresh.
+    """
+
+    def __init__(self, max_idle: int = 4):
+        import os
+        import threading
+
+        self.max_idle = max_idle
+        self.enabled = os.environ.get("SOFTPCC_FMU_REUSE", "1") != "0"
+        self._idle: dict = {}
+        self._lock = threading.Lock()
+        self.reused = self.created = 0
+
+    @staticmethod
+    def _key(path: Path, name: str, interface: str):
+        st = Path(path).stat()
+        return (str(Path(path).resolve()), st.st_mtime_ns, st.st_size, name, interface)
+
+    def acquire(self, path: Path, name: str, interface: str = "cs",
+                parameters: dict | None = None, logger=None) -> Instance:
+        """An initialised instance of ``path`` (reset if it ran before), as :class:`Instance` takes."""
+        if not Path(path).exists():  # Instance's message
+            return Instance(path, name, interface, parameters, logger=logger)
+        key = self._key(path, name, interface) if self.enabled else None
+        inst = None
+        if key is not None:
+            with self._lock:
+                idle = self._idle.get(key)
+                inst = idle.pop() if idle else None
+        if inst is not None:
+            try:
+                inst.reset(parameters, logger=logger)
+                self.reused += 1
+                return inst
+            except Exception:  # a reset that fails: start afresh
+                inst.free()
+        inst = Instance(path, name, interface, parameters, logger=logger)
+        inst._pool_key = key
+        self.created += 1
+        return inst
+
+    def release(self, inst: Instance, healthy: bool = True) -> None:
+        """Keep ``inst`` for the next run (``healthy``: its run ended without an FMU error), or free it."""
+        key = getattr(inst, "_pool_key", None)
+        if key is None or not healthy or not self.enabled:
+            inst.free()
+            return
+        try:
+            inst.fmu.terminate()
+        except Exception:
+            inst.free()
+            return
+        inst._logger = None
+        with self._lock:
+            idle = self._idle.setdefault(key, [])
+            if len(idle) < self.max_idle:
+                idle.append(inst)
+                return
+        inst.free()
+
+    def clear(self) -> None:
+        """Free every idle instance."""
+        with self._lock:
+            idle, self._idle = self._idle, {}
+        for lst in idle.values():
+            for inst in lst:
+                inst.free()
+
+
+POOL = InstancePool()
+"""The process's pool (the master's FMUs: :func:`softpcc.loop.wiring._open_fmus`)."""
 
 
 class MEStepper:

@@ -125,13 +125,15 @@ class CosimResult:
 # the loop
 # ---------------------------------------------------------------------------
 def simulate(robot: Robot, reference: Reference, cfg: LoopConfig, fmus: dict,
-             progress: bool = False, logger=None) -> CosimResult:
+             progress: bool = False, logger=None, master: str | None = None,
+             profile: bool = False) -> CosimResult:
     """Run the closed loop.
 
-    Four named steps: open and wire the FMUs (:func:`softpcc.loop.wiring._open_fmus`), build the
-    per-period native call (:func:`_loop_step`) and the sensors' event
-    schedule (:func:`_sensor_schedule`), run the loop (:func:`_run_loop`),
-    and turn the recorded frames into a result (:func:`_result`).
+    Four named steps: open and wire the FMUs (:func:`softpcc.loop.wiring._open_fmus`:
+    reset ones this process ran before), build the per-period native call
+    (:func:`_loop_step`) and the sensors' event schedule (:func:`_sensor_schedule`),
+    run the steps (:func:`_steps`: in C, or :func:`_run_loop`), and turn the recorded
+    frames into a result (:func:`_result`).
 
     Parameters
     ----------
@@ -145,6 +147,14 @@ def simulate(robot: Robot, reference: Reference, cfg: LoopConfig, fmus: dict,
         Paths of the ``"plant"``, ``"regulator"``, ``"imu"``, ``"camera"`` FMUs.
     progress : bool
         Print a progress bar on stderr.
+    master : {"auto", "compiled", "python"}, optional
+        Who runs the steps (default ``$SOFTPCC_MASTER`` or ``auto``): the C driver
+        (:mod:`softpcc.loop.compiled`, the same results bit for bit) wherever it can,
+        always (an error where it cannot), or the Python loop (:func:`_run_loop`).
+        ``summary["master"]`` says which ran, ``summary["master_fallback"]`` why not C.
+    profile : bool
+        The C driver times every FMU call and part of the step
+        (``summary["time_split_s"]["compiled_profile"]``).
 
     Returns
     -------
@@ -152,6 +162,9 @@ def simulate(robot: Robot, reference: Reference, cfg: LoopConfig, fmus: dict,
         If a step fails part-way, the result holds everything up to the
         failure and ``summary["failed"]`` says why.
     """
+    from softpcc.loop import compiled as compiled_mod
+
+    choice = compiled_mod.master_choice(master)
     h = cfg.step
     K = int(round(cfg.duration / h)) + 1
     n_pre = int(round(cfg.controller.preview / h))
@@ -164,22 +177,56 @@ def simulate(robot: Robot, reference: Reference, cfg: LoopConfig, fmus: dict,
     if online is not None:
         online(0)  # the points the first step needs (the start state among them)
 
-    wall0 = time.perf_counter()
+    from softpcc.fmi.instance import POOL
+
+    clock = time.perf_counter
+    wall0, cpu0 = clock(), time.thread_time()
     opened: list = []
+    healthy = False
     try:
         w = _open_fmus(robot, dyn, reference, cfg, fmus, logger, opened)
+        c1 = clock()
         step_fn, S = _loop_step(robot, dyn, reference, cfg, w)
+        c2 = clock()
         sched = _sensor_schedule(cfg, K)
         bounds = _bounds_check(robot, reference, w)
-        run = _run_loop(w, step_fn, S, sched, reference, cfg, K, progress, time.perf_counter() - wall0,
-                        bounds)
+        setup = {"fmus": c1 - wall0, "loop_step_and_feedforward": c2 - c1,
+                 "schedule_and_bounds": clock() - c2}
+        run, why = _steps(w, step_fn, S, sched, reference, cfg, K, progress, clock() - wall0,
+                          bounds, choice, profile)
+        healthy = run.failed is None
     finally:
+        # kept for the next run of this process (reset then), unless the run failed
         for inst in opened:
-            inst.free()
-    wall = time.perf_counter() - wall0
+            POOL.release(inst, healthy)
+    wall, cpu = clock() - wall0, time.thread_time() - cpu0
     if hasattr(reference, "finish"):
         reference.finish(run.k_done)
-    return _result(robot, reference, cfg, w, run, wall)
+    res = _result(robot, reference, cfg, w, run, wall)
+    _loop_factor(res.summary, run.time_split)
+    # this thread's CPU time: unlike the wall time, not stretched by other processes
+    # taking turns on the cores (a shared machine)
+    res.summary["cpu_time_s"] = cpu
+    res.summary["cpu_realtime_factor"] = res.summary["sim_time_s"] / cpu if cpu > 0 else math.inf
+    res.summary.update(master="python" if why is not None else "compiled",
+                       master_fallback=why, setup_split_s=setup)
+    return res
+
+
+def _steps(w: _Wiring, step_fn, S: dict, sched, reference, cfg: LoopConfig, K: int,
+           progress: bool, t_setup: float, bounds, choice: str, profile: bool):
+    """The communication steps, in C (:func:`softpcc.loop.compiled.run_loop`) or here
+    (:func:`_run_loop`); returns the :class:`_Run` and why not C (None: C ran)."""
+    from softpcc.loop import compiled as compiled_mod
+
+    why = compiled_mod.fallback_reason(w, cfg, reference, S) if choice != "python" \
+        else "asked for (master = python)"
+    if why is not None and choice == "compiled":
+        raise SoftPCCError(f"the compiled loop cannot run this loop: {why}")
+    if why is None:
+        return _Run(*compiled_mod.run_loop(w, step_fn, S, sched, cfg, K, progress, t_setup,
+                                           bounds, BOUNDS_EVERY, profile)), None
+    return _run_loop(w, step_fn, S, sched, reference, cfg, K, progress, t_setup, bounds), why
 
 
 def _loop_step(robot: Robot, dyn, reference: Reference, cfg: LoopConfig, w: _Wiring):
@@ -360,6 +407,23 @@ def _bounds_check(robot: Robot, reference: Reference, w: _Wiring):
                 f"{q[i, 0]:.3g}, allowed [{lo[i]:.3g}, {hi[i]:.3g}]; bending "
                 f"{math.degrees(theta[i]):.4g} deg, allowed <= {math.degrees(th[i]):.4g} deg): "
                 f"the robot buckled or the loop diverged")
+
+    def screen(Y, ks):
+        """The rows of ``Y`` (outputs at steps ``ks``) that ``check`` may refuse, at once.
+
+        A superset (every threshold loosened by 1e-9 of itself): ``check`` itself
+        decides on the rows flagged, so that its message and step are the same.
+        """
+        tol = 1e-9
+        bad = ~np.isfinite(Y[:, y0:]).all(axis=1)
+        if not y0:
+            q = Y[:, :n].reshape(len(Y), N, k_ik)
+            theta = L0 * np.sqrt(np.sum(q[:, :, 1:] ** 2, axis=2))
+            bad |= ((q[:, :, 0] < lo + tol * np.abs(lo)) | (q[:, :, 0] > hi - tol * np.abs(hi))
+                    | (theta > th * (1 - tol))).any(axis=1)
+        err = np.linalg.norm(Y[:, o_tip:o_tip + 3] - P[ks], axis=1)
+        return bad | ((err > length * (1 - tol)) & (ks >= k_err))
+    check.screen = screen
     return check
 
 
@@ -548,6 +612,18 @@ def _result(robot: Robot, reference: Reference, cfg: LoopConfig, w: _Wiring, run
             f"the loop diverged: tip error {summary['max_error_m']:.3g} m, more than the "
             f"robot's length {robot.total_length:.3g} m")
     return CosimResult(tt, signals, units, summary)
+
+
+def _loop_factor(summary: dict, split: dict) -> None:
+    """``loop_wall_time_s`` and ``loop_realtime_factor``: the communication steps alone.
+
+    ``wall_time_s`` (and ``realtime_factor``) count the whole :func:`simulate`: the
+    FMUs' loading or reset, the feedforward, the result; the loop's figure counts only
+    the steps (every part of ``time_split_s`` but ``setup``).
+    """
+    loop = sum(v for k, v in split.items() if k != "setup" and isinstance(v, float))
+    summary["loop_wall_time_s"] = loop
+    summary["loop_realtime_factor"] = summary["sim_time_s"] / loop if loop > 0 else math.inf
 
 
 def divergent(summary: dict, robot: Robot) -> bool:

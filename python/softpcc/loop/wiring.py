@@ -182,7 +182,7 @@ def _outputs_of(conns, role: str, to: str) -> list[str]:
 def _open_fmus(robot: Robot, dyn, reference: Reference, cfg: LoopConfig, fmus: dict,
                logger, opened: list) -> _Wiring:
     """Instantiate the four FMUs (each appended to ``opened`` at once) and resolve their signals."""
-    from softpcc.fmi.instance import Instance
+    from softpcc.fmi.instance import POOL, Instance
 
     N, n = robot.n_segments, robot.n_ik * robot.n_segments
     snames = names_mod.state_names(robot)
@@ -203,7 +203,10 @@ def _open_fmus(robot: Robot, dyn, reference: Reference, cfg: LoopConfig, fmus: d
         theirs = list
 
     def open_one(role, params, interface=itf, path=None):
-        inst = Instance(path or fmus[role], role, interface, params, logger=logger)
+        if path is not None:  # an external FMU: opened afresh, never pooled
+            inst = Instance(path, role, interface, params, logger=logger)
+        else:  # reset and reused when this process ran the same FMU before (FMI Reset)
+            inst = POOL.acquire(fmus[role], role, interface, params, logger=logger)
         opened.append(inst)
         return inst
 
