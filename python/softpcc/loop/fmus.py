@@ -170,6 +170,10 @@ def _fmus_in_background(robot: Robot, fmi_version: int, plant_model: str = "pcc"
     Paths already known to this process, or a process that may not fork
     (a daemon, e.g. a Dask worker, or one running other threads) take the
     direct way.
+
+    The returned call has a ``cancel()``: a caller that stops before waiting
+    (a refused reference, Ctrl-C) must call it, or the forked build is never
+    told to end and the process's exit waits for it forever.
     """
     import multiprocessing as mp
 
@@ -177,33 +181,86 @@ def _fmus_in_background(robot: Robot, fmi_version: int, plant_model: str = "pcc"
     key = (robot, out, fmi_version, plant_model, sections)
     known = _KNOWN_FMUS.get(key)
     if known and all(Path(p).exists() for p in known.values()):
-        return lambda: dict(known)
+        return _Ready(lambda: dict(known))
     # unchanged since an earlier process found them: a few milliseconds, no fork
     known = _looked_up(lookup_key(robot, Path(out), fmi_version, _plant_key(plant_model, sections)))
     if known is not None:
-        return lambda: dict(known)
+        return _Ready(lambda: dict(known))
     import threading
 
     # forking a process with other threads running (a Dask client, a test
     # runner's helpers) could copy a held lock into the child: direct way then
     if (mp.current_process().daemon or threading.active_count() > 1
             or "fork" not in mp.get_all_start_methods()):
-        return lambda: fmus_for(robot, fmi_version=fmi_version, plant_model=plant_model,
-                                sections=sections)
-    from concurrent.futures import ProcessPoolExecutor
+        return _Ready(lambda: fmus_for(robot, fmi_version=fmi_version, plant_model=plant_model,
+                                       sections=sections))
+    return _Background(key, robot, fmi_version, plant_model, sections)
 
-    pool = ProcessPoolExecutor(1, mp_context=mp.get_context("fork"))
-    fut = pool.submit(fmus_for, robot, None, fmi_version, plant_model, sections)
 
-    def wait() -> dict:
+class _Ready:
+    """A call that finds the FMUs in this process when called; nothing to cancel."""
+
+    def __init__(self, find):
+        self._find = find
+
+    def __call__(self) -> dict:
+        return self._find()
+
+    def cancel(self) -> None:
+        """Nothing was started."""
+
+
+class _Background:
+    """The FMUs found or built in one forked process: call to wait, ``cancel()`` to abandon.
+
+    The executor's own exit handler, which would tell its worker to end, runs
+    only at the interpreter's thread shutdown, and ``softpcc``'s command ends
+    with :func:`os._exit` after the ``atexit`` handlers, where multiprocessing
+    joins its children: an executor neither waited for nor shut down leaves
+    that join waiting on a worker that waits for more work (and the figure
+    workers forked earlier on their pipes, whose write end that worker holds).
+    """
+
+    def __init__(self, key, robot: Robot, fmi_version: int, plant_model: str, sections):
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        self._key = key
+        self._pool = ProcessPoolExecutor(1, mp_context=mp.get_context("fork"),
+                                         initializer=_end_on_sigterm)
+        self._fut = self._pool.submit(fmus_for, robot, None, fmi_version, plant_model, sections)
+
+    def __call__(self) -> dict:
         try:
-            paths = fut.result()
+            paths = self._fut.result()
         finally:
-            pool.shutdown()
-        _KNOWN_FMUS[key] = dict(paths)
+            self._pool.shutdown()
+        _KNOWN_FMUS[self._key] = dict(paths)
         return paths
 
-    return wait
+    def cancel(self) -> None:
+        """End the build now (its temporary folders removed) and its worker; idempotent."""
+        import os
+        import signal
+
+        if self._pool is None:
+            return
+        if not self._fut.done():
+            for proc in list(getattr(self._pool, "_processes", {}).values()):
+                try:
+                    os.kill(proc.pid, signal.SIGTERM)
+                except (OSError, AttributeError):
+                    pass
+        self._pool.shutdown(wait=True, cancel_futures=True)
+        self._pool = None
+
+
+def _end_on_sigterm() -> None:
+    """In the build's worker: SIGTERM unwinds the build (``finally`` and ``with`` blocks run)."""
+    import signal
+    import sys
+
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
 
 
 _KNOWN_FMUS: dict = {}

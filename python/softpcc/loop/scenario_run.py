@@ -124,15 +124,22 @@ def _run(sc, robot: Robot, cfg: LoopConfig, out_dir, fmus, progress: bool, worke
     pending = None if fmus else _fmus_in_background(robot, cfg.fmi_version, cfg.plant_model,
                                                        cfg.plant_sections)
     c1 = clock()
-    # the loop's functions compile (gcc in threads) while the IK is solved
-    compiled = _prebuild_loop(robot, cfg, online=sc.ik.online)
-    c2 = clock()
-    ref = _reference(sc, cfg)
-    c3 = clock()
-    compiled()
-    c4 = clock()
-    fm = fmus or pending()
-    c5 = clock()
+    try:
+        # the loop's functions compile (gcc in threads) while the IK is solved
+        compiled = _prebuild_loop(robot, cfg, online=sc.ik.online)
+        c2 = clock()
+        ref = _reference(sc, cfg)
+        c3 = clock()
+        compiled()
+        c4 = clock()
+        fm = fmus or pending()
+        c5 = clock()
+    except BaseException:
+        # a refused reference or Ctrl-C: the forked build must be ended, or
+        # the process's exit waits for it forever
+        if pending is not None:
+            pending.cancel()
+        raise
     res = simulate(robot, ref, cfg, fm, progress=progress)
     c6 = clock()
     # online: the IK ran inside the loop (its time is the split's "reference_online")
