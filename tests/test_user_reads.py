@@ -65,3 +65,100 @@ def test_refused_run_with_uncached_fmus_exits_2_and_leaves_nothing_running(tmp_p
     # nothing of the run left: no process still holds the test's folder open
     left = subprocess.run(["pgrep", "-f", str(tmp_path / "out")], capture_output=True, text=True)
     assert left.stdout.strip() == ""
+
+
+# -- D4: the true robot named apart from the controller's model; plant.seg<i> in run -------
+
+def _fmu_values(sc) -> dict:
+    """Every plant FMU parameter the loop of ``sc`` sets or leaves at its start value."""
+    from softpcc.loop.config import loop_config
+    from softpcc.model import dynamics as dyn_mod
+
+    pars = loop_config(sc).plant_parameters
+    return {v.name: pars.get(v.name, v.start) for v in dyn_mod.param_vars(sc.robot())}
+
+
+def _identified_scenario(tmp_path, robot) -> Path:
+    """E1 with ``robot_file = "robot.toml"`` (``robot``, as identify writes it) for its [robot]."""
+    from softpcc.design.identify import robot_toml
+
+    (tmp_path / "robot.toml").write_text(robot_toml(robot))
+    text = (SCENARIOS / "e1_circle.toml").read_text()
+    section = "[robot]\nsegments = 1\nL0 = 64.4\nlinks = 6\n"
+    assert section in text
+    f = tmp_path / "my_identified.toml"
+    f.write_text('robot_file = "robot.toml"\n' + text.replace(section, ""))
+    return f
+
+
+def test_plant_robot_file_keeps_the_true_robot_when_the_model_is_identified(tmp_path):
+    """Two roads to one plant: E1's robot != model plant, from E1 itself and from a scenario
+    whose [robot] is an identified (different) robot but whose [plant] robot_file is E1."""
+    import dataclasses
+
+    from softpcc.scenario import load_scenario
+    from softpcc.scenario.plant import ROBOT_NE_MODEL
+
+    e1 = load_scenario(SCENARIOS / "e1_circle.toml", ROBOT_NE_MODEL)
+    seg = e1.robot().segments[0]
+    ident = dataclasses.replace(e1.robot(), segments=(dataclasses.replace(
+        seg, a1=seg.a1 * 1.3, bellow_area=seg.bellow_area * 1.1, damping_strain=seg.damping_strain * 2),))
+    f = _identified_scenario(tmp_path, ident)
+    model_moves = load_scenario(f, ROBOT_NE_MODEL)
+    assert model_moves.robot().segments[0].a1 == pytest.approx(seg.a1 * 1.3)
+    # without [plant] robot_file, the plant is drawn around the identified model
+    assert _fmu_values(model_moves)["seg1.a1"] != pytest.approx(_fmu_values(e1)["seg1.a1"])
+    pinned = load_scenario(f, {**ROBOT_NE_MODEL, "plant.robot_file": str(SCENARIOS / "e1_circle.toml")})
+    assert pinned.robot().segments[0].a1 == pytest.approx(seg.a1 * 1.3)  # the model is unchanged
+    want, got = _fmu_values(e1), _fmu_values(pinned)
+    assert set(got) == set(want)
+    for k in want:
+        assert got[k] == pytest.approx(want[k], rel=1e-12), k
+    # the same with the identified robot.toml format (a [robot] file) for the true robot
+    from softpcc.design.identify import robot_toml
+    (tmp_path / "true.toml").write_text(robot_toml(e1.robot()))
+    also = load_scenario(f, {**ROBOT_NE_MODEL, "plant.robot_file": "true.toml"})
+    assert _fmu_values(also) == pytest.approx(want, rel=1e-12)
+
+
+def test_plant_robot_file_of_another_structure_is_refused_in_one_line(tmp_path):
+    from softpcc.errors import ScenarioError
+    from softpcc.scenario import load_scenario
+
+    with pytest.raises(ScenarioError) as e:
+        load_scenario(SCENARIOS / "e1_circle.toml",
+                      {"plant.robot_file": str(SCENARIOS / "e3_spiral_hanging_closed_loop.toml")})
+    msg = str(e.value)
+    assert "\n" not in msg and "[plant] robot_file" in msg and "n_segments = 2" in msg, msg
+
+
+def test_set_plant_segment_value_in_run_sets_that_fmu_parameter(tmp_path):
+    """``--set plant.seg1.a1=...`` (README: one FMU parameter's absolute value) in ``run``."""
+    from softpcc import cli
+    from softpcc.scenario import load_scenario
+
+    sc = load_scenario(SCENARIOS / "e1_circle.toml", {"plant.seg1.a1": 4.43, "plant.scale.a1": 1.5})
+    vals = _fmu_values(sc)
+    assert vals["seg1.a1"] == pytest.approx(4.43 * 1.5)  # the factor on the true value
+    assert vals["seg1.mass"] == sc.robot().segments[0].mass
+    out = tmp_path / "out"
+    rc = cli.main(["run", str(SCENARIOS / "e1_circle.toml"), "--set", "plant.seg1.a1=4.43",
+                   "--set", "duration=0.3", "--set", "outputs.figures=false", "--quiet",
+                   "--out", str(out)])
+    assert rc == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["plant"]["parameters"] == {"seg1.a1": 4.43}
+
+
+@pytest.mark.parametrize("key, value, fragment", [
+    ("plant.seg1.L0", 64.4, "[plant.seg1] L0 = 64.4: must be in [0.001, 1] m (the plant FMU's value in SI"),
+    ("plant.seg2.a1", 4.0, "[plant.seg2]: unknown section (allowed:"),
+    ("plant.seg1.a7", 4.0, "[plant.seg1] a7 = 4.0: unknown key (allowed:"),
+])
+def test_bad_plant_segment_value_is_one_line(key, value, fragment):
+    from softpcc.errors import ScenarioError
+    from softpcc.scenario import load_scenario
+
+    with pytest.raises(ScenarioError) as e:
+        load_scenario(SCENARIOS / "e1_circle.toml", {key: value})
+    assert fragment in str(e.value) and "\n" not in str(e.value), str(e.value)

@@ -211,11 +211,12 @@ def plant_setup(sc) -> tuple[dict, float, float, float, dict]:
     robot, spec = sc.robot(), sc.plant
     fac = plant_factors(spec, robot.n_segments)
     variables = {v.name: v for v in dyn_mod.param_vars(robot)}
-    pars = {}
+    nominal = _true_values(robot, spec)
+    pars = {k: x for k, x in nominal.items() if x != variables[k].start}
     for i, f in enumerate(fac.segments, 1):
         for name, factor in f.items():
             v = variables[f"seg{i}.{name}"]
-            pars[v.name] = v.start * factor
+            pars[v.name] = nominal[v.name] * factor
             if not v.min <= pars[v.name] <= v.max:
                 raise SoftPCCError(f"{sc.path}: [plant]: {v.name} = {pars[v.name]:.6g} {v.unit} "
                                    f"(factor {factor:.4g}) is outside [{v.min:g}, {v.max:g}]")
@@ -234,4 +235,19 @@ def plant_setup(sc) -> tuple[dict, float, float, float, dict]:
               "regulator": {"delay": delay, "tau": tau, "gain": fac.gain,
                             "nominal_delay": sc.regulator.delay, "nominal_tau": sc.regulator.tau},
               "parameters": dict(pars)}
+    if spec.robot_file is not None:
+        record["robot_file"] = str(spec.robot_file)
     return pars, delay, tau, fac.gain, record
+
+
+def _true_values(robot, spec) -> dict:
+    """The plant FMU's parameters before ``[plant.scale]`` and the draw, by name.
+
+    ``[robot]``'s values, or those of ``[plant] robot_file``'s robot (the
+    true robot, named apart from the controller's model), then the absolute
+    ``[plant.seg<i>]`` values.
+    """
+    true = spec.robot if spec.robot is not None else robot
+    values = {v.name: v.start for v in dyn_mod.param_vars(true)}
+    values.update(dict(spec.parameters))
+    return values

@@ -305,8 +305,12 @@ def _require_stable(file: str, rspec: RobotSpec, robot: Robot) -> None:
 _PLANT_KEYS = ("model", "sections", "scale", "regulator", "uncertainty")
 
 
-def _parse_plant(file: str, data: Any, n: int) -> PlantSpec:
-    s = _Section(file, "[plant]", data, _PLANT_KEYS)
+def _parse_plant(file: str, data: Any, n: int, base: Path | None = None,
+                 robot: Robot | None = None) -> PlantSpec:
+    seg_keys = tuple(f"seg{i}" for i in range(1, n + 1))
+    s = _Section(file, "[plant]", data, _PLANT_KEYS + _PLANT_TRUE_KEYS + seg_keys)
+    true_robot, true_file = _plant_robot(file, s, base or Path.cwd(), robot)
+    parameters = _plant_values(file, s, seg_keys, robot)
     model = s.string("model", "pcc", ("pcc", "sections"))
     if s.has("sections") and model != "sections":
         raise s.error("sections", 'only with model = "sections"')
@@ -330,12 +334,78 @@ def _parse_plant(file: str, data: Any, n: int) -> PlantSpec:
     spreads = tuple((g, un.number(g, default, ge=0.0, le=hi)) for g in UNCERTAINTY_GROUPS)
     return PlantSpec(model=model, sections=sections,
                      scale=tuple(tuple(sorted(ov.items())) for ov in per_seg),
+                     robot_file=true_file, robot=true_robot, parameters=parameters,
                      delay_offset=rg.number("delay_offset", 0.0, ge=-10.0, le=10.0, unit="s"),
                      lag_scale=rg.number("lag_scale", 1.0, gt=0.0, le=100.0),
                      gain=rg.number("gain", 1.0, gt=0.0, le=10.0),
                      uncertainty=UncertaintySpec(seed=un.number("seed", 0, integer=True, ge=0),
                                                  distribution=dist,
                                                  spreads=tuple((g, v) for g, v in spreads if v > 0)))
+
+
+_PLANT_TRUE_KEYS = ("robot_file", "gravity")
+"""``[plant]``'s keys for the true robot (besides ``seg<i>`` tables of FMU values)."""
+
+
+def _plant_robot(file: str, s: _Section, base: Path, model: Robot | None) -> tuple:
+    """``[plant] robot_file``'s robot and its path, or ``(None, None)``.
+
+    The file is a ``robot.toml`` (``[robot]`` and ``[units]``) or a scenario,
+    whose robot (its ``[robot]`` or its own ``robot_file``) is taken.
+    """
+    if not s.has("robot_file"):
+        return None, None
+    name = s.string("robot_file")
+    path = Path(name) if Path(name).is_absolute() else base / name
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except OSError as e:
+        raise s.error("robot_file", f"cannot read: {e.strerror or e}") from None
+    except tomllib.TOMLDecodeError as e:
+        raise s.error("robot_file", f"invalid TOML: {e}") from None
+    if "trajectory" in data:  # a scenario: its robot, wherever it comes from
+        top = _Section(str(path), "", data, tuple(data))
+        units = _parse_units(str(path), data.get("units", {}))
+        _, robot = _parse_robot(*_robot_source(str(path), top, units, path.resolve().parent))
+    else:
+        inc = _Section(str(path), "", data, ("units", "robot"))
+        if not inc.has("robot"):
+            raise ScenarioError(str(path), "[robot]", NO_VALUE,
+                                "missing ([plant] robot_file needs a [robot] section)")
+        _, robot = _parse_robot(str(path), inc.data["robot"],
+                                _parse_units(str(path), inc.data.get("units", {})))
+    if model is not None:
+        for what in ("n_segments", "planar", "base"):
+            if getattr(robot, what) != getattr(model, what):
+                raise s.error("robot_file", f"its robot has {what} = {getattr(robot, what)!r}, "
+                                            f"[robot] {getattr(model, what)!r}: the plant FMU is "
+                                            f"built for [robot]'s structure; they must agree")
+    return robot, path
+
+
+def _plant_values(file: str, s: _Section, seg_keys: tuple, robot: Robot | None) -> tuple:
+    """``[plant.seg<i>]`` and ``[plant] gravity``: absolute plant FMU values (SI), range-checked."""
+    from softpcc.model.dynamics import param_vars
+
+    if robot is None or not (s.has("gravity") or any(s.has(k) for k in seg_keys)):
+        return ()
+    variables = {v.name: v for v in param_vars(robot)}
+    names = sorted({nm.split(".", 1)[1] for nm in variables if "." in nm})
+    out = {}
+    if s.has("gravity"):
+        out["gravity"] = s.number("gravity", ge=0.0, le=100.0, unit="m/s^2")
+    for k in seg_keys:
+        if not s.has(k):
+            continue
+        sec = _Section(file, f"[plant.{k}]", s.data[k], names)
+        for name in sec.data:
+            v = variables[f"{k}.{name}"]
+            x = sec.number(name, unit=v.unit)
+            if not v.min <= x <= v.max:
+                raise sec.error(name, f"must be in [{v.min:g}, {v.max:g}] {v.unit} (the plant FMU's "
+                                      f"value in SI, whatever [units] says)")
+            out[v.name] = x
+    return tuple(sorted(out.items()))
 
 
 _TRAJ_COMMON = ("kind", "time_scale")
@@ -661,7 +731,7 @@ def scenario_from_dict(data: Mapping[str, Any], *, file: str | os.PathLike = "<s
     tuning = _parse_tuning(file, top.data.get("tuning", {}))
     if top.has("plant") and duration is None:
         raise ScenarioError(file, "[plant]", NO_VALUE, "only for a closed-loop run (give a duration)")
-    plant = _parse_plant(file, top.data.get("plant", {}), rspec.segments)
+    plant = _parse_plant(file, top.data.get("plant", {}), rspec.segments, base, robot)
     if plant.delay_offset + reg.delay < 0:
         raise ScenarioError(file, "[plant.regulator] delay_offset", plant.delay_offset,
                             f"must be >= -[regulator] delay = {-reg.delay:g} s (the actual delay is >= 0)")

@@ -143,6 +143,21 @@ top level ``robot_file``
     strain, :func:`softpcc.model.sections.sections_plant_model`],
     ``sections`` (int in [1, 50], only with "sections") [5].  The
     controller, IK and estimator keep the PCC model of ``[robot]``.
+    ``robot_file`` (path, relative to the scenario) [none: ``[robot]``]:
+    the true robot, named apart from the controller's model -- a file with
+    a ``[robot]`` section in its own ``[units]`` (``softpcc identify``'s
+    ``robot.toml``) or a scenario, whose robot is taken; its segment
+    parameters (the plant FMU's) are the nominal values that ``[plant.scale]``
+    and the draw multiply.  Same segments, planar and base as ``[robot]``
+    (the FMUs are built for that structure).  ``gravity`` (m/s^2) [the
+    robot's].
+``[plant.seg<i>]``
+    Absolute values of segment ``i``'s plant FMU parameters, in the FMU's SI
+    units whatever ``[units]`` says (``L0`` in m; ``softpcc sweep``'s
+    ``plant.seg1.L0`` is the same key): ``L0``, ``mass``, ``radius``,
+    ``bellow_area``, ``bellow_offset``, ``a1`` .. ``a6``, ``damping_strain``,
+    ``damping_curvature``; the nominal value before ``[plant.scale]`` and the
+    draw.  ``--set plant.seg1.a1=4.43``.
 ``[plant.scale]``
     Factors actual / nominal on ``[robot]``'s segment parameters, each a
     number or a list of n (one per segment) in (0, 100] [1]: ``mass``,
@@ -462,12 +477,18 @@ class PlantSpec:
 
     ``scale[i]`` holds segment ``i``'s factors (actual / nominal) as sorted
     ``(name, factor)`` pairs of :data:`PLANT_SCALE_KEYS` (``damping`` already
-    split into its two parameters); absent names are 1.
+    split into its two parameters); absent names are 1.  ``robot`` is the
+    true robot of ``robot_file`` (None: ``[robot]``), ``parameters`` the
+    ``[plant.seg<i>]`` (and ``gravity``) values as sorted ``(FMU name, SI
+    value)`` pairs.
     """
 
     model: str = "pcc"
     sections: int | None = None
     scale: tuple[tuple[tuple[str, float], ...], ...] = ((),)
+    robot_file: Path | None = None
+    robot: Robot | None = None
+    parameters: tuple[tuple[str, float], ...] = ()
     delay_offset: float = 0.0
     lag_scale: float = 1.0
     gain: float = 1.0
@@ -477,7 +498,8 @@ class PlantSpec:
     def nominal(self) -> bool:
         """True when the plant is ``[robot]``'s PCC model with the nominal regulators."""
         return (self.model == "pcc" and not any(self.scale) and self.delay_offset == 0.0
-                and self.lag_scale == 1.0 and self.gain == 1.0 and not self.uncertainty.active)
+                and self.lag_scale == 1.0 and self.gain == 1.0 and not self.uncertainty.active
+                and self.robot is None and not self.parameters)
 
 
 @dataclass(frozen=True)
