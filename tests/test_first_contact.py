@@ -107,11 +107,13 @@ def test_sweep_typo_in_a_study_file_names_the_file(tmp_path, capsys):
 
 def test_sweep_with_failed_runs_exits_nonzero_with_count_reason_and_no_figure(tmp_path, capsys):
     out = tmp_path / "sw"
-    rc = cli.main(["sweep", "--scenario", E1, "--grid", "plant.seg1.mass=-1,-2",
-                   "--set", "duration=0.1", "--out", str(out), "--scheduler", "serial", "--quiet"])
+    # a plant 200 times heavier: in the FMU's range (the pre-check passes it), but it
+    # collapses at run time (negative masses are refused before any run, issue 24 D8)
+    rc = cli.main(["sweep", "--scenario", E1, "--grid", "plant.seg1.mass=10,9",
+                   "--set", "duration=1", "--out", str(out), "--scheduler", "serial", "--quiet"])
     err = capsys.readouterr().err
     assert rc == 1
-    assert "2 of 2 runs failed; the first:" in err and "seg1.mass" in err
+    assert "2 of 2 runs failed; the first:" in err and "segment 1 left the model's range" in err
     assert not list(out.glob("*.png"))
     assert json.loads((out / "summary.json").read_text())["failed"] == 2
 

@@ -162,3 +162,42 @@ def test_bad_plant_segment_value_is_one_line(key, value, fragment):
     with pytest.raises(ScenarioError) as e:
         load_scenario(SCENARIOS / "e1_circle.toml", {key: value})
     assert fragment in str(e.value) and "\n" not in str(e.value), str(e.value)
+
+
+# -- D8/D9: studies' pre-check covers the plant's values -----------------------------------
+
+@pytest.mark.parametrize("option, fragments", [
+    (["--sample", "plant_scale.mass=normal:1:2", "--samples", "20"],
+     ["--sample: run ", "plant_scale.mass = -", "the plant's seg1.mass = -", "outside the FMU's range [1e-06, 10]"]),
+    (["--sample", "plant_scale.mass=normal:1:-0.1", "--samples", "4"],
+     ["--sample 'plant_scale.mass=normal:1:-0.1': normal std = -0.1: must be >= 0"]),
+    (["--sample", "plant_scale.mass=uniform:1.2:0.8"],
+     ["--sample 'plant_scale.mass=uniform:1.2:0.8': uniform low = 1.2 > high = 0.8"]),
+    (["--grid", "plant.seg1.L0=0.0644,64.4"],
+     ["--grid: run 1: plant.seg1.L0 = 64.4", "seg1.L0 = 64.4 m", "range [0.001, 1]",
+      'in SI (m) whatever [units] says (length = "mm")', "64400 mm"]),
+])
+def test_sweep_refuses_bad_plant_values_before_any_run(tmp_path, capsys, option, fragments):
+    from softpcc import cli
+
+    out = tmp_path / "sweep"
+    rc = cli.main(["sweep", "--scenario", str(SCENARIOS / "e1_circle.toml"), *option,
+                   "--set", "duration=0.3", "--scheduler", "serial", "--quiet", "--out", str(out)])
+    err = capsys.readouterr().err
+    assert rc == 2, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in err, err
+    for f in fragments:
+        assert f in lines[0], lines[0]
+    assert not (out / "runs.jsonl").exists()
+
+
+def test_study_file_spec_that_cannot_be_drawn_is_one_line(tmp_path):
+    from softpcc.design.study import study_from_dict
+    from softpcc.errors import SoftPCCError
+
+    with pytest.raises(SoftPCCError) as e:
+        study_from_dict({"scenario": str(SCENARIOS / "e1_circle.toml"),
+                         "monte_carlo": {"samples": 3, "parameters": {
+                             "plant_scale.mass": {"dist": "lognormal", "median": 1.0, "sigma": -1}}}})
+    assert str(e.value) == "monte_carlo.parameters.plant_scale.mass: lognormal sigma = -1: must be >= 0"

@@ -147,6 +147,11 @@ def parse_samples(items: Sequence[str] | None) -> dict[str, dict]:
         except ValueError:
             raise SoftPCCError(f"--sample {item!r}: {hint}") from None
         out[key] = {"dist": dist, _DISTS[dist][0]: a, _DISTS[dist][1]: b}
+        from softpcc.design.study.run import check_spec
+        try:
+            check_spec(out[key], key)
+        except SoftPCCError as e:  # the rule's words, said of the option as given
+            raise SoftPCCError(f"--sample {item!r}: {str(e).split(': ', 1)[1]}") from None
     return out
 
 

@@ -76,6 +76,8 @@ def validate_study(st, sources: dict | None = None) -> None:
                 raise SoftPCCError(f"{st.scenario}: duration: missing (a study runs closed-loop "
                                    f"scenarios)")
             _check_plant_keys(sc.robot(), plant, scale)
+            if plant or scale:
+                _check_plant_values(sc, plant, scale)
         except SoftPCCError as e:
             key = _culprit(str(e), merged)
             where = sources.get(key, str(st.path or "study")) if key else str(st.path or "study")
@@ -104,6 +106,36 @@ def _check_plant_keys(robot, plant: dict, scale: dict) -> None:
             raise SoftPCCError(f"plant_scale.{k}: unknown plant parameter; known: "
                                f"{', '.join(per_segment)} (every segment) or one of "
                                f"{', '.join(names)}")
+
+
+def _check_plant_values(sc, plant: dict, scale: dict) -> None:
+    """The plant FMU's parameters as the run will set them, each inside the FMU's range.
+
+    A value out of range would fail only when the run sets it; a length (the
+    FMU's values are SI) far above its range in a scenario whose ``[units]``
+    are not metres gets the hint that ``plant.*`` is in metres.
+    """
+    from softpcc.design.study.execution import _plant_parameters
+    from softpcc.loop.config import loop_config
+    from softpcc.model import dynamics as dyn_mod
+
+    robot = sc.robot()
+    variables = {v.name: v for v in dyn_mod.param_vars(robot)}
+    values = _plant_parameters(sc, loop_config(sc), plant, scale)
+    for name, x in values.items():
+        v = variables[name]
+        if v.min <= x <= v.max:
+            continue
+        key = f"plant.{name}" if name in plant else next(
+            (f"plant_scale.{k}" for k in scale if k in (name, name.split(".", 1)[-1])), f"plant.{name}")
+        hint = ""
+        if v.unit in ("m", "m2") and x > v.max and sc.units.length != "m":
+            hint = (f"; plant.* values are the FMU's, in SI ({v.unit}) whatever [units] says "
+                    f"(length = \"{sc.units.length}\"): {x:g} {v.unit} is "
+                    f"{x / sc.units.length_scale ** (2 if v.unit == 'm2' else 1):g} "
+                    f"{sc.units.length}{'^2' if v.unit == 'm2' else ''}")
+        raise SoftPCCError(f"makes the plant's {name} = {x:.6g} {v.unit} ({key}), outside the "
+                           f"FMU's range [{v.min:g}, {v.max:g}]{hint}")
 
 
 def _culprit(message: str, merged: dict) -> str | None:

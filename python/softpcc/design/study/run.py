@@ -110,11 +110,43 @@ class Study:
         return keys
 
 
-def _sample(rng, spec, key) -> float:
-    """One draw of ``spec``; a ``choice`` gives the index of the value it chose."""
+_SPEC_RULES = {"uniform": (("low", None), ("high", None)),
+               "normal": (("mean", None), ("std", ">= 0")),
+               "lognormal": (("median", "> 0"), ("sigma", ">= 0"))}
+"""Each distribution's numbers and the range each must be in (None: any finite number)."""
+
+
+def check_spec(spec, key) -> None:
+    """Refuse a Monte-Carlo spec whose numbers cannot be drawn, in one line naming the key.
+
+    Raises
+    ------
+    SoftPCCError
+        ``monte_carlo.parameters.KEY: normal std = -0.1: must be >= 0`` and the like.
+    """
+    where = f"monte_carlo.parameters.{key}"
     if not isinstance(spec, dict):
-        raise SoftPCCError(f"monte_carlo.parameters.{key}: expected a table like "
+        raise SoftPCCError(f"{where}: expected a table like "
                            f"{{dist = \"uniform\", low = .., high = ..}}")
+    dist = spec.get("dist", "uniform")
+    if dist == "choice":
+        if not isinstance(spec.get("values"), list) or not spec["values"]:
+            raise SoftPCCError(f"{where}: choice needs a non-empty list of values")
+        return
+    if dist not in _SPEC_RULES:
+        raise SoftPCCError(f"{where}: dist {dist!r} unknown (uniform, normal, lognormal, choice)")
+    for name, rule in _SPEC_RULES[dist]:
+        v = spec.get(name, 1.0 if name == "median" else None)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise SoftPCCError(f"{where}: {dist} {name} = {v!r}: must be a finite number")
+        if (rule == ">= 0" and v < 0) or (rule == "> 0" and v <= 0):
+            raise SoftPCCError(f"{where}: {dist} {name} = {v!r}: must be {rule}")
+    if dist == "uniform" and spec["low"] > spec["high"]:
+        raise SoftPCCError(f"{where}: uniform low = {spec['low']!r} > high = {spec['high']!r}")
+
+
+def _sample(rng, spec, key) -> float:
+    """One draw of ``spec`` (checked by :func:`check_spec`); a ``choice`` gives the index of its value."""
     dist = spec.get("dist", "uniform")
     if dist == "uniform":
         return float(rng.uniform(spec["low"], spec["high"]))
@@ -144,6 +176,8 @@ class Runs(Sequence):
         self.points = math.prod(self.shape)
         self.specs = dict(mc.get("parameters") or {})
         self.samples = int(mc.get("samples", 1)) if self.specs else 1
+        for k, spec in self.specs.items():
+            check_spec(spec, k)
         rng = np.random.default_rng(int(mc.get("seed", 0)))
         self._draws = np.empty((self.points * self.samples, len(self.specs)))
         for i in range(len(self._draws)):
