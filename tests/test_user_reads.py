@@ -201,3 +201,111 @@ def test_study_file_spec_that_cannot_be_drawn_is_one_line(tmp_path):
                          "monte_carlo": {"samples": 3, "parameters": {
                              "plant_scale.mass": {"dist": "lognormal", "median": 1.0, "sigma": -1}}}})
     assert str(e.value) == "monte_carlo.parameters.plant_scale.mass: lognormal sigma = -1: must be >= 0"
+
+
+# -- D17, D21: the identification experiment ------------------------------------------------
+
+def test_experiment_with_fewer_sets_than_identify_needs_is_refused(tmp_path, capsys):
+    from softpcc import cli
+    from softpcc.design.identify import MIN_SETTLED_SETS
+
+    out = tmp_path / "exp"
+    rc = cli.main(["experiment", str(SCENARIOS / "e1_circle.toml"), "--sets", "3", "--out", str(out)])
+    err = capsys.readouterr().err
+    assert rc == 2 and not out.exists()
+    assert err.strip() == (f"softpcc: error: sets = 3: identify needs at least {MIN_SETTLED_SETS} "
+                           f"settled quasi-static sets; give sets >= {MIN_SETTLED_SETS} (--sets)")
+    rc = cli.main(["experiment", str(SCENARIOS / "e1_circle.toml"), "--hold", "0.5", "--out", str(out)])
+    assert rc == 2 and "hold = 0.5 s" in capsys.readouterr().err and not out.exists()
+
+
+def test_run_of_a_pressure_program_prints_no_tracking_error(tmp_path, capsys):
+    """The experiment's target is a constant the program never tracks: no 'rms_error_m'."""
+    from softpcc import cli
+
+    exp = tmp_path / "exp"
+    assert cli.main(["experiment", str(SCENARIOS / "e1_circle.toml"), "--sets", "6",
+                     "--out", str(exp), "--quiet"]) == 0
+    capsys.readouterr()
+    rc = cli.main(["run", str(exp / "experiment.toml"), "--set", "duration=0.5",
+                   "--out", str(tmp_path / "data")])
+    out = capsys.readouterr().out
+    assert rc == 0
+    assert "pressure program played (no tip reference to track)" in out
+    assert "error_m" not in out, out
+    assert json.loads((tmp_path / "data" / "summary.json").read_text())["pressure_program"] is True
+
+
+# -- D22: identify.json's weakest directions name the parameters, not internal variables -----
+
+def test_profiled_weakest_direction_is_the_svd_of_the_jacobian_with_the_nuisance_projected_out():
+    """Second implementation: the SVD of (I - B B+) A, scaled, against the fit's covariance."""
+    from softpcc.design.identify.lsq import gauss_newton, profiled_weakest
+
+    rng = np.random.default_rng(3)
+    m, k, q = 60, 3, 4  # rows, parameters, nuisance variables
+    A = rng.standard_normal((m, k)) @ np.diag([1.0, 0.3, 0.02])  # one weak direction
+    B = rng.standard_normal((m, q)) + 0.5 * A[:, :1]              # the nuisance mixes in
+    J = np.hstack([A, B])
+    x_true = np.concatenate([[2.0, 0.5, 1.5], rng.standard_normal(q)])
+    y = J @ x_true + 1e-3 * rng.standard_normal(m)
+    x0 = np.concatenate([[1.8, 0.6, 1.2], np.full(q, 0.3)])
+    names = ["a", "b", "c"] + [f"node.q{i}" for i in range(q)]
+    est = gauss_newton(lambda x: (J @ x - y, J), x0, names, "m")
+    S = np.abs(x0)
+    direction, sv = profiled_weakest(est.cov, S, k, names[:k], est.singular_values)
+    As, Bs = A * S[:k], B * S[k:]
+    P = As - Bs @ np.linalg.lstsq(Bs, As, rcond=None)[0]
+    _, s, Vt = np.linalg.svd(P)
+    v = Vt[-1] * np.sign(Vt[-1][np.argmax(np.abs(Vt[-1]))])
+    assert sv == pytest.approx(s[-1] / np.linalg.svd(J * S, compute_uv=False)[0], rel=1e-6)
+    assert set(direction) <= {"a", "b", "c"}
+    for nm, j in zip("abc", range(k)):
+        if abs(v[j]) > 0.05:
+            assert direction[nm] == pytest.approx(v[j], abs=1e-4)
+
+
+def test_identify_json_explains_its_delays_and_figures_show_residuals(tmp_path):
+    """identify.json: the damping's weakest direction among damping parameters, the two
+    delays explained; fit.png: residuals on their own scale, titles saying what was fitted."""
+    import matplotlib
+    matplotlib.use("Agg")
+
+    from softpcc.bench.identify import record
+    from softpcc.design import identify as idf
+    from softpcc.design.identify.identification import fit_figures
+
+    scen, data, truth, _ = record(tmp_path, noise=False, sets=7)
+    res = idf.identify(scen, data, tmp_path / "id")
+    doc = json.loads((tmp_path / "id" / "identify.json").read_text())
+    weak = doc["damping"]["weakest_direction"]["direction"]
+    assert weak and set(weak) <= set(doc["damping"]["parameters"]), weak
+    assert 0 < doc["damping"]["weakest_direction"]["relative_singular_value"] <= 1
+    delay, key = doc["regulator"]["parameters"]["regulator.delay"]["value"], \
+        doc["regulator_scenario_keys"]["delay"]
+    assert delay - key == pytest.approx(1e-3, abs=1e-9)  # one sample of the 1 kHz delay line
+    note = doc["regulator_scenario_keys_note"]
+    assert "1/sample_rate" in note and "regulator.delay.value" in note
+
+    from softpcc.design.identify.data import settled_sets, read_data
+    from softpcc.design.identify.fit import static_prediction
+    robot = res.robot
+    d = read_data(data, load_scenario_robot(scen))
+    sets = settled_sets(d)
+    e_nom = static_prediction(load_scenario_robot(scen), sets, d.markers is not None)
+    fit, resid = fit_figures(sets, e_nom, e_nom * 0.1, res.prediction["positions"])
+    assert "tip positions" in fit._suptitle.get_text() and "all fitted" in fit._suptitle.get_text()
+    ax = fit.axes[0]
+    lo, hi = ax.get_ylim()
+    span = 1e3 * np.abs(e_nom).max()
+    assert hi - lo < 4 * span, (lo, hi, span)  # the residuals' scale, not the positions'
+    assert ax.get_ylabel() == "predicted - measured [mm]"
+    rax = resid.axes[0]
+    assert rax.get_yscale() == "linear" and rax.get_ylim()[0] == 0.0
+    assert "none held out" in rax.get_xlabel()
+    assert robot.n_segments == 1
+
+
+def load_scenario_robot(path):
+    from softpcc.scenario import load_scenario
+    return load_scenario(path).robot()

@@ -195,6 +195,10 @@ _SUMMARY_KEYS = ("solver", "mean_error_m", "max_error_m", "ms_per_point", "unrea
                  "rms_error_m", "final_error_m", "sim_time_s", "wall_time_s", "realtime_factor")
 
 
+_TRACKING_KEYS = ("mean_error_m", "max_error_m", "rms_error_m", "final_error_m")
+"""Summary keys that measure tracking a reference (left out for a played pressure program)."""
+
+
 def _report(cmd: str, out: Path, result: Any, quiet: bool = False) -> None:
     if quiet:
         return
@@ -202,7 +206,11 @@ def _report(cmd: str, out: Path, result: Any, quiet: bool = False) -> None:
         if out.is_dir() else []
     summary = _summary_of(result)
     parts = []
+    if summary.get("pressure_program"):  # no reference was tracked: no tracking error to print
+        parts.append("pressure program played (no tip reference to track)")
     for k in _SUMMARY_KEYS:
+        if summary.get("pressure_program") and k in _TRACKING_KEYS:
+            continue
         if k in summary:
             v = summary[k]
             if isinstance(v, float):

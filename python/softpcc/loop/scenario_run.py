@@ -149,6 +149,9 @@ def _run(sc, robot: Robot, cfg: LoopConfig, out_dir, fmus, progress: bool, worke
                                                    else ref.ik.unreachable))
     res.summary["ik_solver"] = ref.solver if sc.ik.online else ref.ik.solver
     res.summary["scenario"] = sc.name
+    # a played pressure program has no tip reference to track (the trajectory
+    # only holds a target for the IK): its "tracking error" means nothing
+    res.summary["pressure_program"] = cfg.program is not None
     res.summary.update(robot_summary(robot))
     # the FMUs build alongside the IK and the loop set-up: "build" is the wait left
     res.summary["process_split_s"] = {"startup": t_start, "build": (c1 - c0) + (c5 - c4),

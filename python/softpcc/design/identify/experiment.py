@@ -98,6 +98,19 @@ def _toml_tables(data: dict, prefix: str = "") -> list[str]:
     return lines
 
 
+def _check_design(sets: int, hold: float) -> None:
+    """Refuse an experiment whose data ``identify`` would refuse, before it is played."""
+    from softpcc.design.identify.identification import MIN_SETTLED_SETS
+    from softpcc.errors import SoftPCCError
+
+    if sets < MIN_SETTLED_SETS:
+        raise SoftPCCError(f"sets = {sets}: identify needs at least {MIN_SETTLED_SETS} settled "
+                           f"quasi-static sets; give sets >= {MIN_SETTLED_SETS} (--sets)")
+    if not hold >= 1.0:
+        raise SoftPCCError(f"hold = {hold:g} s: identify counts a set as settled when its "
+                           f"command is held >= 1 s; give hold >= 1 (--hold)")
+
+
 def write_experiment(scenario, out_dir, sets: int = 16, hold: float = 5.0,
                      chirp: float = 4.0, offset: int = 0) -> dict:
     """Write an identification experiment for a scenario's robot.
@@ -113,7 +126,15 @@ def write_experiment(scenario, out_dir, sets: int = 16, hold: float = 5.0,
     -------
     dict
         ``{"program": path, "scenario": path, "duration": s, "sets": n}``.
+
+    Raises
+    ------
+    SoftPCCError
+        ``sets`` below what :func:`softpcc.design.identify.identify` accepts
+        (:data:`~softpcc.design.identify.identification.MIN_SETTLED_SETS`), or
+        ``hold`` too short for a set to count as settled (1 s).
     """
+    _check_design(sets, hold)
     from softpcc.outputs.results import StagedOutput, atomic_write_text, write_csv
     from softpcc.scenario import load_scenario
 

@@ -18,7 +18,7 @@ import casadi as ca
 import numpy as np
 
 from softpcc.design.identify.data import DataSet, step_windows
-from softpcc.design.identify.lsq import Estimate, gauss_newton
+from softpcc.design.identify.lsq import Estimate, gauss_newton, profiled_weakest
 from softpcc.errors import SoftPCCError
 from softpcc.model import dynamics as dyn_mod
 from softpcc.model import plant as plant_mod
@@ -272,8 +272,11 @@ def fit_damping(robot: Robot, p_static: np.ndarray, data: DataSet, sets: list,
     all_names = names + [f"node{j + 1}.q{i + 1}" for j in range(len(wins)) for i in range(n)]
     est = gauss_newton(fun, z0, all_names, "m", scale=zscale, max_iter=15, tol=1e-8)
     keep = slice(0, nth)
+    # the weakest direction of the damping itself, the nodes profiled out (the
+    # full fit's is among the node states, which nobody asked about)
+    weak, weak_sv = profiled_weakest(est.cov, zscale, nth, names, est.singular_values)
     return Estimate(names, est.values[keep], est.start[keep], est.se[keep], est.rms_residual,
                     "m", est.singular_values,
                     [d for d in est.not_identifiable
                      if any(k in names for k in d["direction"])], est.iterations, est.residuals,
-                    est._weak, est.cov[keep, keep])
+                    weak, est.cov[keep, keep], weak_sv)

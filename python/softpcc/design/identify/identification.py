@@ -80,6 +80,12 @@ from softpcc.model.robot import Robot
 MIN_SETTLED_SETS = 6
 """Fewest settled quasi-static sets identify accepts."""
 
+_KEYS_NOTE = ("regulator.delay.value is the delay from command to delivered pressure as "
+              "measured, which includes the regulator FMU's one sample of its delay line "
+              "(1/sample_rate); regulator_scenario_keys.delay = that minus 1/sample_rate is "
+              "what [regulator] delay means (the FMU adds the sample itself); tau is the same")
+"""identify.json's explanation of the two delays it reports."""
+
 
 @dataclass
 class IdentifyResult:
@@ -199,6 +205,7 @@ def identify(scenario, data, out_dir=None, dynamics: bool = True,
                "settled_sets": len(sets), "statics": st.to_dict(),
                "regulator": reg.to_dict() if reg else None,
                "regulator_scenario_keys": keys,
+               "regulator_scenario_keys_note": _KEYS_NOTE if keys else None,
                "damping": dmp.to_dict() if dmp else None, "prediction": pred,
                "fixed": ["mass", "L0", "radius", "a3", "a6"],
                "how_to_use": "robot_file = \"robot.toml\" in a scenario (instead of its "
@@ -217,43 +224,64 @@ def write_identification(res: IdentifyResult, nominal: Robot, sets, e_nom, e_id,
     with StagedOutput(out_dir) as out:
         atomic_write_text(out / "robot.toml", robot_toml(
             res.robot, f"identified by softpcc identify from {res.summary['data']}"))
-        _plot_fit(sets, e_nom, e_id, out / "fit.png", out / "residuals.png")
+        _plot_fit(sets, e_nom, e_id, out / "fit.png", out / "residuals.png",
+                  res.prediction.get("positions", "tip"))
         write_json(out / "identify.json", res.summary)
 
 
-def _plot_fit(sets, e_nom, e_id, path_fit, path_res) -> None:
+def _plot_fit(sets, e_nom, e_id, path_fit, path_res, positions: str = "tip") -> None:
     import matplotlib
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     from softpcc.outputs.results import save_figure
 
+    fit, res = fit_figures(sets, e_nom, e_id, positions)
+    save_figure(fit, path_fit)
+    save_figure(res, path_res)
+
+
+def fit_figures(sets, e_nom, e_id, positions: str = "tip"):
+    """``fit.png`` and ``residuals.png`` of an identification, as matplotlib figures.
+
+    ``fit``: per coordinate, predicted - measured against the measured value
+    (the residual on its own scale, not lost on the scale of the positions);
+    ``residuals``: per set, the distance predicted - measured on a linear axis.
+    Every settled set is fitted (none is held out: held-out prediction is
+    ``softpcc bench identify``'s); the titles say so, and which positions
+    (``positions``: "tip" or "segment-end markers") were fitted.
+    """
+    import matplotlib.pyplot as plt
+
     Y = np.array([s.y for s in sets]) * 1e3
-    fig, axs = plt.subplots(1, 3, figsize=(12, 4))
+    # one segment's end marker is the tip
+    what = "tip positions" if positions == "tip" or Y.shape[1] == 3 else positions
+    n = len(sets)
+    fit, axs = plt.subplots(1, 3, figsize=(12, 4), sharey=True)
     for c, ax in enumerate(axs):
-        lab = "xyz"[c % 3]
-        ax.plot(Y[:, c::3].ravel(), (Y + e_nom * 1e3)[:, c::3].ravel(), "s", mfc="none",
-                color="tab:gray", label="nominal model")
-        ax.plot(Y[:, c::3].ravel(), (Y + e_id * 1e3)[:, c::3].ravel(), "o", ms=4,
-                color="tab:blue", label="identified model")
-        lo, hi = Y[:, c::3].min(), Y[:, c::3].max()
-        ax.plot([lo, hi], [lo, hi], "k--", lw=0.8, label="measured = predicted")
-        ax.set_xlabel(f"measured {lab} [mm]")
-        ax.set_ylabel(f"predicted {lab} [mm]")
-        ax.grid(True, lw=0.3)
-    axs[0].legend(fontsize=8)
-    fig.suptitle("quasi-static sets: marker positions, measured vs predicted")
-    fig.tight_layout()
-    save_figure(fig, path_fit)
-    fig, ax = plt.subplots(figsize=(8, 3.5))
-    j = np.arange(1, len(sets) + 1)
-    ax.semilogy(j, np.linalg.norm(e_nom, axis=1) * 1e3, "s-", color="tab:gray", label="nominal model")
-    ax.semilogy(j, np.maximum(np.linalg.norm(e_id, axis=1) * 1e3, 1e-6), "o-", color="tab:blue",
+        lab = "xyz"[c]
+        x = Y[:, c::3].ravel()
+        ax.axhline(0.0, color="k", lw=0.8)
+        ax.plot(x, e_nom[:, c::3].ravel() * 1e3, "s", mfc="none", color="tab:gray",
+                label="nominal model")
+        ax.plot(x, e_id[:, c::3].ravel() * 1e3, "o", ms=4, color="tab:blue",
                 label="identified model")
-    ax.set_xlabel("quasi-static set")
+        ax.set_xlabel(f"measured {lab} [mm]")
+        ax.grid(True, lw=0.3)
+    axs[0].set_ylabel("predicted - measured [mm]")
+    axs[0].legend(fontsize=8)
+    fit.suptitle(f"quasi-static sets: {what}, residual of the prediction ({n} sets, all fitted)")
+    fit.tight_layout()
+    res, ax = plt.subplots(figsize=(8, 3.5))
+    j = np.arange(1, n + 1)
+    w = 0.38
+    ax.bar(j - w / 2, np.linalg.norm(e_nom, axis=1) * 1e3, w, color="tab:gray", label="nominal model")
+    ax.bar(j + w / 2, np.linalg.norm(e_id, axis=1) * 1e3, w, color="tab:blue",
+           label="identified model")
+    ax.set_xlabel("quasi-static set (all fitted; none held out)")
     ax.set_ylabel("|predicted - measured| [mm]")
-    ax.grid(True, which="both", lw=0.3)
-    ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.2), ncol=2)
-    fig.tight_layout()
-    save_figure(fig, path_res)
+    ax.set_title(f"{what}: distance predicted - measured per set")
+    ax.set_xticks(j)
+    ax.grid(True, axis="y", lw=0.3)
+    ax.legend(fontsize=8)
+    res.tight_layout()
+    return fit, res

@@ -54,6 +54,7 @@ class Estimate:
     residuals: np.ndarray = field(repr=False, default=None)
     _weak: dict = field(repr=False, default_factory=dict)
     cov: np.ndarray = field(repr=False, default=None)
+    _weak_sv: float | None = field(repr=False, default=None)
 
     def to_dict(self) -> dict:
         return {
@@ -72,8 +73,49 @@ class Estimate:
         """The least determined combination of (relative) parameters: its singular value and loadings."""
         if self.residuals is None or not len(self.names):
             return {}
-        return {"relative_singular_value": float(self.singular_values[-1]),
-                "direction": self._weak}
+        sv = self.singular_values[-1] if self._weak_sv is None else self._weak_sv
+        return {"relative_singular_value": float(sv), "direction": self._weak}
+
+
+def profiled_weakest(cov: np.ndarray, scale: np.ndarray, k: int, names: list,
+                     singular_values: np.ndarray) -> tuple[dict, float]:
+    """The weakest direction of the first ``k`` parameters with the others (nuisance) profiled out.
+
+    A fit that estimates nuisance variables beside the parameters (the damping's
+    multiple-shooting nodes) has its full Jacobian's weakest direction among
+    them; what matters is the parameters' own.  Their marginal covariance
+    (the ``k x k`` block of ``cov``) is ``s^2`` times the inverse of the Schur
+    complement of the nuisance block in ``J^T J``: the Gram matrix of the
+    parameters' Jacobian with the nuisance projected out.  So, in the relative
+    scale ``scale``, that Jacobian's smallest singular value is
+    ``s / sqrt(lambda_max)`` of the block, and the full Jacobian's largest
+    ``s / sqrt(lambda_min)`` of the whole (its smallest non-zero eigenvalue):
+    their ratio needs no ``s``.
+
+    Parameters
+    ----------
+    cov : (p, p) covariance of a fit (absolute units), :attr:`Estimate.cov`
+    scale : (p,) the fit's relative scale (``gauss_newton``'s ``scale``)
+    k : int
+    names : list of the ``k`` parameters' names
+    singular_values : (p,) the fit's relative singular values (for its rank)
+
+    Returns
+    -------
+    direction : dict
+        Parameter name -> loading (|loading| > 0.05, largest first, sign so
+        that the largest is positive).
+    relative_singular_value : float
+        That singular value over the full Jacobian's largest.
+    """
+    S = np.where(np.abs(scale) > 0, np.abs(scale), 1.0)
+    C = np.asarray(cov, float) / np.outer(S, S)
+    rank = int(np.sum(np.asarray(singular_values) > RANK_TOL * singular_values[0]))
+    lam_full = np.sort(np.linalg.eigvalsh(C))[len(C) - rank]  # the largest singular value's
+    lam, V = np.linalg.eigh(C[:k, :k])
+    v = V[:, -1] * np.sign(V[np.argmax(np.abs(V[:, -1])), -1])
+    sv = math.sqrt(lam_full / lam[-1]) if lam[-1] > 0 else 0.0
+    return {names[j]: round(float(v[j]), 4) for j in np.argsort(-np.abs(v)) if abs(v[j]) > 0.05}, sv
 
 
 def gauss_newton(fun, x0: np.ndarray, names: list, unit: str, max_iter: int = 40,
