@@ -309,3 +309,72 @@ def test_identify_json_explains_its_delays_and_figures_show_residuals(tmp_path):
 def load_scenario_robot(path):
     from softpcc.scenario import load_scenario
     return load_scenario(path).robot()
+
+
+# -- D13-D15, D18: sweeps ---------------------------------------------------------------------
+
+def test_ctrl_c_on_a_cluster_sweep_is_one_line_exit_130(tmp_path):
+    """SIGINT to the command's whole process group (what the terminal's Ctrl-C does)."""
+    import time
+
+    out = tmp_path / "sweep"
+    proc = subprocess.Popen(PY + ["sweep", "--scenario", str(SCENARIOS / "e1_circle.toml"),
+                                  "--grid", "regulator.delay=0.08,0.1,0.12,0.14,0.16,0.18",
+                                  "--sample", "plant_scale.mass=normal:1:0.05", "--samples", "4",
+                                  "--set", "duration=10", "--out", str(out)],
+                            env=_env(), cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, start_new_session=True)
+    try:
+        first = proc.stdout.readline()  # a run finished: the cluster is busy with the others
+        assert first.startswith("run 1/24 (#"), first
+        time.sleep(1.0)
+        os.killpg(proc.pid, signal.SIGINT)
+        out_rest, err = proc.communicate(timeout=90)
+    except BaseException:
+        os.killpg(proc.pid, signal.SIGKILL)
+        raise
+    assert proc.returncode == 130, err
+    assert err == "softpcc: interrupted\n", err  # no Dask traceback, no worker log
+    assert (out / "runs.jsonl").is_file()
+
+
+def test_run_lines_count_and_speak_mm():
+    from softpcc.design.study.run import run_line
+
+    row = {"index": 17, "key": "9820f7ad0eac340e", "error": None,
+           "metrics": {"rms_error_m": 3.0911e-05, "max_error_m": 5.2e-05}}
+    assert run_line(row, 3, 24) == "run 3/24 (#17 9820f7ad0eac340e): rms 0.03091 mm, max 0.052 mm"
+    bad = {**row, "error": "segment 1 left\nthe model's range"}
+    assert run_line(bad, 4, 24) == "run 4/24 (#17 9820f7ad0eac340e): failed: segment 1 left the model's range"
+
+
+def test_sweep_table_labels_are_not_cut():
+    from softpcc.design.study.stats import format_table
+
+    q = {"n": 3, "p5": 1e-4, "p50": 2e-4, "p95": 3e-4, "max": 4e-4}
+    pts = [{"point": {"regulator.delay": 0.12, "sensors.camera.noise_std": v}, "rms_error_m": q}
+           for v in (0.1, 0.2, 0.3)]
+    text = format_table({"metrics": ["rms_error_m"], "overall": {"rms_error_m": q}, "per_point": pts,
+                         "sensitivity": {"rms_error_m": {"parameters": {}, "r2": None}}})
+    labels = [ln.split("  ")[1].strip() for ln in text.splitlines()[3:]]
+    assert labels[0].startswith("regulator.delay=0.12, sensors.camera.noise_std=0.1")
+    assert len(set(labels)) == 3, labels
+
+
+def test_a_folder_of_another_study_is_refused_and_the_same_study_resumes(tmp_path, capsys):
+    from softpcc import cli
+
+    out = tmp_path / "sweep"
+    common = ["sweep", "--scenario", str(SCENARIOS / "e1_circle.toml"), "--set", "duration=0.2",
+              "--set", "outputs.figures=false", "--scheduler", "serial", "--quiet", "--out", str(out)]
+    assert cli.main(common + ["--grid", "regulator.delay=0.1,0.12"]) == 0
+    before = (out / "runs.jsonl").read_bytes()
+    capsys.readouterr()
+    rc = cli.main(common + ["--grid", "controller.kv=0.1,0.2"])
+    err = capsys.readouterr().err
+    assert rc == 2 and err.count("\n") == 1, err
+    assert f"{out}: holds the runs of another study (parameters regulator.delay)" in err
+    assert (out / "runs.jsonl").read_bytes() == before  # nothing appended
+    # more values of the same study: resumed in the same folder
+    assert cli.main(common + ["--grid", "regulator.delay=0.1,0.12,0.14"]) == 0
+    assert json.loads((out / "summary.json").read_text())["resumed"] == 2

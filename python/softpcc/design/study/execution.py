@@ -276,14 +276,49 @@ class StudyPlugin(WorkerPlugin):
         self.bundle = bundle
         self.warmup = warmup
         self.name = f"softpcc-study-{bundle.digest}"
+        self.driver_pid = os.getpid()
 
     def setup(self, worker):
         t0 = time.perf_counter()
+        if _descends_from(self.driver_pid):
+            _quiet_local_worker()
         materialise(self.bundle, Path(worker.local_directory) / "softpcc-study")
         _PLUGIN_BUNDLES[self.bundle.digest] = self.bundle
         if self.warmup is not None:
             worker.softpcc_warmup_error = run_one(self.warmup, self.bundle)["error"]
         worker.softpcc_setup_s = time.perf_counter() - t0
+
+
+def _descends_from(pid: int, levels: int = 4) -> bool:
+    """True when this process is ``pid``'s child, grandchild ... (``/proc``; False elsewhere)."""
+    me = os.getpid()
+    for _ in range(levels):
+        try:
+            me = int(Path(f"/proc/{me}/stat").read_text().rsplit(")", 1)[1].split()[1])
+        except (OSError, ValueError, IndexError):
+            return False
+        if me == pid:
+            return True
+    return False
+
+
+def _quiet_local_worker() -> None:
+    """A local cluster's worker: deaf to Ctrl-C and to Dask's log below CRITICAL.
+
+    The terminal's Ctrl-C reaches every process of the command's group; the
+    driver ends its local workers itself (through their nannies), so a worker
+    that took the signal too only printed tracebacks.  Its Dask log at
+    shutdown (cancelled tasks, a heartbeat to the scheduler just closed) is
+    noise on a successful sweep: what goes wrong in a run is in its row.
+    Workers of a user's own cluster are left alone.
+    """
+    import logging
+    import signal
+    import threading
+
+    logging.getLogger("distributed").setLevel(logging.CRITICAL)
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 def warmup_task(task: dict) -> dict:

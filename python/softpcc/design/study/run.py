@@ -412,6 +412,11 @@ def _run_cluster(st: Study, todo, count: int, save, scheduler, workers: int) -> 
             run_on_client(client, todo, save, bundle, prof, count=count)
             # workers that joined during the study count too
             n_workers = max(n_workers, len(prof.busy_s))
+        except KeyboardInterrupt:
+            # the cluster is closed with tasks in flight: its log of them is not news
+            import logging
+            logging.getLogger("distributed").setLevel(logging.CRITICAL)
+            raise
         finally:
             t = time.perf_counter()
             disconnect(client, cluster)
@@ -507,17 +512,20 @@ def run_study(study, out_dir, scheduler: str | None = None, workers: int = 2,
     except OSError as e:
         raise SoftPCCError(f"{st.scenario}: cannot read scenario: {e.strerror or e}") from None
     series = st.series if st.series is not None else len(st.runs) <= SERIES_AUTO_MAX_RUNS
+    _claim(out, st, scen_text)
     store = RunStore(out)
     ledger = _Ledger(st, store)
     ledger.resume(st, scen_text, retry_failed)
     todo = np.flatnonzero(~ledger.table.done)
     t0 = time.perf_counter()
 
+    done = [0]
+
     def save(row):
         ledger.record(row["index"], row, store.add(row))
+        done[0] += 1
         if not quiet:
-            msg = row["error"] or f"rms {row['metrics'].get('rms_error_m')}"
-            print(f"run {row['index']:4d} {row['key']}: {msg}", flush=True)
+            print(run_line(row, done[0], int(todo.size), st.metrics), flush=True)
 
     profile, n_workers = None, 1
     tasks = study_tasks(st, series, todo)
@@ -536,6 +544,58 @@ def run_study(study, out_dir, scheduler: str | None = None, workers: int = 2,
         "resumed": len(st.runs) - int(todo.size), "wall_time_s": wall, "series": series,
         "scheduler": scheduler or f"LocalCluster({workers} processes)", "workers": n_workers,
         "parameters": st.parameters, "profile": profile})
+
+
+def run_line(row: dict, k: int, n: int, metrics=METRICS) -> str:
+    """A finished run's line: ``run 3/24 (#17 9820f7ad0eac340e): rms 0.0309 mm, max 0.0521 mm``.
+
+    ``k`` of the ``n`` runs this call executes; errors in mm, as the tables.
+    """
+    head = f"run {k}/{n} (#{row['index']} {row['key']})"
+    if row.get("error"):
+        return f"{head}: failed: {' '.join(str(row['error']).split())}"
+    shown = [(m.replace("_error_m", ""), row["metrics"].get(m)) for m in metrics
+             if m in ("rms_error_m", "max_error_m")]
+    vals = ", ".join(f"{name} {v * 1e3:.4g} mm" for name, v in shown if v is not None)
+    return f"{head}: {vals or 'done'}"
+
+
+def _claim(out: Path, st: Study, scen_text: str) -> None:
+    """Refuse an output folder that holds another study's runs; mark it as this study's.
+
+    A study is its scenario (the file's text), its base overrides and the names
+    of its parameters: more grid values or samples of the same study resume in
+    the same folder; anything else would mix two studies' runs in
+    ``runs.jsonl`` and leave the other's figures behind.
+    """
+    from softpcc.outputs.results import atomic_write_text
+
+    ident = {"scenario": str(st.scenario),
+             "scenario_sha256": hashlib.sha256(scen_text.encode()).hexdigest(),
+             "base": json.loads(json.dumps(st.base, sort_keys=True, default=str)),
+             "parameters": sorted(st.parameters)}
+    f = out / "study.json"
+    old = None
+    if f.is_file():
+        try:
+            old = json.loads(f.read_text())
+        except (OSError, ValueError):
+            old = None
+    elif (out / "runs.jsonl").is_file():  # a folder from before study.json
+        row = next((r for _, r in scan(out / "runs.jsonl")), None)
+        if row is not None and sorted(row.get("params", {})) != ident["parameters"]:
+            old = {**ident, "parameters": sorted(row.get("params", {}))}
+    if old is not None:
+        diff = [k for k in ("scenario_sha256", "base", "parameters") if old.get(k) != ident[k]]
+        if diff:
+            what = {"scenario_sha256": f"scenario {old.get('scenario')}",
+                    "base": f"base {old.get('base')}",
+                    "parameters": f"parameters {', '.join(old.get('parameters') or []) or 'none'}"}
+            raise SoftPCCError(f"{out}: holds the runs of another study ({'; '.join(what[k] for k in diff)}); "
+                               f"give another --out, or remove {out} to start it clean")
+    if not f.is_file() or old != ident:
+        out.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(f, json.dumps(ident, indent=2) + "\n")
 
 
 def _finish(out: Path, st: Study, ledger: _Ledger, summary: dict) -> StudyResult:

@@ -198,20 +198,24 @@ def format_table(stats: dict) -> str:
     """The statistics as a plain-text table (errors in mm)."""
     lines = []
     for m in stats["metrics"]:
-        lines.append(f"{m} [mm]:")
-        lines.append(f"  {'runs':<44} {'n':>6} {'p5':>9} {'p50':>9} {'p95':>9} {'max':>9}")
         entries = [("all", stats["overall"][m])]
         entries += [(", ".join(f"{k}={v:g}" if isinstance(v, (int, float)) else f"{k}={v}"
                                for k, v in e["point"].items()), e[m]) for e in stats["per_point"]]
+        # the label column as wide as its longest label: a label cut short can make
+        # two grid points read the same
+        w = max([44] + [len(label) for label, _ in entries])
+        lines.append(f"{m} [mm]:")
+        lines.append(f"  {'runs':<{w}} {'n':>6} {'p5':>9} {'p50':>9} {'p95':>9} {'max':>9}")
         for label, q in entries:
-            lines.append(f"  {label[:44]:<44} {q['n']:>6} {_mm(q['p5']):>9} {_mm(q['p50']):>9} "
+            lines.append(f"  {label:<{w}} {q['n']:>6} {_mm(q['p5']):>9} {_mm(q['p50']):>9} "
                          f"{_mm(q['p95']):>9} {_mm(q['max']):>9}")
         sens = stats["sensitivity"][m]
         if sens["parameters"]:
             r2 = "—" if sens["r2"] is None else f"{sens['r2']:.2f}"
-            lines.append(f"  sensitivity {'parameter':<32} {'spearman':>9} {'SRC':>9}   (R² {r2})")
+            pw = max([32] + [len(p) for p in sens["parameters"]])
+            lines.append(f"  sensitivity {'parameter':<{pw}} {'spearman':>9} {'SRC':>9}   (R² {r2})")
             for p, s in sens["parameters"].items():
-                lines.append(f"  {'':<11} {p[:32]:<32} {_num(s['spearman']):>9} {_num(s['src']):>9}")
+                lines.append(f"  {'':<11} {p:<{pw}} {_num(s['spearman']):>9} {_num(s['src']):>9}")
     return "\n".join(lines)
 
 
