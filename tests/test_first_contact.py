@@ -162,8 +162,8 @@ def test_mp4_animation_has_the_frames_and_size_asked_for(e1_run, capsys):
     assert int(st["nb_read_frames"]) == 9
     assert st["codec_name"] == "h264" and st["pix_fmt"] == "yuv420p"
     assert st["avg_frame_rate"] == "6/1"
-    # the spatial robot's frame: two views, 9.6 x 4.8 in at 80 dpi (even, as H.264 needs)
-    assert (int(st["width"]), int(st["height"])) == (768, 384)
+    # the spatial robot's frame: two views, 9.6 x 4.8 in at 100 dpi (even, as H.264 needs)
+    assert (int(st["width"]), int(st["height"])) == (960, 480)
 
 
 def test_backbone_from_recorded_states_ends_at_the_plant_fmus_tip(e1_run):

@@ -265,7 +265,7 @@ def test_profiled_weakest_direction_is_the_svd_of_the_jacobian_with_the_nuisance
             assert direction[nm] == pytest.approx(v[j], abs=1e-4)
 
 
-def test_identify_json_explains_its_delays_and_figures_show_residuals(tmp_path):
+def test_identify_json_explains_its_delays_and_figures_show_residuals(tmp_path, capsys):
     """identify.json: the damping's weakest direction among damping parameters, the two
     delays explained; fit.png: residuals on their own scale, titles saying what was fitted."""
     import matplotlib
@@ -275,8 +275,17 @@ def test_identify_json_explains_its_delays_and_figures_show_residuals(tmp_path):
     from softpcc.design import identify as idf
     from softpcc.design.identify.identification import fit_figures
 
+    from softpcc import cli
+
     scen, data, truth, _ = record(tmp_path, noise=False, sets=7)
-    res = idf.identify(scen, data, tmp_path / "id")
+    capsys.readouterr()
+    assert cli.main(["identify", str(scen), "--data", str(data), "--out", str(tmp_path / "id")]) == 0
+    err = capsys.readouterr().err
+    # D19: each fit announces itself (identify takes 15-46 s)
+    for what in ("fitting the statics (", "fitting the regulators' delay and lag ...",
+                 "fitting the damping (", "drawing fit.png and residuals.png ..."):
+        assert f"softpcc: {what}" in err, err
+    res = idf.identify(scen, data)
     doc = json.loads((tmp_path / "id" / "identify.json").read_text())
     weak = doc["damping"]["weakest_direction"]["direction"]
     assert weak and set(weak) <= set(doc["damping"]["parameters"]), weak
@@ -378,3 +387,71 @@ def test_a_folder_of_another_study_is_refused_and_the_same_study_resumes(tmp_pat
     # more values of the same study: resumed in the same folder
     assert cli.main(common + ["--grid", "regulator.delay=0.1,0.12,0.14"]) == 0
     assert json.loads((out / "summary.json").read_text())["resumed"] == 2
+
+
+# -- figures: F5 error.png, F7 pressures.png, F12 the animation ------------------------------
+
+@pytest.fixture
+def drawn(monkeypatch):
+    """The figures plots.py draws, kept (save_figure replaced) for their artists."""
+    import matplotlib
+    matplotlib.use("Agg")
+    from softpcc.outputs import plots
+
+    figs = []
+    monkeypatch.setattr(plots, "save_figure", lambda fig, path, **kw: figs.append(fig) or Path(path))
+    return figs
+
+
+def test_error_legend_sits_above_the_axes_not_on_a_steady_error(drawn, tmp_path):
+    from softpcc.outputs import plots
+
+    t = np.linspace(0, 10, 2501)
+    e = np.where(t < 1.1, 0.024 * t / 1.1, 0.0245)  # E1 paper controller: 24 mm from 1.5 s on
+    ref = np.tile([0.02, 0.0, 0.06], (t.size, 1))
+    plots.plot_error(t, e, tmp_path / "error.png", reference=ref, transient=1.1, title="E1")
+    fig = drawn[-1]
+    fig.canvas.draw()
+    ax = fig.axes[0]
+    leg = ax.get_legend().get_window_extent()
+    box = ax.get_window_extent()
+    assert leg.y0 >= box.y1 - 1, (leg, box)  # above the plotting area
+    assert "RMS 24.5 mm" in " ".join(tx.get_text() for tx in ax.get_legend().get_texts())
+
+
+def test_equal_bellow_pressures_are_said_and_both_visible(drawn, tmp_path):
+    from softpcc.outputs import plots
+
+    t = np.linspace(0, 2, 201)
+    p1 = 2e4 * np.sin(t)
+    V = np.stack([p1, -p1 / 2, -p1 / 2], axis=1)  # a planar robot: bellows 2 and 3 alike
+    plots.plot_pressures(t, V, V, tmp_path / "p.png", limits=(-6e4, 6e4))
+    ax = drawn[-1].axes[0]
+    notes = [tx.get_text() for tx in ax.texts]
+    assert any(n.startswith("bellow 2 = bellow 3") for n in notes), notes
+    delivered = [ln for ln in ax.get_lines() if ln.get_linestyle() == "-" and len(ln.get_xdata()) == t.size]
+    widths = [ln.get_linewidth() for ln in delivered]
+    assert len(widths) == 3 and widths[1] < widths[0] and widths[2] < widths[1], widths
+
+
+def test_animation_frames_are_readable_and_the_reached_tip_on_top(capsys):
+    from softpcc.outputs import animate, progress
+
+    F, K = 3, 5
+    times = np.linspace(0, 1, F)
+    B = np.zeros((F, K, 3))
+    B[:, :, 2] = np.linspace(0, 0.064, K)
+    D = np.tile([0.02, 0.0, 0.06], (50, 1))
+    fig, lines, head, _ = animate.frame_artists(times, B, D, D, planar=False, title="E1")
+    w, h = fig.get_size_inches() * fig.dpi
+    assert (round(w), round(h)) == (960, 480)
+    assert min(tx.get_fontsize() for tx in fig.legends[0].get_texts()) >= 9
+    for _, _, desired, reached, backbone in lines:
+        assert reached.get_zorder() > desired.get_zorder()
+    progress.enable(True)
+    try:
+        images = animate._render(times, B, D, D, False, "E1")
+    finally:
+        progress.enable(False)
+    assert images[0].size == (960, 480)
+    assert "softpcc: drawing 3 animation frames ..." in capsys.readouterr().err  # D19

@@ -16,7 +16,6 @@ import numpy as np
 from softpcc.errors import SoftPCCError
 from softpcc.model.kinematics import kinematics
 from softpcc.model.robot import Robot, robot_from_dict
-from softpcc.outputs import progress
 
 __all__ = ["animate_run", "backbones", "load_run"]
 
@@ -89,7 +88,7 @@ def animate_run(run_dir, frames: int = 60, fmt: str = "gif", fps: float = 15.0,
     Q = np.stack([np.asarray(cols[k], float) for k in qcols], axis=1)[idx]
     xyz = lambda pre: np.stack([np.asarray(cols[pre + c], float) for c in "xyz"], axis=1)
     D = np.stack([cols["x_d"], cols["y_d"], cols["z_d"]], axis=1)
-    with progress.step(f"writing the animation ({len(idx)} frames)"):
-        return write_animation(Path(run_dir) / f"animation.{fmt}", t[idx], backbones(robot, Q),
-                               D, xyz(""), planar=robot.planar, fps=fps,
-                               title=info.get("scenario"))
+    # write_animation shows a bar over the frames it draws
+    return write_animation(Path(run_dir) / f"animation.{fmt}", t[idx], backbones(robot, Q),
+                           D, xyz(""), planar=robot.planar, fps=fps,
+                           title=info.get("scenario"))

@@ -21,6 +21,8 @@ from softpcc.errors import SoftPCCError
 __all__ = ["write_animation", "ffmpeg_available"]
 
 _MM = 1e3
+FRAME_DPI = 100
+LEGEND_PT = 9
 
 
 def ffmpeg_available() -> bool:
@@ -31,7 +33,8 @@ def ffmpeg_available() -> bool:
 def _frame_figure(planar: bool):
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(6.4, 5.6) if planar else (9.6, 4.8), dpi=80, layout="constrained")
+    # 100 dpi: 960 x 480 px (spatial), text of 9 pt = 12.5 px, readable in a browser or a slide
+    fig = Figure(figsize=(6.4, 5.6) if planar else (9.6, 4.8), dpi=FRAME_DPI, layout="constrained")
     planes = [(0, 2)] if planar else [(0, 1), (0, 2)]
     axes = fig.subplots(1, len(planes), squeeze=False)[0]
     return fig, list(zip(axes, planes))
@@ -95,8 +98,37 @@ def write_animation(path: str | os.PathLike, times: np.ndarray, backbones: np.nd
 
 def _render(times, B, D, A, planar: bool, title: str | None) -> list:
     """One Pillow image per frame (the figure is drawn once, its artists updated)."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
     from PIL import Image
+
+    from softpcc.outputs import progress
+
+    fig, lines, head, t_path = frame_artists(times, B, D, A, planar, title)
+    images = []
+    bar = progress.Bar(f"drawing {len(times)} animation frames", len(times))
+    for f, t in enumerate(times):
+        upto = max(int(np.searchsorted(t_path, t, side="right")), 1)
+        for a, b, des, rea, bb in lines:
+            des.set_data(D[:upto, a], D[:upto, b])
+            rea.set_data(A[:upto, a], A[:upto, b])
+            bb.set_data(B[f, :, a], B[f, :, b])
+        head.set_text(f"{title + ' — ' if title else ''}t = {t:5.2f} s")
+        fig.canvas.draw()
+        buf = np.asarray(fig.canvas.buffer_rgba())
+        images.append(Image.fromarray(buf[:, :, :3].copy()))
+        bar(f + 1)
+    bar.close()
+    return images
+
+
+def frame_artists(times, B, D, A, planar: bool, title: str | None):
+    """The animation's figure and the artists each frame updates.
+
+    Returns ``(figure, [(a, b, desired so far, reached tip, backbone) per view],
+    title text, the desired path's times)``.  The reached tip is drawn above
+    the desired path (a good run keeps them on top of each other: the desired
+    dashed and thin over a wide translucent reached line would hide it).
+    """
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
 
     fig, axes = _frame_figure(planar)
     FigureCanvasAgg(fig)
@@ -115,27 +147,16 @@ def _render(times, B, D, A, planar: bool, title: str | None) -> list:
         ax.set_ylabel(f"{'xyz'[b]} [mm]")
         ax.set_title("bending plane (x–z)" if planar else
                      ("top view (x–y)" if b == 1 else "side view (x–z)"))
-        ax.plot(D[:, a], D[:, b], color="0.75", ls="--", lw=0.8, label="desired path")
-        rea, = ax.plot([], [], color="tab:red", lw=2.0, alpha=0.7, label="reached tip")
-        des, = ax.plot([], [], "k--", lw=1.0, label="desired (so far)")
-        bb, = ax.plot([], [], "-o", color="tab:blue", lw=3.0, ms=2.5, label="backbone")
+        ax.plot(D[:, a], D[:, b], color="0.75", ls="--", lw=0.8, label="desired path", zorder=1)
+        des, = ax.plot([], [], "k--", lw=1.0, label="desired (so far)", zorder=2)
+        rea, = ax.plot([], [], color="tab:red", lw=1.6, label="reached tip", zorder=3)
+        bb, = ax.plot([], [], "-o", color="tab:blue", lw=3.0, ms=2.5, label="backbone", zorder=4)
         ax.plot([0], [0], "ks", ms=6)
         lines.append((a, b, des, rea, bb))
     h, lab = axes[0][0].get_legend_handles_labels()
-    fig.legend(h, lab, loc="outside lower center", ncol=len(h), fontsize=7, frameon=False)
+    fig.legend(h, lab, loc="outside lower center", ncol=len(h), fontsize=LEGEND_PT, frameon=False)
     head = fig.suptitle("")
-    images = []
-    for f, t in enumerate(times):
-        upto = max(int(np.searchsorted(t_path, t, side="right")), 1)
-        for a, b, des, rea, bb in lines:
-            des.set_data(D[:upto, a], D[:upto, b])
-            rea.set_data(A[:upto, a], A[:upto, b])
-            bb.set_data(B[f, :, a], B[f, :, b])
-        head.set_text(f"{title + ' — ' if title else ''}t = {t:5.2f} s")
-        fig.canvas.draw()
-        buf = np.asarray(fig.canvas.buffer_rgba())
-        images.append(Image.fromarray(buf[:, :, :3].copy()))
-    return images
+    return fig, lines, head, t_path
 
 
 def _write_mp4(images: list, out: Path, fps: float) -> None:

@@ -354,7 +354,10 @@ def plot_error(t: np.ndarray, error: np.ndarray, path_png: str | os.PathLike, *,
     axs[0].plot(t, e * _MM, color="tab:red", lw=0.9,
                 label=f"after lead-in: RMS {rms * _MM:.3g} mm, max {mx * _MM:.3g} mm")
     axs[0].set_ylabel("‖x − x_d‖ [mm]")
-    axs[0].legend(fontsize=8, loc="upper right")
+    # above the axes, not in them: a steady error runs along the top right, where
+    # an inner legend would sit on it
+    axs[0].legend(fontsize=8, loc="lower right", bbox_to_anchor=(1.0, 1.0), ncol=2,
+                  frameon=False, borderaxespad=0.2)
     if reference is not None:
         ref = np.linalg.norm(np.asarray(reference, float).reshape(-1, 3), axis=1)
         _lead_in(axs[1], transient)
@@ -397,11 +400,18 @@ def plot_pressures(t: np.ndarray, commanded: np.ndarray, delivered: np.ndarray,
     fig = _figure(10, 2.2 * nseg + 1.2)
     axs = fig.subplots(nseg, 1, sharex=True, squeeze=False)[:, 0]
     cols = ["tab:blue", "tab:orange", "tab:green"]
+    # narrower for each later bellow: bellows that carry the same pressure (a planar
+    # robot's 2 and 3) show as a band inside a band, not as one hiding the other
+    widths = [2.8, 1.9, 1.0]
     for c in range(nch):
         a = axs[min(c // 3, nseg - 1)]
-        a.plot(t, V[:, c] / 1e3, "-", color=cols[c % 3], lw=1.6, alpha=0.8)
+        a.plot(t, V[:, c] / 1e3, "-", color=cols[c % 3], lw=widths[c % 3], alpha=0.85)
         a.plot(t, U[:, c] / 1e3, "--", color=cols[c % 3], lw=0.9)
     for s, a in enumerate(axs):
+        same = _equal_bellows(V[:, 3 * s:3 * s + 3], labels)
+        if same:
+            a.text(0.005, 0.97, same, transform=a.transAxes, fontsize=8, va="top",
+                   bbox=dict(facecolor="white", edgecolor="none", alpha=0.8, pad=1.0))
         _lead_in(a, transient)
         if limits is not None:
             for b in limits:
@@ -409,7 +419,7 @@ def plot_pressures(t: np.ndarray, commanded: np.ndarray, delivered: np.ndarray,
         a.set_ylabel(f"segment {s + 1}\np [kPa]")
         a.grid(True, lw=0.3)
     axs[-1].set_xlabel("t [s]")
-    handles = [Line2D([], [], color=cols[j], lw=1.6, label=labels[j]) for j in range(min(3, nch))]
+    handles = [Line2D([], [], color=cols[j], lw=widths[j], label=labels[j]) for j in range(min(3, nch))]
     handles += [Line2D([], [], color="k", lw=1.6, alpha=0.8, label="delivered (regulator output)"),
                 Line2D([], [], color="k", ls="--", lw=0.9, label="commanded")]
     if limits is not None:
@@ -421,6 +431,13 @@ def plot_pressures(t: np.ndarray, commanded: np.ndarray, delivered: np.ndarray,
                frameon=False)
     _suptitle(fig, "Bellow pressures", title)
     return save_figure(fig, path_png, dpi=dpi)
+
+
+def _equal_bellows(P: np.ndarray, labels: Sequence[str]) -> str:
+    """``"bellow 2 = bellow 3"`` for a segment's bellows whose pressures agree to 1 Pa, else ""."""
+    pairs = [f"{labels[i]} = {labels[j]}" for i in range(P.shape[1]) for j in range(i + 1, P.shape[1])
+             if P.shape[0] and float(np.max(np.abs(P[:, i] - P[:, j]))) < 1.0]
+    return ", ".join(pairs) + " (the same pressure, drawn over each other)" if pairs else ""
 
 
 def plot_states(t: np.ndarray, desired: np.ndarray, simulated: np.ndarray,

@@ -81,7 +81,8 @@ def fit_statics(robot: Robot, sets: list, use_markers: bool, p0: np.ndarray | No
             J.append(yq @ dq + yp[:, idx])
         return np.concatenate(r) - Y, np.vstack(J)
 
-    est = gauss_newton(fun, base[idx], names, "m")
+    est = gauss_newton(fun, base[idx], names, "m",
+                       what=f"fitting the statics ({len(names)} parameters, {len(sets)} sets)")
     p = base.copy()
     p[idx] = est.values
     return est, p
@@ -185,6 +186,7 @@ def fit_regulator(data: DataSet, delay0: float = 0.1, tau0: float = 0.03,
         return r, np.stack([dp.ravel() for dp in dpred], axis=1)
 
     return gauss_newton(fun, np.array([delay0, tau0]), ["regulator.delay", "regulator.tau"], "Pa",
+                        what="fitting the regulators' delay and lag",
                         max_iter=60)
 
 
@@ -270,7 +272,8 @@ def fit_damping(robot: Robot, p_static: np.ndarray, data: DataSet, sets: list,
     # node configurations are scaled by the robot's typical state size
     zscale = np.concatenate([np.abs(p_static[idx]), np.full(n * len(wins), 0.05)])
     all_names = names + [f"node{j + 1}.q{i + 1}" for j in range(len(wins)) for i in range(n)]
-    est = gauss_newton(fun, z0, all_names, "m", scale=zscale, max_iter=15, tol=1e-8)
+    est = gauss_newton(fun, z0, all_names, "m", scale=zscale, max_iter=15, tol=1e-8,
+                       what=f"fitting the damping ({len(wins)} step responses, multiple shooting)")
     keep = slice(0, nth)
     # the weakest direction of the damping itself, the nodes profiled out (the
     # full fit's is among the node states, which nobody asked about)

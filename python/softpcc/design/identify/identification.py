@@ -224,8 +224,10 @@ def write_identification(res: IdentifyResult, nominal: Robot, sets, e_nom, e_id,
     with StagedOutput(out_dir) as out:
         atomic_write_text(out / "robot.toml", robot_toml(
             res.robot, f"identified by softpcc identify from {res.summary['data']}"))
-        _plot_fit(sets, e_nom, e_id, out / "fit.png", out / "residuals.png",
-                  res.prediction.get("positions", "tip"))
+        from softpcc.outputs import progress
+        with progress.step("drawing fit.png and residuals.png"):
+            _plot_fit(sets, e_nom, e_id, out / "fit.png", out / "residuals.png",
+                      res.prediction.get("positions", "tip"))
         write_json(out / "identify.json", res.summary)
 
 

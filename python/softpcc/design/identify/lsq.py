@@ -119,13 +119,22 @@ def profiled_weakest(cov: np.ndarray, scale: np.ndarray, k: int, names: list,
 
 
 def gauss_newton(fun, x0: np.ndarray, names: list, unit: str, max_iter: int = 40,
-                 tol: float = 1e-10, scale: np.ndarray | None = None) -> Estimate:
+                 tol: float = 1e-10, scale: np.ndarray | None = None,
+                 what: str | None = None) -> Estimate:
     """Levenberg-Marquardt on ``fun(x) -> (r, J)``; standard errors and identifiability at the end.
 
     Steps are taken in relative parameters ``x = x0 (1 + z)`` (``scale``
     overrides ``|x0|``); directions whose scaled singular value is below
     :data:`RANK_TOL` of the largest are not moved (truncated SVD).
+    ``what`` (e.g. "fitting the damping") announces the fit on stderr
+    (:func:`softpcc.outputs.progress.step`): the identification's fits take
+    seconds to tens of seconds.
     """
+    if what is not None:
+        from softpcc.outputs import progress
+
+        with progress.step(what):
+            return gauss_newton(fun, x0, names, unit, max_iter, tol, scale)
     x = np.array(x0, float)
     S = np.abs(x0) if scale is None else np.asarray(scale, float)
     S = np.where(S > 0, S, 1.0)
