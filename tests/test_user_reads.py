@@ -455,3 +455,47 @@ def test_animation_frames_are_readable_and_the_reached_tip_on_top(capsys):
         progress.enable(False)
     assert images[0].size == (960, 480)
     assert "softpcc: drawing 3 animation frames ..." in capsys.readouterr().err  # D19
+
+
+# -- D23: check's speed warning is the trajectory's speed -----------------------------------
+
+def test_check_speed_is_the_trajectorys_not_the_jump_to_an_unreachable_target():
+    """A slow circle 30 cm above a 64 mm robot: unreachable (an error), but 0.06 m/s."""
+    from softpcc.design.checks import check_scenario
+    from softpcc.scenario import scenario_from_dict
+    import tomllib
+
+    text = """
+duration = 2.0
+[trajectory]
+kind = "expr"
+t_end = 2.0
+points = 200
+x = "0.01*cos(6*t)"
+y = "0.01*sin(6*t)"
+z = 0.3
+"""
+    sc = scenario_from_dict(tomllib.loads(text), file="far.toml")
+    problems = check_scenario(sc)
+    msgs = [f"{p.severity}: {p.key}: {p.message}" for p in problems]
+    assert any("out of the robot's reach" in m for m in msgs), msgs
+    assert not any("m/s" in m for m in msgs), msgs
+    # a trajectory that is fast (a unit slip: 20 m/s) is still warned of
+    fast = scenario_from_dict(tomllib.loads(text.replace('x = "0.01*cos(6*t)"', 'x = "20*t"')),
+                              file="fast.toml")
+    speed = [p.message for p in check_scenario(fast) if "m/s" in p.message]
+    assert speed and "up to 20 m/s" in speed[0] and "implausible" in speed[0], speed
+
+
+# -- D25: an FMU folder that cannot be made says it is the FMU folder -------------------------
+
+def test_unusable_fmu_dir_is_named_in_one_line(tmp_path, capsys, monkeypatch):
+    from softpcc import cli
+
+    monkeypatch.setenv("SOFTPCC_FMU_DIR", "/proc/x")
+    rc = cli.main(["run", str(SCENARIOS / "e1_circle.toml"), "--set", "duration=0.2", "--quiet",
+                   "--out", str(tmp_path / "out")])
+    err = capsys.readouterr().err
+    assert rc == 2 and not (tmp_path / "out").exists()
+    assert err == ("softpcc: error: SOFTPCC_FMU_DIR=/proc/x: cannot create the folder built FMUs "
+                   "go to: No such file or directory\n"), err

@@ -131,7 +131,11 @@ def _rates(sc) -> list[Problem]:
 
 
 def _tip_speed(sc, ref) -> list[Problem]:
-    v = np.linalg.norm(np.diff(ref.p, axis=0), axis=1) / (ref.t[1] - ref.t[0])
+    """The desired trajectory's speed, as the scenario gives it (not the reference's lead-in,
+    which ends where the IK reached: a jump from there to an unreachable target is not a
+    speed of the trajectory -- the reach check reports it)."""
+    P = np.asarray(sc.targets_at(ref.t), float)
+    v = np.linalg.norm(np.diff(P, axis=0), axis=1) / (ref.t[1] - ref.t[0])
     vmax = PLAUSIBLE["tip_speed"]
     if v.max() > vmax:
         k = int(np.argmax(v))

@@ -17,11 +17,29 @@ from softpcc.paths import REPO_ROOT
 
 
 def fmu_dir() -> Path:
-    """Where built FMUs land: ``$SOFTPCC_FMU_DIR`` or ``<repo>/fmus``."""
+    """Where built FMUs land: ``$SOFTPCC_FMU_DIR`` or ``<repo>/fmus``.
+
+    Raises
+    ------
+    SoftPCCError
+        ``$SOFTPCC_FMU_DIR`` names a folder that cannot be made or written, in
+        one line that says it is the FMU folder (a bare "No such file or
+        directory" named no setting).
+    """
     import os
 
     env = os.environ.get("SOFTPCC_FMU_DIR")
-    return Path(env) if env else REPO_ROOT / "fmus"
+    if not env:
+        return REPO_ROOT / "fmus"
+    d = Path(env)
+    try:
+        d.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise SoftPCCError(f"SOFTPCC_FMU_DIR={env}: cannot create the folder built FMUs go "
+                           f"to: {e.strerror or e}") from None
+    if not os.access(d, os.W_OK | os.X_OK):
+        raise SoftPCCError(f"SOFTPCC_FMU_DIR={env}: the folder built FMUs go to is not writable")
+    return d
 
 
 def fmus_for(robot: Robot, out_dir: Path | None = None, fmi_version: int = 2,
