@@ -499,3 +499,70 @@ def test_unusable_fmu_dir_is_named_in_one_line(tmp_path, capsys, monkeypatch):
     assert rc == 2 and not (tmp_path / "out").exists()
     assert err == ("softpcc: error: SOFTPCC_FMU_DIR=/proc/x: cannot create the folder built FMUs "
                    "go to: No such file or directory\n"), err
+
+
+# -- F1 convergence.png, F9 ik.png ------------------------------------------------------------
+
+def test_convergence_figure_names_three_things_not_nineteen():
+    import types
+
+    import matplotlib
+    matplotlib.use("Agg")
+    from matplotlib.figure import Figure
+
+    from softpcc.design.learn import convergence_lines
+
+    f = np.logspace(-2, 2, 50)
+    models = ["nominal"] + [f"{s} sigma axis {k}" for k in range(1, 10) for s in ("-3", "+3")]
+    rho = np.array([0.5 * np.ones_like(f)] + [(0.5 + 0.001 * i) * np.ones_like(f)
+                                              for i in range(1, len(models))])
+    rho[7] += 0.2  # the worst plant
+    d = types.SimpleNamespace(f=f, rho=rho, models=models)
+    ax = Figure().subplots()
+    convergence_lines(ax, d)
+    handles, labels = ax.get_legend_handles_labels()
+    assert len(labels) == 4, labels
+    assert labels[0] == "mismatch set (18 plants)" and labels[2] == "nominal model"
+    assert labels[1].startswith(f"worst of the set: {models[7]} (peak 0.71")
+    lines = {ln.get_label(): ln for ln in ax.get_lines()}
+    assert lines["nominal model"].get_zorder() == max(ln.get_zorder() for ln in ax.get_lines())
+    greys = [ln for ln in ax.get_lines() if ln.get_color() == "0.6"]
+    assert len(greys) == 17  # every plant of the set but the worst, one colour
+
+
+def test_ik_error_panel_has_no_round_off_decades_nor_gaps():
+    import matplotlib
+    matplotlib.use("Agg")
+    from matplotlib.figure import Figure
+
+    from softpcc.outputs.plots import IK_ERROR_FLOOR_MM, _ik_error_axes
+
+    x = np.arange(5.0)
+    a = Figure().subplots()
+    _ik_error_axes(a, x, np.array([0.0, 1e-34, 1e-17, 0.0, 2e-16]))  # round-off, exact zeros
+    assert a.get_yscale() == "linear" and a.get_ylabel().endswith("[nm]")
+    y = a.get_lines()[0].get_ydata()
+    assert np.all(np.isfinite(y))  # no gaps
+    assert any("round-off" in t.get_text() for t in a.texts)
+    b = Figure().subplots()
+    _ik_error_axes(b, x, np.array([0.0, 1e-34, 1e-6, 2e-3, 0.0]))  # a real error of 2 mm
+    assert b.get_yscale() == "log" and b.get_ylim()[0] >= IK_ERROR_FLOOR_MM / 3
+    y = b.get_lines()[0].get_ydata()
+    assert np.all(np.isfinite(y)) and y.min() == IK_ERROR_FLOOR_MM
+    assert any("1 nm" in t.get_text() for t in b.get_legend().get_texts())
+
+
+def test_ik_figure_legends_clear_the_poses_and_name_the_bounds(drawn, tmp_path):
+    from helpers import MINIMAL_SCENARIO
+    from softpcc import cli
+
+    f = tmp_path / "s.toml"
+    f.write_text(MINIMAL_SCENARIO)
+    assert cli.main(["ik", str(f), "--out", str(tmp_path / "out"), "--quiet"]) == 0
+    fig = drawn[-1]
+    fig.canvas.draw()
+    poses = fig.axes[0]
+    leg = poses.get_legend().get_window_extent()
+    assert leg.y1 <= poses.get_window_extent().y0 + 1  # below the 3D axes, not over them
+    L = fig.axes[1]
+    assert "bounds (dotted)" in [t.get_text() for t in L.get_legend().get_texts()]

@@ -377,6 +377,31 @@ def _write(res: LearnResult, last, out: Path, robot, h: float) -> None:
         write_json(out / "summary.json", {**last.summary, "learning": res.summary})
 
 
+def convergence_lines(ax, d: "LearningDesign") -> None:
+    """``convergence.png``'s curves: the nominal loop on top, the mismatch set behind it.
+
+    A legend of one entry per plant (19 for an identified model's covariance
+    set) covered a third of the plot, and the colour cycle repeated: the set is
+    one grey family with one legend entry, its worst plant (highest peak) and
+    the nominal loop are named; ``rho = 1``, the bound, dashed.
+    """
+    rho = np.asarray(d.rho, float)
+    others = [i for i, lab in enumerate(d.models) if lab != "nominal"]
+    worst = max(others, key=lambda i: float(np.nanmax(rho[i]))) if others else None
+    for n, i in enumerate(others):
+        if i != worst:
+            ax.semilogx(d.f, rho[i], color="0.6", lw=0.8, zorder=1,
+                        label=f"mismatch set ({len(others)} plants)" if n == 0 or
+                        (n == 1 and others[0] == worst) else None)
+    if worst is not None:
+        ax.semilogx(d.f, rho[worst], color="tab:orange", lw=1.3, zorder=2,
+                    label=f"worst of the set: {d.models[worst]} (peak {np.nanmax(rho[worst]):.2f})")
+    for i, lab in enumerate(d.models):
+        if lab == "nominal":
+            ax.semilogx(d.f, rho[i], color="k", lw=1.8, zorder=3, label="nominal model")
+    ax.axhline(1.0, color="tab:red", lw=0.8, ls="--", zorder=0, label="rho = 1 (bound)")
+
+
 def _figures(res: LearnResult, out: Path) -> None:
     import matplotlib
 
@@ -399,9 +424,7 @@ def _figures(res: LearnResult, out: Path) -> None:
     save_figure(fig, out / "rms_vs_trial.png")
     d = res.design
     fig, ax = plt.subplots(figsize=(6.5, 3.8))
-    for lab, r in zip(d.models, d.rho):
-        ax.semilogx(d.f, r, lw=1.0, label=lab)
-    ax.axhline(1.0, color="k", lw=0.8, ls="--")
+    convergence_lines(ax, d)
     ax.set_xlabel("frequency [Hz]")
     ax.set_ylabel("convergence factor rho [-]")
     ax.set_title(f"gain {d.law.gain}, lead {d.law.lead * d.law.h * 1e3:.0f} ms, "

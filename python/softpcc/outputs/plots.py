@@ -107,6 +107,34 @@ def _equal_3d(ax, pts: np.ndarray) -> None:
     ax.set_box_aspect((1, 1, 1))
 
 
+IK_ERROR_FLOOR_MM = 1e-6
+"""ik.png's error axis floor [mm] (1 nm): below it an IK error is round-off."""
+
+
+def _ik_error_axes(a, x: np.ndarray, e_m: np.ndarray) -> None:
+    """ik.png's error panel: round-off on a linear axis in nm, larger errors in mm on a log axis.
+
+    A log axis of round-off spans 1e-34 m and leaves gaps at exact zeros; an
+    error that stays below 1 µm is drawn as it is, in nm, linear; above, in mm
+    on a log axis floored at 1 nm (what is below is drawn there, and said).
+    """
+    e = e_m * _MM
+    top = float(np.nanmax(e)) if e.size else 0.0
+    if top < 1e3 * IK_ERROR_FLOOR_MM:
+        a.plot(x, e * 1e6, color="k", lw=0.8)
+        a.set_ylim(0.0, max(1.15 * top * 1e6, 1.0))
+        a.set_ylabel("tip position\nerror [nm]")
+        note = f"max {top * 1e6:.2g} nm" + (": round-off" if top < IK_ERROR_FLOOR_MM else "")
+        a.text(0.99, 0.92, note, transform=a.transAxes, ha="right", va="top", fontsize=7)
+        return
+    a.semilogy(x, np.maximum(e, IK_ERROR_FLOOR_MM), color="k", lw=0.8, label="tip position error")
+    a.axhline(IK_ERROR_FLOOR_MM, color="gray", ls=":", lw=0.8,
+              label="1 nm: round-off below (drawn at 1 nm)")
+    a.set_ylim(IK_ERROR_FLOOR_MM / 3, top * 3)
+    a.legend(fontsize=7, loc="upper right", framealpha=0.8)
+    a.set_ylabel("tip position\nerror [mm]")
+
+
 def plot_ik(robot: Any, targets: np.ndarray, configs: Any, fk_backbone: Any,
             path_png: str | os.PathLike, *, t: np.ndarray | None = None,
             errors: np.ndarray | None = None, reached: np.ndarray | None = None,
@@ -135,7 +163,7 @@ def plot_ik(robot: Any, targets: np.ndarray, configs: Any, fk_backbone: Any,
     t : ndarray, shape (N,), optional
         Trajectory parameter for the x-axis (default: point index).
     errors : ndarray, shape (N,), optional
-        Position error [m] per point (plotted on a log scale).
+        Position error [m] per point (plotted in mm on a log scale, floored at 1 nm).
     reached : ndarray, shape (N, 3), optional
         Tip positions reached [m], drawn as a thin line.
     n_poses : int
@@ -171,7 +199,9 @@ def plot_ik(robot: Any, targets: np.ndarray, configs: Any, fk_backbone: Any,
     from matplotlib.figure import Figure
 
     fig = Figure(figsize=(13, 2.0 + 1.6 * len(rows)))
-    gs = fig.add_gridspec(len(rows), 2, width_ratios=(1.15, 1.0), hspace=0.35, wspace=0.18)
+    # top/bottom: no band of white under the title; room for the poses' legend below
+    gs = fig.add_gridspec(len(rows), 2, width_ratios=(1.15, 1.0), hspace=0.35, wspace=0.18,
+                          top=0.9 if title else 0.95, bottom=0.14)
     if planar:
         ax = fig.add_subplot(gs[:, 0])
     else:
@@ -207,7 +237,9 @@ def plot_ik(robot: Any, targets: np.ndarray, configs: Any, fk_backbone: Any,
         ax.set_ylabel("y [mm]")
         ax.set_zlabel("z [mm]")
         _equal_3d(ax, np.vstack(allpts + [np.zeros((1, 3))]) * _MM)
-    ax.legend(loc="upper left", fontsize=7)
+    # below the poses, not over them (a 3D axes fills its box)
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.07 if planar else 0.0), ncol=3,
+              fontsize=7, frameon=False)
     ax.set_title("robot poses and desired path")
 
     seg_colors = matplotlib.colormaps["tab10"]
@@ -219,10 +251,11 @@ def plot_ik(robot: Any, targets: np.ndarray, configs: Any, fk_backbone: Any,
             for s in range(nseg):
                 a.plot(x, L[:, s] * _MM, color=seg_colors(s), label=f"segment {s + 1}")
                 seg = robot.segments[s]
-                for b in (seg.L0 + seg.dL_min, seg.L0 + seg.dL_max):
-                    a.axhline(b * _MM, color=seg_colors(s), ls=":", lw=0.8)
+                for k, b in enumerate((seg.L0 + seg.dL_min, seg.L0 + seg.dL_max)):
+                    a.axhline(b * _MM, color=seg_colors(s), ls=":", lw=0.8,
+                              label="bounds (dotted)" if s == nseg - 1 and k == 0 else None)
             a.set_ylabel("L [mm]")
-            a.legend(fontsize=7, ncol=min(nseg, 4), loc="lower left", bbox_to_anchor=(0, 1.0),
+            a.legend(fontsize=7, ncol=min(nseg + 1, 5), loc="lower left", bbox_to_anchor=(0, 1.0),
                      frameon=False, borderaxespad=0.1)
         elif name == "theta":
             for s in range(nseg):
@@ -238,12 +271,7 @@ def plot_ik(robot: Any, targets: np.ndarray, configs: Any, fk_backbone: Any,
                 a.plot(x, np.unwrap(ph[:, s]) * _DEG, color=seg_colors(s))
             a.set_ylabel("φ [deg] (unwrapped)")
         else:
-            e = np.asarray(errors, float).reshape(-1)
-            pos = e[e > 0]
-            a.semilogy(x, np.where(e > 0, e, np.nan), color="k", lw=0.8)
-            if pos.size == 0:
-                a.text(0.5, 0.5, "error = 0 everywhere", transform=a.transAxes, ha="center")
-            a.set_ylabel("tip position\nerror [m]")
+            _ik_error_axes(a, x, np.asarray(errors, float).reshape(-1))
         a.grid(True, lw=0.3)
         if r < len(rows) - 1:
             a.tick_params(labelbottom=False)
