@@ -566,3 +566,48 @@ def test_ik_figure_legends_clear_the_poses_and_name_the_bounds(drawn, tmp_path):
     assert leg.y1 <= poses.get_window_extent().y0 + 1  # below the 3D axes, not over them
     L = fig.axes[1]
     assert "bounds (dotted)" in [t.get_text() for t in L.get_legend().get_texts()]
+
+
+# -- F10: sweep figures -------------------------------------------------------------------------
+
+def test_sweep_axis_labels_carry_the_units_the_values_are_in():
+    from softpcc.design.study.stats import param_label
+    from softpcc.scenario import load_scenario
+
+    units = load_scenario(SCENARIOS / "e1_circle.toml").units  # mm, deg
+    assert param_label("sensors.camera.noise_std", units) == "sensors.camera.noise_std [mm]"
+    assert param_label("sensors.imu.noise_std", units) == "sensors.imu.noise_std [deg]"
+    assert param_label("plant.seg1.L0", units) == "plant.seg1.L0 [m]"  # the FMU's SI value
+    assert param_label("plant.seg1.mass", units) == "plant.seg1.mass [kg]"
+    assert param_label("regulator.delay", units) == "regulator.delay [s]"
+    assert "scenario units" not in param_label("controller.rate_hz", units)
+
+
+def test_distribution_of_one_run_stays_at_positive_errors_and_counts_failures(monkeypatch, tmp_path):
+    import types
+
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from softpcc.design.study import stats as st_mod
+
+    q = {"n": 1, "p5": 2.6e-3, "p50": 2.6e-3, "p95": 2.6e-3, "max": 2.6e-3}
+    study = types.SimpleNamespace(name="one run")
+    fig = st_mod.distribution_figure(plt, study, np.array([2.6e-3]), {"overall": {"rms_error_m": q}},
+                                     "rms_error_m", failed=3)
+    ax = fig.axes[0]
+    assert ax.get_xlim()[0] >= 0.0
+    ticks = [v for v in ax.get_yticks() if ax.get_ylim()[0] <= v <= ax.get_ylim()[1]]
+    assert all(float(v).is_integer() for v in ticks), ticks
+    assert "1 runs (3 failed, no error to show)" in [t.get_text() for t in ax.get_legend().get_texts()]
+    plt.close(fig)
+    # heatmap.png has a title
+    kept = []
+    monkeypatch.setattr(plt, "close", lambda fig=None: kept.append(fig))
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig", lambda self, *a, **k: None)
+    t = types.SimpleNamespace(grid={"a": [1, 2], "b": [3, 4]}, coords=lambda: [np.array([0, 1, 0, 1]),
+                                                                               np.array([0, 0, 1, 1])],
+                              column=lambda m: np.array([1e-3, 2e-3, 3e-3, 4e-3]))
+    st_mod._heatmap(plt, tmp_path, t, np.ones(4, bool), "rms_error_m", study)
+    assert kept[-1].axes[0].get_title() == "one run: median RMS tip error [mm] per grid point"

@@ -219,13 +219,52 @@ def format_table(stats: dict) -> str:
     return "\n".join(lines)
 
 
-def param_label(p: str) -> str:
-    """Axis label of a study parameter, with its unit where known."""
+_LENGTH_KEYS = ("robot.L0", "robot.radius", "robot.bellow_offset", "sensors.camera.noise_std",
+                "ik.tol")
+_ANGLE_KEYS = ("robot.theta_max", "sensors.imu.noise_std", "sensors.imu.quantisation",
+               "ik.tip_angle")
+"""Scenario keys given in the scenario's ``[units]`` (length, angle); the others are SI."""
+
+
+def param_label(p: str, units=None) -> str:
+    """Axis label of a study parameter, with its unit.
+
+    ``units``: the scenario's :class:`~softpcc.scenario.Units` (its length and
+    angle units, in which its length and angle keys are given); ``plant.*``
+    values are the plant FMU's, in SI.  A key whose unit is not known here is
+    labelled without one rather than with a guess.
+    """
     if p.startswith("plant_scale."):
         return f"{p} [× nominal]"
     if p in _UNITS:
         return f"{p} [{_UNITS[p]}]"
-    return f"{p} [scenario units]"
+    if p.startswith("plant."):
+        unit = _fmu_units().get(p.split(".")[-1])
+        return f"{p} [{unit}]" if unit else p
+    if p in _LENGTH_KEYS or p in _ANGLE_KEYS:
+        if units is None:
+            return f"{p} [the scenario's {'length' if p in _LENGTH_KEYS else 'angle'} unit]"
+        return f"{p} [{units.length if p in _LENGTH_KEYS else units.angle}]"
+    if p.endswith("_hz"):
+        return f"{p} [Hz]"
+    return p
+
+
+def _fmu_units() -> dict:
+    """The plant FMU's parameter units by name (``L0`` -> ``m``, ``gravity`` -> ``m/s2``)."""
+    from softpcc.model import dynamics as dyn_mod
+    from softpcc.model.robot import make_robot
+
+    return {v.name.split(".")[-1]: v.unit for v in dyn_mod.param_vars(make_robot(n_segments=1))}
+
+
+def _scenario_units(study):
+    """The study's scenario's ``[units]``, or None when it cannot be read here."""
+    try:
+        from softpcc.scenario import load_scenario
+        return load_scenario(study.scenario).units
+    except Exception:  # noqa: BLE001 -- a label falls back to naming the unit's kind
+        return None
 
 
 def figures(out: Path, study, rows, stats: dict) -> list:
@@ -244,7 +283,9 @@ def figures(out: Path, study, rows, stats: dict) -> list:
     ok = t.ok(m)
     if not ok.any():
         return []
-    files = [_distribution(plt, out, study, t.column(m)[ok], stats, m)]
+    units = _scenario_units(study)
+    files = [_distribution(plt, out, study, t.column(m)[ok], stats, m,
+                           failed=int((t.done & ~ok).sum()))]
     rho = stats["sensitivity"][m]["parameters"]
     for p in rho:
         fig, ax = plt.subplots(figsize=(5, 3.6))
@@ -255,7 +296,7 @@ def figures(out: Path, study, rows, stats: dict) -> list:
         s = rho[p]
         ax.set_title(f"{study.name}\nSpearman ρ = {_num(s['spearman'])}, SRC = {_num(s['src'])}",
                      fontsize=9)
-        ax.set_xlabel(param_label(p))
+        ax.set_xlabel(param_label(p, units))
         ax.set_ylabel(metric_label(m))
         ax.legend(fontsize=7)
         ax.grid(alpha=0.3)
@@ -264,7 +305,7 @@ def figures(out: Path, study, rows, stats: dict) -> list:
         fig.savefig(out / name, dpi=120)
         plt.close(fig)
         files.append(name)
-    files += _heatmap(plt, out, t, ok, m)
+    files += _heatmap(plt, out, t, ok, m, study, units)
     return files
 
 
@@ -283,12 +324,31 @@ def _groups(t: StudyTable, ok, p) -> list:
     return [g for g in groups if g[1].any()]
 
 
-def _distribution(plt, out, study, e, stats, m) -> str:
+def _distribution(plt, out, study, e, stats, m, failed: int = 0) -> str:
+    fig = distribution_figure(plt, study, e, stats, m, failed)
+    fig.savefig(out / "error_distribution.png", dpi=120)
+    plt.close(fig)
+    return "error_distribution.png"
+
+
+def distribution_figure(plt, study, e, stats, m, failed: int = 0):
+    """``error_distribution.png``: the runs' errors (>= 0 mm), whole runs on the y-axis,
+    and the failed runs, which have no error to show, counted in the legend."""
+    from matplotlib.ticker import MaxNLocator
+
     e = np.asarray(e) * 1e3
     q = stats["overall"][m]
     fig, ax = plt.subplots(figsize=(5.5, 3.6))
-    ax.hist(e, bins=min(50, max(10, int(np.sqrt(e.size)))), color="0.7", edgecolor="0.4",
-            label=f"{e.size} runs")
+    lo, hi = float(e.min()), float(e.max())
+    # bins over the runs' range (a single run's value gets a bin around it, not one
+    # reaching below 0 mm)
+    span = hi - lo if hi > lo else max(abs(hi), 1e-9) * 0.1
+    edges = np.linspace(max(lo - 0.05 * span, 0.0), hi + 0.05 * span,
+                        min(50, max(10, int(np.sqrt(e.size)))) + 1)
+    shown = f"{e.size} runs" + (f" ({failed} failed, no error to show)" if failed else "")
+    ax.hist(e, bins=edges, color="0.7", edgecolor="0.4", label=shown)
+    ax.yaxis.set_major_locator(MaxNLocator(integer=True))
+    ax.set_xlim(left=edges[0])
     for p, style in (("p5", ":"), ("p50", "-"), ("p95", "--")):
         ax.axvline(q[p] * 1e3, color="C3", ls=style, label=f"{p} = {q[p] * 1e3:.4g} mm")
     ax.set_xlabel(metric_label(m))
@@ -296,12 +356,10 @@ def _distribution(plt, out, study, e, stats, m) -> str:
     ax.set_title(f"{study.name}: error distribution (max {q['max'] * 1e3:.4g} mm)", fontsize=9)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(out / "error_distribution.png", dpi=120)
-    plt.close(fig)
-    return "error_distribution.png"
+    return fig
 
 
-def _heatmap(plt, out, t: StudyTable, ok, m) -> list:
+def _heatmap(plt, out, t: StudyTable, ok, m, study=None, units=None) -> list:
     gk = [k for k in t.grid if len(t.grid[k]) > 1]
     if len(gk) < 2:
         return []
@@ -319,8 +377,10 @@ def _heatmap(plt, out, t: StudyTable, ok, m) -> list:
     im = ax.imshow(Z, origin="lower", aspect="auto", cmap="viridis")
     ax.set_xticks(range(len(va)), [f"{x:g}" if isinstance(x, (int, float)) else str(x) for x in va])
     ax.set_yticks(range(len(vb)), [f"{y:g}" if isinstance(y, (int, float)) else str(y) for y in vb])
-    ax.set_xlabel(param_label(a))
-    ax.set_ylabel(param_label(b))
+    ax.set_xlabel(param_label(a, units))
+    ax.set_ylabel(param_label(b, units))
+    ax.set_title(f"{getattr(study, 'name', 'study')}: median {metric_label(m)} per grid point",
+                 fontsize=9)
     fig.colorbar(im, ax=ax, label=f"median {metric_label(m)} (failed: blank)")
     fig.tight_layout()
     fig.savefig(out / "heatmap.png", dpi=120)
