@@ -611,3 +611,30 @@ def test_distribution_of_one_run_stays_at_positive_errors_and_counts_failures(mo
                               column=lambda m: np.array([1e-3, 2e-3, 3e-3, 4e-3]))
     st_mod._heatmap(plt, tmp_path, t, np.ones(4, bool), "rms_error_m", study)
     assert kept[-1].axes[0].get_title() == "one run: median RMS tip error [mm] per grid point"
+
+
+# -- README: what it says of libcosim and the binaries ----------------------------------------
+
+def test_readme_says_libcosim_is_fmi2_only_and_what_binaries_exist():
+    text = (ROOT / "README.md").read_text()
+    assert "**FMI 2 only**: libcosim loads FMI 2 FMUs" in text
+    limits = text[text.index("## Known limitations"):]
+    limits = limits[:limits.index("\n## ", 1)]
+    assert "Binaries are built for Linux x86-64;" not in limits
+    assert "x86_64-windows" in limits and "aarch64-linux" in limits
+    assert "to 1e-15" not in text and "7.2e-14" in text
+
+
+@pytest.mark.skipif(not os.environ.get("SOFTPCC_LIBCOSIM_FMI3"),
+                    reason="set SOFTPCC_LIBCOSIM_FMI3=1 to watch libcosim crash on an FMI 3 FMU")
+def test_libcosim_crashes_on_an_fmi3_fmu(tmp_path):
+    """What README's 'FMI 2 only' rests on (opt-in: it is a crash, in a child process)."""
+    from softpcc.fmi.build import build_component_fmu
+
+    fmu = build_component_fmu("imu", 1, tmp_path, 3)
+    code = ("import sys\nfrom libcosimpy.CosimExecution import CosimExecution\n"
+            "from libcosimpy.CosimSlave import CosimLocalSlave\n"
+            "ex = CosimExecution.from_step_size(step_size=10000000)\n"
+            f"ex.add_local_slave(local_slave=CosimLocalSlave(fmu_path={str(fmu)!r}, instance_name='x'))\n")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, timeout=120)
+    assert proc.returncode == -signal.SIGSEGV
