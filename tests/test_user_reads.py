@@ -638,3 +638,40 @@ def test_libcosim_crashes_on_an_fmi3_fmu(tmp_path):
             f"ex.add_local_slave(local_slave=CosimLocalSlave(fmu_path={str(fmu)!r}, instance_name='x'))\n")
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, timeout=120)
     assert proc.returncode == -signal.SIGSEGV
+
+
+# -- F8: a tip-angle task is plotted ------------------------------------------------------------
+
+def test_tip_angle_figure_reads_the_angle_the_ik_task_constrains():
+    """The figure's tip angle from results.csv's states = the IK's own sum of bending angles."""
+    from softpcc.loop.reference import ik_to_q
+    from softpcc.loop.scenario_run import tip_angle_record
+    from softpcc.model import kinematics as kin
+    from softpcc.model.robot import make_robot
+    from softpcc.outputs import plots
+
+    robot = make_robot(n_segments=3, planar=True)
+    rng = np.random.default_rng(1)
+    K = 40
+    X = np.column_stack([rng.uniform(-0.003, 0.003, K) if j % 2 == 0 else rng.uniform(-0.8, 0.8, K)
+                         for j in range(6)])  # (dL, theta) per segment
+    q = ik_to_q(robot, X)
+    cols = {"t": np.arange(K) * 0.01, "x_d": np.zeros(K), "y_d": np.zeros(K), "z_d": np.zeros(K),
+            "x": np.zeros(K), "y": np.zeros(K), "z": np.zeros(K), "err": np.zeros(K)}
+    for i in range(3):
+        for j, comp in enumerate(("eps", "kx")):
+            cols[f"q_d.seg{i + 1}.{comp}"] = q[:, 2 * i + j]
+            cols[f"q.seg{i + 1}.{comp}"] = 0.9 * q[:, 2 * i + j]
+            cols[f"q_hat.seg{i + 1}.{comp}"] = 0.9 * q[:, 2 * i + j]
+        for b in range(1, 4):
+            cols[f"seg{i + 1}.p{b}_cmd"] = cols[f"seg{i + 1}.p{b}"] = np.zeros(K)
+    info = {"planar": True, "tip_angle": tip_angle_record(robot, 0.5)}
+    jobs, costs = plots.run_figure_jobs(cols, {}, info, "/nonexistent")
+    fn, args, kw = jobs[-1]
+    assert fn is plots.plot_tip_angle and len(costs) == len(jobs)
+    truth = kin.config_table(robot, X)["theta"].sum(axis=1)
+    np.testing.assert_allclose(args[1], truth, rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(args[2], 0.9 * truth, rtol=1e-12, atol=1e-15)
+    assert args[3] == 0.5
+    no_task = plots.run_figure_jobs(cols, {}, {"planar": True}, "/nonexistent")[0]
+    assert len(no_task) == len(jobs) - 1

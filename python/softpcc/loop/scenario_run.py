@@ -152,6 +152,8 @@ def _run(sc, robot: Robot, cfg: LoopConfig, out_dir, fmus, progress: bool, worke
     # a played pressure program has no tip reference to track (the trajectory
     # only holds a target for the IK): its "tracking error" means nothing
     res.summary["pressure_program"] = cfg.program is not None
+    if sc.ik.tip_angle is not None:
+        res.summary["tip_angle"] = tip_angle_record(robot, sc.ik.tip_angle)
     res.summary.update(robot_summary(robot))
     # the FMUs build alongside the IK and the loop set-up: "build" is the wait left
     res.summary["process_split_s"] = {"startup": t_start, "build": (c1 - c0) + (c5 - c4),
@@ -163,6 +165,19 @@ def _run(sc, robot: Robot, cfg: LoopConfig, out_dir, fmus, progress: bool, worke
                       animation=sc.outputs.animation and sc.outputs.animation_frames,
                       workers=workers)
     return res
+
+
+def tip_angle_record(robot: Robot, target: float) -> dict:
+    """``summary.json``'s ``tip_angle``: the IK's tip-angle task and how to read it from the states.
+
+    A planar robot's tip angle is the sum of its segments' bending angles,
+    ``theta_i = kx_i L0_i`` (``kx`` the curvature per rest length,
+    :mod:`softpcc.model.names`): ``weights`` maps each state column of
+    ``results.csv`` to its factor, so that the figures (which know no robot)
+    draw the desired and the reached tip angle.
+    """
+    weights = {f"q.seg{i}.kx": float(seg.L0) for i, seg in enumerate(robot.segments, 1)}
+    return {"target_rad": float(target), "weights": weights}
 
 
 def robot_summary(robot: Robot) -> dict:

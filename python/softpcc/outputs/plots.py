@@ -545,7 +545,7 @@ def run_figures(columns: Mapping[str, np.ndarray], units: Mapping[str, str], inf
         ``planar`` and ``pressure_range_pa`` (each optional).
     out : path-like
         Directory; writes ``tracking``, ``error``, ``pressures`` and
-        ``states`` with the suffix ``fmt``.
+        ``states`` (and ``tip_angle`` when ``info`` has a ``tip_angle``) with the suffix ``fmt``.
     fmt : {"png", "pdf", "svg"}
     workers : softpcc.outputs.figure_workers.FigureWorkers, optional
         Workers started earlier (matplotlib imported meanwhile); by default two
@@ -571,6 +571,8 @@ def start_run_figures(columns: Mapping[str, np.ndarray], units: Mapping[str, str
     jobs, costs = run_figure_jobs(columns, units, info, out, fmt)
     workers = workers or figure_workers.start(2)
     names = [out_path(out, name, fmt) for name in RUN_FIGURES]
+    if len(jobs) > len(RUN_FIGURES):  # a tip-angle task: its figure too
+        names.append(out_path(out, "tip_angle", fmt))
     if workers is None:
         figure_workers.run_jobs(jobs)
         return lambda: names
@@ -622,7 +624,45 @@ def run_figure_jobs(columns: Mapping[str, np.ndarray], units: Mapping[str, str],
     ]
     costs = [0.12 * (1 if planar else 2), 0.08 * len(snames), 0.15,
              0.05 + 0.08 * max(1, len(pressures) // 3)]
+    ta = info.get("tip_angle")
+    if ta and all(k in c and "q_d." + k[2:] in c for k in ta["weights"]):
+        w = ta["weights"]
+        angle = lambda pre: sum(np.asarray(c[pre + k[2:]], float) * f for k, f in w.items())
+        jobs.append((plot_tip_angle, (t, angle("q_d."), angle("q."), ta["target_rad"],
+                                      p("tip_angle")), dict(kw)))
+        costs.append(0.1)
     return jobs, costs
+
+
+def plot_tip_angle(t: np.ndarray, desired: np.ndarray, simulated: np.ndarray, target: float,
+                   path_png: str | os.PathLike, *, transient: float | None = None,
+                   title: str | None = None, dpi: int = 100, **_ignored) -> Path:
+    """The tip angle over a run [deg]: the IK's task, the reference's and the simulated one.
+
+    ``desired``, ``simulated`` [rad] per sample (the sum of the segments'
+    bending angles, as ``summary.json``'s ``tip_angle`` weights say);
+    ``target`` [rad], the IK's ``[ik] tip_angle``.
+    """
+    t = np.asarray(t, float)
+    d, s = np.degrees(np.asarray(desired, float)), np.degrees(np.asarray(simulated, float))
+    fig = _figure(10, 3.6)
+    ax = fig.subplots()
+    _lead_in(ax, transient, label=True)
+    ax.axhline(np.degrees(target), color="0.5", ls=":", lw=1.0,
+               label=f"IK task: tip angle {np.degrees(target):.4g} deg")
+    ax.plot(t, s, label="simulated", **_SIM)
+    ax.plot(t, d, label="desired (IK reference)", **_DES)
+    after = t >= (transient or 0.0)
+    if after.any():
+        err = np.abs(s[after] - np.degrees(target))
+        ax.plot([], [], " ", label=f"after lead-in: |simulated - task| max {err.max():.3g} deg")
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("tip angle [deg]")
+    ax.grid(True, lw=0.3)
+    ax.legend(fontsize=8, loc="lower right", bbox_to_anchor=(1.0, 1.0), ncol=2, frameon=False,
+              borderaxespad=0.2)
+    _suptitle(fig, "Tip angle", title)
+    return save_figure(fig, path_png, dpi=dpi)
 
 
 def replot_run(run_dir: str | os.PathLike, fmt: str = "png") -> list[Path]:
