@@ -148,6 +148,11 @@ def parse_samples(items: Sequence[str] | None) -> dict[str, dict]:
         except ValueError:
             raise SoftPCCError(f"--sample {item!r}: {hint}") from None
         out[key] = {"dist": dist, _DISTS[dist][0]: a, _DISTS[dist][1]: b}
+        from softpcc.design.study.run import check_spec
+        try:
+            check_spec(out[key], key)
+        except SoftPCCError as e:  # the rule's words, said of the option as given
+            raise SoftPCCError(f"--sample {item!r}: {str(e).split(': ', 1)[1]}") from None
     return out
 
 
@@ -192,6 +197,10 @@ _SUMMARY_KEYS = ("solver", "mean_error_m", "max_error_m", "ms_per_point", "unrea
                  "loop_realtime_factor", "process_realtime_factor")
 
 
+_TRACKING_KEYS = ("mean_error_m", "max_error_m", "rms_error_m", "final_error_m")
+"""Summary keys that measure tracking a reference (left out for a played pressure program)."""
+
+
 def _report(cmd: str, out: Path, result: Any, quiet: bool = False) -> None:
     if quiet:
         return
@@ -199,7 +208,11 @@ def _report(cmd: str, out: Path, result: Any, quiet: bool = False) -> None:
         if out.is_dir() else []
     summary = _summary_of(result)
     parts = []
+    if summary.get("pressure_program"):  # no reference was tracked: no tracking error to print
+        parts.append("pressure program played (no tip reference to track)")
     for k in _SUMMARY_KEYS:
+        if summary.get("pressure_program") and k in _TRACKING_KEYS:
+            continue
         if k in summary:
             v = summary[k]
             if isinstance(v, float):

@@ -132,17 +132,24 @@ def _run(sc, robot: Robot, cfg: LoopConfig, out_dir, fmus, progress: bool, worke
     pending = None if fmus else _fmus_in_background(robot, cfg.fmi_version, cfg.plant_model,
                                                        cfg.plant_sections)
     c1 = clock()
-    # the loop's functions compile (gcc in threads) while the IK is solved
-    compiled = _prebuild_loop(robot, cfg, online=sc.ik.online)
-    c2 = clock()
-    ref = _reference(sc, cfg)
-    c3 = clock()
-    compiled()
-    c4 = clock()
-    fm = dict(fmus or pending())
-    if cfg.plant_fmu is not None:
-        fm["plant"] = cfg.plant_fmu
-    c5 = clock()
+    try:
+        # the loop's functions compile (gcc in threads) while the IK is solved
+        compiled = _prebuild_loop(robot, cfg, online=sc.ik.online)
+        c2 = clock()
+        ref = _reference(sc, cfg)
+        c3 = clock()
+        compiled()
+        c4 = clock()
+        fm = dict(fmus or pending())
+        if cfg.plant_fmu is not None:
+            fm["plant"] = cfg.plant_fmu
+        c5 = clock()
+    except BaseException:
+        # a refused reference or Ctrl-C: the forked build must be ended, or
+        # the process's exit waits for it forever
+        if pending is not None:
+            pending.cancel()
+        raise
     res = simulate(robot, ref, cfg, fm, progress=progress)
     c6 = clock()
     # online: the IK ran inside the loop (its time is the split's "reference_online")
@@ -152,6 +159,11 @@ def _run(sc, robot: Robot, cfg: LoopConfig, out_dir, fmus, progress: bool, worke
                                                    else ref.ik.unreachable))
     res.summary["ik_solver"] = ref.solver if sc.ik.online else ref.ik.solver
     res.summary["scenario"] = sc.name
+    # a played pressure program has no tip reference to track (the trajectory
+    # only holds a target for the IK): its "tracking error" means nothing
+    res.summary["pressure_program"] = cfg.program is not None
+    if sc.ik.tip_angle is not None:
+        res.summary["tip_angle"] = tip_angle_record(robot, sc.ik.tip_angle)
     res.summary.update(robot_summary(robot))
     # the FMUs build alongside the IK and the loop set-up: "build" is the wait left
     res.summary["process_split_s"] = {"startup": t_start, "build": (c1 - c0) + (c5 - c4),
@@ -173,6 +185,19 @@ def _process_factor(summary: dict) -> None:
     master's ``realtime_factor`` and the steps' ``loop_realtime_factor``."""
     age = progress_mod.process_elapsed()
     summary["process_realtime_factor"] = summary["sim_time_s"] / age if age > 0 else math.inf
+
+
+def tip_angle_record(robot: Robot, target: float) -> dict:
+    """``summary.json``'s ``tip_angle``: the IK's tip-angle task and how to read it from the states.
+
+    A planar robot's tip angle is the sum of its segments' bending angles,
+    ``theta_i = kx_i L0_i`` (``kx`` the curvature per rest length,
+    :mod:`softpcc.model.names`): ``weights`` maps each state column of
+    ``results.csv`` to its factor, so that the figures (which know no robot)
+    draw the desired and the reached tip angle.
+    """
+    weights = {f"q.seg{i}.kx": float(seg.L0) for i, seg in enumerate(robot.segments, 1)}
+    return {"target_rad": float(target), "weights": weights}
 
 
 def robot_summary(robot: Robot) -> dict:

@@ -107,6 +107,34 @@ def _equal_3d(ax, pts: np.ndarray) -> None:
     ax.set_box_aspect((1, 1, 1))
 
 
+IK_ERROR_FLOOR_MM = 1e-6
+"""ik.png's error axis floor [mm] (1 nm): below it an IK error is round-off."""
+
+
+def _ik_error_axes(a, x: np.ndarray, e_m: np.ndarray) -> None:
+    """ik.png's error panel: round-off on a linear axis in nm, larger errors in mm on a log axis.
+
+    A log axis of round-off spans 1e-34 m and leaves gaps at exact zeros; an
+    error that stays below 1 µm is drawn as it is, in nm, linear; above, in mm
+    on a log axis floored at 1 nm (what is below is drawn there, and said).
+    """
+    e = e_m * _MM
+    top = float(np.nanmax(e)) if e.size else 0.0
+    if top < 1e3 * IK_ERROR_FLOOR_MM:
+        a.plot(x, e * 1e6, color="k", lw=0.8)
+        a.set_ylim(0.0, max(1.15 * top * 1e6, 1.0))
+        a.set_ylabel("tip position\nerror [nm]")
+        note = f"max {top * 1e6:.2g} nm" + (": round-off" if top < IK_ERROR_FLOOR_MM else "")
+        a.text(0.99, 0.92, note, transform=a.transAxes, ha="right", va="top", fontsize=7)
+        return
+    a.semilogy(x, np.maximum(e, IK_ERROR_FLOOR_MM), color="k", lw=0.8, label="tip position error")
+    a.axhline(IK_ERROR_FLOOR_MM, color="gray", ls=":", lw=0.8,
+              label="1 nm: round-off below (drawn at 1 nm)")
+    a.set_ylim(IK_ERROR_FLOOR_MM / 3, top * 3)
+    a.legend(fontsize=7, loc="upper right", framealpha=0.8)
+    a.set_ylabel("tip position\nerror [mm]")
+
+
 def plot_ik(robot: Any, targets: np.ndarray, configs: Any, fk_backbone: Any,
             path_png: str | os.PathLike, *, t: np.ndarray | None = None,
             errors: np.ndarray | None = None, reached: np.ndarray | None = None,
@@ -135,7 +163,7 @@ def plot_ik(robot: Any, targets: np.ndarray, configs: Any, fk_backbone: Any,
     t : ndarray, shape (N,), optional
         Trajectory parameter for the x-axis (default: point index).
     errors : ndarray, shape (N,), optional
-        Position error [m] per point (plotted on a log scale).
+        Position error [m] per point (plotted in mm on a log scale, floored at 1 nm).
     reached : ndarray, shape (N, 3), optional
         Tip positions reached [m], drawn as a thin line.
     n_poses : int
@@ -171,7 +199,9 @@ def plot_ik(robot: Any, targets: np.ndarray, configs: Any, fk_backbone: Any,
     from matplotlib.figure import Figure
 
     fig = Figure(figsize=(13, 2.0 + 1.6 * len(rows)))
-    gs = fig.add_gridspec(len(rows), 2, width_ratios=(1.15, 1.0), hspace=0.35, wspace=0.18)
+    # top/bottom: no band of white under the title; room for the poses' legend below
+    gs = fig.add_gridspec(len(rows), 2, width_ratios=(1.15, 1.0), hspace=0.35, wspace=0.18,
+                          top=0.9 if title else 0.95, bottom=0.14)
     if planar:
         ax = fig.add_subplot(gs[:, 0])
     else:
@@ -207,7 +237,9 @@ def plot_ik(robot: Any, targets: np.ndarray, configs: Any, fk_backbone: Any,
         ax.set_ylabel("y [mm]")
         ax.set_zlabel("z [mm]")
         _equal_3d(ax, np.vstack(allpts + [np.zeros((1, 3))]) * _MM)
-    ax.legend(loc="upper left", fontsize=7)
+    # below the poses, not over them (a 3D axes fills its box)
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.07 if planar else 0.0), ncol=3,
+              fontsize=7, frameon=False)
     ax.set_title("robot poses and desired path")
 
     seg_colors = matplotlib.colormaps["tab10"]
@@ -219,10 +251,11 @@ def plot_ik(robot: Any, targets: np.ndarray, configs: Any, fk_backbone: Any,
             for s in range(nseg):
                 a.plot(x, L[:, s] * _MM, color=seg_colors(s), label=f"segment {s + 1}")
                 seg = robot.segments[s]
-                for b in (seg.L0 + seg.dL_min, seg.L0 + seg.dL_max):
-                    a.axhline(b * _MM, color=seg_colors(s), ls=":", lw=0.8)
+                for k, b in enumerate((seg.L0 + seg.dL_min, seg.L0 + seg.dL_max)):
+                    a.axhline(b * _MM, color=seg_colors(s), ls=":", lw=0.8,
+                              label="bounds (dotted)" if s == nseg - 1 and k == 0 else None)
             a.set_ylabel("L [mm]")
-            a.legend(fontsize=7, ncol=min(nseg, 4), loc="lower left", bbox_to_anchor=(0, 1.0),
+            a.legend(fontsize=7, ncol=min(nseg + 1, 5), loc="lower left", bbox_to_anchor=(0, 1.0),
                      frameon=False, borderaxespad=0.1)
         elif name == "theta":
             for s in range(nseg):
@@ -238,12 +271,7 @@ def plot_ik(robot: Any, targets: np.ndarray, configs: Any, fk_backbone: Any,
                 a.plot(x, np.unwrap(ph[:, s]) * _DEG, color=seg_colors(s))
             a.set_ylabel("φ [deg] (unwrapped)")
         else:
-            e = np.asarray(errors, float).reshape(-1)
-            pos = e[e > 0]
-            a.semilogy(x, np.where(e > 0, e, np.nan), color="k", lw=0.8)
-            if pos.size == 0:
-                a.text(0.5, 0.5, "error = 0 everywhere", transform=a.transAxes, ha="center")
-            a.set_ylabel("tip position\nerror [m]")
+            _ik_error_axes(a, x, np.asarray(errors, float).reshape(-1))
         a.grid(True, lw=0.3)
         if r < len(rows) - 1:
             a.tick_params(labelbottom=False)
@@ -374,7 +402,10 @@ def plot_error(t: np.ndarray, error: np.ndarray, path_png: str | os.PathLike, *,
     axs[0].set_ylabel("‖x − x_d‖ [mm]")
     for i, a in enumerate(axs):
         _stopped(a, stopped, label=i == 0)
-    axs[0].legend(fontsize=8, loc="upper right")
+    # above the axes, not in them: a steady error runs along the top right, where
+    # an inner legend would sit on it
+    axs[0].legend(fontsize=8, loc="lower right", bbox_to_anchor=(1.0, 1.0), ncol=2,
+                  frameon=False, borderaxespad=0.2)
     if reference is not None:
         ref = np.linalg.norm(np.asarray(reference, float).reshape(-1, 3), axis=1)
         _lead_in(axs[1], transient)
@@ -419,11 +450,18 @@ def plot_pressures(t: np.ndarray, commanded: np.ndarray, delivered: np.ndarray,
     fig = _figure(10, 2.2 * nseg + 1.2)
     axs = fig.subplots(nseg, 1, sharex=True, squeeze=False)[:, 0]
     cols = ["tab:blue", "tab:orange", "tab:green"]
+    # narrower for each later bellow: bellows that carry the same pressure (a planar
+    # robot's 2 and 3) show as a band inside a band, not as one hiding the other
+    widths = [2.8, 1.9, 1.0]
     for c in range(nch):
         a = axs[min(c // 3, nseg - 1)]
-        a.plot(t, V[:, c] / 1e3, "-", color=cols[c % 3], lw=1.6, alpha=0.8)
+        a.plot(t, V[:, c] / 1e3, "-", color=cols[c % 3], lw=widths[c % 3], alpha=0.85)
         a.plot(t, U[:, c] / 1e3, "--", color=cols[c % 3], lw=0.9)
     for s, a in enumerate(axs):
+        same = _equal_bellows(V[:, 3 * s:3 * s + 3], labels)
+        if same:
+            a.text(0.005, 0.97, same, transform=a.transAxes, fontsize=8, va="top",
+                   bbox=dict(facecolor="white", edgecolor="none", alpha=0.8, pad=1.0))
         _lead_in(a, transient)
         _stopped(a, stopped)
         if limits is not None:
@@ -432,7 +470,7 @@ def plot_pressures(t: np.ndarray, commanded: np.ndarray, delivered: np.ndarray,
         a.set_ylabel(f"segment {s + 1}\np [kPa]")
         a.grid(True, lw=0.3)
     axs[-1].set_xlabel("t [s]")
-    handles = [Line2D([], [], color=cols[j], lw=1.6, label=labels[j]) for j in range(min(3, nch))]
+    handles = [Line2D([], [], color=cols[j], lw=widths[j], label=labels[j]) for j in range(min(3, nch))]
     handles += [Line2D([], [], color="k", lw=1.6, alpha=0.8, label="delivered (regulator output)"),
                 Line2D([], [], color="k", ls="--", lw=0.9, label="commanded")]
     if limits is not None:
@@ -447,6 +485,13 @@ def plot_pressures(t: np.ndarray, commanded: np.ndarray, delivered: np.ndarray,
                ncol=len(handles) if len(handles) <= 7 else (len(handles) + 1) // 2)
     _suptitle(fig, "Bellow pressures", title)
     return save_figure(fig, path_png, dpi=dpi)
+
+
+def _equal_bellows(P: np.ndarray, labels: Sequence[str]) -> str:
+    """``"bellow 2 = bellow 3"`` for a segment's bellows whose pressures agree to 1 Pa, else ""."""
+    pairs = [f"{labels[i]} = {labels[j]}" for i in range(P.shape[1]) for j in range(i + 1, P.shape[1])
+             if P.shape[0] and float(np.max(np.abs(P[:, i] - P[:, j]))) < 1.0]
+    return ", ".join(pairs) + " (the same pressure, drawn over each other)" if pairs else ""
 
 
 def plot_states(t: np.ndarray, desired: np.ndarray, simulated: np.ndarray,
@@ -533,7 +578,7 @@ def run_figures(columns: Mapping[str, np.ndarray], units: Mapping[str, str], inf
         ``planar`` and ``pressure_range_pa`` (each optional).
     out : path-like
         Directory; writes ``tracking``, ``error``, ``pressures`` and
-        ``states`` with the suffix ``fmt``.
+        ``states`` (and ``tip_angle`` when ``info`` has a ``tip_angle``) with the suffix ``fmt``.
     fmt : {"png", "pdf", "svg"}
     workers : softpcc.outputs.figure_workers.FigureWorkers, optional
         Workers started earlier (matplotlib imported meanwhile); by default two
@@ -559,6 +604,8 @@ def start_run_figures(columns: Mapping[str, np.ndarray], units: Mapping[str, str
     jobs, costs = run_figure_jobs(columns, units, info, out, fmt)
     workers = workers or figure_workers.start(2)
     names = [out_path(out, name, fmt) for name in RUN_FIGURES]
+    if len(jobs) > len(RUN_FIGURES):  # a tip-angle task: its figure too
+        names.append(out_path(out, "tip_angle", fmt))
     if workers is None:
         figure_workers.run_jobs(jobs)
         return lambda: names
@@ -619,7 +666,45 @@ def run_figure_jobs(columns: Mapping[str, np.ndarray], units: Mapping[str, str],
     ]
     costs = [0.12 * (1 if planar else 2), 0.08 * len(snames), 0.15,
              0.05 + 0.08 * max(1, len(pressures) // 3)]
+    ta = info.get("tip_angle")
+    if ta and all(k in c and "q_d." + k[2:] in c for k in ta["weights"]):
+        w = ta["weights"]
+        angle = lambda pre: sum(np.asarray(c[pre + k[2:]], float) * f for k, f in w.items())
+        jobs.append((plot_tip_angle, (t, angle("q_d."), angle("q."), ta["target_rad"],
+                                      p("tip_angle")), dict(kw)))
+        costs.append(0.1)
     return jobs, costs
+
+
+def plot_tip_angle(t: np.ndarray, desired: np.ndarray, simulated: np.ndarray, target: float,
+                   path_png: str | os.PathLike, *, transient: float | None = None,
+                   title: str | None = None, dpi: int = 100, **_ignored) -> Path:
+    """The tip angle over a run [deg]: the IK's task, the reference's and the simulated one.
+
+    ``desired``, ``simulated`` [rad] per sample (the sum of the segments'
+    bending angles, as ``summary.json``'s ``tip_angle`` weights say);
+    ``target`` [rad], the IK's ``[ik] tip_angle``.
+    """
+    t = np.asarray(t, float)
+    d, s = np.degrees(np.asarray(desired, float)), np.degrees(np.asarray(simulated, float))
+    fig = _figure(10, 3.6)
+    ax = fig.subplots()
+    _lead_in(ax, transient, label=True)
+    ax.axhline(np.degrees(target), color="0.5", ls=":", lw=1.0,
+               label=f"IK task: tip angle {np.degrees(target):.4g} deg")
+    ax.plot(t, s, label="simulated", **_SIM)
+    ax.plot(t, d, label="desired (IK reference)", **_DES)
+    after = t >= (transient or 0.0)
+    if after.any():
+        err = np.abs(s[after] - np.degrees(target))
+        ax.plot([], [], " ", label=f"after lead-in: |simulated - task| max {err.max():.3g} deg")
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("tip angle [deg]")
+    ax.grid(True, lw=0.3)
+    ax.legend(fontsize=8, loc="lower right", bbox_to_anchor=(1.0, 1.0), ncol=2, frameon=False,
+              borderaxespad=0.2)
+    _suptitle(fig, "Tip angle", title)
+    return save_figure(fig, path_png, dpi=dpi)
 
 
 def replot_run(run_dir: str | os.PathLike, fmt: str = "png") -> list[Path]:

@@ -18,7 +18,7 @@ import casadi as ca
 import numpy as np
 
 from softpcc.design.identify.data import DataSet, step_windows
-from softpcc.design.identify.lsq import Estimate, gauss_newton
+from softpcc.design.identify.lsq import Estimate, gauss_newton, profiled_weakest
 from softpcc.design.identify.regulator import _lag_coefficients, rate_limited
 from softpcc.errors import SoftPCCError
 from softpcc.model import dynamics as dyn_mod
@@ -83,7 +83,8 @@ def fit_statics(robot: Robot, sets: list, use_markers: bool, p0: np.ndarray | No
         return np.concatenate(r) - Y, np.vstack(J)
 
     groups = np.concatenate([np.full(len(s.y), j) for j, s in enumerate(sets)])
-    est = gauss_newton(fun, base[idx], names, "m", groups=groups)
+    est = gauss_newton(fun, base[idx], names, "m", groups=groups,
+                       what=f"fitting the statics ({len(names)} parameters, {len(sets)} sets)")
     p = base.copy()
     p[idx] = est.values
     return est, p
@@ -188,6 +189,7 @@ def fit_regulator(data: DataSet, delay0: float = 0.1, tau0: float = 0.03,
         return r, np.stack([dp.ravel() for dp in dpred], axis=1)
 
     return gauss_newton(fun, np.array([delay0, tau0]), ["regulator.delay", "regulator.tau"], "Pa",
+                        what="fitting the regulators' delay and lag",
                         max_iter=60)
 
 
@@ -273,10 +275,14 @@ def fit_damping(robot: Robot, p_static: np.ndarray, data: DataSet, sets: list,
     # node configurations are scaled by the robot's typical state size
     zscale = np.concatenate([np.abs(p_static[idx]), np.full(n * len(wins), 0.05)])
     all_names = names + [f"node{j + 1}.q{i + 1}" for j in range(len(wins)) for i in range(n)]
-    est = gauss_newton(fun, z0, all_names, "m", scale=zscale, max_iter=15, tol=1e-8)
+    est = gauss_newton(fun, z0, all_names, "m", scale=zscale, max_iter=15, tol=1e-8,
+                       what=f"fitting the damping ({len(wins)} step responses, multiple shooting)")
     keep = slice(0, nth)
+    # the weakest direction of the damping itself, the nodes profiled out (the
+    # full fit's is among the node states, which nobody asked about)
+    weak, weak_sv = profiled_weakest(est.cov, zscale, nth, names, est.singular_values)
     return Estimate(names, est.values[keep], est.start[keep], est.se[keep], est.rms_residual,
                     "m", est.singular_values,
                     [d for d in est.not_identifiable
                      if any(k in names for k in d["direction"])], est.iterations, est.residuals,
-                    est._weak, est.cov[keep, keep])
+                    weak, est.cov[keep, keep], weak_sv)
