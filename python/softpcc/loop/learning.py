@@ -24,7 +24,12 @@ Repetitive control (:class:`Repetitive`) is the same law applied within one
 run, a trial being one period of a periodic reference: at each period
 boundary the correction of the next period is updated from the error of
 the period just ended (circularly: a periodic signal), with ``Q`` applied in
-the frequency domain.
+the frequency domain.  Its error is, as for ``learn``, that of the camera
+frames realigned to their capture times (:func:`camera_states`), over the
+last period they cover: the loop's causal estimate lags a moving robot
+(about 7 ms on E1, 0.30 1/m of bending, ten times its noise and 300 times
+the true error), and learning from it drives the robot ahead of the
+reference by that lag (0.8 mm on E1, the fault of the first design).
 """
 
 from __future__ import annotations
@@ -99,6 +104,50 @@ def update(du: np.ndarray, e: np.ndarray, L, law: LearningLaw,
     return q_filter(du + law.gain * corr, law, periodic)
 
 
+def camera_states(robot, t: np.ndarray, markers: np.ndarray, fps: float, latency: float,
+                  h: float | None = None):
+    """The camera frames' configurations at their capture times.
+
+    Parameters
+    ----------
+    robot : Robot
+    t : (K,) times of the recorded rows [s]
+    markers : (K, 3 N) the camera's recorded marker outputs (held between frames)
+    fps, latency : the camera's frame rate [Hz] and latency [s]
+    h : float, optional
+        The master's communication step [s]: a frame captured inside a step
+        shows the robot at the step's start (the master holds the camera's
+        inputs over a step), and that is the time given.
+
+    Returns
+    -------
+    t_cap : (F,) times the delivered frames show [s]
+    q : (F, n) each frame's configuration (:func:`softpcc.loop.estimation.reconstruct`)
+
+    A frame arrives ``latency`` after its capture at ``j / fps``; its row is
+    the first at which the markers change.  Between trials or periods the
+    record is at hand, so the learning need not use the causal estimate,
+    which lags a moving robot.
+    """
+    from softpcc.loop.estimation import reconstruct
+
+    N = robot.n_segments
+    M = np.asarray(markers, float)
+    new = np.r_[True, np.any(M[1:] != M[:-1], axis=1)] & np.isfinite(M).all(axis=1)
+    rows = np.flatnonzero(new)
+    t_cap = np.floor((np.asarray(t, float)[rows] - latency) * fps + 1e-6) / fps
+    keep = t_cap >= 0
+    rows, t_cap = rows[keep], t_cap[keep]
+    if h is not None:  # the step start before the capture instant
+        t_cap = (np.ceil(t_cap / h - 1e-6) - 1.0) * h
+    q = np.array([reconstruct(robot, M[r].reshape(N, 3))[0] for r in rows]).reshape(len(rows), -1)
+    return t_cap, q
+
+
+SIGNIFICANCE = 18.4
+"""Wald statistic above which a harmonic of a period's measured error is learnt (chi-square, 1e-4 for a pair)."""
+
+
 class Repetitive:
     """Repetitive control: the learning law across the periods of one run.
 
@@ -113,32 +162,113 @@ class Repetitive:
     law : LearningLaw
     n : int
         Number of dynamic states.
+    camera : tuple, optional
+        ``(robot, frame_rate [Hz], latency [s])``: learn from the camera
+        frames realigned to their capture times (:func:`camera_states`, the
+        default of the loop); without it from the loop's estimate.
     """
 
-    def __init__(self, period: int, start: int, L: np.ndarray, law: LearningLaw, n: int):
+    def __init__(self, period: int, start: int, L: np.ndarray, law: LearningLaw, n: int,
+                 camera: tuple | None = None):
         self.period, self.start, self.L, self.law, self.n = int(period), int(start), L, law, n
+        self.camera = camera
+        self.threshold = SIGNIFICANCE
+        self.learnt = False
         self.du = np.zeros((self.period, L[0].shape[1]))
         self.base = None
         self.next = self.start + self.period
         self.updates = 0
 
-    def __call__(self, k: int, q_hat: np.ndarray, ref_rows: np.ndarray) -> int:
+    def __call__(self, k: int, q_hat: np.ndarray, ref_rows: np.ndarray,
+                 cam: np.ndarray | None = None) -> int:
         """At step ``k`` (a period boundary): update the next period's feedforward; returns the next boundary.
 
-        ``q_hat`` are the recorded estimates (K, n) up to ``k``; ``ref_rows``
-        the loop's reference rows, whose feedforward part is overwritten
-        for the coming period.
+        ``q_hat`` are the recorded estimates (K, n) up to ``k``, ``cam`` the
+        recorded camera outputs (K, >= 3 N); ``ref_rows`` the loop's
+        reference rows, whose feedforward part is overwritten for the coming
+        period.
         """
         n, P = self.n, self.period
         if self.base is None:
             self.base = ref_rows[:, 2 * n:].copy()
-        e = ref_rows[k - P:k, :n] - q_hat[k - P:k]
-        self.du = update(self.du, e, (self.L[0][k - P:k], self.L[1]), self.law, periodic=True)
+        e = self.period_error(k, q_hat, ref_rows, cam)
+        self.du = update(self.du, e, (self.phase_rows(self.L[0], k), self.L[1]), self.law,
+                         periodic=True)
         hi = min(k + P, len(ref_rows))
         ref_rows[k:hi, 2 * n:] = self.base[k:hi] + self.du[:hi - k]
         self.updates += 1
         self.next = k + P
         return self.next
+
+    def phase_rows(self, x: np.ndarray, k: int) -> np.ndarray:
+        """The rows ``k - P .. k - 1`` of ``x``: one period, in phase order (phase 0 first)."""
+        return x[k - self.period:k]
+
+    def period_error(self, k: int, q_hat, ref_rows, cam) -> np.ndarray:
+        """``q_d - q`` over one period in phase order, ``q`` measured (camera) or estimated.
+
+        The camera has seen the robot up to the capture time of its last
+        frame, a latency and up to a frame before ``k``: the frames of the
+        last period it covers, each at its phase (the reference is periodic),
+        give the error's harmonics (:func:`significant_harmonics`); only
+        those the frames resolve above their noise are learnt.
+        """
+        n, P, h = self.n, self.period, self.law.h
+        if self.camera is None or cam is None:
+            return ref_rows[k - P:k, :n] - q_hat[k - P:k]
+        robot, fps, lat = self.camera
+        N = robot.n_segments
+        lo = max(k - P - int(np.ceil((lat + 2.0 / fps) / h)), 0)
+        t_cap, q = camera_states(robot, np.arange(lo, k) * h, cam[lo:k, :3 * N], fps, lat, h)
+        T = P * h
+        last = t_cap > t_cap[-1] - T + 1e-9 if len(t_cap) else t_cap > 0
+        t_cap, q = t_cap[last], q[last]
+        rows = np.rint(t_cap / h).astype(int)
+        e = ref_rows[rows, :n] - q
+        harmonics = int(np.floor(self.law.cutoff_hz * T + 1e-9))
+        c = significant_harmonics((t_cap - (k - P) * h) / T, e, harmonics, self.threshold)
+        self.learnt = c is not None and bool(np.any(c))
+        if c is None:
+            return np.zeros((P, n))
+        return fourier_basis(np.arange(P) / P, harmonics) @ c
+
+
+def fourier_basis(phase: np.ndarray, harmonics: int) -> np.ndarray:
+    """Columns ``1, cos 2 pi m x, sin 2 pi m x`` (m = 1 .. harmonics) at phases ``x`` [periods]."""
+    x = 2 * np.pi * np.asarray(phase, float)[:, None] * np.arange(1, harmonics + 1)[None]
+    return np.hstack([np.ones((len(phase), 1)), np.cos(x), np.sin(x)])
+
+
+def significant_harmonics(phase: np.ndarray, e: np.ndarray, harmonics: int,
+                          threshold: float) -> np.ndarray | None:
+    """The error's Fourier coefficients over one period, those within its noise set to zero.
+
+    Least squares of the samples ``e`` (F, n) at ``phase`` [periods] on
+    :func:`fourier_basis`; per state and harmonic (DC; the cos/sin pair)
+    the coefficients count only when their Wald statistic ``c' C^-1 c``
+    (``C`` their covariance, from the residual's variance) exceeds
+    ``threshold`` (chi-square: 18.4 is the 1e-4 level for a pair).  The
+    noise (the camera's, 0.2 mm a frame) is not repeatable: what it adds
+    to one period's harmonics would be learnt and kept; a harmonic the
+    data do not resolve is left as it is.  Returns (2 m + 1, n), or None
+    when the samples are too few.
+    """
+    A = fourier_basis(phase, harmonics)
+    F, m = A.shape
+    if F < m + 3:
+        return None
+    AtA_inv = np.linalg.inv(A.T @ A)
+    c = AtA_inv @ A.T @ e
+    s2 = np.sum((e - A @ c) ** 2, axis=0) / (F - m)  # residual variance per state
+    out = np.zeros_like(c)
+    groups = [[0]] + [[i, i + harmonics] for i in range(1, harmonics + 1)]
+    for g in groups:
+        Ci = np.linalg.inv(AtA_inv[np.ix_(g, g)])
+        for j in range(e.shape[1]):
+            cg = c[g, j]
+            if s2[j] > 0 and cg @ Ci @ cg / s2[j] > threshold:
+                out[g, j] = cg
+    return out
 
 
 def inverse_model(robot, dyn, q_ref: np.ndarray, p=None) -> tuple[np.ndarray, np.ndarray]:

@@ -234,8 +234,9 @@ def _repetitive(robot: Robot, dyn, reference: Reference, cfg: LoopConfig):
     lead = int(round((cfg.controller.preview + cfg.controller.lag) / h))
     law = LearningLaw(rc["gain"], lead, rc["bandwidth_hz"], h)
     start = int(np.ceil(cfg.transient / h))
+    _, fps, latency = sensor_rates(cfg)
     return Repetitive(int(round(rc["period"] / h)), start, inverse_model(robot, dyn, reference.q),
-                      law, dyn.n)
+                      law, dyn.n, camera=(robot, fps, latency))
 
 
 def filter_setup(robot: Robot, cfg: LoopConfig, q0) -> dict:
@@ -394,6 +395,7 @@ def _run_loop(w: _Wiring, step_fn, S: dict, sched: _Schedule, reference: Referen
     rc = S.get("repetitive")
     rc_next = rc.next if rc is not None else K + 1  # the step after a period's end
     q_hat_rec = rec[:, w.at["q_hat"]]
+    cam_rec = rec[:, w.at["cam"]]  # views: what the repetitive update reads
     use_true = cfg.estimator == "true"
     gain = float(cfg.regulator_gain)
     clock = time.perf_counter
@@ -446,7 +448,7 @@ def _run_loop(w: _Wiring, step_fn, S: dict, sched: _Schedule, reference: Referen
         rec[k] = frame
         k_done = k + 1
         if k_done == rc_next:  # repetitive control: the next period's feedforward
-            rc_next = rc(k_done, q_hat_rec, ref_rows)
+            rc_next = rc(k_done, q_hat_rec, ref_rows, cam_rec)
         c4 = clock()
         t_get += c1 - c0
         t_in += c2 - c1
