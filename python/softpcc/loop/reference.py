@@ -51,6 +51,33 @@ def smoothstep(s):
     return s * s * s * (10.0 - 15.0 * s + 6.0 * s * s)
 
 
+def smooth_stop(t, t_end: float, duration: float) -> np.ndarray:
+    """The time at which the reference is on the path at run time ``t``: a path that ends stops smoothly.
+
+    A trajectory that ends at ``t_end`` and holds its last point asks for a
+    step in the rate there (an infinite acceleration): the feedforward,
+    previewed by the regulators' delay, turns it into a pressure jump before
+    the end (42.5 kPa in one 4 ms step on E1 ending at the run's end).  Over
+    ``duration`` around the end the path's clock slows down instead::
+
+        tau(t) = t_a + D (x - (5/2 x^4 - 3 x^5 + x^6)),  x = (t - t_a) / D in [0, 1]
+
+    with ``t_a = t_end - D / 2``: ``dtau/dt = 1 - smoothstep(x)`` goes from 1
+    to 0 with zero first and second derivatives at both ends, ``tau`` reaches
+    ``t_end`` at ``t_a + D`` (``D / 2`` late) and holds it.  The path is the
+    same, only its timing; before ``t_a`` nothing changes.
+    """
+    t = np.asarray(t, float)
+    D = min(float(duration), 2.0 * float(t_end))
+    if not D > 0:
+        return t
+    t_a = t_end - 0.5 * D
+    x = np.clip((t - t_a) / D, 0.0, 1.0)
+    x2 = x * x
+    warped = t_a + D * (x - x2 * x2 * (2.5 - 3.0 * x + x2))
+    return np.where(t <= t_a, t, warped)
+
+
 def build_reference(robot: Robot, targets_at, h: float, n_steps: int, ik_options,
                     rates: bool = True, q0=None, lead_in: float = 0.0,
                     hold: float = 0.0) -> Reference:

@@ -30,17 +30,36 @@ def scenario_reference(sc, cfg: LoopConfig | None = None) -> Reference:
 
     The grid covers the run plus the feedforward's preview; the reference
     starts at the scenario's ``q0``, holds it for the regulator delay and
-    blends into the trajectory over ``lead_in`` (:func:`build_reference`).
+    blends into the trajectory over ``lead_in`` (:func:`build_reference`);
+    a path that ends on the grid stops smoothly (:func:`reference_targets`).
     """
     from softpcc.ik import IKOptions
 
     cfg = cfg or loop_config(sc)
     h = cfg.step
     K = int(round(cfg.duration / h)) + 1 + int(np.ceil(cfg.controller.preview / h)) + 2
-    return build_reference(sc.robot(), sc.targets_at, h, K, IKOptions(**sc.ik_kwargs()),
+    return build_reference(sc.robot(), reference_targets(sc, K * h), h, K,
+                           IKOptions(**sc.ik_kwargs()),
                            rates=cfg.controller.use_reference_rates,
                            q0=sc.simulation.q0 or None, lead_in=sc.simulation.lead_in,
                            hold=sc.regulator.delay)
+
+
+def reference_targets(sc, t_grid: float):
+    """``targets_at(t)`` of the reference: the scenario's path, stopping smoothly where it ends.
+
+    A path that ends before ``t_grid`` (the end of the reference's grid: the
+    run and the preview) is slowed to a stop over ``[simulation] lead_in``
+    around its end (:func:`softpcc.loop.reference.smooth_stop`); the same
+    targets for the offline and the online reference.
+    """
+    from softpcc.loop.reference import smooth_stop
+
+    t_end = sc.reference().span * sc.trajectory.time_scale
+    D = sc.simulation.lead_in
+    if not D > 0 or t_end - 0.5 * D >= t_grid:
+        return sc.targets_at
+    return lambda t: sc.targets_at(smooth_stop(t, t_end, D))
 
 
 def scenario_online_reference(sc, cfg: LoopConfig | None = None):
@@ -57,7 +76,8 @@ def scenario_online_reference(sc, cfg: LoopConfig | None = None):
     h = cfg.step
     K = int(round(cfg.duration / h)) + 1 + int(np.ceil(cfg.controller.preview / h)) + 2
     robot = sc.robot()
-    return OnlineReference(robot, dyn_mod.dynamics(robot), cfg.controller, sc.targets_at, h, K,
+    return OnlineReference(robot, dyn_mod.dynamics(robot), cfg.controller,
+                           reference_targets(sc, K * h), h, K,
                            IKOptions(**sc.ik_kwargs()), rates=cfg.controller.use_reference_rates,
                            q0=sc.simulation.q0 or None, lead_in=sc.simulation.lead_in,
                            hold=sc.regulator.delay)
