@@ -222,6 +222,8 @@ def _staged(cmd: str, out: str, fn: Callable[..., Any], scenario: Any, *,
     stage.commit()
     msg = _failure_message(result)
     _report(cmd, Path(out), result, quiet=report_quiet and not msg)
+    for w in _summary_of(result).get("warnings") or ():
+        print(f"softpcc {cmd}: warning: {w}", file=sys.stderr)
     if msg:
         print(f"softpcc: error: {' '.join(msg.split())} (partial results kept in {out})", file=sys.stderr)
         return EXIT_FAILED
@@ -336,6 +338,9 @@ def _args_run(sp: argparse.ArgumentParser) -> None:
     """``softpcc run``'s arguments."""
     _scenario_args(sp)
     sp.add_argument("--quiet", action="store_true", help="no progress messages, no summary")
+    sp.add_argument("--allow-saturation", action="store_true",
+                    help="run even when the feedforward leaves the regulators' range for "
+                         "more than 1 %% of the run (refused otherwise)")
 
 
 @_command('run', _args_run,
@@ -355,7 +360,8 @@ def cmd_run(args) -> int:
     try:
         fn = _resolve("softpcc.loop.scenario_run", "run_scenario", "run")
         return _staged("run", args.out, fn, sc, report_quiet=args.quiet, progress=not args.quiet,
-                       quiet=args.quiet, figure_workers=workers)
+                       quiet=args.quiet, figure_workers=workers,
+                       refuse_saturation=not args.allow_saturation)
     finally:
         if workers is not None:
             workers.close()

@@ -12,7 +12,8 @@ schema), each one line:
   loop, which ``softpcc run`` refuses; a warning for an IK-only scenario,
   whose unreachable points ``softpcc ik`` reports);
 * the pressures the feedforward needs (closed loop) against the regulators'
-  ``[p_min, p_max]``;
+  ``[p_min, p_max]`` (an error when more than 1 % of the run saturates:
+  ``softpcc run`` refuses it);
 * the static stability of the robot's straight pose
   (:func:`softpcc.model.stability.static_stability`).
 
@@ -151,28 +152,14 @@ def _reach(where: str, t, err, bad, n, severity: str = "error") -> list[Problem]
 
 
 def _pressures(sc, ref, cfg) -> list[Problem]:
-    from softpcc.loop.control import feedforward_pressures
-    from softpcc.model import dynamics as dyn_mod
-    from softpcc.model import names as names_mod
+    """The feedforward against the regulators' range: an error beyond 1 % of the run (``run`` refuses it)."""
+    from softpcc.loop.scenario_run import SATURATION_LIMIT, feedforward_saturation
 
-    robot = sc.robot()
-    dyn = dyn_mod.dynamics(robot)
-    u = feedforward_pressures(robot, dyn, cfg.controller, ref.q, ref.qd, ref.qdd, cfg.step, dyn.p0)
-    K = int(round(sc.duration / cfg.step)) + 1
-    u = u[:K]
-    names = names_mod.input_names(robot)
-    out = []
-    for bound, sign, label in ((robot.p_max, 1.0, "p_max"), (robot.p_min, -1.0, "p_min")):
-        over = sign * (u - bound)
-        if over.max() > 1.0:  # 1 Pa: round-off of a command at the limit
-            k, j = np.unravel_index(int(np.argmax(over)), over.shape)
-            share = float(np.mean(np.any(over > 1.0, axis=1)))
-            out.append(Problem("warning", f"[robot] {label}",
-                               f"the feedforward needs {u[k, j] / 1e3:.4g} kPa on {names[j]} at "
-                               f"t = {k * cfg.step:.4g} s, beyond {label} = {bound / 1e3:g} kPa "
-                               f"({100 * share:.3g} % of the run saturates); slow the trajectory, "
-                               f"keep it nearer the straight pose, or widen the regulators' range"))
-    return out
+    sat = feedforward_saturation(sc, ref, cfg)
+    if sat is None:
+        return []
+    sev = "error" if sat["share"] > SATURATION_LIMIT else "warning"
+    return [Problem(sev, f"[robot] {sat['label']}", sat["message"])]
 
 
 def _stability(sc) -> list[Problem]:

@@ -17,8 +17,9 @@ import casadi as ca
 import numpy as np
 
 from softpcc.ik.problem import (_RP, _TP, IKOptions, _result, _SymRobot, _task_params,
-                                robot_params)
+                                robot_params, static_pressure_residual)
 from softpcc.model import kinematics as kin
+from softpcc.model.dynamics import param_values as dyn_param_values
 from softpcc.model.robot import Robot
 from softpcc.native import build_shared_library, generate_c
 
@@ -32,7 +33,7 @@ def cache_dir() -> Path:
     return native_cache_dir("ik_cache")
 
 
-def _cache_key(layout, model, task, priority, iters, iters0, chunk) -> str:
+def _cache_key(layout, model, task, priority, iters, iters0, chunk, actuation=False) -> str:
     """Key of a compiled solver: everything it is generated and compiled from.
 
     The solver is generated from ``softpcc.model.kinematics`` (and whatever
@@ -43,19 +44,26 @@ def _cache_key(layout, model, task, priority, iters, iters0, chunk) -> str:
     from softpcc.native import compiler_id, source_fingerprint
 
     src = repr((layout, model, task, priority, iters, iters0, chunk, _CFLAGS, ca.__version__,
-                compiler_id(), source_fingerprint(__name__)))
+                compiler_id(), source_fingerprint(__name__)) + ((("actuation",),) if actuation else ()))
     return hashlib.sha256(src.encode()).hexdigest()[:16]
 
 
-def _iteration(robot: Robot, model: str, task: str, priority: str, n_pass: int = 2) -> ca.Function:
-    """One projected LM step as an SX function ``(x, mu, target, rp, tp) -> (x+, mu+, moved)``."""
+def _iteration(robot: Robot, model: str, task: str, priority: str, n_pass: int = 2,
+               actuation: bool = False) -> ca.Function:
+    """One projected LM step as an SX function ``(x, mu, target, rp, tp) -> (x+, mu+, moved)``.
+
+    With ``actuation`` the static pressures are a task below the position
+    (and the tip) task, and ``tp`` carries ``p_min, p_max`` and the model's
+    parameters after the tip task's (:func:`softpcc.ik.problem._task_params`).
+    """
     N, k = robot.n_segments, robot.n_ik
     n = N * k
     x = ca.SX.sym("x", n)
     mu = ca.SX.sym("mu")
     target = ca.SX.sym("target", 3)
     rp = ca.SX.sym("rp", _RP * N)
-    tp = ca.SX.sym("tp", _TP)
+    n_dyn = len(dyn_param_values(robot)) if actuation else 0
+    tp = ca.SX.sym("tp", _TP + (2 + n_dyn if actuation else 0))
     L0s = [rp[_RP * i] for i in range(N)]
     links = [rp[_RP * i + 1] for i in range(N)]
     srob = _SymRobot(robot, L0s, links)
@@ -82,6 +90,10 @@ def _iteration(robot: Robot, model: str, task: str, priority: str, n_pass: int =
         e2 = None
     J2 = ca.jacobian(e2, x) if e2 is not None else None
     w = tp[3]
+    # the static pressures (model.dynamics), in units of the regulators' half range
+    e3 = static_pressure_residual(robot, x, L0s, tp[_TP + 2:], tp[_TP], tp[_TP + 1]) \
+        if actuation else None
+    J3 = ca.jacobian(e3, x) if e3 is not None else None
 
     # Metric of the minimal change: a change of each variable counts by the
     # motion it causes at its own segment's tip (dL one to one, an angle by
@@ -107,16 +119,27 @@ def _iteration(robot: Robot, model: str, task: str, priority: str, n_pass: int =
         Jp = J @ Pm
         A = Jp @ W @ Jp.T + lam * ca.DM.eye(m_t)
         dx1 = D - W @ Jp.T @ ca.solve(A, r + J @ D)
-        if e2 is None:
+        if e2 is None and e3 is None:
             return dx1
         A0 = Jp @ W @ Jp.T + 1e-12 * scale * scale * ca.DM.eye(m_t)
         WJp = W @ Jp.T
         Nm = Pm @ W - WJp @ ca.solve(A0, WJp.T)  # weighted null-space projector (times W)
-        pred = e2 + J2 @ dx1
-        NJ2 = Nm @ J2.T
-        lam2 = 1e-6 + 1e-2 * ca.sumsqr(pred)
-        dx2 = -NJ2 @ ca.solve(J2 @ NJ2 + lam2 * ca.DM.eye(J2.shape[0]), pred)
-        return dx1 + dx2 / (1.0 + mu)  # rejected steps (mu up) shrink the tip step too
+        dx = dx1
+        if e2 is not None:
+            pred = e2 + J2 @ dx1
+            NJ2 = Nm @ J2.T
+            lam2 = 1e-6 + 1e-2 * ca.sumsqr(pred)
+            dx = dx1 + (-NJ2 @ ca.solve(J2 @ NJ2 + lam2 * ca.DM.eye(J2.shape[0]), pred)) / (1.0 + mu)
+            # the pressures act in what the tip task leaves free
+            A2 = J2 @ NJ2 + 1e-12 * ca.DM.eye(J2.shape[0])
+            Nm = Nm - NJ2 @ ca.solve(A2, NJ2.T)
+        if e3 is None:
+            return dx  # rejected steps (mu up) shrink the tip step too
+        # Gauss-Newton on |z|^2 in the null space (damped: |z| cannot reach 0)
+        pred3 = e3 + J3 @ dx
+        NJ3 = Nm @ J3.T
+        dx3 = -NJ3 @ ca.solve(J3 @ NJ3 + 1e-4 * ca.DM.eye(J3.shape[0]), pred3)
+        return dx + dx3 / (1.0 + mu)
 
     # Saturation in the null space (SNS-like active set): a variable whose step
     # would leave its box is moved exactly to the bound and removed from the
@@ -169,12 +192,21 @@ def _iteration(robot: Robot, model: str, task: str, priority: str, n_pass: int =
         m_old = nr * nr + w * w * ca.sumsqr(e2)
         m_new = nrn * nrn + w * w * ca.sumsqr(e2n)
         ok = m_new <= m_old
-    elif e2 is not None:
-        # lexicographic: exact-penalty merit |r| + rho |e| (the final choice in
-        # _point_function guarantees the position is never worse than without the task)
-        e2n = (sum(xn[k * i + 1] for i in range(N)) - tp[0]) if task == "angle" else (Rn[:, 2] - tp[0:3])
-        rho = 0.1 * scale
-        ok = nrn + rho * ca.norm_2(e2n) <= nr + rho * ca.norm_2(e2)
+    elif e2 is not None or e3 is not None:
+        # lexicographic: exact-penalty merit |r| + rho |e| (+ rho3 |z|) (the final choice in
+        # _point_function guarantees the position is never worse than without the tasks)
+        m_old, m_new = nr, nrn
+        if e2 is not None:
+            e2n = (sum(xn[k * i + 1] for i in range(N)) - tp[0]) if task == "angle" else (Rn[:, 2] - tp[0:3])
+            rho = 0.1 * scale
+            m_old, m_new = m_old + rho * ca.norm_2(e2), m_new + rho * ca.norm_2(e2n)
+        if e3 is not None:
+            # one half range of pressure weighs as 1 % of the robot's length (a task
+            # step costs the position at second order; the position is polished after)
+            e3n = ca.substitute(e3, x, xn)
+            rho3 = 0.01 * scale
+            m_old, m_new = m_old + rho3 * ca.norm_2(e3), m_new + rho3 * ca.norm_2(e3n)
+        ok = m_new <= m_old
     else:
         ok = nrn <= nr
     x_out = ca.if_else(ok, xn, x)
@@ -211,8 +243,12 @@ def _projected(x, dx, rp, N: int, k: int):
     return ca.vertcat(*xn)
 
 
+TASK_ITERATIONS = 3
+"""With ``actuation``: iterations of the tasks per position iteration of a point."""
+
+
 def _point_function(it: ca.Function, n: int, iters: int, name: str,
-                    it_primary: ca.Function | None = None) -> ca.Function:
+                    it_primary: ca.Function | None = None, actuation: bool = False) -> ca.Function:
     """``iters`` iterations from a warm start: ``(x, target, par) -> (x, iters_moved, err)``.
 
     With ``it_primary`` (the lexicographic tip task), ``iters`` position-only
@@ -224,11 +260,12 @@ def _point_function(it: ca.Function, n: int, iters: int, name: str,
     N_rp = it.size1_in(3)
     x = ca.MX.sym("x", n)
     target = ca.MX.sym("target", 3)
-    par = ca.MX.sym("par", N_rp + _TP)
-    rp, tp = par[:N_rp], par[N_rp:]
+    par = ca.MX.sym("par", N_rp + it.size1_in(4))
+    rp, tp_all = par[:N_rp], par[N_rp:]
 
     def run(f, xx, cnt, iters=iters):
         mu = ca.MX(1e-2)
+        tp = tp_all[:f.size1_in(4)]  # the position-only iteration takes the tip task's part
         for _ in range(iters):
             xx, mu, mv, _e = f(xx, mu, target, rp, tp)
             cnt = cnt + mv
@@ -238,7 +275,9 @@ def _point_function(it: ca.Function, n: int, iters: int, name: str,
         xx, cnt, err = run(it, x, ca.MX(0))
     else:
         xa, cnt, ea = run(it_primary, x, ca.MX(0))
-        xb, cnt, eb = run(it, xa, cnt)
+        # the pressures are a task below the tip's: it needs more iterations to settle
+        # (with as many as the position, the tip task chatters on S3)
+        xb, cnt, eb = run(it, xa, cnt, iters * (TASK_ITERATIONS if actuation else 1))
         xb, cnt, eb = run(it_primary, xb, cnt, 2)  # polish the position after the tip steps
         keep = eb <= ea + 1e-15
         xx, err = ca.if_else(keep, xb, xa), ca.if_else(keep, eb, ea)
@@ -250,12 +289,13 @@ class FastSolver:
     """The compiled fast IK of one robot layout and option set (see :mod:`softpcc.ik`'s docstring)."""
 
     def __init__(self, robot: Robot, model: str, task: str, priority: str,
-                 iters: int, iters0: int, chunk: int):
+                 iters: int, iters0: int, chunk: int, actuation: bool = False):
         self.layout = (robot.n_segments, robot.planar, robot.base)
         self.n = robot.n_ik * robot.n_segments
         self.chunk = chunk
         t0 = time.perf_counter()
-        key = _cache_key(self.layout, model, task, priority, iters, iters0, chunk)
+        self.actuation = bool(actuation)
+        key = _cache_key(self.layout, model, task, priority, iters, iters0, chunk, self.actuation)
         name = f"softpcc_ik_{key}"
         so = cache_dir() / f"{name}.so"
         self.cached = so.exists()
@@ -274,10 +314,11 @@ class FastSolver:
 
     def _build(self, robot, model, task, priority, iters, iters0, chunk, name, so) -> None:
         """Generate the solver's C and compile it into ``so``."""
-        it = _iteration(robot, model, task, priority)
-        itp = _iteration(robot, model, "none", "-") if (task != "none" and priority == "lexicographic") else None
-        step = _point_function(it, self.n, iters, "ik_step", itp)
-        first = _point_function(it, self.n, iters0, "ik_first", itp)
+        it = _iteration(robot, model, task, priority, actuation=self.actuation)
+        lexi = (task != "none" and priority == "lexicographic") or self.actuation
+        itp = _iteration(robot, model, "none", "-") if lexi else None
+        step = _point_function(it, self.n, iters, "ik_step", itp, self.actuation)
+        first = _point_function(it, self.n, iters0, "ik_first", itp, self.actuation)
         traj = step.mapaccum("ik_chunk", chunk)
         src = generate_c([first, step, traj], name, {"with_header": False})[name + ".c"]
         c_file = cache_dir() / (name + ".c")
@@ -298,8 +339,9 @@ class FastSolver:
 
 
 @lru_cache(maxsize=32)
-def _fast_solver_cached(layout_robot: Robot, model, task, priority, iters, iters0, chunk):
-    return FastSolver(layout_robot, model, task, priority, iters, iters0, chunk)
+def _fast_solver_cached(layout_robot: Robot, model, task, priority, iters, iters0, chunk,
+                        actuation=False):
+    return FastSolver(layout_robot, model, task, priority, iters, iters0, chunk, actuation)
 
 
 def _layout_robot(robot: Robot) -> Robot:
@@ -312,7 +354,7 @@ def fast_solver(robot: Robot, opt: IKOptions = IKOptions()) -> FastSolver:
     """The compiled solver for ``robot``'s layout and ``opt`` (built or loaded once)."""
     return _fast_solver_cached(_layout_robot(robot), opt.model, opt.task,
                                opt.priority if opt.task != "none" else "-",
-                               opt.iter_per_point, opt.max_iter, opt.chunk)
+                               opt.iter_per_point, opt.max_iter, opt.chunk, opt.actuation)
 
 
 def _fast_trajectory(robot, targets, opt, x0):

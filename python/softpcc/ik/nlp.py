@@ -2,7 +2,10 @@
 
 Both minimise ``|r / 1 mm|^2`` under the same bounds and warm start as the
 fast solver (:mod:`softpcc.ik`'s docstring); the lexicographic task is a
-second solve with the position fixed at the first solve's tip.
+second solve with the position fixed at the first solve's tip, the
+actuation (``IKOptions.actuation``) a third with the tip task fixed too,
+minimising the static pressures' ``|z|^2``
+(:func:`softpcc.ik.problem.static_pressure_residual`).
 """
 
 from __future__ import annotations
@@ -13,7 +16,7 @@ from functools import lru_cache
 import casadi as ca
 import numpy as np
 
-from softpcc.ik.problem import _MM, IKOptions, _result, project
+from softpcc.ik.problem import _MM, IKOptions, _result, project, static_pressure_residual
 from softpcc.model import kinematics as kin
 from softpcc.model.robot import Robot
 
@@ -52,6 +55,18 @@ class _NLP:
                 self.f = fe
             self.f2 = f2
             self.f2_fun = ca.Function("f2", [x], [f2, ca.gradient(f2, x)])
+        self.f3 = None
+        if opt.actuation:
+            from softpcc.model import dynamics as dyn_mod
+
+            z = static_pressure_residual(robot, x, [s.L0 for s in robot.segments],
+                                         dyn_mod.param_values(robot), robot.p_min, robot.p_max)
+            self.f3 = ca.sumsqr(z)
+            self.f3_fun = ca.Function("f3", [x], [self.f3, ca.gradient(self.f3, x)])
+            self.e2_fun = ca.Function("e2", [x], [e2 if e2 is not None else ca.SX(0, 1)])
+            # what the third solve holds: the tip, and the tip task's error
+            self.fixed = ca.vertcat(self.p_task, e2 if e2 is not None else ca.SX(0, 1))
+            self.fixed_fun = ca.Function("fixed", [x], [self.fixed, ca.jacobian(self.fixed, x)])
 
 
 @lru_cache(maxsize=16)
@@ -67,15 +82,18 @@ def _ipopt_solvers(robot: Robot, opt: IKOptions):
              "ipopt.max_iter": max(opt.max_iter, 200),
              "ipopt.mu_strategy": "adaptive"}
     s1 = ca.nlpsol("ik1", "ipopt", {"x": nl.x, "p": nl.target, "f": nl.f, "g": nl.disc}, ipopt)
-    s2 = None
+    s2 = s3 = None
     if nl.e2 is not None and opt.priority == "lexicographic":
         g = ca.vertcat(nl.disc, nl.p_task)
         s2 = ca.nlpsol("ik2", "ipopt", {"x": nl.x, "p": nl.target, "f": nl.f2, "g": g}, ipopt)
-    return nl, s1, s2
+    if nl.f3 is not None:
+        g = ca.vertcat(nl.disc, nl.fixed)
+        s3 = ca.nlpsol("ik3", "ipopt", {"x": nl.x, "p": nl.target, "f": nl.f3, "g": g}, ipopt)
+    return nl, s1, s2, s3
 
 
 def _ipopt_point(robot, opt, target, xw):
-    nl, s1, s2 = _ipopt_solvers(robot, opt)
+    nl, s1, s2, s3 = _ipopt_solvers(robot, opt)
     lbg = -np.inf * np.ones(len(nl.disc_ub))
     sol = s1(x0=xw, p=target, lbx=nl.lb, ubx=nl.ub, lbg=lbg, ubg=nl.disc_ub)
     it = s1.stats()["iter_count"]
@@ -88,6 +106,14 @@ def _ipopt_point(robot, opt, target, xw):
         it += s2.stats()["iter_count"]
         if np.linalg.norm(np.asarray(nl.p_fun(x2)[0]).ravel() - pa) < 1e-6:  # 1 nm
             x = x2
+    if s3 is not None:
+        fa = np.asarray(nl.fixed_fun(x)[0]).ravel()
+        sol3 = s3(x0=x, p=target, lbx=nl.lb, ubx=nl.ub, lbg=np.concatenate([lbg, fa]),
+                  ubg=np.concatenate([nl.disc_ub, fa]))
+        x3 = np.asarray(sol3["x"]).ravel()
+        it += s3.stats()["iter_count"]
+        if np.linalg.norm(np.asarray(nl.fixed_fun(x3)[0]).ravel() - fa) < 1e-6:
+            x = x3
     return project(robot, x), it
 
 
@@ -124,6 +150,20 @@ def _slsqp_point(robot, opt, target, xw):
         x2 = project(robot, res2.x)
         if np.linalg.norm(np.asarray(nl.p_fun(x2)[0]).ravel() - pa) < 1e-6:
             x = x2
+    if nl.f3 is not None:
+        fa = np.asarray(nl.fixed_fun(x)[0]).ravel()
+
+        def f3(x):
+            v, gr = nl.f3_fun(x)
+            return float(v), np.asarray(gr).ravel()
+        eq = {"type": "eq", "fun": lambda x: np.asarray(nl.fixed_fun(x)[0]).ravel() - fa,
+              "jac": lambda x: np.asarray(nl.fixed_fun(x)[1])}
+        res3 = minimize(f3, x, jac=True, method="SLSQP", bounds=bounds, constraints=cons + [eq],
+                        options={"ftol": 1e-16, "maxiter": max(opt.max_iter, 100)})
+        it += res3.nit
+        x3 = project(robot, res3.x)
+        if np.linalg.norm(np.asarray(nl.fixed_fun(x3)[0]).ravel() - fa) < 1e-6:
+            x = x3
     return x, it
 
 

@@ -51,6 +51,13 @@ class IKOptions:
         How the tip task ranks against the position (:mod:`softpcc.ik`'s docstring).
     weight : float
         ``priority="equal"``: the tip error's weight [m/rad].
+    actuation : bool
+        Resolve the redundancy for the actuation: in the null space of the
+        position (and tip) task, minimise the static pressures that hold the
+        pose, ``u = H^+ (G + K)(q)`` (:func:`static_pressure_residual`),
+        normalised to the regulators' range, so that the IK spreads the
+        bending by stiffness and weight (:mod:`softpcc.ik`'s docstring).
+        Without it, the minimal change from the warm start.
     x0 : sequence, optional
         Initial configuration (stacked per-segment variables); default
         straight (all zero).
@@ -67,6 +74,7 @@ class IKOptions:
     tip_direction: Optional[tuple] = None
     priority: Literal["lexicographic", "equal"] = "lexicographic"
     weight: float = 0.01
+    actuation: bool = False
     x0: Optional[tuple] = None
     chunk: int = 250
 
@@ -90,6 +98,8 @@ class IKOptions:
             raise ValueError("IK tol must be > 0 and max_iter, iter_per_point, chunk >= 1")
         if not self.weight > 0:
             raise ValueError(f"IK weight must be > 0, got {self.weight!r}")
+        if self.actuation and self.task != "none" and self.priority == "equal":
+            raise ValueError("IK actuation needs priority = 'lexicographic' with a tip task")
 
     @property
     def task(self) -> str:
@@ -185,13 +195,45 @@ def robot_params(robot: Robot) -> np.ndarray:
 
 
 def _task_params(robot: Robot, opt: IKOptions) -> np.ndarray:
+    """The task's run-time parameters; with ``actuation`` then ``p_min, p_max`` and the model's ``p``."""
     tp = np.zeros(_TP)
     if opt.task == "angle":
         tp[0] = opt.tip_angle
     elif opt.task == "direction":
         tp[:3] = opt.tip_direction
     tp[3] = opt.weight
+    if opt.actuation:
+        from softpcc.model import dynamics as dyn_mod
+
+        tp = np.concatenate([tp, [robot.p_min, robot.p_max], dyn_mod.param_values(robot)])
     return tp
+
+
+def static_pressure_residual(robot, x, L0s, p, p_min, p_max):
+    """The static pressures of configurations ``x`` in units of the regulators' half range (symbolic).
+
+    ``z = (u - p_mid) / p_half``, ``u = H_i^+ (G + K)_i(q)`` per segment (the
+    controller's allocation, :func:`softpcc.loop.control.control_function`),
+    ``q = x / L0`` (``eps = dL / L0``, ``k = theta / L0``); ``|z| <= 1`` is
+    within ``[p_min, p_max]``.  ``G, K, H`` are :mod:`softpcc.model.dynamics`'s
+    with the parameters ``p`` (symbols of the generated solver, or numbers).
+    ``robot`` gives the layout (segments, planar, base).
+    """
+    import casadi as ca
+
+    from softpcc.model import dynamics as dyn_mod
+
+    dyn = dyn_mod.dynamics(robot)
+    N, k = robot.n_segments, robot.n_ik
+    q = ca.vertcat(*[x[k * i + j] / L0s[i] for i in range(N) for j in range(k)])
+    tau = dyn.G(q, p) + dyn.K(q, p)
+    H = dyn.H(p)
+    us = []
+    for i in range(N):
+        Hi, ti = H[k * i:k * (i + 1), 3 * i:3 * (i + 1)], tau[k * i:k * (i + 1)]
+        us.append(ca.solve(Hi, ti) if k == 3 else ca.mtimes(ca.pinv(Hi), ti))
+    mid, half = 0.5 * (p_max + p_min), 0.5 * (p_max - p_min)
+    return (ca.vertcat(*us) - mid) / half
 
 
 def _check_task(robot: Robot, opt: IKOptions) -> None:

@@ -83,9 +83,47 @@ def scenario_online_reference(sc, cfg: LoopConfig | None = None):
                            hold=sc.regulator.delay)
 
 
+SATURATION_LIMIT = 0.01
+"""Share of a run whose commanded pressures may sit at the regulators' limits before
+``softpcc check`` / ``softpcc run`` refuse (feedforward) or warn (the run's commands)."""
+
+
+def feedforward_saturation(sc, ref: Reference, cfg: LoopConfig) -> dict | None:
+    """Where the reference's feedforward leaves the regulators' range, or None.
+
+    Returns ``{"share", "message"}``: the share of the run's steps with a
+    feedforward pressure beyond ``[p_min, p_max]`` (1 Pa of round-off
+    allowed) and one line naming the worst channel, when and by how much,
+    and what to change (``[ik] actuation = true`` for a chain whose IK does
+    not know it yet).
+    """
+    from softpcc.loop.control import feedforward_pressures
+    from softpcc.model import names as names_mod
+
+    robot = sc.robot()
+    dyn = dyn_mod.dynamics(robot)
+    u = feedforward_pressures(robot, dyn, cfg.controller, ref.q, ref.qd, ref.qdd, cfg.step, dyn.p0)
+    u = u[:int(round(sc.duration / cfg.step)) + 1]
+    over = np.maximum(u - robot.p_max, robot.p_min - u)
+    if not over.max() > 1.0:
+        return None
+    k, j = np.unravel_index(int(np.argmax(over)), over.shape)
+    share = float(np.mean(np.any(over > 1.0, axis=1)))
+    label, bound = ("p_max", robot.p_max) if u[k, j] > robot.p_max else ("p_min", robot.p_min)
+    redundant = robot.n_segments > 1
+    fix = ("set [ik] actuation = true (the IK then spreads the bending by the static pressures), "
+           "slow the trajectory" if redundant and not sc.ik.actuation else "slow the trajectory")
+    return {"share": share, "label": label,
+            "message": f"the feedforward needs {u[k, j] / 1e3:.4g} kPa on "
+                       f"{names_mod.input_names(robot)[j]} at t = {k * cfg.step:.4g} s, beyond "
+                       f"{label} = {bound / 1e3:g} kPa ({100 * share:.3g} % of the run saturates); "
+                       f"{fix}, keep it nearer the straight pose, or widen the regulators' range"}
+
+
 def run_scenario(scenario, out_dir=None, progress: bool = False, quiet: bool = True,
                  fmus: dict | None = None, cfg: LoopConfig | None = None,
-                 figure_workers: "figure_workers_mod.FigureWorkers | None" = None) -> CosimResult:
+                 figure_workers: "figure_workers_mod.FigureWorkers | None" = None,
+                 refuse_saturation: bool = False) -> CosimResult:
     """Run a closed-loop scenario, and write its results if ``out_dir`` is given.
 
     Four named steps, each timed in ``summary["process_split_s"]``: the FMUs
@@ -111,6 +149,12 @@ def run_scenario(scenario, out_dir=None, progress: bool = False, quiet: bool = T
         Workers the caller started earlier (``softpcc run`` does, before importing
         this module), which draw the figures; by default they are started here
         when there are figures to write.  Ended when this returns.
+    refuse_saturation : bool
+        Raise :class:`SoftPCCError` before the loop when the feedforward
+        leaves the regulators' range for more than :data:`SATURATION_LIMIT`
+        of the run (:func:`feedforward_saturation`; ``softpcc run`` does).
+        Either way, a run whose commands sit at the limits for more than
+        that share has a line in ``summary["warnings"]``.
 
     Returns
     -------
@@ -130,14 +174,14 @@ def run_scenario(scenario, out_dir=None, progress: bool = False, quiet: bool = T
     if workers is None and out_dir is not None and sc.outputs.figures:
         workers = figure_workers_mod.start(2)
     try:
-        return _run(sc, robot, cfg, out_dir, fmus, progress, workers, t_start)
+        return _run(sc, robot, cfg, out_dir, fmus, progress, workers, t_start, refuse_saturation)
     finally:
         if workers is not None:
             workers.close()
 
 
 def _run(sc, robot: Robot, cfg: LoopConfig, out_dir, fmus, progress: bool, workers,
-         t_start: float) -> CosimResult:
+         t_start: float, refuse_saturation: bool = False) -> CosimResult:
     """:func:`run_scenario`'s steps, timed."""
     clock = time.perf_counter
     c0 = clock()
@@ -148,6 +192,10 @@ def _run(sc, robot: Robot, cfg: LoopConfig, out_dir, fmus, progress: bool, worke
     compiled = _prebuild_loop(robot, cfg, online=sc.ik.online)
     c2 = clock()
     ref = _reference(sc, cfg)
+    if refuse_saturation and not sc.ik.online and cfg.program is None:
+        sat = feedforward_saturation(sc, ref, cfg)
+        if sat is not None and sat["share"] > SATURATION_LIMIT:
+            raise SoftPCCError(f"{sc.path}: [robot] {sat['label']}: {sat['message']}")
     c3 = clock()
     compiled()
     c4 = clock()
@@ -168,11 +216,22 @@ def _run(sc, robot: Robot, cfg: LoopConfig, out_dir, fmus, progress: bool, worke
                                       "ik": c3 - c2, "setup": (c2 - c1) + (c4 - c3),
                                       "loop": c6 - c5}
     res.summary["plant"] = cfg.plant or {"model": cfg.plant_model, "sections": cfg.plant_sections}
+    res.summary["warnings"] = saturation_warnings(res.summary)
     if out_dir is not None:
         write_outputs(res, Path(out_dir), robot, figures=sc.outputs.figures,
                       animation=sc.outputs.animation and sc.outputs.animation_frames,
                       workers=workers)
     return res
+
+
+def saturation_warnings(summary: dict) -> list:
+    """A line when the run's commands sat at the regulators' limits for more than :data:`SATURATION_LIMIT`."""
+    share = summary.get("saturated_fraction", 0.0)
+    if not share > SATURATION_LIMIT:
+        return []
+    return [f"{100 * share:.3g} % of the commanded pressures sat at the regulators' limits "
+            f"(saturated_fraction, more than {100 * SATURATION_LIMIT:g} %): the controller asked "
+            f"for more than the robot has; see 'softpcc check'"]
 
 
 def robot_summary(robot: Robot) -> dict:

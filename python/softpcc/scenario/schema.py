@@ -87,7 +87,10 @@ top level
     ``model`` = "polygon" | "arc" ["polygon"], ``online`` (bool) [false:
     the IK of the whole path is computed before the run; true: during the
     run, point by point, just ahead of the loop (:mod:`softpcc.loop.online`; the
-    same results, bit for bit; the fast solver only)].
+    same results, bit for bit; the fast solver only)], ``actuation`` (bool)
+    [false: the redundancy by the minimal change from the previous point;
+    true: by the static pressures, ``H u = G + K``, kept low in the
+    regulators' range (``softpcc.ik.IKOptions.actuation``)].
 ``[controller]``
     ``kp`` (1/s^2 >= 0) [0], ``kv`` (1/s >= 0) [0] — scalar or a list of nq,
     ``rate_hz`` (> 0) [250], ``feedforward`` (list of "K", "G", "M", "C",
@@ -316,6 +319,7 @@ class IKSpec:
     weight: float | None = None
     model: str = "polygon"
     online: bool = False
+    actuation: bool = False
 
 
 @dataclass(frozen=True)
@@ -564,7 +568,7 @@ class Scenario:
         not included (it concerns the closed loop, not the solver).
         """
         d = {k: getattr(self.ik, k) for k in ("model", "solver", "tol", "max_iter", "tip_angle",
-                                               "tip_direction", "priority", "weight")}
+                                               "tip_direction", "priority", "weight", "actuation")}
         return {k: v for k, v in d.items() if v is not None}
 
     def with_overrides(self, overrides: Mapping[str, Any]) -> "Scenario":
