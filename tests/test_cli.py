@@ -206,7 +206,8 @@ def test_build_fmus_passes_closed_loop_robots(tmp_path, capsys, monkeypatch):
     out = tmp_path / "fmus"
     assert cli.main(["build-fmus", "--out", str(out), "--fmi", "3"]) == 0
     layouts = sorted({r.layout for r in calls["robots"]})
-    assert layouts == ["1seg3d", "2seg3d", "4seg2d"] and calls["versions"] == (3,)
+    # u3_circle_upright_3seg.toml (issue 23) is the closed-loop 3seg3d
+    assert layouts == ["1seg3d", "2seg3d", "3seg3d", "4seg2d"] and calls["versions"] == (3,)
     assert "1 FMU(s)" in capsys.readouterr().out
 
 

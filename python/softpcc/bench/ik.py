@@ -14,6 +14,9 @@ Cases (REFERENCE §8, trajectories from :mod:`softpcc.model.trajectories`):
 * ``S2``: three 65 mm segments, m = 6, the S2 flower, 4 x 250 points.
 * ``S3``, ``S3 tip=30deg``: four 65 mm planar segments, m = 6, the S3 circle,
   1000 points, without and with the lexicographic tip angle of 30 deg (Eq. 3).
+* ``U3``, ``U3 actuation``: three upright 64.4 mm segments,
+  ``scenarios/u3_circle_upright_3seg.toml``'s circle, 1000 points, the redundancy
+  by the minimal change or by the static pressures (``IKOptions.actuation``).
 """
 
 from __future__ import annotations
@@ -31,7 +34,7 @@ from softpcc.model.robot import make_robot
 
 __all__ = ["CASES", "case", "run", "scaling"]
 
-CASES = ("S1 m=1", "S1 m=10", "S1 m=100", "S2", "S3", "S3 tip=30deg")
+CASES = ("S1 m=1", "S1 m=10", "S1 m=100", "S2", "S3", "S3 tip=30deg", "U3", "U3 actuation")
 """Benchmark case names."""
 
 
@@ -48,6 +51,15 @@ def case(name: str):
         _, P = tr.s3_circle()
         opt = ik.IKOptions(tip_angle=math.radians(30.0)) if "tip" in name else ik.IKOptions()
         return make_robot(4, planar=True, L0=0.065, links=6), P, opt
+    if name in ("U3", "U3 actuation"):
+        # scenarios/u3_circle_upright_3seg.toml's robot and circle (1000 points, 8 s),
+        # the redundancy by the minimal change or by the static pressures (issue 23)
+        from softpcc.paths import REPO_ROOT
+        from softpcc.scenario import load_scenario
+
+        sc = load_scenario(REPO_ROOT / "scenarios" / "u3_circle_upright_3seg.toml")
+        P = sc.targets_at(np.linspace(0.0, 8.0, 1000))
+        return sc.robot(), P, ik.IKOptions(actuation="actuation" in name)
     raise ValueError(f"unknown IK benchmark case {name!r} (one of {', '.join(CASES)})")
 
 

@@ -568,7 +568,9 @@ class Scenario:
         not included (it concerns the closed loop, not the solver).
         """
         d = {k: getattr(self.ik, k) for k in ("model", "solver", "tol", "max_iter", "tip_angle",
-                                               "tip_direction", "priority", "weight", "actuation")}
+                                               "tip_direction", "priority", "weight")}
+        if self.ik.actuation:
+            d["actuation"] = True
         return {k: v for k, v in d.items() if v is not None}
 
     def with_overrides(self, overrides: Mapping[str, Any]) -> "Scenario":
