@@ -244,11 +244,13 @@ def _projected(x, dx, rp, N: int, k: int):
 
 
 TASK_ITERATIONS = 3
-"""With ``actuation``: iterations of the tasks per position iteration of a point."""
+"""With ``actuation`` and a tip task: iterations of the tasks per position iteration of a
+point (the pressures settle below the tip task; with one, the tip task chatters on S3;
+without a tip task one suffices: U3's static pressures within 1 % of IPOPT's optimum)."""
 
 
 def _point_function(it: ca.Function, n: int, iters: int, name: str,
-                    it_primary: ca.Function | None = None, actuation: bool = False) -> ca.Function:
+                    it_primary: ca.Function | None = None, task_iters: int = 1) -> ca.Function:
     """``iters`` iterations from a warm start: ``(x, target, par) -> (x, iters_moved, err)``.
 
     With ``it_primary`` (the lexicographic tip task), ``iters`` position-only
@@ -277,7 +279,7 @@ def _point_function(it: ca.Function, n: int, iters: int, name: str,
         xa, cnt, ea = run(it_primary, x, ca.MX(0))
         # the pressures are a task below the tip's: it needs more iterations to settle
         # (with as many as the position, the tip task chatters on S3)
-        xb, cnt, eb = run(it, xa, cnt, iters * (TASK_ITERATIONS if actuation else 1))
+        xb, cnt, eb = run(it, xa, cnt, iters * task_iters)
         xb, cnt, eb = run(it_primary, xb, cnt, 2)  # polish the position after the tip steps
         keep = eb <= ea + 1e-15
         xx, err = ca.if_else(keep, xb, xa), ca.if_else(keep, eb, ea)
@@ -317,8 +319,9 @@ class FastSolver:
         it = _iteration(robot, model, task, priority, actuation=self.actuation)
         lexi = (task != "none" and priority == "lexicographic") or self.actuation
         itp = _iteration(robot, model, "none", "-") if lexi else None
-        step = _point_function(it, self.n, iters, "ik_step", itp, self.actuation)
-        first = _point_function(it, self.n, iters0, "ik_first", itp, self.actuation)
+        task_iters = TASK_ITERATIONS if (self.actuation and task != "none") else 1
+        step = _point_function(it, self.n, iters, "ik_step", itp, task_iters)
+        first = _point_function(it, self.n, iters0, "ik_first", itp, task_iters)
         traj = step.mapaccum("ik_chunk", chunk)
         src = generate_c([first, step, traj], name, {"with_header": False})[name + ".c"]
         c_file = cache_dir() / (name + ".c")
