@@ -195,7 +195,8 @@ z = {z}
     (CIRCLE.format(r=0.02, z=0.06) + "[robot]\nL0 = 64.4\n", 2, "did you mean mm"),
     (CIRCLE.format(r=20, z=60) + "[units]\nlength = \"mm\"\n[sensors.camera]\nnoise_std = 5000\n",
      2, "[sensors.camera] noise_std"),
-    (CIRCLE.format(r=0.02, z=0.06) + "[robot]\np_min = -1000\n", 0, "warning: [robot] p_min"),
+    # a feedforward beyond the range for more than 1 % of the run: refused (issue 23)
+    (CIRCLE.format(r=0.02, z=0.06) + "[robot]\np_min = -1000\n", 2, "error: [robot] p_min"),
     (CIRCLE.format(r=0.02, z=0.06) + "[sensors.imu]\nnoise_std = 0.2\n", 0, "did you mean deg"),
 ])
 def test_check_catches_each_case(tmp_path, capsys, text, rc, words):
