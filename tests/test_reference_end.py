@@ -124,3 +124,19 @@ def test_shipped_scenarios_command_within_the_regulator_rate(file, duration):
     res = run_scenario(sc)
     step, t = largest_command_step(res, sc.robot())
     assert step < _limit(sc), (step, t)
+
+
+def test_a_run_shorter_than_the_lead_in_has_no_spike_at_its_end():
+    """The lead-in blend left the grid's last point unblended when the grid was shorter
+    than hold + lead_in: E1 for 0.2 s asked -723 kPa at its last step (check warned;
+    now that is an error of check and a refusal of run)."""
+    from softpcc.design.checks import check_scenario
+
+    sc = load_scenario(SC / "e1_circle.toml", overrides={"duration": 0.2, "outputs.figures": False})
+    assert not [p for p in check_scenario(sc) if p.key.startswith("[robot] p_")]
+    off = run_scenario(sc, refuse_saturation=True)
+    on = run_scenario(sc.with_overrides({"ik.online": True}))
+    step, t = largest_command_step(off, sc.robot())
+    assert step < _limit(sc), (step, t)
+    for k in off.signals:
+        assert np.array_equal(on.signals[k], off.signals[k], equal_nan=True), k

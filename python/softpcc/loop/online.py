@@ -110,7 +110,7 @@ class OnlineReference:
         if block < 1:
             raise ValueError(f"block must be >= 1, got {block!r}")
         self.block = int(block)
-        self.n_lead = min(int(round((hold + lead_in) / self.h)), self.K - 1)
+        self.n_lead = min(int(round((hold + lead_in) / self.h)), self.K)  # as build_reference
         self._hold, self._lead_in = float(hold), float(lead_in)
         fs = fast_solver(robot, self.opts)
         self.solver = fs.solver_name

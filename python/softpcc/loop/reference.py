@@ -114,7 +114,9 @@ def build_reference(robot: Robot, targets_at, h: float, n_steps: int, ik_options
     P = np.asarray(targets_at(t), float)
     res = solve_trajectory(robot, P, opts)
     X = res.x.copy()
-    n_lead = min(int(round((hold + lead_in) / h)), n_steps - 1)
+    # a grid shorter than the lead-in is blended to its last point (its last point left
+    # unblended was a jump, a pressure spike at the end of a short run)
+    n_lead = min(int(round((hold + lead_in) / h)), n_steps)
     if n_lead:
         s = smoothstep((t[:n_lead] - hold) / max(lead_in, h))[:, None]
         X[:n_lead] = (1.0 - s) * (q0 * L0) + s * X[:n_lead]
