@@ -117,7 +117,14 @@ def test_s3_closed_loop_command_has_no_jump_at_the_end():
     assert du < _limit(sc), du
 
 
-@pytest.mark.parametrize("file, duration", [("e1_circle.toml", None), ("e2_flower.toml", None)])
+@pytest.mark.parametrize("file, duration", [
+    ("e1_circle.toml", None), ("e2_flower.toml", None),
+    pytest.param("e3_spiral_hanging_closed_loop.toml", None, marks=pytest.mark.slow),
+    # the minimal-change IK's velocity kink where a strain reaches its bound (4.36 s):
+    # 40 kPa in one period (README, known limitations); strict: passes once it is fixed
+    pytest.param("e4_saddle_hanging_closed_loop.toml", 6.0,
+                 marks=[pytest.mark.slow, pytest.mark.xfail(strict=True, reason="IK kink at a strain bound")]),
+])
 def test_shipped_scenarios_command_within_the_regulator_rate(file, duration):
     over = {"outputs.figures": False} if duration is None else {"duration": duration}
     sc = load_scenario(SC / file, overrides=over)
