@@ -32,17 +32,36 @@ def scenario_reference(sc, cfg: LoopConfig | None = None) -> Reference:
 
     The grid covers the run plus the feedforward's preview; the reference
     starts at the scenario's ``q0``, holds it for the regulator delay and
-    blends into the trajectory over ``lead_in`` (:func:`build_reference`).
+    blends into the trajectory over ``lead_in`` (:func:`build_reference`);
+    a path that ends on the grid stops smoothly (:func:`reference_targets`).
     """
     from softpcc.ik import IKOptions
 
     cfg = cfg or loop_config(sc)
     h = cfg.step
     K = int(round(cfg.duration / h)) + 1 + int(np.ceil(cfg.controller.preview / h)) + 2
-    return build_reference(sc.robot(), sc.targets_at, h, K, IKOptions(**sc.ik_kwargs()),
+    return build_reference(sc.robot(), reference_targets(sc, K * h), h, K,
+                           IKOptions(**sc.ik_kwargs()),
                            rates=cfg.controller.use_reference_rates,
                            q0=sc.simulation.q0 or None, lead_in=sc.simulation.lead_in,
                            hold=sc.regulator.delay)
+
+
+def reference_targets(sc, t_grid: float):
+    """``targets_at(t)`` of the reference: the scenario's path, stopping smoothly where it ends.
+
+    A path that ends before ``t_grid`` (the end of the reference's grid: the
+    run and the preview) is slowed to a stop over ``[simulation] lead_in``
+    around its end (:func:`softpcc.loop.reference.smooth_stop`); the same
+    targets for the offline and the online reference.
+    """
+    from softpcc.loop.reference import smooth_stop
+
+    t_end = sc.reference().span * sc.trajectory.time_scale
+    D = sc.simulation.lead_in
+    if not D > 0 or t_end - 0.5 * D >= t_grid:
+        return sc.targets_at
+    return lambda t: sc.targets_at(smooth_stop(t, t_end, D))
 
 
 def scenario_online_reference(sc, cfg: LoopConfig | None = None):
@@ -59,15 +78,54 @@ def scenario_online_reference(sc, cfg: LoopConfig | None = None):
     h = cfg.step
     K = int(round(cfg.duration / h)) + 1 + int(np.ceil(cfg.controller.preview / h)) + 2
     robot = sc.robot()
-    return OnlineReference(robot, dyn_mod.dynamics(robot), cfg.controller, sc.targets_at, h, K,
+    return OnlineReference(robot, dyn_mod.dynamics(robot), cfg.controller,
+                           reference_targets(sc, K * h), h, K,
                            IKOptions(**sc.ik_kwargs()), rates=cfg.controller.use_reference_rates,
                            q0=sc.simulation.q0 or None, lead_in=sc.simulation.lead_in,
                            hold=sc.regulator.delay)
 
 
+SATURATION_LIMIT = 0.01
+"""Share of a run whose commanded pressures may sit at the regulators' limits before
+``softpcc check`` / ``softpcc run`` refuse (feedforward) or warn (the run's commands)."""
+
+
+def feedforward_saturation(sc, ref: Reference, cfg: LoopConfig) -> dict | None:
+    """Where the reference's feedforward leaves the regulators' range, or None.
+
+    Returns ``{"share", "message"}``: the share of the run's steps with a
+    feedforward pressure beyond ``[p_min, p_max]`` (1 Pa of round-off
+    allowed) and one line naming the worst channel, when and by how much,
+    and what to change (``[ik] actuation = true`` for a chain whose IK does
+    not know it yet).
+    """
+    from softpcc.loop.control import feedforward_pressures
+    from softpcc.model import names as names_mod
+
+    robot = sc.robot()
+    dyn = dyn_mod.dynamics(robot)
+    u = feedforward_pressures(robot, dyn, cfg.controller, ref.q, ref.qd, ref.qdd, cfg.step, dyn.p0)
+    u = u[:int(round(sc.duration / cfg.step)) + 1]
+    over = np.maximum(u - robot.p_max, robot.p_min - u)
+    if not over.max() > 1.0:
+        return None
+    k, j = np.unravel_index(int(np.argmax(over)), over.shape)
+    share = float(np.mean(np.any(over > 1.0, axis=1)))
+    label, bound = ("p_max", robot.p_max) if u[k, j] > robot.p_max else ("p_min", robot.p_min)
+    redundant = robot.n_segments > 1
+    fix = ("set [ik] actuation = true (the IK then spreads the bending by the static pressures), "
+           "slow the trajectory" if redundant and not sc.ik.actuation else "slow the trajectory")
+    return {"share": share, "label": label,
+            "message": f"the feedforward needs {u[k, j] / 1e3:.4g} kPa on "
+                       f"{names_mod.input_names(robot)[j]} at t = {k * cfg.step:.4g} s, beyond "
+                       f"{label} = {bound / 1e3:g} kPa ({100 * share:.3g} % of the run saturates); "
+                       f"{fix}, keep it nearer the straight pose, or widen the regulators' range"}
+
+
 def run_scenario(scenario, out_dir=None, progress: bool = False, quiet: bool = True,
                  fmus: dict | None = None, cfg: LoopConfig | None = None,
-                 figure_workers: "figure_workers_mod.FigureWorkers | None" = None) -> CosimResult:
+                 figure_workers: "figure_workers_mod.FigureWorkers | None" = None,
+                 refuse_saturation: bool = False) -> CosimResult:
     """Run a closed-loop scenario, and write its results if ``out_dir`` is given.
 
     Four named steps, each timed in ``summary["process_split_s"]``: the FMUs
@@ -93,6 +151,12 @@ def run_scenario(scenario, out_dir=None, progress: bool = False, quiet: bool = T
         Workers the caller started earlier (``softpcc run`` does, before importing
         this module), which draw the figures; by default they are started here
         when there are figures to write.  Ended when this returns.
+    refuse_saturation : bool
+        Raise :class:`SoftPCCError` before the loop when the feedforward
+        leaves the regulators' range for more than :data:`SATURATION_LIMIT`
+        of the run (:func:`feedforward_saturation`; ``softpcc run`` does).
+        Either way, a run whose commands sit at the limits for more than
+        that share has a line in ``summary["warnings"]``.
 
     Returns
     -------
@@ -112,14 +176,14 @@ def run_scenario(scenario, out_dir=None, progress: bool = False, quiet: bool = T
     if workers is None and out_dir is not None and sc.outputs.figures:
         workers = figure_workers_mod.start(2)
     try:
-        return _run(sc, robot, cfg, out_dir, fmus, progress, workers, t_start)
+        return _run(sc, robot, cfg, out_dir, fmus, progress, workers, t_start, refuse_saturation)
     finally:
         if workers is not None:
             workers.close()
 
 
 def _run(sc, robot: Robot, cfg: LoopConfig, out_dir, fmus, progress: bool, workers,
-         t_start: float) -> CosimResult:
+         t_start: float, refuse_saturation: bool = False) -> CosimResult:
     """:func:`run_scenario`'s steps, timed."""
     clock = time.perf_counter
     c0 = clock()
@@ -137,6 +201,10 @@ def _run(sc, robot: Robot, cfg: LoopConfig, out_dir, fmus, progress: bool, worke
         compiled = _prebuild_loop(robot, cfg, online=sc.ik.online)
         c2 = clock()
         ref = _reference(sc, cfg)
+        if refuse_saturation and not sc.ik.online and cfg.program is None:
+            sat = feedforward_saturation(sc, ref, cfg)
+            if sat is not None and sat["share"] > SATURATION_LIMIT:
+                raise SoftPCCError(f"{sc.path}: [robot] {sat['label']}: {sat['message']}")
         c3 = clock()
         compiled()
         c4 = clock()
@@ -171,6 +239,7 @@ def _run(sc, robot: Robot, cfg: LoopConfig, out_dir, fmus, progress: bool, worke
                                       "loop": c6 - c5}
     res.summary["plant"] = cfg.plant or {"model": cfg.plant_model, "sections": cfg.plant_sections}
     _process_factor(res.summary)
+    res.summary["warnings"] = saturation_warnings(res.summary)
     if out_dir is not None:
         write_outputs(res, Path(out_dir), robot, figures=sc.outputs.figures,
                       animation=sc.outputs.animation and sc.outputs.animation_frames,
@@ -198,6 +267,16 @@ def tip_angle_record(robot: Robot, target: float) -> dict:
     """
     weights = {f"q.seg{i}.kx": float(seg.L0) for i, seg in enumerate(robot.segments, 1)}
     return {"target_rad": float(target), "weights": weights}
+
+
+def saturation_warnings(summary: dict) -> list:
+    """A line when the run's commands sat at the regulators' limits for more than :data:`SATURATION_LIMIT`."""
+    share = summary.get("saturated_fraction", 0.0)
+    if not share > SATURATION_LIMIT:
+        return []
+    return [f"{100 * share:.3g} % of the commanded pressures sat at the regulators' limits "
+            f"(saturated_fraction, more than {100 * SATURATION_LIMIT:g} %): the controller asked "
+            f"for more than the robot has; see 'softpcc check'"]
 
 
 def robot_summary(robot: Robot) -> dict:
