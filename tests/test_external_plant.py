@@ -337,6 +337,7 @@ def test_export_ssp_has_the_external_plant(tmp_path, rod_fmu, capsys):
         assert z.read("resources/plant.fmu") == rod_fmu.read_bytes()
         ssd = z.read("SystemStructure.ssd").decode()
     assert 'startConnector="tip.R11"' in ssd and 'startConnector="q.seg1.eps"' not in ssd
+    capsys.readouterr()  # the first export's progress (FMU builds on a cold cache)
     rc = cli.main(["export-ssp", str(sc), "--out", str(tmp_path / "no.ssp")])
     err = capsys.readouterr().err
     assert rc == 2 and "q.seg1.eps" in err and "--whole-loop" in err and err.count("\n") == 1
