@@ -247,7 +247,8 @@ def test_plant_functions_in_files_of_their_own_compute_the_same_bits(tmp_path, m
     rng = np.random.default_rng(3)
     x = np.concatenate([[0.05, 4.0, -3.0], rng.normal(size=3)])
     u = rng.uniform(-30e3, 30e3, size=3)
-    p = dy.param_values(robot)
+    p = np.array([v.start for v in model.parameters])  # the robot's, then the disturbances' (off)
+    assert np.array_equal(p[:len(dy.param_values(robot))], dy.param_values(robot))
     results = []
     for threshold in (10 ** 9, 50):        # never split; split every callee of 50+ operations
         monkeypatch.setattr(fmu_build, "SPLIT_MIN_INSTRUCTIONS", threshold)
@@ -255,9 +256,9 @@ def test_plant_functions_in_files_of_their_own_compute_the_same_bits(tmp_path, m
         fmu_build._generate_casadi(spec, tmp_path)
         so = _plant_library(spec, tmp_path / str(threshold))
         step = ca.external("tsplit_step", str(so))
-        results.append((spec.extra_c, [np.asarray(o) for o in step(x, u, p, 4e-3)]))
+        results.append((spec.extra_c, [np.asarray(o) for o in step(x, u, p, 4e-3, 0.5)]))
     (files0, out0), (files1, out1) = results
     assert files0 == ("plant_casadi.c",) and len(files1) >= 3
     assert all(np.array_equal(a, b) for a, b in zip(out0, out1))
-    ref = [np.asarray(o) for o in model.step(x, u, p, 4e-3)]
+    ref = [np.asarray(o) for o in model.step(x, u, p, 4e-3, 0.5)]
     assert np.allclose(out1[0], ref[0], rtol=1e-12, atol=1e-15)

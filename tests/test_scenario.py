@@ -286,7 +286,7 @@ def test_unknown_key_lists_allowed_keys(tmp_path):
     msg = error_of(tmp_path, "durattion = 3\n" + MINIMAL)
     assert msg.endswith(": durattion = 3: unknown key (allowed: name, description, duration, units, "
                         "robot, trajectory, ik, controller, regulator, sensors, estimator, "
-                        "simulation, outputs, tuning, plant, robot_file)")
+                        "simulation, outputs, tuning, plant, robot_file, disturbance)")
     # keys of another trajectory kind are unknown for this one
     msg = error_of(tmp_path, MINIMAL + 'file = "a.csv"\n')
     assert '[trajectory] file = "a.csv": unknown key (allowed: kind, time_scale, t_start' in msg
@@ -435,3 +435,23 @@ def test_controller_program_learned_and_repetitive_keys(tmp_path):
     msg = error_of(tmp_path, MINIMAL + "[controller]\nrepetitive = true\nrepetitive_period = 1.0\n"
                    "repetitive_gain = 1.5\n")
     assert "[controller] repetitive_gain = 1.5: must be in (0, 1]" in msg
+
+
+def test_disturbance_section_in_si_and_through_overrides(tmp_path):
+    """[disturbance] is SI whatever [units] says; --set reaches it; bad values are one line."""
+    from softpcc.scenario import load_scenario
+    path = tmp_path / "d.toml"
+    path.write_text("duration = 1.0\n" + MINIMAL + "[units]\nlength = \"mm\"\n[disturbance]\npayload_mass = 0.01\n"
+                    "payload_t = 2.0\npush_force = [0.1, 0, 0]\npush_t = 1\npush_duration = 0.2\n")
+    sc = load_scenario(path)
+    d = sc.disturbance
+    assert (d.payload_mass, d.payload_t, d.push_force, d.push_duration) == (0.01, 2.0, (0.1, 0, 0), 0.2)
+    assert d.events == (("payload", 2.0), ("push", 1.0))
+    assert sc.with_overrides({"disturbance.leak_bellow": 2, "disturbance.leak_gain": 0.5}
+                             ).disturbance.plant_parameters()["dist.leak_channel"] == 2.0
+    msg = error_of(tmp_path, "duration = 1.0\n" + MINIMAL + "[disturbance]\nleak_bellow = 4\n")
+    assert msg.endswith("[disturbance] leak_bellow = 4: must be in [0, 3]")
+    msg = error_of(tmp_path, "duration = 1.0\n" + MINIMAL + "[disturbance]\nleak_gain = 1.5\n")
+    assert msg.endswith("[disturbance] leak_gain = 1.5: must be in [0, 1]")
+    msg = error_of(tmp_path, MINIMAL + "[disturbance]\npayload_mass = 0.1\n")
+    assert msg.endswith("[disturbance]: only for a closed-loop run (give a duration)")

@@ -42,9 +42,10 @@ def test_one_section_is_the_pcc_plant(robot):
     assert a.name == b.name
     n = dy.n_dof(robot)
     q, qd, u = _random_state(robot, n)
-    x, p = np.concatenate([q, qd]), dy.param_values(robot)
-    for fa, fb, args in ((a.ode, b.ode, (x, u, p)), (a.output, b.output, (x, u, p)),
-                         (a.step, b.step, (x, u, p, 4e-3))):
+    x, p = np.concatenate([q, qd]), np.array([v.start for v in a.parameters])
+    p[-3:-1] = (1, 0.5)  # the disturbances too: a leak on bellow 1 (time 0.7 s > dist.leak_t)
+    for fa, fb, args in ((a.ode, b.ode, (x, u, p, 0.7)), (a.output, b.output, (x, u, p, 0.7)),
+                         (a.step, b.step, (x, u, p, 4e-3, 0.7))):
         ya, yb = np.asarray(fa(*args)[0] if fa.n_out() > 1 else fa(*args)).ravel(), \
             np.asarray(fb(*args)[0] if fb.n_out() > 1 else fb(*args)).ravel()
         np.testing.assert_allclose(yb, ya, rtol=1e-14, atol=1e-14 * np.abs(ya).max())

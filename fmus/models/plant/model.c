@@ -21,6 +21,12 @@
 
 #define MAX_HALVINGS 4
 
+/* PLANT_TIME_ARG (config.h): the generated functions take the time as their
+ * last input (the plant's disturbance schedule, softpcc.model.plant) */
+#ifndef PLANT_TIME_ARG
+#define PLANT_TIME_ARG 0
+#endif
+
 typedef struct {
     const double *arg[PLANT_SZ_ARG];
     double *res[PLANT_SZ_RES];
@@ -28,6 +34,7 @@ typedef struct {
     double w[PLANT_SZ_W > 0 ? PLANT_SZ_W : 1];
     double xnext[NX > 0 ? NX : 1];
     double residual;
+    double t;           /* the time passed to the generated functions */
     bool dxStale;       /* co-simulation: der(x) not computed since the states changed */
 } PlantData;
 
@@ -61,6 +68,10 @@ static Status evalDerivatives(ModelInstance *comp) {
     d->arg[0] = &comp->v[VR_X0];
     d->arg[1] = &comp->v[VR_U0];
     d->arg[2] = &comp->v[VR_P0];
+    d->t = TIME;
+#if PLANT_TIME_ARG
+    d->arg[3] = &d->t;
+#endif
     d->res[0] = &comp->v[VR_DX0];
     if (PLANT_ODE(d->arg, d->res, d->iw, d->w, 0)) {
         logError(comp, "plant: evaluation of the ode function failed at t = %g.", TIME);
@@ -89,6 +100,10 @@ Status model_calculateValues(ModelInstance *comp) {
     d->arg[0] = &comp->v[VR_X0];
     d->arg[1] = &comp->v[VR_U0];
     d->arg[2] = &comp->v[VR_P0];
+    d->t = TIME;
+#if PLANT_TIME_ARG
+    d->arg[3] = &d->t;
+#endif
     d->res[0] = &comp->v[VR_Y0];
     if (PLANT_OUTPUT(d->arg, d->res, d->iw, d->w, 0)) {
         logError(comp, "plant: evaluation of the output function failed at t = %g.", TIME);
@@ -124,14 +139,18 @@ Status model_eventUpdate(ModelInstance *comp) {
     return ST_OK;
 }
 
-/* one implicit step of size h, halved up to MAX_HALVINGS times on failure */
-static Status subStep(ModelInstance *comp, double h, int depth) {
+/* one implicit step of size h from time t, halved up to MAX_HALVINGS times on failure */
+static Status subStep(ModelInstance *comp, double h, double t, int depth) {
     PlantData *d = D;
     double hh = h;
     d->arg[0] = &comp->v[VR_X0];
     d->arg[1] = &comp->v[VR_U0];
     d->arg[2] = &comp->v[VR_P0];
     d->arg[3] = &hh;
+    d->t = t;
+#if PLANT_TIME_ARG
+    d->arg[4] = &d->t;
+#endif
     d->res[0] = d->xnext;
     d->res[1] = &d->residual;
     int rc = PLANT_STEP(d->arg, d->res, d->iw, d->w, 0);
@@ -147,9 +166,9 @@ static Status subStep(ModelInstance *comp, double h, int depth) {
                  TIME, d->residual, tol, h, depth);
         return ST_ERR;
     }
-    Status s = subStep(comp, 0.5 * h, depth + 1);
+    Status s = subStep(comp, 0.5 * h, t, depth + 1);
     if (s != ST_OK) return s;
-    return subStep(comp, 0.5 * h, depth + 1);
+    return subStep(comp, 0.5 * h, t + 0.5 * h, depth + 1);
 }
 
 /* number of sub-steps of a step h: computed in double, so that no h can
@@ -176,7 +195,7 @@ Status model_advance(ModelInstance *comp, double h) {
     const int32_t n = (int32_t)nd;      /* exact: nd is an integer <= 1e5 */
     const double hs = h / (double)n;
     for (int32_t i = 0; i < n; i++) {
-        Status s = subStep(comp, hs, 0);
+        Status s = subStep(comp, hs, TIME + i * hs, 0);
         if (s != ST_OK) return s;
     }
     return ST_OK;

@@ -52,7 +52,7 @@ int main(void) {
 
 def profile(n_seg: int, calls: int = 20000) -> dict:
     robot = make_robot(n_seg)
-    model = plant_mod.plant_model(robot)
+    model = plant_mod.plant_model(robot, disturbance=False)  # the plain step's functions
     step = model.step
     funs = {f.name(): f for f in step.find_functions()}
     resid, factor, update = funs["resid"], funs["factor"], funs["update"]

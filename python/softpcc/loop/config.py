@@ -104,6 +104,9 @@ def loop_config(sc) -> LoopConfig:
         kp, kv = np.zeros(n), np.zeros(n)
     reg = sc.regulator
     pars, delay, tau, gain, record = plant_setup(sc)
+    if sc.disturbance.active:  # the plant FMU applies the schedule (its parameters dist.*)
+        pars = {**pars, **sc.disturbance.plant_parameters()}
+        record = {**record, "disturbance": sc.to_dict()["disturbance"]}
     # the regulator FMU is the actual one; the controller's preview below keeps the nominal
     regulator = {"delay": delay, "tau": tau, "order": reg.order, "zeta": reg.zeta}
     if reg.rate_limit is not None:

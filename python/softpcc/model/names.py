@@ -60,3 +60,30 @@ def tip_angular_velocity_names() -> list[str]:
 def segment_end_names(n_segments: int) -> list[str]:
     """The plant's outputs ``seg<i>.end.x/y/z`` (segment ends, the camera's markers, m)."""
     return [f"seg{i}.end.{c}" for i in range(1, int(n_segments) + 1) for c in "xyz"]
+
+
+DISTURBANCE_PARAMETERS = (
+    # name, unit, description, start, min, max
+    ("dist.payload_mass", "kg", "payload picked up at the tip (a point mass, its weight and "
+     "inertia) from dist.payload_t on", 0.0, 0.0, 10.0),
+    ("dist.payload_t", "s", "time the payload is picked up", 0.0, 0.0, 1e9),
+    ("dist.push_force_x", "N", "push on the tip, world x, during [dist.push_t, dist.push_t + "
+     "dist.push_duration)", 0.0, -1e3, 1e3),
+    ("dist.push_force_y", "N", "push on the tip, world y (same window)", 0.0, -1e3, 1e3),
+    ("dist.push_force_z", "N", "push on the tip, world z (same window)", 0.0, -1e3, 1e3),
+    ("dist.push_t", "s", "time the push starts", 0.0, 0.0, 1e9),
+    ("dist.push_duration", "s", "duration of the push (0: no push)", 0.0, 0.0, 1e9),
+    ("dist.leak_channel", "1", "bellow that leaks, 1 .. 3N in the order seg1.p1, seg1.p2, ... "
+     "(0: none)", 0.0, 0.0, 1e3),
+    ("dist.leak_gain", "1", "fraction of its pressure the leaking bellow still delivers",
+     1.0, 0.0, 1.0),
+    ("dist.leak_t", "s", "time the bellow starts to leak", 0.0, 0.0, 1e9),
+)
+"""The plant's disturbance parameters (``softpcc.model.plant``; ``[disturbance]`` of a
+scenario sets them): a tip payload step, a tip push, a leaking bellow.  Their defaults
+leave the plant undisturbed."""
+
+
+def disturbance_names() -> list[str]:
+    """The plant FMU's disturbance parameters ``dist.payload_mass .. dist.leak_t`` (SI)."""
+    return [row[0] for row in DISTURBANCE_PARAMETERS]

@@ -31,7 +31,8 @@ import numpy as np
 from softpcc.errors import SoftPCCError
 from softpcc.model.dynamics import (Dynamics, Symbols, build_symbols, dynamics, inverse_dynamics,
                                     n_dof, param_vars, section_map)
-from softpcc.model.names import (_COMP, _COMP_DESC, _COMP_UNIT, input_names, segment_end_names,
+from softpcc.model.names import (_COMP, _COMP_DESC, _COMP_UNIT, DISTURBANCE_PARAMETERS,
+                                 disturbance_names, input_names, segment_end_names,
                                  state_names, tip_angular_velocity_names, tip_rotation_names)
 from softpcc.model.robot import Robot
 from softpcc.model.symbolic import SymbolicModel, Var
@@ -137,26 +138,96 @@ def plant_parts(robot: Robot, quadrature: int = 5, sections: int = 1,
     return PlantParts(S, ID, KD, Mf, *dense_solvers(n_dof(robot, sections)))
 
 
-def plant_ode(robot: Robot, parts: PlantParts) -> ca.Function:
+def plant_ode(robot: Robot, parts: PlantParts, dist: "DisturbanceParts | None" = None
+              ) -> ca.Function:
     """``ode(x, u, p) -> xdot``: ``q'' = M^-1 (H u - K - D - (C q' + G))`` as an MX graph.
 
     ``C q' + G`` is :func:`inverse_dynamics` at zero acceleration and ``M`` the
     mass matrix of ``Mf``; the solve is the generic :func:`dense_solvers` one,
     so generated code shares ``ID``, ``KD`` and ``Mf`` with the step.
+
+    With ``dist`` (:func:`disturbance_parts`) the ODE is ``ode(x, u, p, t)``,
+    ``p`` followed by the disturbance parameters, and adds the payload's
+    inertia and weight, the push and the leak at time ``t``.
     """
     n = parts.S.q.numel()
     x = ca.MX.sym("x", 2 * n)
-    u, p = ca.MX.sym("u", parts.S.u.numel()), ca.MX.sym("p", parts.S.p.numel())
+    nd = 0 if dist is None else len(DISTURBANCE_PARAMETERS)
+    u, pf = ca.MX.sym("u", parts.S.u.numel()), ca.MX.sym("p", parts.S.p.numel() + nd)
+    p, d, t = pf[:parts.S.p.numel()], pf[parts.S.p.numel():], ca.MX.sym("t")
     q, v = x[:n], x[n:]
     M = parts.Mf(q, p)[0]
-    rhs = -(parts.ID(q, v, ca.MX.zeros(n), p) + parts.KD(q, v, u, p))
-    return ca.Function("ode", [x, u, p], [ca.vertcat(v, parts.lin_solve(M, rhs))],
-                       ["x", "u", "p"], ["xdot"])
+    if dist is None:
+        rhs = -(parts.ID(q, v, ca.MX.zeros(n), p) + parts.KD(q, v, u, p))
+        return ca.Function("ode", [x, u, pf], [ca.vertcat(v, parts.lin_solve(M, rhs))],
+                           ["x", "u", "p"], ["xdot"])
+    M = M + dist.mass(q, p, d, t)
+    rhs = -(parts.ID(q, v, ca.MX.zeros(n), p) + parts.KD(q, v, dist.leak(u, d, t), p)
+            + dist.tip(q, v, ca.MX.zeros(n), p, d, t))
+    return ca.Function("ode", [x, u, pf, t], [ca.vertcat(v, parts.lin_solve(M, rhs))],
+                       ["x", "u", "p", "t"], ["xdot"])
+
+
+# ---------------------------------------------------------------------------
+# disturbances: a payload, a push, a leak (the parameters dist.* of names.py)
+# ---------------------------------------------------------------------------
+class DisturbanceParts(NamedTuple):
+    """The SX functions of the disturbances (parameters ``d``, time ``t``).
+
+    ``tip(q, v, a, p, d, t) = J^T (m (J a + J' v + g e_z) - f)``: the payload
+    ``m`` at the tip (its inertia and weight) and the push ``f``, with ``J``
+    the tip position's Jacobian (generalised forces by virtual work);
+    ``mass(q, p, d, t) = m J^T J`` (the payload's share of the mass matrix);
+    ``leak(u, d, t)``: the pressures the bellows deliver, the leaking one
+    scaled by ``dist.leak_gain``.
+    """
+
+    tip: ca.Function
+    mass: ca.Function
+    leak: ca.Function
+
+
+def disturbance_parts(robot: Robot, S: Symbols) -> DisturbanceParts:
+    """Build the :class:`DisturbanceParts` on the symbols of a robot's dynamics.
+
+    The payload is picked up at once at ``dist.payload_t`` (it then moves with
+    the tip: the kinetic energy the tip's velocity gives it, ``m |v|^2 / 2``,
+    is a few uJ on the paper's paths); the push is constant on
+    ``[dist.push_t, dist.push_t + dist.push_duration)``.
+    """
+    q, v, p = S.q, S.qd, S.p
+    n = q.numel()
+    a, t = ca.SX.sym("a", n), ca.SX.sym("t")
+    d = ca.SX.sym("d", len(DISTURBANCE_PARAMETERS))
+    k = {name: d[i] for i, name in enumerate(disturbance_names())}
+    J = ca.jacobian(S.ends[-1][0], q)
+    m = k["dist.payload_mass"] * (t >= k["dist.payload_t"])
+    push_on = (t >= k["dist.push_t"]) * (t < k["dist.push_t"] + k["dist.push_duration"])
+    f = ca.vertcat(k["dist.push_force_x"], k["dist.push_force_y"], k["dist.push_force_z"]) * push_on
+    g = p[p.numel() - 1]  # gravity is the last parameter (param_vars)
+    acc = J @ a + ca.jtimes(J @ v, q, v) + ca.vertcat(0, 0, g)
+    tip = ca.Function("dist_tip", [q, v, a, p, d, t], [ca.cse(J.T @ (m * acc - f))],
+                      ["q", "v", "a", "p", "d", "t"], ["tau"])
+    mass = ca.Function("dist_mass", [q, p, d, t], [ca.cse(m * (J.T @ J))], ["q", "p", "d", "t"],
+                       ["M"])
+    u = S.u
+    leaking = t >= k["dist.leak_t"]
+    w = ca.vertcat(*[1 - (1 - k["dist.leak_gain"]) * leaking
+                     * (ca.fabs(k["dist.leak_channel"] - (j + 1)) < 0.5) for j in range(u.numel())])
+    leak = ca.Function("dist_leak", [u, d, t], [w * u], ["u", "d", "t"], ["u_delivered"])
+    return DisturbanceParts(tip, mass, leak)
+
+
+def disturbance_vars() -> tuple[Var, ...]:
+    """The disturbance parameters as :class:`Var` (:data:`~softpcc.model.names.DISTURBANCE_PARAMETERS`)."""
+    return tuple(Var(nm, unit, desc, start, lo, hi)
+                 for nm, unit, desc, start, lo, hi in DISTURBANCE_PARAMETERS)
 
 
 def implicit_midpoint(robot: Robot, n_newton: int = 3, quadrature: int = 5,
                       jacobian: str = "modified", cse: bool = True,
-                      sections: int = 1, parts: PlantParts | None = None) -> ca.Function:
+                      sections: int = 1, parts: PlantParts | None = None,
+                      dist: DisturbanceParts | None = None) -> ca.Function:
     """``step(x, u, p, h) -> (x_next, residual)``: one implicit-midpoint step (the module docstring).
 
     The momentum residual ``r(v1) = h (ID(q_m, v_m, (v1 - v0)/h) + K(q_m) +
@@ -187,6 +258,11 @@ def implicit_midpoint(robot: Robot, n_newton: int = 3, quadrature: int = 5,
         Sections per segment (:func:`build_symbols`).
     parts : PlantParts, optional
         The functions to call (:func:`plant_parts`; built here if not given).
+    dist : DisturbanceParts, optional
+        With it the step is ``step(x, u, p, h, t)`` from time ``t``, ``p``
+        followed by the disturbance parameters (:func:`disturbance_parts`,
+        evaluated at the midpoint time ``t + h/2``; the payload's ``m J^T J``
+        is part of the Newton matrix).
 
     The ``residual`` output is ``max(|q1 - q0 - h v_m|_inf, h |r_i / M_ii|_inf)``
     at the result (``M`` at the first iterate): both in units of q; the second
@@ -199,14 +275,23 @@ def implicit_midpoint(robot: Robot, n_newton: int = 3, quadrature: int = 5,
     P = parts or plant_parts(robot, quadrature, sections, cse)
     n = n_dof(robot, sections)
     x_ = ca.MX.sym("x", 2 * n)
-    u_, p_, h_ = ca.MX.sym("u", P.S.u.numel()), ca.MX.sym("p", P.S.p.numel()), ca.MX.sym("h")
+    npar, nd = P.S.p.numel(), 0 if dist is None else len(DISTURBANCE_PARAMETERS)
+    u_, pf_, h_ = ca.MX.sym("u", P.S.u.numel()), ca.MX.sym("p", npar + nd), ca.MX.sym("h")
+    p_, d_, t_ = pf_[:npar], pf_[npar:], ca.MX.sym("t")
+    tm_ = t_ + h_ / 2
+    ud_ = u_ if dist is None else dist.leak(u_, d_, tm_)
     q0_, v0_ = x_[:n], x_[n:]
 
     def resid(v1):
-        qm, vm = q0_ + h_ / 4 * (v0_ + v1), (v0_ + v1) / 2
-        return h_ * (P.ID(qm, vm, (v1 - v0_) / h_, p_) + P.KD(qm, vm, u_, p_))
+        qm, vm, a = q0_ + h_ / 4 * (v0_ + v1), (v0_ + v1) / 2, (v1 - v0_) / h_
+        r = P.ID(qm, vm, a, p_) + P.KD(qm, vm, ud_, p_)
+        return h_ * (r if dist is None else r + dist.tip(qm, vm, a, p_, d_, tm_))
 
     M0_, Kq0_, Dv_ = P.Mf(q0_ + h_ / 2 * v0_, p_)
+    if dist is not None:
+        M0_ = M0_ + dist.mass(q0_ + h_ / 2 * v0_, p_, d_, tm_)
+    if dist is not None and jacobian != "modified":
+        raise SoftPCCError("a plant with disturbances steps with jacobian='modified' only")
     newton_matrix = _exact_newton_matrix(P, n) if jacobian != "modified" else None
     vk = v0_
     for it in range(n_newton):
@@ -219,8 +304,10 @@ def implicit_midpoint(robot: Robot, n_newton: int = 3, quadrature: int = 5,
     r_q = q_1 - q0_ - h_ * (v0_ + vk) / 2
     M0_diag = ca.diag(M0_)
     resid_norm = ca.fmax(ca.mmax(ca.fabs(r_q)), ca.mmax(ca.fabs(h_ * resid(vk) / M0_diag)))
-    return ca.Function("step", [x_, u_, p_, h_], [ca.vertcat(q_1, vk), resid_norm],
-                       ["x", "u", "p", "h"], ["x_next", "residual"])
+    ins, names = ([x_, u_, pf_, h_], ["x", "u", "p", "h"]) if dist is None else \
+        ([x_, u_, pf_, h_, t_], ["x", "u", "p", "h", "t"])
+    return ca.Function("step", ins, [ca.vertcat(q_1, vk), resid_norm], names,
+                       ["x_next", "residual"])
 
 
 def _exact_newton_matrix(P: PlantParts, n: int) -> ca.Function:
@@ -291,7 +378,7 @@ def _output_vars(robot: Robot, snames: list, states: list, sec_vars: list) -> li
 
 def plant_model(robot: Robot, n_newton: int = 3, quadrature: int = 5,
                 default_step: float = 4e-3, jacobian: str = "modified",
-                sections: int = 1) -> SymbolicModel:
+                sections: int = 1, disturbance: bool = True) -> SymbolicModel:
     """The PCC plant as a :class:`~softpcc.model.symbolic.SymbolicModel` (FMU builder contract).
 
     States ``x = (q, q')`` named by :func:`state_names`; inputs the bellow
@@ -312,6 +399,12 @@ def plant_model(robot: Robot, n_newton: int = 3, quadrature: int = 5,
     per section), whose ``seg<i>.eps, seg<i>.kx ..`` states are the segment
     means (so a master sets and reads them as for the PCC plant) and which
     also outputs ``seg<i>.sec<j>.eps/kx/ky`` and ``seg<i>.sec<j>.end.x/y/z``.
+
+    ``disturbance`` (default): the parameters end with the disturbances
+    ``dist.*`` (:func:`disturbance_vars`: a tip payload, a push, a leaking
+    bellow, each from a time on, all off by default) and the functions take
+    the time as their last input (``SymbolicModel.time_input``), so the FMU
+    applies the schedule itself.
     """
     dyn = dynamics(robot, quadrature, sections)
     S = dyn.sym
@@ -323,7 +416,7 @@ def plant_model(robot: Robot, n_newton: int = 3, quadrature: int = 5,
     inputs = tuple(Var(nm, "Pa", f"Gauge pressure of bellow {nm[-1]} of segment "
                        f"{nm[3:nm.index('.')]} [Pa] (from the regulator)",
                        0.0, robot.p_min, robot.p_max) for nm in input_names(robot))
-    params = param_vars(robot)
+    params = param_vars(robot) + (disturbance_vars() if disturbance else ())
     p_tip, R_tip = S.ends[-1]
     Rdot = ca.reshape(ca.jtimes(ca.vec(R_tip), q, qd), 3, 3)
     w_world = _vee(Rdot @ R_tip.T)
@@ -335,14 +428,18 @@ def plant_model(robot: Robot, n_newton: int = 3, quadrature: int = 5,
     # start values of outputs at the straight rest pose
     y0 = np.asarray(ca.Function("y0", [x, u, p], [y])(np.zeros(2 * n), np.zeros(3 * robot.n_segments),
                                                         dyn.p0)).ravel()
+    nd = len(DISTURBANCE_PARAMETERS) if disturbance else 0
+    pf, t = ca.vertcat(p, ca.SX.sym("d", nd)), ca.SX.sym("t")  # outputs do not depend on them
     outs = [Var(o.name, o.unit, o.description, float(v)) for o, v in zip(outs, y0)]
     outs[:2 * n] = [Var(o.name, o.unit, o.description, 0.0) for o in outs[:2 * n]]
     # the ODE and the step call the same functions (generated once in C)
     parts = plant_parts(robot, quadrature, sections, dyn=dyn)
-    ode = plant_ode(robot, parts)
-    output = ca.Function("output", [x, u, p], [y], ["x", "u", "p"], ["y"])
+    dist = disturbance_parts(robot, S) if disturbance else None
+    ode = plant_ode(robot, parts, dist)
+    output = (ca.Function("output", [x, u, pf, t], [y], ["x", "u", "p", "t"], ["y"]) if disturbance
+              else ca.Function("output", [x, u, p], [y], ["x", "u", "p"], ["y"]))
     step = implicit_midpoint(robot, n_newton=n_newton, quadrature=quadrature, jacobian=jacobian,
-                             sections=sections, parts=parts)
+                             sections=sections, parts=parts, dist=dist)
     kind = "PCC" if sections == 1 else f"piecewise-constant-strain ({sections} sections per segment)"
     return SymbolicModel(
         name=f"softpcc_plant_{robot.layout}" + (f"_{robot.base}" if robot.base != "up" else "")
@@ -351,7 +448,7 @@ def plant_model(robot: Robot, n_newton: int = 3, quadrature: int = 5,
                      f"{'planar' if robot.planar else 'spatial'}, base {robot.base}"),
         states=tuple(states), inputs=inputs, parameters=params, outputs=tuple(outs),
         ode=ode, output=output, step=step, output_depends_on_input=False,
-        default_step=default_step,
+        default_step=default_step, time_input=disturbance,
         meta={"n_newton": n_newton, "quadrature": quadrature, "jacobian": jacobian,
               **({"sections": sections} if sections > 1 else {}),
               "integrator": "implicit midpoint, Newton (fixed iterations), QR solve",

@@ -17,6 +17,10 @@ Function signatures (all inputs/outputs dense column vectors):
     One implicit integration step of size ``h`` from ``x`` with ``u`` held,
     for co-simulation; ``residual`` is the infinity norm of the implicit
     equations at ``x_next`` (the FMU flags a failed step when it is large).
+
+With ``time_input`` each of the three takes the time ``t`` [s] as one more,
+last, input (the step: its start time), for models that apply a schedule of
+their own (the plant's disturbances).
 """
 
 from __future__ import annotations
@@ -69,14 +73,17 @@ class SymbolicModel:
     default_step: float = 1e-3
     """Largest internal step of the co-simulation integrator [s]."""
     meta: dict = field(default_factory=dict)
+    time_input: bool = False
+    """Whether ode, output and step take the time as their last input."""
 
     def __post_init__(self) -> None:
         nx, nu, np_, ny = (len(self.states), len(self.inputs),
                            len(self.parameters), len(self.outputs))
+        t = [1] if self.time_input else []
         checks = [
-            (self.ode, [nx, nu, np_], [nx]),
-            (self.output, [nx, nu, np_], [ny]),
-            (self.step, [nx, nu, np_, 1], [nx, 1]),
+            (self.ode, [nx, nu, np_] + t, [nx]),
+            (self.output, [nx, nu, np_] + t, [ny]),
+            (self.step, [nx, nu, np_, 1] + t, [nx, 1]),
         ]
         for fun, ins, outs in checks:
             got_in = [fun.size1_in(i) * fun.size2_in(i) for i in range(fun.n_in())]

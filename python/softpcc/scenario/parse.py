@@ -20,7 +20,7 @@ from softpcc.model.robot import GRAVITY, Robot, Segment, default_segment, make_r
 from softpcc.model.trajectories import (ANGLE_UNITS, LENGTH_UNITS, PAPER_TRAJECTORIES, Trajectory,
                            evaluate_constant, expr_trajectory, to_si, load_csv_trajectory, paper_trajectory)
 
-from softpcc.scenario.schema import (Scenario, Units, RobotSpec, TrajectorySpec, PieceSpec, IKSpec, ControllerSpec, RegulatorSpec, IMUSpec, CameraSpec, SensorsSpec, EstimatorSpec, SimulationSpec, TuningSpec, OutputsSpec, FEEDFORWARD_TERMS,
+from softpcc.scenario.schema import (Scenario, Units, RobotSpec, TrajectorySpec, PieceSpec, IKSpec, ControllerSpec, RegulatorSpec, IMUSpec, CameraSpec, SensorsSpec, EstimatorSpec, SimulationSpec, TuningSpec, OutputsSpec, DisturbanceSpec, FEEDFORWARD_TERMS,
                                      PlantSpec, UncertaintySpec, PLANT_SCALE_KEYS, UNCERTAINTY_GROUPS)
 
 __all__ = ["load_scenario", "scenario_from_dict"]
@@ -205,7 +205,7 @@ RUN_OUT = 1.0
 
 _TOP_KEYS = ("name", "description", "duration", "units", "robot", "trajectory", "ik",
              "controller", "regulator", "sensors", "estimator", "simulation", "outputs",
-             "tuning", "plant", "robot_file")
+             "tuning", "plant", "robot_file", "disturbance")
 _SEGMENT_FIELDS = tuple(f.name for f in fields(Segment))
 _ROBOT_KEYS = ("segments", "planar", "base", "gravity", "p_min", "p_max", "calibration") + _SEGMENT_FIELDS
 
@@ -590,7 +590,26 @@ def _parse_tuning(file: str, data: Any) -> TuningSpec:
         design_duration=s.number("design_duration", None, gt=0.0, unit="s"),
         cosim_duration=s.number("cosim_duration", None, gt=0.0, unit="s"),
         cosim=s.boolean("cosim", d.cosim),
-        refine=s.boolean("refine", d.refine))
+        refine=s.boolean("refine", d.refine),
+        objective=s.string("objective", d.objective, ("nominal", "worst", "mean")))
+
+
+def _parse_disturbance(file: str, data: Any, n_segments: int, duration: float | None
+                       ) -> DisturbanceSpec:
+    s = _Section(file, "[disturbance]", data, tuple(f.name for f in fields(DisturbanceSpec)))
+    if s.data and duration is None:
+        raise ScenarioError(file, "[disturbance]", NO_VALUE, "only for a closed-loop run (give a duration)")
+    t = dict(ge=0.0, le=1e6, unit="s")
+    return DisturbanceSpec(
+        payload_mass=s.number("payload_mass", 0.0, ge=0.0, le=10.0, unit="kg"),
+        payload_t=s.number("payload_t", 0.0, **t),
+        push_force=s.numbers("push_force", 3, (0.0, 0.0, 0.0), what="N, world x, y, z",
+                             scalar_ok=False, ge=-1e3, le=1e3, unit="N"),
+        push_t=s.number("push_t", 0.0, **t),
+        push_duration=s.number("push_duration", 0.0, **t),
+        leak_bellow=s.number("leak_bellow", 0, integer=True, ge=0, le=3 * n_segments),
+        leak_gain=s.number("leak_gain", 1.0, ge=0.0, le=1.0),
+        leak_t=s.number("leak_t", 0.0, **t))
 
 
 def _parse_outputs(file: str, data: Any) -> OutputsSpec:
@@ -662,6 +681,7 @@ def scenario_from_dict(data: Mapping[str, Any], *, file: str | os.PathLike = "<s
     if top.has("plant") and duration is None:
         raise ScenarioError(file, "[plant]", NO_VALUE, "only for a closed-loop run (give a duration)")
     plant = _parse_plant(file, top.data.get("plant", {}), rspec.segments)
+    disturbance = _parse_disturbance(file, top.data.get("disturbance", {}), rspec.segments, duration)
     if plant.delay_offset + reg.delay < 0:
         raise ScenarioError(file, "[plant.regulator] delay_offset", plant.delay_offset,
                             f"must be >= -[regulator] delay = {-reg.delay:g} s (the actual delay is >= 0)")
@@ -670,7 +690,7 @@ def scenario_from_dict(data: Mapping[str, Any], *, file: str | os.PathLike = "<s
     return Scenario(name=name, description=description, duration=duration, units=units,
                     robot_spec=rspec, trajectory=tspec, ik=ik, controller=ctrl, regulator=reg,
                     sensors=sensors, estimator=est, simulation=sim, outputs=outs,
-                    tuning=tuning, plant=plant, path=path,
+                    tuning=tuning, plant=plant, disturbance=disturbance, path=path,
                     raw=dict(data), _robot=robot, _reference=ref, _reread=_with_overrides)
 
 

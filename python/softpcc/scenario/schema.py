@@ -174,7 +174,21 @@ top level ``robot_file``
     ``design_duration`` / ``cosim_duration`` (s > 0) [the scenario's
     duration], ``cosim`` (bool: prove the gains in co-simulation) [true],
     ``refine`` (bool: pick how far to go towards the design by co-simulation,
-    :func:`softpcc.design.tuning.refine_in_cosim`) [true].
+    :func:`softpcc.design.tuning.refine_in_cosim`) [true],
+    ``objective`` = "nominal" | "worst" | "mean" (what the design's
+    co-simulated choice minimises over the nominal and the design plants)
+    ["nominal"].
+``[disturbance]`` (closed-loop runs; applied by the plant FMU, whose
+parameters ``dist.*`` these set: other tools importing the FMU see the same)
+    ``payload_mass`` (kg >= 0: a point mass picked up at the tip, its weight
+    and inertia) [0], ``payload_t`` (s >= 0) [0]; ``push_force`` (N, world
+    x, y, z: a force on the tip) [0, 0, 0], ``push_t`` (s >= 0) [0],
+    ``push_duration`` (s >= 0) [0: no push]; ``leak_bellow`` (int in
+    1 .. 3 n, the bellows in the order seg1.p1, seg1.p2, seg1.p3, seg2.p1, ..;
+    0: none) [0], ``leak_gain`` (the fraction of its pressure the leaking
+    bellow still delivers, in [0, 1]) [1], ``leak_t`` (s >= 0) [0].  All SI
+    whatever ``[units]`` says; ``--set disturbance.payload_mass=0.0087`` and
+    studies' ``--grid``/``--sample`` reach them like any other key.
 """
 
 from __future__ import annotations
@@ -193,7 +207,7 @@ __all__ = [
     "Scenario", "Units", "RobotSpec", "TrajectorySpec", "PieceSpec", "IKSpec",
     "ControllerSpec", "RegulatorSpec", "IMUSpec", "CameraSpec", "SensorsSpec",
     "EstimatorSpec", "SimulationSpec", "TuningSpec", "OutputsSpec", "PlantSpec",
-    "UncertaintySpec", "FEEDFORWARD_TERMS", "PLANT_SCALE_KEYS", "UNCERTAINTY_GROUPS",
+    "UncertaintySpec", "DisturbanceSpec", "FEEDFORWARD_TERMS", "PLANT_SCALE_KEYS", "UNCERTAINTY_GROUPS",
 ]
 
 PLANT_SCALE_KEYS = ("mass", "L0", "a1", "a2", "a3", "a4", "a5", "a6", "damping_strain",
@@ -429,6 +443,7 @@ class TuningSpec:
     cosim_duration: float | None = None
     cosim: bool = True
     refine: bool = True
+    objective: str = "nominal"
 
 
 @dataclass(frozen=True)
@@ -481,6 +496,47 @@ class PlantSpec:
 
 
 @dataclass(frozen=True)
+class DisturbanceSpec:
+    """``[disturbance]``: a payload, a push, a leaking bellow (SI; see module docstring)."""
+
+    payload_mass: float = 0.0
+    payload_t: float = 0.0
+    push_force: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    push_t: float = 0.0
+    push_duration: float = 0.0
+    leak_bellow: int = 0
+    leak_gain: float = 1.0
+    leak_t: float = 0.0
+
+    @property
+    def active(self) -> bool:
+        """True when any disturbance acts."""
+        return (self.payload_mass > 0 or (self.push_duration > 0 and any(self.push_force))
+                or (self.leak_bellow > 0 and self.leak_gain < 1))
+
+    @property
+    def events(self) -> tuple[tuple[str, float], ...]:
+        """``(kind, time)`` of each disturbance that acts: "payload", "push", "leak"."""
+        out = []
+        if self.payload_mass > 0:
+            out.append(("payload", self.payload_t))
+        if self.push_duration > 0 and any(self.push_force):
+            out.append(("push", self.push_t))
+        if self.leak_bellow > 0 and self.leak_gain < 1:
+            out.append(("leak", self.leak_t))
+        return tuple(out)
+
+    def plant_parameters(self) -> dict:
+        """The plant FMU's parameters ``dist.*`` (:data:`softpcc.model.names.DISTURBANCE_PARAMETERS`)."""
+        fx, fy, fz = self.push_force
+        return {"dist.payload_mass": self.payload_mass, "dist.payload_t": self.payload_t,
+                "dist.push_force_x": fx, "dist.push_force_y": fy, "dist.push_force_z": fz,
+                "dist.push_t": self.push_t, "dist.push_duration": self.push_duration,
+                "dist.leak_channel": float(self.leak_bellow), "dist.leak_gain": self.leak_gain,
+                "dist.leak_t": self.leak_t}
+
+
+@dataclass(frozen=True)
 class Scenario:
     """A validated scenario, all numbers in SI.
 
@@ -503,6 +559,7 @@ class Scenario:
     outputs: OutputsSpec
     tuning: TuningSpec = field(default_factory=TuningSpec)
     plant: PlantSpec = field(default_factory=PlantSpec)
+    disturbance: DisturbanceSpec = field(default_factory=DisturbanceSpec)
     path: Path | None = None
     raw: Mapping[str, Any] = field(default_factory=dict, repr=False, compare=False)
     _robot: Robot | None = field(default=None, repr=False, compare=False)
@@ -589,7 +646,7 @@ class Scenario:
         out = {"name": self.name, "description": self.description, "duration": self.duration,
                "file": None if self.path is None else str(self.path)}
         for f in ("robot_spec", "trajectory", "ik", "controller", "regulator", "sensors",
-                  "estimator", "simulation", "outputs", "tuning", "plant"):
+                  "estimator", "simulation", "outputs", "tuning", "plant", "disturbance"):
             out[f.replace("_spec", "")] = conv(asdict(getattr(self, f)))
         out["robot"]["segment_overrides"] = [dict(ov) for ov in self.robot_spec.segment_overrides]
         out["plant"]["scale"] = [dict(sc) for sc in self.plant.scale]
