@@ -81,6 +81,10 @@ class LoopConfig:
     interface: str = "cs"
     plant_parameters: dict = field(default_factory=dict)
     plant_model: str = "pcc"
+    task_space: tuple = (0.0, 0.0)
+    """The task-space outer loop's ``(kt, ki)`` (:func:`softpcc.loop.control.task_space_function`)."""
+    ik_model: str = "polygon"
+    """The IK's kinematic model, whose tip Jacobian the outer loop uses."""
     plant_sections: int | None = None
     regulator_gain: float = 1.0
     plant: dict = field(default_factory=dict)
@@ -147,6 +151,8 @@ def loop_config(sc) -> LoopConfig:
                       camera_std=cm.noise_std, imu_std=im.noise_std,
                       fmi_version=sc.simulation.fmi_version, interface=sc.simulation.interface,
                       plant_parameters=pars, plant_model=sc.plant.model,
+                      task_space=(c.task_kp, c.task_ki) if c.feedback else (0.0, 0.0),
+                      ik_model=sc.ik.model,
                       plant_sections=sc.plant.sections, regulator_gain=gain, plant=record,
                       transient=reg.delay + sc.simulation.lead_in)
 

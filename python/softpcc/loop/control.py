@@ -249,3 +249,86 @@ def control_function(robot: Robot, dyn) -> ca.Function:
     out = ca.cse(ca.vertcat(*us, tau))
     return ca.Function("controller", [q, qd, q_d, qd_d, u_ff, kp, kv, p],
                        [out[:dyn.nu], out[dyn.nu:]], names, ["u", "tau"])
+
+
+# ---------------------------------------------------------------------------
+# the task-space outer loop (issue 23): the camera's tip error, PI, through the IK's Jacobian
+# ---------------------------------------------------------------------------
+TASK_DAMPING = 1e-3
+"""Damping [m] of the outer loop's least-squares inverse of the tip Jacobian (a
+correction of a few mm never asks for a large configuration change near a singular pose)."""
+
+
+TASK_AXIS_RADIUS = 1e-3
+"""[m]: near the base axis (the desired tip closer than this to it) the outer loop's
+radial and tangential directions fade out instead of turning arbitrarily fast."""
+
+
+def _azimuth_frame(p):
+    """Rotation about the base axis to the desired tip's azimuth (radial, tangential, axial)."""
+    r = ca.sqrt(p[0] ** 2 + p[1] ** 2 + TASK_AXIS_RADIUS ** 2)
+    c, s_ = p[0] / r, p[1] / r
+    return ca.vertcat(ca.horzcat(c, -s_, 0), ca.horzcat(s_, c, 0), ca.horzcat(0, 0, 1))
+
+
+@lru_cache(maxsize=32)
+def task_space_function(robot: Robot, dyn, model: str = "polygon") -> ca.Function:
+    """The task-space outer loop as one CasADi function (compiled into the loop's step).
+
+    The tip error ``e`` (world frame, m: the desired tip at the camera's
+    capture instant, ``p_cap``, minus the camera's tip marker) is expressed
+    in the desired tip's azimuth frame about the base axis (radial,
+    tangential, axial: :func:`_azimuth_frame`), where the error a weight
+    makes on a robot sweeping round its axis stands still, and integrated
+    there, ``z += dt e_local`` when a frame arrives (``new = 1``);
+    ``w = kt e_local + ki z`` is the correction in that frame.
+
+    It corrects the reference ``q_r`` where the correction will act (the
+    reference previewed by the regulators' delay and lag, with its rates
+    ``qd_r, qdd_r``) by ``dq(q_r) = J^T (J J^T + d^2 I)^-1 R(q_r) w / L0``:
+    ``R`` the azimuth frame of the reference's tip, ``J`` the IK's tip
+    Jacobian (:func:`softpcc.model.kinematics.kinematics`, in the IK's
+    ``x = (dL, theta_x, theta_y) = L0 q``), ``d`` = :data:`TASK_DAMPING`.
+    With ``w`` held, ``dq`` moves with the reference: its rates
+    ``dq' = ddq/dq qd_r``, ``dq'' = d(dq')/dq qd_r + ddq/dq qdd_r`` are
+    exact derivatives along it, and the pressures of the corrected
+    reference are fed forward, linearised: ``du_ff = H^+ (M(q_r) dq'' +
+    D dq' + d(K + G)/dq dq)``.  So the outer loop's plant is the model's
+    identity at every speed of the path (without the rates, a correction
+    standing still in the azimuth frame of a 6 rad/s circle meets the
+    robot's phase at 6 rad/s and the integral loop rings, measured), and
+    the inner loop's static gain from ``dq`` is 1 whatever its ``kp``.
+
+    Returns
+    -------
+    casadi.Function
+        ``(q_r, qd_r, qdd_r, e, p_cap, new, z, kt, ki, dt, p) -> (dq, du_ff, z_next)``;
+        with ``kt = ki = 0``, ``dq`` and ``du_ff`` are exactly zero.
+    """
+    from softpcc.model.kinematics import kinematics
+
+    n = dyn.n
+    q_r, qd_r, qdd_r = (ca.SX.sym(nm, n) for nm in ("q_r", "qd_r", "qdd_r"))
+    z, e, p_cap, new = ca.SX.sym("z", 3), ca.SX.sym("e", 3), ca.SX.sym("p_cap", 3), ca.SX.sym("new")
+    kt, ki, dt = ca.SX.sym("kt"), ca.SX.sym("ki"), ca.SX.sym("dt")
+    p = ca.SX.sym("p", len(dyn.p0))
+    L0 = ca.DM(np.repeat([s.L0 for s in robot.segments], robot.n_ik))
+    e_loc = ca.mtimes(_azimuth_frame(p_cap).T, e)
+    z_next = z + new * dt * e_loc
+    w = ca.SX.sym("w", 3)
+    p_r, J = kinematics(robot, model).jac(L0 * q_r)
+    v = ca.mtimes(_azimuth_frame(p_r), w)
+    dq_of = ca.mtimes(J.T, ca.solve(ca.mtimes(J, J.T) + TASK_DAMPING ** 2 * ca.DM.eye(3), v)) / L0
+    dq_rate = ca.jtimes(dq_of, q_r, qd_r)
+    dq_acc = ca.jtimes(dq_rate, q_r, qd_r) + ca.jtimes(dq_of, q_r, qdd_r)
+    kw = dict(q=q_r, qd=dq_rate, u=ca.SX.zeros(dyn.nu), p=p)
+    F = call_named(dyn.K, **{**kw, "qd": ca.SX.zeros(n)}) + call_named(dyn.G, **{**kw, "qd": ca.SX.zeros(n)})
+    tau = dyn.Ma(q_r, dq_acc, p) + call_named(dyn.D, **kw) + ca.mtimes(ca.jacobian(F, q_r), dq_of)
+    du_of = _pseudo_inverse_pressures(robot, call_named(dyn.H, **kw), tau)
+    corr = ca.Function("task_correction", [q_r, qd_r, qdd_r, w, p], [dq_of, du_of])
+    dq, du = corr(q_r, qd_r, qdd_r, kt * e_loc + ki * z_next, p)
+    out = ca.cse(ca.vertcat(dq, du, z_next))
+    return ca.Function("task_space", [q_r, qd_r, qdd_r, e, p_cap, new, z, kt, ki, dt, p],
+                       [out[:n], out[n:n + dyn.nu], out[n + dyn.nu:]],
+                       ["q_r", "qd_r", "qdd_r", "e", "p_cap", "new", "z", "kt", "ki", "dt", "p"],
+                       ["dq", "du_ff", "z_next"])

@@ -87,6 +87,73 @@ def loop_step_function(robot: Robot, dyn) -> ca.Function:
                        names, ["x_next", "u", "q_hat"])
 
 
+@lru_cache(maxsize=32)
+def loop_step_task_function(robot: Robot, dyn, model: str = "polygon") -> ca.Function:
+    """:func:`loop_step_function` with the task-space outer loop before the law.
+
+    :func:`softpcc.loop.control.task_space_function` corrects the reference
+    row (``q_d + dq``, ``u_ff + du_ff``) that the law then follows.  Extra
+    inputs ``ts_pre`` (the reference ``q, qd, qdd`` where the correction
+    will act: :func:`task_space_lead` ahead), ``ts_e`` (the camera's tip error, m), ``ts_p_cap`` (the desired
+    tip at the frame's capture), ``ts_new`` (1 on a new
+    frame), ``ts_z`` (the integral), ``ts_gain = (kt, ki)``, ``ts_dt`` (the
+    frame period); extra output ``ts_z_next``.
+    """
+    from softpcc.loop.control import task_space_function
+
+    L = loop_step_function(robot, dyn)
+    T = task_space_function(robot, dyn, model)
+    n = dyn.n
+    ins = [ca.SX.sym(L.name_in(i), L.size_in(i)) for i in range(L.n_in())]
+    by = dict(zip(L.name_in(), ins))
+    e, new, z = ca.SX.sym("ts_e", 3), ca.SX.sym("ts_new"), ca.SX.sym("ts_z", 3)
+    p_cap = ca.SX.sym("ts_p_cap", 3)
+    gain, dt = ca.SX.sym("ts_gain", 2), ca.SX.sym("ts_dt")
+    ref, pre = by["ref"], ca.SX.sym("ts_pre", 3 * n)
+    dq, du, z_next = T(pre[:n], pre[n:2 * n], pre[2 * n:], e, p_cap, new, z, gain[0], gain[1],
+                       dt, by["p"])
+    ref_c = ca.vertcat(ref[:n] + dq, ref[n:2 * n], ref[2 * n:] + du)
+    outs = L(*[ref_c if nm == "ref" else x for nm, x in zip(L.name_in(), ins)])
+    return ca.Function("loop_step_task", ins + [pre, e, p_cap, new, z, gain, dt],
+                       [*outs, z_next],
+                       list(L.name_in()) + ["ts_pre", "ts_e", "ts_p_cap", "ts_new", "ts_z",
+                                            "ts_gain", "ts_dt"],
+                       list(L.name_out()) + ["ts_z_next"])
+
+
+def task_space_lead(cfg: LoopConfig) -> float:
+    """How far ahead [s] the outer loop's correction acts: the regulators' delay and lag
+    (the controller's preview and inverted lag, or the regulator's own without compensation)."""
+    c = cfg.controller
+    if c.preview > 0:
+        return c.preview + c.lag
+    return float(cfg.regulator.get("delay", 0.0)) + float(cfg.regulator.get("tau", 0.0))
+
+
+def task_space_on(cfg: LoopConfig) -> bool:
+    """Whether the loop runs the task-space outer loop (a non-zero ``cfg.task_space`` gain)."""
+    return any(float(g) != 0.0 for g in cfg.task_space)
+
+
+def _capture_steps(cfg: LoopConfig, K: int) -> np.ndarray:
+    """Per step, the step whose plant output the camera frame arriving then captured (-1: none).
+
+    A frame captured at ``c = j / fps`` saw its input of the step holding
+    ``c`` in ``(t_m, t_m + h]``, the plant's output at ``t_m``; it arrives at
+    the first step at or after ``c + latency`` (:func:`_sensor_schedule`).
+    """
+    h = cfg.step
+    _, fps, lat = sensor_rates(cfg)
+    tk = np.arange(K) * h
+    cap = np.arange(0, int(np.ceil((tk[-1] + h) * fps)) + 2) / fps
+    m = np.maximum(np.ceil(cap / h - 1e-9).astype(int) - 1, 0)
+    arrive = np.searchsorted(tk, cap + lat - 1e-9)
+    out = np.full(K, -1)
+    ok = arrive < K
+    out[arrive[ok]] = m[ok]
+    return out
+
+
 # ---------------------------------------------------------------------------
 # configuration and results
 # ---------------------------------------------------------------------------
@@ -191,8 +258,12 @@ def _loop_step(robot: Robot, dyn, reference: Reference, cfg: LoopConfig, w: _Wir
     """
     n = robot.n_ik * robot.n_segments
     h = cfg.step
-    step_fn = NativeFunction(loop_step_function(robot, dyn))
+    step_fn = NativeFunction(loop_step_task_function(robot, dyn, cfg.ik_model)
+                             if task_space_on(cfg) else loop_step_function(robot, dyn))
     S = {step_fn.function.name_in(i): b for i, b in enumerate(step_fn.inputs)}
+    if task_space_on(cfg):
+        S["ts_gain"][:] = cfg.task_space
+        S["ts_dt"][:] = 1.0 / sensor_rates(cfg)[1]
     init = filter_setup(robot, cfg, reference.q[0])
     for name, value in init.items():
         S[name][:] = value
@@ -368,7 +439,17 @@ def _run_loop(w: _Wiring, step_fn, S: dict, sched: _Schedule, reference: Referen
     online = getattr(reference, "fill", None)
     plant, reg, imu, cam = w.plant, w.reg, w.imu, w.cam
     frame = w.frame
-    x_next, u, q_hat = step_fn.outputs
+    x_next, u, q_hat = step_fn.outputs[:3]
+    # the task-space outer loop: from the transient's end on, each camera frame's tip error
+    task = task_space_on(cfg)
+    if task:
+        z_next, in_ts_z, in_ts_e, in_ts_new = step_fn.outputs[3], S["ts_z"], S["ts_e"], S["ts_new"]
+        in_ts_p, in_ts_pre = S["ts_p_cap"], S["ts_pre"]
+        n_lead = int(round(task_space_lead(cfg) / h))
+        pre_rows = np.hstack([reference.q, reference.qd, reference.qdd])
+        cap_step = _capture_steps(cfg, K)
+        k_task = int(np.ceil(cfg.transient / h))
+        p_des = reference.p
     rec = np.full((K, frame.size), np.nan)
     bar = progress_mod.Bar(f"simulating {cfg.duration:g} s", K - 1) if progress else (lambda k: None)
     failed = None
@@ -422,6 +503,13 @@ def _run_loop(w: _Wiring, step_fn, S: dict, sched: _Schedule, reference: Referen
             in_markers[:] = cam_m
             in_visible[:] = cam_vis
         in_new_cam[0] = new_c
+        if task:
+            m = cap_step[k] if new_c and k >= k_task and cam_vis[N - 1] > 0.5 else -1
+            in_ts_new[0] = m >= 0
+            in_ts_pre[:] = pre_rows[min(k + n_lead, len(pre_rows) - 1)]
+            if m >= 0:
+                in_ts_p[:] = p_des[m]
+                np.subtract(p_des[m], cam_m[3 * N - 3:], out=in_ts_e)
         if imu_new[k]:
             in_rpy[:] = ang
         in_new_imu[0] = imu_new[k]
@@ -441,6 +529,8 @@ def _run_loop(w: _Wiring, step_fn, S: dict, sched: _Schedule, reference: Referen
         c2 = clock()
         step_fn.run()
         in_x[:] = x_next
+        if task:
+            in_ts_z[:] = z_next
         in_dt[0] = h
         c3 = clock()
         rec[k] = frame

@@ -481,7 +481,8 @@ def _parse_controller(file: str, data: Any, n_q: int, base: Path | None = None) 
     s = _Section(file, "[controller]", data, ("kp", "kv", "rate_hz", "feedforward",
                                               "delay_compensation", "feedback", "program",
                                               "learned_feedforward", "repetitive", "repetitive_period",
-                                              "repetitive_gain", "repetitive_bandwidth"))
+                                              "repetitive_gain", "repetitive_bandwidth",
+                                              "task_ki", "task_kp"))
     what = f"one per state, {n_q} states"
     kp = s.numbers("kp", n_q, (0.0,) * n_q, what=what, ge=0.0)
     kv = s.numbers("kv", n_q, (0.0,) * n_q, what=what, ge=0.0)
@@ -510,7 +511,9 @@ def _parse_controller(file: str, data: Any, n_q: int, base: Path | None = None) 
                           repetitive=repetitive, repetitive_period=period,
                           repetitive_gain=s.number("repetitive_gain", 0.5, gt=0.0, le=1.0),
                           repetitive_bandwidth=s.number("repetitive_bandwidth", None, gt=0.0,
-                                                        unit="Hz"))
+                                                        unit="Hz"),
+                          task_ki=s.number("task_ki", 0.0, ge=0.0, le=1e3, unit="1/s"),
+                          task_kp=s.number("task_kp", 0.0, ge=0.0, le=10.0))
 
 
 def _parse_regulator(file: str, data: Any) -> RegulatorSpec:

@@ -105,7 +105,11 @@ top level
     :mod:`softpcc.design.learn`], ``repetitive_period`` (s > 0, required with
     it), ``repetitive_gain`` (in (0, 1]) [0.5], ``repetitive_bandwidth``
     (Hz > 0, the learning filter's cut-off) [4 Hz; ``softpcc learn``
-    designs it on the linearised loop and reports it].
+    designs it on the linearised loop and reports it],
+    ``task_ki`` (1/s >= 0) [0], ``task_kp`` (>= 0) [0]: the task-space
+    outer loop (:func:`softpcc.loop.control.task_space_function`): the
+    camera's measured tip error, PI in the world frame, through the IK's
+    tip Jacobian to the configuration reference (0, 0: off).
 top level ``robot_file``
     (path, relative to the scenario) a TOML file with ``[units]`` and
     ``[robot]`` (e.g. ``robot.toml`` from ``softpcc identify``) used as the
@@ -348,6 +352,10 @@ class ControllerSpec:
     """A learned feedforward correction (CSV ``t, seg<i>.p<j>`` [Pa], ``softpcc learn``)."""
     repetitive: bool = False
     """Repetitive control: learn the feedforward across periods within the run."""
+    task_ki: float = 0.0
+    """Task-space outer loop: integral gain on the camera's tip error [1/s] (0: off)."""
+    task_kp: float = 0.0
+    """Task-space outer loop: proportional gain on the camera's tip error [1] (0: off)."""
     repetitive_period: float | None = None
     """Period of the reference [s] (required with ``repetitive``)."""
     repetitive_gain: float = 0.5
