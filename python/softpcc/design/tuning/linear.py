@@ -480,3 +480,101 @@ def feedforward_frf(op: OperatingPoint, lm: LoopModel, kp, kv, w: np.ndarray) ->
     PF = F * P
     X = np.linalg.solve(np.eye(2 * n)[None] + PF @ (E * Kfb[None]), PF)
     return X[:, :n, :]
+
+
+# ---------------------------------------------------------------------------
+# the task-space outer loop (softpcc.loop.control.task_space_function)
+# ---------------------------------------------------------------------------
+@dataclass
+class TaskSpaceDesign:
+    """The outer loop's gains and what the linear model says of them (:func:`design_task_space`)."""
+
+    ki: float
+    kt: float
+    pm_deg: float
+    gm_db: float
+    crossover: float
+    noise_gain: float
+    scanned: list
+
+    def to_dict(self) -> dict:
+        return {"ki": self.ki, "kt": self.kt, "pm_deg": self.pm_deg, "gm_db": self.gm_db,
+                "crossover_rad_s": self.crossover, "noise_gain": self.noise_gain,
+                "scanned": self.scanned}
+
+
+def task_space_frf(op: OperatingPoint, lm: LoopModel, kp, kv, J: np.ndarray,
+                   w: np.ndarray) -> np.ndarray:
+    """(W, 3, 3): the tip's response to a correction ``v`` of the task reference.
+
+    The correction enters as ``dq = J^+ v`` with its static pressures fed
+    forward (the loop's closed-loop ``q_d -> q`` of :func:`loop_models`:
+    linearised K + G feedforward, PD feedback, regulators, Padé delays) and
+    is seen at the tip through ``J``.
+    """
+    T = loop_models(op, lm, kp, kv, per_segment=False).closed_loop
+    Tw = np.moveaxis(np.asarray(T(1j * w)), -1, 0)  # (W, n, n)
+    Jp = np.linalg.pinv(J)
+    return J[None] @ Tw @ Jp[None]
+
+
+def task_space_loop(op, lm: LoopModel, kp, kv, J, w, ki: float, kt: float,
+                    camera_delay: float) -> np.ndarray:
+    """(W, 3): the outer loop broken at each task axis, others open (exact camera delay)."""
+    Mw = task_space_frf(op, lm, kp, kv, J, w)
+    C = kt + ki / (1j * w)
+    diag = np.stack([Mw[:, i, i] for i in range(3)], axis=1)
+    return (C * np.exp(-1j * w * camera_delay))[:, None] * diag
+
+
+def design_task_space(ops, lm: LoopModel, kp, kv, jacobians, camera_latency: float,
+                      frame_rate: float, spec: Spec | None = None, kt: float = 0.0,
+                      ki_grid=None) -> TaskSpaceDesign:
+    """The largest integral gain of the outer loop meeting the phase and gain margins everywhere.
+
+    The loop (:func:`task_space_loop`) includes the camera's latency and the
+    hold of its frames (half a frame period) as an exact delay, and the
+    inner joint loop with gains ``kp, kv`` closed; it is checked at every
+    operating point and task axis with the tip Jacobian of that point
+    (``jacobians``, dp/dq).  Returned with its worst margins, crossover and
+    the camera-noise gain: the RMS of the complementary sensitivity
+    ``|L / (1 + L)|`` over the camera's Nyquist band ``[0, pi fps]`` (white
+    noise on the frames), so the tip's noise is about ``noise_gain x`` the
+    camera's noise.  ``ki = 0`` when no gain on the
+    grid meets the margins.
+    """
+    spec = spec or Spec()
+    w = np.logspace(-2, math.log10(math.pi * frame_rate), 400)
+    delay = camera_latency + 0.5 / frame_rate
+    grid = np.logspace(-2, 1.5, 36) if ki_grid is None else np.asarray(ki_grid, float)
+    best = None
+    scanned = []
+    for ki in grid:
+        pm, gm, wc, ng = math.inf, math.inf, 0.0, 0.0
+        for op, J in zip(ops, jacobians):
+            L = task_space_loop(op, lm, kp, kv, J, w, float(ki), kt, delay)
+            for i in range(3):
+                if np.max(np.abs(L[:, i])) < 1e-9:  # an axis the robot cannot move (planar y)
+                    continue
+                m = siso_margins(L[:, i], w)
+                pm, gm, wc = min(pm, m["pm_deg"]), min(gm, m["gm_db"]), max(wc, m["wgc"])
+                T2 = np.abs(L[:, i] / (1 + L[:, i])) ** 2
+                ng = max(ng, float(np.sqrt(np.trapezoid(T2, w) / w[-1])))
+        ok = pm >= spec.pm_min_deg and gm >= spec.gm_min_db
+        scanned.append({"ki": float(ki), "pm_deg": pm, "gm_db": gm, "crossover": wc,
+                        "noise_gain": ng, "meets": bool(ok)})
+        if ok:
+            best = scanned[-1]
+    if best is None:
+        return TaskSpaceDesign(0.0, kt, math.inf, math.inf, 0.0, 0.0, scanned)
+    return TaskSpaceDesign(best["ki"], kt, best["pm_deg"], best["gm_db"], best["crossover"],
+                           best["noise_gain"], scanned)
+
+
+def tip_jacobians(robot, ops, model: str = "polygon") -> list[np.ndarray]:
+    """The IK's tip Jacobian dp/dq (3, n) at each operating point (as the outer loop uses it)."""
+    from softpcc.model.kinematics import kinematics
+
+    L0 = np.repeat([s.L0 for s in robot.segments], robot.n_ik)
+    kin = kinematics(robot, model)
+    return [kin.tip_jacobian(L0 * op.q0) * L0[None, :] for op in ops]
