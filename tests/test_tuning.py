@@ -124,11 +124,11 @@ def test_tuned_gains_improve_cosimulated_error_on_e1(tmp_path):
     r = tu.tune_scenario(E1_PAPER, tmp_path, spec=spec, method="performance", n_points=7,
                          cosim_duration=3.0, quiet=True)
     g = json.loads((tmp_path / "gains.json").read_text())
-    assert g["paper"]["kp"] == [0.0] * 3 and g["paper"]["kv"] == [0.16] * 3
+    assert g["scenario"]["kp"] == [0.0] * 3 and g["scenario"]["kv"] == [0.16] * 3
     cs = g["cosim"]
-    for plant in ("nominal", "mismatched"):
-        assert cs["paper"][plant]["failed"] is None and cs["tuned"][plant]["failed"] is None
-        assert cs["tuned"][plant]["rms_error_m"] < 0.97 * cs["paper"][plant]["rms_error_m"]
+    for plant in ("nominal", "+20%"):
+        assert cs["scenario"][plant]["failed"] is None and cs["tuned"][plant]["failed"] is None
+        assert cs["tuned"][plant]["rms_error_m"] < 0.97 * cs["scenario"][plant]["rms_error_m"]
         m = g["margins"]["tuned"][plant]
         assert m["stable"] and m["disk_alpha"] >= spec.disk_alpha_min
         assert float(m["gm_db"]) >= spec.gm_min_db and float(m["pm_deg"]) >= spec.pm_min_deg
@@ -153,11 +153,11 @@ def test_performance_design_beats_scenario_gains_on_mismatched_s3(tmp_path):
     r = tu.tune_scenario(S3, tmp_path, spec=spec, method="performance", n_points=5,
                          cosim_duration=8.0, quiet=True)
     g = json.loads((tmp_path / "gains.json").read_text())
-    assert g["paper"]["kp"] == [0.0] * 8 and g["paper"]["kv"] == [0.16] * 8
+    assert g["scenario"]["kp"] == [0.0] * 8 and g["scenario"]["kv"] == [0.16] * 8
     cs = g["cosim"]
-    assert cs["paper"]["mismatched"]["failed"] is None and cs["tuned"]["mismatched"]["failed"] is None
-    assert cs["tuned"]["mismatched"]["rms_error_m"] < cs["paper"]["mismatched"]["rms_error_m"]
-    for plant in ("nominal", "mismatched"):
+    assert cs["scenario"]["+20%"]["failed"] is None and cs["tuned"]["+20%"]["failed"] is None
+    assert cs["tuned"]["+20%"]["rms_error_m"] < cs["scenario"]["+20%"]["rms_error_m"]
+    for plant in ("nominal", "+20%"):
         assert g["margins"]["tuned"][plant]["disk_alpha"] >= spec.disk_alpha_min
         assert g["margins"]["tuned"][plant]["stable"]
     assert np.any(r.kp > 0)

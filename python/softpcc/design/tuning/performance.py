@@ -334,13 +334,19 @@ def design_performance(em: ErrorModel, spec: Spec | None = None, robot=None, alp
     best, best_s = None, None
     starts = [np.log(np.full(n_par, 1e-4) + 1e-4)] if x0 is None else [np.asarray(x0, float)]
     starts += [np.log(np.full(n_par, 0.1) + 1e-4)]
-    for name in (scalings if scaling == "both" else [scaling]):
+    from softpcc.outputs import progress
+
+    names = list(scalings if scaling == "both" else [scaling])
+    searches = [(name, s0) for name in names for s0 in starts]
+    for k, (name, s0) in enumerate(searches, 1):
         current["s"] = name
-        for s0 in starts:
+        with progress.step(f"searching gains on the error model: {k} of {len(searches)} "
+                           f"({name} scaling, Nelder-Mead, at most {maxiter} iterations)"):
             r = minimize(cost, s0, method="Nelder-Mead",
-                         options={"maxiter": maxiter, "xatol": 1e-2, "fatol": 1e-4, "initial_simplex": None})
-            if best is None or r.fun < best.fun:
-                best, best_s = r, name
+                         options={"maxiter": maxiter, "xatol": 1e-2, "fatol": 1e-4,
+                                  "initial_simplex": None})
+        if best is None or r.fun < best.fun:
+            best, best_s = r, name
     current["s"] = best_s
     kp, kv = gains(best.x)
     # full check on the model and the mismatched plants; shrink until it holds.  The damping

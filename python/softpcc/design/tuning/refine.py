@@ -27,8 +27,25 @@ REFINE_STEPS = (0.0, 0.25, 0.5, 0.75, 1.0)
 """Fractions of the way from the scenario's gains to the designed ones tried by :func:`refine_in_cosim`."""
 
 
+OBJECTIVES = ("nominal", "worst", "mean")
+"""What :func:`refine_in_cosim` minimises: the nominal plant's RMS error, the worst over the
+design plants, or their weighted RMS.  The default (``[tuning] objective``) is "nominal"."""
+
+
+def objective_cost(per: dict, cases, objective: str) -> float:
+    """The cost of one candidate's RMS errors ``per`` (by case label) under ``objective``."""
+    if objective == "nominal":
+        return per[cases[0][0]]
+    if objective == "worst":
+        return max(per[lb] for lb, _w, _p in cases)
+    if objective == "mean":
+        wsum = sum(w for _, w, _ in cases)
+        return math.sqrt(sum(w * per[lb] ** 2 for lb, w, _ in cases) / wsum)
+    raise ValueError(f"objective {objective!r} unknown; allowed: {', '.join(OBJECTIVES)}")
+
+
 def refine_in_cosim(sc, cfg, given, designed, cases, ops_list, lm: LoopModel, spec: Spec,
-                    steps=REFINE_STEPS) -> dict:
+                    steps=REFINE_STEPS, objective: str = "nominal") -> dict:
     """Pick, by co-simulation, how far to go from the given gains towards the designed ones.
 
     The linear design predicts the tracking error; the FMUs in closed loop
@@ -36,17 +53,25 @@ def refine_in_cosim(sc, cfg, given, designed, cases, ops_list, lm: LoopModel, sp
     for ``s`` in ``steps`` are kept when the loop is stable with a disk
     margin of at least ``min(spec.disk_alpha_min, alpha(s = 1))`` on every
     plant of ``ops_list`` (model and mismatched); each is co-simulated on
-    every plant of ``cases`` (``(label, weight, plant_parameters)``), and the
-    one with the smallest weighted RMS of the RMS tip errors wins (a failed
-    run counts as infinite).
+    every plant of ``cases`` (``(label, weight, plant_parameters)``, the
+    nominal plant first), and the one with the smallest cost wins (a failed
+    run counts as infinite; ties go to the larger step): by ``objective``
+    (:func:`objective_cost`), the nominal plant's RMS tip error ("nominal",
+    the default: the scenario's gains are a candidate, so the result is never
+    worse there than they are), the worst of the design plants' ("worst") or
+    their weighted RMS ("mean").
 
     Returns
     -------
     dict
-        ``steps``, ``cost_m`` (None where a candidate was not robust
-        enough), ``rms_m`` (per case), ``chosen`` (the winning ``s``) and
-        its ``kp``, ``kv``.
+        ``steps``, ``objective``, ``cost_m`` (None where a candidate was not
+        robust enough), ``rms_m`` (per case), ``chosen`` (the winning ``s``)
+        and its ``kp``, ``kv``.
     """
+    from softpcc.outputs import progress
+
+    if objective not in OBJECTIVES:
+        raise ValueError(f"objective {objective!r} unknown; allowed: {', '.join(OBJECTIVES)}")
     (kp0, kv0), (kp1, kv1) = [(np.asarray(a, float), np.asarray(b, float)) for a, b in (given, designed)]
 
     def alpha(kp, kv):
@@ -55,20 +80,24 @@ def refine_in_cosim(sc, cfg, given, designed, cases, ops_list, lm: LoopModel, sp
 
     floor = min(spec.disk_alpha_min, alpha(kp1, kv1))
     costs, rms = [], []
-    for s_ in steps:
+    bar = progress.Bar(f"refining in co-simulation ({len(steps)} candidates x {len(cases)} "
+                       f"plants, objective {objective})", len(steps) * len(cases))
+    for j, s_ in enumerate(steps):
         kp, kv = kp0 + s_ * (kp1 - kp0), kv0 + s_ * (kv1 - kv0)
         if s_ != 1.0 and not alpha(kp, kv) >= floor:
             costs.append(None)
             rms.append(None)
             continue
         per = {}
-        for label, _w, pars in cases:
+        for i, (label, _w, pars) in enumerate(cases):
             r = _cosim_summary(sc, cfg, kp, kv, pars)
             per[label] = math.inf if r["failed"] else r["rms_error_m"]
-        wsum = sum(w for _, w, _ in cases)
-        costs.append(math.sqrt(sum(w * per[lb] ** 2 for lb, w, _ in cases) / wsum))
+            bar(j * len(cases) + i + 1)
+        costs.append(objective_cost(per, cases, objective))
         rms.append(per)
+    bar.close()
     best = min((c, -s_) for c, s_ in zip(costs, steps) if c is not None)
     s_best = -best[1]
-    return {"steps": list(steps), "cost_m": costs, "rms_m": rms, "chosen": s_best,
+    return {"steps": list(steps), "objective": objective, "cost_m": costs, "rms_m": rms,
+            "chosen": s_best,
             "kp": (kp0 + s_best * (kp1 - kp0)).tolist(), "kv": (kv0 + s_best * (kv1 - kv0)).tolist()}

@@ -29,7 +29,7 @@ class TuneResult:
 
     kp: np.ndarray
     kv: np.ndarray
-    paper: dict
+    scenario: dict
     tuned: dict
     summary: dict
     files: list
@@ -78,54 +78,102 @@ def write_tuned_toml(src: Path, dst: Path, kp, kv) -> None:
     atomic_write_text(dst, "".join(out))
 
 
-def _gain_text(kp, kv) -> str:
-    fmt = lambda v: ", ".join(f"{x:.3g}" for x in np.unique(np.round(np.atleast_1d(v), 12)))
-    return f"kp = {fmt(kp)}, kv = {fmt(kv)}"
+def _gain_text(kp, kv, names=None) -> str:
+    """``kp``, ``kv`` per state, by name: one number for a gain equal on every state."""
+    names = list(names) if names is not None else [f"q{i + 1}" for i in range(len(np.atleast_1d(kp)))]
+
+    def one(key, v):
+        v = np.broadcast_to(np.atleast_1d(np.asarray(v, float)), (len(names),))
+        if np.allclose(v, v[0], rtol=1e-12, atol=0):
+            return f"{key} = {v[0]:.3g} (all)"
+        return f"{key}: " + ", ".join(f"{nm} {x:.3g}" for nm, x in zip(names, v))
+
+    return f"{one('kp', kp)}; {one('kv', kv)}"
 
 
-def _figures(ops, lm, gains: dict, out: Path, names: list | None = None) -> list:
-    """``bode.png`` (loop at a time per state, phase wrapped to ±180°) and ``step.png``."""
+def _no_feedback(kp, kv, n: int) -> np.ndarray:
+    """States whose loop has no gain at all (kp = kv = 0): nothing to draw on the Bode plot."""
+    kp, kv = (np.broadcast_to(np.asarray(g, float), (n,)) for g in (kp, kv))
+    return (kp == 0) & (kv == 0)
+
+
+def bode_figure(ops, lm, gains: dict, names: list | None = None):
+    """The loop at a time per state, unwrapped phase (``bode.png``), as a Figure.
+
+    A state whose loop has no gain (kp = kv = 0) has L = 0: it is left out and
+    the panel says so (its phase would be round-off).  The phase is unwrapped
+    (the delays' phase falls without bound) and -180 deg, -540 deg drawn, the
+    crossings that matter (the axis stops at -900 deg: below, only the delays' phase).
+    """
     from matplotlib.figure import Figure
 
-    from softpcc.outputs.results import save_figure
-
-    files = []
     op = ops[len(ops) // 2]
     names = list(names or [f"state {i + 1}" for i in range(op.n)])
     w = _freq_grid(lm, 600)
-    fig = Figure(figsize=(6 * len(gains), 6.4), layout="constrained")
+    fig = Figure(figsize=(6.4 * len(gains), 6.8), layout="constrained")
     axes = fig.subplots(2, len(gains), squeeze=False, sharex=True)
     for j, (label, (kp, kv)) in enumerate(gains.items()):
         _, L_st = loop_frf(op, lm, kp, kv, w)
         La = _loop_at_a_time(L_st)
+        off = _no_feedback(kp, kv, op.n)
+        lows = []
         for i in range(op.n):
-            axes[0, j].semilogx(w, 20 * np.log10(np.abs(La[:, i]) + 1e-300), label=names[i],
-                                color=f"C{i % 10}")
-            # wrapped: the delays' phase falls without bound; the crossings of -180 deg matter
-            ph = np.degrees(np.angle(La[:, i]))
-            ph[np.abs(np.diff(ph, prepend=ph[0])) > 180] = np.nan  # no vertical jump lines
-            axes[1, j].semilogx(w, ph, color=f"C{i % 10}", lw=0.9)
+            if off[i]:
+                continue
+            mag = np.abs(La[:, i])
+            axes[0, j].semilogx(w, 20 * np.log10(mag + 1e-300), label=names[i], color=f"C{i % 10}")
+            axes[1, j].semilogx(w, np.degrees(np.unwrap(np.angle(La[:, i]))), color=f"C{i % 10}",
+                                lw=0.9)
+            lows.append(20 * np.log10(mag.min() + 1e-300))
         axes[0, j].axhline(0, color="k", lw=0.5)
-        for y in (-180, 180):
-            axes[1, j].axhline(y, color="k", lw=0.5)
-        axes[0, j].set_title(f"{label} ({_gain_text(kp, kv)})", fontsize=9)
+        for y in (-180, -540):
+            axes[1, j].axhline(y, color="k", lw=0.5, ls="--")
+        # the crossings that matter lie above -2 turns; below, the delays' phase falls on
+        axes[1, j].set_ylim(-900, 180)
+        axes[1, j].set_yticks(range(-900, 181, 180))
+        if off.any():
+            axes[0, j].text(0.02, 0.03, "no feedback (kp = kv = 0), not drawn: "
+                            + ", ".join(n_ for n_, o_ in zip(names, off) if o_),
+                            transform=axes[0, j].transAxes, fontsize=8)
+        axes[0, j].set_title(f"{label}\n{_gain_text(kp, kv, names)}", fontsize=9)
         axes[0, j].set_ylabel("|L| [dB]")
-        axes[1, j].set_ylabel("∠L [deg], wrapped")
-        axes[1, j].set_yticks(range(-180, 181, 90))
+        axes[1, j].set_ylabel("∠L [deg], unwrapped (dashed: -180°, -540°)")
         axes[1, j].set_xlabel("ω [rad/s]")
-        lo = min(20 * np.log10(np.abs(La).min() + 1e-300), -20.0)
+        lo = min(min(lows) if lows else -20.0, -20.0)
         axes[0, j].set_ylim(max(lo - 5.0, -200.0), 40)
         for a in axes[:, j]:
             a.grid(True, which="both", lw=0.3)
-    h, lab = axes[0, 0].get_legend_handles_labels()
-    fig.legend(h, lab, loc="outside lower center", ncol=min(len(h), 6), fontsize=8, frameon=False)
-    fig.suptitle("Loop transfer, one loop at a time (others closed), exact delays, middle "
-                 "operating point")
-    save_figure(fig, out / "bode.png", dpi=110)
-    files.append("bode.png")
-    fig = Figure(figsize=(6 * len(gains), 4.4), layout="constrained")
+    h, lab = [], []
+    for a in axes[0]:
+        for hh, ll in zip(*a.get_legend_handles_labels()):
+            if ll not in lab:
+                h.append(hh)
+                lab.append(ll)
+    if h:
+        fig.legend(h, lab, loc="outside lower center", ncol=min(len(h), 6), fontsize=8,
+                   frameon=False)
+    fig.suptitle(f"Loop transfer, one loop at a time (others closed), exact delays, "
+                 f"operating point t = {op.t:.3g} s")
+    return fig
+
+
+def step_figure(ops, lm, gains: dict, names: list | None = None):
+    """Closed-loop unit steps of each state's reference at every operating point (``step.png``).
+
+    Operating points are told apart by line style and shade (legend below);
+    a state with kp = 0 follows the step by the (linearised K + G)
+    feedforward alone, which each panel says.
+    """
+    from matplotlib.figure import Figure
+    from matplotlib.lines import Line2D
+
+    n = ops[0].n
+    names = list(names or [f"state {i + 1}" for i in range(n)])
+    fig = Figure(figsize=(6.4 * len(gains), 4.9), layout="constrained")
     axes = fig.subplots(1, len(gains), squeeze=False, sharey=True)
     t = np.linspace(0, 3.0, 600)
+    styles = ["-", "--", "-.", ":"]
+    shades = np.linspace(1.0, 0.45, max(len(ops), 1))
     for j, (label, (kp, kv)) in enumerate(gains.items()):
         for k, op_k in enumerate(ops):
             T = loop_models(op_k, lm, kp, kv, per_segment=False).closed_loop
@@ -133,26 +181,45 @@ def _figures(ops, lm, gains: dict, out: Path, names: list | None = None) -> list
                 y = np.asarray(ct.step_response(T, t).outputs)  # (n_out, n_in, t)
             except Exception:  # pragma: no cover - plotting must not stop a design
                 continue
-            for i in range(op.n):
-                axes[0, j].plot(t, y[i, i], lw=0.8, color=f"C{i % 10}",
-                                label=names[i] if k == 0 else None)
+            for i in range(n):
+                axes[0, j].plot(t, y[i, i], lw=0.9, color=f"C{i % 10}", alpha=float(shades[k]),
+                                ls=styles[k % len(styles)], label=names[i] if k == 0 else None)
         axes[0, j].axhline(1, color="k", lw=0.5)
-        axes[0, j].set_title(f"{label} ({_gain_text(kp, kv)})", fontsize=9)
+        kp_ = np.broadcast_to(np.asarray(kp, float), (n,))
+        ff = [nm for nm, g in zip(names, kp_) if g == 0]
+        if ff:
+            axes[0, j].text(0.98, 0.03, "kp = 0 on " + ", ".join(ff) + ":\nthe step is followed by "
+                            "the K + G feedforward alone", transform=axes[0, j].transAxes,
+                            ha="right", fontsize=8)
+        axes[0, j].set_title(f"{label}\n{_gain_text(kp, kv, names)}", fontsize=9)
         axes[0, j].set_xlabel("t [s]")
         axes[0, j].set_ylim(-0.5, 2.0)
         axes[0, j].grid(True, lw=0.3)
     axes[0, 0].set_ylabel("q_i / q_d,i (unit step) [–]")
     h, lab = axes[0, 0].get_legend_handles_labels()
-    fig.legend(h, lab, loc="outside lower center", ncol=min(len(h), 6), fontsize=8, frameon=False)
-    fig.suptitle(f"Closed-loop step of each state's reference, at all {len(ops)} operating points")
-    save_figure(fig, out / "step.png", dpi=110)
-    files.append("step.png")
-    return files
+    h += [Line2D([], [], color="0.3", ls=styles[k % len(styles)], alpha=float(shades[k]))
+          for k in range(len(ops))]
+    lab += [f"t = {op_k.t:.3g} s" for op_k in ops]
+    fig.legend(h, lab, loc="outside lower center", ncol=min(len(h), 7), fontsize=8, frameon=False)
+    fig.suptitle(f"Closed-loop step of each state's reference, at all {len(ops)} operating points "
+                 f"(line style and shade: operating point)")
+    return fig
+
+
+def _figures(ops, lm, gains: dict, out: Path, names: list | None = None) -> list:
+    """``bode.png`` (:func:`bode_figure`) and ``step.png`` (:func:`step_figure`)."""
+    from softpcc.outputs.results import save_figure
+
+    save_figure(bode_figure(ops, lm, gains, names), out / "bode.png", dpi=110)
+    save_figure(step_figure(ops, lm, gains, names), out / "step.png", dpi=110)
+    return ["bode.png", "step.png"]
 
 
 def _table(rows: dict) -> str:
     keys = ["stable", "zeta_min", "pm_deg", "gm_db", "pm_state_deg", "disk_alpha", "disk_pm_deg",
-            "bandwidth", "peak_S", "rms_error_m", "rms_mismatch_m", "rms_mismatch_minus_m"]
+            "bandwidth", "peak_S"]
+    keys += [k for r in rows.values() for k in r if k.startswith("rms ")]
+    keys = list(dict.fromkeys(keys))  # the design plants' co-simulated errors, in order
     head = f"{'metric':<22}" + "".join(f"{k:>16}" for k in rows)
     lines = [head, "-" * len(head)]
     for key in keys:
@@ -192,19 +259,23 @@ def tune_scenario(scenario, out_dir, spec: Spec | None = None, method: str | Non
     With ``refine`` the design is then checked in co-simulation
     (:func:`refine_in_cosim`): of the gains on the line from the scenario's
     to the designed ones that keep the loop's robustness, the one with the
-    smallest co-simulated error over the design plants is returned -- the
-    scenario's own gains if nothing on that line does better.
+    smallest co-simulated cost wins, by ``[tuning] objective``: the nominal
+    plant's RMS error ("nominal", the default: never worse there than the
+    scenario's gains when those are robust enough to be a candidate), the
+    worst design plant's ("worst") or their weighted RMS ("mean").  A result
+    worse than the scenario's gains on the nominal plant is never silent: it
+    is printed as a warning and ``gains.json["worse_on_nominal"]`` says so.
 
-    Writes into ``out_dir``: ``gains.json`` (paper vs tuned gains, the
-    specification table, worst-case margins on the nominal and the
-    mismatched plant, damping, bandwidth, and the co-simulated RMS tracking
-    errors on the nominal plant and on the plants with mass, a1, a4 of every
-    segment scaled by ``1 + mismatch`` ("mismatched") and ``1 - mismatch``
-    ("mismatched_minus") when ``cosim``), ``bode.png``,
-    ``step.png`` and ``tuned.toml`` (the scenario with the tuned gains);
-    with ``refine``, ``gains.json`` has the candidates' co-simulated errors
-    under ``"refinement"``.  "paper" gains are the scenario's ``[controller]``
-    gains.
+    Writes into ``out_dir``: ``gains.json`` (the scenario's ("scenario") and
+    the tuned gains, ``design_plants``: every plant the design used with its
+    weight and plant parameters (the +-``mismatch`` ones, or the covariance
+    draws with ``uncertainty``), the specification table, worst-case margins
+    on each design plant, damping, bandwidth, and with ``cosim`` the
+    co-simulated RMS tracking errors of both gains on the nominal and every
+    design plant, side by side), ``bode.png``, ``step.png`` and
+    ``tuned.toml`` (the scenario with the tuned gains); with ``refine``,
+    ``gains.json`` has the candidates' co-simulated errors under
+    ``"refinement"``.  The printed report lists the design plants first.
 
     ``uncertainty`` (a :class:`softpcc.design.uncertainty.ModelUncertainty`
     or an ``identify.json``): the scenario's robot was identified, and the
@@ -233,18 +304,21 @@ def tune_scenario(scenario, out_dir, spec: Spec | None = None, method: str | Non
     from softpcc.outputs import progress
 
     with progress.step(f"designing gains ({o.method}, models linearised at {o.n_points} "
-                       f"operating points)"):
+                       f"operating points, {len(_cases_of(sc, o))} design plants, objective "
+                       f"{o.objective})"):
         d = _design_gains(sc, o)
         result, rows = _report(sc, o, d)
     files = []
     write_tuned_toml(sc.path, out / "tuned.toml", d.des.kp, d.des.kv)
     files.append("tuned.toml")
     if o.cosim:
-        with progress.step("co-simulating the scenario's and the designed gains (nominal and "
-                           "mismatched plants)"):
+        with progress.step(f"co-simulating the scenario's and the designed gains on the "
+                           f"{len(d.cases)} design plants"):
             result["cosim"] = _prove_in_cosim(sc, o, d, rows)
     table = _table(rows)
     result["table"] = table.splitlines()
+    verdict = _nominal_verdict(result.get("cosim"), o.objective)
+    result["worse_on_nominal"] = verdict is not None
     from softpcc.model.names import state_names
 
     kept = np.allclose(d.des.kp, d.kp0) and np.allclose(d.des.kv, d.kv0)
@@ -259,19 +333,49 @@ def tune_scenario(scenario, out_dir, spec: Spec | None = None, method: str | Non
     atomic_write_text(out / "gains.json", json.dumps(_jsonable(result), indent=2))
     files.append("gains.json")
     if not quiet:
-        if kept:
-            print(f"gains unchanged ({o.method}): no design did better than the scenario's "
-                  f"kp = {np.round(d.des.kp, 4).tolist()}, kv = {np.round(d.des.kv, 4).tolist()}"
-                  + (" in co-simulation (refine)" if o.refine else ""))
-        else:
-            print(f"tuned gains ({o.method}): kp = {np.round(d.des.kp, 4).tolist()}, "
-                  f"kv = {np.round(d.des.kv, 4).tolist()}")
-        print(table)
+        _print_report(o, d, kept, table, verdict)
     tuned_cs = result.get("cosim", {}).get("tuned", {})
-    return TuneResult(d.des.kp, d.des.kv, result["paper"], result["tuned"],
+    return TuneResult(d.des.kp, d.des.kv, result["scenario"], result["tuned"],
                       {"rms_error_m": tuned_cs.get("nominal", {}).get("rms_error_m"),
-                       "rms_mismatch_m": tuned_cs.get("mismatched", {}).get("rms_error_m")},
+                       "rms_design_plants_m": {k: v.get("rms_error_m")
+                                               for k, v in tuned_cs.items()},
+                       "worse_on_nominal": result["worse_on_nominal"]},
                       files)
+
+
+def _print_report(o, d, kept: bool, table: str, verdict: str | None) -> None:
+    """What ``softpcc tune`` prints: the design plants, the gains, the table, the verdict."""
+    print(f"design plants ({len(d.cases)}; objective = {o.objective}"
+          + (", refined in co-simulation" if o.refine else "") + "):")
+    for label, w, pars in d.cases:
+        what = ", ".join(f"{k} = {v:.4g}" for k, v in pars.items()) or "the scenario's plant"
+        print(f"  {label:<14} weight {w:.3g}: {what}")
+    if kept:
+        print(f"gains unchanged ({o.method}): no design did better than the scenario's "
+              f"kp = {np.round(d.des.kp, 4).tolist()}, kv = {np.round(d.des.kv, 4).tolist()}"
+              + (f" in co-simulation (refine, objective {o.objective})" if o.refine else ""))
+    else:
+        print(f"tuned gains ({o.method}): kp = {np.round(d.des.kp, 4).tolist()}, "
+              f"kv = {np.round(d.des.kv, 4).tolist()}")
+    print(table)
+    if verdict:
+        print(verdict)
+
+
+def _nominal_verdict(cosim: dict | None, objective: str) -> str | None:
+    """A warning when the tuned gains co-simulate worse than the scenario's on the nominal plant."""
+    if not cosim:
+        return None
+    a = cosim["scenario"]["nominal"]["rms_error_m"]
+    b = cosim["tuned"]["nominal"]["rms_error_m"]
+    if cosim["tuned"]["nominal"]["failed"] is None and b <= a * (1 + 1e-9):
+        return None
+    why = {"nominal": "the scenario's gains were not robust enough to be a candidate",
+           "worst": "objective = worst chose them for the worst design plant",
+           "mean": "objective = mean chose them for the design plants together"}[objective]
+    return (f"warning: the tuned gains are worse than the scenario's on the nominal plant: "
+            f"RMS {1e3 * b:.4g} mm against {1e3 * a:.4g} mm ({why}); "
+            f"--set tuning.objective='\"nominal\"' keeps the nominal plant first")
 
 
 @dataclass
@@ -289,6 +393,7 @@ class _Options:
     design_duration: float | None
     maxiter: int
     refine: bool
+    objective: str = "nominal"
     uncertainty: object = None
 
 
@@ -306,7 +411,7 @@ def _options(sc, spec, method, n_points, pade_order, estimator_delay, cosim, cos
     return _Options(spec, method, pick(n_points, "points"), pick(pade_order, "pade_order"),
                     estimator_delay, pick(cosim, "cosim"), pick(cosim_duration, "cosim_duration"),
                     pick(mismatch, "mismatch"), pick(design_duration, "design_duration"), maxiter,
-                    pick(refine, "refine"))
+                    pick(refine, "refine"), ts.objective)
 
 
 @dataclass
@@ -324,6 +429,10 @@ class _Designed:
     des: Design
     em: object
     refinement: dict | None
+    cases: list = ()
+    """The design plants ``(label, weight, plant_parameters)``, the nominal one first."""
+    ops_by_plant: dict | None = None
+    """The operating points of every design plant but the nominal (its model in the loop)."""
 
 
 def _design_cases(robot, mismatch: float, mis: dict, uncertainty=None) -> list:
@@ -342,6 +451,13 @@ def _design_cases(robot, mismatch: float, mis: dict, uncertainty=None) -> list:
         cases += [(f"+{100 * mismatch:g}%", 1.0, mis),
                   (f"-{100 * mismatch:g}%", 1.0, mismatch_parameters(robot, -mismatch))]
     return cases
+
+
+def _cases_of(sc, o: _Options) -> list:
+    """The design plants of a scenario's tuning (:func:`_design_cases`)."""
+    robot = sc.robot()
+    mis = mismatch_parameters(robot, o.mismatch) if o.mismatch else {}
+    return _design_cases(robot, o.mismatch, mis, o.uncertainty)
 
 
 def _design_gains(sc, o: _Options) -> _Designed:
@@ -365,16 +481,21 @@ def _design_gains(sc, o: _Options) -> _Designed:
         des = design_performance(em, o.spec, robot=robot, maxiter=o.maxiter)
     else:
         des = design(ops, lm, o.spec, o.method)
-    ops_mis = _mixed_points(ops, operating_points(robot, [op.q0 for op in ops],
-                                                  p=_param_vector(robot, mis),
-                                                  times=[op.t for op in ops])) if mis else None
+    # every design plant's operating points (the model's reference, that plant's dynamics)
+    by_plant = {lab: _mixed_points(ops, operating_points(robot, [op.q0 for op in ops],
+                                                         p=_param_vector(robot, pars),
+                                                         times=[op.t for op in ops]))
+                for lab, _w, pars in cases[1:]}
+    ops_mis = by_plant.get(cases[1][0]) if len(cases) > 1 else None
     refinement = None
     if o.refine:
         refinement = refine_in_cosim(sc_d, cfg_d, (kp0, kv0), (des.kp, des.kv), cases,
-                                     [ops] + ([ops_mis] if ops_mis is not None else []), lm, o.spec)
+                                     [ops] + list(by_plant.values()), lm, o.spec,
+                                     objective=o.objective)
         if refinement["chosen"] != 1.0:
             des = _refined_design(des, refinement, ops, lm, o.spec, em)
-    return _Designed(cfg, lm, ops, ops_mis, mis, kp0, kv0, paper, des, em, refinement)
+    return _Designed(cfg, lm, ops, ops_mis, mis, kp0, kv0, paper, des, em, refinement,
+                     cases, by_plant)
 
 
 def _refined_design(des: Design, refinement: dict, ops, lm, spec: Spec, em) -> Design:
@@ -394,25 +515,29 @@ def _refined_design(des: Design, refinement: dict, ops, lm, spec: Spec, em) -> D
 def _report(sc, o: _Options, d: _Designed) -> tuple[dict, dict]:
     """``gains.json``'s content, and the rows of the printed table."""
     des, tuned, paper = d.des, d.des.analysis, d.paper
-    margins = {"paper": {"nominal": _margins(paper["worst"])},
+    margins = {"scenario": {"nominal": _margins(paper["worst"])},
                "tuned": {"nominal": _margins(tuned["worst"])}}
-    if d.ops_mis is not None:
-        margins["paper"]["mismatched"] = _margins(analyse(d.ops_mis, d.lm, d.kp0, d.kv0, o.spec)["worst"])
-        margins["tuned"]["mismatched"] = _margins(analyse(d.ops_mis, d.lm, des.kp, des.kv, o.spec)["worst"])
-    rows = {"paper": dict(paper["worst"]), "tuned": dict(tuned["worst"])}
+    for lab, ops_p in (d.ops_by_plant or {}).items():
+        margins["scenario"][lab] = _margins(analyse(ops_p, d.lm, d.kp0, d.kv0, o.spec)["worst"])
+        margins["tuned"][lab] = _margins(analyse(ops_p, d.lm, des.kp, des.kv, o.spec)["worst"])
+    rows = {"scenario": dict(paper["worst"]), "tuned": dict(tuned["worst"])}
     result = {
-        "scenario": sc.name, "file": str(sc.path) if sc.path else None, "method": o.method,
+        "scenario_name": sc.name, "file": str(sc.path) if sc.path else None, "method": o.method,
+        "objective": o.objective,
         "design_parameter": {des.parameter_name: des.parameter},
         "spec": {**asdict(o.spec), "bandwidth_max": tuned["bandwidth_max"]},
         "loop_model": asdict(d.lm), "operating_points_t": [op.t for op in d.ops],
-        "mismatch": {"scale": o.mismatch, "plant_parameters": d.mis},
-        "paper": {"kp": d.kp0.tolist(), "kv": d.kv0.tolist(), "worst": paper["worst"],
-                  "checks": paper["checks"], "meets_spec": paper["meets_spec"]},
+        "design_plants": [{"label": lab, "weight": w, "plant_parameters": dict(pars)}
+                          for lab, w, pars in d.cases],
+        "scenario": {"kp": d.kp0.tolist(), "kv": d.kv0.tolist(), "worst": paper["worst"],
+                     "checks": paper["checks"], "meets_spec": paper["meets_spec"]},
         "tuned": {"kp": des.kp.tolist(), "kv": des.kv.tolist(), "worst": tuned["worst"],
                   "checks": tuned["checks"], "meets_spec": tuned["meets_spec"],
                   "per_point": [{k: v for k, v in p.items() if k != "poles"} for p in tuned["points"]]},
         "margins": margins,
     }
+    if o.uncertainty is None and d.mis:  # the +-mismatch plants (with an identification: its draws)
+        result["mismatch"] = {"scale": o.mismatch, "plant_parameters": d.mis}
     if d.refinement is not None:
         result["refinement"] = {k: v for k, v in d.refinement.items() if k not in ("kp", "kv")}
     if o.method == "performance":
@@ -420,7 +545,7 @@ def _report(sc, o: _Options, d: _Designed) -> tuple[dict, dict]:
             result["tuned"][key] = tuned.get(key)
         result["tuned"]["predicted_rms_m"] = tuned.get("predicted_rms_m")
         result["tuned"]["predicted_rms_zero_feedback_m"] = tuned.get("predicted_rms_zero_feedback_m")
-        result["paper"]["predicted_rms_m"] = predict_errors(d.em, d.kp0, d.kv0)
+        result["scenario"]["predicted_rms_m"] = predict_errors(d.em, d.kp0, d.kv0)
     return result, rows
 
 
@@ -433,18 +558,13 @@ def _prove_in_cosim(sc, o: _Options, d: _Designed, rows: dict) -> dict:
 
     sc_c = sc.with_overrides({"duration": o.cosim_duration}) if o.cosim_duration else sc
     cfg_c = loop_config(sc_c)
-    plants = {"nominal": {}}
-    if d.mis:
-        plants["mismatched"] = d.mis
-        plants["mismatched_minus"] = mismatch_parameters(sc.robot(), -o.mismatch)
+    plants = {lab: pars for lab, _w, pars in d.cases}  # the nominal first, then the design plants
     cs = {"duration_s": sc_c.duration}
-    for label, (kp, kv) in (("paper", (d.kp0, d.kv0)), ("tuned", (d.des.kp, d.des.kv))):
+    for label, (kp, kv) in (("scenario", (d.kp0, d.kv0)), ("tuned", (d.des.kp, d.des.kv))):
         cs[label] = {pl: _cosim_summary(sc_c, cfg_c, kp, kv, pp) for pl, pp in plants.items()}
-    cs["improvement"] = {pl: 1.0 - cs["tuned"][pl]["rms_error_m"] / cs["paper"][pl]["rms_error_m"]
+    cs["improvement"] = {pl: 1.0 - cs["tuned"][pl]["rms_error_m"] / cs["scenario"][pl]["rms_error_m"]
                          for pl in plants}
-    for label in ("paper", "tuned"):
-        rows[label]["rms_error_m"] = cs[label]["nominal"]["rms_error_m"]
-        if d.mis:
-            rows[label]["rms_mismatch_m"] = cs[label]["mismatched"]["rms_error_m"]
-            rows[label]["rms_mismatch_minus_m"] = cs[label]["mismatched_minus"]["rms_error_m"]
+    for label in ("scenario", "tuned"):
+        for pl in plants:
+            rows[label][f"rms {pl} [m]"] = cs[label][pl]["rms_error_m"]
     return cs

@@ -1,0 +1,188 @@
+"""Benchmark: disturbances where feedback decides (``softpcc bench disturbance``).
+
+Cases (``--cases``): E1 (one segment, the circle) and E3 (two hanging
+segments, the spiral), each with a payload picked up at the tip (+50 % of a
+segment's mass), a push on the tip (0.05 N along x for 0.5 s) and a bellow
+that leaks (bellow 1 delivers 70 %), all at t = 5 s and applied by the plant
+FMU (``[disturbance]``).  Per case, four controllers, each co-simulated once:
+
+* ``scenario``: the scenario's gains (the paper's), no outer loop;
+* ``tuned``: the joint loop's gains of ``softpcc tune`` on that scenario
+  (:func:`softpcc.design.tuning.tune_scenario`, performance design,
+  co-simulated refinement; computed here, or ``gains`` given);
+* ``scenario+task`` and ``tuned+task``: the same with the task-space outer
+  loop, its integral gain designed by python-control for that joint loop
+  (:func:`softpcc.design.tuning.linear.design_task_space`: phase margin
+  >= 45 deg, gain margin >= 6 dB with the camera's latency and frame hold).
+
+Figures per run: the RMS tip error over the 2 s after the event, the time
+after the event from which the error stays below 0.2 mm, and the nominal
+tracking (RMS from the end of the lead-in to the event: the same run before
+its disturbance).  ``out``: a figure per case (error against time around the
+event), ``disturbance_<case>.png``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from softpcc.bench import machine
+from softpcc.errors import SoftPCCError
+from softpcc.paths import REPO_ROOT
+
+PUSH = {"disturbance.payload_mass": 0.0, "disturbance.push_force": [0.05, 0.0, 0.0],
+        "disturbance.push_t": 5.0, "disturbance.push_duration": 0.5}
+LEAK = {"disturbance.payload_mass": 0.0, "disturbance.leak_bellow": 1,
+        "disturbance.leak_gain": 0.7, "disturbance.leak_t": 5.0}
+CASES = {"E1_payload": ("e1_payload.toml", {}), "E1_push": ("e1_push.toml", {}),
+         "E1_leak": ("e1_leak.toml", {}), "E3_payload": ("e3_payload.toml", {}),
+         "E3_push": ("e3_payload.toml", PUSH), "E3_leak": ("e3_payload.toml", LEAK)}
+WINDOW = 2.0
+"""[s] after the event over which the disturbance response's RMS is taken."""
+BAND = 0.2e-3
+"""[m] the error the outer loop should bring the tip within (issue 23's target)."""
+
+
+def response_metrics(t, err, t_event: float, t_start: float, window: float = WINDOW,
+                     band: float = BAND) -> dict:
+    """RMS over ``[t_event, t_event + window)``, nominal RMS over ``[t_start, t_event)``,
+    and ``settle_s``: the time after the event from which ``err < band`` to the end of the
+    window (None if it never is; 0 if it always was)."""
+    t, err = np.asarray(t, float), np.asarray(err, float)
+    after = (t >= t_event) & (t < t_event + window)
+    before = (t >= t_start) & (t < t_event)
+    e = err[after]
+    out_of_band = np.nonzero(e >= band)[0]
+    if out_of_band.size == 0:
+        settle = 0.0
+    elif out_of_band[-1] == e.size - 1:
+        settle = None
+    else:
+        settle = float(t[after][out_of_band[-1] + 1] - t_event)
+    return {"rms_after_m": float(np.sqrt(np.mean(e ** 2))),
+            "max_after_m": float(e.max()),
+            "nominal_rms_m": float(np.sqrt(np.mean(err[before] ** 2))),
+            "settle_s": settle}
+
+
+def task_design(sc, cfg, kp, kv) -> dict:
+    """The outer loop's integral gain for a joint loop ``kp, kv`` (python-control)."""
+    from softpcc.design.tuning.linear import (Spec, design_task_space, loop_model_of,
+                                             scenario_operating_points, tip_jacobians)
+
+    lm = loop_model_of(cfg)
+    ops = scenario_operating_points(sc, 5, cfg)
+    cam = sc.sensors.camera
+    d = design_task_space(ops, lm, kp, kv, tip_jacobians(sc.robot(), ops, sc.ik.model),
+                          cam.latency, cam.rate_hz,
+                          Spec(pm_min_deg=sc.tuning.pm_min_deg, gm_min_db=sc.tuning.gm_min_db))
+    out = d.to_dict()
+    out.pop("scanned")
+    return out
+
+
+def _run(sc, cfg, kp, kv, task=(0.0, 0.0)):
+    from softpcc.loop.scenario_run import run_scenario
+
+    c = dataclasses.replace(cfg, task_space=tuple(task), controller=dataclasses.replace(
+        cfg.controller, kp=np.broadcast_to(np.asarray(kp, float), cfg.controller.kp.shape).copy(),
+        kv=np.broadcast_to(np.asarray(kv, float), cfg.controller.kv.shape).copy()))
+    return run_scenario(sc, cfg=c)
+
+
+def _tuned_gains(sc) -> tuple[np.ndarray, np.ndarray]:
+    from softpcc.design.tuning import tune_scenario
+
+    with tempfile.TemporaryDirectory() as tmp:
+        r = tune_scenario(sc, tmp, quiet=True, cosim=False)
+    return np.asarray(r.kp, float), np.asarray(r.kv, float)
+
+
+def run_case(name: str, gains=None, out: Path | None = None) -> dict:
+    """One case: the four controllers, their metrics and (``out``) the figure."""
+    from softpcc.loop.config import loop_config
+    from softpcc.scenario import load_scenario
+
+    file, overrides = CASES[name]
+    sc = load_scenario(REPO_ROOT / "scenarios" / file, overrides)
+    (kind, t_event), = sc.disturbance.events
+    cfg = loop_config(sc)
+    kp0, kv0 = cfg.controller.kp, cfg.controller.kv
+    kp1, kv1 = gains if gains is not None else _tuned_gains(sc)
+    t_start = sc.simulation.lead_in + sc.regulator.delay
+    rows, curves = {}, {}
+    for label, (kp, kv) in (("scenario", (kp0, kv0)), ("tuned", (kp1, kv1))):
+        design = task_design(sc, cfg, kp, kv)
+        for task in (False, True):
+            lab = label + ("+task" if task else "")
+            res = _run(sc, cfg, kp, kv, (0.0, design["ki"]) if task else (0.0, 0.0))
+            failed = res.summary.get("failed")
+            m = response_metrics(res.t, res["err"], t_event, t_start)
+            rows[lab] = {**m, "failed": failed, "kp": np.asarray(kp).tolist(),
+                         "kv": np.asarray(kv).tolist(),
+                         "task_ki": design["ki"] if task else 0.0}
+            if task:
+                rows[lab]["task_design"] = design
+            curves[lab] = (res.t, res["err"])
+    base = rows["scenario"]
+    for lab, r in rows.items():
+        r["improvement_after"] = 1.0 - r["rms_after_m"] / base["rms_after_m"]
+        r["nominal_ratio"] = r["nominal_rms_m"] / base["nominal_rms_m"]
+    result = {"case": name, "scenario": str(file), "overrides": overrides, "event": kind,
+              "t_event": t_event, "runs": rows}
+    if out is not None:
+        result["figure"] = str(_figure(name, sc, t_event, curves, rows, Path(out)))
+    return result
+
+
+def _figure(name, sc, t_event, curves, rows, out: Path) -> Path:
+    from matplotlib.figure import Figure
+
+    from softpcc.outputs.results import save_figure
+
+    fig = Figure(figsize=(9, 5.2), layout="constrained")
+    ax = fig.subplots()
+    styles = {"scenario": ("C0", "-"), "tuned": ("C1", "-"), "scenario+task": ("C0", "--"),
+              "tuned+task": ("C1", "--")}
+    for lab, (t, e) in curves.items():
+        win = (t >= t_event - 1.0) & (t <= t_event + 3.0)
+        r = rows[lab]
+        settle = "never" if r["settle_s"] is None else f"{r['settle_s']:.2f} s"
+        c, ls = styles[lab]
+        ax.plot(t[win] - t_event, 1e3 * e[win], color=c, ls=ls, lw=1.1,
+                label=f"{lab}: RMS over 2 s {1e3 * r['rms_after_m']:.3g} mm, < 0.2 mm after {settle}")
+    ax.axvline(0, color="k", lw=0.6)
+    ax.axvspan(0, WINDOW, color="0.92", zorder=0, label="the 2 s after the event (RMS window)")
+    ax.axhline(1e3 * BAND, color="C3", lw=0.8, ls=":", label="0.2 mm")
+    ax.set_yscale("log")
+    ax.set_xlabel(f"time after the {rows and next(iter(CASES[name][1]), None) and '' or ''}event [s]")
+    ax.set_xlabel("t - t_event [s]")
+    ax.set_ylabel("tip error |x - x_d| [mm]")
+    ax.set_title(f"{name.replace('_', ': ')} at t = {t_event:g} s — {sc.name}", fontsize=10)
+    ax.grid(True, which="both", lw=0.3)
+    ax.legend(fontsize=8, loc="upper right")
+    path = out / f"disturbance_{name}.png"
+    out.mkdir(parents=True, exist_ok=True)
+    save_figure(fig, path, dpi=110)
+    return path
+
+
+def run(cases=None, out: str | None = None) -> dict:
+    """All cases (``cases``: a subset of :data:`CASES`); figures into ``out`` if given."""
+    names = list(cases) if cases else list(CASES)
+    bad = [c for c in names if c not in CASES]
+    if bad:
+        raise SoftPCCError(f"bench disturbance: unknown case(s) {', '.join(bad)}; "
+                           f"known: {', '.join(CASES)}")
+    from softpcc.outputs import progress
+
+    results = []
+    for name in names:
+        with progress.step(f"bench disturbance: {name}"):
+            results.append(run_case(name, out=Path(out) if out else None))
+    return {"machine": machine(), "cases": results}
