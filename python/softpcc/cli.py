@@ -624,9 +624,11 @@ def cmd_export_ssp(args) -> int:
 
 # options of `softpcc bench`, each passed to the kinds whose run() takes it
 _BENCH_FLAGS = {
-    "--cases": dict(default=None, help="ik, cosim, study, first-run, learn, gap: comma-separated "
-                                       "subset of the cases (study: serial,ceiling,cold,warm,tax; "
-                                       "first-run: warm,cold; gap: E1,E3,E4,tune,tune_E3,tune_E4)"),
+    "--cases": dict(default=None, help="ik, cosim, study, first-run, learn, gap, disturbance: "
+                                       "comma-separated subset of the cases (study: serial,ceiling,"
+                                       "cold,warm,tax; first-run: warm,cold; gap: E1,E3,E4,tune,"
+                                       "tune_E3,tune_E4; disturbance: E1_payload,E1_push,E1_leak,"
+                                       "E3_payload,E3_push,E3_leak)"),
     "--repeats": dict(type=int, default=None,
                       help="ik, fmu, cosim, first-run: repeats (median reported); study: rounds of the cases in alternation (each round's ratios and their median)"),
     "--points": dict(type=int, default=None, help="ik: targets per case (default all)"),
@@ -641,6 +643,7 @@ _BENCH_FLAGS = {
     "--workers": dict(type=int, default=None, help="study: Dask workers (default 2)"),
     "--trials": dict(type=int, default=None, help="learn, gap: trials per case (default 10)"),
     "--seeds": dict(type=int, default=None, help="identify: noisy repeats (default 5)"),
+    "--out": dict(default=None, help="disturbance: folder for the figures"),
 }
 
 
@@ -723,7 +726,8 @@ def bench_lines(result: Any) -> list[str]:
 def _args_bench(sp: argparse.ArgumentParser) -> None:
     """``softpcc bench``'s arguments."""
     sp.add_argument("kind", choices=("ik", "fmu", "cosim", "study", "plant_step", "first-run",
-                                       "sections", "elastica", "learn", "identify", "gap"),
+                                       "sections", "elastica", "learn", "identify", "gap",
+                                       "disturbance"),
                     help="which benchmark")
     sp.add_argument("--json", action="store_true", help="print the full JSON")
     for flag, kw in _BENCH_FLAGS.items():
@@ -752,6 +756,9 @@ def _args_bench(sp: argparse.ArgumentParser) -> None:
                  "  gap   data -> identify -> tune -> learn -> run on the robot != model plant\n"
                  "         (--cases E1,E3,E4,tune,tune_E3,tune_E4; tune is E1; a tune case reuses\n"
                  "         its scenario's identification when both run)\n"
+                 "  disturbance  payload, push, leak on E1 and two-segment E3: scenario vs tuned\n"
+                 "         gains, with and without the task-space outer loop (--cases E1_payload,\n"
+                 "         ..., E3_leak; --out DIR for the figures)\n"
                  "options apply to the kinds listed in their help; others are refused.")
 def cmd_bench(args) -> int:
     """``softpcc bench``: run a benchmark, print its JSON (``--json``) or a summary."""

@@ -72,15 +72,17 @@ def response_metrics(t, err, t_event: float, t_start: float, window: float = WIN
 
 def task_design(sc, cfg, kp, kv) -> dict:
     """The outer loop's integral gain for a joint loop ``kp, kv`` (python-control)."""
-    from softpcc.design.tuning.linear import (Spec, design_task_space, loop_model_of,
-                                             scenario_operating_points, tip_jacobians)
+    from softpcc.design.tuning.linear import (Spec, azimuth_rates, design_task_space,
+                                             loop_model_of, scenario_operating_points,
+                                             tip_jacobians)
 
     lm = loop_model_of(cfg)
-    ops = scenario_operating_points(sc, 5, cfg)
+    ops = scenario_operating_points(sc, 5, cfg)[1:]  # the first is the start, before the path
     cam = sc.sensors.camera
     d = design_task_space(ops, lm, kp, kv, tip_jacobians(sc.robot(), ops, sc.ik.model),
                           cam.latency, cam.rate_hz,
-                          Spec(pm_min_deg=sc.tuning.pm_min_deg, gm_min_db=sc.tuning.gm_min_db))
+                          Spec(pm_min_deg=sc.tuning.pm_min_deg, gm_min_db=sc.tuning.gm_min_db),
+                          azimuth_rates=azimuth_rates(sc, ops))
     out = d.to_dict()
     out.pop("scanned")
     return out

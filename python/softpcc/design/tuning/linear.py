@@ -504,16 +504,25 @@ class TaskSpaceDesign:
 
 
 def task_space_frf(op: OperatingPoint, lm: LoopModel, kp, kv, J: np.ndarray,
-                   w: np.ndarray) -> np.ndarray:
+                   w: np.ndarray, omega: float = 0.0) -> np.ndarray:
     """(W, 3, 3): the tip's response to a correction ``v`` of the task reference.
 
     The correction enters as ``dq = J^+ v`` with its static pressures fed
     forward (the loop's closed-loop ``q_d -> q`` of :func:`loop_models`:
     linearised K + G feedforward, PD feedback, regulators, Padé delays) and
     is seen at the tip through ``J``.
+
+    ``omega`` [rad/s]: the azimuth frame's rate (the reference sweeping round
+    the base axis).  The outer loop lives in that frame and feeds forward the
+    corrected reference's dynamics for a correction at rest in it, so what it
+    meets at its frequency ``w`` is the robot at ``w + omega`` relative to the
+    robot at ``omega``: ``T(j(w + omega)) T(j omega)^-1`` (``w < 0`` is another
+    branch: in the rotating frame radial and tangential are one complex signal).
     """
     T = loop_models(op, lm, kp, kv, per_segment=False).closed_loop
-    Tw = np.moveaxis(np.asarray(T(1j * w)), -1, 0)  # (W, n, n)
+    Tw = np.moveaxis(np.asarray(T(1j * (w + omega))), -1, 0)  # (W, n, n)
+    if omega:
+        Tw = Tw @ np.linalg.inv(np.asarray(T(1j * omega)))[None]
     Jp = np.linalg.pinv(J)
     return J[None] @ Tw @ Jp[None]
 
@@ -529,7 +538,7 @@ def task_space_loop(op, lm: LoopModel, kp, kv, J, w, ki: float, kt: float,
 
 def design_task_space(ops, lm: LoopModel, kp, kv, jacobians, camera_latency: float,
                       frame_rate: float, spec: Spec | None = None, kt: float = 0.0,
-                      ki_grid=None) -> TaskSpaceDesign:
+                      ki_grid=None, azimuth_rates=None) -> TaskSpaceDesign:
     """The largest integral gain of the outer loop meeting the phase and gain margins everywhere.
 
     The loop (:func:`task_space_loop`) includes the camera's latency and the
@@ -540,8 +549,12 @@ def design_task_space(ops, lm: LoopModel, kp, kv, jacobians, camera_latency: flo
     the camera-noise gain: the RMS of the complementary sensitivity
     ``|L / (1 + L)|`` over the camera's Nyquist band ``[0, pi fps]`` (white
     noise on the frames), so the tip's noise is about ``noise_gain x`` the
-    camera's noise.  ``ki = 0`` when no gain on the
-    grid meets the margins.
+    camera's noise.  ``ki = 0`` when no gain on the grid meets the margins.
+    ``azimuth_rates`` [rad/s, one per operating point]: the reference's rate
+    round the base axis (:func:`task_space_frf`, :func:`azimuth_rates`); both
+    branches ``w > 0`` and ``w < 0`` of the loop in the rotating frame are
+    checked (without them the design allowed a gain that rang at about the
+    path's own rate in co-simulation, measured on E1).
     """
     spec = spec or Spec()
     w = np.logspace(-2, math.log10(math.pi * frame_rate), 400)
@@ -549,10 +562,20 @@ def design_task_space(ops, lm: LoopModel, kp, kv, jacobians, camera_latency: flo
     grid = np.logspace(-2, 1.5, 36) if ki_grid is None else np.asarray(ki_grid, float)
     best = None
     scanned = []
+    # the plant's part of the loop does not depend on the gains: once per operating point
+    rates = [0.0] * len(ops) if azimuth_rates is None else list(azimuth_rates)
+    plant = []
+    for op, J, om in zip(ops, jacobians, rates):
+        for sign in ((1.0, -1.0) if om else (1.0,)):
+            Mw = task_space_frf(op, lm, kp, kv, J, sign * w, om)
+            P = np.stack([Mw[:, i, i] for i in range(3)], axis=1) \
+                * np.exp(-1j * sign * w * delay)[:, None]
+            # the negative branch conjugated: C(-jw) = conj(C(jw)), the same arithmetic on w > 0
+            plant.append(P if sign > 0 else np.conj(P))
     for ki in grid:
         pm, gm, wc, ng = math.inf, math.inf, 0.0, 0.0
-        for op, J in zip(ops, jacobians):
-            L = task_space_loop(op, lm, kp, kv, J, w, float(ki), kt, delay)
+        for P in plant:
+            L = (kt + float(ki) / (1j * w))[:, None] * P
             for i in range(3):
                 if np.max(np.abs(L[:, i])) < 1e-9:  # an axis the robot cannot move (planar y)
                     continue
@@ -569,6 +592,18 @@ def design_task_space(ops, lm: LoopModel, kp, kv, jacobians, camera_latency: flo
         return TaskSpaceDesign(0.0, kt, math.inf, math.inf, 0.0, 0.0, scanned)
     return TaskSpaceDesign(best["ki"], kt, best["pm_deg"], best["gm_db"], best["crossover"],
                            best["noise_gain"], scanned)
+
+
+def azimuth_rates(sc, ops, dt: float = 1e-3) -> list[float]:
+    """The desired tip's rate round the base axis [rad/s] at each operating point's time
+    (0 within 1 mm of the axis, where the azimuth frame fades out)."""
+    out = []
+    for op in ops:
+        P = sc.targets_at(np.array([op.t - dt, op.t + dt]))
+        a = np.arctan2(P[:, 1], P[:, 0])
+        near = np.hypot(P[:, 0], P[:, 1]).min() < 1e-3
+        out.append(0.0 if near else float(np.angle(np.exp(1j * (a[1] - a[0])))) / (2 * dt))
+    return out
 
 
 def tip_jacobians(robot, ops, model: str = "polygon") -> list[np.ndarray]:
