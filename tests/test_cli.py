@@ -415,7 +415,7 @@ def test_tune_takes_method_and_spec_from_the_command_line(tmp_path, capsys):
     rc = cli.main(["tune", str(ROOT / "scenarios" / "e1_circle.toml"), "--out", str(out),
                    "--set", "duration=1.0", "--set", 'tuning.method="pole"',
                    "--set", "tuning.zeta_design=0.8", "--set", "tuning.points=3",
-                   "--set", "tuning.cosim=false"])
+                   "--set", "tuning.cosim=false", "--set", "tuning.refine=false"])
     assert rc == 0, capsys.readouterr().err
     g = json.loads((out / "gains.json").read_text())
     assert g["method"] == "pole" and g["spec"]["zeta_design"] == 0.8

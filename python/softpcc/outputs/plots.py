@@ -334,13 +334,30 @@ def plot_tracking(t: np.ndarray, desired: np.ndarray, actual: np.ndarray,
     return save_figure(fig, path_png, dpi=dpi)
 
 
+_EVENT_TEXT = {"payload": "payload picked up", "push": "push", "leak": "bellow leaks"}
+
+
+def disturbance_events(record: dict | None) -> list[tuple[str, float]]:
+    """``(kind, t)`` of the disturbances a run's ``summary["plant"]["disturbance"]`` records."""
+    d = record or {}
+    out = []
+    if d.get("payload_mass", 0) > 0:
+        out.append(("payload", float(d["payload_t"])))
+    if d.get("push_duration", 0) > 0 and any(d.get("push_force", ())):
+        out.append(("push", float(d["push_t"])))
+    if d.get("leak_bellow", 0) > 0 and d.get("leak_gain", 1) < 1:
+        out.append(("leak", float(d["leak_t"])))
+    return out
+
+
 def plot_error(t: np.ndarray, error: np.ndarray, path_png: str | os.PathLike, *,
                reference: np.ndarray | None = None, transient: float | None = None,
-               title: str | None = None, dpi: int = 100) -> Path:
+               title: str | None = None, dpi: int = 100, events=()) -> Path:
     """Tip position error over time [mm]; with ``reference`` (N, 3) also as % of |x_d|.
 
     ``transient`` [s]: the lead-in, shaded; the RMS and maximum in the
-    legend are those after it (as in ``summary.json``).
+    legend are those after it (as in ``summary.json``).  ``events``:
+    ``(kind, t)`` of disturbances (:func:`disturbance_events`), marked.
     """
     t = np.asarray(t, float)
     e = np.asarray(error, float).reshape(-1)
@@ -353,8 +370,12 @@ def plot_error(t: np.ndarray, error: np.ndarray, path_png: str | os.PathLike, *,
     _lead_in(axs[0], transient, label=True)
     axs[0].plot(t, e * _MM, color="tab:red", lw=0.9,
                 label=f"after lead-in: RMS {rms * _MM:.3g} mm, max {mx * _MM:.3g} mm")
+    for k, (kind, te) in enumerate(events):
+        for a in axs:
+            a.axvline(te, color="k", lw=0.8, ls="--",
+                      label=f"{_EVENT_TEXT.get(kind, kind)}, t = {te:g} s" if a is axs[0] else None)
     axs[0].set_ylabel("‖x − x_d‖ [mm]")
-    axs[0].legend(fontsize=8, loc="upper right")
+    axs[0].legend(fontsize=8, loc="upper left" if events else "upper right")
     if reference is not None:
         ref = np.linalg.norm(np.asarray(reference, float).reshape(-1, 3), axis=1)
         _lead_in(axs[1], transient)
@@ -571,7 +592,9 @@ def run_figure_jobs(columns: Mapping[str, np.ndarray], units: Mapping[str, str],
         (plot_states, (t, block("q_d."), stack(["q." + nm for nm in snames]), p("states")),
          dict(estimated=block("q_hat."),
               labels=[state_label(nm, units.get("q." + nm, "")) for nm in snames], **kw)),
-        (plot_error, (t, np.asarray(c["err"], float), p("error")), dict(reference=des, **kw)),
+        (plot_error, (t, np.asarray(c["err"], float), p("error")),
+         dict(reference=des, events=disturbance_events((info.get("plant") or {}).get("disturbance")),
+              **kw)),
         (plot_pressures, (t, stack([k + "_cmd" for k in pressures]), stack(pressures),
                           p("pressures")), dict(limits=tuple(lim) if lim else None, **kw)),
     ]
