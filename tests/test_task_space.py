@@ -48,7 +48,8 @@ def test_correction_moves_the_tip_by_the_asked_amount(e1):
     z0 = np.zeros(3)
     e = np.array([2e-5, -1e-5, 3e-5])  # the azimuth frame at p_cap = FK(q) takes it as it is
     p = kin.pose(L0 * q)[0]
-    dq, du, zn = (np.asarray(x).ravel() for x in _T(e1)(q, 0 * q, 0 * q, e, p, 1, z0, 0.0, 1.0,
+    h = 4e-3
+    dq, du, zn = (np.asarray(x).ravel() for x in _T(e1)(q, q, q, h, e, p, 1, z0, 0.0, 1.0,
                                                           1.0, dyn.p0))
     assert np.allclose(np.linalg.norm(zn), np.linalg.norm(e), rtol=1e-2)  # dt e, turned
     # radial and tangential fade near the axis: r^2 / (r^2 + TASK_AXIS_RADIUS^2)
@@ -59,24 +60,27 @@ def test_correction_moves_the_tip_by_the_asked_amount(e1):
     assert np.allclose(moved, fade * e, atol=1e-3 * np.linalg.norm(e))
     F = lambda x: dyn.gravity(x) + dyn.stiffness(x)
     assert np.allclose(dyn.input_matrix() @ du, F(q + dq) - F(q), rtol=1e-3, atol=1e-9)
-    zero = [np.asarray(x).ravel() for x in _T(e1)(q, ref.qd[500], ref.qdd[500], e, p, 1, z0,
+    zero = [np.asarray(x).ravel() for x in _T(e1)(ref.q[499], q, ref.q[501], h, e, p, 1, z0,
                                                    0.0, 0.0, 1.0, dyn.p0)][:2]
     assert all(np.all(x == 0) for x in zero)  # no gain, no correction: bit for bit
 
 
 def test_correction_rates_are_its_derivatives_along_the_reference(e1):
-    """du with the rates = M dq'' + D dq' + d(K+G)/dq dq, dq', dq'' by finite differences in time."""
+    """du = M dq'' + D dq' + d(K+G)/dq dq, with dq', dq'' the derivatives in time of the
+    correction at rest in the azimuth frame (on a finer grid than the law's rows)."""
     sc, cfg, ref, dyn = e1
     h = cfg.step
     T = _T(e1)
     w = np.array([1e-3, 0.5e-3, 0.2e-3])
     p_cap = np.array([1.0, 0.0, 0.0])  # azimuth 0: e_local = e
     k = 400
-    dqs = [np.asarray(T(ref.q[j], ref.qd[j], ref.qdd[j], w, p_cap, 1, np.zeros(3), 0.0, 1.0, 1.0,
-                        dyn.p0)[0]).ravel() for j in (k - 1, k, k + 1)]
-    du = np.asarray(T(ref.q[k], ref.qd[k], ref.qdd[k], w, p_cap, 1, np.zeros(3), 0.0, 1.0, 1.0,
-                      dyn.p0)[1]).ravel()
-    rate, acc = (dqs[2] - dqs[0]) / (2 * h), (dqs[2] - 2 * dqs[1] + dqs[0]) / h ** 2
+    row = lambda j: ref.q[j - 1:j + 2]
+    du = np.asarray(T(*row(k), h, w, p_cap, 1, np.zeros(3), 0.0, 1.0, 1.0, dyn.p0)[1]).ravel()
+    # dq at t_k and t_k +- h/2 (the reference interpolated by its own rates): half the step
+    qm = lambda s: ref.q[k] + s * ref.qd[k] + 0.5 * s * s * ref.qdd[k]
+    dqs = [np.asarray(T(qm(s), qm(s), qm(s), h, w, p_cap, 1, np.zeros(3), 0.0, 1.0, 1.0,
+                        dyn.p0)[0]).ravel() for s in (-h / 2, 0.0, h / 2)]
+    rate, acc = (dqs[2] - dqs[0]) / h, (dqs[2] - 2 * dqs[1] + dqs[0]) / (h / 2) ** 2
     q = ref.q[k]
     F = lambda x: dyn.gravity(x) + dyn.stiffness(x)
     tau = dyn.mass_matrix(q) @ acc + dyn.damping(rate) + F(q + dqs[1]) - F(q)

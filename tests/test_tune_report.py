@@ -176,3 +176,17 @@ def test_step_figure_tells_operating_points_apart_and_says_feedforward_alone(e1_
     assert "the K + G feedforward alone" in " ".join(t.get_text() for t in ax.texts)
     legend = [t.get_text() for lg in fig.legends for t in lg.get_texts()]
     assert all(f"t = {op.t:.3g} s" in legend for op in ops)
+
+
+@pytest.mark.slow
+def test_tune_on_e1_is_not_worse_where_the_user_looks(tmp_path):
+    """Issue 23: on E1, tune shipped kv = 175 on bending, nominal RMS 0.526 mm against the
+    scenario's 0.030 mm.  With the default objective ("nominal") the co-simulated result on
+    the nominal plant is never worse than the scenario's gains, and says so."""
+    from softpcc.design.tuning import tune_scenario
+
+    tune_scenario(E1, tmp_path, cosim_duration=4.0, design_duration=4.0, quiet=True)
+    g = json.loads((tmp_path / "gains.json").read_text())
+    cs = g["cosim"]
+    assert g["objective"] == "nominal" and not g["worse_on_nominal"]
+    assert cs["tuned"]["nominal"]["rms_error_m"] <= cs["scenario"]["nominal"]["rms_error_m"]

@@ -147,7 +147,7 @@ def _figure(name, sc, t_event, curves, rows, out: Path) -> Path:
 
     from softpcc.outputs.results import save_figure
 
-    fig = Figure(figsize=(9, 5.2), layout="constrained")
+    fig = Figure(figsize=(9, 6.0), layout="constrained")
     ax = fig.subplots()
     styles = {"scenario": ("C0", "-"), "tuned": ("C1", "-"), "scenario+task": ("C0", "--"),
               "tuned+task": ("C1", "--")}
@@ -162,20 +162,43 @@ def _figure(name, sc, t_event, curves, rows, out: Path) -> Path:
     ax.axvspan(0, WINDOW, color="0.92", zorder=0, label="the 2 s after the event (RMS window)")
     ax.axhline(1e3 * BAND, color="C3", lw=0.8, ls=":", label="0.2 mm")
     ax.set_yscale("log")
-    ax.set_xlabel(f"time after the {rows and next(iter(CASES[name][1]), None) and '' or ''}event [s]")
-    ax.set_xlabel("t - t_event [s]")
-    ax.set_ylabel("tip error |x - x_d| [mm]")
+    ax.set_xlabel("t − t_event [s]")
+    ax.set_ylabel("tip error ‖x − x_d‖ [mm]")
     ax.set_title(f"{name.replace('_', ': ')} at t = {t_event:g} s — {sc.name}", fontsize=10)
     ax.grid(True, which="both", lw=0.3)
-    ax.legend(fontsize=8, loc="upper right")
+    fig.legend(*ax.get_legend_handles_labels(), fontsize=8, loc="outside lower center", ncol=2,
+               frameon=False)
     path = out / f"disturbance_{name}.png"
     out.mkdir(parents=True, exist_ok=True)
     save_figure(fig, path, dpi=110)
     return path
 
 
-def run(cases=None, out: str | None = None) -> dict:
-    """All cases (``cases``: a subset of :data:`CASES`); figures into ``out`` if given."""
+def redraw(result: dict, out) -> list[Path]:
+    """The figures of a finished :func:`run` again (its controllers re-run, same seeds)."""
+    from softpcc.loop.config import loop_config
+    from softpcc.scenario import load_scenario
+
+    paths = []
+    for case in result["cases"]:
+        name = case["case"]
+        file, overrides = CASES[name]
+        sc = load_scenario(REPO_ROOT / "scenarios" / file, overrides)
+        cfg = loop_config(sc)
+        curves = {}
+        for lab, r in case["runs"].items():
+            res = _run(sc, cfg, r["kp"], r["kv"], (0.0, r["task_ki"]))
+            curves[lab] = (res.t, res["err"])
+        paths.append(_figure(name, sc, case["t_event"], curves, case["runs"], Path(out)))
+    return paths
+
+
+def run(cases=None, out: str | None = None, tuned_from: str | None = None) -> dict:
+    """All cases (``cases``: a subset of :data:`CASES`); figures into ``out`` if given.
+
+    ``tuned_from``: the JSON of an earlier run whose "tuned" gains are used instead of
+    running ``tune`` again (it is deterministic: the same gains, 2-5 min a case saved).
+    """
     names = list(cases) if cases else list(CASES)
     bad = [c for c in names if c not in CASES]
     if bad:
@@ -183,8 +206,15 @@ def run(cases=None, out: str | None = None) -> dict:
                            f"known: {', '.join(CASES)}")
     from softpcc.outputs import progress
 
+    earlier = {}
+    if tuned_from:
+        import json
+
+        for c in json.loads(Path(tuned_from).read_text())["cases"]:
+            r = c["runs"]["tuned"]
+            earlier[c["case"]] = (np.asarray(r["kp"], float), np.asarray(r["kv"], float))
     results = []
     for name in names:
         with progress.step(f"bench disturbance: {name}"):
-            results.append(run_case(name, out=Path(out) if out else None))
+            results.append(run_case(name, gains=earlier.get(name), out=Path(out) if out else None))
     return {"machine": machine(), "cases": results}

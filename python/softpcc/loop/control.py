@@ -255,8 +255,9 @@ def control_function(robot: Robot, dyn) -> ca.Function:
 # the task-space outer loop (issue 23): the camera's tip error, PI, through the IK's Jacobian
 # ---------------------------------------------------------------------------
 TASK_DAMPING = 1e-3
-"""Damping [m] of the outer loop's least-squares inverse of the tip Jacobian (a
-correction of a few mm never asks for a large configuration change near a singular pose)."""
+"""Damping of the outer loop's inverse of the tip Jacobian, relative to the tip's mean
+compliance (``d^2 = TASK_DAMPING^2 trace(J K^-1 J^T) / 3``): a correction of a few mm
+never asks for a large configuration change near a singular pose."""
 
 
 TASK_AXIS_RADIUS = 1e-3
@@ -285,13 +286,19 @@ def task_space_function(robot: Robot, dyn, model: str = "polygon") -> ca.Functio
 
     It corrects the reference ``q_r`` where the correction will act (the
     reference previewed by the regulators' delay and lag, with its rates
-    ``qd_r, qdd_r``) by ``dq(q_r) = J^T (J J^T + d^2 I)^-1 R(q_r) w / L0``:
-    ``R`` the azimuth frame of the reference's tip, ``J`` the IK's tip
-    Jacobian (:func:`softpcc.model.kinematics.kinematics`, in the IK's
-    ``x = (dL, theta_x, theta_y) = L0 q``), ``d`` = :data:`TASK_DAMPING`.
-    With ``w`` held, ``dq`` moves with the reference: its rates
-    ``dq' = ddq/dq qd_r``, ``dq'' = d(dq')/dq qd_r + ddq/dq qdd_r`` are
-    exact derivatives along it, and the pressures of the corrected
+    ``qd_r, qdd_r``) by the compliance-weighted inverse ``dq(q_r) = K^-1 J^T
+    (J K^-1 J^T + d^2 I)^-1 R(q_r) w``: ``R`` the azimuth frame of the
+    reference's tip, ``J`` the IK's tip Jacobian
+    (:func:`softpcc.model.kinematics.kinematics`, in the IK's ``x = (dL,
+    theta_x, theta_y) = L0 q``, times ``L0``), ``K = d(K + G)/dq`` the static
+    stiffness, ``d`` = :data:`TASK_DAMPING` (relative): ``dq`` is the
+    deflection a tip force would make and
+    ``J dq = v`` (one segment, ``J`` square: ``J^-1 v``).
+    With ``w`` held, ``dq`` moves with the reference: its rates along it,
+    ``dq'`` and ``dq''``, are central differences over the reference's
+    neighbouring rows ``q_prev, q_next`` (``h`` apart; the exact
+    directional derivatives of this ``dq`` cost 20 times the operations on
+    two segments), and the pressures of the corrected
     reference are fed forward, linearised: ``du_ff = H^+ (M(q_r) dq'' +
     D dq' + d(K + G)/dq dq)``.  So the outer loop's plant is the model's
     identity at every speed of the path (without the rates, a correction
@@ -302,33 +309,43 @@ def task_space_function(robot: Robot, dyn, model: str = "polygon") -> ca.Functio
     Returns
     -------
     casadi.Function
-        ``(q_r, qd_r, qdd_r, e, p_cap, new, z, kt, ki, dt, p) -> (dq, du_ff, z_next)``;
+        ``(q_prev, q_r, q_next, h, e, p_cap, new, z, kt, ki, dt, p) -> (dq, du_ff, z_next)``;
         with ``kt = ki = 0``, ``dq`` and ``du_ff`` are exactly zero.
     """
     from softpcc.model.kinematics import kinematics
 
     n = dyn.n
-    q_r, qd_r, qdd_r = (ca.SX.sym(nm, n) for nm in ("q_r", "qd_r", "qdd_r"))
+    q_prev, q_r, q_next = (ca.SX.sym(nm, n) for nm in ("q_prev", "q_r", "q_next"))
+    h = ca.SX.sym("h")
     z, e, p_cap, new = ca.SX.sym("z", 3), ca.SX.sym("e", 3), ca.SX.sym("p_cap", 3), ca.SX.sym("new")
     kt, ki, dt = ca.SX.sym("kt"), ca.SX.sym("ki"), ca.SX.sym("dt")
     p = ca.SX.sym("p", len(dyn.p0))
     L0 = ca.DM(np.repeat([s.L0 for s in robot.segments], robot.n_ik))
     e_loc = ca.mtimes(_azimuth_frame(p_cap).T, e)
     z_next = z + new * dt * e_loc
-    w = ca.SX.sym("w", 3)
-    p_r, J = kinematics(robot, model).jac(L0 * q_r)
-    v = ca.mtimes(_azimuth_frame(p_r), w)
-    dq_of = ca.mtimes(J.T, ca.solve(ca.mtimes(J, J.T) + TASK_DAMPING ** 2 * ca.DM.eye(3), v)) / L0
-    dq_rate = ca.jtimes(dq_of, q_r, qd_r)
-    dq_acc = ca.jtimes(dq_rate, q_r, qd_r) + ca.jtimes(dq_of, q_r, qdd_r)
-    kw = dict(q=q_r, qd=dq_rate, u=ca.SX.zeros(dyn.nu), p=p)
-    F = call_named(dyn.K, **{**kw, "qd": ca.SX.zeros(n)}) + call_named(dyn.G, **{**kw, "qd": ca.SX.zeros(n)})
-    tau = dyn.Ma(q_r, dq_acc, p) + call_named(dyn.D, **kw) + ca.mtimes(ca.jacobian(F, q_r), dq_of)
-    du_of = _pseudo_inverse_pressures(robot, call_named(dyn.H, **kw), tau)
-    corr = ca.Function("task_correction", [q_r, qd_r, qdd_r, w, p], [dq_of, du_of])
-    dq, du = corr(q_r, qd_r, qdd_r, kt * e_loc + ki * z_next, p)
+    # dq(q, w) once as a function, called at the three rows
+    q, w = ca.SX.sym("q", n), ca.SX.sym("w", 3)
+    p_q, Jx = kinematics(robot, model).jac(L0 * q)
+    J = Jx * ca.repmat(L0.T, 3, 1)  # dp/dq
+    kw = dict(q=q, qd=ca.SX.zeros(n), u=ca.SX.zeros(dyn.nu), p=p)
+    Kq = ca.jacobian(call_named(dyn.K, **kw) + call_named(dyn.G, **kw), q)
+    # compliance-weighted inverse (Kq, a Hessian of the potential, is symmetric): the dq a
+    # tip force would make, so the correction asks the pressures of that force (the
+    # payload's, the push's), not a minimum-norm dq that a multi-segment chain holds only
+    # with pressures out of range (measured on E3)
+    KJ = ca.solve(Kq, J.T)
+    C = ca.mtimes(J, KJ)
+    dq_w = ca.mtimes(KJ, ca.solve(C + TASK_DAMPING ** 2 * ca.trace(C) / 3 * ca.DM.eye(3),
+                                  ca.mtimes(_azimuth_frame(p_q), w)))
+    dq_fun = ca.Function("task_dq", [q, w, p], [ca.cse(dq_w), ca.cse(ca.mtimes(Kq, dq_w))])
+    w_now = kt * e_loc + ki * z_next
+    (dq_a, _), (dq, Kdq), (dq_b, _) = (dq_fun(x, w_now, p) for x in (q_prev, q_r, q_next))
+    dq_rate = (dq_b - dq_a) / (2 * h)
+    dq_acc = (dq_b - 2 * dq + dq_a) / (h * h)
+    tau = dyn.Ma(q_r, dq_acc, p) + call_named(dyn.D, qd=dq_rate, p=p) + Kdq
+    du = _pseudo_inverse_pressures(robot, call_named(dyn.H, p=p), tau)
     out = ca.cse(ca.vertcat(dq, du, z_next))
-    return ca.Function("task_space", [q_r, qd_r, qdd_r, e, p_cap, new, z, kt, ki, dt, p],
-                       [out[:n], out[n:n + dyn.nu], out[n + dyn.nu:]],
-                       ["q_r", "qd_r", "qdd_r", "e", "p_cap", "new", "z", "kt", "ki", "dt", "p"],
+    names = ["q_prev", "q_r", "q_next", "h", "e", "p_cap", "new", "z", "kt", "ki", "dt", "p"]
+    return ca.Function("task_space", [q_prev, q_r, q_next, h, e, p_cap, new, z, kt, ki, dt, p],
+                       [out[:n], out[n:n + dyn.nu], out[n + dyn.nu:]], names,
                        ["dq", "du_ff", "z_next"])

@@ -93,11 +93,13 @@ def loop_step_task_function(robot: Robot, dyn, model: str = "polygon") -> ca.Fun
 
     :func:`softpcc.loop.control.task_space_function` corrects the reference
     row (``q_d + dq``, ``u_ff + du_ff``) that the law then follows.  Extra
-    inputs ``ts_pre`` (the reference ``q, qd, qdd`` where the correction
-    will act: :func:`task_space_lead` ahead), ``ts_e`` (the camera's tip error, m), ``ts_p_cap`` (the desired
+    inputs ``ts_pre`` (the reference rows before, at and after where the
+    correction will act: :func:`task_space_lead` ahead), ``ts_h`` (their
+    spacing), ``ts_e`` (the camera's tip error, m), ``ts_p_cap`` (the desired
     tip at the frame's capture), ``ts_new`` (1 on a new
     frame), ``ts_z`` (the integral), ``ts_gain = (kt, ki)``, ``ts_dt`` (the
-    frame period); extra output ``ts_z_next``.
+    frame period); extra output ``ts_z_next`` (held while a command is at the regulators'
+    limit: conditional integration, no windup).
     """
     from softpcc.loop.control import task_space_function
 
@@ -109,14 +111,20 @@ def loop_step_task_function(robot: Robot, dyn, model: str = "polygon") -> ca.Fun
     e, new, z = ca.SX.sym("ts_e", 3), ca.SX.sym("ts_new"), ca.SX.sym("ts_z", 3)
     p_cap = ca.SX.sym("ts_p_cap", 3)
     gain, dt = ca.SX.sym("ts_gain", 2), ca.SX.sym("ts_dt")
-    ref, pre = by["ref"], ca.SX.sym("ts_pre", 3 * n)
-    dq, du, z_next = T(pre[:n], pre[n:2 * n], pre[2 * n:], e, p_cap, new, z, gain[0], gain[1],
-                       dt, by["p"])
+    ref, pre, h = by["ref"], ca.SX.sym("ts_pre", 3 * n), ca.SX.sym("ts_h")
+    dq, du, z_next = T(pre[:n], pre[n:2 * n], pre[2 * n:], h, e, p_cap, new, z, gain[0],
+                       gain[1], dt, by["p"])
     ref_c = ca.vertcat(ref[:n] + dq, ref[n:2 * n], ref[2 * n:] + du)
     outs = L(*[ref_c if nm == "ref" else x for nm, x in zip(L.name_in(), ins)])
-    return ca.Function("loop_step_task", ins + [pre, e, p_cap, new, z, gain, dt],
-                       [*outs, z_next],
-                       list(L.name_in()) + ["ts_pre", "ts_e", "ts_p_cap", "ts_new", "ts_z",
+    # anti-windup: while a bellow's command is at the regulators' limit the integral holds
+    # (a payload the pressures cannot lift would otherwise wind it up without bound)
+    u = outs[1]
+    margin = 1e-3 * (robot.p_max - robot.p_min)
+    pinned = ca.mmax(ca.fmax(robot.p_min + margin - u, u - (robot.p_max - margin))) > 0
+    z_out = ca.if_else(pinned, z, z_next)
+    return ca.Function("loop_step_task", ins + [pre, h, e, p_cap, new, z, gain, dt],
+                       [*outs, z_out],
+                       list(L.name_in()) + ["ts_pre", "ts_h", "ts_e", "ts_p_cap", "ts_new", "ts_z",
                                             "ts_gain", "ts_dt"],
                        list(L.name_out()) + ["ts_z_next"])
 
@@ -264,6 +272,7 @@ def _loop_step(robot: Robot, dyn, reference: Reference, cfg: LoopConfig, w: _Wir
     if task_space_on(cfg):
         S["ts_gain"][:] = cfg.task_space
         S["ts_dt"][:] = 1.0 / sensor_rates(cfg)[1]
+        S["ts_h"][:] = h
     init = filter_setup(robot, cfg, reference.q[0])
     for name, value in init.items():
         S[name][:] = value
@@ -446,7 +455,7 @@ def _run_loop(w: _Wiring, step_fn, S: dict, sched: _Schedule, reference: Referen
         z_next, in_ts_z, in_ts_e, in_ts_new = step_fn.outputs[3], S["ts_z"], S["ts_e"], S["ts_new"]
         in_ts_p, in_ts_pre = S["ts_p_cap"], S["ts_pre"]
         n_lead = int(round(task_space_lead(cfg) / h))
-        pre_rows = np.hstack([reference.q, reference.qd, reference.qdd])
+        q_all, last = reference.q, len(reference.q) - 1
         cap_step = _capture_steps(cfg, K)
         k_task = int(np.ceil(cfg.transient / h))
         p_des = reference.p
@@ -506,7 +515,10 @@ def _run_loop(w: _Wiring, step_fn, S: dict, sched: _Schedule, reference: Referen
         if task:
             m = cap_step[k] if new_c and k >= k_task and cam_vis[N - 1] > 0.5 else -1
             in_ts_new[0] = m >= 0
-            in_ts_pre[:] = pre_rows[min(k + n_lead, len(pre_rows) - 1)]
+            j = max(1, min(k + n_lead, last - 1))
+            in_ts_pre[:n] = q_all[j - 1]
+            in_ts_pre[n:2 * n] = q_all[j]
+            in_ts_pre[2 * n:] = q_all[j + 1]
             if m >= 0:
                 in_ts_p[:] = p_des[m]
                 np.subtract(p_des[m], cam_m[3 * N - 3:], out=in_ts_e)
