@@ -52,18 +52,19 @@ def response_metrics(t, err, t_event: float, t_start: float, window: float = WIN
                      band: float = BAND) -> dict:
     """RMS over ``[t_event, t_event + window)``, nominal RMS over ``[t_start, t_event)``,
     and ``settle_s``: the time after the event from which ``err < band`` to the end of the
-    window (None if it never is; 0 if it always was)."""
+    run (None if it is not below by then; 0 if it always was)."""
     t, err = np.asarray(t, float), np.asarray(err, float)
     after = (t >= t_event) & (t < t_event + window)
     before = (t >= t_start) & (t < t_event)
     e = err[after]
-    out_of_band = np.nonzero(e >= band)[0]
+    rest = t >= t_event
+    out_of_band = np.nonzero(err[rest] >= band)[0]
     if out_of_band.size == 0:
         settle = 0.0
-    elif out_of_band[-1] == e.size - 1:
+    elif out_of_band[-1] >= rest.sum() - 25:  # not below for the last 0.1 s at 250 Hz
         settle = None
     else:
-        settle = float(t[after][out_of_band[-1] + 1] - t_event)
+        settle = float(t[rest][out_of_band[-1] + 1] - t_event)
     return {"rms_after_m": float(np.sqrt(np.mean(e ** 2))),
             "max_after_m": float(e.max()),
             "nominal_rms_m": float(np.sqrt(np.mean(err[before] ** 2))),
@@ -147,26 +148,37 @@ def _figure(name, sc, t_event, curves, rows, out: Path) -> Path:
 
     from softpcc.outputs.results import save_figure
 
-    fig = Figure(figsize=(9, 6.0), layout="constrained")
+    fig = Figure(figsize=(9, 6.4), layout="constrained")
     ax = fig.subplots()
     styles = {"scenario": ("C0", "-"), "tuned": ("C1", "-"), "scenario+task": ("C0", "--"),
               "tuned+task": ("C1", "--")}
+    same = (rows["tuned"]["kp"] == rows["scenario"]["kp"]
+            and rows["tuned"]["kv"] == rows["scenario"]["kv"])
     for lab, (t, e) in curves.items():
+        if same and lab.startswith("tuned"):
+            continue  # the same runs as the scenario's (tune kept its gains): said in the title
         win = (t >= t_event - 1.0) & (t <= t_event + 3.0)
         r = rows[lab]
-        settle = "never" if r["settle_s"] is None else f"{r['settle_s']:.2f} s"
+        settle = "not by the end" if r["settle_s"] is None else f"from {r['settle_s']:.2f} s on"
         c, ls = styles[lab]
+        failed = ", FAILED" if r.get("failed") else ""
         ax.plot(t[win] - t_event, 1e3 * e[win], color=c, ls=ls, lw=1.1,
-                label=f"{lab}: RMS over 2 s {1e3 * r['rms_after_m']:.3g} mm, < 0.2 mm after {settle}")
+                label=f"{lab}: RMS over 2 s {1e3 * r['rms_after_m']:.3g} mm, "
+                      f"< 0.2 mm {settle}{failed}")
     ax.axvline(0, color="k", lw=0.6)
     ax.axvspan(0, WINDOW, color="0.92", zorder=0, label="the 2 s after the event (RMS window)")
     ax.axhline(1e3 * BAND, color="C3", lw=0.8, ls=":", label="0.2 mm")
     ax.set_yscale("log")
     ax.set_xlabel("t − t_event [s]")
     ax.set_ylabel("tip error ‖x − x_d‖ [mm]")
-    ax.set_title(f"{name.replace('_', ': ')} at t = {t_event:g} s — {sc.name}", fontsize=10)
+    file, overrides = CASES[name]
+    robot = f"{sc.robot_spec.segments} segment(s), base {sc.robot_spec.base}"
+    ax.set_title(f"{name.split('_')[0]}: {name.split('_')[1]} at t = {t_event:g} s — {robot} "
+                 f"({file}{' + overrides' if overrides else ''})"
+                 + ("\ntune kept the scenario's gains: 'tuned' = 'scenario'" if same else ""),
+                 fontsize=10)
     ax.grid(True, which="both", lw=0.3)
-    fig.legend(*ax.get_legend_handles_labels(), fontsize=8, loc="outside lower center", ncol=2,
+    fig.legend(*ax.get_legend_handles_labels(), fontsize=8, loc="outside lower center", ncol=1,
                frameon=False)
     path = out / f"disturbance_{name}.png"
     out.mkdir(parents=True, exist_ok=True)
