@@ -186,7 +186,7 @@ def test_energy_conserved_default_plant_step():
     p = no_damping(robot)
     s = robot.segments[0]
     x0 = np.concatenate([[0.02, math.radians(20) / s.L0, math.radians(-10) / s.L0], np.zeros(3)])
-    pm = plant_mod.plant_model(robot)
+    pm = plant_mod.plant_model(robot, disturbance=False)
     dev, drift = _energy_run(robot, d, p, x0, pm.step, pm.default_step, 750, 1e-5)
     assert dev < 5e-3 and drift < 2e-4
 
@@ -474,11 +474,12 @@ def test_regular_at_straight(planar):
 
 
 # ---------------------------------------------------------------------------
-# the plant model and its integrator
+# the plant model and its integrator (without the disturbance parameters: with them at
+# their defaults the step is the same bit for bit, tests/test_disturbance.py)
 # ---------------------------------------------------------------------------
 def test_plant_model_contract_and_outputs():
     robot = make_robot(2)
-    pm = plant_mod.plant_model(robot)
+    pm = plant_mod.plant_model(robot, disturbance=False)
     assert isinstance(pm, SymbolicModel)
     names = [v.name for v in pm.states]
     assert names[:3] == ["seg1.eps", "seg1.kx", "seg1.ky"] and names[6] == "seg1.eps_dot"
@@ -516,7 +517,7 @@ def test_plant_model_contract_and_outputs():
     Wm = Rd @ R.T
     assert np.allclose(y[on["tip.wx"]:on["tip.wz"] + 1], [Wm[2, 1], Wm[0, 2], Wm[1, 0]], rtol=1e-5, atol=1e-8)
     # hanging, straight: quaternion of Rx(pi)
-    ph = plant_mod.plant_model(make_robot(1, base="down"))
+    ph = plant_mod.plant_model(make_robot(1, base="down"), disturbance=False)
     yh = np.asarray(ph.output(np.zeros(6), np.zeros(3), dy.param_values(make_robot(1, base="down")))).ravel()
     onh = {v.name: k for k, v in enumerate(ph.outputs)}
     assert np.allclose(yh[onh["tip.qw"]:onh["tip.qz"] + 1], [0, 1, 0, 0], atol=1e-15)
@@ -527,7 +528,7 @@ def test_step_matches_rk45_reference():
     regulator's lag (first order, 50 ms) from rest, input sampled at the step midpoints.
     Error per coordinate < 5e-3 of its peak value (strain, first steps), < 1e-4 after 0.5 s."""
     robot = make_robot(1)
-    pm = plant_mod.plant_model(robot)
+    pm = plant_mod.plant_model(robot, disturbance=False)
     d = dy.dynamics(robot)
     u_end = np.array([30e3, -10e3, 5e3])
     u_of = lambda t: u_end * (1 - math.exp(-t / 0.05))
@@ -551,7 +552,7 @@ def test_step_matches_rk45_reference():
 def test_step_converges_to_static_equilibrium():
     """Stepping the CS integrator (with damping) settles at equilibrium(u)."""
     robot = make_robot(1)
-    pm = plant_mod.plant_model(robot)
+    pm = plant_mod.plant_model(robot, disturbance=False)
     d = dy.dynamics(robot)
     u = np.array([25e3, -15e3, 10e3])
     q_eq = d.equilibrium(u)
