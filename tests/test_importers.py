@@ -95,7 +95,7 @@ def test_casadi_imports_plant_me(e1):
     assert dae.x() == names_mod.state_names(robot)
     assert dae.u() == names_mod.input_names(robot)
     f = dae.create("f", ["u"], ["ode", "y"])
-    model = plant_mod.plant_model(robot)
+    model = plant_mod.plant_model(robot, disturbance=False)
     p0 = dyn_mod.dynamics(robot).p0
     x0 = np.zeros(len(dae.x()))
     for u in U_POINTS:
@@ -121,7 +121,7 @@ def test_casadi_imports_fmi3_plant_me(e1):
     assert dae3.u() == dae2.u() == names_mod.input_names(robot)
     f3 = dae3.create("f3", ["u"], ["ode", "y"])
     f2 = dae2.create("f2", ["u"], ["ode", "y"])
-    model = plant_mod.plant_model(robot)
+    model = plant_mod.plant_model(robot, disturbance=False)
     p0 = dyn_mod.dynamics(robot).p0
     x0 = np.zeros(len(dae3.x()))
     for u in U_POINTS:
@@ -149,7 +149,7 @@ def test_casadi_imports_plant_with_parameters(e1):
     u = U_POINTS[2]
     ode_ca = np.asarray(f(u=u)["ode"]).ravel()
     x0 = np.zeros(len(dae.x()))
-    ode_sym = np.asarray(plant_mod.plant_model(robot).ode(x0, u, p)).ravel()
+    ode_sym = np.asarray(plant_mod.plant_model(robot, disturbance=False).ode(x0, u, p)).ravel()
     np.testing.assert_allclose(ode_ca, ode_sym, rtol=1e-10, atol=1e-7)
     ode_fmpy, _ = _fmpy_me(Path(e1["fmus"]["plant"]), x0, u,
                            {"gravity": 3.0, "seg1.mass": float(p[names.index("seg1.mass")])})
@@ -175,7 +175,7 @@ def test_casadi_states_as_inputs(e1):
                     f"continuous-time mode; the FMU answers 'setFloat64: variable seg1.eps "
                     f"... cannot be set in the current state (8)' ({' '.join(str(exc).split())[:120]})")
     p0 = dyn_mod.dynamics(robot).p0
-    np.testing.assert_allclose(ode_ca, np.asarray(plant_mod.plant_model(robot).ode(x, u, p0)).ravel(),
+    np.testing.assert_allclose(ode_ca, np.asarray(plant_mod.plant_model(robot, disturbance=False).ode(x, u, p0)).ravel(),
                                rtol=1e-10, atol=1e-7)
 
 
