@@ -710,9 +710,11 @@ def cmd_export_ssp(args) -> int:
 
 # options of `softpcc bench`, each passed to the kinds whose run() takes it
 _BENCH_FLAGS = {
-    "--cases": dict(default=None, help="ik, cosim, study, first-run, learn, gap: comma-separated "
-                                       "subset of the cases (study: serial,ceiling,cold,warm,tax; "
-                                       "first-run: warm,cold; gap: E1,E3,E4,tune,tune_E3,tune_E4)"),
+    "--cases": dict(default=None, help="ik, cosim, study, first-run, learn, gap, disturbance: "
+                                       "comma-separated subset of the cases (study: serial,ceiling,"
+                                       "cold,warm,tax; first-run: warm,cold; gap: E1,E3,E4,tune,"
+                                       "tune_E3,tune_E4; disturbance: E1_payload,E1_push,E1_leak,"
+                                       "E3_payload,E3_push,E3_leak)"),
     "--repeats": dict(type=int, default=None,
                       help="ik, fmu, cosim, first-run, ocp, peers: repeats (median reported; cosim, peers: best); study: rounds of the cases in alternation (each round's ratios and their median)"),
     "--points": dict(type=int, default=None, help="ik: targets per case (default all)"),
@@ -729,6 +731,7 @@ _BENCH_FLAGS = {
     "--workers": dict(type=int, default=None, help="study: Dask workers (default 2)"),
     "--trials": dict(type=int, default=None, help="learn, gap: trials per case (default 10)"),
     "--seeds": dict(type=int, default=None, help="identify: noisy repeats (default 5)"),
+    "--out": dict(default=None, help="disturbance: folder for the figures"),
 }
 
 
@@ -812,7 +815,7 @@ def _args_bench(sp: argparse.ArgumentParser) -> None:
     """``softpcc bench``'s arguments."""
     sp.add_argument("kind", choices=("ik", "fmu", "cosim", "study", "plant_step", "first-run",
                                        "sections", "elastica", "learn", "identify", "gap", "ocp",
-                                       "external", "peers"),
+                                       "external", "peers", "disturbance"),
                     help="which benchmark")
     sp.add_argument("--json", action="store_true", help="print the full JSON")
     for flag, kw in _BENCH_FLAGS.items():
@@ -845,6 +848,9 @@ def _args_bench(sp: argparse.ArgumentParser) -> None:
                  "         its scenario's identification when both run)\n"
                  "  peers  E1's loop in softpcc against libcosim and FMPy's SSP master on the\n"
                  "         exported SSP, one process, 10 s and 60 s (--duration: one of them)\n"
+                 "  disturbance  payload, push, leak on E1 and two-segment E3: scenario vs tuned\n"
+                 "         gains, with and without the task-space outer loop (--cases E1_payload,\n"
+                 "         ..., E3_leak; --out DIR for the figures)\n"
                  "options apply to the kinds listed in their help; others are refused.")
 def cmd_bench(args) -> int:
     """``softpcc bench``: run a benchmark, print its JSON (``--json``) or a summary."""

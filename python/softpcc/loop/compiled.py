@@ -122,6 +122,8 @@ def fallback_reason(w, cfg, reference, S: dict) -> str | None:
     from softpcc.fmi.instance import Instance
     from softpcc.loop.wiring import _Wiring
 
+    if any(float(g) != 0.0 for g in cfg.task_space):
+        return "the task-space outer loop ([controller] task_kp, task_ki: its frames in Python)"
     if getattr(reference, "fill", None) is not None:
         return "the IK reference is solved during the run ([ik] online = true)"
     if S.get("repetitive") is not None:

@@ -93,6 +93,10 @@ class LoopConfig:
     interface: str = "cs"
     plant_parameters: dict = field(default_factory=dict)
     plant_model: str = "pcc"
+    task_space: tuple = (0.0, 0.0)
+    """The task-space outer loop's ``(kt, ki)`` (:func:`softpcc.loop.control.task_space_function`)."""
+    ik_model: str = "polygon"
+    """The IK's kinematic model, whose tip Jacobian the outer loop uses."""
     plant_sections: int | None = None
     regulator_gain: float = 1.0
     plant: dict = field(default_factory=dict)
@@ -123,6 +127,9 @@ def loop_config(sc) -> LoopConfig:
         kp, kv = np.zeros(n), np.zeros(n)
     reg = sc.regulator
     pars, delay, tau, gain, record = plant_setup(sc)
+    if sc.disturbance.active:  # the plant FMU applies the schedule (its parameters dist.*)
+        pars = {**pars, **sc.disturbance.plant_parameters()}
+        record = {**record, "disturbance": sc.to_dict()["disturbance"]}
     # the regulator FMU is the actual one; the controller's preview below keeps the nominal
     regulator = {"delay": delay, "tau": tau, "order": reg.order, "zeta": reg.zeta}
     if reg.rate_limit is not None:
@@ -164,6 +171,8 @@ def loop_config(sc) -> LoopConfig:
                       fmi_version=sc.simulation.fmi_version, interface=sc.simulation.interface,
                       plant_parameters=pars,
                       plant_model="external" if sc.plant.fmu is not None else sc.plant.model,
+                      task_space=(c.task_kp, c.task_ki) if c.feedback else (0.0, 0.0),
+                      ik_model=sc.ik.model,
                       plant_sections=sc.plant.sections, regulator_gain=gain, plant=record,
                       transient=reg.delay + sc.simulation.lead_in, plant_fmu=sc.plant.fmu,
                       plant_map=dict(sc.plant.map))

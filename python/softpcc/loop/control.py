@@ -249,3 +249,103 @@ def control_function(robot: Robot, dyn) -> ca.Function:
     out = ca.cse(ca.vertcat(*us, tau))
     return ca.Function("controller", [q, qd, q_d, qd_d, u_ff, kp, kv, p],
                        [out[:dyn.nu], out[dyn.nu:]], names, ["u", "tau"])
+
+
+# ---------------------------------------------------------------------------
+# the task-space outer loop (issue 23): the camera's tip error, PI, through the IK's Jacobian
+# ---------------------------------------------------------------------------
+TASK_DAMPING = 1e-3
+"""Damping of the outer loop's inverse of the tip Jacobian, relative to the tip's mean
+compliance (``d^2 = TASK_DAMPING^2 trace(J K^-1 J^T) / 3``): a correction of a few mm
+never asks for a large configuration change near a singular pose."""
+
+
+TASK_AXIS_RADIUS = 1e-3
+"""[m]: near the base axis (the desired tip closer than this to it) the outer loop's
+radial and tangential directions fade out instead of turning arbitrarily fast."""
+
+
+def _azimuth_frame(p):
+    """Rotation about the base axis to the desired tip's azimuth (radial, tangential, axial)."""
+    r = ca.sqrt(p[0] ** 2 + p[1] ** 2 + TASK_AXIS_RADIUS ** 2)
+    c, s_ = p[0] / r, p[1] / r
+    return ca.vertcat(ca.horzcat(c, -s_, 0), ca.horzcat(s_, c, 0), ca.horzcat(0, 0, 1))
+
+
+@lru_cache(maxsize=32)
+def task_space_function(robot: Robot, dyn, model: str = "polygon") -> ca.Function:
+    """The task-space outer loop as one CasADi function (compiled into the loop's step).
+
+    The tip error ``e`` (world frame, m: the desired tip at the camera's
+    capture instant, ``p_cap``, minus the camera's tip marker) is expressed
+    in the desired tip's azimuth frame about the base axis (radial,
+    tangential, axial: :func:`_azimuth_frame`), where the error a weight
+    makes on a robot sweeping round its axis stands still, and integrated
+    there, ``z += dt e_local`` when a frame arrives (``new = 1``);
+    ``w = kt e_local + ki z`` is the correction in that frame.
+
+    It corrects the reference ``q_r`` where the correction will act (the
+    reference previewed by the regulators' delay and lag, with its rates
+    ``qd_r, qdd_r``) by the compliance-weighted inverse ``dq(q_r) = K^-1 J^T
+    (J K^-1 J^T + d^2 I)^-1 R(q_r) w``: ``R`` the azimuth frame of the
+    reference's tip, ``J`` the IK's tip Jacobian
+    (:func:`softpcc.model.kinematics.kinematics`, in the IK's ``x = (dL,
+    theta_x, theta_y) = L0 q``, times ``L0``), ``K = d(K + G)/dq`` the static
+    stiffness, ``d`` = :data:`TASK_DAMPING` (relative): ``dq`` is the
+    deflection a tip force would make and
+    ``J dq = v`` (one segment, ``J`` square: ``J^-1 v``).
+    With ``w`` held, ``dq`` moves with the reference: its rates along it,
+    ``dq'`` and ``dq''``, are central differences over the reference's
+    neighbouring rows ``q_prev, q_next`` (``h`` apart; the exact
+    directional derivatives of this ``dq`` cost 20 times the operations on
+    two segments), and the pressures of the corrected
+    reference are fed forward, linearised: ``du_ff = H^+ (M(q_r) dq'' +
+    D dq' + d(K + G)/dq dq)``.  So the outer loop's plant is the model's
+    identity at every speed of the path (without the rates, a correction
+    standing still in the azimuth frame of a 6 rad/s circle meets the
+    robot's phase at 6 rad/s and the integral loop rings, measured), and
+    the inner loop's static gain from ``dq`` is 1 whatever its ``kp``.
+
+    Returns
+    -------
+    casadi.Function
+        ``(q_prev, q_r, q_next, h, e, p_cap, new, z, kt, ki, dt, p) -> (dq, du_ff, z_next)``;
+        with ``kt = ki = 0``, ``dq`` and ``du_ff`` are exactly zero.
+    """
+    from softpcc.model.kinematics import kinematics
+
+    n = dyn.n
+    q_prev, q_r, q_next = (ca.SX.sym(nm, n) for nm in ("q_prev", "q_r", "q_next"))
+    h = ca.SX.sym("h")
+    z, e, p_cap, new = ca.SX.sym("z", 3), ca.SX.sym("e", 3), ca.SX.sym("p_cap", 3), ca.SX.sym("new")
+    kt, ki, dt = ca.SX.sym("kt"), ca.SX.sym("ki"), ca.SX.sym("dt")
+    p = ca.SX.sym("p", len(dyn.p0))
+    L0 = ca.DM(np.repeat([s.L0 for s in robot.segments], robot.n_ik))
+    e_loc = ca.mtimes(_azimuth_frame(p_cap).T, e)
+    z_next = z + new * dt * e_loc
+    # dq(q, w) once as a function, called at the three rows
+    q, w = ca.SX.sym("q", n), ca.SX.sym("w", 3)
+    p_q, Jx = kinematics(robot, model).jac(L0 * q)
+    J = Jx * ca.repmat(L0.T, 3, 1)  # dp/dq
+    kw = dict(q=q, qd=ca.SX.zeros(n), u=ca.SX.zeros(dyn.nu), p=p)
+    Kq = ca.jacobian(call_named(dyn.K, **kw) + call_named(dyn.G, **kw), q)
+    # compliance-weighted inverse (Kq, a Hessian of the potential, is symmetric): the dq a
+    # tip force would make, so the correction asks the pressures of that force (the
+    # payload's, the push's), not a minimum-norm dq that a multi-segment chain holds only
+    # with pressures out of range (measured on E3)
+    KJ = ca.solve(Kq, J.T)
+    C = ca.mtimes(J, KJ)
+    dq_w = ca.mtimes(KJ, ca.solve(C + TASK_DAMPING ** 2 * ca.trace(C) / 3 * ca.DM.eye(3),
+                                  ca.mtimes(_azimuth_frame(p_q), w)))
+    dq_fun = ca.Function("task_dq", [q, w, p], [ca.cse(dq_w), ca.cse(ca.mtimes(Kq, dq_w))])
+    w_now = kt * e_loc + ki * z_next
+    (dq_a, _), (dq, Kdq), (dq_b, _) = (dq_fun(x, w_now, p) for x in (q_prev, q_r, q_next))
+    dq_rate = (dq_b - dq_a) / (2 * h)
+    dq_acc = (dq_b - 2 * dq + dq_a) / (h * h)
+    tau = dyn.Ma(q_r, dq_acc, p) + call_named(dyn.D, qd=dq_rate, p=p) + Kdq
+    du = _pseudo_inverse_pressures(robot, call_named(dyn.H, p=p), tau)
+    out = ca.cse(ca.vertcat(dq, du, z_next))
+    names = ["q_prev", "q_r", "q_next", "h", "e", "p_cap", "new", "z", "kt", "ki", "dt", "p"]
+    return ca.Function("task_space", [q_prev, q_r, q_next, h, e, p_cap, new, z, kt, ki, dt, p],
+                       [out[:n], out[n:n + dyn.nu], out[n + dyn.nu:]], names,
+                       ["dq", "du_ff", "z_next"])
