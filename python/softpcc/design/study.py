@@ -464,7 +464,10 @@ def run_study(study, out_dir, scheduler: str | None = None, workers: int = 2,
         says why); the caller decides what that means for its exit status.
     """
     from softpcc.design.study_check import validate_study
+    from softpcc.design.study_exec import start_forkserver
 
+    if scheduler is None:  # a local cluster: its workers' forkserver starts meanwhile
+        start_forkserver()
     st = study if isinstance(study, Study) else load_study(study)
     validate_study(st, st.sources)
     out = Path(out_dir)

@@ -492,6 +492,9 @@ def connect(scheduler: str | None, workers: int):
     :data:`WORKER_PRELOAD` (CasADi, FMPy, softpcc's loop): every worker after the
     first cluster of a process starts without importing them again.  A stand-in
     for the runs set in this process reaches the workers by :class:`StandIn`.
+    As with any Dask ``LocalCluster`` started this way, a script that calls it
+    needs the ``if __name__ == "__main__":`` guard (a worker imports the main
+    module again).
     Call it within :func:`dask_settings` for the client's whole life (its comms
     read the settings when they open).
 
@@ -539,6 +542,23 @@ def _preload_forkserver() -> None:
     from distributed.utils import get_mp_context
 
     get_mp_context().set_forkserver_preload(list(WORKER_PRELOAD))
+
+
+def start_forkserver() -> None:
+    """Start the forkserver of :func:`connect`'s local workers now, if it is not running.
+
+    Its imports (:data:`WORKER_PRELOAD`, seconds) then overlap the driver's set-up
+    (the study's checks, the FMUs) instead of delaying the cluster's start.
+    """
+    import dask
+
+    if _start_method() != "forkserver":
+        return
+    with dask.config.set({"distributed.worker.multiprocessing-method": "forkserver"}):
+        _preload_forkserver()
+    from multiprocessing import forkserver
+
+    forkserver.ensure_running()
 
 
 def _with_stand_in(client):
