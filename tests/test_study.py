@@ -215,6 +215,25 @@ def test_batches_in_flight_follow_the_clusters_threads(tmp_path, monkeypatch):
     assert at_once == 4, f"{at_once} batches ran at once on 4 threads"
 
 
+def test_local_workers_are_not_forked_from_the_multi_threaded_driver():
+    """A study's local workers come from multiprocessing's forkserver, a process of its own:
+    forked from the driver (its event-loop and Dask threads running) a worker could
+    inherit a lock held for ever -- the hangs of issue 27."""
+    import psutil
+
+    from softpcc.design.study_exec import connect, dask_settings, disconnect
+
+    with dask_settings():
+        client, cluster = connect(None, 1)
+        try:
+            parents = set(client.run(os.getppid).values())
+        finally:
+            disconnect(client, cluster)
+    assert len(parents) == 1 and os.getpid() not in parents
+    server = psutil.Process(parents.pop())
+    assert server.ppid() == os.getpid() and "forkserver" in " ".join(server.cmdline())
+
+
 def test_a_hung_test_fails_with_the_stacks_of_its_threads(tmp_path):
     """The suite's time bound (pytest-timeout, pyproject's settings): a test that waits for
     ever on a lock held by another thread fails, the waiting thread's stack printed."""
