@@ -293,6 +293,7 @@ def _stopped(ax, stopped: float | None, label: bool = False) -> None:
 
 
 def _stopped_text(stopped: float) -> str:
+    """The legend's words for :func:`_stopped`'s mark."""
     return f"run failed: stopped at t = {stopped:.4g} s"
 
 
