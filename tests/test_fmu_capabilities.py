@@ -307,6 +307,7 @@ def _casadi_jacobian(robot, x, u, p):
     nx, nu = len(m.states), len(m.inputs)
     z = ca.MX.sym("z", nx + nu + len(m.parameters))
     a = (z[:nx], z[nx:nx + nu], z[nx + nu:])
+    a += (0.0,) if m.time_input else ()  # the disturbances (off) at t = 0
     e = ca.vertcat(m.ode(*a), m.output(*a))
     return m, np.array(ca.Function("jac_plant", [z], [ca.jacobian(e, z)])(np.r_[x, u, p]))
 

@@ -281,9 +281,11 @@ static Status checkVariables(ModelInstance *comp, const char *f, const unsigned 
     return ST_OK;
 }
 
+/* t_at: where the time goes with PLANT_TIME_ARG, after the function's own inputs
+ * (forward: x, u, p, dx, du, dp, t -> 6; adjoint: x, u, p, w, t -> 4) */
 static Status callDerivative(ModelInstance *comp, const char *f,
                              int (*fun)(const double **, double **, casadi_int *, double *, int),
-                             const double *a3, double *r0, double *r1, double *r2) {
+                             const double *a3, double *r0, double *r1, double *r2, int t_at) {
     PlantData *d = D;
     d->arg[0] = &comp->v[VR_X0];
     d->arg[1] = &comp->v[VR_U0];
@@ -291,6 +293,12 @@ static Status callDerivative(ModelInstance *comp, const char *f,
     d->arg[3] = a3;
     d->arg[4] = d->su;
     d->arg[5] = d->sp;
+    d->t = TIME;
+#if PLANT_TIME_ARG
+    d->arg[t_at] = &d->t;
+#else
+    (void)t_at;
+#endif
     d->res[0] = r0;
     if (r1) d->res[1] = r1;
     if (r2) d->res[2] = r2;
@@ -318,9 +326,9 @@ static Status forward(ModelInstance *comp, const char *f, const unsigned unknown
         default: break;
         }
     }
-    if (ode && callDerivative(comp, f, PLANT_ODE_FWD, d->sx, d->rdx, NULL, NULL) != ST_OK)
+    if (ode && callDerivative(comp, f, PLANT_ODE_FWD, d->sx, d->rdx, NULL, NULL, 6) != ST_OK)
         return ST_ERR;
-    if (out && callDerivative(comp, f, PLANT_OUTPUT_FWD, d->sx, d->ry, NULL, NULL) != ST_OK)
+    if (out && callDerivative(comp, f, PLANT_OUTPUT_FWD, d->sx, d->ry, NULL, NULL, 6) != ST_OK)
         return ST_ERR;
     for (size_t i = 0; i < nUnknowns; i++) {
         switch (blockOf(unknowns[i], &k)) {
@@ -361,7 +369,7 @@ static Status adjoint(ModelInstance *comp, const char *f, const unsigned unknown
     const bool need[2] = {ode, out};
     for (int m = 0; m < 2; m++) {
         if (!need[m]) continue;
-        if (callDerivative(comp, f, funs[m], w[m], d->rx, d->ru, d->rp) != ST_OK) return ST_ERR;
+        if (callDerivative(comp, f, funs[m], w[m], d->rx, d->ru, d->rp, 4) != ST_OK) return ST_ERR;
         accumulate(gx, d->rx, NX);
         accumulate(gu, d->ru, NU);
         accumulate(gp, d->rp, NP);

@@ -250,8 +250,8 @@ def _derivative_functions(model: SymbolicModel, identifier: str) -> dict:
     """CasADi's AD of the ODE and the outputs, for the FMU's directional derivatives.
 
     Forward mode (``<id>_ode_fwd``, ``<id>_output_fwd``): ``(x, u, p, dx, du,
-    dp) -> J (dx; du; dp)``, one call per fmi*GetDirectionalDerivative;
-    reverse mode (``<id>_ode_adj``, ``<id>_output_adj``): ``(x, u, p, w) ->
+    dp[, t]) -> J (dx; du; dp)``, one call per fmi*GetDirectionalDerivative;
+    reverse mode (``<id>_ode_adj``, ``<id>_output_adj``): ``(x, u, p, w[, t]) ->
     J^T w`` split into its x, u and p parts, for fmi3GetAdjointDerivative.
     Derived from the same expressions as ``ode`` and ``output`` (no second
     copy of the equations); ``jtimes`` of a call uses the callee's own
@@ -262,16 +262,19 @@ def _derivative_functions(model: SymbolicModel, identifier: str) -> dict:
     nx, nu, np_ = len(model.states), len(model.inputs), len(model.parameters)
     x, u, p = ca.MX.sym("x", nx), ca.MX.sym("u", nu), ca.MX.sym("p", np_)
     d = [ca.MX.sym("dx", nx), ca.MX.sym("du", nu), ca.MX.sym("dp", np_)]
+    # a model with a time input (the disturbance schedule) takes it last here too:
+    # (x, u, p, dx, du, dp, t) and (x, u, p, w, t); derivatives at that time, not in it
+    t = [ca.MX.sym("t")] if model.time_input else []
     z, dz = ca.vertcat(x, u, p), ca.vertcat(*d)
     out = {}
     for key, fun in (("ode", model.ode), ("output", model.output)):
-        y = fun(x, u, p)
+        y = fun(x, u, p, *t)
         w = ca.MX.sym("w", y.shape[0])
         adj = ca.jtimes(y, z, w, True)
         # dense results: the C writes every entry (a structural zero as 0), read by index
-        out[f"{key}_fwd"] = ca.Function(f"{identifier}_{key}_fwd", [x, u, p, *d],
+        out[f"{key}_fwd"] = ca.Function(f"{identifier}_{key}_fwd", [x, u, p, *d, *t],
                                         [ca.densify(ca.jtimes(y, z, dz))])
-        out[f"{key}_adj"] = ca.Function(f"{identifier}_{key}_adj", [x, u, p, w],
+        out[f"{key}_adj"] = ca.Function(f"{identifier}_{key}_adj", [x, u, p, w, *t],
                                         [ca.densify(adj[:nx]), ca.densify(adj[nx:nx + nu]),
                                          ca.densify(adj[nx + nu:])])
     return out

@@ -125,7 +125,8 @@ def fastest_eigenvalue(model) -> float:
     nx, nu = len(model.states), len(model.inputs)
     x = ca.MX.sym("x", nx)
     p0 = np.array([v.start for v in model.parameters])
-    jac = ca.Function("jac_x", [x], [ca.jacobian(model.ode(x, np.zeros(nu), p0), x)])
+    t = (0.0,) if model.time_input else ()  # at rest: no disturbance acts
+    jac = ca.Function("jac_x", [x], [ca.jacobian(model.ode(x, np.zeros(nu), p0, *t), x)])
     return float(np.linalg.eigvals(np.array(jac(np.zeros(nx)))).real.min())
 
 
