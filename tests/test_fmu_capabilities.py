@@ -309,6 +309,8 @@ def _casadi_jacobian(robot, x, u, p):
     a = (z[:nx], z[nx:nx + nu], z[nx + nu:])
     a += (0.0,) if m.time_input else ()  # the disturbances (off) at t = 0
     e = ca.vertcat(m.ode(*a), m.output(*a))
+    # the model's own parameters after the robot's (the disturbance schedule, off)
+    p = np.r_[p, [v.start for v in m.parameters[len(p):]]]
     return m, np.array(ca.Function("jac_plant", [z], [ca.jacobian(e, z)])(np.r_[x, u, p]))
 
 
