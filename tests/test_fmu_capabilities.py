@@ -485,18 +485,24 @@ TYPED = {"plant": {"n_states": "Integer"},
 
 @pytest.mark.parametrize("version", (2, 3))
 def test_whole_quantities_have_whole_types(e1_fmus, version):
-    """Counts, orders, seeds and choices are Integer / Enumeration (FMI 3: Int32), not Real."""
+    """Counts, orders, seeds and choices are Integer (FMI 3: Int32, and its choices
+    Enumerations; FMI 2 writes those as Integer, as libcosim ignores FMI 2 enumerations),
+    not Real."""
     from fmpy import read_model_description
 
-    fmi3 = {"Integer": "Int32", "Enumeration": "Enumeration"}
+    as_type = {2: {"Integer": "Integer", "Enumeration": "Integer"},
+               3: {"Integer": "Int32", "Enumeration": "Enumeration"}}[version]
     for kind, want in TYPED.items():
         md = read_model_description(str(e1_fmus[version][kind]))     # FMPy validates
         types = {v.name: v.type for v in md.modelVariables}
         for name, t in want.items():
-            assert types[name] == (t if version == 2 else fmi3[t]), (kind, name)
+            assert types[name] == as_type[t], (kind, name)
     md = read_model_description(str(e1_fmus[version]["camera"]))
     fov = next(v for v in md.modelVariables if v.name == "fov_type")
-    assert [i.name for i in fov.declaredType.items] == ["box", "cone"]
+    if version == 3:
+        assert [i.name for i in fov.declaredType.items] == ["box", "cone"]
+    else:
+        assert "0 box, 1 cone" in fov.description and (str(fov.min), str(fov.max)) == ("0", "1")
 
 
 @pytest.mark.parametrize("version", (2, 3))

@@ -157,9 +157,9 @@ def test_casadi_imports_plant_with_parameters(e1):
 def test_casadi_states_as_inputs(e1):
     """CasADi's FmuFunction with the states x as inputs (derivatives at several states).
 
-    CasADi 3.8 sets x with fmi2SetReal after initialisation, which FMI 2.0
-    (section 3.2.3) allows only for inputs; the softpcc FMI layer rejects it.
-    Skipped with the FMU's message while the layer is strict.
+    CasADi 3.8 sets x with fmi2SetReal in Continuous-Time Mode; the FMI layer
+    accepts it for the continuous states (FMI 3.0.2's clarification applied to
+    FMI 2, issue 25; it refused them before, and this test skipped).
     """
     ca, dae = _casadi_dae(Path(e1["fmus"]["plant"]), e1["out"])
     robot = e1["robot"]

@@ -575,10 +575,10 @@ def test_casadi_loads_plant_fmu_and_evaluates_derivatives(casadi_plant_dir):
 
 def test_casadi_evaluates_derivatives_at_given_states(casadi_plant_dir, capfd):
     """Derivatives at arbitrary states through CasADi, against dynamics.ode to 1e-12.
-    CasADi passes the states with fmi2SetReal in Continuous-Time Mode; the FMU refuses
-    that (for FMI 2 the state table allows fmi2SetReal there for continuous inputs; FMI 3
-    clarified that continuous states may be set so, modelica/fmi-standard#1952), so this
-    skips with CasADi's and the FMU's messages until the FMI layer accepts it."""
+    CasADi passes the states with fmi2SetReal in Continuous-Time Mode; FMI 3.0.2
+    clarified that continuous states may be set so (modelica/fmi-standard#1952) and the
+    FMI layer accepts it for FMI 2 too (issue 25; before, this test skipped with the
+    FMU's refusal)."""
     robot = ROBOTS["1seg3d"]
     d = dy.dynamics(robot)
     dae = ca.DaeBuilder("plant", casadi_plant_dir)

@@ -183,7 +183,11 @@ Status resetInstance(ModelInstance *comp) {
 }
 
 static bool isContinuousState(unsigned vr) {
+#if N_STATES > 0
     for (size_t i = 0; i < N_STATES; i++) if (STATE_VRS[i] == vr) return true;
+#else
+    (void)vr;
+#endif
     return false;
 }
 

@@ -398,13 +398,12 @@ def _about() -> str:
 
 
 def _generation_tool() -> str:
-    """The tool and its version: ``softpcc <version> (softpcc.fmi.build <builder>, CasADi ..)``."""
-    import casadi as ca
-
+    """The tool and its version: ``softpcc <version> (softpcc.fmi.build <builder version>)``
+    (not CasADi's, which the build cache's key holds: the description stays the same
+    wherever the same softpcc builds it)."""
     from softpcc import __version__
 
-    return (f"softpcc {__version__} ({GENERATION_TOOL} {BUILDER_VERSION}, "
-            f"CasADi {ca.__version__})")
+    return f"softpcc {__version__} ({GENERATION_TOOL} {BUILDER_VERSION})"
 
 
 NOMINAL_BY_UNIT = {"Pa": 1e4, "Pa/s": 1e5, "Pa/s2": 1e7}
@@ -543,14 +542,28 @@ _FMI3_TYPE = {"Real": "Float64", "Integer": "Int32", "Boolean": "Boolean",
               "Enumeration": "Enumeration"}
 
 
+def _fmi_type(v: _V, fmi_version: int) -> str:
+    """The variable's type in a description of ``fmi_version``.  An FMI 2 enumeration is
+    written as an Integer (its items in the description): libcosim ignores FMI 2
+    Enumeration variables (and so a parameter set naming one); the C layer sets it with
+    fmi2SetInteger either way.  FMI 3 has the Enumeration type."""
+    if fmi_version == 2 and v.type == "Enumeration":
+        return "Integer"
+    return v.type
+
+
 def _typed_variable(v: _V, fmi_version: int) -> str:
     """An Integer, Boolean or Enumeration variable (whole-number min, max and start)."""
+    t = _fmi_type(v, fmi_version)
+    desc = v.description
+    if v.type == "Enumeration" and t != v.type:
+        desc += " (" + ", ".join(f"{k} {n}" for k, (n, _) in enumerate(v.items)) + ")"
     attrs = (f'name={quoteattr(v.name)} valueReference="{v.vr}" '
-             f'description={quoteattr(v.description)} causality="{v.causality}" '
+             f'description={quoteattr(desc)} causality="{v.causality}" '
              f'variability="{v.variability}"')
     if v.initial:
         attrs += f' initial="{v.initial}"'
-    tattrs = f' declaredType="{v.declared_type}"' if v.type == "Enumeration" else ""
+    tattrs = f' declaredType="{v.declared_type}"' if t == "Enumeration" else ""
     if v.type != "Boolean":
         for key, x in (("min", v.min), ("max", v.max)):
             if x is not None:
@@ -560,13 +573,14 @@ def _typed_variable(v: _V, fmi_version: int) -> str:
         tattrs += f' start="{start}"'
     if fmi_version == 2:
         return (f"    <!-- index {_index(v.vr)} -->\n    <ScalarVariable {attrs}>\n"
-                f"      <{v.type}{tattrs}/>\n    </ScalarVariable>")
-    return f"    <{_FMI3_TYPE[v.type]} {attrs}{tattrs}/>"
+                f"      <{t}{tattrs}/>\n    </ScalarVariable>")
+    return f"    <{_FMI3_TYPE[t]} {attrs}{tattrs}/>"
 
 
 def _type_definitions(spec: _Spec, fmi_version: int) -> str:
     """The enumerations' types (FMI 2: SimpleType/Enumeration; FMI 3: EnumerationType)."""
-    enums = {v.declared_type: v.items for v in spec.variables if v.type == "Enumeration"}
+    enums = {v.declared_type: v.items for v in spec.variables
+             if _fmi_type(v, fmi_version) == "Enumeration"}
     if not enums:
         return ""
     lines = ["  <TypeDefinitions>"]

@@ -38,7 +38,9 @@ def camera_output_names(n_markers: int) -> tuple[list[str], list[str]]:
 def _regulator_spec(n: int, identifier: str) -> _Spec:
     s = _new_spec("regulator", identifier,
                   f"Pressure regulators (Festo VEAB-like), {n} channels: saturation, "
-                  "sampled transport delay, rate limit, 1st/2nd-order lag")
+                  "sampled transport delay, rate limit, 1st/2nd-order lag; model exchange "
+                  "has a time event at every delay-line sample (sample_rate, 1 kHz by "
+                  "default: prefer co-simulation, or a lower sample_rate)")
     m = s.macros
     m["N_CH"] = n
     _constant(s, "n_channels", "Number of channels (bellows)", n, type="Integer")
