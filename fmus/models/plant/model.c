@@ -372,8 +372,10 @@ Status model_directionalDerivative(ModelInstance *comp, const char *f, bool adj,
         return ST_ERR;
     }
     if (!allFinite(seed, nSeed)) { logError(comp, "%s: a seed is not finite.", f); return ST_ERR; }
-    /* in initialisation the states follow their start parameters (model_initialize) */
-    if (!(comp->state & (ST_STEP_FAILED | ST_TERMINATED | ST_ERROR))) {
+    /* in initialisation the states follow their start parameters (model_initialize);
+     * elsewhere the derivatives need only the current states, inputs and parameters,
+     * not the outputs an update would also compute */
+    if (comp->state & (ST_INSTANTIATED | ST_INIT)) {
         Status s = updateIfDirty(comp);
         if (s != ST_OK) return s;
     }

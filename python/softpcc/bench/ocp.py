@@ -13,8 +13,9 @@ description declaring no directional derivatives, as before issue 25).
 Reported per case: IPOPT's iterations and status, the FMU's evaluations of
 its derivatives (``ode_evaluations``) and its directional-derivative calls
 (``derivative_calls``), counted from the FMU's ``logEvaluations`` log
-lines; the process CPU and wall time of the solve (median of ``repeats``);
-and the ratios exact / finite differences.  Target (issue 25): the exact
+lines, in a run of its own); the process CPU and wall time of the solve
+(median of ``repeats`` runs without the log); and the ratios exact / finite
+differences.  Target (issue 25): the exact
 case converges in fewer than half the function evaluations.
 """
 
@@ -58,9 +59,12 @@ def run(repeats: int = 1, fmi_version: int = 2, horizon: float = 0.3, intervals:
         d = unzipped(fmu, out / "unzipped")
         cases, inputs = {}, {}
         for name, exact in (("exact", True), ("finite_differences", False)):
+            # the counts from the FMU's log, the times from runs without it (logging
+            # formats and prints a line per evaluation)
+            r = point_to_point(d, np.zeros(2 * len(U_GOAL)), U_GOAL, horizon, intervals,
+                               exact=exact, count=True)
             runs = [point_to_point(d, np.zeros(2 * len(U_GOAL)), U_GOAL, horizon, intervals,
-                                   exact=exact, count=True) for _ in range(max(1, repeats))]
-            r = runs[0]
+                                   exact=exact) for _ in range(max(1, repeats))]
             inputs[name] = r["u"]
             cases[name] = {"success": r["success"], "status": r["status"],
                            "iterations": r["iterations"], "defect": r["defect"],
