@@ -581,3 +581,29 @@ def test_fmpy_validates_and_simulates_every_fmu(e1_fmus):
             assert validate_fmu(str(fmu)) == [], (version, kind)
             res = simulate_fmu(str(fmu), fmi_type="CoSimulation")
             assert len(res) > 1 and np.isfinite(res["time"]).all()
+
+
+def test_stiff_sections_plant_runs_in_a_stiff_me_solver(tmp_path):
+    """The README's recommendation for the stiff sections plant: FMPy's CVODE (BDF) runs its
+    model exchange and agrees with its own co-simulation (implicit midpoint, 4 ms); the
+    stiffness stated in the description is the model's (fastest eigenvalue of d ode/dx)."""
+    from fmpy import simulate_fmu
+
+    from softpcc.model.robot import make_robot
+    from softpcc.model.sections import fastest_eigenvalue, sections_plant_model
+
+    model = sections_plant_model(make_robot(1), SECTIONS)
+    lam = fastest_eigenvalue(model)
+    assert lam < -1e5                                   # stiff: PCC's is -666 /s
+    fmu = build.build_plant_fmu(model, tmp_path, 2)
+    assert f"{lam:.2g}" in _md(fmu).get("description")
+    u = np.array([(0.0, 2e4, 0.0, 0.0), (0.3, 2e4, 0.0, 0.0)],
+                 dtype=[("time", float), ("seg1.p1", float), ("seg1.p2", float),
+                        ("seg1.p3", float)])
+    me = simulate_fmu(str(fmu), fmi_type="ModelExchange", stop_time=0.3, input=u,
+                      output=["tip.x", "seg1.kx"])
+    cs = simulate_fmu(str(fmu), fmi_type="CoSimulation", stop_time=0.3, input=u,
+                      output_interval=4e-3, output=["tip.x", "seg1.kx"])
+    assert abs(me["seg1.kx"][-1]) > 1.0
+    assert me["tip.x"][-1] == pytest.approx(cs["tip.x"][-1], rel=1e-4)
+    assert me["seg1.kx"][-1] == pytest.approx(cs["seg1.kx"][-1], rel=1e-4)
