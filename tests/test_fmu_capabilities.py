@@ -27,6 +27,11 @@ E1 = ROOT / "scenarios" / "e1_circle.toml"
 SECTIONS = 3
 
 
+def _fmpy_logger(*args) -> None:
+    """FMPy's logger for simulate_fmu: a module-level function, alive for the whole session
+    (FMPy keeps the last one in a process-wide proxy; a freed lambda there crashes later)."""
+
+
 def _md(fmu: Path) -> ET.Element:
     return ET.fromstring(zipfile.ZipFile(fmu).read("modelDescription.xml"))
 
@@ -183,7 +188,16 @@ class _Run:
         ident = (md.modelExchange if me else md.coSimulation).modelIdentifier
         self.f = cls[version, int(me)](guid=md.guid, unzipDirectory=extract(str(fmu)),
                                        modelIdentifier=ident, instanceName="state")
-        self.f.instantiate()
+        # a logger of our own: FMPy's default one goes through a process-wide proxy that
+        # another test may have pointed at a callback since freed (a segfault on the
+        # first message, seen in the full suite)
+        from toy_model import LogRecorder
+
+        self.log = LogRecorder()
+        if version == 2:
+            self.f.instantiate(callbacks=self.log.fmi2_callbacks())
+        else:
+            self.f.instantiate(logMessage=self.log.fmi3_logger())
         self.vr = {v.name: v.valueReference for v in md.modelVariables}
         self.reals = [v.valueReference for v in md.modelVariables
                       if v.type in ("Real", "Float64") and v.causality in ("output", "local")]
@@ -524,7 +538,13 @@ def test_seed_one_and_a_half_is_refused(e1_fmus, version):
     f = (FMU2Slave if version == 2 else FMU3Slave)(
         guid=md.guid, unzipDirectory=extract(str(fmu)),
         modelIdentifier=md.coSimulation.modelIdentifier, instanceName="seed")
-    f.instantiate()
+    from toy_model import LogRecorder
+
+    log = LogRecorder()
+    if version == 2:
+        f.instantiate(callbacks=log.fmi2_callbacks())
+    else:
+        f.instantiate(logMessage=log.fmi3_logger())
     vr = {v.name: v.valueReference for v in md.modelVariables}
     with pytest.raises(FMICallException):
         (f.setReal if version == 2 else f.setFloat64)([vr["seed"]], [1.5])
@@ -579,7 +599,7 @@ def test_fmpy_validates_and_simulates_every_fmu(e1_fmus):
     for version in (2, 3):
         for kind, fmu in e1_fmus[version].items():
             assert validate_fmu(str(fmu)) == [], (version, kind)
-            res = simulate_fmu(str(fmu), fmi_type="CoSimulation")
+            res = simulate_fmu(str(fmu), fmi_type="CoSimulation", logger=_fmpy_logger)
             assert len(res) > 1 and np.isfinite(res["time"]).all()
 
 
@@ -601,9 +621,9 @@ def test_stiff_sections_plant_runs_in_a_stiff_me_solver(tmp_path):
                  dtype=[("time", float), ("seg1.p1", float), ("seg1.p2", float),
                         ("seg1.p3", float)])
     me = simulate_fmu(str(fmu), fmi_type="ModelExchange", stop_time=0.3, input=u,
-                      output=["tip.x", "seg1.kx"])
+                      output=["tip.x", "seg1.kx"], logger=_fmpy_logger)
     cs = simulate_fmu(str(fmu), fmi_type="CoSimulation", stop_time=0.3, input=u,
-                      output_interval=4e-3, output=["tip.x", "seg1.kx"])
+                      output_interval=4e-3, output=["tip.x", "seg1.kx"], logger=_fmpy_logger)
     assert abs(me["seg1.kx"][-1]) > 1.0
     assert me["tip.x"][-1] == pytest.approx(cs["tip.x"][-1], rel=1e-4)
     assert me["seg1.kx"][-1] == pytest.approx(cs["seg1.kx"][-1], rel=1e-4)
