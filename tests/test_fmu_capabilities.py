@@ -27,6 +27,11 @@ E1 = ROOT / "scenarios" / "e1_circle.toml"
 SECTIONS = 3
 
 
+def _fmpy_logger(*args) -> None:
+    """FMPy's logger for simulate_fmu: a module-level function, alive for the whole session
+    (FMPy keeps the last one in a process-wide proxy; a freed lambda there crashes later)."""
+
+
 def _md(fmu: Path) -> ET.Element:
     return ET.fromstring(zipfile.ZipFile(fmu).read("modelDescription.xml"))
 
@@ -183,7 +188,16 @@ class _Run:
         ident = (md.modelExchange if me else md.coSimulation).modelIdentifier
         self.f = cls[version, int(me)](guid=md.guid, unzipDirectory=extract(str(fmu)),
                                        modelIdentifier=ident, instanceName="state")
-        self.f.instantiate()
+        # a logger of our own: FMPy's default one goes through a process-wide proxy that
+        # another test may have pointed at a callback since freed (a segfault on the
+        # first message, seen in the full suite)
+        from toy_model import LogRecorder
+
+        self.log = LogRecorder()
+        if version == 2:
+            self.f.instantiate(callbacks=self.log.fmi2_callbacks())
+        else:
+            self.f.instantiate(logMessage=self.log.fmi3_logger())
         self.vr = {v.name: v.valueReference for v in md.modelVariables}
         self.reals = [v.valueReference for v in md.modelVariables
                       if v.type in ("Real", "Float64") and v.causality in ("output", "local")]
@@ -488,18 +502,24 @@ TYPED = {"plant": {"n_states": "Integer"},
 
 @pytest.mark.parametrize("version", (2, 3))
 def test_whole_quantities_have_whole_types(e1_fmus, version):
-    """Counts, orders, seeds and choices are Integer / Enumeration (FMI 3: Int32), not Real."""
+    """Counts, orders, seeds and choices are Integer (FMI 3: Int32, and its choices
+    Enumerations; FMI 2 writes those as Integer, as libcosim ignores FMI 2 enumerations),
+    not Real."""
     from fmpy import read_model_description
 
-    fmi3 = {"Integer": "Int32", "Enumeration": "Enumeration"}
+    as_type = {2: {"Integer": "Integer", "Enumeration": "Integer"},
+               3: {"Integer": "Int32", "Enumeration": "Enumeration"}}[version]
     for kind, want in TYPED.items():
         md = read_model_description(str(e1_fmus[version][kind]))     # FMPy validates
         types = {v.name: v.type for v in md.modelVariables}
         for name, t in want.items():
-            assert types[name] == (t if version == 2 else fmi3[t]), (kind, name)
+            assert types[name] == as_type[t], (kind, name)
     md = read_model_description(str(e1_fmus[version]["camera"]))
     fov = next(v for v in md.modelVariables if v.name == "fov_type")
-    assert [i.name for i in fov.declaredType.items] == ["box", "cone"]
+    if version == 3:
+        assert [i.name for i in fov.declaredType.items] == ["box", "cone"]
+    else:
+        assert "0 box, 1 cone" in fov.description and (str(fov.min), str(fov.max)) == ("0", "1")
 
 
 @pytest.mark.parametrize("version", (2, 3))
@@ -521,7 +541,13 @@ def test_seed_one_and_a_half_is_refused(e1_fmus, version):
     f = (FMU2Slave if version == 2 else FMU3Slave)(
         guid=md.guid, unzipDirectory=extract(str(fmu)),
         modelIdentifier=md.coSimulation.modelIdentifier, instanceName="seed")
-    f.instantiate()
+    from toy_model import LogRecorder
+
+    log = LogRecorder()
+    if version == 2:
+        f.instantiate(callbacks=log.fmi2_callbacks())
+    else:
+        f.instantiate(logMessage=log.fmi3_logger())
     vr = {v.name: v.valueReference for v in md.modelVariables}
     with pytest.raises(FMICallException):
         (f.setReal if version == 2 else f.setFloat64)([vr["seed"]], [1.5])
@@ -576,5 +602,31 @@ def test_fmpy_validates_and_simulates_every_fmu(e1_fmus):
     for version in (2, 3):
         for kind, fmu in e1_fmus[version].items():
             assert validate_fmu(str(fmu)) == [], (version, kind)
-            res = simulate_fmu(str(fmu), fmi_type="CoSimulation")
+            res = simulate_fmu(str(fmu), fmi_type="CoSimulation", logger=_fmpy_logger)
             assert len(res) > 1 and np.isfinite(res["time"]).all()
+
+
+def test_stiff_sections_plant_runs_in_a_stiff_me_solver(tmp_path):
+    """The README's recommendation for the stiff sections plant: FMPy's CVODE (BDF) runs its
+    model exchange and agrees with its own co-simulation (implicit midpoint, 4 ms); the
+    stiffness stated in the description is the model's (fastest eigenvalue of d ode/dx)."""
+    from fmpy import simulate_fmu
+
+    from softpcc.model.robot import make_robot
+    from softpcc.model.sections import fastest_eigenvalue, sections_plant_model
+
+    model = sections_plant_model(make_robot(1), SECTIONS)
+    lam = fastest_eigenvalue(model)
+    assert lam < -1e5                                   # stiff: PCC's is -666 /s
+    fmu = build.build_plant_fmu(model, tmp_path, 2)
+    assert f"{lam:.2g}" in _md(fmu).get("description")
+    u = np.array([(0.0, 2e4, 0.0, 0.0), (0.3, 2e4, 0.0, 0.0)],
+                 dtype=[("time", float), ("seg1.p1", float), ("seg1.p2", float),
+                        ("seg1.p3", float)])
+    me = simulate_fmu(str(fmu), fmi_type="ModelExchange", stop_time=0.3, input=u,
+                      output=["tip.x", "seg1.kx"], logger=_fmpy_logger)
+    cs = simulate_fmu(str(fmu), fmi_type="CoSimulation", stop_time=0.3, input=u,
+                      output_interval=4e-3, output=["tip.x", "seg1.kx"], logger=_fmpy_logger)
+    assert abs(me["seg1.kx"][-1]) > 1.0
+    assert me["tip.x"][-1] == pytest.approx(cs["tip.x"][-1], rel=1e-4)
+    assert me["seg1.kx"][-1] == pytest.approx(cs["seg1.kx"][-1], rel=1e-4)
