@@ -58,6 +58,26 @@ def test_statics_and_regulator_recovered_without_noise(clean, tmp_path):
     seg = sc2.robot().segments[0]
     assert seg.a4 == pytest.approx(res.robot.segments[0].a4, rel=1e-12)
     assert (tmp_path / "id" / "identify.json").is_file()
+    # dynamics.png (issue 24 F11): the regulator's and the damping's fits drawn on the
+    # record; noise-free, the fitted models' lines lie on the measured points
+    from softpcc.design.identify.identification import _dynamics_record, dynamics_figure
+
+    assert (tmp_path / "id" / "dynamics.png").is_file()
+    sc_ = load_scenario(scen)
+    d = identify_data.read_data(data, sc_.robot())
+    rec = _dynamics_record(d, identify_data.settled_sets(d), res.regulator, res.damping,
+                           sc_.regulator.sample_rate or 1000.0, sc_.regulator.rate_limit or 2e6)
+    reg = rec["regulator"]
+    step = np.ptp(reg["cmd"])
+    assert step > 1e3 and np.abs(reg["model"] - reg["measured"]).max() < 0.01 * step
+    assert np.abs(reg["measured"] - reg["cmd"]).max() > 0.3 * step  # a step, not a hold
+    wins = rec["damping"]["windows"]
+    assert wins and all(np.abs(w["model"] - w["measured"]).max() < 1e-4 for w in wins)
+    moved = max(np.ptp(w["measured"], axis=0).max() for w in wins)
+    assert moved > 1e-3  # the windows are responses, the tip moves a millimetre or more
+    fig = dynamics_figure(rec)
+    labels = [ln.get_label() for ax in fig.axes for ln in ax.get_lines()]
+    assert "delivered, measured" in labels and "x, fitted model" in labels
     # identify.json's standard errors are the square roots of its covariance's diagonal
     import json
 

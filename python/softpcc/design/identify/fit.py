@@ -285,4 +285,4 @@ def fit_damping(robot: Robot, p_static: np.ndarray, data: DataSet, sets: list,
                     "m", est.singular_values,
                     [d for d in est.not_identifiable
                      if any(k in names for k in d["direction"])], est.iterations, est.residuals,
-                    weak, est.cov[keep, keep], weak_sv)
+                    weak, est.cov[keep, keep], _weak_sv=weak_sv)

@@ -164,7 +164,8 @@ def identify(scenario, data, out_dir=None, dynamics: bool = True,
         The measured CSV (module docstring), e.g. a ``results.csv``.
     out_dir : path, optional
         Writes ``robot.toml``, ``identify.json``, ``fit.png`` and
-        ``residuals.png`` (staged: nothing is written if anything fails).
+        ``residuals.png`` and, with ``dynamics``, ``dynamics.png`` (the regulator's and the
+        damping's fits; staged: nothing is written if anything fails).
     dynamics : bool
         Also fit the regulators and the damping (the dynamic records).
     min_sets : int
@@ -226,8 +227,60 @@ def identify(scenario, data, out_dir=None, dynamics: bool = True,
                              "regulator_scenario_keys"}
     res = IdentifyResult(ident, st, reg, dmp, keys, pred, summary)
     if out_dir is not None:
-        write_identification(res, robot, sets, e_nom, e_id, out_dir)
+        write_identification(res, robot, sets, e_nom, e_id, out_dir,
+                             dynamics=_dynamics_record(d, sets, reg, dmp, fs, rate))
     return res
+
+
+def _dynamics_record(d, sets, reg, dmp, fs: float, rate: float) -> dict | None:
+    """What ``dynamics.png`` draws: the regulator's and the damping's fits on the record.
+
+    The regulator: the largest command step (of any bellow), the measured and the fitted
+    model's delivered pressure (:func:`~softpcc.design.identify.regulator.regulator_response`
+    with the estimated delay and lag).  The damping: the tip over each step window
+    the fit used, measured and predicted by the fitted model (measured plus the
+    fit's own residuals, the multiple-shooting prediction at its optimum).
+    """
+    from softpcc.design.identify.data import step_windows
+    from softpcc.design.identify.regulator import regulator_response
+
+    if reg is None and dmp is None:
+        return None
+    out = {"t": d.t}
+    wins = step_windows(d, sets, 0.3)
+    if reg is not None and wins:
+        # the largest command step of any bellow in the 0.5 s before a window starts
+        # (a window starts where the delivered pressure moves: the delay after it)
+        back = int(round(0.5 / d.h))
+        jumps = []
+        for k, _ in wins:
+            a = max(k - back, 1)
+            du = np.abs(np.diff(d.u_cmd[a - 1:k + 1], axis=0))
+            i, c = np.unravel_index(int(np.argmax(du)), du.shape)
+            jumps.append((float(du[i, c]), a + int(i), int(c)))
+        _, ks, c = max(jumps)
+        k0 = max(ks - int(round(0.1 / d.h)), 0)
+        k1 = min(ks + int(round(0.5 / d.h)), len(d.t))
+        model = regulator_response(d.u_cmd[k0:k1, c:c + 1], d.h, float(reg.values[0]),
+                                   float(reg.values[1]), fs, rate)
+        out["regulator"] = {"k": (k0, k1), "channel": c, "cmd": d.u_cmd[k0:k1, c],
+                            "measured": d.p[k0:k1, c], "model": model[:, 0],
+                            "delay": float(reg.values[0]), "tau": float(reg.values[1])}
+    if dmp is not None and dmp.residuals is not None:
+        used = wins[:len(wins)]
+        r = np.asarray(dmp.residuals, float)
+        tracks, o = [], 0
+        for k0, k1 in used:
+            m = 3 * (k1 - k0)
+            if o + m > r.size:
+                break
+            meas = d.tip[k0 + 1:k1 + 1]
+            tracks.append({"k": (k0 + 1, k1 + 1), "measured": meas,
+                           "model": meas + r[o:o + m].reshape(-1, 3)})
+            o += m
+        out["damping"] = {"windows": tracks, "names": list(dmp.names),
+                          "values": [float(v) for v in dmp.values]}
+    return out
 
 
 WEAK_MOVE = 0.2
@@ -288,8 +341,13 @@ def parameter_warnings(robot: Robot, est: Estimate) -> list[str]:
     return out
 
 
-def write_identification(res: IdentifyResult, nominal: Robot, sets, e_nom, e_id, out_dir) -> None:
-    """``robot.toml``, ``identify.json`` and the figures of an identification (staged)."""
+def write_identification(res: IdentifyResult, nominal: Robot, sets, e_nom, e_id, out_dir,
+                         dynamics: dict | None = None) -> None:
+    """``robot.toml``, ``identify.json`` and the figures of an identification (staged).
+
+    ``dynamics`` (:func:`_dynamics_record`): also ``dynamics.png``, the regulator's
+    and the damping's fits on the record.
+    """
     from softpcc.outputs.results import StagedOutput, atomic_write_text, write_json
 
     with StagedOutput(out_dir) as out:
@@ -299,6 +357,10 @@ def write_identification(res: IdentifyResult, nominal: Robot, sets, e_nom, e_id,
         with progress.step("drawing fit.png and residuals.png"):
             _plot_fit(sets, e_nom, e_id, out / "fit.png", out / "residuals.png",
                       res.prediction.get("positions", "tip"))
+        if dynamics is not None:
+            with progress.step("drawing dynamics.png"):
+                from softpcc.outputs.results import save_figure
+                save_figure(dynamics_figure(dynamics), out / "dynamics.png")
         write_json(out / "identify.json", res.summary)
 
 
@@ -413,3 +475,60 @@ def _plot_held_out(e, sig, path) -> None:
     ax.set_title("held-out sets: prediction errors inside the reported 3-sigma band", fontsize=10)
     fig.tight_layout()
     save_figure(fig, path)
+
+
+def dynamics_figure(rec: dict):
+    """``dynamics.png``: the regulator's fit (left) and the damping's (right), as a figure.
+
+    ``rec`` is :func:`_dynamics_record`'s.  Left: a bellow's commanded, measured
+    and modelled delivered pressure around a step [kPa]; right: the tip's
+    displacement over each step window the damping fit used, measured (points) and
+    predicted by the fitted model (lines) [mm].
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    t = np.asarray(rec["t"], float)
+    fig, (ar, ad) = plt.subplots(1, 2, figsize=(12, 4))
+    reg = rec.get("regulator")
+    if reg is not None:
+        k0, k1 = reg["k"]
+        tt = t[k0:k1] - t[k0]
+        ar.step(tt, reg["cmd"] / 1e3, where="post", color="0.4", lw=1.0, label="commanded")
+        ar.plot(tt, reg["measured"] / 1e3, "o", ms=2.5, color="tab:blue", label="delivered, measured")
+        ar.plot(tt, reg["model"] / 1e3, "-", color="tab:red", lw=1.2,
+                label=f"delivered, model (delay {reg['delay'] * 1e3:.1f} ms, lag {reg['tau'] * 1e3:.1f} ms)")
+        ar.set_xlabel(f"time from t = {t[k0]:.3g} s [s]")
+        j = reg.get("channel", 0)
+        ar.set_ylabel(f"seg{j // 3 + 1}, bellow {j % 3 + 1} pressure [kPa]")
+        ar.legend(fontsize=8, loc="best")
+    else:
+        ar.text(0.5, 0.5, "regulator not fitted\n(delivered pressures modelled from the commands)",
+                ha="center", va="center", transform=ar.transAxes)
+    ar.set_title("regulator: the largest command step of the record", fontsize=10)
+    ar.grid(True, lw=0.3)
+    dmp = rec.get("damping")
+    if dmp is not None:
+        cols, styles = ("tab:red", "tab:green", "tab:blue"), ("-", "--", ":", "-.")
+        for j, w in enumerate(dmp["windows"]):
+            k0, k1 = w["k"]
+            tt = t[k0:k1] - t[k0]
+            m0 = w["measured"][0]  # displacements from the window's first (rest) position
+            for c in range(3):
+                ad.plot(tt, (w["measured"][:, c] - m0[c]) * 1e3, ".", ms=2.5, color=cols[c],
+                        label=f"{'xyz'[c]}, measured" if j == 0 else None)
+                ad.plot(tt, (w["model"][:, c] - m0[c]) * 1e3, styles[j % 4], lw=1.0,
+                        color=cols[c], label=f"{'xyz'[c]}, fitted model" if j == 0 else None)
+        vals = ", ".join(f"{n} = {v:.3g}" for n, v in zip(dmp["names"], dmp["values"]))
+        ad.set_title(f"damping: the {len(dmp['windows'])} step responses fitted (line style: "
+                     f"step)\n({vals})", fontsize=10)
+        ad.legend(fontsize=8, ncol=3, loc="best")
+    else:
+        ad.set_title("damping not fitted", fontsize=10)
+    ad.set_xlabel("time from the response's start [s]")
+    ad.set_ylabel("tip displacement [mm]")
+    ad.grid(True, lw=0.3)
+    fig.tight_layout()
+    return fig
