@@ -136,34 +136,14 @@ def _slsqp_point(robot, opt, target, xw):
     res = minimize(f, xw, jac=True, method="SLSQP", bounds=bounds, constraints=cons,
                    options={"ftol": 1e-16, "maxiter": max(opt.max_iter, 100)})
     x, it = project(robot, res.x), res.nit
+    stages = []
     if opt.task != "none" and opt.priority == "lexicographic":
-        pa = np.asarray(nl.p_fun(x)[0]).ravel()
-
-        def f2(x):
-            v, gr = nl.f2_fun(x)
-            return float(v), np.asarray(gr).ravel()
-        eq = {"type": "eq", "fun": lambda x: np.asarray(nl.p_fun(x)[0]).ravel() - pa,
-              "jac": lambda x: np.asarray(nl.p_fun(x)[1])}
-        res2 = minimize(f2, x, jac=True, method="SLSQP", bounds=bounds, constraints=cons + [eq],
-                        options={"ftol": 1e-16, "maxiter": max(opt.max_iter, 100)})
-        it += res2.nit
-        x2 = project(robot, res2.x)
-        if np.linalg.norm(np.asarray(nl.p_fun(x2)[0]).ravel() - pa) < 1e-6:
-            x = x2
+        stages.append((nl.f2_fun, nl.p_fun))      # the tip task, the position held
     if nl.f3 is not None:
-        fa = np.asarray(nl.fixed_fun(x)[0]).ravel()
-
-        def f3(x):
-            v, gr = nl.f3_fun(x)
-            return float(v), np.asarray(gr).ravel()
-        eq = {"type": "eq", "fun": lambda x: np.asarray(nl.fixed_fun(x)[0]).ravel() - fa,
-              "jac": lambda x: np.asarray(nl.fixed_fun(x)[1])}
-        res3 = minimize(f3, x, jac=True, method="SLSQP", bounds=bounds, constraints=cons + [eq],
-                        options={"ftol": 1e-16, "maxiter": max(opt.max_iter, 100)})
-        it += res3.nit
-        x3 = project(robot, res3.x)
-        if np.linalg.norm(np.asarray(nl.fixed_fun(x3)[0]).ravel() - fa) < 1e-6:
-            x = x3
+        stages.append((nl.f3_fun, nl.fixed_fun))  # the actuation, position (and task) held
+    for objective, held in stages:
+        x, n_it = _held_stage(robot, x, objective, held, bounds, cons, opt.max_iter)
+        it += n_it
     return x, it
 
 
@@ -185,3 +165,27 @@ def _nlp_trajectory(robot, targets, opt, x0):
         xw = X[j]
     wall = time.perf_counter() - t0
     return _result(robot, opt, X, targets, opt.solver, wall, iters, compile_time)
+
+
+def _held_stage(robot, x, objective, held, bounds, cons, max_iter: int):
+    """A lower-priority SLSQP stage: ``objective`` minimised with ``held``'s value at ``x`` kept.
+
+    ``objective(x)`` and ``held(x)`` return ``(value, gradient)`` and ``(value,
+    Jacobian)``; the stage's answer is taken only if it kept ``held`` (to 1e-6),
+    else ``x`` stays.  Returns ``(x, iterations)``.
+    """
+    from scipy.optimize import minimize
+
+    kept = np.asarray(held(x)[0]).ravel()
+
+    def f(z):
+        v, gr = objective(z)
+        return float(v), np.asarray(gr).ravel()
+    eq = {"type": "eq", "fun": lambda z: np.asarray(held(z)[0]).ravel() - kept,
+          "jac": lambda z: np.asarray(held(z)[1])}
+    res = minimize(f, x, jac=True, method="SLSQP", bounds=bounds, constraints=cons + [eq],
+                   options={"ftol": 1e-16, "maxiter": max(max_iter, 100)})
+    xn = project(robot, res.x)
+    if np.linalg.norm(np.asarray(held(xn)[0]).ravel() - kept) < 1e-6:
+        return xn, res.nit
+    return x, res.nit
