@@ -365,9 +365,11 @@ def test_directional_derivatives_are_casadis_jacobian(e1_fmus, version, me):
     assert np.abs(J_ca).max() > 1e3                # a Jacobian worth the name
     assert (np.abs(J - J_ca) / scale).max() <= 1e-12
     # the FMU's own central differences, for the knowns an importer may set here
+    # CS: states are not settable; the disturbance schedule's parameters are fixed
+    n_robot = len(m.states) + len(m.inputs) + len(p0)
     settable = [j for j, k in enumerate(knowns)
-                if j >= len(m.states) or run.me]   # CS: states are not settable
-    z0 = np.r_[x, U_TEST, p0]
+                if (j >= len(m.states) or run.me) and j < n_robot]
+    z0 = np.r_[x, U_TEST, p0, [v.start for v in m.parameters[len(p0):]]]  # disturbances off
     names = [v.name for v in (*m.states, *m.inputs, *m.parameters)]
     J_fd = np.zeros((len(unknowns), len(settable)))
     get = run.f.getReal if version == 2 else run.f.getFloat64
