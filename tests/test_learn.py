@@ -101,9 +101,10 @@ def test_after_a_rejected_trial_the_next_starts_from_the_best_correction(monkeyp
     tried, simulate = [], master.simulate
     monkeypatch.setattr(master, "simulate", lambda robot, ref, c, fm, **kw: (
         tried.append(c.feedforward_correction.copy()), simulate(robot, ref, c, fm, **kw))[1])
-    # gamma = 4 overshoots: trials 2 and 3 are worse than trial 1 (on this plant)
+    # gamma = 8 overshoots: trials 2 and 3 are worse than trial 1 (on this plant; gamma = 4
+    # no longer did twice since the merge of i22a and i22b: trial 3 at gamma 2 was kept)
     res = ln.learn(sc, None, trials=4, cfg=replace(cfg, feedforward_correction=start),
-                   design=hand(4.0))
+                   design=hand(8.0))
     rms, rejected = res.summary["rms_error_m_per_trial"], res.summary["rejected_trials"]
     assert rejected == [2, 3] and rms[3] < rms[0] < min(rms[1], rms[2]), (rms, rejected)
     assert np.array_equal(tried[0], start)
@@ -112,7 +113,7 @@ def test_after_a_rejected_trial_the_next_starts_from_the_best_correction(monkeyp
         assert not np.allclose(tried[r], tried[r - 1], rtol=0.05)
         np.testing.assert_allclose(tried[r], (tried[r - 1] + q_best) / 2, rtol=0,
                                    atol=1e-9 * np.abs(q_best).max())
-    assert [row["gain"] for row in res.trials] == [4.0, 2.0, 1.0, 1.0]
+    assert [row["gain"] for row in res.trials] == [8.0, 4.0, 2.0, 2.0]
 
 
 @pytest.mark.slow

@@ -166,3 +166,72 @@ def test_learn_step_refuses_the_trials_own_scenario(tmp_path):
     trial = sc.with_overrides({"controller.program": str(tmp_path / "S0" / "program.csv")})
     with pytest.raises(SoftPCCError, match="learn-step writes the program"):
         ln.learn_step(trial, tmp_path / "S1")
+
+
+def test_harmonic_secant_recovers_a_known_response():
+    """The secant correction's pieces against a known linear response (issue 22, the rod's 1 Hz).
+
+    The fundamental of E1's circle (6 rad/s) from 3.5 s of it; the phasors of
+    a known signal; and a plant whose response at ``f0`` is a known complex
+    ``alpha`` times the model's: two trials give it back exactly, and the
+    error shaped by it (``E / alpha``) makes the next update the one that
+    would cancel the error at ``f0``.
+    """
+    from softpcc.loop.learning import (harmonic_phasors, harmonic_signal, reference_fundamental,
+                                       secant_alpha, secant_blend)
+
+    h = 0.004
+    t = np.arange(0.0, 4.0 + h / 2, h)
+    f0 = 6.0 / (2 * np.pi)
+    circle = np.stack([np.cos(6 * t + 0.3), np.sin(6 * t + 0.3), 0.1 * np.cos(12 * t)], axis=1)
+    assert reference_fundamental(t, circle, 0.5) == pytest.approx(f0, rel=2e-4)
+    E = harmonic_phasors(circle, t, t >= 0.5, f0, 3)
+    assert np.allclose(E[1], [np.exp(0.3j), -1j * np.exp(0.3j), 0], atol=1e-9)
+    assert np.allclose(E[2], [0, 0, 0.1], atol=1e-9)
+    assert np.max(np.abs(harmonic_signal(E, t, f0) - circle)) < 1e-9
+    # a plant off by 0.8 in gain and -70 deg in phase at f0, 1.3 at 2 f0 (the model's static error)
+    alpha_true = np.array([1.0, 0.8 * np.exp(-1.2217j), 1.3, 1.0])
+    gain = 0.5
+    S = E.copy()
+    E_next = E - gain * alpha_true[:, None] * S
+    a = secant_alpha(E_next, E, S, gain, floor=1e-3)
+    assert np.allclose(a[1:3], alpha_true[1:3], rtol=1e-12)
+    assert np.isnan(a[3])  # nothing applied at 3 f0: nothing to tell
+    # shaped by the estimate, the update cancels the error at f0 and 2 f0 with gain 1
+    shaped = S / np.where(np.isnan(a), 1.0, a)[:, None]
+    assert np.allclose((E - alpha_true[:, None] * shaped)[1:3], 0, atol=1e-12)
+    # averaging over trials: the geometric mean, the short way round the phase
+    m = secant_blend(np.exp(3.0j), np.exp(-3.0j), 0.5)
+    assert m == pytest.approx(-1.0, abs=1e-12)
+    assert abs(secant_blend(None, 100.0, 0.7)) == pytest.approx(3.0)  # clipped
+
+
+def test_step_by_step_equals_simulated_with_the_harmonic_secant(tmp_path):
+    """22: with ``harmonics`` the simulated learn and learn-step still give the same corrections (1e-12)."""
+    sc = _e1(2.5)
+    cfg = loop_config(sc)
+    # a robot that is not the model (bellows 30 % larger, stiffer): the learning has work to do
+    from softpcc.model import dynamics as dm
+
+    nom = dict(zip([v.name for v in dm.param_vars(sc.robot())], dm.param_values(sc.robot())))
+    cfg.plant_parameters = {"seg1.bellow_area": 1.3 * nom["seg1.bellow_area"],
+                            "seg1.a1": 1.2 * nom["seg1.a1"]}
+    sim = ln.learn(sc, tmp_path / "sim", trials=3, records=True, cfg=cfg, harmonics=2)
+    ln.learn_step(sc, tmp_path / "S0", harmonics=2, cfg=cfg)
+    step = None
+    for j in (1, 2, 3):
+        step = ln.learn_step(sc, tmp_path / f"S{j}", state=tmp_path / f"S{j - 1}", cfg=cfg,
+                             record=tmp_path / "sim" / f"trial_{j:02d}" / "results.csv")
+    robot = sc.robot()
+    nxt = read_program(tmp_path / "S3" / "correction.csv", robot, cfg.step, cfg.duration,
+                       "correction", sc.name)
+    scale = np.max(np.abs(sim.next_correction))
+    assert scale > 100.0
+    assert np.max(np.abs(nxt - sim.next_correction)) <= 1e-12 * scale
+    hm = step.state.harmonic
+    assert hm["f0_hz"] == pytest.approx(6.0 / (2 * np.pi), rel=2e-4)
+    assert hm["alpha"][1] is not None  # the secant was measured (trials 1 -> 2)
+    assert hm == sim.state.harmonic
+    # and the correction differs from the model's alone (the secant did something)
+    plain = ln.learn(sc, None, trials=3, cfg=cfg)
+    assert np.max(np.abs(plain.next_correction - sim.next_correction)) > 1e-3 * scale

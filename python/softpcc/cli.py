@@ -506,6 +506,9 @@ def _args_learn(sp: argparse.ArgumentParser) -> None:
                          "+-20 %% stiffness")
     sp.add_argument("--records", action="store_true",
                     help="also write each trial's results.csv (trial_<j>/)")
+    sp.add_argument("--harmonics", type=int, default=0, metavar="H",
+                    help="correct the learning operator from the trials at the reference's "
+                         "fundamental and harmonics up to H (secant; default 0: the model's alone)")
     sp.add_argument("--quiet", action="store_true", help="no progress, no summary")
 
 
@@ -519,7 +522,8 @@ def cmd_learn(args) -> int:
     return _staged("learn", args.out, lambda s, out: fn(s, out, trials=args.trials,
                                                         quiet=args.quiet,
                                                         uncertainty=args.uncertainty,
-                                                        records=args.records),
+                                                        records=args.records,
+                                                        harmonics=args.harmonics),
                    sc, report_quiet=args.quiet)
 
 
@@ -537,6 +541,9 @@ def _args_learn_step(sp: argparse.ArgumentParser) -> None:
                          "covariance instead of +-20 %% stiffness")
     sp.add_argument("--gain", type=float, default=0.5,
                     help="when starting: the learning gain (default 0.5; the design checks it)")
+    sp.add_argument("--harmonics", type=int, default=0, metavar="H",
+                    help="when starting: correct the learning operator from the trials at the "
+                         "reference's fundamental and harmonics up to H (default 0: off)")
 
 
 @_command('learn-step', _args_learn_step,
@@ -555,7 +562,8 @@ def cmd_learn_step(args) -> int:
     fn = _resolve("softpcc.design.learn", "learn_step", "learn-step")
     return _staged("learn-step", args.out,
                    lambda s, out: fn(s, out, record=args.record, state=args.state,
-                                     uncertainty=args.uncertainty, gain=args.gain), sc)
+                                     uncertainty=args.uncertainty, gain=args.gain,
+                                     harmonics=args.harmonics), sc)
 
 
 def _args_sweep(sp: argparse.ArgumentParser) -> None:

@@ -28,7 +28,8 @@ from softpcc.bench import machine
 
 def run(scenario, out, plant_fmu=None, trials: int = 10, duration: float = 4.0,
         period: float = 2 * math.pi / 6, uncertainty=None, gain: float = 0.5,
-        quiet: bool = True) -> dict:
+        quiet: bool = True, harmonics: int = 0, secant: str = "scalar",
+        feedback: bool = False) -> dict:
     """Start a learning, then ``trials`` times: play the program, log, take a step.
 
     ``scenario`` is the learning's (the controller's model, feedback off:
@@ -41,9 +42,10 @@ def run(scenario, out, plant_fmu=None, trials: int = 10, duration: float = 4.0,
     from softpcc.scenario import load_scenario
 
     out = Path(out)
-    sc = load_scenario(scenario, overrides={"duration": float(duration), "controller.feedback": False,
+    sc = load_scenario(scenario, overrides={"duration": float(duration), "controller.feedback": bool(feedback),
                                             "outputs.figures": False})
-    learn_step(sc, out / "S00", uncertainty=uncertainty, gain=gain)
+    learn_step(sc, out / "S00", uncertainty=uncertainty, gain=gain, harmonics=harmonics,
+               secant=secant)
     rows = []
     for j in range(1, trials + 1):
         # the trial is logged to the program's end (PROGRAM_TAIL past the learnt part): the
@@ -69,7 +71,7 @@ def run(scenario, out, plant_fmu=None, trials: int = 10, duration: float = 4.0,
             print(json.dumps(row))
     best = min(rows, key=lambda r: r["rms_error_mm"])
     return {"scenario": str(scenario), "plant_fmu": str(plant_fmu) if plant_fmu else None,
-            "gain": gain, "uncertainty": str(uncertainty) if uncertainty else None,
+            "gain": gain, "harmonics": harmonics, "secant": secant, "feedback": bool(feedback), "uncertainty": str(uncertainty) if uncertainty else None,
             "duration_s": duration, "trials": rows, "best_trial": best["trial"],
             "best_rms_error_mm": best["rms_error_mm"],
             "best_last_period_rms_mm": best["last_period_rms_mm"],
@@ -97,9 +99,15 @@ def main(argv=None) -> None:
     ap.add_argument("--duration", type=float, default=4.0)
     ap.add_argument("--uncertainty", default=None)
     ap.add_argument("--gain", type=float, default=0.5)
+    ap.add_argument("--harmonics", type=int, default=0,
+                    help="secant correction at the reference's harmonics up to this one (0: off)")
+    ap.add_argument("--secant", choices=("scalar", "real"), default="scalar")
+    ap.add_argument("--feedback", action="store_true",
+                    help="the scenario's feedback on in the trials (default: open loop)")
     a = ap.parse_args(argv)
     r = run(a.scenario, a.out, a.plant_fmu, a.trials, a.duration, uncertainty=a.uncertainty,
-            gain=a.gain, quiet=False)
+            gain=a.gain, quiet=False, harmonics=a.harmonics,
+            secant=a.secant, feedback=a.feedback)
     Path(a.out, "outside.json").write_text(json.dumps(r, indent=2))
     print(json.dumps({k: v for k, v in r.items() if k not in ("trials", "machine")}, indent=2))
 

@@ -276,7 +276,7 @@ def plant_label(cfg) -> str:
 
 def learn(scenario, out_dir=None, trials: int = 10, quiet: bool = True, cfg=None, fmus=None,
           design: LearningDesign | None = None, uncertainty=None,
-          records: bool = False) -> LearnResult:
+          records: bool = False, harmonics: int = 0, secant: str = "scalar") -> LearnResult:
     """Run a scenario ``trials`` times, learning the feedforward between the runs.
 
     Each trial is simulated and then given to the learning step that a robot's
@@ -306,6 +306,13 @@ def learn(scenario, out_dir=None, trials: int = 10, quiet: bool = True, cfg=None
         set is its covariance (:func:`design_learning`), not +-20 %.
     records : bool
         Write each trial's ``results.csv`` too.
+    harmonics : int
+        With ``harmonics`` > 0, the learning operator is corrected from the
+        trials at the reference's fundamental and harmonics up to this one
+        (:func:`softpcc.design.trials.harmonic_step`); 0: the model's alone.
+    secant : {"scalar", "real"}
+        With ``harmonics``: the response per harmonic a complex scalar, or a
+        real matrix (Broyden) started from it.
     """
     from softpcc.design import trials as tr
     from softpcc.loop.config import loop_config
@@ -331,7 +338,8 @@ def learn(scenario, out_dir=None, trials: int = 10, quiet: bool = True, cfg=None
         uncertainty = uncertainty_from_identification(uncertainty)
     design = design or design_learning(sc, cfg, ref=ref, uncertainty=uncertainty)
     ctx = tr.context(sc, cfg, ref)
-    state = tr.start(sc, cfg, design, cfg.feedforward_correction, plant=plant_label(cfg))
+    state = tr.start(sc, cfg, design, cfg.feedforward_correction, plant=plant_label(cfg),
+                     harmonics=harmonics, ref=ref, secant=secant)
     rows, failed, last, runs = [], None, None, []
     for j in range(trials):
         t0 = time.perf_counter()
@@ -478,7 +486,8 @@ class StepResult:
 
 
 def learn_step(scenario, out_dir=None, record=None, state=None, cfg=None,
-               uncertainty=None, gain: float = 0.5) -> StepResult:
+               uncertainty=None, gain: float = 0.5, harmonics: int = 0,
+               secant: str = "scalar") -> StepResult:
     """One learning step from one trial run outside (``softpcc learn-step``).
 
     Without ``state``: start a learning (the design of :func:`design_learning`,
@@ -506,6 +515,12 @@ def learn_step(scenario, out_dir=None, record=None, state=None, cfg=None,
         For the design when starting (:func:`design_learning`).
     gain : float
         The learning gain ``gamma`` of the design when starting (checked by it).
+    harmonics : int
+        When starting: the secant correction at the reference's harmonics up
+        to this one (:func:`softpcc.design.trials.harmonic_step`; 0 off). A
+        state folder carries it on.
+    secant : {"scalar", "real"}
+        When starting with ``harmonics``: as :func:`learn`'s.
 
     Raises
     ------
@@ -535,7 +550,8 @@ def learn_step(scenario, out_dir=None, record=None, state=None, cfg=None,
         if uncertainty is not None and not isinstance(uncertainty, ModelUncertainty):
             uncertainty = uncertainty_from_identification(uncertainty)
         design = design_learning(sc, cfg, gain=gain, ref=ref, uncertainty=uncertainty)
-        st = tr.start(sc, cfg, design, cfg.feedforward_correction, plant="outside softpcc")
+        st = tr.start(sc, cfg, design, cfg.feedforward_correction, plant="outside softpcc",
+                      harmonics=harmonics, ref=ref, secant=secant)
     else:
         if record is None:
             raise SoftPCCError(f"{state}: --state needs --record, the trial played from its program.csv")

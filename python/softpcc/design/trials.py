@@ -17,7 +17,10 @@ code in every case:
    error and halves the gain (:mod:`softpcc.design.learn`);
 3. the learning law (:func:`softpcc.loop.learning.update`) gives the next
    correction, and the program to play is the model feedforward plus it,
-   within the regulators' range (:func:`command_program`).
+   within the regulators' range (:func:`command_program`); with
+   ``harmonics`` (:func:`start`) the error it learns from is first corrected
+   at the reference's harmonics by the response the trials measured there
+   (:func:`harmonic_step`).
 
 The learning state is a folder (:func:`write_state`, :func:`read_state`)::
 
@@ -72,6 +75,11 @@ class LearningState:
     """(K, n) configuration error ``q_d - q_measured`` of the best trial."""
     plant: str = ""
     """What the trials run on (recorded)."""
+    harmonic: dict | None = None
+    """The secant correction at the reference's harmonics (:func:`harmonic_step`), or None:
+    ``f0_hz``, ``harmonics``, ``alpha`` (per harmonic ``[re, im]``; None: not
+    yet measured), ``best`` (phasors of the best trial's error) and ``pending``
+    (the phasors the correction now played was computed from)."""
 
     @property
     def steps(self) -> int:
@@ -119,16 +127,33 @@ def context(sc, cfg, ref) -> Context:
     return Context(robot, ref.q[:K], ref.p[:K], (L[0][:K], L[1]), cfg.transient, cfg)
 
 
-def start(sc, cfg, design, correction=None, plant: str = "") -> LearningState:
-    """The state before the first trial: the design's law, the given (or zero) correction."""
+def start(sc, cfg, design, correction=None, plant: str = "", harmonics: int = 0,
+          ref=None, secant: str = "scalar") -> LearningState:
+    """The state before the first trial: the design's law, the given (or zero) correction.
+
+    ``harmonics`` > 0 (with ``ref``, the scenario's reference) turns on the
+    secant correction at the reference's fundamental and its harmonics up to
+    ``harmonics`` (:func:`harmonic_step`).
+    """
     K = int(round(cfg.duration / cfg.step)) + 1
     nu = dyn_mod.dynamics(sc.robot()).nu
     du = np.zeros((K, nu)) if correction is None else np.asarray(correction, float)[:K].copy()
     if du.shape != (K, nu):
         raise SoftPCCError(f"{sc.path}: the initial correction has {du.shape[0]} rows, "
                            f"the run {K}")
+    hm = None
+    if harmonics:
+        from softpcc.loop.learning import reference_fundamental
+
+        t = np.arange(K) * cfg.step
+        f0 = reference_fundamental(t, np.asarray(ref.p, float)[:K], cfg.transient)
+        if secant not in ("scalar", "real"):
+            raise SoftPCCError(f"secant = {secant!r}: 'scalar' or 'real'")
+        hm = {"f0_hz": f0, "harmonics": int(harmonics), "alpha": [None] * (harmonics + 1),
+              "R": [None] * (harmonics + 1) if secant == "real" else None,
+              "best": None, "pending": None}
     return LearningState(sc.name, cfg.step, cfg.duration, design.law, design.to_dict(), du,
-                         plant=plant)
+                         plant=plant, harmonic=hm)
 
 
 # ---------------------------------------------------------------------------
@@ -184,9 +209,11 @@ def learning_step(state: LearningState, rec: TrialRecord, ctx: Context,
              correction_rms_pa=float(np.sqrt(np.mean(du ** 2))))
     law = state.law
     kept = state.best_trial is None or s["rms_error_m"] <= state.best_rms
-    if kept:
+    if kept or state.harmonic is not None:
         e = ctx.ref_q[:len(rec.t)] - measured_states(rec, ctx.robot)
+        seen = ~np.isnan(e).any(axis=1)
         e[np.isnan(e)] = 0.0  # unobserved rows teach nothing
+    if kept:
         best = dict(best_trial=j, best_rms=s["rms_error_m"], best_correction=du, best_error=e)
         base_du, base_e = du, e
     else:
@@ -196,9 +223,84 @@ def learning_step(state: LearningState, rec: TrialRecord, ctx: Context,
         best = {}
         base_du, base_e = state.best_correction, state.best_error
     s.update(kept=kept, rejected=not kept, gain=law.gain)
+    hm = state.harmonic
+    if hm is not None:
+        hm, base_e = harmonic_step(hm, e, seen, base_e, kept, rec.t, ctx, law.gain)
+        s["alpha"] = hm["alpha"]
     nxt = update(base_du, base_e, ctx.L, law)
-    new = replace(state, law=law, correction=nxt, trials=state.trials + [s], **best)
+    new = replace(state, law=law, correction=nxt, trials=state.trials + [s], harmonic=hm, **best)
     return new, s
+
+
+def _cplx(a) -> np.ndarray:
+    return np.asarray(a, float)[..., 0] + 1j * np.asarray(a, float)[..., 1]
+
+
+def _pairs(z: np.ndarray) -> list:
+    return np.stack([np.real(z), np.imag(z)], axis=-1).tolist()
+
+
+def harmonic_step(hm: dict, e: np.ndarray, seen: np.ndarray, base_e: np.ndarray, kept: bool,
+                  t: np.ndarray, ctx: Context, gain: float) -> tuple[dict, np.ndarray]:
+    """The secant correction of the learning operator at the reference's harmonics.
+
+    The model's operator ``L`` is off in gain and phase at the reference's
+    frequencies on a robot the model describes only statically (the rod at
+    0.95 Hz: 0.9 in gain, -74 deg in phase, so the error there fell ~3 % a
+    trial).  The trials themselves measure by how much: the correction now
+    played was computed from the (shaped) error phasors ``S`` of its base
+    trial; the model promised the error would change by ``-gain S`` at each
+    harmonic ``h f0``, the trial measured ``E_trial - E_base``, and their
+    ratio is ``alpha_h`` (:func:`softpcc.loop.learning.secant_alpha`; only
+    where ``|S_h|`` is at least a tenth of the largest), averaged over the
+    trials (:func:`softpcc.loop.learning.secant_blend`).  With ``hm["R"]``
+    (``secant="real"``) the response is instead a real matrix per harmonic,
+    started from ``alpha_h`` and updated by Broyden
+    (:func:`softpcc.loop.learning.secant_broyden`).  The error the next
+    update learns from is the base error with its harmonic ``h`` replaced by
+    ``S_h = E_h / alpha_h`` (``R_h^-1 E_h``), after the lead-in
+    (``ctx.transient``, ramped in over 0.2 s) where the reference is
+    periodic; the rest of the error, the Q filter, the lead and the trial
+    guard are unchanged, and so is the step when ``hm`` is None.  A rejected
+    trial still measures a secant (against the base it was computed from).
+
+    Returns the new ``hm`` and the shaped error (K, n).
+    """
+    from softpcc.loop.learning import (SECANT_MEMORY, harmonic_phasors, harmonic_signal,
+                                       scalar_real_form,
+                                       secant_alpha, secant_blend, secant_broyden,
+                                       secant_solve)
+
+    f0 = hm["f0_hz"]
+    E = harmonic_phasors(e, t, seen & (t >= ctx.transient - 1e-9), f0, hm["harmonics"])
+    alpha = [None if a is None else complex(*a) for a in hm["alpha"]]
+    real = hm.get("R") is not None
+    R = [None if r is None else np.asarray(r, float) for r in hm.get("R") or [None] * len(alpha)]
+    pend = hm["pending"]
+    if pend is not None:
+        S, E_p = _cplx(pend["S"]), _cplx(pend["E"])
+        floor = 0.1 * np.sqrt(np.sum(np.abs(S) ** 2, axis=1)).max()
+        new = secant_alpha(E, E_p, S, pend["gain"], floor)
+        for h, n in enumerate(new):
+            if np.isnan(n):
+                continue
+            if R[h] is not None:
+                R[h] = secant_broyden(R[h], E[h], E_p[h], S[h], pend["gain"])
+            alpha[h] = secant_blend(alpha[h], n, SECANT_MEMORY)
+            if R[h] is None and real:
+                R[h] = scalar_real_form(alpha[h], E.shape[1])
+    E_base = E if kept else _cplx(hm["best"])
+    S_base = np.stack([E_base[h] if alpha[h] is None else
+                       (secant_solve(R[h], E_base[h]) if R[h] is not None else E_base[h] / alpha[h])
+                       for h in range(len(alpha))])
+    ramp = np.clip((t - ctx.transient) / 0.2 + 1.0, 0.0, 1.0)
+    ramp = np.sin(0.5 * np.pi * ramp) ** 2 * np.any(base_e != 0.0, axis=1)
+    shaped = base_e + ramp[:, None] * harmonic_signal(S_base - E_base, t, f0)[:len(base_e)]
+    out = dict(hm, alpha=[None if a is None else [a.real, a.imag] for a in alpha],
+               R=[None if r is None else r.tolist() for r in R] if real else None,
+               best=_pairs(E) if kept else hm["best"],
+               pending={"E": _pairs(E_base), "S": _pairs(S_base), "gain": gain})
+    return out, shaped
 
 
 def _check_record(rec: TrialRecord, state: LearningState) -> None:
@@ -344,7 +446,7 @@ def write_state(state: LearningState, out: Path, robot, program: np.ndarray | No
         "best_rms_error_m": state.best_rms if state.best_trial is not None else None,
         "kept_trials": [s["trial"] for s in state.trials if s["kept"]],
         "rejected_trials": [s["trial"] for s in state.trials if s["rejected"]],
-        "trials": state.trials})
+        "trials": state.trials, "harmonic": state.harmonic})
 
 
 def _state_names(robot) -> list[str]:
@@ -384,7 +486,7 @@ def read_state(folder, sc, cfg) -> LearningState:
     law = LearningLaw(lw["gain"], lw["lead_steps"], lw["cutoff_hz"], h, lw["order"])
     du = read_program(folder / "correction.csv", robot, h, T, "correction", sc.name)
     st = LearningState(d["scenario"], h, T, law, d["design"], du, list(d["trials"]),
-                       plant=d.get("plant", ""))
+                       plant=d.get("plant", ""), harmonic=d.get("harmonic"))
     if d.get("best_trial") is not None:
         cols, _ = read_csv(folder / "best_error.csv")
         st.best_trial, st.best_rms = int(d["best_trial"]), float(d["best_rms_error_m"])

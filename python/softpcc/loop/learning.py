@@ -162,3 +162,138 @@ def inverse_model(robot, dyn, q_ref: np.ndarray, p=None) -> tuple[np.ndarray, np
     R = np.asarray(ca.Function("R", [dyn.sym.qd, dyn.sym.p],
                                [ca.jacobian(dyn.sym.D, dyn.sym.qd)])(np.zeros(dyn.n), p))
     return np.einsum("ij,kjl->kil", Hp, Kq), Hp @ R
+
+
+# ---------------------------------------------------------------------------
+# the data-based (secant) correction at the reference's harmonics
+# ---------------------------------------------------------------------------
+ALPHA_RANGE = (0.33, 3.0)
+"""Bounds of ``|alpha|``: a secant estimate beyond them is clipped (noise, not plant)."""
+SECANT_MEMORY = 0.7
+"""Weight of the previous estimate of ``alpha`` in each new one (:func:`secant_blend`)."""
+
+
+def harmonic_basis(t: np.ndarray, f0: float, harmonics: int) -> np.ndarray:
+    """(K, 1 + 2H) columns ``1, cos(2 pi h f0 t), sin(2 pi h f0 t)``, ``h = 1..H``."""
+    w = 2.0 * np.pi * f0 * np.asarray(t, float)[:, None] * np.arange(1, harmonics + 1)[None, :]
+    return np.hstack([np.ones((len(t), 1)), np.cos(w), np.sin(w)])
+
+
+def harmonic_phasors(e: np.ndarray, t: np.ndarray, mask: np.ndarray, f0: float,
+                     harmonics: int) -> np.ndarray:
+    """(H + 1, n) complex amplitudes of ``e`` at ``h f0``, ``h = 0..H`` (least squares on ``mask``).
+
+    ``e(t) ~ Re sum_h E_h exp(i 2 pi h f0 t)``: ``E_0`` the mean, ``E_h = a_h - i b_h``
+    for ``a_h cos + b_h sin``.
+    """
+    B = harmonic_basis(t[mask], f0, harmonics)
+    c, *_ = np.linalg.lstsq(B, e[mask], rcond=None)
+    H = harmonics
+    return np.vstack([c[:1] + 0j, c[1:H + 1] - 1j * c[H + 1:]])
+
+
+def harmonic_signal(E: np.ndarray, t: np.ndarray, f0: float) -> np.ndarray:
+    """The (K, n) signal ``Re sum_h E_h exp(i 2 pi h f0 t)`` of :func:`harmonic_phasors`."""
+    h = np.arange(E.shape[0])
+    z = np.exp(2j * np.pi * f0 * np.asarray(t, float)[:, None] * h[None, :])
+    return np.real(z @ E)
+
+
+def secant_alpha(E_new: np.ndarray, E_base: np.ndarray, S_base: np.ndarray, gain: float,
+                 floor: float) -> np.ndarray:
+    """Per harmonic, the plant's response to the update relative to the model's, from two trials.
+
+    The update from the (shaped) error phasors ``S_base`` changes the
+    correction by ``gain L S``; were the model exact, the error would change
+    by ``-gain S``.  The trials measured ``E_new - E_base``; the complex
+    ``alpha_h = -S_h^H (E_new - E_base)_h / (gain |S_h|^2)`` is their
+    least-squares ratio over the states (1: the model is right at ``h f0``;
+    its phase is the operator's phase error; for a circle, whose bending
+    errors are one co-rotating phasor, a rotationally symmetric robot's
+    response is exactly such a scalar).  NaN where ``|S_h|`` is at most
+    ``floor`` (too little was applied to tell).
+    """
+    d = E_new - E_base
+    num = -np.sum(np.conj(S_base) * d, axis=1)
+    n2 = np.sum(np.abs(S_base) ** 2, axis=1)
+    a = np.full(E_new.shape[0], np.nan + 0j)
+    ok = np.sqrt(n2) > floor
+    a[ok] = num[ok] / (gain * n2[ok])
+    return a
+
+
+def secant_blend(old, new: complex, memory: float) -> complex:
+    """``old^memory new^(1 - memory)`` (log-polar; ``old`` None: ``new``), ``|.|`` within :data:`ALPHA_RANGE`.
+
+    A secant from two trials is noisy (what the harmonic fit leaves, the
+    plant's nonlinearity): the estimate is averaged over the trials.
+    """
+    if old is None:
+        z = np.log(complex(new))
+    else:
+        lo, ln = np.log(complex(old)), np.log(complex(new))
+        dphi = (ln.imag - lo.imag + np.pi) % (2 * np.pi) - np.pi  # the short way round
+        z = complex(memory * lo.real + (1 - memory) * ln.real, lo.imag + (1 - memory) * dphi)
+    mag = float(np.clip(np.exp(z.real), *ALPHA_RANGE))
+    return complex(mag * np.exp(1j * z.imag))
+
+
+def real_form(z: np.ndarray) -> np.ndarray:
+    """A complex n-vector as the real 2n-vector ``[Re z, Im z]``."""
+    return np.concatenate([np.real(z), np.imag(z)])
+
+
+def scalar_real_form(alpha: complex, n: int) -> np.ndarray:
+    """The (2n, 2n) real matrix of ``z -> alpha z`` on :func:`real_form` vectors."""
+    eye = np.eye(n)
+    return np.block([[alpha.real * eye, -alpha.imag * eye], [alpha.imag * eye, alpha.real * eye]])
+
+
+def secant_broyden(R: np.ndarray, E_new: np.ndarray, E_base: np.ndarray, S_base: np.ndarray,
+                   gain: float) -> np.ndarray:
+    """Broyden's rank-one update of the real response ``R`` at one harmonic from two trials.
+
+    ``R`` (2n, 2n) maps the real form of the shaped error phasor ``S`` to
+    ``-(E_new - E_base) / gain``.  Real, not complex: a robot whose response
+    at ``f0`` depends on the correction's phase relative to the reference
+    (a real-linear ``a S + b conj(S)``, not ``alpha S``) is one such ``R``
+    and no complex ``alpha``.  The update makes ``R`` reproduce the last
+    secant and leaves the directions not excited unchanged.
+    """
+    s = real_form(S_base)
+    y = -real_form(E_new - E_base) / gain
+    return R + np.outer(y - R @ s, s) / float(s @ s)
+
+
+def secant_solve(R: np.ndarray, E: np.ndarray) -> np.ndarray:
+    """``S`` with ``R S = E`` (real forms), ``R``'s singular values clipped to :data:`ALPHA_RANGE`."""
+    U, sv, Vt = np.linalg.svd(R)
+    x = (Vt.T / np.clip(sv, *ALPHA_RANGE)) @ (U.T @ real_form(E))
+    n = len(E)
+    return x[:n] + 1j * x[n:]
+
+
+def reference_fundamental(t: np.ndarray, x: np.ndarray, t0: float) -> float:
+    """The fundamental frequency [Hz] of a reference ``x`` (K, m) after ``t0``: the best-fitting sinusoid.
+
+    A scan of one-harmonic least-squares fits (0.05 Hz to a fifth of the
+    sampling rate), refined around its best: a trial holds only a few
+    periods, too few for an FFT's resolution.
+    """
+    t = np.asarray(t, float)
+    sel = t >= t0
+    ts, xs = t[sel], np.asarray(x, float)[sel]
+    xs = xs - xs.mean(axis=0)
+
+    def captured(f):
+        B = harmonic_basis(ts, f, 1)
+        c, *_ = np.linalg.lstsq(B, xs, rcond=None)
+        return float(np.sum((B @ c) ** 2))
+
+    span = ts[-1] - ts[0]
+    grid = np.arange(max(0.05, 0.5 / span), 0.2 / (t[1] - t[0]), 0.25 / span)
+    f = grid[int(np.argmax([captured(g) for g in grid]))]
+    for step in (0.05 / span, 0.01 / span, 0.002 / span):
+        fine = f + step * np.arange(-6, 7)
+        f = fine[int(np.argmax([captured(g) for g in fine]))]
+    return float(f)
