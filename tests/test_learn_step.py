@@ -200,10 +200,11 @@ def test_harmonic_secant_recovers_a_known_response():
     # shaped by the estimate, the update cancels the error at f0 and 2 f0 with gain 1
     shaped = S / np.where(np.isnan(a), 1.0, a)[:, None]
     assert np.allclose((E - alpha_true[:, None] * shaped)[1:3], 0, atol=1e-12)
-    # averaging over trials: the geometric mean, the short way round the phase
+    # averaging over trials: the geometric mean, the short way round the phase; the model the prior
     m = secant_blend(np.exp(3.0j), np.exp(-3.0j), 0.5)
     assert m == pytest.approx(-1.0, abs=1e-12)
-    assert abs(secant_blend(None, 100.0, 0.7)) == pytest.approx(3.0)  # clipped
+    assert secant_blend(None, 0.25 * np.exp(-1.0j), 0.5) == pytest.approx(0.5 * np.exp(-0.5j), abs=1e-12)
+    assert abs(secant_blend(100.0, 100.0, 0.7)) == pytest.approx(3.0)  # clipped
 
 
 def test_step_by_step_equals_simulated_with_the_harmonic_secant(tmp_path):

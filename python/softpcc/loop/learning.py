@@ -169,7 +169,7 @@ def inverse_model(robot, dyn, q_ref: np.ndarray, p=None) -> tuple[np.ndarray, np
 # ---------------------------------------------------------------------------
 ALPHA_RANGE = (0.33, 3.0)
 """Bounds of ``|alpha|``: a secant estimate beyond them is clipped (noise, not plant)."""
-SECANT_MEMORY = 0.7
+SECANT_MEMORY = 0.5
 """Weight of the previous estimate of ``alpha`` in each new one (:func:`secant_blend`)."""
 
 
@@ -223,17 +223,18 @@ def secant_alpha(E_new: np.ndarray, E_base: np.ndarray, S_base: np.ndarray, gain
 
 
 def secant_blend(old, new: complex, memory: float) -> complex:
-    """``old^memory new^(1 - memory)`` (log-polar; ``old`` None: ``new``), ``|.|`` within :data:`ALPHA_RANGE`.
+    """``old^memory new^(1 - memory)`` (log-polar), ``|.|`` within :data:`ALPHA_RANGE`.
 
     A secant from two trials is noisy (what the harmonic fit leaves, the
-    plant's nonlinearity): the estimate is averaged over the trials.
+    plant's nonlinearity): the estimate is averaged over the trials, and the
+    model is its prior (``old`` None: 1), so the first secant moves the
+    operator only part of the way (a full first step, a 74 deg rotation on
+    the rod, made the next trial worse).
     """
-    if old is None:
-        z = np.log(complex(new))
-    else:
-        lo, ln = np.log(complex(old)), np.log(complex(new))
-        dphi = (ln.imag - lo.imag + np.pi) % (2 * np.pi) - np.pi  # the short way round
-        z = complex(memory * lo.real + (1 - memory) * ln.real, lo.imag + (1 - memory) * dphi)
+    lo = np.log(complex(1.0 if old is None else old))
+    ln = np.log(complex(new))
+    dphi = (ln.imag - lo.imag + np.pi) % (2 * np.pi) - np.pi  # the short way round
+    z = complex(memory * lo.real + (1 - memory) * ln.real, lo.imag + (1 - memory) * dphi)
     mag = float(np.clip(np.exp(z.real), *ALPHA_RANGE))
     return complex(mag * np.exp(1j * z.imag))
 
