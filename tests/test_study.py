@@ -253,6 +253,9 @@ def test_a_hung_test_fails_with_the_stacks_of_its_threads(tmp_path):
     assert 0 < ini["timeout"] <= 1800 and ini["timeout_method"] == "signal"
 
 
+# a CPU-time measurement (24 tasks against fewer, ~0.1 s apart): on a loaded machine the
+# two can swap, so it runs with the slow tests, where the machine is given to it
+@pytest.mark.slow
 def test_bench_dask_tax_separates_per_task_and_fixed_cpu(tmp_path):
     """``bench study --cases tax``: one run a batch makes a task of every run, and costs
     more than the default batches by Dask's CPU per task; the real runs come back after."""
