@@ -138,7 +138,7 @@ def test_programs_and_corrections_are_checked_when_read(tmp_path):
     sc = _e1(10.0)
     robot, h = sc.robot(), 1.0 / sc.controller.rate_hz
     write_program(tmp_path / "c4.csv", np.zeros((1001, 3)), h, robot, "correction", sc.name)
-    write_experiment(sc, tmp_path / "exp", sets=3, hold=1.0, chirp=1.0)
+    write_experiment(sc, tmp_path / "exp", sets=6, hold=1.0, chirp=1.0)
     cases = [(tmp_path / "c4.csv", "a correction of 4 s, the run lasts 10 s"),
              (tmp_path / "exp" / "program.csv", "a program file given as a correction")]
     for path, expect in cases:

@@ -92,7 +92,7 @@ def test_missing_delivered_pressure_is_the_regulator_model_of_the_commands(tmp_p
     from softpcc.loop.scenario_run import run_scenario
 
     sc = load_scenario(SCENARIOS / "e1_circle.toml")
-    write_experiment(sc, tmp_path / "exp", sets=3, hold=0.8, chirp=1.0)
+    write_experiment(sc, tmp_path / "exp", sets=6, hold=1.0, chirp=1.0)  # the least identify takes
     run = run_scenario(tmp_path / "exp" / "experiment.toml")
     robot = sc.robot()
     cols = {"t": run.t, **{k: v for k, v in run.signals.items() if not k.startswith("seg1.p")

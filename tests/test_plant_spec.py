@@ -137,7 +137,9 @@ def _step_response(tmp_path, name, lag_scale, amplitude=20e3, t_step=0.2):
     step response ``A g (1 - exp(-(t - t_step - dead) / lag))`` (``ln`` of the distance
     to the end value is a straight line in ``t``), and the largest misfit [Pa]."""
     prog = tmp_path / "step.csv"
-    prog.write_text(f"t,seg1.p1,seg1.p2,seg1.p3\n0,0,0,0\n{t_step},{amplitude},0,0\n")
+    # held to the run's end (a program shorter than the run is refused)
+    prog.write_text(f"t,seg1.p1,seg1.p2,seg1.p3\n0,0,0,0\n{t_step},{amplitude},0,0\n"
+                    f"{SHORT['duration']},{amplitude},0,0\n")
     rc, s, r = _run(tmp_path, name, {"controller.feedback": False, "controller.program": str(prog),
                                      "plant.regulator.lag_scale": lag_scale})
     assert rc == 0 and np.all(r["seg1.p1_cmd"] == np.where(r["t"] >= t_step - 1e-12, amplitude, 0.0))
