@@ -14,7 +14,7 @@ PKG = Path(__file__).resolve().parents[1] / "python" / "softpcc"
 
 # lower layers first; a module may import only from its own layer or below
 LAYERS = [
-    {"softpcc", "softpcc.errors", "softpcc.paths", "softpcc.native", "softpcc.outputs",
+    {"softpcc", "softpcc.errors", "softpcc.paths", "softpcc.interrupt", "softpcc.native", "softpcc.outputs",
      "softpcc.csource"},
     {"softpcc.model"},
     {"softpcc.scenario", "softpcc.ik", "softpcc.fmi"},

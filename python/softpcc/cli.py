@@ -49,6 +49,7 @@ from typing import Any, Callable, Sequence
 
 from softpcc import __version__
 from softpcc.errors import SoftPCCError
+from softpcc import interrupt
 from softpcc.outputs import progress
 from softpcc.outputs.results import StagedOutput, to_jsonable
 
@@ -927,8 +928,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``softpcc`` console script; returns the exit status."""
     args = build_parser().parse_args(argv)
     progress.enable(not getattr(args, "quiet", False))
+    interrupt.install()
     try:
-        return args.func(args)
+        code = args.func(args)
+        interrupt.check()  # a Ctrl-C swallowed on the way (interrupt's docstring)
+        return code
     except SoftPCCError as e:
         print(f"softpcc: error: {_one_line(e)}", file=sys.stderr)
         return EXIT_INPUT

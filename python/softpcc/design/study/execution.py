@@ -30,6 +30,7 @@ import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from softpcc import interrupt
 from softpcc.errors import SoftPCCError
 
 MAX_BATCH = 64          # runs a batch, at most
@@ -479,6 +480,7 @@ def run_on_client(client, todo, on_row, bundle: Bundle, prof: Profile, count: in
 
     ac = as_completed([submit() for _ in range(2 * slots()) if remaining > 0])
     for fut in ac:
+        interrupt.check()  # a Ctrl-C swallowed in Dask's clean-up stops the study here
         batch = inflight.pop(fut.key)
         try:
             out = fut.result()

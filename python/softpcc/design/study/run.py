@@ -539,6 +539,7 @@ def run_study(study, out_dir, scheduler: str | None = None, workers: int = 2,
         if todo.size and scheduler == "serial":
             pre = local_fmus(st)
             for t in tasks:
+                interrupt.check()
                 save(run_one({**t, "fmus": pre}))
         elif todo.size:
             profile, n_workers = _run_cluster(st, tasks, int(todo.size), save, scheduler, workers)
