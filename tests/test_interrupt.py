@@ -38,7 +38,10 @@ def test_the_default_handler_loses_it():
         signal.signal(signal.SIGINT, old)
 
 
-def test_a_swallowed_ctrl_c_is_recorded_and_raised_at_the_next_check():
+def test_a_swallowed_ctrl_c_is_recorded_and_raised_at_the_next_check(monkeypatch):
+    import sys
+
+    monkeypatch.setattr(sys, "unraisablehook", sys.unraisablehook)  # restored after the test
     old = signal.getsignal(signal.SIGINT)
     try:
         interrupt.install()
@@ -55,7 +58,12 @@ def test_a_swallowed_ctrl_c_is_recorded_and_raised_at_the_next_check():
 
 
 def test_the_command_line_ends_130_when_its_command_swallowed_it(monkeypatch, capsys):
+    """Status 130 and the one line, without the "Exception ignored" report (the CI failure's stderr)."""
+    import sys
+
     from softpcc import cli
+
+    monkeypatch.setattr(sys, "unraisablehook", sys.__unraisablehook__)  # restored after the test
 
     old = signal.getsignal(signal.SIGINT)
 

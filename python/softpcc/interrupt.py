@@ -7,12 +7,16 @@ default handler raises is printed as "Exception ignored in ..." and dropped,
 and the command goes on as if no one had asked it to stop.  The handler here
 raises it too, and also records it: a long loop calls :func:`check` between
 steps, and the command line asks :func:`interrupted` when its command
-returns, so a swallowed Ctrl-C still ends the command with status 130.
+returns, so a swallowed Ctrl-C still ends the command with status 130.  The
+"Exception ignored" report of that swallowed interrupt is dropped (the user
+pressed Ctrl-C; the traceback of where it landed is not news); every other
+unraisable exception is reported as before.
 """
 
 from __future__ import annotations
 
 import signal
+import sys
 import threading
 
 __all__ = ["install", "check", "interrupted"]
@@ -25,11 +29,24 @@ def _on_sigint(signum, frame):  # noqa: ARG001 - the signal module's signature
     raise KeyboardInterrupt
 
 
+def _unraisable(report) -> None:
+    if _seen.is_set() and issubclass(report.exc_type, KeyboardInterrupt):
+        return
+    _report_unraisable(report)
+
+
+_report_unraisable = sys.unraisablehook
+
+
 def install() -> None:
     """Take SIGINT in this process (main thread only; elsewhere nothing changes)."""
+    global _report_unraisable
     _seen.clear()
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGINT, _on_sigint)
+        if sys.unraisablehook is not _unraisable:
+            _report_unraisable = sys.unraisablehook
+            sys.unraisablehook = _unraisable
 
 
 def interrupted() -> bool:
