@@ -46,6 +46,13 @@ def test_generated_robot_package_is_up_to_date(layout):
     assert path.read_text() == mo.robot_package(layout), "regenerate: softpcc.export.modelica.write_all()"
 
 
+def test_generated_sections_package_is_up_to_date():
+    for layout in mo.SECTION_LAYOUTS:
+        path = mo.PACKAGE / "Robots" / f"{layout}.mo"
+        assert path.read_text() == mo.sections_robot_package(layout), \
+            "regenerate: softpcc.export.modelica.write_all()"
+
+
 def test_generated_example_is_up_to_date():
     path = mo.PACKAGE / "Examples" / "ClosedLoop1Seg.mo"
     assert path.read_text() == mo.closed_loop_example()
@@ -153,6 +160,39 @@ def test_plant_free_response_matches_fmu(sess, fmus):
 @pytest.mark.slow
 def test_plant_pressure_step_matches_fmu(sess, fmus):
     _plant_compare("SoftPCC.Tests.PlantPressureStep1Seg", {}, (20e3, -10e3, 5e3), sess, fmus)
+
+
+def _sections_rhs_casadi(q, qd, u):
+    """The sections plant's q'' from the model its FMU is generated from (Seg1PlanarS3's robot)."""
+    from softpcc.model.sections import sections_plant_model
+
+    robot, sections = mo.sections_layout_robot("Seg1PlanarS3")
+    model = sections_plant_model(robot, sections)
+    p0 = np.array([v.start for v in model.parameters])
+    t = (0.0,) if model.time_input else ()
+    xdot = np.array(model.ode(np.concatenate([q, qd]), u, p0, *t)).ravel()
+    return xdot[len(q):]
+
+
+@pytest.mark.slow
+def test_sections_plant_rate_matches_casadi(sess):
+    """The generated Modelica sections plant (Rumoca's compile of its M, C q', G, K, D q', H)
+    has the CasADi model's right-hand side at random states and pressures."""
+    m = mo.load("SoftPCC.Tests.SectionsRate1Seg", sess)
+    assert m.structure().is_balanced
+    rng = np.random.default_rng(25)
+    scale_q, scale_qd = np.array([0.05, 10, 0.01, 3, 0.01, 3]), np.array([0.5, 20, 0.1, 5, 0.1, 5])
+    for _ in range(2):
+        q, qd = rng.uniform(-1, 1, 6) * scale_q, rng.uniform(-1, 1, 6) * scale_qd
+        u = rng.uniform(-60e3, 60e3, 3)
+        kw = {**{f"q{i + 1}": q[i] for i in range(6)}, **{f"qd{i + 1}": qd[i] for i in range(6)},
+              **{f"u{i + 1}": u[i] for i in range(3)}}
+        res = m.with_params(**{k: float(v) for k, v in kw.items()}).simulate(t=(0.0, 1e-7), dt=1e-7)
+        got = np.array([res[f"qdd[{i}]"][0] for i in range(1, 7)])
+        want = _sections_rhs_casadi(q, qd, u)
+        # accelerations up to ~1e6 (the stiff deviation modes); Rumoca's initial solve
+        # reproduces them to ~1e-9 relative (measured)
+        assert np.max(np.abs(got - want)) < 1e-7 * np.max(np.abs(want)), (got, want)
 
 
 def _rng_reference(seed, n):

@@ -17,6 +17,12 @@ The package is hand-written except for one file per robot layout,
   ``K``, ``D`` and ``H`` are the hand-written functions of
   ``SoftPCC.Plant`` (closed forms of :mod:`softpcc.model.dynamics`).
 
+The sections plant (:mod:`softpcc.model.sections`) has packages of its own
+(:data:`SECTION_LAYOUTS`, :func:`sections_robot_package`, e.g.
+``Seg1PlanarS3.mo``) in which every term, K, D q' and H too, is generated
+from ``build_symbols(..., sections=n)``: a ``Plant`` only (the controller
+is the PCC one, as in the co-simulation).
+
 Rumoca
 ------
 :func:`session`, :func:`load` and :func:`check` compile a model of the
@@ -265,7 +271,7 @@ def _used_params(robot: Robot, p_sx, expr) -> set[str]:
 
 
 def _fn(robot: Robot, name: str, doc: str, qs: list, qnames: list[str], expr_outs, outputs,
-        S, info: str = "") -> str:
+        S, info: str = "", qdesc: dict | None = None) -> str:
     """Function of (q[, qd], used parameters) -> outputs."""
     n = S.q.numel()
     allexpr = ca.vertcat(*[ca.vec(ca.SX(e)) for e in expr_outs])
@@ -275,8 +281,8 @@ def _fn(robot: Robot, name: str, doc: str, qs: list, qnames: list[str], expr_out
     ins = []
     sx_in = []
     for qv, qn in zip(qs, qnames):
-        desc = {"q": "generalised coordinates (eps, kx[, ky]) per segment, 1 and 1/m",
-                "qd": "their rates, 1/s and 1/(m.s)"}[qn]
+        desc = (qdesc or {"q": "generalised coordinates (eps, kx[, ky]) per segment, 1 and 1/m",
+                          "qd": "their rates, 1/s and 1/(m.s)"})[qn]
         ins.append(FnInput(f"input Real {qn}[{n}] \"{desc}\";", [f"{qn}[{k + 1}]" for k in range(n)]))
         sx_in.append(qv)
     # parameters: pass p as separate inputs; elements of p not used are substituted by 0
@@ -482,8 +488,9 @@ def write_robot_package(layout: str, root: Path | None = None) -> Path:
 
 
 def write_all(root: Path | None = None) -> list[Path]:
-    """Regenerate every generated file of the package."""
-    return [write_robot_package(k, root) for k in LAYOUTS]
+    """Regenerate every generated robot package (PCC :data:`LAYOUTS`, then :data:`SECTION_LAYOUTS`)."""
+    return [write_robot_package(k, root) for k in LAYOUTS] + \
+        [write_sections_package(k, root) for k in SECTION_LAYOUTS]
 
 
 # ---------------------------------------------------------------------------
@@ -558,6 +565,7 @@ MODELS = {
     "SoftPCC.Robots.Seg2Planar.Controller": "controller, 2 planar segments",
     "SoftPCC.Robots.Seg4Planar.Plant": "plant, 4 planar segments",
     "SoftPCC.Robots.Seg4Planar.Controller": "controller, 4 planar segments",
+    "SoftPCC.Robots.Seg1PlanarS3.Plant": "sections plant, 1 planar segment of 3 sections",
     "SoftPCC.Regulator": "pressure regulators",
     "SoftPCC.Sensors.IMU": "IMU",
     "SoftPCC.Sensors.Camera": "camera",
@@ -566,6 +574,7 @@ MODELS = {
     "SoftPCC.Tests.PlantPressureStep1Seg": "test: plant under constant pressures",
     "SoftPCC.Tests.RegulatorStep": "test: regulator steps",
     "SoftPCC.Tests.RandomSequence": "test: noise generator",
+    "SoftPCC.Tests.SectionsRate1Seg": "test: sections plant's accelerations at a state",
 }
 """Every model of the package that the tests compile with Rumoca."""
 
@@ -673,3 +682,188 @@ def robot_layout_name(robot: Robot) -> str:
             return name
     raise ValueError(f"no generated Modelica package for {robot.n_segments} "
                      f"{'planar' if robot.planar else 'spatial'} segment(s); have {', '.join(LAYOUTS)}")
+
+
+# ---------------------------------------------------------------------------
+# the sections plant (softpcc.model.sections): every term generated
+# ---------------------------------------------------------------------------
+SECTION_LAYOUTS = {
+    "Seg1PlanarS3": dict(n_segments=1, planar=True, sections=3),
+}
+"""Sections-plant packages generated into ``SoftPCC/Robots`` (name -> robot and ``sections``).
+
+Small on purpose: Rumoca's compile time grows steeply with the size of the
+mass matrix's expression (a 15-coordinate spatial 5-section segment is out
+of its reach within a test); :func:`sections_robot_package` writes any layout.
+"""
+
+
+def sections_layout_robot(layout: str) -> tuple[Robot, int]:
+    """The default robot and its number of sections of a generated sections layout."""
+    kw = dict(SECTION_LAYOUTS[layout])
+    sections = kw.pop("sections")
+    return make_robot(**kw), sections
+
+
+def _sections_coordinates(robot: Robot, sections: int) -> tuple[list[str], list[str]]:
+    """The Modelica text of each coordinate and rate, in the order of
+    :func:`softpcc.model.names.state_names` (segment means, then deviations)."""
+    comps = ["eps", "kx"] + ([] if robot.planar else ["ky"])
+    q = []
+    for i in range(1, robot.n_segments + 1):
+        q += [f"{c}[{i}]" for c in comps]
+        q += [f"{c}_dev[{i}, {j}]" for j in range(1, sections) for c in comps]
+    qd = [x.replace("[", "_dot[", 1) for x in q]
+    return q, qd
+
+
+def _sections_functions(robot: Robot, S, n: int, N: int) -> list[str]:
+    """Every term of the equation of motion and the outputs, as generated functions."""
+    p_tip, R_tip = S.ends[-1]
+    Rdot = ca.reshape(ca.jtimes(ca.vec(R_tip), S.q, S.qd), 3, 3)
+    w_world = plant_mod._vee(Rdot @ R_tip.T)
+    ends = ca.horzcat(*[e[0] for e in S.ends]).T
+    vec = lambda nm, doc: [FnOutput(nm, f"output Real {nm}[{n}] \"{doc}\";", (n,))]
+    info = (f"<p>The sections plant's term: softpcc.model.dynamics.build_symbols(robot, "
+            f"sections = {S.sections}).</p>")
+    spec = [
+        ("massMatrix", "Mass matrix M(q), Gauss-Legendre quadrature over every section",
+         [S.q], ["q"], [S.M], [FnOutput("M", f"output Real M[{n}, {n}] \"mass matrix\";", (n, n))]),
+        ("coriolisForces", "Coriolis and centrifugal generalised forces C(q, q') q'",
+         [S.q, S.qd], ["q", "qd"], [S.Cqd], vec("Cqd", "C(q, qd) qd")),
+        ("gravityForces", "Gravity generalised forces G(q) (gravity along world -Z)",
+         [S.q], ["q"], [S.G], vec("G", "gravity forces")),
+        ("stiffnessForces", "Elastic generalised forces K(q): each section 1/n of its segment's law",
+         [S.q], ["q"], [S.K], vec("K", "elastic forces")),
+        ("dampingForces", "Damping generalised forces D q': each section 1/n of its segment's damping",
+         [S.qd], ["qd"], [S.D], vec("Dqd", "damping forces")),
+        ("inputMatrix", "Pressure map H: every bellow acts on each section of its segment",
+         [], [], [S.H], [FnOutput("H", f"output Real H[{n}, {3 * N}] \"tau = H u\";", (n, 3 * N))]),
+        ("tipKinematics", "Tip position, rotation and world angular velocity (exact arcs)",
+         [S.q, S.qd], ["q", "qd"], [p_tip, R_tip, w_world],
+         [FnOutput("p_tip", "output SoftPCC.Types.Position p_tip[3] \"tip position (world)\";", (3,)),
+          FnOutput("R_tip", "output Real R_tip[3, 3](each unit=\"1\") \"tip rotation, world <- tip\";", (3, 3)),
+          FnOutput("w_tip", "output SoftPCC.Types.AngularVelocity w_tip[3] \"tip angular velocity (world)\";", (3,))]),
+        ("segmentEnds", "Position of the end of each segment (exact arcs)", [S.q], ["q"], [ends],
+         [FnOutput("p_end", f"output SoftPCC.Types.Position p_end[{N}, 3] \"end of each segment (world)\";", (N, 3))]),
+    ]
+    qdesc = {"q": "coordinates per segment: mean (eps, kx[, ky]), then the deviations of "
+                  "sections 1 .. n-1; 1 and 1/m", "qd": "their rates, 1/s and 1/(m.s)"}
+    texts, calls = [], {}
+    for name, doc, qs, qnames, exprs, outs in spec:
+        texts.append(_fn(robot, name, doc, qs, qnames, exprs, outs, S, info=info, qdesc=qdesc))
+        used = _used_params(robot, S.p, ca.vertcat(*[ca.vec(ca.SX(e)) for e in exprs]))
+        calls[name] = [_MNAME[nm] for nm, *_ in dyn_mod._SEG_PARAMS if nm in used] + \
+            (["g"] if "gravity" in used else [])
+    return texts, calls
+
+
+def sections_robot_package(layout: str, robot: Robot | None = None, sections: int | None = None,
+                           quadrature: int | None = None) -> str:
+    """Text of ``SoftPCC/Robots/<layout>.mo`` for the sections plant.
+
+    Unlike the PCC packages, whose K, D and H are the hand-written closed forms
+    of ``SoftPCC.Plant``, every term here -- M, C q', G, K, D q', H and the
+    kinematics -- is CasADi's graph of :func:`softpcc.model.dynamics.build_symbols`
+    with ``sections`` (the expressions the sections plant FMU is generated from):
+    the per-section law has no hand-written form to check against.
+
+    Parameters
+    ----------
+    layout : str
+        Package name, a key of :data:`SECTION_LAYOUTS` unless ``robot`` is given.
+    robot, sections : optional
+        Default: :func:`sections_layout_robot` of ``layout``.
+    quadrature : int, optional
+        Gauss nodes per section (default :func:`softpcc.model.sections.default_quadrature`).
+    """
+    from softpcc.model.sections import default_quadrature
+
+    if robot is None:
+        robot, sections = sections_layout_robot(layout)
+    quadrature = quadrature or default_quadrature(sections)
+    S = dyn_mod.build_symbols(robot, quadrature, sections)
+    n, N = S.q.numel(), robot.n_segments
+    fns, calls = _sections_functions(robot, S, n, N)
+    qn, qdn = _sections_coordinates(robot, sections)
+    Q, Qd, Qdd = _vec(qn), _vec(qdn), _vec([f"der({x})" for x in qdn])
+    call = lambda f, *a: f"{f}({', '.join(list(a) + calls[f])})"
+    plant = _sections_plant_text(robot, sections, quadrature, n, Q, Qd, Qdd, call)
+    text = ["within SoftPCC.Robots;", f"package {layout}",
+            f"  \"Generated sections plant: {N} segment(s) of {sections} constant-strain sections\"",
+            "", _indent(plant), ""]
+    text += [t for fx in fns for t in (_indent(fx), "")]
+    text += [f"  annotation(Documentation(info=\"<html><p>Generated by "
+             f"<code>softpcc.export.modelica.write_sections_package('{layout}')</code> from the CasADi "
+             f"model (softpcc.model.dynamics.build_symbols, sections = {sections}, quadrature = "
+             f"{quadrature}); do not edit: regenerate.</p></html>\"));", f"end {layout};", ""]
+    return "\n".join(text)
+
+
+def _sections_plant_text(robot: Robot, sections: int, quadrature: int, n: int, Q: str, Qd: str,
+                         Qdd: str, call) -> str:
+    from softpcc.model.sections import fastest_eigenvalue, sections_plant_model
+
+    N, planar = robot.n_segments, robot.planar
+    comps = ["eps", "kx"] + ([] if planar else ["ky"])
+    units = {"eps": ("Strain", "StrainRate"), "kx": ("Curvature", "CurvatureRate"),
+             "ky": ("Curvature", "CurvatureRate")}
+    decl = [f"  parameter {_ptype(nm)} {_MNAME[nm]}[N] = "
+            f"{{{', '.join(repr(float(getattr(s, nm))) for s in robot.segments)}}} \"{desc}\";"
+            for nm, _u, desc, *_r in dyn_mod._SEG_PARAMS]
+    decl.append(f"  parameter SoftPCC.Types.Acceleration g = {robot.gravity!r} \"gravity along world -Z\";")
+    for k, what in ((0, ""), (1, "_dot")):
+        for c in comps:
+            decl.append(f"  SoftPCC.Types.{units[c][k]} {c}{what}[N](each start=0, each fixed=true) "
+                        f"\"{'rate of the ' if k else ''}mean {c} over the segment's sections\";")
+        for c in comps:
+            decl.append(f"  SoftPCC.Types.{units[c][k]} {c}_dev{what}[N, S - 1](each start=0, each fixed=true) "
+                        f"\"{'rate of the ' if k else ''}deviation of section j's {c} from the mean\";")
+    der_eqs = "\n".join(f"  der({c}{d}) = {c}{d}_dot;" for d in ("", "_dev") for c in comps)
+    lam = fastest_eigenvalue(sections_plant_model(robot, sections, quadrature=quadrature))
+    kind = "planar (X-Z plane)" if planar else "spatial"
+    return f"""model Plant
+  "Sections plant, {N} segment(s) of {sections} sections, {kind}: M(q) q'' + C q' + G + K + D q' = H u"
+  parameter Integer N = {N} "number of segments";
+  constant Integer S = {sections} "sections per segment";
+  constant Boolean planar = {'true' if planar else 'false'} "planar robot (2 coordinates per section)";
+  constant Integer n = {n} "number of generalised coordinates";
+{chr(10).join(decl[:len(dyn_mod._SEG_PARAMS) + 1])}
+  SoftPCC.Interfaces.PressureInput u[3*N] "bellow gauge pressures, 3 per segment (act on all its sections)";
+{chr(10).join(decl[len(dyn_mod._SEG_PARAMS) + 1:])}
+  SoftPCC.Interfaces.PositionOutput p_tip[3] "tip position (world)";
+  SoftPCC.Interfaces.RealOutput R_tip[3, 3](each unit="1") "tip rotation matrix, world <- tip";
+  SoftPCC.Interfaces.AngularVelocityOutput w_tip[3] "tip angular velocity (world frame)";
+  SoftPCC.Interfaces.PositionOutput p_end[N, 3] "end of each segment (world)";
+equation
+{der_eqs}
+  // the equations of motion, q = {Q}
+  {call("massMatrix", Q)}*{Qdd}
+    + {call("coriolisForces", Q, Qd)}
+    + {call("gravityForces", Q)}
+    + {call("stiffnessForces", Q)}
+    + {call("dampingForces", Qd)}
+    = {call("inputMatrix")}*u;
+  (p_tip, R_tip, w_tip) = {call("tipKinematics", Q, Qd)};
+  p_end = {call("segmentEnds", Q)};
+  annotation(Documentation(info="<html>
+<p>The sections plant of softpcc (<code>softpcc.model.sections.sections_plant_model(make_robot({N},
+planar={planar}), sections={sections})</code>), the same expressions as its plant FMU
+<code>softpcc_plant_{robot.layout}_s{sections}</code>: each segment is {sections} sections of equal rest
+length, each an exact arc with its own strain and curvatures. The states are the segment's means
+(eps[i], kx[i]{'' if planar else ', ky[i]'}) and the deviations of sections 1 .. S-1 from them (the last
+section's deviation is minus their sum).</p>
+<p><b>Stiff</b>: the fastest eigenvalue of the linearisation at rest is {lam:.3g} /s (the deviation
+modes), so simulate it with an implicit solver (BDF/DASSL); an explicit method is stable only for
+steps below {2 / abs(lam):.1e} s.</p>
+</html>"));
+end Plant;"""
+
+
+def write_sections_package(layout: str, root: Path | None = None) -> Path:
+    """Generate ``SoftPCC/Robots/<layout>.mo`` of a :data:`SECTION_LAYOUTS` layout; returns its path."""
+    root = Path(root) if root else PACKAGE
+    path = root / "Robots" / f"{layout}.mo"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(sections_robot_package(layout))
+    return path
