@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ctypes
 import math
 import sys
 from pathlib import Path
@@ -141,6 +142,126 @@ def test_regulator_starts_at_rest():
     r = _sim(built_fmu("regulator", 2, 1), stop=0.3, start_values={"seg1.p1": 5e3,
                                                                    "seg1.p1_cmd": 5e3})
     np.testing.assert_allclose(r["seg1.p1"], 5e3, rtol=1e-12)
+
+
+def _controller_commands(stop, rate=250.0, seed=1, offset=5e-4):
+    """A sampled controller's command: a random walk of 3 pressures, new every 1/rate s
+    (at k/rate + offset), steps of 2 kPa std (beyond the 2 kPa a 1 kHz sample may move
+    at the default rate limit, and up to the saturation)."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(0.0, stop, 1.0 / rate) + offset
+    return t, np.cumsum(rng.normal(0.0, 2e3, (len(t), 3)), axis=0)
+
+
+def _me_fixed_grid(sample_events, stop=1.0, h=2.5e-4):
+    """The 3-channel regulator (FMI 2, model exchange) under an importer of its own:
+    explicit Euler on a fixed grid holding every sample instant, the controller's
+    commands set in Continuous-Time Mode at the grid point they fall on, events at
+    the FMU's time events only.  Returns (times, delivered pressures, event count)."""
+    from fmpy import extract, read_model_description
+    from fmpy.fmi2 import FMU2Model
+
+    path = built_fmu("regulator", 2, 3)
+    md = read_model_description(str(path))
+    fmu = FMU2Model(guid=md.guid, unzipDirectory=extract(str(path)),
+                    modelIdentifier=md.modelExchange.modelIdentifier, instanceName="reg")
+    fmu.instantiate()
+    vr = {v.name: v.valueReference for v in md.modelVariables}
+    fmu.setupExperiment(startTime=0.0)
+    fmu.setInteger([vr["sample_events"]], [sample_events])
+    fmu.enterInitializationMode()
+    fmu.exitInitializationMode()
+    cmd_vr = [vr[f"seg1.p{i}_cmd"] for i in (1, 2, 3)]
+    out_vr = [vr[f"seg1.p{i}"] for i in (1, 2, 3)]
+    t_cmd, cmds = _controller_commands(stop)
+    n_events, nx = 0, md.numberOfContinuousStates
+
+    def events():
+        r = fmu.newDiscreteStates()
+        while r[0]:
+            r = fmu.newDiscreteStates()
+        fmu.enterContinuousTimeMode()
+        return r[5] if r[4] else np.inf
+
+    t_next = events()
+    xs, dxs = (ctypes.c_double * nx)(), (ctypes.c_double * nx)()
+    times, p = [], []
+    for k in range(round(stop / h) + 1):
+        t = k * h
+        due = np.flatnonzero(np.abs(t_cmd - t) < 1e-12)
+        if due.size:
+            fmu.setReal(cmd_vr, list(cmds[due[0]]))
+        times.append(t)
+        p.append(fmu.getReal(out_vr))
+        fmu.getContinuousStates(xs, nx)
+        fmu.getDerivatives(dxs, nx)
+        for i in range(nx):
+            xs[i] += h * dxs[i]
+        fmu.setTime(t + h)
+        fmu.setContinuousStates(xs, nx)
+        if t + h >= t_next - 1e-12:
+            fmu.enterEventMode()
+            n_events += 1
+            t_next = events()
+    fmu.terminate()
+    fmu.freeInstance()
+    return np.array(times), np.array(p), n_events
+
+
+def test_regulator_me_events_only_where_the_set_point_changes():
+    """sample_events = on_change (the default) gives the trajectory of a time event at
+    every sample bit for bit -- the same importer, commands changing between samples,
+    the rate limit and the saturation active -- with fewer events: only where the
+    delayed set point moves (here ~650 of 1000 a second: the commands change at
+    250 Hz and the rate limit spreads some steps over several samples)."""
+    t, every, n_every = _me_fixed_grid(sample_events=0)
+    _, lazy, n_lazy = _me_fixed_grid(sample_events=1)
+    assert np.ptp(every) > 5e4 and np.abs(every).max() == pytest.approx(6e4, rel=1e-3)
+    np.testing.assert_array_equal(lazy, every)
+    assert n_every == 1000
+    assert n_lazy < 0.75 * n_every
+
+
+def test_regulator_me_at_rest_has_one_event_per_delay():
+    """A constant command: no set point moves, so a time event only every D samples
+    (a command set between events reaches the set point no earlier), 8 in a second at
+    the default 125 ms delay (was 1000)."""
+    from fmpy import read_model_description, extract, instantiate_fmu, simulate_fmu
+
+    path = str(built_fmu("regulator", 3, 1))
+    md = read_model_description(path)
+    d = extract(path)
+    fmu = instantiate_fmu(d, md, fmi_type="ModelExchange")
+    n = [0]
+    enter = fmu.enterEventMode
+    fmu.enterEventMode = lambda *a, **k: (n.__setitem__(0, n[0] + 1), enter(*a, **k))[1]
+    rest = {"seg1.p1": 2e4, "seg1.p1_cmd": 2e4}
+    r = simulate_fmu(d, model_description=md, fmu_instance=fmu, fmi_type="ModelExchange",
+                     stop_time=1.0, output_interval=1e-2, start_values=rest, output=["seg1.p1"])
+    fmu.freeInstance()
+    assert n[0] == 7            # at 0.125, ..., 0.875 (FMPy ends at 1.0 before its event)
+    np.testing.assert_array_equal(r["seg1.p1"], 2e4)
+
+
+@pytest.mark.parametrize("version", (2, 3))
+def test_regulator_me_on_change_matches_every_sample_in_fmpy(version):
+    """FMPy's CVODE with the commands as input steps (set in Event Mode at FMPy's input
+    events): on_change and every_sample agree to the solver's tolerance (measured 2.4e-4
+    Pa of 90 kPa at rtol 1e-10)."""
+    t_cmd, cmds = _controller_commands(1.0)
+    rows = [(0.0, 0.0, 0.0, 0.0)]
+    prev = np.zeros(3)
+    for tk, c in zip(t_cmd, cmds):
+        rows += [(tk, *prev), (tk, *c)]
+        prev = c
+    rows.append((1.0, *prev))
+    sig = np.array(rows, dtype=[("time", float)] + [(f"seg1.p{i}_cmd", float) for i in (1, 2, 3)])
+    res = {se: _sim(built_fmu("regulator", version, 3), "ModelExchange", stop=1.0, input=sig,
+                    relative_tolerance=1e-10, start_values={"sample_events": se})
+           for se in (0, 1)}
+    for i in (1, 2, 3):
+        assert np.ptp(res[0][f"seg1.p{i}"]) > 1e4
+        np.testing.assert_allclose(res[1][f"seg1.p{i}"], res[0][f"seg1.p{i}"], rtol=0, atol=0.05)
 
 
 # ---- IMU -----------------------------------------------------------------------

@@ -725,18 +725,19 @@ _BENCH_FLAGS = {
                                        "tune_E3,tune_E4; disturbance: E1_payload,E1_push,E1_leak,"
                                        "E3_payload,E3_push,E3_leak)"),
     "--repeats": dict(type=int, default=None,
-                      help="ik, fmu, cosim, first-run, ocp, peers: repeats (median reported; cosim, peers: best); study: rounds of the cases in alternation (each round's ratios and their median)"),
+                      help="ik, fmu, cosim, first-run, ocp, peers, regulator: repeats (median reported; cosim, peers: best); study: rounds of the cases in alternation (each round's ratios and their median)"),
     "--points": dict(type=int, default=None, help="ik: targets per case (default all)"),
     "--baseline-points": dict(default=None, help="ik: points each baseline solves, or 'all' (default 100)"),
     "--with-scaling": dict(action="store_true", help="ik: also the segments/m scaling study"),
     "--calls": dict(type=int, default=None, help="fmu: calls per repeat (default 2000)"),
     "--step": dict(type=float, default=None, help="fmu: communication step [s] (default 0.004)"),
     "--segments": dict(default=None, help="fmu, plant_step: robot sizes, e.g. 1,2,3,4"),
-    "--fmi": dict(type=int, choices=(2, 3), default=None, help="fmu, ocp: FMI version (default 2)"),
+    "--fmi": dict(type=int, choices=(2, 3), default=None, help="fmu, ocp, regulator: FMI version (default 2)"),
     "--runs": dict(type=int, default=None, help="study: number of runs (default 256)"),
     "--duration": dict(type=float, default=None, help="study: simulated time per run [s] (default 10); "
                                                             "external: E1's duration (default 4); "
-                                                            "peers: simulated time (default 10 and 60)"),
+                                                            "peers: simulated time (default 10 and 60); "
+                                                            "regulator: simulated time (default 2)"),
     "--workers": dict(type=int, default=None, help="study: Dask workers (default 2)"),
     "--trials": dict(type=int, default=None, help="learn, gap: trials per case (default 10)"),
     "--seeds": dict(type=int, default=None, help="identify: noisy repeats (default 5)"),
@@ -824,7 +825,7 @@ def _args_bench(sp: argparse.ArgumentParser) -> None:
     """``softpcc bench``'s arguments."""
     sp.add_argument("kind", choices=("ik", "fmu", "cosim", "study", "plant_step", "first-run",
                                        "sections", "elastica", "learn", "identify", "gap", "ocp",
-                                       "external", "peers", "disturbance"),
+                                       "external", "peers", "disturbance", "regulator"),
                     help="which benchmark")
     sp.add_argument("--json", action="store_true", help="print the full JSON")
     for flag, kw in _BENCH_FLAGS.items():
@@ -860,6 +861,8 @@ def _args_bench(sp: argparse.ArgumentParser) -> None:
                  "  disturbance  payload, push, leak on E1 and two-segment E3: scenario vs tuned\n"
                  "         gains, with and without the task-space outer loop (--cases E1_payload,\n"
                  "         ..., E3_leak; --out DIR for the figures)\n"
+                 "  regulator  the regulator FMU in model exchange: time events and wall time,\n"
+                 "         sample_events on_change against every_sample (FMPy's CVODE)\n"
                  "options apply to the kinds listed in their help; others are refused.")
 def cmd_bench(args) -> int:
     """``softpcc bench``: run a benchmark, print its JSON (``--json``) or a summary."""

@@ -11,6 +11,20 @@
  * Before t0 the regulator is at rest at the start value of p (history = p).
  * Co-simulation integrates the lag exactly (matrix exponential of the
  * linear system with r held), model exchange exposes p, dp as states.
+ *
+ * Model exchange with sample_events = on_change takes the samples lazily: a
+ * sample only writes the command into the delay line, which the FMU can do
+ * later with the command as it was then, as long as it knows that value.  It
+ * holds the command as last set (held[]): a command set to another value (in
+ * Event or Continuous-Time Mode) first makes every earlier sample take the
+ * old one.  Time events are then only needed where r changes -- the first
+ * sample whose delayed command differs from r -- and at the latest D samples
+ * after the last event, since a command set in Continuous-Time Mode after it
+ * reaches r D samples after its first sample, never earlier.  The samples, r
+ * and so the derivatives are those of an event at every sample for a command
+ * that changes at events or communication points (a sampled controller's);
+ * a continuously varying one is held between the settings the FMU sees
+ * (every_sample samples it at each sample instant).
  */
 #include <math.h>
 #include <stdlib.h>
@@ -23,6 +37,7 @@ typedef struct {
     long D;             /* delay in samples (<= 1e7 by the parameter ranges) */
     int64_t k;          /* index of the next sample (64 bits also where long has 32) */
     double r[N_CH];     /* delayed, rate-limited command held between samples */
+    double held[N_CH];  /* on_change: the command as last set, for the samples not yet taken */
 } RegData;
 
 #define RD ((RegData *)comp->data)
@@ -43,8 +58,24 @@ void model_free(ModelInstance *comp) {
 
 static int order(ModelInstance *comp) { return V(VR_ORDER) > 1.5 ? 2 : 1; }
 
+/* sample_events = on_change (enumeration value 1) in model exchange */
+static bool lazy(ModelInstance *comp) {
+    return comp->type == IF_MODEL_EXCHANGE && V(VR_SAMPLE_EVENTS) > 0.5;
+}
+
+static void takeCommand(ModelInstance *comp);
+static Status lazyEvent(ModelInstance *comp);
+
 Status model_calculateValues(ModelInstance *comp) {
     const double tau = V(VR_TAU), zeta = V(VR_ZETA);
+    /* on_change: a command set in Event Mode is taken now (the importer reads
+     * the next time event after this); in Continuous-Time Mode its samples
+     * wait for the next event */
+    if (lazy(comp) && (comp->state & ST_EVENT)) {
+        if (lazyEvent(comp) != ST_OK) return ST_ERR;
+    } else if (lazy(comp) && (comp->state & ST_CONTINUOUS)) {
+        takeCommand(comp);
+    }
     for (int i = 0; i < N_CH; i++) {
         const double p = V(VR_P + i), dp = V(VR_DP + i), r = RD->r[i];
         if (order(comp) == 1) {
@@ -58,13 +89,20 @@ Status model_calculateValues(ModelInstance *comp) {
     return ST_OK;
 }
 
-static void sample(ModelInstance *comp) {
+/* ring-buffer slot of sample k (k - D < 0 reads the rest value the line starts with) */
+static int64_t slot(const RegData *d, int64_t k) {
+    const int64_t L = d->D + 1;
+    return (k % L + L) % L;
+}
+
+/* the sample d->k of the command cmd[] */
+static void sample(ModelInstance *comp, const double *cmd) {
     RegData *d = RD;
     const int64_t L = d->D + 1;
-    const int64_t w = d->k % L, rd = ((d->k - d->D) % L + L) % L;
+    const int64_t w = slot(d, d->k), rd = slot(d, d->k - d->D);
     const double fs = V(VR_FS), dmax = V(VR_RATE) / fs;
     for (int i = 0; i < N_CH; i++) {
-        d->buf[i * L + w] = clampd(V(VR_P_CMD + i), V(VR_P_MIN), V(VR_P_MAX));
+        d->buf[i * L + w] = clampd(cmd[i], V(VR_P_MIN), V(VR_P_MAX));
         const double delayed = d->buf[i * L + rd];
         d->r[i] += clampd(delayed - d->r[i], -dmax, dmax);
     }
@@ -74,6 +112,54 @@ static void sample(ModelInstance *comp) {
 /* sample instants by index, never by accumulation */
 static double sampleTime(ModelInstance *comp, int64_t k) {
     return comp->startTime + (double)k / V(VR_FS);
+}
+
+/* on_change: a command other than the held one is set at TIME -- the samples
+ * before TIME took the held one (a sample at TIME takes the new one, as in
+ * co-simulation); bounded, since the importer stops at the events scheduled
+ * at most D samples apart */
+static void takeCommand(ModelInstance *comp) {
+    RegData *d = RD;
+    bool changed = false;
+    for (int i = 0; i < N_CH; i++) changed |= V(VR_P_CMD + i) != d->held[i];
+    if (!changed) return;
+    for (long n = 0; n <= d->D + 1 && sampleTime(comp, d->k) < TIME - EVENT_EPS; n++)
+        sample(comp, d->held);
+    for (int i = 0; i < N_CH; i++) d->held[i] = V(VR_P_CMD + i);
+}
+
+/* on_change: the next time event, at the first sample where r changes with the
+ * held command (its delayed value is in the line for the next D samples), at the
+ * latest D samples on (a command set later reaches r no earlier) */
+static void scheduleNextChange(ModelInstance *comp) {
+    const RegData *d = RD;
+    const int64_t L = d->D + 1;
+    const double dmax = V(VR_RATE) / V(VR_FS);
+    int64_t j = d->k;
+    for (; j < d->k + d->D; j++) {
+        bool moves = false;
+        for (int i = 0; i < N_CH && !moves; i++) {
+            const int64_t src = j - d->D;   /* < d->k: written; else the held command */
+            const double delayed = src < d->k ? d->buf[i * L + slot(d, src)]
+                                              : clampd(d->held[i], V(VR_P_MIN), V(VR_P_MAX));
+            moves = d->r[i] + clampd(delayed - d->r[i], -dmax, dmax) != d->r[i];
+        }
+        if (moves) break;
+    }
+    comp->nextEventTimeDefined = true;
+    comp->nextEventTime = sampleTime(comp, j);
+}
+
+/* on_change in Event Mode at TIME: the samples up to now, the next time event
+ * (the time may have been set arbitrarily far: the catch-up is bounded) */
+static Status lazyEvent(ModelInstance *comp) {
+    if (checkTimeResolution(comp, "regulator", V(VR_FS), TIME) != ST_OK) return ST_ERR;
+    if (checkEventCount(comp, "regulator", (TIME - sampleTime(comp, RD->k)) * V(VR_FS)) != ST_OK)
+        return ST_ERR;
+    takeCommand(comp);
+    while (sampleTime(comp, RD->k) <= TIME + EVENT_EPS) sample(comp, RD->held);
+    scheduleNextChange(comp);
+    return ST_OK;
 }
 
 Status model_checkStep(ModelInstance *comp, double h) {
@@ -102,11 +188,13 @@ Status model_initialize(ModelInstance *comp) {
         const double p0 = clampd(V(VR_P + i), V(VR_P_MIN), V(VR_P_MAX));
         for (long j = 0; j < L; j++) d->buf[i * L + j] = p0;
         d->r[i] = p0;
+        d->held[i] = V(VR_P_CMD + i);
     }
     d->k = 0;
-    sample(comp);                       /* the sample at t0 */
+    sample(comp, &V(VR_P_CMD));         /* the sample at t0 */
     comp->nextEventTimeDefined = true;
     comp->nextEventTime = sampleTime(comp, d->k);
+    if (lazy(comp)) scheduleNextChange(comp);
     return model_calculateValues(comp);
 }
 
@@ -115,7 +203,8 @@ Status model_eventUpdate(ModelInstance *comp) {
     if (checkTimeResolution(comp, "regulator", V(VR_FS), TIME) != ST_OK) return ST_ERR;
     if (checkEventCount(comp, "regulator", (TIME - sampleTime(comp, RD->k)) * V(VR_FS)) != ST_OK)
         return ST_ERR;
-    while (sampleTime(comp, RD->k) <= TIME + EVENT_EPS) sample(comp);
+    if (lazy(comp)) return lazyEvent(comp);
+    while (sampleTime(comp, RD->k) <= TIME + EVENT_EPS) sample(comp, &V(VR_P_CMD));
     comp->nextEventTimeDefined = true;
     comp->nextEventTime = sampleTime(comp, RD->k);
     return ST_OK;
@@ -190,24 +279,26 @@ Status model_prepareGet(ModelInstance *comp, const unsigned vr[], size_t nvr) {
     return ST_OK;
 }
 
-/* FMU state: the delay line (its length, write index and samples) and the
- * held, rate-limited commands */
+/* FMU state: the delay line (its length, write index and samples), the
+ * held, rate-limited set points and (on_change) the command as last set */
 void model_saveState(ModelInstance *comp, StateWriter *w) {
     const RegData *d = RD;
     const int64_t D = d->buf ? (int64_t)d->D : -1;     /* -1: no delay line yet */
     putBytes(w, &D, sizeof(D));
     putBytes(w, &d->k, sizeof(d->k));
     putBytes(w, d->r, sizeof(d->r));
+    putBytes(w, d->held, sizeof(d->held));
     if (d->buf) putBytes(w, d->buf, (size_t)N_CH * (size_t)(d->D + 1) * sizeof(double));
 }
 
 Status model_restoreState(ModelInstance *comp, StateReader *r) {
     RegData *d = RD;
     int64_t D = 0, k = 0;
-    double rr[N_CH];
+    double rr[N_CH], held[N_CH];
     getBytes(r, &D, sizeof(D));
     getBytes(r, &k, sizeof(k));
     getBytes(r, rr, sizeof(rr));
+    getBytes(r, held, sizeof(held));
     const size_t n = D >= 0 ? (size_t)N_CH * (size_t)(D + 1) : 0;
     if (!r->ok || D < -1 || D > 100000000 || r->n - r->pos != n * sizeof(double)) {
         logError(comp, "regulator: the FMU state's delay line does not fit.");
@@ -224,5 +315,6 @@ Status model_restoreState(ModelInstance *comp, StateReader *r) {
     d->D = D >= 0 ? (long)D : 0;
     d->k = k;
     memcpy(d->r, rr, sizeof(rr));
+    memcpy(d->held, held, sizeof(held));
     return ST_OK;
 }

@@ -39,8 +39,10 @@ def _regulator_spec(n: int, identifier: str) -> _Spec:
     s = _new_spec("regulator", identifier,
                   f"Pressure regulators (Festo VEAB-like), {n} channels: saturation, "
                   "sampled transport delay, rate limit, 1st/2nd-order lag; model exchange "
-                  "has a time event at every delay-line sample (sample_rate, 1 kHz by "
-                  "default: prefer co-simulation, or a lower sample_rate)")
+                  "has time events only where the delayed set point changes (and one per "
+                  "delay at rest): sample_events = on_change, for a command that changes "
+                  "at events or communication points; every_sample for a continuously "
+                  "varying command (a time event per sample, sample_rate 1 kHz)")
     m = s.macros
     m["N_CH"] = n
     _constant(s, "n_channels", "Number of channels (bellows)", n, type="Integer")
@@ -58,6 +60,13 @@ def _regulator_spec(n: int, identifier: str) -> _Spec:
                           2e6, 1e-3, 1e12)
     m["VR_FS"] = _param(s, "sample_rate", "Hz", "Internal sample rate of the delay line",
                         1000.0, 1.0, 1e6, tunable=False)
+    m["VR_SAMPLE_EVENTS"] = _enum_param(
+        s, "sample_events", "Model exchange: which delay-line samples are time events "
+        "(co-simulation takes every sample internally either way)", 1, "SampleEvents",
+        (("every_sample", "every sample (exact for a continuously varying command)"),
+         ("on_change", "only samples where the delayed set point changes, and at least one per "
+          "delay: the command is held as last set (exact for a command that changes at events "
+          "or communication points, e.g. a sampled controller's)")), tunable=False)
     chans = names_mod.bellow_names(n)
     vin = [s.add(_V(f"{c}_cmd", "Pa", f"Commanded gauge pressure of bellow {c} [Pa] (from the "
                     "controller)", "input", "continuous", None, 0.0)) for c in chans]
