@@ -195,6 +195,43 @@ def test_sections_plant_rate_matches_casadi(sess):
         assert np.max(np.abs(got - want)) < 1e-7 * np.max(np.abs(want)), (got, want)
 
 
+@pytest.mark.slow
+def test_sections_plant_trajectory_matches_fmu(sess, tmp_path):
+    """Rumoca's simulation of the generated sections plant (its own stiff solver) follows the
+    sections plant FMU (FMPy's CVODE, ME) from Tests.SectionsRate1Seg's state under its
+    pressures: 0.3 s, the deviation modes (~1e5 /s) and the bending swing (kx over 12 1/m)."""
+    import fmpy
+
+    from softpcc.fmi.build import build_plant_fmu
+    from softpcc.model.sections import sections_plant_model
+
+    robot, sections = mo.sections_layout_robot("Seg1PlanarS3")
+    fmu = build_plant_fmu(sections_plant_model(robot, sections), tmp_path, 2)
+    m = mo.load("SoftPCC.Tests.SectionsRate1Seg", sess)
+    par = {p: float(m.parameters[p].value) for p in m.parameters.names if p[0] in "qu"}
+    names = ["seg1.eps", "seg1.kx", "seg1.sec1.eps_dev", "seg1.sec1.kx_dev", "seg1.sec2.eps_dev",
+             "seg1.sec2.kx_dev"]
+    start = {**{f"{n}_start": par[f"q{k}"] for k, n in enumerate(names, 1)},
+             **{f"{n}_dot_start": par[f"qd{k}"] for k, n in enumerate(names, 1)}}
+    stop, u = 0.3, [par[f"u{j}"] for j in (1, 2, 3)]
+    inp = np.array([(0.0, *u), (stop, *u)],
+                   dtype=[("time", float)] + [(f"seg1.p{j}", float) for j in (1, 2, 3)])
+    ref = fmpy.simulate_fmu(str(fmu), fmi_type="ModelExchange", start_values=start, stop_time=stop,
+                            output_interval=1e-3, solver="CVode", relative_tolerance=1e-9, input=inp,
+                            output=["q." + n for n in names] + ["tip.x", "tip.z"])
+    res = mo.simulate("", stop, 1e-3, m=m)
+    where = ["eps[1]", "kx[1]", "eps_dev[1,1]", "kx_dev[1,1]", "eps_dev[1,2]", "kx_dev[1,2]"]
+    # measured: eps 7e-8, kx 7e-6 1/m, deviations <= 8e-6 1/m, tip 1.5e-8 m
+    tols = [1e-6, 1e-4, 1e-6, 1e-4, 1e-6, 1e-4]
+    for n, w, tol in zip(names, where, tols):
+        assert np.ptp(ref["q." + n]) > 100 * tol, n        # it moves
+        err = np.max(np.abs(np.interp(res.time, ref["time"], ref["q." + n]) - res[f"plant.{w}"]))
+        assert err < tol, (n, err)
+    for k, c in ((1, "x"), (3, "z")):
+        err = np.max(np.abs(np.interp(res.time, ref["time"], ref[f"tip.{c}"]) - res[f"plant.p_tip[{k}]"]))
+        assert err < 1e-6, (c, err)
+
+
 def _rng_reference(seed, n):
     """Python transcription of fmus/src/rng.h (splitmix64, xoshiro256**, Box-Muller)."""
     M = (1 << 64) - 1
