@@ -693,8 +693,10 @@ SECTION_LAYOUTS = {
 """Sections-plant packages generated into ``SoftPCC/Robots`` (name -> robot and ``sections``).
 
 Small on purpose: Rumoca's compile time grows steeply with the size of the
-mass matrix's expression (a 15-coordinate spatial 5-section segment is out
-of its reach within a test); :func:`sections_robot_package` writes any layout.
+expressions (this 6-coordinate plant: 147 kB of Modelica, ~15 s to compile);
+:func:`sections_robot_package` writes any layout -- the scenarios' default, one
+spatial segment of 5 sections (15 coordinates), is 1.05 MB of Modelica (about
+a minute to generate), not compiled by the tests.
 """
 
 
