@@ -46,6 +46,13 @@ def test_generated_robot_package_is_up_to_date(layout):
     assert path.read_text() == mo.robot_package(layout), "regenerate: softpcc.export.modelica.write_all()"
 
 
+def test_generated_sections_package_is_up_to_date():
+    for layout in mo.SECTION_LAYOUTS:
+        path = mo.PACKAGE / "Robots" / f"{layout}.mo"
+        assert path.read_text() == mo.sections_robot_package(layout), \
+            "regenerate: softpcc.export.modelica.write_all()"
+
+
 def test_generated_example_is_up_to_date():
     path = mo.PACKAGE / "Examples" / "ClosedLoop1Seg.mo"
     assert path.read_text() == mo.closed_loop_example()
@@ -153,6 +160,76 @@ def test_plant_free_response_matches_fmu(sess, fmus):
 @pytest.mark.slow
 def test_plant_pressure_step_matches_fmu(sess, fmus):
     _plant_compare("SoftPCC.Tests.PlantPressureStep1Seg", {}, (20e3, -10e3, 5e3), sess, fmus)
+
+
+def _sections_rhs_casadi(q, qd, u):
+    """The sections plant's q'' from the model its FMU is generated from (Seg1PlanarS3's robot)."""
+    from softpcc.model.sections import sections_plant_model
+
+    robot, sections = mo.sections_layout_robot("Seg1PlanarS3")
+    model = sections_plant_model(robot, sections)
+    p0 = np.array([v.start for v in model.parameters])
+    t = (0.0,) if model.time_input else ()
+    xdot = np.array(model.ode(np.concatenate([q, qd]), u, p0, *t)).ravel()
+    return xdot[len(q):]
+
+
+@pytest.mark.slow
+def test_sections_plant_rate_matches_casadi(sess):
+    """The generated Modelica sections plant (Rumoca's compile of its M, C q', G, K, D q', H)
+    has the CasADi model's right-hand side at random states and pressures."""
+    m = mo.load("SoftPCC.Tests.SectionsRate1Seg", sess)
+    assert m.structure().is_balanced
+    rng = np.random.default_rng(25)
+    scale_q, scale_qd = np.array([0.05, 10, 0.01, 3, 0.01, 3]), np.array([0.5, 20, 0.1, 5, 0.1, 5])
+    for _ in range(2):
+        q, qd = rng.uniform(-1, 1, 6) * scale_q, rng.uniform(-1, 1, 6) * scale_qd
+        u = rng.uniform(-60e3, 60e3, 3)
+        kw = {**{f"q{i + 1}": q[i] for i in range(6)}, **{f"qd{i + 1}": qd[i] for i in range(6)},
+              **{f"u{i + 1}": u[i] for i in range(3)}}
+        res = m.with_params(**{k: float(v) for k, v in kw.items()}).simulate(t=(0.0, 1e-7), dt=1e-7)
+        got = np.array([res[f"qdd[{i}]"][0] for i in range(1, 7)])
+        want = _sections_rhs_casadi(q, qd, u)
+        # accelerations up to ~1e6 (the stiff deviation modes); Rumoca's initial solve
+        # reproduces them to ~1e-9 relative (measured)
+        assert np.max(np.abs(got - want)) < 1e-7 * np.max(np.abs(want)), (got, want)
+
+
+@pytest.mark.slow
+def test_sections_plant_trajectory_matches_fmu(sess, tmp_path):
+    """Rumoca's simulation of the generated sections plant (its own stiff solver) follows the
+    sections plant FMU (FMPy's CVODE, ME) from Tests.SectionsRate1Seg's state under its
+    pressures: 0.3 s, the deviation modes (~1e5 /s) and the bending swing (kx over 12 1/m)."""
+    import fmpy
+
+    from softpcc.fmi.build import build_plant_fmu
+    from softpcc.model.sections import sections_plant_model
+
+    robot, sections = mo.sections_layout_robot("Seg1PlanarS3")
+    fmu = build_plant_fmu(sections_plant_model(robot, sections), tmp_path, 2)
+    m = mo.load("SoftPCC.Tests.SectionsRate1Seg", sess)
+    par = {p: float(m.parameters[p].value) for p in m.parameters.names if p[0] in "qu"}
+    names = ["seg1.eps", "seg1.kx", "seg1.sec1.eps_dev", "seg1.sec1.kx_dev", "seg1.sec2.eps_dev",
+             "seg1.sec2.kx_dev"]
+    start = {**{f"{n}_start": par[f"q{k}"] for k, n in enumerate(names, 1)},
+             **{f"{n}_dot_start": par[f"qd{k}"] for k, n in enumerate(names, 1)}}
+    stop, u = 0.3, [par[f"u{j}"] for j in (1, 2, 3)]
+    inp = np.array([(0.0, *u), (stop, *u)],
+                   dtype=[("time", float)] + [(f"seg1.p{j}", float) for j in (1, 2, 3)])
+    ref = fmpy.simulate_fmu(str(fmu), fmi_type="ModelExchange", start_values=start, stop_time=stop,
+                            output_interval=1e-3, solver="CVode", relative_tolerance=1e-9, input=inp,
+                            output=["q." + n for n in names] + ["tip.x", "tip.z"])
+    res = mo.simulate("", stop, 1e-3, m=m)
+    where = ["eps[1]", "kx[1]", "eps_dev[1,1]", "kx_dev[1,1]", "eps_dev[1,2]", "kx_dev[1,2]"]
+    # measured: eps 7e-8, kx 7e-6 1/m, deviations <= 8e-6 1/m, tip 1.5e-8 m
+    tols = [1e-6, 1e-4, 1e-6, 1e-4, 1e-6, 1e-4]
+    for n, w, tol in zip(names, where, tols):
+        assert np.ptp(ref["q." + n]) > 100 * tol, n        # it moves
+        err = np.max(np.abs(np.interp(res.time, ref["time"], ref["q." + n]) - res[f"plant.{w}"]))
+        assert err < tol, (n, err)
+    for k, c in ((1, "x"), (3, "z")):
+        err = np.max(np.abs(np.interp(res.time, ref["time"], ref[f"tip.{c}"]) - res[f"plant.p_tip[{k}]"]))
+        assert err < 1e-6, (c, err)
 
 
 def _rng_reference(seed, n):
