@@ -142,3 +142,20 @@ def test_the_checker_finds_a_planted_cycle():
 @pytest.mark.parametrize("layer", range(len(LAYERS)))
 def test_every_layer_has_modules(layer):
     assert any(layer_of(m) == layer for m in all_modules())
+
+
+def test_no_name_is_used_that_is_never_defined():
+    """pyflakes' undefined names over the package: a missing import fails here, not in a user's run.
+
+    (A ``from softpcc import interrupt`` left out of ``design/study/run.py``
+    broke every serial study while the module imported cleanly.)
+    """
+    from pyflakes.api import checkPath
+    from pyflakes.reporter import Reporter
+    import io
+
+    out = io.StringIO()
+    for path in sorted(PKG.rglob("*.py")):
+        checkPath(str(path), Reporter(out, out))
+    undefined = [line for line in out.getvalue().splitlines() if "undefined name" in line]
+    assert not undefined, "\n".join(undefined)

@@ -71,6 +71,7 @@ from pathlib import Path
 
 import numpy as np
 
+from softpcc import interrupt
 from softpcc.design.study.execution import (Profile, connect, dask_settings, disconnect, make_bundle,
                                        run_on_client, run_one, split_params)
 from softpcc.design.study.stats import StudyTable, figures, format_table, study_statistics
