@@ -91,7 +91,8 @@ def test_after_a_rejected_trial_the_next_starts_from_the_best_correction(monkeyp
     ``(du_rejected + Q[du_b]) / 2``: compared as arrays (a guard that halves the gain but
     keeps the rejected correction gives ``Q[du_r] + gamma/2 Q[C e_r]``)."""
     from softpcc.loop import master
-    from softpcc.loop.learning import LearningLaw, q_filter
+    from softpcc.loop.learning import LearningLaw, update
+    from softpcc.model import dynamics as dyn_mod
 
     sc = load_scenario(SCENARIOS / "e1_circle.toml", overrides={"duration": 2.0})
     cfg = _mismatched(sc)
@@ -108,7 +109,12 @@ def test_after_a_rejected_trial_the_next_starts_from_the_best_correction(monkeyp
     rms, rejected = res.summary["rms_error_m_per_trial"], res.summary["rejected_trials"]
     assert rejected == [2, 3] and rms[3] < rms[0] < min(rms[1], rms[2]), (rms, rejected)
     assert np.array_equal(tried[0], start)
-    q_best = q_filter(tried[0], hand(1.0).law)  # trial 1 is the best throughout
+    # trial 1 is the best throughout; the law's step with no error: Q[du_b] with its last
+    # lead rows held (learning.update: the rows acting after the trial)
+    K, nu = tried[0].shape
+    n = dyn_mod.dynamics(sc.robot()).n
+    q_best = update(tried[0], np.zeros((K, n)), (np.zeros((K, nu, n)), np.zeros((nu, n))),
+                    hand(1.0).law)
     for r in rejected:  # 1-based trial numbers: tried[r] is the trial after r
         assert not np.allclose(tried[r], tried[r - 1], rtol=0.05)
         np.testing.assert_allclose(tried[r], (tried[r - 1] + q_best) / 2, rtol=0,

@@ -236,3 +236,29 @@ def test_step_by_step_equals_simulated_with_the_harmonic_secant(tmp_path):
     # and the correction differs from the model's alone (the secant did something)
     plain = ln.learn(sc, None, trials=3, cfg=cfg)
     assert np.max(np.abs(plain.next_correction - sim.next_correction)) > 1e-3 * scale
+
+
+def test_step_by_step_equals_simulated_with_the_q_filter_on_the_update(tmp_path):
+    """22: with ``q_increment`` (the Q filter on the update only) learn = learn-step to 1e-12,
+    the option carried by the state folder (``learning.json``'s law) from the first step on."""
+    sc = _e1(2.5)
+    cfg = loop_config(sc)
+    from softpcc.model import dynamics as dm
+
+    nom = dict(zip([v.name for v in dm.param_vars(sc.robot())], dm.param_values(sc.robot())))
+    cfg.plant_parameters = {"seg1.bellow_area": 1.3 * nom["seg1.bellow_area"],
+                            "seg1.a1": 1.2 * nom["seg1.a1"]}
+    sim = ln.learn(sc, tmp_path / "sim", trials=3, records=True, cfg=cfg, q_increment=True)
+    ln.learn_step(sc, tmp_path / "S0", cfg=cfg, q_increment=True)
+    for j in (1, 2, 3):
+        step = ln.learn_step(sc, tmp_path / f"S{j}", state=tmp_path / f"S{j - 1}", cfg=cfg,
+                             record=tmp_path / "sim" / f"trial_{j:02d}" / "results.csv")
+    assert step.state.law.q_increment
+    assert json.loads((tmp_path / "S3" / "learning.json").read_text())["law"]["q_increment"]
+    nxt = read_program(tmp_path / "S3" / "correction.csv", sc.robot(), cfg.step, cfg.duration,
+                       "correction", sc.name)
+    scale = np.max(np.abs(sim.next_correction))
+    assert scale > 100.0
+    assert np.max(np.abs(nxt - sim.next_correction)) <= 1e-12 * scale
+    plain = ln.learn(sc, None, trials=3, cfg=cfg)  # Q on the whole correction: another law
+    assert np.max(np.abs(plain.next_correction - sim.next_correction)) > 1e-3 * scale

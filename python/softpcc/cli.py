@@ -530,6 +530,9 @@ def _args_learn(sp: argparse.ArgumentParser) -> None:
     sp.add_argument("--harmonics", type=int, default=0, metavar="H",
                     help="correct the learning operator from the trials at the reference's "
                          "fundamental and harmonics up to H (secant; default 0: the model's alone)")
+    sp.add_argument("--q-increment", action="store_true",
+                    help="Q-filter the update only, not the correction learnt so far (no error "
+                         "floor from the filter when a poor model needs a large correction)")
     sp.add_argument("--quiet", action="store_true", help="no progress, no summary")
 
 
@@ -544,7 +547,8 @@ def cmd_learn(args) -> int:
                                                         quiet=args.quiet,
                                                         uncertainty=args.uncertainty,
                                                         records=args.records,
-                                                        harmonics=args.harmonics),
+                                                        harmonics=args.harmonics,
+                                                        q_increment=args.q_increment),
                    sc, report_quiet=args.quiet)
 
 
@@ -565,6 +569,9 @@ def _args_learn_step(sp: argparse.ArgumentParser) -> None:
     sp.add_argument("--harmonics", type=int, default=0, metavar="H",
                     help="when starting: correct the learning operator from the trials at the "
                          "reference's fundamental and harmonics up to H (default 0: off)")
+    sp.add_argument("--q-increment", action="store_true",
+                    help="when starting: Q-filter the update only, not the correction learnt so "
+                         "far (no error floor from the filter when the correction is large)")
 
 
 @_command('learn-step', _args_learn_step,
@@ -584,7 +591,8 @@ def cmd_learn_step(args) -> int:
     return _staged("learn-step", args.out,
                    lambda s, out: fn(s, out, record=args.record, state=args.state,
                                      uncertainty=args.uncertainty, gain=args.gain,
-                                     harmonics=args.harmonics), sc)
+                                     harmonics=args.harmonics,
+                                     q_increment=args.q_increment), sc)
 
 
 def _args_sweep(sp: argparse.ArgumentParser) -> None:

@@ -29,7 +29,7 @@ from softpcc.bench import machine
 def run(scenario, out, plant_fmu=None, trials: int = 10, duration: float = 4.0,
         period: float = 2 * math.pi / 6, uncertainty=None, gain: float = 0.5,
         quiet: bool = True, harmonics: int = 0, secant: str = "scalar",
-        feedback: bool = False) -> dict:
+        feedback: bool = False, q_increment: bool = False) -> dict:
     """Start a learning, then ``trials`` times: play the program, log, take a step.
 
     ``scenario`` is the learning's (the controller's model, feedback off:
@@ -45,7 +45,7 @@ def run(scenario, out, plant_fmu=None, trials: int = 10, duration: float = 4.0,
     sc = load_scenario(scenario, overrides={"duration": float(duration), "controller.feedback": bool(feedback),
                                             "outputs.figures": False})
     learn_step(sc, out / "S00", uncertainty=uncertainty, gain=gain, harmonics=harmonics,
-               secant=secant)
+               secant=secant, q_increment=q_increment)
     rows = []
     for j in range(1, trials + 1):
         # the trial is logged to the program's end (PROGRAM_TAIL past the learnt part): the
@@ -71,7 +71,7 @@ def run(scenario, out, plant_fmu=None, trials: int = 10, duration: float = 4.0,
             print(json.dumps(row))
     best = min(rows, key=lambda r: r["rms_error_mm"])
     return {"scenario": str(scenario), "plant_fmu": str(plant_fmu) if plant_fmu else None,
-            "gain": gain, "harmonics": harmonics, "secant": secant, "feedback": bool(feedback), "uncertainty": str(uncertainty) if uncertainty else None,
+            "gain": gain, "harmonics": harmonics, "q_increment": bool(q_increment), "secant": secant, "feedback": bool(feedback), "uncertainty": str(uncertainty) if uncertainty else None,
             "duration_s": duration, "trials": rows, "best_trial": best["trial"],
             "best_rms_error_mm": best["rms_error_mm"],
             "best_last_period_rms_mm": best["last_period_rms_mm"],
@@ -104,10 +104,12 @@ def main(argv=None) -> None:
     ap.add_argument("--secant", choices=("scalar", "real"), default="scalar")
     ap.add_argument("--feedback", action="store_true",
                     help="the scenario's feedback on in the trials (default: open loop)")
+    ap.add_argument("--q-increment", action="store_true",
+                    help="Q-filter the update only (learn's --q-increment)")
     a = ap.parse_args(argv)
     r = run(a.scenario, a.out, a.plant_fmu, a.trials, a.duration, uncertainty=a.uncertainty,
             gain=a.gain, quiet=False, harmonics=a.harmonics,
-            secant=a.secant, feedback=a.feedback)
+            secant=a.secant, feedback=a.feedback, q_increment=a.q_increment)
     Path(a.out, "outside.json").write_text(json.dumps(r, indent=2))
     print(json.dumps({k: v for k, v in r.items() if k not in ("trials", "machine")}, indent=2))
 

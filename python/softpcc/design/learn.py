@@ -66,6 +66,7 @@ class LearningDesign:
         return {"gain": self.law.gain, "lead_steps": self.law.lead,
                 "lead_s": self.law.lead * self.law.h, "cutoff_hz": self.law.cutoff_hz,
                 "order": self.law.order, "max_rho": float(self.rho.max()),
+                "q_on": "update" if self.law.q_increment else "correction",
                 "norm": "2-norm" if self.weight is None else
                         "weighted |W e|, W = eigenvectors^-1 of the nominal static map",
                 "weight": None if self.weight is None else self.weight.tolist(),
@@ -184,7 +185,7 @@ def reference_band(ref, cfg, energy: float = 0.999) -> float:
 def design_learning(sc, cfg, gain: float = 0.5, mismatch: float = 0.2, delay_error: float = 0.02,
                     points: int = 3, ref=None,
                     uncertainty: ModelUncertainty | None = None,
-                    weighted: bool = True) -> LearningDesign:
+                    weighted: bool = True, q_increment: bool = False) -> LearningDesign:
     """Lead and Q cut-off: ``rho < 1`` on the mismatch set at every frequency.
 
     The mismatch set is the model's uncertainty: with ``uncertainty`` (an
@@ -200,6 +201,11 @@ def design_learning(sc, cfg, gain: float = 0.5, mismatch: float = 0.2, delay_err
     robust one, but no higher than twice the band of the reference
     (:func:`reference_band`, at least 1 Hz): learning beyond the reference's
     content only learns the noise.
+
+    With ``q_increment`` the law filters the update only (``du + Q[...]``,
+    :attr:`softpcc.loop.learning.LearningLaw.q_increment`); lead and cut-off
+    are chosen as for ``Q[du + ...]``, the convergence factor reported is that
+    law's: in the band, where ``|Q|`` is near 1, the two contract alike.
     """
     from softpcc.loop.scenario_run import scenario_reference
 
@@ -232,7 +238,8 @@ def design_learning(sc, cfg, gain: float = 0.5, mismatch: float = 0.2, delay_err
                            "with --uncertainty identify.json or a lower gain")
     ref = ref if ref is not None else scenario_reference(sc, cfg)
     band = max(2.0 * reference_band(ref, cfg), 1.0)
-    law = LearningLaw(gain, best[0], min(best[1], band) * (1 - 1e-6), h)
+    law = LearningLaw(gain, best[0], min(best[1], band) * (1 - 1e-6), h,
+                      q_increment=bool(q_increment))
     rho = convergence_factor(prods, law, f, best[2])
     if not rho.max() < 1.0:
         what = (f"{uncertainty.sigmas:g}-sigma identification uncertainty" if uncertainty else
@@ -276,7 +283,8 @@ def plant_label(cfg) -> str:
 
 def learn(scenario, out_dir=None, trials: int = 10, quiet: bool = True, cfg=None, fmus=None,
           design: LearningDesign | None = None, uncertainty=None,
-          records: bool = False, harmonics: int = 0, secant: str = "scalar") -> LearnResult:
+          records: bool = False, harmonics: int = 0, secant: str = "scalar",
+          q_increment: bool = False) -> LearnResult:
     """Run a scenario ``trials`` times, learning the feedforward between the runs.
 
     Each trial is simulated and then given to the learning step that a robot's
@@ -313,6 +321,10 @@ def learn(scenario, out_dir=None, trials: int = 10, quiet: bool = True, cfg=None
     secant : {"scalar", "real"}
         With ``harmonics``: the response per harmonic a complex scalar, or a
         real matrix (Broyden) started from it.
+    q_increment : bool
+        The Q filter on the update only, not on the correction learnt so far
+        (:attr:`softpcc.loop.learning.LearningLaw.q_increment`): no error floor
+        from the filter when the correction is large (a poor model).
     """
     from softpcc.design import trials as tr
     from softpcc.loop.config import loop_config
@@ -336,7 +348,8 @@ def learn(scenario, out_dir=None, trials: int = 10, quiet: bool = True, cfg=None
                           sections=cfg.plant_sections)  # the plant [plant] says
     if uncertainty is not None and not isinstance(uncertainty, ModelUncertainty):
         uncertainty = uncertainty_from_identification(uncertainty)
-    design = design or design_learning(sc, cfg, ref=ref, uncertainty=uncertainty)
+    design = design or design_learning(sc, cfg, ref=ref, uncertainty=uncertainty,
+                                       q_increment=q_increment)
     ctx = tr.context(sc, cfg, ref)
     state = tr.start(sc, cfg, design, cfg.feedforward_correction, plant=plant_label(cfg),
                      harmonics=harmonics, ref=ref, secant=secant)
@@ -510,7 +523,7 @@ class StepResult:
 
 def learn_step(scenario, out_dir=None, record=None, state=None, cfg=None,
                uncertainty=None, gain: float = 0.5, harmonics: int = 0,
-               secant: str = "scalar") -> StepResult:
+               secant: str = "scalar", q_increment: bool = False) -> StepResult:
     """One learning step from one trial run outside (``softpcc learn-step``).
 
     Without ``state``: start a learning (the design of :func:`design_learning`,
@@ -544,6 +557,8 @@ def learn_step(scenario, out_dir=None, record=None, state=None, cfg=None,
         state folder carries it on.
     secant : {"scalar", "real"}
         When starting with ``harmonics``: as :func:`learn`'s.
+    q_increment : bool
+        When starting: as :func:`learn`'s (a state folder carries it on).
 
     Raises
     ------
@@ -572,7 +587,8 @@ def learn_step(scenario, out_dir=None, record=None, state=None, cfg=None,
                                "step that wrote the program it played")
         if uncertainty is not None and not isinstance(uncertainty, ModelUncertainty):
             uncertainty = uncertainty_from_identification(uncertainty)
-        design = design_learning(sc, cfg, gain=gain, ref=ref, uncertainty=uncertainty)
+        design = design_learning(sc, cfg, gain=gain, ref=ref, uncertainty=uncertainty,
+                                 q_increment=q_increment)
         st = tr.start(sc, cfg, design, cfg.feedforward_correction, plant="outside softpcc",
                       harmonics=harmonics, ref=ref, secant=secant)
     else:

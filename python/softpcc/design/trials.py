@@ -440,7 +440,8 @@ def write_state(state: LearningState, out: Path, robot, program: np.ndarray | No
     write_json(out / STATE_FILE, {
         "scenario": state.scenario, "rate_hz": 1.0 / state.h, "duration_s": state.duration,
         "law": {"gain": state.law.gain, "lead_steps": state.law.lead,
-                "cutoff_hz": state.law.cutoff_hz, "order": state.law.order},
+                "cutoff_hz": state.law.cutoff_hz, "order": state.law.order,
+                "q_increment": state.law.q_increment},
         "design": state.design, "plant": state.plant, "next_trial": j,
         "best_trial": state.best_trial,
         "best_rms_error_m": state.best_rms if state.best_trial is not None else None,
@@ -483,7 +484,8 @@ def read_state(folder, sc, cfg) -> LearningState:
     robot = sc.robot()
     h, T = cfg.step, cfg.duration
     lw = d["law"]
-    law = LearningLaw(lw["gain"], lw["lead_steps"], lw["cutoff_hz"], h, lw["order"])
+    law = LearningLaw(lw["gain"], lw["lead_steps"], lw["cutoff_hz"], h, lw["order"],
+                      bool(lw.get("q_increment", False)))
     du = read_program(folder / "correction.csv", robot, h, T, "correction", sc.name)
     st = LearningState(d["scenario"], h, T, law, d["design"], du, list(d["trials"]),
                        plant=d.get("plant", ""), harmonic=d.get("harmonic"))

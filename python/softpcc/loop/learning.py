@@ -48,6 +48,10 @@ class LearningLaw:
     cutoff_hz: float
     h: float
     order: int = 2
+    q_increment: bool = False
+    """Filter the update only (``du + Q[gamma L e]``), not the correction learnt so far:
+    ``Q[du + ...]`` takes ``(1 - |Q|) du`` off the correction every trial, an error
+    floor ``~ (1 - |Q|) du / (gamma L)`` that grows with the correction a poor model needs."""
 
     def q_gain(self, f: np.ndarray) -> np.ndarray:
         """|Q| at frequencies ``f`` [Hz] (forward-backward Butterworth)."""
@@ -95,13 +99,41 @@ def update(du: np.ndarray, e: np.ndarray, L, law: LearningLaw,
         (:func:`inverse_model`)
     """
     Ls, Ld = L
-    es = shifted(e, law.lead, periodic)
     if periodic:
+        es = shifted(e, law.lead, periodic)
         de = (np.roll(es, -1, axis=0) - np.roll(es, 1, axis=0)) / (2 * law.h)
-    else:
-        de = np.gradient(es, law.h, axis=0)
-    corr = np.einsum("kij,kj->ki", Ls, es) + de @ Ld.T
-    return q_filter(du + law.gain * corr, law, periodic)
+        corr = np.einsum("kij,kj->ki", Ls, es) + de @ Ld.T
+        return q_filter(du + law.gain * corr, law, periodic)
+    if law.q_increment:
+        step = _held_tail(np.zeros_like(du, dtype=float), e, Ls, Ld, law)
+        return du + q_filter(step, law)
+    return q_filter(_held_tail(du, e, Ls, Ld, law), law)
+
+
+def _held_tail(du: np.ndarray, e: np.ndarray, Ls: np.ndarray, Ld: np.ndarray,
+               law: LearningLaw) -> np.ndarray:
+    """``du + gamma (L e(t + lead) + L_d e'(t + lead))`` before the Q filter, its last ``lead`` rows held.
+
+    The rows within ``lead`` of a trial's end act on the robot only after the
+    trial: nothing measured says what they should be.  They hold the last
+    learnt row (a continuation without a step), and the error's rate is that
+    of the measured error, shifted: a zero error past the end (or a rate taken
+    across the step to it) is a step that the zero-phase Q filter spreads
+    back over the last ~1 / f_c of the trial, where it is learnt wrongly
+    every trial (the end of the trial was not learnt: on the rod the last
+    0.1 s of E1 kept 1.2-1.5 mm RMS while the rest of the last turn was at
+    0.2-0.3 mm).
+    """
+    K, lead = len(e), max(int(law.lead), 0)
+    m = K - lead
+    if m < 2:  # a trial shorter than the lead: nothing is learnt
+        return du.copy()
+    de = np.gradient(e, law.h, axis=0)
+    corr = np.einsum("kij,kj->ki", Ls[:m], e[lead:]) + de[lead:] @ Ld.T
+    out = du.astype(float, copy=True)
+    out[:m] += law.gain * corr
+    out[m:] = out[m - 1]
+    return out
 
 
 def camera_states(robot, t: np.ndarray, markers: np.ndarray, fps: float, latency: float,
