@@ -141,7 +141,7 @@ def plot(results: list, labels: list, path) -> None:
         ax.set_yscale("log")
         ax.yaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(lambda v, _: f"{v:g}"))
         ax.yaxis.set_minor_formatter(matplotlib.ticker.FuncFormatter(lambda v, _: ""))
-        ax.set_yticks([0.5, 1, 2, 5, 10, 20])
+        ax.set_yticks([0.2, 0.5, 1, 2, 5, 10, 20])
         ax.set_xlabel("trial")
         ax.set_title(f"RMS tip error {what}", fontsize=10)
         ax.grid(True, which="both", lw=0.3)
