@@ -15,6 +15,10 @@ references; per segment as the controller allocates),
 and ``Q`` a zero-phase low-pass (Butterworth applied forwards and
 backwards, ``|Q|^2 = 1/(1 + (f/f_c)^(2 order))``) that stops learning above
 ``f_c``, where the model error and the noise would make the update grow.
+With :attr:`LearningLaw.q_increment` the filter acts on the update only,
+``du_{j+1} = du_j + Q[gamma (...)]`` (no error floor when a poor model needs a
+large correction); the last ``lead`` rows of a trial's update, which act on
+the robot only after it, hold the last learnt row (:func:`update`).
 :func:`softpcc.design.learn.design_learning` picks ``gamma, lead, f_c`` on
 the linearised loop so that ``|Q| sigma_max(I - gamma e^{j w lead} G L) < 1``
 at every frequency for every model of the mismatch set (robust monotonic
