@@ -278,7 +278,8 @@ def test_unknown_key_lists_allowed_keys(tmp_path):
     msg = error_of(tmp_path, MINIMAL + "[controller]\nkd = 1\n")
     assert msg.endswith("[controller] kd = 1: unknown key (allowed: kp, kv, rate_hz, feedforward, "
                         "delay_compensation, feedback, program, learned_feedforward, repetitive, "
-                        "repetitive_period, repetitive_gain, repetitive_bandwidth, task_ki, task_kp)")
+                        "repetitive_period, repetitive_gain, repetitive_bandwidth, task_ki, task_kp, "
+                        "dob_bandwidth)")
     msg = error_of(tmp_path, MINIMAL + "[controler]\nkv = 1\n")
     assert "[controler]: unknown section (allowed: name, description, duration, units" in msg
     msg = error_of(tmp_path, MINIMAL + "[sensors.imu]\nrate = 100\n")

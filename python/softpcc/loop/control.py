@@ -349,3 +349,91 @@ def task_space_function(robot: Robot, dyn, model: str = "polygon") -> ca.Functio
     return ca.Function("task_space", [q_prev, q_r, q_next, h, e, p_cap, new, z, kt, ki, dt, p],
                        [out[:n], out[n:n + dyn.nu], out[n + dyn.nu:]], names,
                        ["dq", "du_ff", "z_next"])
+
+
+# ---------------------------------------------------------------------------
+# the disturbance observer (issue 23): the external force from the estimate, as a tip force
+# ---------------------------------------------------------------------------
+def dob_state_size(dyn, n_delay: int) -> int:
+    """Length of the disturbance observer's state (:func:`disturbance_observer_function`)."""
+    return 2 * dyn.n + 3 + (n_delay + 2) * dyn.nu + 1
+
+
+@lru_cache(maxsize=32)
+def disturbance_observer_function(robot: Robot, dyn, n_delay: int) -> ca.Function:
+    """The disturbance observer (DOB) at the joint level, as one CasADi function.
+
+    The external generalised force on the robot, the part of the momentum
+    balance over the last control period ``[t_{k-1}, t_k]`` the model does not
+    explain, from the state estimate and the pressures the regulators delivered::
+
+        tau_raw = M(q_m) (qd_k - qd_{k-1}) / h + C(q_m, qd_m) qd_m + G(q_m) + K(q_m)
+                  + D qd_m - H u_del_{k-1}
+
+    (``q_m, qd_m`` the means of the estimates at ``t_{k-1}`` and ``t_k``; the
+    inertial, Coriolis and gravity terms by :func:`softpcc.model.dynamics.inverse_dynamics`;
+    with the true state the plant's implicit-midpoint step makes ``tau_raw`` its
+    disturbance's generalised force to round-off).  ``u_del`` is not measured: it
+    is the regulators' model on the commands already sent, a transport delay of
+    ``n_delay`` periods and a first-order lag (``y_{k+1} = a y_k + (1 - a)
+    u_{k - n_delay}``, ``a = exp(-h / tau)``), so the observer sees its own
+    compensation arrive and the estimate does not loop through the dead time.
+
+    The force is read as a force on the tip, ``f_raw`` with ``J(q_m)^T f_raw =
+    tau_raw`` (least squares for a chain, ``J`` the tip's Jacobian of
+    :mod:`softpcc.model.dynamics`' exact arc), and low-pass filtered in the world
+    frame, ``f_hat += alpha (f_raw - f_hat)``, ``alpha = 1 - exp(-omega h)``:
+    a payload's weight (``-m g e_z``) and a push stand still there, while their
+    generalised force turns with a robot sweeping round its axis -- filtered and
+    applied 0.15 s later (the regulators' delay and lag) it would push the wrong
+    way (measured on E1: no better than no compensation).  The compensation is
+    then the pressure of that force where the command will act, ``du = -H^+
+    J(q_r)^T f_hat``, ``q_r`` the reference previewed by the regulators' delay
+    and lag; zero before ``k_on`` steps (the estimator's and the regulators'
+    start).  It depends on ``s``, ``q_r`` and ``p`` alone, so a loop step takes
+    it before its law and updates the state with the command the law then sends.
+
+    State ``s`` (:func:`dob_state_size`): ``q_{k-1}, qd_{k-1}, f_hat``, the
+    command line ``u_{k-1} .. u_{k-n_delay}``, ``y_{k-1}, y_k`` and the step
+    count.
+
+    Returns
+    -------
+    casadi.Function
+        ``(s, q, qd, u, q_r, par, h, p) -> (s_next, du, f_hat)`` with ``par =
+        (alpha, a, k_on)``; ``q, qd`` the estimate at ``t_k``, ``u`` the command
+        sent at ``t_k`` (within the regulators' range); ``f_hat`` the updated
+        estimate of the tip force [N, world frame] (that of ``s_next``).
+    """
+    n, nu = dyn.n, dyn.nu
+    s = ca.SX.sym("s", dob_state_size(dyn, n_delay))
+    q, qd, u, q_r = (ca.SX.sym(nm, k) for nm, k in (("q", n), ("qd", n), ("u", nu), ("q_r", n)))
+    par, h = ca.SX.sym("par", 3), ca.SX.sym("h")
+    p = ca.SX.sym("p", len(dyn.p0))
+    alpha, a_lag, k_on = par[0], par[1], par[2]
+    q_prev, qd_prev, f_hat = s[:n], s[n:2 * n], s[2 * n:2 * n + 3]
+    o = 2 * n + 3
+    line = s[o:o + n_delay * nu]  # newest first
+    y_prev, y_now = s[o + n_delay * nu:o + (n_delay + 1) * nu], s[o + (n_delay + 1) * nu:-1]
+    count = s[-1]
+    qm, qdm = (q + q_prev) / 2, (qd + qd_prev) / 2
+    H = call_named(dyn.H, p=p)
+    raw = (dyn.ID(qm, qdm, (qd - qd_prev) / h, p) + call_named(dyn.K, q=qm, p=p)
+           + call_named(dyn.D, qd=qdm, p=p) - ca.mtimes(H, y_prev))
+    x = ca.SX.sym("x", n)
+    Jf = ca.Function("J_tip", [x, p], [ca.jacobian(dyn.fk(x, p)[0], x)])
+    Jm = Jf(qm, p)
+    f_raw = ca.solve(ca.mtimes(Jm, Jm.T), ca.mtimes(Jm, raw))
+    # the first step has no previous estimate: no update
+    f_next = ca.if_else(count > 0.5, f_hat + alpha * (f_raw - f_hat), f_hat)
+    oldest = line[(n_delay - 1) * nu:] if n_delay > 0 else u
+    y_next = a_lag * y_now + (1 - a_lag) * oldest
+    line_next = ca.vertcat(u, line[:(n_delay - 1) * nu]) if n_delay > 0 else line
+    tau_c = ca.mtimes(Jf(q_r, p).T, f_hat)
+    du = _pseudo_inverse_pressures(robot, H, ca.if_else(count >= k_on, -tau_c, ca.SX.zeros(n)))
+    s_next = ca.vertcat(q, qd, f_next, line_next, y_now, y_next, count + 1)
+    out = ca.cse(ca.vertcat(s_next, du, f_next))
+    ns = s.numel()
+    return ca.Function("dob", [s, q, qd, u, q_r, par, h, p],
+                       [out[:ns], out[ns:ns + nu], out[ns + nu:]],
+                       ["s", "q", "qd", "u", "q_r", "par", "h", "p"], ["s_next", "du", "f_hat"])

@@ -129,6 +129,51 @@ def loop_step_task_function(robot: Robot, dyn, model: str = "polygon") -> ca.Fun
                        list(L.name_out()) + ["ts_z_next"])
 
 
+@lru_cache(maxsize=32)
+def loop_step_dob_function(robot: Robot, dyn, n_delay: int, task: bool = False,
+                           model: str = "polygon") -> ca.Function:
+    """:func:`loop_step_function` (or, ``task``, :func:`loop_step_task_function`) with the
+    joint-level disturbance observer (:func:`softpcc.loop.control.disturbance_observer_function`).
+
+    The observer's state rides at the end of the filter state ``x`` (and ``x_next``),
+    so whoever carries ``x`` from one period to the next (the Python master, the C
+    driver) carries it too; so does the reference row ``ref``, which ends with the
+    reference previewed by the regulators' delay and lag (``q_r``: where this
+    period's command will act, :func:`dob_reference_rows`).  The compensation is
+    added to the row's feedforward pressures before the law; the state is then
+    updated with this period's estimate (the true state when ``use_true``) and
+    command.  Extra input ``dob`` = ``(alpha, a, k_on)``.
+    """
+    from softpcc.loop.control import disturbance_observer_function
+
+    L = loop_step_task_function(robot, dyn, model) if task else loop_step_function(robot, dyn)
+    B = disturbance_observer_function(robot, dyn, n_delay)
+    n, nu = dyn.n, dyn.nu
+    nf = L.size_in(L.index_in("x"))[0]
+    ns = B.size_in(0)[0]
+    nr = L.size_in(L.index_in("ref"))[0]
+    grow = {"x": nf + ns, "ref": nr + n}
+    ins = [ca.SX.sym(L.name_in(i), grow.get(L.name_in(i), L.size_in(i)))
+           for i in range(L.n_in())]
+    by = dict(zip(L.name_in(), ins))
+    par = ca.SX.sym("dob", 3)
+    x, ref, p, dt = by["x"], by["ref"], by["p"], by["dt"]
+    s, q_r = x[nf:], ref[nr:]
+    du = B(s, ca.SX.zeros(n), ca.SX.zeros(n), ca.SX.zeros(nu), q_r, par, 1.0, p)[1]
+    ref_c = ca.vertcat(ref[:2 * n], ref[2 * n:nr] + du)
+    swap = {"x": x[:nf], "ref": ref_c}
+    outs = L(*[swap.get(nm, v) for nm, v in zip(L.name_in(), ins)])
+    xf_next, u = outs[0], outs[1]
+    use = by["use_true"] > 0.5
+    q_hat = ca.if_else(use, by["q_true"], xf_next[:n])
+    qd_hat = ca.if_else(use, by["qd_true"], xf_next[n:2 * n])
+    # dt, the period, is 0 at the first step, where the observer only stores the
+    # estimate and the command (its step count is then 0: no update)
+    s_next = B(s, q_hat, qd_hat, u, q_r, par, ca.fmax(dt, 1e-300), p)[0]
+    return ca.Function("loop_step_dob", ins + [par], [ca.vertcat(xf_next, s_next), *outs[1:]],
+                       list(L.name_in()) + ["dob"], list(L.name_out()))
+
+
 def task_space_lead(cfg: LoopConfig) -> float:
     """How far ahead [s] the outer loop's correction acts: the regulators' delay and lag
     (the controller's preview and inverted lag, or the regulator's own without compensation)."""
@@ -141,6 +186,42 @@ def task_space_lead(cfg: LoopConfig) -> float:
 def task_space_on(cfg: LoopConfig) -> bool:
     """Whether the loop runs the task-space outer loop (a non-zero ``cfg.task_space`` gain)."""
     return any(float(g) != 0.0 for g in cfg.task_space)
+
+
+def dob_on(cfg: LoopConfig) -> bool:
+    """Whether the loop runs the joint-level disturbance observer (``cfg.dob_bandwidth > 0``)."""
+    return cfg.dob_bandwidth > 0.0
+
+
+def dob_delay_steps(cfg: LoopConfig) -> int:
+    """The regulators' transport delay in control periods, as the observer's model holds it."""
+    return int(round(cfg.dob_regulator[0] / cfg.step))
+
+
+def dob_reference_rows(reference: Reference, cfg: LoopConfig) -> np.ndarray:
+    """Per step, the reference pose where that step's command acts: previewed by the
+    regulators' delay and lag (:func:`task_space_lead`), the last row held."""
+    n_lead = int(round(task_space_lead(cfg) / cfg.step))
+    q = reference.q
+    return q[np.minimum(np.arange(len(q)) + n_lead, len(q) - 1)]
+
+
+def dob_parameters(cfg: LoopConfig) -> np.ndarray:
+    """The observer's ``(alpha, a, k_on)``: its filter's and the regulator lag's discrete
+    poles, and the step from which it compensates (the end of the loop's transient)."""
+    h, lag = cfg.step, cfg.dob_regulator[1]
+    return np.array([-math.expm1(-cfg.dob_bandwidth * h), math.exp(-h / lag) if lag > 0 else 0.0,
+                     math.ceil(cfg.transient / h - 1e-9)])
+
+
+def dob_initial_state(dyn, n_delay: int, q0) -> np.ndarray:
+    """The observer's state at the start: at ``q0``, at rest, no force, the regulators at 0 Pa
+    (their FMU's start) with no command sent."""
+    from softpcc.loop.control import dob_state_size
+
+    s = np.zeros(dob_state_size(dyn, n_delay))
+    s[:dyn.n] = q0
+    return s
 
 
 def _capture_steps(cfg: LoopConfig, K: int) -> np.ndarray:
@@ -313,8 +394,13 @@ def _loop_step(robot: Robot, dyn, reference: Reference, cfg: LoopConfig, w: _Wir
     """
     n = robot.n_ik * robot.n_segments
     h = cfg.step
-    step_fn = NativeFunction(loop_step_task_function(robot, dyn, cfg.ik_model)
-                             if task_space_on(cfg) else loop_step_function(robot, dyn))
+    if dob_on(cfg):
+        fun = loop_step_dob_function(robot, dyn, dob_delay_steps(cfg), task_space_on(cfg),
+                                     cfg.ik_model)
+    else:
+        fun = (loop_step_task_function(robot, dyn, cfg.ik_model) if task_space_on(cfg)
+               else loop_step_function(robot, dyn))
+    step_fn = NativeFunction(fun)
     S = {step_fn.function.name_in(i): b for i, b in enumerate(step_fn.inputs)}
     if task_space_on(cfg):
         S["ts_gain"][:] = cfg.task_space
@@ -322,7 +408,10 @@ def _loop_step(robot: Robot, dyn, reference: Reference, cfg: LoopConfig, w: _Wir
         S["ts_h"][:] = h
     init = filter_setup(robot, cfg, reference.q[0])
     for name, value in init.items():
-        S[name][:] = value
+        S[name][:len(np.atleast_1d(value))] = value  # x: the observer's state follows
+    if dob_on(cfg):
+        S["dob"][:] = dob_parameters(cfg)
+        S["x"][len(init["x"]):] = dob_initial_state(dyn, dob_delay_steps(cfg), reference.q[0])
     S["dt"][:] = 0.0  # no prediction before the first sample
     S["use_true"][:] = cfg.estimator == "true"
     S["kp"][:] = np.broadcast_to(cfg.controller.kp, (n,))
@@ -343,13 +432,16 @@ def _loop_step(robot: Robot, dyn, reference: Reference, cfg: LoopConfig, w: _Wir
             u_ff = u_ff.copy()
             u_ff[:m] += dc[:m]
         ref_qd = reference.qd if cfg.controller.use_reference_rates else np.zeros_like(reference.q)
-        S = {**S, "ref_rows": np.hstack([reference.q, ref_qd, u_ff])}
+        rows = [reference.q, ref_qd, u_ff] + ([dob_reference_rows(reference, cfg)]
+                                              if dob_on(cfg) else [])
+        S = {**S, "ref_rows": np.hstack(rows)}
         if cfg.repetitive is not None:
             S["repetitive"] = _repetitive(robot, dyn, reference, cfg)
     elif cfg.program is not None or cfg.feedforward_correction is not None \
-            or cfg.repetitive is not None:
-        raise SoftPCCError("a pressure program, a learned feedforward or repetitive control "
-                           "needs the IK up front ([ik] online = false)")
+            or cfg.repetitive is not None or dob_on(cfg):
+        raise SoftPCCError("a pressure program, a learned feedforward, repetitive control "
+                           "or the disturbance observer needs the IK up front "
+                           "([ik] online = false)")
     return step_fn, S
 
 

@@ -587,7 +587,7 @@ def _parse_controller(file: str, data: Any, n_q: int, base: Path | None = None) 
                                               "delay_compensation", "feedback", "program",
                                               "learned_feedforward", "repetitive", "repetitive_period",
                                               "repetitive_gain", "repetitive_bandwidth",
-                                              "task_ki", "task_kp"))
+                                              "task_ki", "task_kp", "dob_bandwidth"))
     what = f"one per state, {n_q} states"
     kp = s.numbers("kp", n_q, (0.0,) * n_q, what=what, ge=0.0)
     kv = s.numbers("kv", n_q, (0.0,) * n_q, what=what, ge=0.0)
@@ -618,7 +618,9 @@ def _parse_controller(file: str, data: Any, n_q: int, base: Path | None = None) 
                           repetitive_bandwidth=s.number("repetitive_bandwidth", None, gt=0.0,
                                                         unit="Hz"),
                           task_ki=s.number("task_ki", 0.0, ge=0.0, le=1e3, unit="1/s"),
-                          task_kp=s.number("task_kp", 0.0, ge=0.0, le=10.0))
+                          task_kp=s.number("task_kp", 0.0, ge=0.0, le=10.0),
+                          dob_bandwidth=s.number("dob_bandwidth", 0.0, ge=0.0, le=1e4,
+                                                 unit="rad/s"))
 
 
 def _parse_regulator(file: str, data: Any) -> RegulatorSpec:

@@ -113,6 +113,12 @@ top level
     outer loop (:func:`softpcc.loop.control.task_space_function`): the
     camera's measured tip error, PI in the world frame, through the IK's
     tip Jacobian to the configuration reference (0, 0: off).
+    ``dob_bandwidth`` (rad/s >= 0) [0: off]: the joint-level disturbance
+    observer (:func:`softpcc.loop.control.disturbance_observer_function`):
+    the generalised force the model does not explain, from the estimator's
+    state and the regulators' model on the commands sent, low-pass filtered
+    at this bandwidth, cancelled by the command (``H^+ tau_hat``);
+    ``softpcc.design.tuning.linear.design_dob`` picks one.
 top level ``robot_file``
     (path, relative to the scenario) a TOML file with ``[units]`` and
     ``[robot]`` (e.g. ``robot.toml`` from ``softpcc identify``) used as the
@@ -390,6 +396,8 @@ class ControllerSpec:
     """Task-space outer loop: integral gain on the camera's tip error [1/s] (0: off)."""
     task_kp: float = 0.0
     """Task-space outer loop: proportional gain on the camera's tip error [1] (0: off)."""
+    dob_bandwidth: float = 0.0
+    """Joint-level disturbance observer: its low-pass filter's bandwidth [rad/s] (0: off)."""
     repetitive_period: float | None = None
     """Period of the reference [s] (required with ``repetitive``)."""
     repetitive_gain: float = 0.5
