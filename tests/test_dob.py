@@ -1,11 +1,17 @@
 """The disturbance observer (issue 23) against independent truths.
 
-* The observer fed the plant's true states and the pressures its regulator model
-  delivers estimates a constant tip push as the force applied (the plant FMU's model
-  ``dist.push_force_*``), in the world frame, and its compensation is the pressure of
-  ``J^T F`` with ``J`` the tip Jacobian by central differences of the forward kinematics.
-* In closed loop (E1, a payload at t = 5 s, the true state fed to the observer), it
-  removes a large share of the payload's error over the 2 s after the event.
+The observer is fed the plant's own steps (:func:`softpcc.model.plant.plant_model`, the
+plant FMU's model with its disturbances ``dist.*``), its true states and the pressures
+its regulator model delivers, while the command turns the robot round its axis:
+
+* a constant push on the tip is estimated as the force applied, in the world frame, and
+  its compensation is the pressure of ``-J^T F`` with ``J`` the tip Jacobian by central
+  differences of the forward kinematics;
+* a leaking bellow is estimated as the share of its pressure it loses (no force);
+* without a disturbance it estimates nothing.
+
+In closed loop (E1, a payload at t = 5 s, the true state fed to the observer) it
+removes most of the payload's error over the 2 s after the event (slow).
 """
 
 from __future__ import annotations
@@ -15,7 +21,8 @@ import math
 import numpy as np
 import pytest
 
-from softpcc.loop.control import disturbance_observer_function, dob_state_size
+from softpcc.loop.control import (disturbance_observer_function, dob_initial_state,
+                                  dob_parameter_count)
 from softpcc.model import plant as plant_mod
 from softpcc.model.dynamics import dynamics
 from softpcc.model.names import DISTURBANCE_PARAMETERS, disturbance_names
@@ -23,7 +30,7 @@ from softpcc.model.robot import make_robot
 
 ROBOT = make_robot(1)
 F = np.array([0.03, -0.02, 0.01])  # N on the tip, world frame
-U = np.array([6e3, -2e3, 1e3])     # Pa, the command held
+H_STEP, N_DELAY = 4e-3, 5
 
 
 def _pf(**kw):
@@ -32,58 +39,69 @@ def _pf(**kw):
     return np.concatenate([dynamics(ROBOT).p0, [d[n] for n in disturbance_names()]])
 
 
+def _command(t):
+    """Pa: the bending turned round the axis at 6 rad/s (the robot sweeps a cone, as E1)."""
+    ph = 6.0 * t + np.array([0.0, -2.0, 2.0]) * np.pi / 3
+    return 4e3 + 8e3 * np.cos(ph)
+
+
 def _tip_jacobian_fd(q, eps=1e-7):
     dyn = dynamics(ROBOT)
     tip = lambda x: np.asarray(dyn.fk(x, dyn.p0)[0]).ravel()
     return np.stack([(tip(q + eps * e) - tip(q - eps * e)) / (2 * eps) for e in np.eye(len(q))], 1)
 
 
-def test_observer_estimates_a_constant_tip_push_as_the_force_applied():
+def _observe(pf, steps=1500, omega=2.0):
+    """The observer along the plant's steps; returns its last state, estimate and pose."""
     dyn = dynamics(ROBOT)
-    n, nu, h, n_delay = dyn.n, dyn.nu, 4e-3, 5
+    n, nu, h = dyn.n, dyn.nu, H_STEP
     step = plant_mod.plant_model(ROBOT).step
+    B = disturbance_observer_function(ROBOT, dyn, N_DELAY)
+    s, x = dob_initial_state(ROBOT, dyn, N_DELAY, np.zeros(n)), np.zeros(2 * n)
+    par = [-math.expm1(-omega * h), math.exp(-h / 0.03), 0.0, 0.3]
+    m = dob_parameter_count(dyn)
+    o = 2 * n + m * m + m + (N_DELAY + 1) * nu  # where the regulator model's y_k sits in the state
+    theta = None
+    for k in range(steps):
+        y = s[o:o + nu].copy()  # the pressure the modelled regulator delivers over step k
+        out = B(s, x[:n], x[n:], _command(k * h), x[:n], par, h, dyn.p0)
+        s, theta = np.asarray(out[0]).ravel(), np.asarray(out[3]).ravel()
+        x = np.asarray(step(x, y, pf, h, k * h)[0]).ravel()
+    return B, s, theta, x, par
+
+
+def test_observer_estimates_a_constant_tip_push_as_the_force_applied():
     pf = _pf(**{"dist.push_force_x": F[0], "dist.push_force_y": F[1],
                 "dist.push_force_z": F[2], "dist.push_t": 0.0, "dist.push_duration": 1e9})
-    B = disturbance_observer_function(ROBOT, dyn, n_delay)
-    s = np.zeros(dob_state_size(dyn, n_delay))
-    x = np.zeros(2 * n)
-    par = [-math.expm1(-20.0 * h), math.exp(-h / 0.03), 0.0]
-    o = 2 * n + 3 + (n_delay + 1) * nu  # where the regulator model's y_k sits in the state
-    for k in range(300):
-        y = s[o:o + nu].copy()  # the pressure the modelled regulator delivers over step k
-        s = np.asarray(B(s, x[:n], x[n:], U, x[:n], par, h, dyn.p0)[0]).ravel()
-        x = np.asarray(step(x, y, pf, h, k * h)[0]).ravel()
-    f_hat = s[2 * n:2 * n + 3]
-    np.testing.assert_allclose(f_hat, F, rtol=1e-6, atol=1e-9)
-    # its compensation: the pressure of J^T F at the pose given, J by finite differences
-    q = x[:n]
-    du = np.asarray(B(s, q, x[n:], U, q, par, h, dyn.p0)[1]).ravel()
+    B, s, theta, x, par = _observe(pf)
+    np.testing.assert_allclose(theta[:3], F, rtol=0, atol=1e-3 * np.abs(F).max())
+    np.testing.assert_allclose(theta[3:], 0.0, atol=1e-4)
+    # its compensation: the pressure of -J^T f at the pose given, J by finite differences
+    dyn = dynamics(ROBOT)
+    q = x[:dyn.n]
+    du = np.asarray(B(s, q, x[dyn.n:], _command(0.0), q, par, H_STEP, dyn.p0)[1]).ravel()
+    f_hat = np.asarray(np.linalg.solve(
+        s[2 * dyn.n:2 * dyn.n + 36].reshape(6, 6), s[2 * dyn.n + 36:2 * dyn.n + 42]))[:3]
     H = np.asarray(dyn.H(dyn.p0))
     np.testing.assert_allclose(H @ du, -_tip_jacobian_fd(q).T @ f_hat, rtol=1e-6, atol=1e-12)
 
 
-def test_observer_without_a_disturbance_estimates_no_force():
-    """The nominal plant: the estimate stays at round-off (no model error to see)."""
-    dyn = dynamics(ROBOT)
-    n, nu, h, n_delay = dyn.n, dyn.nu, 4e-3, 5
-    step = plant_mod.plant_model(ROBOT).step
-    B = disturbance_observer_function(ROBOT, dyn, n_delay)
-    s, x = np.zeros(dob_state_size(dyn, n_delay)), np.zeros(2 * n)
-    par = [-math.expm1(-20.0 * h), math.exp(-h / 0.03), 0.0]
-    o = 2 * n + 3 + (n_delay + 1) * nu
-    worst = 0.0
-    for k in range(200):
-        y = s[o:o + nu].copy()
-        s = np.asarray(B(s, x[:n], x[n:], U, x[:n], par, h, dyn.p0)[0]).ravel()
-        x = np.asarray(step(x, y, _pf(), h, k * h)[0]).ravel()
-        worst = max(worst, float(np.abs(s[2 * n:2 * n + 3]).max()))
-    assert worst < 1e-9  # N; the push above is 1e-2 N
+def test_observer_estimates_a_leak_as_the_share_of_pressure_lost():
+    pf = _pf(**{"dist.leak_channel": 2, "dist.leak_gain": 0.7, "dist.leak_t": 0.0})
+    _, _, theta, _, _ = _observe(pf)
+    np.testing.assert_allclose(theta[3:], [0.0, 0.3, 0.0], atol=1e-3)
+    np.testing.assert_allclose(theta[:3], 0.0, atol=1e-4)  # N
+
+
+def test_observer_without_a_disturbance_estimates_nothing():
+    _, _, theta, _, _ = _observe(_pf(), steps=300)
+    np.testing.assert_allclose(theta, 0.0, atol=1e-9)
 
 
 @pytest.mark.slow
 def test_observer_removes_most_of_the_payloads_error_on_e1():
     """E1, a payload at t = 5 s, the observer on the true state: the RMS error over the
-    2 s after the event at least 40 % below the scenario's gains alone (measured 53 %)."""
+    2 s after the event at least 40 % below the scenario's gains alone."""
     from softpcc.bench.disturbance import response_metrics
     from softpcc.loop.scenario_run import run_scenario
     from softpcc.scenario import load_scenario

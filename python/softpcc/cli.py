@@ -741,6 +741,8 @@ _BENCH_FLAGS = {
     "--trials": dict(type=int, default=None, help="learn, gap: trials per case (default 10)"),
     "--seeds": dict(type=int, default=None, help="identify: noisy repeats (default 5)"),
     "--out": dict(default=None, help="disturbance: folder for the figures"),
+    "--without-tune": dict(action="store_true",
+                           help="disturbance: the scenario's gains' variants only (no tune)"),
 }
 
 

@@ -89,10 +89,19 @@ def task_design(sc, cfg, kp, kv) -> dict:
     return out
 
 
-def _run(sc, cfg, kp, kv, task=(0.0, 0.0)):
+DOB_BANDWIDTH = {"kalman": 2.0, "true": 20.0}
+"""[rad/s] the disturbance observer's bandwidth in the ``+dob`` variants, by estimate: a
+scan on E1's payload (not a python-control design).  On the Kalman estimate, RMS over the
+2 s / nominal: 0.5 rad/s 2.00 / 0.249 mm, 1: 1.77 / 0.266, 2: 1.52 / 0.299; on the true
+state 5: 1.08 / 0.0319, 10: 0.78 / 0.0319, 20: 0.69 / 0.0317, 40: 0.86 / 0.0315."""
+
+
+def _run(sc, cfg, kp, kv, task=(0.0, 0.0), dob=0.0, estimator=None):
     from softpcc.loop.scenario_run import run_scenario
 
-    c = dataclasses.replace(cfg, task_space=tuple(task), controller=dataclasses.replace(
+    c = dataclasses.replace(cfg, task_space=tuple(task), dob_bandwidth=float(dob),
+                            estimator=estimator or cfg.estimator,
+                            controller=dataclasses.replace(
         cfg.controller, kp=np.broadcast_to(np.asarray(kp, float), cfg.controller.kp.shape).copy(),
         kv=np.broadcast_to(np.asarray(kv, float), cfg.controller.kv.shape).copy()))
     return run_scenario(sc, cfg=c)
@@ -106,8 +115,14 @@ def _tuned_gains(sc) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(r.kp, float), np.asarray(r.kv, float)
 
 
-def run_case(name: str, gains=None, out: Path | None = None) -> dict:
-    """One case: the four controllers, their metrics and (``out``) the figure."""
+def run_case(name: str, gains=None, out: Path | None = None, tuned: bool = True) -> dict:
+    """One case: the controllers, their metrics and (``out``) the figure.
+
+    The scenario's gains alone, with the outer loop (``+task``), with the disturbance
+    observer (``+dob``: on the Kalman estimate; ``+dob(true state)``: fed the plant's
+    state, what the observer does with a perfect estimate); ``tuned`` adds ``tune``'s
+    gains with and without the outer loop (minutes a case, unless ``gains`` are given).
+    """
     from softpcc.loop.config import loop_config
     from softpcc.scenario import load_scenario
 
@@ -116,10 +131,20 @@ def run_case(name: str, gains=None, out: Path | None = None) -> dict:
     (kind, t_event), = sc.disturbance.events
     cfg = loop_config(sc)
     kp0, kv0 = cfg.controller.kp, cfg.controller.kv
-    kp1, kv1 = gains if gains is not None else _tuned_gains(sc)
+    sets = [("scenario", (kp0, kv0))]
+    if tuned:
+        sets.append(("tuned", gains if gains is not None else _tuned_gains(sc)))
     t_start = sc.simulation.lead_in + sc.regulator.delay
     rows, curves = {}, {}
-    for label, (kp, kv) in (("scenario", (kp0, kv0)), ("tuned", (kp1, kv1))):
+    for lab, est in (("scenario+dob", None), ("scenario+dob(true state)", "true")):
+        w = DOB_BANDWIDTH[est or "kalman"]
+        res = _run(sc, cfg, kp0, kv0, dob=w, estimator=est)
+        m = response_metrics(res.t, res["err"], t_event, t_start)
+        rows[lab] = {**m, "failed": res.summary.get("failed"), "kp": np.asarray(kp0).tolist(),
+                     "kv": np.asarray(kv0).tolist(), "task_ki": 0.0,
+                     "dob_bandwidth": w, "estimator": est or cfg.estimator}
+        curves[lab] = (res.t, res["err"])
+    for label, (kp, kv) in sets:
         design = task_design(sc, cfg, kp, kv)
         for task in (False, True):
             lab = label + ("+task" if task else "")
@@ -151,9 +176,10 @@ def _figure(name, sc, t_event, curves, rows, out: Path) -> Path:
     fig = Figure(figsize=(9, 6.4), layout="constrained")
     ax = fig.subplots()
     styles = {"scenario": ("C0", "-"), "tuned": ("C1", "-"), "scenario+task": ("C0", "--"),
-              "tuned+task": ("C1", "--")}
-    same = (rows["tuned"]["kp"] == rows["scenario"]["kp"]
-            and rows["tuned"]["kv"] == rows["scenario"]["kv"])
+              "tuned+task": ("C1", "--"), "scenario+dob": ("C2", "-"),
+              "scenario+dob(true state)": ("C3", "-.")}
+    same = "tuned" in rows and (rows["tuned"]["kp"] == rows["scenario"]["kp"]
+                                and rows["tuned"]["kv"] == rows["scenario"]["kv"])
     for lab, (t, e) in curves.items():
         if same and lab.startswith("tuned"):
             continue  # the same runs as the scenario's (tune kept its gains): said in the title
@@ -199,17 +225,21 @@ def redraw(result: dict, out) -> list[Path]:
         cfg = loop_config(sc)
         curves = {}
         for lab, r in case["runs"].items():
-            res = _run(sc, cfg, r["kp"], r["kv"], (0.0, r["task_ki"]))
+            est = "true" if r.get("estimator") == "true" else None
+            res = _run(sc, cfg, r["kp"], r["kv"], (0.0, r["task_ki"]), r.get("dob_bandwidth", 0.0),
+                       est)
             curves[lab] = (res.t, res["err"])
         paths.append(_figure(name, sc, case["t_event"], curves, case["runs"], Path(out)))
     return paths
 
 
-def run(cases=None, out: str | None = None, tuned_from: str | None = None) -> dict:
+def run(cases=None, out: str | None = None, tuned_from: str | None = None,
+        without_tune: bool = False) -> dict:
     """All cases (``cases``: a subset of :data:`CASES`); figures into ``out`` if given.
 
     ``tuned_from``: the JSON of an earlier run whose "tuned" gains are used instead of
     running ``tune`` again (it is deterministic: the same gains, 2-5 min a case saved).
+    ``without_tune``: the scenario's gains' variants only (seconds a case).
     """
     names = list(cases) if cases else list(CASES)
     bad = [c for c in names if c not in CASES]
@@ -228,5 +258,6 @@ def run(cases=None, out: str | None = None, tuned_from: str | None = None) -> di
     results = []
     for name in names:
         with progress.step(f"bench disturbance: {name}"):
-            results.append(run_case(name, gains=earlier.get(name), out=Path(out) if out else None))
+            results.append(run_case(name, gains=earlier.get(name), out=Path(out) if out else None,
+                                    tuned=not without_tune))
     return {"machine": machine(), "cases": results}

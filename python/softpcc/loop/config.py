@@ -98,8 +98,9 @@ class LoopConfig:
     dob_bandwidth: float = 0.0
     """The joint-level disturbance observer's bandwidth [rad/s] (0: off;
     :func:`softpcc.loop.control.disturbance_observer_function`)."""
-    dob_regulator: tuple = (0.12, 0.03)
-    """The regulators' delay and lag [s] the observer's model assumes (the nominal ones)."""
+    dob_regulator: tuple = (0.121, 0.03)
+    """The regulators' delay and lag [s] the observer's model assumes: the nominal ones, the
+    delay with one sample of their delay line (the command is read at the next sample)."""
     ik_model: str = "polygon"
     """The IK's kinematic model, whose tip Jacobian the outer loop uses."""
     plant_sections: int | None = None
@@ -178,7 +179,7 @@ def loop_config(sc) -> LoopConfig:
                       plant_model="external" if sc.plant.fmu is not None else sc.plant.model,
                       task_space=(c.task_kp, c.task_ki) if c.feedback else (0.0, 0.0),
                       dob_bandwidth=c.dob_bandwidth if c.feedback else 0.0,
-                      dob_regulator=(reg.delay, lag),
+                      dob_regulator=(reg.delay + 1.0 / (reg.sample_rate or 1000.0), lag),
                       ik_model=sc.ik.model,
                       plant_sections=sc.plant.sections, regulator_gain=gain, plant=record,
                       transient=reg.delay + sc.simulation.lead_in, plant_fmu=sc.plant.fmu,

@@ -352,15 +352,60 @@ def task_space_function(robot: Robot, dyn, model: str = "polygon") -> ca.Functio
 
 
 # ---------------------------------------------------------------------------
-# the disturbance observer (issue 23): the external force from the estimate, as a tip force
+# the disturbance observer (issue 23): the external force from the estimate, as a tip
+# force and the bellows' delivered share
 # ---------------------------------------------------------------------------
-def dob_state_size(dyn, n_delay: int) -> int:
+DOB_PRIOR = 1e-4
+"""Weight of the observer's prior (no force, no leak), in control periods' worth of data
+(against ``1 / (omega h)`` periods in its memory: 125 at 2 rad/s, so its bias on the
+estimate is negligible where the path excites it): it keeps the
+estimate defined where the path does not tell a tip force from a leak (a robot at rest)."""
+
+DOB_GAIN_RANGE = (-0.5, 0.8)
+"""The share of its pressure a bellow may be estimated to lose (a leak: 0.3 delivers 70 %),
+clipped before the command is divided by what remains."""
+
+
+def dob_parameter_count(dyn) -> int:
+    """The observer's unknowns: a tip force (3, world frame) and a lost share per bellow."""
+    return 3 + dyn.nu
+
+
+def dob_state_size(dyn, n_delay: int, n_lag: int = 0) -> int:
     """Length of the disturbance observer's state (:func:`disturbance_observer_function`)."""
-    return 2 * dyn.n + 3 + (n_delay + 2) * dyn.nu + 1
+    m = dob_parameter_count(dyn)
+    return 2 * dyn.n + m * m + m + (n_delay + n_lag + 3) * dyn.nu + 1
+
+
+def _tip_jacobian(dyn) -> ca.Function:
+    x, p = ca.SX.sym("x", dyn.n), ca.SX.sym("p", len(dyn.p0))
+    return ca.Function("J_tip", [x, p], [ca.jacobian(dyn.fk(x, p)[0], x)])
+
+
+def _dob_prior(robot: Robot, dyn) -> np.ndarray:
+    """The prior's information matrix, ``DOB_PRIOR`` periods of unit-scale data: each
+    unknown scaled by the pressure it makes (a tip force at the straight pose, a full
+    share of the regulators' half range)."""
+    H = np.asarray(call_named(dyn.H, p=dyn.p0))
+    J = np.asarray(_tip_jacobian(dyn)(np.zeros(dyn.n), dyn.p0))
+    w_f = np.linalg.norm(np.linalg.pinv(H) @ J.T) / np.sqrt(3.0)
+    w_g = 0.5 * (robot.p_max - robot.p_min)
+    return DOB_PRIOR * np.diag(np.r_[np.full(3, w_f), np.full(dyn.nu, w_g)] ** 2)
+
+
+def dob_initial_state(robot: Robot, dyn, n_delay: int, q0, n_lag: int = 0) -> np.ndarray:
+    """The observer's state at the start: at ``q0``, at rest, the prior alone (no force,
+    no leak), the regulators at 0 Pa (their FMU's start) with no command sent."""
+    m = dob_parameter_count(dyn)
+    s = np.zeros(dob_state_size(dyn, n_delay, n_lag))
+    s[:dyn.n] = q0
+    s[2 * dyn.n:2 * dyn.n + m * m] = _dob_prior(robot, dyn).ravel()
+    return s
 
 
 @lru_cache(maxsize=32)
-def disturbance_observer_function(robot: Robot, dyn, n_delay: int) -> ca.Function:
+def disturbance_observer_function(robot: Robot, dyn, n_delay: int, n_lag: int = 0
+                                  ) -> ca.Function:
     """The disturbance observer (DOB) at the joint level, as one CasADi function.
 
     The external generalised force on the robot, the part of the momentum
@@ -375,65 +420,98 @@ def disturbance_observer_function(robot: Robot, dyn, n_delay: int) -> ca.Functio
     with the true state the plant's implicit-midpoint step makes ``tau_raw`` its
     disturbance's generalised force to round-off).  ``u_del`` is not measured: it
     is the regulators' model on the commands already sent, a transport delay of
-    ``n_delay`` periods and a first-order lag (``y_{k+1} = a y_k + (1 - a)
-    u_{k - n_delay}``, ``a = exp(-h / tau)``), so the observer sees its own
+    ``n_delay + f`` periods (``f`` in [0, 1): the commands interpolated) and a
+    first-order lag (``y_{k+1} = a y_k + (1 - a) ((1 - f) u_{k - n_delay} + f
+    u_{k - n_delay - 1})``, ``a = exp(-h / tau)``), so the observer sees its own
     compensation arrive and the estimate does not loop through the dead time.
+    ``n_lag``: the estimate lags the state by that many periods (a filter on
+    sampled sensors), so it is balanced against the pressure delivered then,
+    ``u_del_{k-1-n_lag}``.
 
-    The force is read as a force on the tip, ``f_raw`` with ``J(q_m)^T f_raw =
-    tau_raw`` (least squares for a chain, ``J`` the tip's Jacobian of
-    :mod:`softpcc.model.dynamics`' exact arc), and low-pass filtered in the world
-    frame, ``f_hat += alpha (f_raw - f_hat)``, ``alpha = 1 - exp(-omega h)``:
-    a payload's weight (``-m g e_z``) and a push stand still there, while their
-    generalised force turns with a robot sweeping round its axis -- filtered and
-    applied 0.15 s later (the regulators' delay and lag) it would push the wrong
-    way (measured on E1: no better than no compensation).  The compensation is
-    then the pressure of that force where the command will act, ``du = -H^+
-    J(q_r)^T f_hat``, ``q_r`` the reference previewed by the regulators' delay
-    and lag; zero before ``k_on`` steps (the estimator's and the regulators'
-    start).  It depends on ``s``, ``q_r`` and ``p`` alone, so a loop step takes
-    it before its law and updates the state with the command the law then sends.
+    The force is explained, in pressures (``H^+``), by the unknowns that stand
+    still while the robot moves: a tip force ``f`` in the world frame (a
+    payload's weight ``-m g e_z``, a push) and the share ``g_j`` of its pressure
+    each bellow loses (a leak)::
 
-    State ``s`` (:func:`dob_state_size`): ``q_{k-1}, qd_{k-1}, f_hat``, the
-    command line ``u_{k-1} .. u_{k-n_delay}``, ``y_{k-1}, y_k`` and the step
-    count.
+        H^+ tau_raw = H^+ J(q_m)^T f - diag(u_del) g,    theta = (f, g)
+
+    (``J`` the tip's Jacobian of :mod:`softpcc.model.dynamics`' exact arc),
+    estimated by least squares over an exponentially fading memory of bandwidth
+    ``omega`` (``R = lambda R + Phi^T Phi + (1 - lambda) R_0``, ``b = lambda b +
+    Phi^T z``, ``theta = R^-1 b``, ``lambda = 1 - alpha = exp(-omega h)``, ``R_0``
+    the prior :func:`_dob_prior`): a rotating path tells the force from the
+    leak.  The generalised force itself would turn with a robot sweeping round
+    its axis and, filtered and applied 0.15 s later (the regulators' delay and
+    lag), push the wrong way (measured on E1: no better than no compensation).
+
+    The compensation: the pressure of ``f`` where the command will act, ``du =
+    -H^+ J(q_r)^T f``, ``q_r`` the reference previewed by the regulators' delay
+    and lag, added to the feedforward; and the command divided by what each
+    bellow delivers, ``1 - g`` (``g`` clipped to :data:`DOB_GAIN_RANGE`).  Both are
+    off before ``k_on`` steps (the estimator's and the regulators' start) and
+    depend on ``s``, ``q_r`` and ``p`` alone, so a loop step takes them before
+    its law and updates the state with the command it then sends.
+
+    State ``s`` (:func:`dob_state_size`): ``q_{k-1}, qd_{k-1}``, ``R`` and ``b``,
+    the command line ``u_{k-1} .. u_{k-n_delay-1}``, the delivered ``y_k ..
+    y_{k-1-n_lag}`` and the step count (:func:`dob_initial_state`).
 
     Returns
     -------
     casadi.Function
-        ``(s, q, qd, u, q_r, par, h, p) -> (s_next, du, f_hat)`` with ``par =
-        (alpha, a, k_on)``; ``q, qd`` the estimate at ``t_k``, ``u`` the command
-        sent at ``t_k`` (within the regulators' range); ``f_hat`` the updated
-        estimate of the tip force [N, world frame] (that of ``s_next``).
+        ``(s, q, qd, u, q_r, par, h, p) -> (s_next, du, g, theta)`` with ``par =
+        (alpha, a, k_on, f)``; ``q, qd`` the estimate at ``t_k``, ``u`` the command
+        sent at ``t_k`` (within the regulators' range); ``g`` the shares the
+        command makes up for (clipped, 0 before ``k_on``); ``theta = (f [N, world
+        frame], g)`` the updated estimate (that of ``s_next``).
     """
     n, nu = dyn.n, dyn.nu
-    s = ca.SX.sym("s", dob_state_size(dyn, n_delay))
+    m = dob_parameter_count(dyn)
+    s = ca.SX.sym("s", dob_state_size(dyn, n_delay, n_lag))
     q, qd, u, q_r = (ca.SX.sym(nm, k) for nm, k in (("q", n), ("qd", n), ("u", nu), ("q_r", n)))
-    par, h = ca.SX.sym("par", 3), ca.SX.sym("h")
+    par, h = ca.SX.sym("par", 4), ca.SX.sym("h")
     p = ca.SX.sym("p", len(dyn.p0))
-    alpha, a_lag, k_on = par[0], par[1], par[2]
-    q_prev, qd_prev, f_hat = s[:n], s[n:2 * n], s[2 * n:2 * n + 3]
-    o = 2 * n + 3
-    line = s[o:o + n_delay * nu]  # newest first
-    y_prev, y_now = s[o + n_delay * nu:o + (n_delay + 1) * nu], s[o + (n_delay + 1) * nu:-1]
+    alpha, a_lag, k_on, frac = par[0], par[1], par[2], par[3]
+    q_prev, qd_prev = s[:n], s[n:2 * n]
+    o = 2 * n
+    R, b = ca.reshape(s[o:o + m * m], m, m), s[o + m * m:o + m * m + m]
+    o += m * m + m
+    line = s[o:o + (n_delay + 1) * nu]  # u_{k-1}, .., u_{k-n_delay-1}
+    ys = s[o + (n_delay + 1) * nu:-1]  # y_k, y_{k-1}, .., y_{k-1-n_lag}
+    y_now, y_prev = ys[:nu], ys[(n_lag + 1) * nu:]
     count = s[-1]
     qm, qdm = (q + q_prev) / 2, (qd + qd_prev) / 2
     H = call_named(dyn.H, p=p)
     raw = (dyn.ID(qm, qdm, (qd - qd_prev) / h, p) + call_named(dyn.K, q=qm, p=p)
            + call_named(dyn.D, qd=qdm, p=p) - ca.mtimes(H, y_prev))
-    x = ca.SX.sym("x", n)
-    Jf = ca.Function("J_tip", [x, p], [ca.jacobian(dyn.fk(x, p)[0], x)])
-    Jm = Jf(qm, p)
-    f_raw = ca.solve(ca.mtimes(Jm, Jm.T), ca.mtimes(Jm, raw))
+    Jf = _tip_jacobian(dyn)
+    z = _pseudo_inverse_pressures(robot, H, raw)
+    JT = Jf(qm, p).T
+    Phi = ca.horzcat(*[_pseudo_inverse_pressures(robot, H, JT[:, j]) for j in range(3)],
+                     -ca.diag(y_prev))
+    lam = 1 - alpha
+    R0 = ca.DM(_dob_prior(robot, dyn))
     # the first step has no previous estimate: no update
-    f_next = ca.if_else(count > 0.5, f_hat + alpha * (f_raw - f_hat), f_hat)
-    oldest = line[(n_delay - 1) * nu:] if n_delay > 0 else u
+    go = count > 0.5
+    R_next = ca.if_else(go, lam * R + ca.mtimes(Phi.T, Phi) + alpha * R0, R)
+    b_next = ca.if_else(go, lam * b + ca.mtimes(Phi.T, z), b)
+    theta = ca.solve(R, b)
+    theta_next = ca.solve(R_next, b_next)
+    hist = ca.vertcat(u, line)  # u_k, u_{k-1}, ..
+    oldest = ((1 - frac) * hist[n_delay * nu:(n_delay + 1) * nu]
+              + frac * hist[(n_delay + 1) * nu:(n_delay + 2) * nu])
     y_next = a_lag * y_now + (1 - a_lag) * oldest
-    line_next = ca.vertcat(u, line[:(n_delay - 1) * nu]) if n_delay > 0 else line
-    tau_c = ca.mtimes(Jf(q_r, p).T, f_hat)
-    du = _pseudo_inverse_pressures(robot, H, ca.if_else(count >= k_on, -tau_c, ca.SX.zeros(n)))
-    s_next = ca.vertcat(q, qd, f_next, line_next, y_now, y_next, count + 1)
-    out = ca.cse(ca.vertcat(s_next, du, f_next))
+    line_next = hist[:(n_delay + 1) * nu]
+    on = count >= k_on
+    tau_c = ca.mtimes(Jf(q_r, p).T, theta[:3])
+    du = _pseudo_inverse_pressures(robot, H, ca.if_else(on, -tau_c, ca.SX.zeros(n)))
+    g = ca.if_else(on, ca.fmin(ca.fmax(theta[3:], DOB_GAIN_RANGE[0]), DOB_GAIN_RANGE[1]),
+                   ca.SX.zeros(nu))
+    s_next = ca.vertcat(q, qd, ca.vec(R_next), b_next, line_next, y_next,
+                        ys[:(n_lag + 1) * nu], count + 1)
+    out = ca.cse(ca.vertcat(s_next, du, g, theta_next))
     ns = s.numel()
     return ca.Function("dob", [s, q, qd, u, q_r, par, h, p],
-                       [out[:ns], out[ns:ns + nu], out[ns + nu:]],
-                       ["s", "q", "qd", "u", "q_r", "par", "h", "p"], ["s_next", "du", "f_hat"])
+                       [out[:ns], out[ns:ns + nu], out[ns + nu:ns + 2 * nu], out[ns + 2 * nu:]],
+                       ["s", "q", "qd", "u", "q_r", "par", "h", "p"],
+                       ["s_next", "du", "g", "theta"])

@@ -36,7 +36,7 @@ import numpy as np
 from softpcc.fmi import build as fmi_build
 from softpcc.model import dynamics as dyn_mod
 from softpcc.model import names as names_mod
-from softpcc.loop.control import control_function, feedforward_pressures
+from softpcc.loop.control import control_function, feedforward_pressures, limit_pressures
 from softpcc.errors import SoftPCCError
 from softpcc.loop.estimation import filter_function, filter_inputs
 from softpcc.native import NativeFunction
@@ -131,7 +131,7 @@ def loop_step_task_function(robot: Robot, dyn, model: str = "polygon") -> ca.Fun
 
 @lru_cache(maxsize=32)
 def loop_step_dob_function(robot: Robot, dyn, n_delay: int, task: bool = False,
-                           model: str = "polygon") -> ca.Function:
+                           model: str = "polygon", n_lag: int = 0) -> ca.Function:
     """:func:`loop_step_function` (or, ``task``, :func:`loop_step_task_function`) with the
     joint-level disturbance observer (:func:`softpcc.loop.control.disturbance_observer_function`).
 
@@ -142,12 +142,12 @@ def loop_step_dob_function(robot: Robot, dyn, n_delay: int, task: bool = False,
     period's command will act, :func:`dob_reference_rows`).  The compensation is
     added to the row's feedforward pressures before the law; the state is then
     updated with this period's estimate (the true state when ``use_true``) and
-    command.  Extra input ``dob`` = ``(alpha, a, k_on)``.
+    command.  Extra input ``dob`` = ``(alpha, a, k_on, f)``.
     """
     from softpcc.loop.control import disturbance_observer_function
 
     L = loop_step_task_function(robot, dyn, model) if task else loop_step_function(robot, dyn)
-    B = disturbance_observer_function(robot, dyn, n_delay)
+    B = disturbance_observer_function(robot, dyn, n_delay, n_lag)
     n, nu = dyn.n, dyn.nu
     nf = L.size_in(L.index_in("x"))[0]
     ns = B.size_in(0)[0]
@@ -156,21 +156,25 @@ def loop_step_dob_function(robot: Robot, dyn, n_delay: int, task: bool = False,
     ins = [ca.SX.sym(L.name_in(i), grow.get(L.name_in(i), L.size_in(i)))
            for i in range(L.n_in())]
     by = dict(zip(L.name_in(), ins))
-    par = ca.SX.sym("dob", 3)
+    par = ca.SX.sym("dob", 4)
     x, ref, p, dt = by["x"], by["ref"], by["p"], by["dt"]
     s, q_r = x[nf:], ref[nr:]
-    du = B(s, ca.SX.zeros(n), ca.SX.zeros(n), ca.SX.zeros(nu), q_r, par, 1.0, p)[1]
+    _, du, g, _ = B(s, ca.SX.zeros(n), ca.SX.zeros(n), ca.SX.zeros(nu), q_r, par, 1.0, p)
     ref_c = ca.vertcat(ref[:2 * n], ref[2 * n:nr] + du)
     swap = {"x": x[:nf], "ref": ref_c}
     outs = L(*[swap.get(nm, v) for nm, v in zip(L.name_in(), ins)])
-    xf_next, u = outs[0], outs[1]
+    # the command made up for what the bellows lose, within the regulators' range
+    u = ca.vertcat(*[limit_pressures(outs[1][3 * i:3 * i + 3] / (1 - g[3 * i:3 * i + 3]),
+                                     robot.p_min, robot.p_max)
+                     for i in range(robot.n_segments)])
+    xf_next = outs[0]
     use = by["use_true"] > 0.5
     q_hat = ca.if_else(use, by["q_true"], xf_next[:n])
     qd_hat = ca.if_else(use, by["qd_true"], xf_next[n:2 * n])
     # dt, the period, is 0 at the first step, where the observer only stores the
     # estimate and the command (its step count is then 0: no update)
     s_next = B(s, q_hat, qd_hat, u, q_r, par, ca.fmax(dt, 1e-300), p)[0]
-    return ca.Function("loop_step_dob", ins + [par], [ca.vertcat(xf_next, s_next), *outs[1:]],
+    return ca.Function("loop_step_dob", ins + [par], [ca.vertcat(xf_next, s_next), u, *outs[2:]],
                        list(L.name_in()) + ["dob"], list(L.name_out()))
 
 
@@ -194,8 +198,21 @@ def dob_on(cfg: LoopConfig) -> bool:
 
 
 def dob_delay_steps(cfg: LoopConfig) -> int:
-    """The regulators' transport delay in control periods, as the observer's model holds it."""
-    return int(round(cfg.dob_regulator[0] / cfg.step))
+    """The regulators' transport delay in whole control periods, as the observer's model
+    holds it (the fraction of a period beyond: :func:`dob_parameters`)."""
+    return int(math.floor(cfg.dob_regulator[0] / cfg.step + 1e-9))
+
+
+DOB_ESTIMATE_LAG = 0.02
+"""[s] how far the Kalman estimate lags the state, as the disturbance observer takes it
+(:func:`dob_lag_steps`): on E1 (IMU 100 Hz, camera 30 Hz and 33 ms) the nominal run's
+force estimate is least wrong with the delivered pressure 16-20 ms back (measured: 2.8
+against 9.4 mN RMS sideways without, filtered at 2 rad/s)."""
+
+
+def dob_lag_steps(cfg: LoopConfig) -> int:
+    """:data:`DOB_ESTIMATE_LAG` in control periods; 0 when the law is fed the true state."""
+    return 0 if cfg.estimator == "true" else int(round(DOB_ESTIMATE_LAG / cfg.step))
 
 
 def dob_reference_rows(reference: Reference, cfg: LoopConfig) -> np.ndarray:
@@ -207,21 +224,13 @@ def dob_reference_rows(reference: Reference, cfg: LoopConfig) -> np.ndarray:
 
 
 def dob_parameters(cfg: LoopConfig) -> np.ndarray:
-    """The observer's ``(alpha, a, k_on)``: its filter's and the regulator lag's discrete
-    poles, and the step from which it compensates (the end of the loop's transient)."""
+    """The observer's ``(alpha, a, k_on, f)``: its memory's and the regulator lag's discrete
+    poles, the step from which it compensates (the end of the loop's transient) and the
+    delay's fraction of a period beyond :func:`dob_delay_steps`."""
     h, lag = cfg.step, cfg.dob_regulator[1]
+    frac = min(max(cfg.dob_regulator[0] / h - dob_delay_steps(cfg), 0.0), 1.0)
     return np.array([-math.expm1(-cfg.dob_bandwidth * h), math.exp(-h / lag) if lag > 0 else 0.0,
-                     math.ceil(cfg.transient / h - 1e-9)])
-
-
-def dob_initial_state(dyn, n_delay: int, q0) -> np.ndarray:
-    """The observer's state at the start: at ``q0``, at rest, no force, the regulators at 0 Pa
-    (their FMU's start) with no command sent."""
-    from softpcc.loop.control import dob_state_size
-
-    s = np.zeros(dob_state_size(dyn, n_delay))
-    s[:dyn.n] = q0
-    return s
+                     math.ceil(cfg.transient / h - 1e-9), frac])
 
 
 def _capture_steps(cfg: LoopConfig, K: int) -> np.ndarray:
@@ -396,7 +405,7 @@ def _loop_step(robot: Robot, dyn, reference: Reference, cfg: LoopConfig, w: _Wir
     h = cfg.step
     if dob_on(cfg):
         fun = loop_step_dob_function(robot, dyn, dob_delay_steps(cfg), task_space_on(cfg),
-                                     cfg.ik_model)
+                                     cfg.ik_model, dob_lag_steps(cfg))
     else:
         fun = (loop_step_task_function(robot, dyn, cfg.ik_model) if task_space_on(cfg)
                else loop_step_function(robot, dyn))
@@ -410,8 +419,11 @@ def _loop_step(robot: Robot, dyn, reference: Reference, cfg: LoopConfig, w: _Wir
     for name, value in init.items():
         S[name][:len(np.atleast_1d(value))] = value  # x: the observer's state follows
     if dob_on(cfg):
+        from softpcc.loop.control import dob_initial_state
+
         S["dob"][:] = dob_parameters(cfg)
-        S["x"][len(init["x"]):] = dob_initial_state(dyn, dob_delay_steps(cfg), reference.q[0])
+        S["x"][len(init["x"]):] = dob_initial_state(robot, dyn, dob_delay_steps(cfg),
+                                                    reference.q[0], dob_lag_steps(cfg))
     S["dt"][:] = 0.0  # no prediction before the first sample
     S["use_true"][:] = cfg.estimator == "true"
     S["kp"][:] = np.broadcast_to(cfg.controller.kp, (n,))
