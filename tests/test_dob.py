@@ -11,7 +11,8 @@ its regulator model delivers, while the command turns the robot round its axis:
 * without a disturbance it estimates nothing.
 
 In closed loop (E1, a payload at t = 5 s, the true state fed to the observer) it
-removes most of the payload's error over the 2 s after the event (slow).
+removes most of the payload's error over the 2 s after the event, and the nominal
+tracking stays within 10 %.
 """
 
 from __future__ import annotations
@@ -19,7 +20,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-import pytest
 
 from softpcc.loop.control import (disturbance_observer_function, dob_initial_state,
                                   dob_parameter_count)
@@ -98,20 +98,21 @@ def test_observer_without_a_disturbance_estimates_nothing():
     np.testing.assert_allclose(theta, 0.0, atol=1e-9)
 
 
-@pytest.mark.slow
 def test_observer_removes_most_of_the_payloads_error_on_e1():
     """E1, a payload at t = 5 s, the observer on the true state: the RMS error over the
-    2 s after the event at least 40 % below the scenario's gains alone."""
+    2 s after the event at least 50 % below the scenario's gains alone (measured 72 %),
+    the nominal tracking before it no more than 10 % worse (measured 6 %)."""
     from softpcc.bench.disturbance import response_metrics
     from softpcc.loop.scenario_run import run_scenario
     from softpcc.scenario import load_scenario
     from helpers import SCENARIOS
 
-    rms = {}
+    rms, nominal = {}, {}
     for w in (0.0, 10.0):
         sc = load_scenario(SCENARIOS / "e1_payload.toml", overrides={
             "duration": 7.0, "estimator.kind": "true", "controller.dob_bandwidth": w})
         res = run_scenario(sc)
         m = response_metrics(res.t, res["err"], 5.0, sc.simulation.lead_in + sc.regulator.delay)
-        rms[w] = m["rms_after_m"]
-    assert rms[10.0] < 0.6 * rms[0.0], rms
+        rms[w], nominal[w] = m["rms_after_m"], m["nominal_rms_m"]
+    assert rms[10.0] < 0.5 * rms[0.0], rms
+    assert nominal[10.0] < 1.1 * nominal[0.0], nominal
