@@ -116,9 +116,11 @@ top level
     ``dob_bandwidth`` (rad/s >= 0) [0: off]: the joint-level disturbance
     observer (:func:`softpcc.loop.control.disturbance_observer_function`):
     the generalised force the model does not explain, from the estimator's
-    state and the regulators' model on the commands sent, low-pass filtered
-    at this bandwidth, cancelled by the command (``H^+ tau_hat``);
-    ``softpcc.design.tuning.linear.design_dob`` picks one.
+    state and the regulators' model on the commands sent, explained by a
+    world-frame tip force and each bellow's lost share of pressure (least
+    squares with a memory of this bandwidth), both cancelled by the command
+    (BENCHMARKS.md, "A disturbance observer at the joint level": 2 rad/s on
+    the Kalman estimate, 20 rad/s on the true state, scanned on E1).
 top level ``robot_file``
     (path, relative to the scenario) a TOML file with ``[units]`` and
     ``[robot]`` (e.g. ``robot.toml`` from ``softpcc identify``) used as the
