@@ -185,17 +185,19 @@ class Repetitive:
 
         ``q_hat`` are the recorded estimates (K, n) up to ``k``, ``cam`` the
         recorded camera outputs (K, >= 3 N); ``ref_rows`` the loop's
-        reference rows, whose feedforward part is overwritten for the coming
-        period.
+        reference rows, whose feedforward part (the ``nu`` columns after ``q_d,
+        qd_d``; the disturbance observer's previewed pose may follow) is
+        overwritten for the coming period.
         """
         n, P = self.n, self.period
+        ff = slice(2 * n, 2 * n + self.du.shape[1])
         if self.base is None:
-            self.base = ref_rows[:, 2 * n:].copy()
+            self.base = ref_rows[:, ff].copy()
         e = self.period_error(k, q_hat, ref_rows, cam)
         self.du = update(self.du, e, (self.phase_rows(self.L[0], k), self.L[1]), self.law,
                          periodic=True)
         hi = min(k + P, len(ref_rows))
-        ref_rows[k:hi, 2 * n:] = self.base[k:hi] + self.du[:hi - k]
+        ref_rows[k:hi, ff] = self.base[k:hi] + self.du[:hi - k]
         self.updates += 1
         self.next = k + P
         return self.next
