@@ -20,6 +20,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 
 from softpcc.loop.control import (disturbance_observer_function, dob_initial_state,
                                   dob_parameter_count)
@@ -102,7 +103,7 @@ def test_observer_removes_most_of_the_payloads_error_on_e1():
     """E1, a payload at t = 5 s, the observer on the true state: the RMS error over the
     2 s after the event at least 50 % below the scenario's gains alone (measured 72 %),
     the nominal tracking before it no more than 10 % worse (measured 6 %)."""
-    from softpcc.bench.disturbance import response_metrics
+    from softpcc.design.tuning.dob import response_metrics
     from softpcc.loop.scenario_run import run_scenario
     from softpcc.scenario import load_scenario
     from helpers import SCENARIOS
@@ -116,3 +117,22 @@ def test_observer_removes_most_of_the_payloads_error_on_e1():
         rms[w], nominal[w] = m["rms_after_m"], m["nominal_rms_m"]
     assert rms[10.0] < 0.5 * rms[0.0], rms
     assert nominal[10.0] < 1.1 * nominal[0.0], nominal
+
+
+def test_design_picks_a_bandwidth_within_the_nominal_limit_and_says_when_none_is():
+    """On the true state 10 rad/s keeps E1's nominal within 10 % (measured 6 %); on the
+    Kalman estimate 2 rad/s does not (measured 9.9x): the design says it is not met."""
+    from softpcc.design.tuning.dob import design_dob
+    from softpcc.errors import SoftPCCError
+    from softpcc.scenario import load_scenario
+    from helpers import SCENARIOS
+
+    over = {"duration": 7.0}
+    sc = load_scenario(SCENARIOS / "e1_payload.toml", overrides={**over, "estimator.kind": "true"})
+    d = design_dob(sc, candidates=(10.0,))
+    assert d.met and d.bandwidth == 10.0 and d.rows[0]["improvement"] > 0.5, d.rows
+    sc = load_scenario(SCENARIOS / "e1_payload.toml", overrides=over)
+    d = design_dob(sc, candidates=(2.0,))
+    assert not d.met and d.rows[0]["nominal_ratio"] > 1.1, d.rows
+    with pytest.raises(SoftPCCError, match="needs a disturbance"):
+        design_dob(load_scenario(SCENARIOS / "e1_circle.toml"))

@@ -10,6 +10,10 @@ FMU (``[disturbance]``).  Per case, four controllers, each co-simulated once:
 * ``tuned``: the joint loop's gains of ``softpcc tune`` on that scenario
   (:func:`softpcc.design.tuning.tune_scenario`, performance design,
   co-simulated refinement; computed here, or ``gains`` given);
+* ``scenario+dob``: the scenario's gains with the disturbance observer, its bandwidth
+  chosen in co-simulation by :func:`softpcc.design.tuning.dob.design_dob` (the best RMS
+  after the event with the nominal tracking within 10 %, else the best nominal);
+  ``scenario+dob(true state)``: the same fed the plant's state (a perfect estimate);
 * ``scenario+task`` and ``tuned+task``: the same with the task-space outer
   loop, its integral gain designed by python-control for that joint loop
   (:func:`softpcc.design.tuning.linear.design_task_space`: phase margin
@@ -32,6 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from softpcc.bench import machine
+from softpcc.design.tuning.dob import BAND, WINDOW, response_metrics  # noqa: F401 (users')
 from softpcc.errors import SoftPCCError
 from softpcc.paths import REPO_ROOT
 
@@ -42,33 +47,13 @@ LEAK = {"disturbance.payload_mass": 0.0, "disturbance.leak_bellow": 1,
 CASES = {"E1_payload": ("e1_payload.toml", {}), "E1_push": ("e1_push.toml", {}),
          "E1_leak": ("e1_leak.toml", {}), "E3_payload": ("e3_payload.toml", {}),
          "E3_push": ("e3_payload.toml", PUSH), "E3_leak": ("e3_payload.toml", LEAK)}
-WINDOW = 2.0
-"""[s] after the event over which the disturbance response's RMS is taken."""
-BAND = 0.2e-3
-"""[m] the error the outer loop should bring the tip within (issue 23's target)."""
 
 
-def response_metrics(t, err, t_event: float, t_start: float, window: float = WINDOW,
-                     band: float = BAND) -> dict:
-    """RMS over ``[t_event, t_event + window)``, nominal RMS over ``[t_start, t_event)``,
-    and ``settle_s``: the time after the event from which ``err < band`` to the end of the
-    run (None if it is not below by then; 0 if it always was)."""
-    t, err = np.asarray(t, float), np.asarray(err, float)
-    after = (t >= t_event) & (t < t_event + window)
-    before = (t >= t_start) & (t < t_event)
-    e = err[after]
-    rest = t >= t_event
-    out_of_band = np.nonzero(err[rest] >= band)[0]
-    if out_of_band.size == 0:
-        settle = 0.0
-    elif out_of_band[-1] >= rest.sum() - 25:  # not below for the last 0.1 s at 250 Hz
-        settle = None
-    else:
-        settle = float(t[rest][out_of_band[-1] + 1] - t_event)
-    return {"rms_after_m": float(np.sqrt(np.mean(e ** 2))),
-            "max_after_m": float(e.max()),
-            "nominal_rms_m": float(np.sqrt(np.mean(err[before] ** 2))),
-            "settle_s": settle}
+def design_dob(sc, cfg):
+    """The observer's bandwidth for this case (:func:`softpcc.design.tuning.dob.design_dob`)."""
+    from softpcc.design.tuning.dob import design_dob as design
+
+    return design(sc, cfg=cfg)
 
 
 def task_design(sc, cfg, kp, kv) -> dict:
@@ -89,11 +74,7 @@ def task_design(sc, cfg, kp, kv) -> dict:
     return out
 
 
-DOB_BANDWIDTH = {"kalman": 2.0, "true": 20.0}
-"""[rad/s] the disturbance observer's bandwidth in the ``+dob`` variants, by estimate: a
-scan on E1's payload (not a python-control design).  On the Kalman estimate, RMS over the
-2 s / nominal: 0.5 rad/s 2.00 / 0.249 mm, 1: 1.77 / 0.266, 2: 1.52 / 0.299; on the true
-state 5: 1.08 / 0.0319, 10: 0.78 / 0.0319, 20: 0.69 / 0.0317, 40: 0.86 / 0.0315."""
+
 
 
 def _run(sc, cfg, kp, kv, task=(0.0, 0.0), dob=0.0, estimator=None):
@@ -137,12 +118,14 @@ def run_case(name: str, gains=None, out: Path | None = None, tuned: bool = True)
     t_start = sc.simulation.lead_in + sc.regulator.delay
     rows, curves = {}, {}
     for lab, est in (("scenario+dob", None), ("scenario+dob(true state)", "true")):
-        w = DOB_BANDWIDTH[est or "kalman"]
+        design = design_dob(sc, cfg=dataclasses.replace(cfg, estimator=est or cfg.estimator))
+        w = design.bandwidth
         res = _run(sc, cfg, kp0, kv0, dob=w, estimator=est)
         m = response_metrics(res.t, res["err"], t_event, t_start)
         rows[lab] = {**m, "failed": res.summary.get("failed"), "kp": np.asarray(kp0).tolist(),
                      "kv": np.asarray(kv0).tolist(), "task_ki": 0.0,
-                     "dob_bandwidth": w, "estimator": est or cfg.estimator}
+                     "dob_bandwidth": w, "estimator": est or cfg.estimator,
+                     "dob_design": design.to_dict()}
         curves[lab] = (res.t, res["err"])
     for label, (kp, kv) in sets:
         design = task_design(sc, cfg, kp, kv)
@@ -188,8 +171,9 @@ def _figure(name, sc, t_event, curves, rows, out: Path) -> Path:
         settle = "not by the end" if r["settle_s"] is None else f"from {r['settle_s']:.2f} s on"
         c, ls = styles[lab]
         failed = ", FAILED" if r.get("failed") else ""
+        w = f" ({r['dob_bandwidth']:g} rad/s)" if r.get("dob_bandwidth") else ""
         ax.plot(t[win] - t_event, 1e3 * e[win], color=c, ls=ls, lw=1.1,
-                label=f"{lab}: RMS over 2 s {1e3 * r['rms_after_m']:.3g} mm, "
+                label=f"{lab}{w}: RMS over 2 s {1e3 * r['rms_after_m']:.3g} mm, "
                       f"< 0.2 mm {settle}{failed}")
     ax.axvline(0, color="k", lw=0.6)
     ax.axvspan(0, WINDOW, color="0.92", zorder=0, label="the 2 s after the event (RMS window)")

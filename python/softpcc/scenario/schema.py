@@ -119,8 +119,8 @@ top level
     state and the regulators' model on the commands sent, explained by a
     world-frame tip force and each bellow's lost share of pressure (least
     squares with a memory of this bandwidth), both cancelled by the command
-    (BENCHMARKS.md, "A disturbance observer at the joint level": 2 rad/s on
-    the Kalman estimate, 20 rad/s on the true state, scanned on E1).
+    (:func:`softpcc.design.tuning.dob.design_dob` picks one in
+    co-simulation; BENCHMARKS.md, "A disturbance observer at the joint level").
 top level ``robot_file``
     (path, relative to the scenario) a TOML file with ``[units]`` and
     ``[robot]`` (e.g. ``robot.toml`` from ``softpcc identify``) used as the

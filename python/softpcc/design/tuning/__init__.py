@@ -11,7 +11,9 @@ The rooms, in the order they build on each other:
   error under plant mismatch and sensor noise, subject to a disk margin;
 * :mod:`.refine` -- co-simulation on the FMUs picks how far to go from the
   scenario's gains towards the design;
-* :mod:`.tune` -- :func:`tune_scenario`, the scenario-level entry point.
+* :mod:`.tune` -- :func:`tune_scenario`, the scenario-level entry point;
+* :mod:`.dob` -- the disturbance observer's bandwidth, chosen in co-simulation
+  (:func:`design_dob`).
 """
 
 from softpcc.design.tuning.linear import (
@@ -27,6 +29,7 @@ from softpcc.design.tuning.refine import (
     REFINE_STEPS, refine_in_cosim)
 from softpcc.design.tuning.tune import (
     TuneResult, write_tuned_toml, tune_scenario)
+from softpcc.design.tuning.dob import DobDesign, design_dob, response_metrics
 
 __all__ = [
     "Spec", "LoopModel", "OperatingPoint", "loop_model_of", "operating_points",
@@ -35,4 +38,5 @@ __all__ = [
     "analyse", "place_pd", "augmented_channel", "lqr_pd", "Design", "design",
     "MISMATCH_NAMES", "mismatch_parameters", "ErrorModel", "error_model",
     "replay_estimator", "predict_errors", "state_types", "design_performance",
-    "REFINE_STEPS", "refine_in_cosim", "TuneResult", "write_tuned_toml", "tune_scenario"]
+    "REFINE_STEPS", "refine_in_cosim", "TuneResult", "write_tuned_toml", "tune_scenario",
+    "DobDesign", "design_dob", "response_metrics"]
