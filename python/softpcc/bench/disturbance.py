@@ -10,6 +10,10 @@ FMU (``[disturbance]``).  Per case, four controllers, each co-simulated once:
 * ``tuned``: the joint loop's gains of ``softpcc tune`` on that scenario
   (:func:`softpcc.design.tuning.tune_scenario`, performance design,
   co-simulated refinement; computed here, or ``gains`` given);
+* ``scenario+dob``: the scenario's gains with the disturbance observer, its bandwidth
+  chosen in co-simulation by :func:`softpcc.design.tuning.dob.design_dob` (the best RMS
+  after the event with the nominal tracking within 10 %, else the best nominal);
+  ``scenario+dob(true state)``: the same fed the plant's state (a perfect estimate);
 * ``scenario+task`` and ``tuned+task``: the same with the task-space outer
   loop, its integral gain designed by python-control for that joint loop
   (:func:`softpcc.design.tuning.linear.design_task_space`: phase margin
@@ -32,6 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from softpcc.bench import machine
+from softpcc.design.tuning.dob import BAND, WINDOW, response_metrics  # noqa: F401 (users')
 from softpcc.errors import SoftPCCError
 from softpcc.paths import REPO_ROOT
 
@@ -42,33 +47,13 @@ LEAK = {"disturbance.payload_mass": 0.0, "disturbance.leak_bellow": 1,
 CASES = {"E1_payload": ("e1_payload.toml", {}), "E1_push": ("e1_push.toml", {}),
          "E1_leak": ("e1_leak.toml", {}), "E3_payload": ("e3_payload.toml", {}),
          "E3_push": ("e3_payload.toml", PUSH), "E3_leak": ("e3_payload.toml", LEAK)}
-WINDOW = 2.0
-"""[s] after the event over which the disturbance response's RMS is taken."""
-BAND = 0.2e-3
-"""[m] the error the outer loop should bring the tip within (issue 23's target)."""
 
 
-def response_metrics(t, err, t_event: float, t_start: float, window: float = WINDOW,
-                     band: float = BAND) -> dict:
-    """RMS over ``[t_event, t_event + window)``, nominal RMS over ``[t_start, t_event)``,
-    and ``settle_s``: the time after the event from which ``err < band`` to the end of the
-    run (None if it is not below by then; 0 if it always was)."""
-    t, err = np.asarray(t, float), np.asarray(err, float)
-    after = (t >= t_event) & (t < t_event + window)
-    before = (t >= t_start) & (t < t_event)
-    e = err[after]
-    rest = t >= t_event
-    out_of_band = np.nonzero(err[rest] >= band)[0]
-    if out_of_band.size == 0:
-        settle = 0.0
-    elif out_of_band[-1] >= rest.sum() - 25:  # not below for the last 0.1 s at 250 Hz
-        settle = None
-    else:
-        settle = float(t[rest][out_of_band[-1] + 1] - t_event)
-    return {"rms_after_m": float(np.sqrt(np.mean(e ** 2))),
-            "max_after_m": float(e.max()),
-            "nominal_rms_m": float(np.sqrt(np.mean(err[before] ** 2))),
-            "settle_s": settle}
+def design_dob(sc, cfg):
+    """The observer's bandwidth for this case (:func:`softpcc.design.tuning.dob.design_dob`)."""
+    from softpcc.design.tuning.dob import design_dob as design
+
+    return design(sc, cfg=cfg)
 
 
 def task_design(sc, cfg, kp, kv) -> dict:
@@ -89,10 +74,15 @@ def task_design(sc, cfg, kp, kv) -> dict:
     return out
 
 
-def _run(sc, cfg, kp, kv, task=(0.0, 0.0)):
+
+
+
+def _run(sc, cfg, kp, kv, task=(0.0, 0.0), dob=0.0, estimator=None):
     from softpcc.loop.scenario_run import run_scenario
 
-    c = dataclasses.replace(cfg, task_space=tuple(task), controller=dataclasses.replace(
+    c = dataclasses.replace(cfg, task_space=tuple(task), dob_bandwidth=float(dob),
+                            estimator=estimator or cfg.estimator,
+                            controller=dataclasses.replace(
         cfg.controller, kp=np.broadcast_to(np.asarray(kp, float), cfg.controller.kp.shape).copy(),
         kv=np.broadcast_to(np.asarray(kv, float), cfg.controller.kv.shape).copy()))
     return run_scenario(sc, cfg=c)
@@ -106,8 +96,14 @@ def _tuned_gains(sc) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(r.kp, float), np.asarray(r.kv, float)
 
 
-def run_case(name: str, gains=None, out: Path | None = None) -> dict:
-    """One case: the four controllers, their metrics and (``out``) the figure."""
+def run_case(name: str, gains=None, out: Path | None = None, tuned: bool = True) -> dict:
+    """One case: the controllers, their metrics and (``out``) the figure.
+
+    The scenario's gains alone, with the outer loop (``+task``), with the disturbance
+    observer (``+dob``: on the Kalman estimate; ``+dob(true state)``: fed the plant's
+    state, what the observer does with a perfect estimate); ``tuned`` adds ``tune``'s
+    gains with and without the outer loop (minutes a case, unless ``gains`` are given).
+    """
     from softpcc.loop.config import loop_config
     from softpcc.scenario import load_scenario
 
@@ -116,10 +112,22 @@ def run_case(name: str, gains=None, out: Path | None = None) -> dict:
     (kind, t_event), = sc.disturbance.events
     cfg = loop_config(sc)
     kp0, kv0 = cfg.controller.kp, cfg.controller.kv
-    kp1, kv1 = gains if gains is not None else _tuned_gains(sc)
+    sets = [("scenario", (kp0, kv0))]
+    if tuned:
+        sets.append(("tuned", gains if gains is not None else _tuned_gains(sc)))
     t_start = sc.simulation.lead_in + sc.regulator.delay
     rows, curves = {}, {}
-    for label, (kp, kv) in (("scenario", (kp0, kv0)), ("tuned", (kp1, kv1))):
+    for lab, est in (("scenario+dob", None), ("scenario+dob(true state)", "true")):
+        design = design_dob(sc, cfg=dataclasses.replace(cfg, estimator=est or cfg.estimator))
+        w = design.bandwidth
+        res = _run(sc, cfg, kp0, kv0, dob=w, estimator=est)
+        m = response_metrics(res.t, res["err"], t_event, t_start)
+        rows[lab] = {**m, "failed": res.summary.get("failed"), "kp": np.asarray(kp0).tolist(),
+                     "kv": np.asarray(kv0).tolist(), "task_ki": 0.0,
+                     "dob_bandwidth": w, "estimator": est or cfg.estimator,
+                     "dob_design": design.to_dict()}
+        curves[lab] = (res.t, res["err"])
+    for label, (kp, kv) in sets:
         design = task_design(sc, cfg, kp, kv)
         for task in (False, True):
             lab = label + ("+task" if task else "")
@@ -151,9 +159,10 @@ def _figure(name, sc, t_event, curves, rows, out: Path) -> Path:
     fig = Figure(figsize=(9, 6.4), layout="constrained")
     ax = fig.subplots()
     styles = {"scenario": ("C0", "-"), "tuned": ("C1", "-"), "scenario+task": ("C0", "--"),
-              "tuned+task": ("C1", "--")}
-    same = (rows["tuned"]["kp"] == rows["scenario"]["kp"]
-            and rows["tuned"]["kv"] == rows["scenario"]["kv"])
+              "tuned+task": ("C1", "--"), "scenario+dob": ("C2", "-"),
+              "scenario+dob(true state)": ("C3", "-.")}
+    same = "tuned" in rows and (rows["tuned"]["kp"] == rows["scenario"]["kp"]
+                                and rows["tuned"]["kv"] == rows["scenario"]["kv"])
     for lab, (t, e) in curves.items():
         if same and lab.startswith("tuned"):
             continue  # the same runs as the scenario's (tune kept its gains): said in the title
@@ -162,8 +171,9 @@ def _figure(name, sc, t_event, curves, rows, out: Path) -> Path:
         settle = "not by the end" if r["settle_s"] is None else f"from {r['settle_s']:.2f} s on"
         c, ls = styles[lab]
         failed = ", FAILED" if r.get("failed") else ""
+        w = f" ({r['dob_bandwidth']:g} rad/s)" if r.get("dob_bandwidth") else ""
         ax.plot(t[win] - t_event, 1e3 * e[win], color=c, ls=ls, lw=1.1,
-                label=f"{lab}: RMS over 2 s {1e3 * r['rms_after_m']:.3g} mm, "
+                label=f"{lab}{w}: RMS over 2 s {1e3 * r['rms_after_m']:.3g} mm, "
                       f"< 0.2 mm {settle}{failed}")
     ax.axvline(0, color="k", lw=0.6)
     ax.axvspan(0, WINDOW, color="0.92", zorder=0, label="the 2 s after the event (RMS window)")
@@ -199,17 +209,21 @@ def redraw(result: dict, out) -> list[Path]:
         cfg = loop_config(sc)
         curves = {}
         for lab, r in case["runs"].items():
-            res = _run(sc, cfg, r["kp"], r["kv"], (0.0, r["task_ki"]))
+            est = "true" if r.get("estimator") == "true" else None
+            res = _run(sc, cfg, r["kp"], r["kv"], (0.0, r["task_ki"]), r.get("dob_bandwidth", 0.0),
+                       est)
             curves[lab] = (res.t, res["err"])
         paths.append(_figure(name, sc, case["t_event"], curves, case["runs"], Path(out)))
     return paths
 
 
-def run(cases=None, out: str | None = None, tuned_from: str | None = None) -> dict:
+def run(cases=None, out: str | None = None, tuned_from: str | None = None,
+        without_tune: bool = False) -> dict:
     """All cases (``cases``: a subset of :data:`CASES`); figures into ``out`` if given.
 
     ``tuned_from``: the JSON of an earlier run whose "tuned" gains are used instead of
     running ``tune`` again (it is deterministic: the same gains, 2-5 min a case saved).
+    ``without_tune``: the scenario's gains' variants only (seconds a case).
     """
     names = list(cases) if cases else list(CASES)
     bad = [c for c in names if c not in CASES]
@@ -228,5 +242,6 @@ def run(cases=None, out: str | None = None, tuned_from: str | None = None) -> di
     results = []
     for name in names:
         with progress.step(f"bench disturbance: {name}"):
-            results.append(run_case(name, gains=earlier.get(name), out=Path(out) if out else None))
+            results.append(run_case(name, gains=earlier.get(name), out=Path(out) if out else None,
+                                    tuned=not without_tune))
     return {"machine": machine(), "cases": results}
