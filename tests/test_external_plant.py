@@ -356,3 +356,15 @@ def test_tune_on_the_rod(tmp_path, rod_fmu, capsys):
     cs = g["cosim"]
     assert set(cs["paper"]) == {"nominal"}
     assert cs["tuned"]["nominal"]["rms_error_m"] < cs["paper"]["nominal"]["rms_error_m"]
+
+
+def test_bench_external_case_reads_the_summary_of_either_master(tmp_path):
+    """`bench external`'s row on the PCC plant, which the compiled loop runs (its split has no
+    Python parts: the row read ``fmu_set_and_step`` and failed with a KeyError)."""
+    from softpcc.bench.external import _case, _scenario
+
+    row = _case(_scenario(tmp_path, 1.0, None))
+    assert row["master"] == "compiled" and row["failed"] is None
+    assert 0 < row["loop_wall_s"] < row["run_wall_s"]
+    assert row["realtime_factor_loop"] == pytest.approx(1.0 / row["loop_wall_s"])
+    assert row["rms_error_m"] < 1e-4

@@ -45,13 +45,14 @@ def _case(scenario: Path) -> dict:
     res = run_scenario(scenario)
     wall = time.perf_counter() - t0
     s = res.summary
-    loop = sum(v for k, v in s["time_split_s"].items() if k != "setup")
+    split = s["time_split_s"]
+    loop = s["loop_wall_time_s"]  # the steps alone (the compiled loop's split has other parts)
     return {"rms_error_m": s["rms_error_m"], "max_error_m": s["max_error_m"],
             "failed": s["failed"], "sim_time_s": s["sim_time_s"], "run_wall_s": wall,
-            "loop_wall_s": loop, "setup_s": s["time_split_s"]["setup"],
+            "loop_wall_s": loop, "setup_s": split["setup"], "master": s.get("master"),
             "realtime_factor_run": s["sim_time_s"] / wall,
             "realtime_factor_loop": s["sim_time_s"] / loop if loop > 0 else None,
-            "fmu_set_and_step_s": s["time_split_s"]["fmu_set_and_step"]}
+            "fmu_set_and_step_s": split.get("fmu_set_and_step")}  # the Python master's part
 
 
 def run(duration: float = 4.0, elements: int = 10) -> dict:
