@@ -10,6 +10,8 @@ from softpcc.ik import fast as ik_fast, problem as ik_problem
 from softpcc.model import kinematics as kin
 from softpcc.model.robot import make_robot
 
+from helpers import ROOT
+
 RNG = np.random.default_rng(7)
 
 
@@ -272,3 +274,40 @@ def test_benchmark_targets():
     assert s2["ms_per_point"] <= 0.05 and s2["mean_error_m"] <= 1e-12
     s3 = c["S3 tip=30deg"]["solvers"]["softpcc"]
     assert s3["ms_per_point"] <= 0.1 and s3["max_tip_err_rad"] <= 1e-6
+
+
+def _largest_rate_change(robot, targets, opts, h):
+    """The largest change in one step of a variable's rate along the IK path [m/s] (angles by L0)."""
+    L0 = np.repeat([s.L0 for s in robot.segments], robot.n_ik)
+    scale = np.where(np.arange(L0.size) % robot.n_ik == 0, 1.0, L0)
+    X = ik.solve_trajectory(robot, targets, opts).x * scale
+    return float(np.abs(np.diff(np.diff(X, axis=0), axis=0)).max() / h)
+
+
+@pytest.mark.parametrize("file", ["e4_saddle_hanging_closed_loop.toml",
+                                  "s3_circle_4seg_tip30_closed_loop.toml"])
+def test_the_path_keeps_its_rate_where_a_strain_reaches_its_bound(file):
+    """E4's and S3's IK reach the strain bounds (E4 at 4.36, 12.4, 28.1 s, S3 at 5.6 s).
+    A path whose rate is continuous (C1) changes its rate per step in proportion to the
+    step: halving h halves it.  With hard bounds (``bound_margin = 0``, the IK before
+    issue 23) the rate jumped in one point (E4 0.27 m/s, S3 0.06 m/s at any h: up to 20x
+    the rate before), which the feedforward's damping term and lag inversion turned
+    into 40-60 kPa steps in one control period.  The whole run, three steps."""
+    from softpcc.scenario import load_scenario
+
+    sc = load_scenario(ROOT / "scenarios" / file)
+    robot, kw = sc.robot(), sc.ik_kwargs()
+    for margin, c1 in ((ik.IKOptions().bound_margin, True), (0.0, False)):
+        opts = ik.IKOptions(**kw, bound_margin=margin)
+        dv = [_largest_rate_change(robot, sc.targets_at(np.arange(0.0, sc.duration, h)), opts, h)
+              for h in (0.004, 0.002, 0.001)]
+        ratios = dv[0] / dv[1], dv[1] / dv[2]
+        if c1:
+            assert min(ratios) > 1.8, (dv, ratios)
+        else:  # the kink: about the same jump at every h (the test sees it)
+            assert min(ratios) < 1.3 and dv[-1] > 0.04, (dv, ratios)
+
+
+def test_bound_margin_is_checked():
+    with pytest.raises(ValueError, match="bound_margin"):
+        ik.IKOptions(bound_margin=0.6)

@@ -9,6 +9,7 @@ this module and of every softpcc module it imports (:func:`_cache_key`).
 from __future__ import annotations
 
 import hashlib
+import math
 import time
 from functools import lru_cache
 from pathlib import Path
@@ -101,11 +102,14 @@ def _iteration(robot: Robot, model: str, task: str, priority: str, n_pass: int =
     # has the smaller unit (in plain (m, rad) a metre of dL would cost as
     # much as a radian of bending, and lengths would saturate first).
     # W = S^2 commutes with every active-set projector Pm (the disc block of
-    # S is a multiple of the identity).
+    # S is a multiple of the identity; the bounds' mobility keeps it so).
     sc = []
     for i in range(N):
         sc += [1.0] + [1.0 / L0s[i]] * (k - 1)
-    W = ca.diag(ca.vertcat(*sc) ** 2)
+    # Near its bounds a variable's weight fades (IKOptions.bound_margin), evaluated at the
+    # iterate: implicit in the path's step, so a variable slows down before its bound
+    # however fast it arrives (at the warm start, a step's move would overshoot the fade).
+    W = ca.diag(ca.vertcat(*sc) ** 2 * bound_mobility(x, rp, tp[_TP - 1], N, k))
 
     def step(Pm, D):
         """Step with the variables outside ``Pm`` (n x n projector) saturated by the move ``D``."""
@@ -215,6 +219,50 @@ def _iteration(robot: Robot, model: str, task: str, priority: str, n_pass: int =
     return ca.Function("ik_iter", [x, mu, target, rp, tp], [x_out, mu_out, moved, ca.norm_2(p - target)])
 
 
+BOUND_MOBILITY_FLOOR = 1e-4
+"""The weight a variable keeps at its bound, relative to far from it (``IKOptions.bound_margin``):
+above zero so that a variable at its bound can still leave it when the others cannot move."""
+
+
+def bound_mobility(x, rp, margin, N: int, k: int):
+    """Per variable, its weight in the minimal change near its bounds: 1 far from them, fading to the floor.
+
+    ``g(d) = f ** (1 - smoothstep(d / (margin range)))`` with ``d`` the
+    distance to the nearer bound (a length's box, ``range = dL_max - dL_min``;
+    a bending's interval or the disc's radius, ``range = theta_max``, the same
+    factor on both of a disc's variables) and ``f``
+    :data:`BOUND_MOBILITY_FLOOR`.  In the minimal change a variable moves in
+    proportion to its weight against the others' (their Jacobian's
+    conditioning): it decelerates where ``g`` passes that ratio, and since
+    ``log g`` falls evenly across the margin, it does so over a like
+    distance whichever the ratio, instead of in the one step where a hard
+    bound stops it.  The quintic ``smoothstep`` has zero first and second
+    derivatives at both ends, so ``g`` is C2 in ``x``.  ``margin = 0``: 1
+    everywhere (hard bounds only, the active set).
+    """
+    f = BOUND_MOBILITY_FLOOR
+
+    def g(d, width):
+        s = ca.fmin(ca.fmax(d / ca.fmax(width, 1e-300), 0.0), 1.0)
+        # log g from log f to 0 by the quintic smoothstep: every decade of weight between
+        # the floor and 1 takes a like share of the margin, so a variable decelerates over
+        # a like distance whatever the (conditioning of the) others that take over its motion
+        smooth = s * s * s * (10.0 - 15.0 * s + 6.0 * s * s)
+        return ca.if_else(width > 0, ca.exp(math.log(f) * (1.0 - smooth)), 1.0)
+
+    out = []
+    for i in range(N):
+        dLmin, dLmax, thmax = rp[_RP * i + 2], rp[_RP * i + 3], rp[_RP * i + 4]
+        dL = x[k * i]
+        out.append(g(ca.fmin(dL - dLmin, dLmax - dL), margin * (dLmax - dLmin)))
+        if k == 2:
+            out.append(g(thmax - ca.fabs(x[k * i + 1]), margin * thmax))
+        else:
+            gt = g(thmax - ca.norm_2(x[k * i + 1:k * i + 3]), margin * thmax)
+            out += [gt, gt]
+    return ca.vertcat(*out)
+
+
 def _capped(dx, L0s, N: int, k: int):
     """The step ``dx`` scaled to at most 0.5 rad on any angle, 0.5 L0 on any length per iteration."""
     caps = []
@@ -249,9 +297,20 @@ point (the pressures settle below the tip task; with one, the tip task chatters 
 without a tip task one suffices: U3's static pressures within 1 % of IPOPT's optimum)."""
 
 
+POLISH_ITERATIONS = 3
+"""Position iterations after a point's tip-task steps, with the plain metric (no bound
+margin): a correction of second order in the tip steps, not a move along the path (two
+left an unreachable tip task's points at 4e-14 m where the task-free IK reaches 1e-16)."""
+
+
 def _point_function(it: ca.Function, n: int, iters: int, name: str,
-                    it_primary: ca.Function | None = None, task_iters: int = 1) -> ca.Function:
+                    it_primary: ca.Function | None = None, task_iters: int = 1,
+                    path: bool = True) -> ca.Function:
     """``iters`` iterations from a warm start: ``(x, target, par) -> (x, iters_moved, err)``.
+
+    ``path``: a step along a trajectory, whose minimal change keeps the bounds' margin
+    (``IKOptions.bound_margin``); else (the first point from ``x0``, a re-solve) a solve
+    with the plain metric, whose iterates may pass near a bound on their way.
 
     With ``it_primary`` (the lexicographic tip task), ``iters`` position-only
     iterations run first, then ``iters`` iterations with the tip task from
@@ -265,9 +324,11 @@ def _point_function(it: ca.Function, n: int, iters: int, name: str,
     par = ca.MX.sym("par", N_rp + it.size1_in(4))
     rp, tp_all = par[:N_rp], par[N_rp:]
 
-    def run(f, xx, cnt, iters=iters):
+    def run(f, xx, cnt, iters=iters, margin=path):
         mu = ca.MX(1e-2)
         tp = tp_all[:f.size1_in(4)]  # the position-only iteration takes the tip task's part
+        if not margin:
+            tp = ca.vertcat(tp[:_TP - 1], 0.0, tp[_TP:])
         for _ in range(iters):
             xx, mu, mv, _e = f(xx, mu, target, rp, tp)
             cnt = cnt + mv
@@ -280,7 +341,9 @@ def _point_function(it: ca.Function, n: int, iters: int, name: str,
         # the pressures are a task below the tip's: it needs more iterations to settle
         # (with as many as the position, the tip task chatters on S3)
         xb, cnt, eb = run(it, xa, cnt, iters * task_iters)
-        xb, cnt, eb = run(it_primary, xb, cnt, 2)  # polish the position after the tip steps
+        # polish the position after the tip steps (the plain metric: a correction of second
+        # order in the tip step, not a move along the path)
+        xb, cnt, eb = run(it_primary, xb, cnt, POLISH_ITERATIONS, margin=False)
         keep = eb <= ea + 1e-15
         xx, err = ca.if_else(keep, xb, xa), ca.if_else(keep, eb, ea)
     return ca.Function(name, [x, target, par], [xx, cnt, err], ["x0", "target", "par"],
@@ -321,7 +384,7 @@ class FastSolver:
         itp = _iteration(robot, model, "none", "-") if lexi else None
         task_iters = TASK_ITERATIONS if (self.actuation and task != "none") else 1
         step = _point_function(it, self.n, iters, "ik_step", itp, task_iters)
-        first = _point_function(it, self.n, iters0, "ik_first", itp, task_iters)
+        first = _point_function(it, self.n, iters0, "ik_first", itp, task_iters, path=False)
         traj = step.mapaccum("ik_chunk", chunk)
         src = generate_c([first, step, traj], name, {"with_header": False})[name + ".c"]
         c_file = cache_dir() / (name + ".c")

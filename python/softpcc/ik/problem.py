@@ -19,7 +19,7 @@ from softpcc.model.robot import Robot
 
 _MM = 1e-3
 _RP = 5  # run-time parameters per segment: L0, links, dL_min, dL_max, theta_max
-_TP = 4  # task parameters per point: (theta_d | d[3]), weight
+_TP = 5  # task parameters per point: (theta_d | d[3]), weight, bound_margin
 
 
 # ---------------------------------------------------------------------------
@@ -61,6 +61,19 @@ class IKOptions:
     x0 : sequence, optional
         Initial configuration (stacked per-segment variables); default
         straight (all zero).
+    bound_margin : float
+        Fast solver, along a trajectory: the share of each bound's range (a
+        length's ``dL_max - dL_min``, a bending's ``theta_max``) next to the
+        bound over which the variable's weight in the minimal change fades
+        smoothly to :data:`softpcc.ik.fast.BOUND_MOBILITY_FLOOR`
+        (:func:`softpcc.ik.fast.bound_mobility`): a variable slows down
+        before its bound and the others take its motion over gradually, so
+        the path's rates stay continuous where a bound is reached or left.
+        With hard bounds alone (0) the active set switched them in one point,
+        up to 20x (a strain reaching its bound on E4 and S3), which the
+        feedforward's damping term and lag inversion turned into 40-60 kPa
+        steps in one control period.  The first point (from ``x0``) and
+        re-solves use the plain metric.
     chunk : int
         Trajectory points per compiled ``mapaccum`` call (fast path).
     """
@@ -76,6 +89,7 @@ class IKOptions:
     weight: float = 0.01
     actuation: bool = False
     x0: Optional[tuple] = None
+    bound_margin: float = 0.2
     chunk: int = 250
 
     def __post_init__(self):
@@ -98,6 +112,8 @@ class IKOptions:
             raise ValueError("IK tol must be > 0 and max_iter, iter_per_point, chunk >= 1")
         if not self.weight > 0:
             raise ValueError(f"IK weight must be > 0, got {self.weight!r}")
+        if not 0.0 <= self.bound_margin <= 0.5:
+            raise ValueError(f"IK bound_margin must be within [0, 0.5], got {self.bound_margin!r}")
         if self.actuation and self.task != "none" and self.priority == "equal":
             raise ValueError("IK actuation needs priority = 'lexicographic' with a tip task")
 
@@ -195,13 +211,14 @@ def robot_params(robot: Robot) -> np.ndarray:
 
 
 def _task_params(robot: Robot, opt: IKOptions) -> np.ndarray:
-    """The task's run-time parameters; with ``actuation`` then ``p_min, p_max`` and the model's ``p``."""
+    """The task's run-time parameters (and the bounds' margin); with ``actuation`` then ``p_min, p_max`` and the model's ``p``."""
     tp = np.zeros(_TP)
     if opt.task == "angle":
         tp[0] = opt.tip_angle
     elif opt.task == "direction":
         tp[:3] = opt.tip_direction
     tp[3] = opt.weight
+    tp[4] = opt.bound_margin
     if opt.actuation:
         from softpcc.model import dynamics as dyn_mod
 

@@ -553,7 +553,8 @@ def _piece(s: _Section, t0: float | None, t_end_default: Any) -> PieceSpec:
 
 def _parse_ik(file: str, data: Any, units: Units, planar: bool) -> IKSpec:
     s = _Section(file, "[ik]", data, ("solver", "tol", "max_iter", "tip_angle", "tip_direction",
-                                      "priority", "weight", "model", "online", "actuation"))
+                                      "priority", "weight", "model", "online", "actuation",
+                                      "bound_margin"))
     tip_angle = None
     if s.has("tip_angle"):
         if not planar:
@@ -579,7 +580,8 @@ def _parse_ik(file: str, data: Any, units: Units, planar: bool) -> IKSpec:
         weight=s.number("weight", None, gt=0.0),
         model=s.string("model", "polygon", ("polygon", "arc")),
         online=s.boolean("online", False),
-        actuation=s.boolean("actuation", False))
+        actuation=s.boolean("actuation", False),
+        bound_margin=s.number("bound_margin", None, ge=0.0, le=0.5))
 
 
 def _parse_controller(file: str, data: Any, n_q: int, base: Path | None = None) -> ControllerSpec:

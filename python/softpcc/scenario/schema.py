@@ -368,6 +368,8 @@ class IKSpec:
     model: str = "polygon"
     online: bool = False
     actuation: bool = False
+    bound_margin: float | None = None
+    """Share of a bound's range over which the fast IK slows a variable down before the bound."""
 
 
 @dataclass(frozen=True)
@@ -675,7 +677,8 @@ class Scenario:
         not included (it concerns the closed loop, not the solver).
         """
         d = {k: getattr(self.ik, k) for k in ("model", "solver", "tol", "max_iter", "tip_angle",
-                                               "tip_direction", "priority", "weight")}
+                                               "tip_direction", "priority", "weight",
+                                               "bound_margin")}
         if self.ik.actuation:
             d["actuation"] = True
         return {k: v for k, v in d.items() if v is not None}
