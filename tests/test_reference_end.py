@@ -7,6 +7,8 @@ step, then -56.6 kPa, and a glitch in max_error_m).  The reference now slows
 the path's clock to a stop around its end (softpcc.loop.reference.smooth_stop).
 The test is on the command's rate: no step beyond what the regulators can
 follow in a control period (rate limit x period, 8 kPa at 2e6 Pa/s, 250 Hz).
+The same rate mid-run, where the minimal-change IK's rate jumped at a strain
+bound (E4, S3; softpcc.ik.IKOptions.bound_margin).
 """
 
 from __future__ import annotations
@@ -102,32 +104,20 @@ def test_online_reference_stops_the_same_way():
         assert np.array_equal(on.signals[k], off.signals[k], equal_nan=True), k
 
 
-@pytest.mark.slow
-def test_s3_closed_loop_command_has_no_jump_at_the_end():
-    """Was -54 -> +56 kPa within 16 ms at t = 19.86-19.89 s (the circle ends at the run's end).
-
-    The last second only: S3's IK has velocity kinks mid-run where a strain
-    reaches its bound (5.5 s), not the end's doing (issue 23, not fixed here).
-    """
-    sc = load_scenario(SC / "s3_circle_4seg_tip30_closed_loop.toml", overrides={"outputs.figures": False})
-    res = run_scenario(sc)
-    u = np.stack([res[c + "_cmd"] for c in names_mod.input_names(sc.robot())], axis=1)
-    last = res.t >= res.t[-1] - 1.0
-    du = np.abs(np.diff(u[last], axis=0)).max()
-    assert du < _limit(sc), du
-
-
-@pytest.mark.parametrize("file, duration", [
-    ("e1_circle.toml", None), ("e2_flower.toml", None),
-    pytest.param("e3_spiral_hanging_closed_loop.toml", None, marks=pytest.mark.slow),
-    # the minimal-change IK's velocity kink where a strain reaches its bound (4.36 s):
-    # 40 kPa in one period (README, known limitations); strict: passes once it is fixed
-    pytest.param("e4_saddle_hanging_closed_loop.toml", 6.0,
-                 marks=[pytest.mark.slow, pytest.mark.xfail(strict=True, reason="IK kink at a strain bound")]),
+@pytest.mark.parametrize("file", [
+    "e1_circle.toml", "e2_flower.toml",
+    pytest.param("e3_spiral_hanging_closed_loop.toml", marks=pytest.mark.slow),
+    # E4 and S3: the minimal-change IK's rate jumped where a strain reaches its bound
+    # (issue 23): E4 40.3 kPa in one period at 4.23 s (and 12.3, 28.0 s), S3 59.9 kPa at
+    # 5.50 s (and 14.65, 17.24 s; with the path's end, -54 -> +56 kPa at 19.86 s before
+    # smooth_stop); the IK's bound margin keeps the path's rates continuous.  Whole runs
+    # (every time a step was), 3-7 s each on a quiet machine
+    "e4_saddle_hanging_closed_loop.toml",
+    "s3_circle_4seg_tip30_closed_loop.toml",
 ])
-def test_shipped_scenarios_command_within_the_regulator_rate(file, duration):
-    over = {"outputs.figures": False} if duration is None else {"duration": duration}
-    sc = load_scenario(SC / file, overrides=over)
+def test_shipped_scenarios_command_within_the_regulator_rate(file):
+    """The largest commanded step in one control period, over the whole closed-loop run."""
+    sc = load_scenario(SC / file, overrides={"outputs.figures": False})
     res = run_scenario(sc)
     step, t = largest_command_step(res, sc.robot())
     assert step < _limit(sc), (step, t)
