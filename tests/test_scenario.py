@@ -270,6 +270,8 @@ def test_out_of_range_names_file_key_value(tmp_path):
     assert msg.endswith("[simulation] fmi_version = 4: must be one of 2, 3")
     msg = error_of(tmp_path, MINIMAL + '[ik]\nsolver = "newton"\n')
     assert msg.endswith('[ik] solver = "newton": must be one of "fast", "ipopt", "slsqp"')
+    msg = error_of(tmp_path, MINIMAL + "[ik]\nbound_margin = 0.7\n")
+    assert msg.endswith("[ik] bound_margin = 0.7: must be in [0, 0.5]")
     msg = error_of(tmp_path, MINIMAL + "[robot]\nL0 = nan\n")
     assert "[robot] L0 = nan: must be a finite number > 0" in msg
 
@@ -368,6 +370,8 @@ def test_tip_direction_normalised_and_overrides(tmp_path):
     f = write(tmp_path, MINIMAL + "[ik]\ntip_direction = [0, 3, 4]\n")
     sc = load_scenario(f)
     assert sc.ik.tip_direction == pytest.approx((0, 0.6, 0.8))
+    assert "bound_margin" not in sc.ik_kwargs()  # the IK's own default
+    assert load_scenario(f, overrides={"ik.bound_margin": 0}).ik_kwargs()["bound_margin"] == 0
     sc2 = load_scenario(f, overrides={"controller.kv": 0.2, "duration": 4.0})
     assert sc2.controller.kv == (0.2,) * 3 and sc2.duration == 4.0
     with pytest.raises(ScenarioError, match=r"\[controller\] kv = -0.2: must be >= 0"):
