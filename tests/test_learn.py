@@ -175,7 +175,11 @@ def test_weighted_norm_design_learns_e4_in_its_band_where_the_2_norm_cannot():
     was designed on: plants with every stiffness and bellows parameter of each
     segment drawn independently within +-15 % keep rho < 1 in that norm.
     """
-    sc = load_scenario(SCENARIOS / "e4_saddle_hanging_closed_loop.toml")
+    # the reference of the hard-bound IK (bound_margin = 0), whose poses this was measured
+    # on: the IK's bound margin (issue 23) keeps E4's strains off their bounds, other poses
+    # with another static map (there the 2-norm design finds 1.72 Hz, rho 0.957)
+    sc = load_scenario(SCENARIOS / "e4_saddle_hanging_closed_loop.toml",
+                       overrides={"ik.bound_margin": 0.0})
     cfg = loop_config(sc)
     robot = sc.robot()
     with pytest.raises(ln.SoftPCCError, match="no learning filter keeps the learning convergent"):
