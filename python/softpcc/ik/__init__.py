@@ -35,8 +35,14 @@ lexicographic secondary step is ``N J2^T (J2 N J2^T + lambda2)^-1 (-(e + J2
 dx1))`` with the (regularised) null-space projector ``N = P - (JP)^T (J P
 J^T)^-1 J P`` of the position task.  ``K`` iterations form one point solve;
 ``mapaccum`` chains point solves over a chunk of the trajectory (the warm
-start carried through); the first point (from ``x0``) and any point that is
-not yet converged get ``K0`` iterations.  The chunk and first-point
+start carried through).  Along the trajectory the metric of the minimal
+change gives a variable near its bound less weight, fading smoothly to 1e-4
+of it at the bound (``IKOptions.bound_margin``,
+:func:`softpcc.ik.fast.bound_mobility`): with the active set alone a
+variable stopped at its bound in one point and the others' rates jumped
+(up to 20x), a kink the feedforward turned into pressure steps.  The first
+point (from ``x0``) and any point that is not yet converged get ``K0``
+iterations, with the plain metric.  The chunk and first-point
 functions are generated as C, compiled with gcc ``-O2`` into a shared
 library, loaded with :func:`casadi.external`, and cached on disk under
 ``build/ik_cache/`` (or ``$SOFTPCC_CACHE/ik_cache``) by a hash of the

@@ -211,7 +211,10 @@ def robot_params(robot: Robot) -> np.ndarray:
 
 
 def _task_params(robot: Robot, opt: IKOptions) -> np.ndarray:
-    """The task's run-time parameters (and the bounds' margin); with ``actuation`` then ``p_min, p_max`` and the model's ``p``."""
+    """The task's run-time parameters and the bounds' margin.
+
+    With ``actuation`` then ``p_min, p_max`` and the model's ``p``.
+    """
     tp = np.zeros(_TP)
     if opt.task == "angle":
         tp[0] = opt.tip_angle
