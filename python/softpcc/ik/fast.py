@@ -292,9 +292,10 @@ def _projected(x, dx, rp, N: int, k: int):
 
 
 TASK_ITERATIONS = 3
-"""With ``actuation`` and a tip task: iterations of the tasks per position iteration of a
-point (the pressures settle below the tip task; with one, the tip task chatters on S3;
-without a tip task one suffices: U3's static pressures within 1 % of IPOPT's optimum)."""
+"""With ``actuation``: iterations of the tasks per position iteration of a point (the
+pressures settle below the position task; with one, the tip task chatters on S3, and
+without a tip task the two-segment upright circle's feedforward leaves the regulators'
+range: 230 kPa on the top segment, 47 % of the run saturated, against none with three)."""
 
 
 POLISH_ITERATIONS = 3
@@ -382,7 +383,7 @@ class FastSolver:
         it = _iteration(robot, model, task, priority, actuation=self.actuation)
         lexi = (task != "none" and priority == "lexicographic") or self.actuation
         itp = _iteration(robot, model, "none", "-") if lexi else None
-        task_iters = TASK_ITERATIONS if (self.actuation and task != "none") else 1
+        task_iters = TASK_ITERATIONS if self.actuation else 1
         step = _point_function(it, self.n, iters, "ik_step", itp, task_iters)
         first = _point_function(it, self.n, iters0, "ik_first", itp, task_iters, path=False)
         traj = step.mapaccum("ik_chunk", chunk)
