@@ -177,7 +177,7 @@ def _inputs(md, k: int) -> dict:
 class _Run:
     """An FMPy co-simulation or model-exchange instance of one FMU, stepped with _inputs."""
 
-    def __init__(self, fmu: Path, version: int, me: bool):
+    def __init__(self, fmu: Path, version: int, me: bool, start: dict | None = None):
         from fmpy import extract, read_model_description
         from fmpy.fmi2 import FMU2Model, FMU2Slave
         from fmpy.fmi3 import FMU3Model, FMU3Slave
@@ -201,6 +201,8 @@ class _Run:
         self.vr = {v.name: v.valueReference for v in md.modelVariables}
         self.reals = [v.valueReference for v in md.modelVariables
                       if v.type in ("Real", "Float64") and v.causality in ("output", "local")]
+        if start:  # values set before initialisation (parameters, initial states)
+            self._set(start)
         if version == 2:
             self.f.setupExperiment(startTime=0.0)
             self.f.enterInitializationMode()
@@ -289,6 +291,42 @@ def test_restored_state_reproduces_the_trajectory(e1_fmus, kind, me, version):
     other.set_state(other.deserialize(data))
     np.testing.assert_array_equal(np.array([other.step(k) for k in range(K_SAVE, N_STEPS)]),
                                   first)
+
+
+@pytest.mark.parametrize("version", (2, 3))
+def test_plant_outputs_follow_parameters_and_restored_states(e1_fmus, version):
+    """The plant skips recomputing its outputs when only its inputs changed (they depend
+    on the states, parameters and time alone); a parameter set between steps, and a
+    state restored from a snapshot taken with the outputs stale, still give the outputs
+    of a fresh instance started at the same states with the same parameters (bit for
+    bit).  Fails if the plant compares only the states, or keeps its remembered outputs
+    over fmi*SetFMUState."""
+    from softpcc.fmi.build import start_parameter_name
+
+    fmu = e1_fmus[version]["plant"]
+    run = _Run(fmu, version, False)
+    md = run.md
+    outs = [v.valueReference for v in md.modelVariables if v.causality == "output"]
+    get = run.f.getReal if version == 2 else run.f.getFloat64
+    states = [v for v in md.modelVariables if v.derivative is None
+              and any(d.derivative is v for d in md.modelVariables)]
+    for k in range(K_SAVE):
+        run.step(k)
+    L0 = get([run.vr["seg1.L0"]])[0]
+    run._set(_inputs(md, K_SAVE))          # inputs alone: the outputs stand
+    before = np.array(get(outs))
+    run._set({"seg1.L0": 1.1 * L0})         # the outputs are stale until the next get
+    stale = run.get_state()
+    after = np.array(get(outs))
+    run.set_state(stale)
+    restored = np.array(get(outs))
+    x = dict(zip([v.name for v in states], get([v.valueReference for v in states])))
+    fresh = _Run(fmu, version, False, start={"seg1.L0": 1.1 * L0, **{
+        start_parameter_name(n): val for n, val in x.items()}})
+    truth = np.array((fresh.f.getReal if version == 2 else fresh.f.getFloat64)(outs))
+    assert np.abs(truth - before).max() > 1e-3, "L0 moves nothing: the test proves nothing"
+    np.testing.assert_array_equal(after, truth)
+    np.testing.assert_array_equal(restored, truth)
 
 
 @pytest.mark.parametrize("version", (2, 3))

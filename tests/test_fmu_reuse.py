@@ -143,6 +143,56 @@ def test_the_ik_of_a_path_is_solved_once_per_process(e1, monkeypatch):
     assert len(calls) == 3
 
 
+def test_the_feedforward_of_a_reference_is_computed_once_per_process(e1, monkeypatch):
+    """A second feedforward of the same inputs is the first's numbers bit for bit (a copy
+    the caller may change) without computing again; a change of anything it depends on
+    (the model parameters, one reference row, the lag, the preview, the terms, the period,
+    the rates when used) computes afresh, and each of those is the computed one."""
+    from softpcc.loop import control
+    from softpcc.model import dynamics as dyn_mod
+
+    sc, robot, cfg, _ = e1
+    dyn = dyn_mod.dynamics(robot)
+    ref = scenario_run.scenario_reference(sc, cfg)
+    calls = []
+    real = control._compute_feedforward
+    monkeypatch.setattr(control, "_compute_feedforward", lambda *a: calls.append(1) or real(*a))
+    monkeypatch.setattr(control, "_FF_CACHE", type(control._FF_CACHE)())
+    c = cfg.controller
+
+    def ff(config=c, q=ref.q, qd=ref.qd, qdd=ref.qdd, h=cfg.step, p=dyn.p0):
+        return control.feedforward_pressures(robot, dyn, config, q, qd, qdd, h, p)
+
+    a = ff()
+    a[:] = 0.0  # the caller's copy
+    b = ff()
+    assert len(calls) == 1
+    assert np.array_equal(b.view(np.uint64),
+                          real(robot, dyn, c, ref.q, ref.qd, ref.qdd, cfg.step, dyn.p0).view(np.uint64))
+    q1 = ref.q.copy()
+    q1[7, 1] = np.nextafter(q1[7, 1], 1.0)
+    p1 = dyn.p0.copy()
+    p1[3] *= 1.01
+    rates = dataclasses.replace(c, use_reference_rates=True)
+    plain = dataclasses.replace(c, use_reference_rates=False)
+    changes = [dict(p=p1), dict(q=q1), dict(h=cfg.step / 2),
+               dict(config=dataclasses.replace(c, lag=c.lag + 0.01)),
+               dict(config=dataclasses.replace(c, preview=c.preview + 0.004)),
+               dict(config=dataclasses.replace(c, terms=("K", "G"))),
+               dict(config=plain), dict(config=rates, qdd=2 * ref.qdd)]
+    if not c.use_reference_rates:
+        changes[-2] = dict(config=rates)
+    for n, change in enumerate(changes, start=2):
+        got = ff(**change)
+        assert len(calls) == n, change
+        kw = {**dict(config=c, q=ref.q, qd=ref.qd, qdd=ref.qdd, h=cfg.step, p=dyn.p0), **change}
+        want = real(robot, dyn, kw["config"], kw["q"], kw["qd"], kw["qdd"], kw["h"], kw["p"])
+        assert np.array_equal(got.view(np.uint64), want.view(np.uint64)), change
+    # the rates do not count where they are not used
+    ff(config=plain, qd=2 * ref.qd, qdd=2 * ref.qdd)
+    assert len(calls) == len(changes) + 1
+
+
 def test_an_fmu_of_the_cache_is_unpacked_once_on_disk(e1, monkeypatch, tmp_path):
     """A new process (here: an empty in-process table) finds the extracted FMU and its
     parsed description on disk; an FMU elsewhere is extracted into a temporary folder."""

@@ -27,6 +27,14 @@
 #define PLANT_TIME_ARG 0
 #endif
 
+/* PLANT_OUTPUT_DEPENDS_ON_INPUT (config.h): 0 when the outputs are a function of the
+ * states, the parameters and the time only (SymbolicModel.output_depends_on_input);
+ * then an update that follows a change of the inputs alone (the importer's set before
+ * every doStep) finds the outputs it would compute already there */
+#ifndef PLANT_OUTPUT_DEPENDS_ON_INPUT
+#define PLANT_OUTPUT_DEPENDS_ON_INPUT 1
+#endif
+
 typedef struct {
     const double *arg[PLANT_SZ_ARG];
     double *res[PLANT_SZ_RES];
@@ -40,6 +48,9 @@ typedef struct {
     double sx[NX > 0 ? NX : 1], su[NU > 0 ? NU : 1], sp[NP > 0 ? NP : 1];
     double rx[NX > 0 ? NX : 1], ru[NU > 0 ? NU : 1], rp[NP > 0 ? NP : 1];
     double ry[NY > 0 ? NY : 1], rdx[NX > 0 ? NX : 1];
+    /* the states, parameters and time the outputs in comp->v were computed from */
+    bool yValid;
+    double yx[NX > 0 ? NX : 1], yp[NP > 0 ? NP : 1], yt;
 } PlantData;
 
 #define D ((PlantData *)comp->data)
@@ -90,6 +101,28 @@ static Status evalDerivatives(ModelInstance *comp) {
     return ST_OK;
 }
 
+/* Were the outputs in comp->v computed from the present states, parameters and time
+ * (compared bit for bit)?  Never where they depend on the inputs. */
+static bool outputsCurrent(ModelInstance *comp) {
+#if PLANT_OUTPUT_DEPENDS_ON_INPUT
+    (void)comp;
+    return false;
+#else
+    const PlantData *d = D;
+    return d->yValid && memcmp(&d->yt, &TIME, sizeof(double)) == 0
+        && memcmp(d->yx, &comp->v[VR_X0], NX * sizeof(double)) == 0
+        && (NP == 0 || memcmp(d->yp, &comp->v[VR_P0], NP * sizeof(double)) == 0);
+#endif
+}
+
+static void rememberOutputs(ModelInstance *comp) {
+    PlantData *d = D;
+    memcpy(d->yx, &comp->v[VR_X0], NX * sizeof(double));
+    if (NP > 0) memcpy(d->yp, &comp->v[VR_P0], NP * sizeof(double));
+    d->yt = TIME;
+    d->yValid = true;
+}
+
 /* Outputs always; the derivatives only where they are used.  In
  * co-simulation der(x) are locals that an importer rarely reads, and the ODE
  * (a symbolic solve with M(q)) costs as much as a third of a step, so there
@@ -102,6 +135,7 @@ Status model_calculateValues(ModelInstance *comp) {
         Status s = evalDerivatives(comp);
         if (s != ST_OK) return s;
     }
+    if (outputsCurrent(comp)) return ST_OK;
     d->arg[0] = &comp->v[VR_X0];
     d->arg[1] = &comp->v[VR_U0];
     d->arg[2] = &comp->v[VR_P0];
@@ -110,6 +144,7 @@ Status model_calculateValues(ModelInstance *comp) {
     d->arg[3] = &d->t;
 #endif
     d->res[0] = &comp->v[VR_Y0];
+    d->yValid = false;
     if (PLANT_OUTPUT(d->arg, d->res, d->iw, d->w, 0)) {
         logError(comp, "plant: evaluation of the output function failed at t = %g.", TIME);
         return ST_ERR;
@@ -118,6 +153,7 @@ Status model_calculateValues(ModelInstance *comp) {
         logError(comp, "plant: outputs are not finite at t = %g.", TIME);
         return ST_ERR;
     }
+    rememberOutputs(comp);
     return ST_OK;
 }
 
@@ -130,6 +166,7 @@ Status model_prepareGet(ModelInstance *comp, const unsigned vr[], size_t nvr) {
 
 Status model_initialize(ModelInstance *comp) {
     comp->nextEventTimeDefined = false;
+    D->yValid = false;   /* the start values of the outputs were not computed here */
     /* the states start at their parameters <state>_start (block VR_XS0..) */
     memcpy(&comp->v[VR_X0], &comp->v[VR_XS0], NX * sizeof(double));
     if (!allFinite(&comp->v[VR_X0], NX)) {
@@ -224,6 +261,7 @@ Status model_restoreState(ModelInstance *comp, StateReader *r) {
     }
     D->dxStale = stale != 0;
     D->residual = residual;
+    D->yValid = false;   /* the restored outputs may predate their states (a dirty state) */
     return ST_OK;
 }
 

@@ -140,7 +140,8 @@ def _plant_spec(model: SymbolicModel, identifier: str) -> _Spec:
     m = s.macros
     nx, nu, np_, ny = (len(model.states), len(model.inputs), len(model.parameters),
                        len(model.outputs))
-    m.update(NX=nx, NU=nu, NP=np_, NY=ny, PLANT_TIME_ARG=int(model.time_input))
+    m.update(NX=nx, NU=nu, NP=np_, NY=ny, PLANT_TIME_ARG=int(model.time_input),
+             PLANT_OUTPUT_DEPENDS_ON_INPUT=int(model.output_depends_on_input))
     _constant(s, "n_states", "Number of continuous states", nx, type="Integer")
     vp = [s.add(_V(v.name, v.unit, v.description, "parameter", "tunable", "exact",
                    float(v.start), v.min, v.max)) for v in model.parameters]

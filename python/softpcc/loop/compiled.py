@@ -181,7 +181,8 @@ class CompiledLoop:
         frame = w.frame
         self.rec = np.full((K, frame.size), np.nan)
         ref_rows = np.ascontiguousarray(S["ref_rows"], dtype=np.float64)
-        flags = [np.ascontiguousarray(np.asarray(x, dtype=np.uint8))
+        # the schedule's bool arrays as the bytes (0/1) the C side reads: no copy
+        flags = [np.ascontiguousarray(x, dtype=bool).view(np.uint8)
                  for x in (sched.imu_new, sched.cam_new, sched.imu_due, sched.cam_due)]
         x_next, u, _ = step_fn.outputs
         L = _Loop()

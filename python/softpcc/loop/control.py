@@ -28,6 +28,9 @@ native code for the loop (:class:`softpcc.native.NativeFunction`).
 
 from __future__ import annotations
 
+import collections
+import hashlib
+import threading
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -197,7 +200,56 @@ def feedforward_pressures(robot: Robot, dyn, config: ControllerConfig, q_ref, qd
     u_ff : array (K, 3N)
         Command for step ``k``: the feedforward pressures of ``k h + preview``
         plus ``lag`` times their rate (inverse of the regulators' lag).
+
+    Notes
+    -----
+    Computed once per process for the same inputs (compared bit for bit: the
+    robot, the terms, preview, lag, ``h``, ``p`` and the reference rows it
+    uses); the last :data:`FF_CACHE_MAX` are kept.  Runs of one path that vary
+    anything else (gains, the plant, the regulators, noise: a study, a tuning
+    proof, a learning trial) then find it: over a 60 s reference it costs as
+    much as a fifth of the run's steps.
     """
+    p = dyn.p0 if p is None else np.asarray(p, float)
+    f = feedforward_function(robot, dyn, tuple(config.terms))
+    key = _feedforward_key(robot, config, q_ref, qd_ref, qdd_ref, h, p)
+    with _FF_LOCK:
+        hit = _FF_CACHE.get(key)
+        if hit is not None and hit[0] is f:
+            _FF_CACHE.move_to_end(key)
+            return hit[1].copy()
+    u = _compute_feedforward(robot, dyn, config, q_ref, qd_ref, qdd_ref, h, p)
+    with _FF_LOCK:
+        _FF_CACHE[key] = (f, u.copy())  # f kept alive: the identity compared stays unique
+        while len(_FF_CACHE) > FF_CACHE_MAX:
+            _FF_CACHE.popitem(last=False)
+    return u
+
+
+FF_CACHE_MAX = 8
+"""Feedforwards kept per process (:func:`feedforward_pressures`)."""
+
+_FF_CACHE: "collections.OrderedDict" = collections.OrderedDict()
+_FF_LOCK = threading.Lock()
+
+
+def _feedforward_key(robot: Robot, config: ControllerConfig, q_ref, qd_ref, qdd_ref, h: float,
+                     p) -> bytes:
+    """SHA-256 of everything the feedforward depends on (the rates only if used)."""
+    arrays = (q_ref, qd_ref, qdd_ref) if config.use_reference_rates else (q_ref,)
+    h_ = hashlib.sha256(repr((robot, tuple(config.terms), float(config.preview),
+                              float(config.lag), bool(config.use_reference_rates),
+                              float(h))).encode())
+    for a in (p, *arrays):
+        a = np.ascontiguousarray(a, dtype=float)
+        h_.update(str(a.shape).encode())
+        h_.update(memoryview(a).cast("B"))  # no copy of the rows
+    return h_.digest()
+
+
+def _compute_feedforward(robot: Robot, dyn, config: ControllerConfig, q_ref, qd_ref, qdd_ref,
+                          h: float, p=None) -> np.ndarray:
+    """The feedforward of :func:`feedforward_pressures`, computed."""
     p = dyn.p0 if p is None else np.asarray(p, float)
     Kn = q_ref.shape[0]
     if not config.use_reference_rates:

@@ -382,12 +382,15 @@ def sensor_rates(cfg: LoopConfig) -> tuple[float, float, float]:
 
 @dataclass
 class _Schedule:
-    """Per communication step: does a sensor sample arrive, must a sensor FMU be stepped."""
+    """Per communication step: does a sensor sample arrive, must a sensor FMU be stepped.
 
-    imu_new: list
-    cam_new: list
-    imu_due: list
-    cam_due: list
+    Boolean arrays (K,): the C driver reads them as they are, the Python master as lists.
+    """
+
+    imu_new: np.ndarray
+    cam_new: np.ndarray
+    imu_due: np.ndarray
+    cam_due: np.ndarray
 
 
 def _sensor_schedule(cfg: LoopConfig, K: int) -> _Schedule:
@@ -426,8 +429,8 @@ def _sensor_schedule(cfg: LoopConfig, K: int) -> _Schedule:
     imu_rate, fps, lat = sensor_rates(cfg)
     imu_events = instants(imu_rate)
     cam_capture, cam_deliver = instants(fps), instants(fps, lat)
-    return _Schedule(arrivals(imu_events).tolist(), arrivals(cam_deliver).tolist(),
-                     due(imu_events).tolist(), (due(cam_capture) | due(cam_deliver)).tolist())
+    return _Schedule(arrivals(imu_events), arrivals(cam_deliver), due(imu_events),
+                     due(cam_capture) | due(cam_deliver))
 
 
 @dataclass
@@ -536,7 +539,9 @@ def _run_loop(w: _Wiring, step_fn, S: dict, sched: _Schedule, reference: Referen
     bar = progress_mod.Bar(f"simulating {cfg.duration:g} s", K - 1) if progress else (lambda k: None)
     failed = None
     k_done = 0
-    imu_new, cam_new, imu_due, cam_due = sched.imu_new, sched.cam_new, sched.imu_due, sched.cam_due
+    # Python bools: indexing a list is faster than an array in this loop
+    imu_new, cam_new, imu_due, cam_due = (x.tolist() for x in (sched.imu_new, sched.cam_new,
+                                                                sched.imu_due, sched.cam_due))
     rd_plant, rd_reg = plant.bind_read(w.y_sig), reg.bind_read(w.reg_out)
     rd_imu, rd_cam = imu.bind_read(w.imu_out), cam.bind_read(w.cam_out)
     wr_reg, wr_plant = reg.bind_write(w.reg_in), plant.bind_write(w.u_sig)
