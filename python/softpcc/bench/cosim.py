@@ -7,8 +7,10 @@ and estimator) and reports, per case:
 * the real-time factor of the compiled loop (:mod:`softpcc.loop.compiled`, the default
   master) and of the Python master (:func:`softpcc.loop.master._run_loop`), runs of the
   two alternating in this process (best of ``repeats`` each), for the whole
-  ``simulate`` (``realtime_factor``: FMU reset, feedforward, steps, result) and for the
-  steps alone (``loop_realtime_factor``);
+  ``simulate`` (``realtime_factor``: FMU reset, feedforward found, steps, result) and for
+  the steps alone (``loop_realtime_factor``); the whole ``simulate`` of a reference's
+  first run, which computes its feedforward (``realtime_factor_feedforward_computed``,
+  compiled, best of ``repeats``);
 * where a step's time goes: the Python master's split (FMU get, loop inputs,
   estimator + controller, recording, FMU set + doStep, overhead), and the C driver's
   profile, every FMU call on its own (``us_per_step_profile``; a separate run that
@@ -21,7 +23,8 @@ with nothing to read, the loop step's native call, an empty ctypes call), and wh
 run's set-up goes (``setup``): loading and instantiating the four FMUs against
 resetting them (:class:`softpcc.fmi.instance.InstancePool`), the IK reference solved
 against found (:func:`softpcc.loop.reference.solved_trajectory`), the filter's set-up,
-the feedforward.  FMUs and compiled functions are built before timing.
+the feedforward computed against found.  FMUs and compiled functions are built before
+timing.
 """
 
 from __future__ import annotations
@@ -107,7 +110,7 @@ def setup_split(sc, cfg, fm, repeats: int = 5) -> dict:
     """Where a run's set-up goes [s] (best of ``repeats``): fresh against reused."""
     from softpcc.fmi.instance import POOL, Instance
     from softpcc.loop import master, reference as ref_mod, scenario_run
-    from softpcc.loop.control import feedforward_pressures
+    from softpcc.loop.control import _compute_feedforward, feedforward_pressures
     from softpcc.model import dynamics as dyn_mod
 
     robot = sc.robot()
@@ -142,7 +145,10 @@ def setup_split(sc, cfg, fm, repeats: int = 5) -> dict:
     out["ik_reference_found_s"] = best(lambda: scenario_run.scenario_reference(sc, cfg))
     ref = scenario_run.scenario_reference(sc, cfg)
     out["filter_setup_s"] = best(lambda: master.filter_setup(robot, cfg, ref.q[0]))
-    out["feedforward_s"] = best(lambda: feedforward_pressures(
+    out["feedforward_s"] = best(lambda: _compute_feedforward(
+        robot, dyn, cfg.controller, ref.q, ref.qd, ref.qdd, cfg.step, dyn.p0))
+    feedforward_pressures(robot, dyn, cfg.controller, ref.q, ref.qd, ref.qdd, cfg.step, dyn.p0)
+    out["feedforward_found_s"] = best(lambda: feedforward_pressures(
         robot, dyn, cfg.controller, ref.q, ref.qd, ref.qdd, cfg.step, dyn.p0))
     return out
 
@@ -158,7 +164,7 @@ def run(cases=None, repeats: int = 2) -> dict:
         Timed runs per case and master, alternating (the fastest is reported).
     """
     from softpcc.loop.config import loop_config
-    from softpcc.loop import master, scenario_run
+    from softpcc.loop import control, master, scenario_run
     from softpcc.loop.fmus import fmus_for
     from softpcc.outputs import progress
     from softpcc.scenario import load_scenario
@@ -190,6 +196,11 @@ def run(cases=None, repeats: int = 2) -> dict:
                 res = master.simulate(robot, ref, cfg, fm, master=m)
                 runs["compiled" if m == "auto" else "python"].append(res)
         best, py = _best_of(runs["compiled"]), _best_of(runs["python"])
+        # the first run of a reference computes its feedforward (later runs find it)
+        first = []
+        for _ in range(repeats if not name.endswith("-online") else 0):
+            control._FF_CACHE.clear()
+            first.append(master.simulate(robot, ref, cfg, fm, master="auto"))
         if name.endswith("-online"):
             ref = scenario_run._reference(sc, cfg)
         prof = master.simulate(robot, ref, cfg, fm, profile=True)
@@ -204,6 +215,8 @@ def run(cases=None, repeats: int = 2) -> dict:
             "wall_time_s": s["wall_time_s"], "realtime_factor": s["realtime_factor"],
             "loop_realtime_factor": s["loop_realtime_factor"],
             "cpu_realtime_factor": s["cpu_realtime_factor"],
+            "realtime_factor_feedforward_computed": (
+                _best_of(first).summary["realtime_factor"] if first else None),
             "target_realtime_factor": target,
             "rms_error_m": s["rms_error_m"], "max_error_m": s["max_error_m"],
             "us_per_step": _per_step(s["time_split_s"], steps),
