@@ -29,7 +29,6 @@ native code for the loop (:class:`softpcc.native.NativeFunction`).
 from __future__ import annotations
 
 import collections
-import hashlib
 import threading
 from dataclasses import dataclass
 from functools import lru_cache
@@ -205,22 +204,26 @@ def feedforward_pressures(robot: Robot, dyn, config: ControllerConfig, q_ref, qd
     -----
     Computed once per process for the same inputs (compared bit for bit: the
     robot, the terms, preview, lag, ``h``, ``p`` and the reference rows it
-    uses); the last :data:`FF_CACHE_MAX` are kept.  Runs of one path that vary
+    uses, the rows in full: a compare costs a tenth of a hash); the last
+    :data:`FF_CACHE_MAX` are kept.  Runs of one path that vary
     anything else (gains, the plant, the regulators, noise: a study, a tuning
     proof, a learning trial) then find it: over a 60 s reference it costs as
     much as a fifth of the run's steps.
     """
     p = dyn.p0 if p is None else np.asarray(p, float)
     f = feedforward_function(robot, dyn, tuple(config.terms))
-    key = _feedforward_key(robot, config, q_ref, qd_ref, qdd_ref, h, p)
+    rows = [np.ascontiguousarray(a, dtype=float)
+            for a in ((q_ref, qd_ref, qdd_ref) if config.use_reference_rates else (q_ref,))]
+    key = _feedforward_key(robot, config, rows, h, p)
     with _FF_LOCK:
         hit = _FF_CACHE.get(key)
-        if hit is not None and hit[0] is f:
+        if hit is not None and hit[0] is f and all(map(_same_bits, hit[1], rows)):
             _FF_CACHE.move_to_end(key)
-            return hit[1].copy()
+            return hit[2].copy()
     u = _compute_feedforward(robot, dyn, config, q_ref, qd_ref, qdd_ref, h, p)
     with _FF_LOCK:
-        _FF_CACHE[key] = (f, u.copy())  # f kept alive: the identity compared stays unique
+        # f kept alive: the identity compared stays unique
+        _FF_CACHE[key] = (f, [r.copy() for r in rows], u.copy())
         while len(_FF_CACHE) > FF_CACHE_MAX:
             _FF_CACHE.popitem(last=False)
     return u
@@ -233,18 +236,20 @@ _FF_CACHE: "collections.OrderedDict" = collections.OrderedDict()
 _FF_LOCK = threading.Lock()
 
 
-def _feedforward_key(robot: Robot, config: ControllerConfig, q_ref, qd_ref, qdd_ref, h: float,
-                     p) -> bytes:
-    """SHA-256 of everything the feedforward depends on (the rates only if used)."""
-    arrays = (q_ref, qd_ref, qdd_ref) if config.use_reference_rates else (q_ref,)
-    h_ = hashlib.sha256(repr((robot, tuple(config.terms), float(config.preview),
-                              float(config.lag), bool(config.use_reference_rates),
-                              float(h))).encode())
-    for a in (p, *arrays):
-        a = np.ascontiguousarray(a, dtype=float)
-        h_.update(str(a.shape).encode())
-        h_.update(memoryview(a).cast("B"))  # no copy of the rows
-    return h_.digest()
+def _feedforward_key(robot: Robot, config: ControllerConfig, rows, h: float, p) -> tuple:
+    """What the feedforward depends on but the reference rows (compared in full on a hit),
+    with their shapes and a few rows as a fingerprint."""
+    def probe(a):
+        return (a.shape, a[:: max(1, len(a) // 4)].tobytes()) if a.size else (a.shape,)
+
+    return (repr((robot, tuple(config.terms), float(config.preview), float(config.lag),
+                  bool(config.use_reference_rates), float(h))),
+            np.ascontiguousarray(p, dtype=float).tobytes(), tuple(probe(a) for a in rows))
+
+
+def _same_bits(a: np.ndarray, b: np.ndarray) -> bool:
+    """Equal shapes and equal bits (a NaN equals itself, -0.0 differs from 0.0)."""
+    return a.shape == b.shape and np.array_equal(a.view(np.uint64), b.view(np.uint64))
 
 
 def _compute_feedforward(robot: Robot, dyn, config: ControllerConfig, q_ref, qd_ref, qdd_ref,
