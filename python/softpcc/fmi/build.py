@@ -101,6 +101,12 @@ fast; cross binaries are asked for with ``platforms=`` / ``--platforms``."""
 # the time of -O2 and runs as fast (BENCHMARKS.md, "First contact")
 CFLAGS = ("-O1", "-std=c99", "-shared", "-fvisibility=hidden", "-Wall",
           "-Wno-unused-function", "-Wno-unused-variable")
+# the plant's co-simulation step (the file of its step and outputs, and the files of
+# the functions they call, not those of the derivatives): -O3 runs E1's 1-segment
+# step in 4 % fewer instructions than -O1 for 1.7 s more of gcc on that file alone
+# (BENCHMARKS.md, issue 26); no fast-math: the same operations in the same order,
+# results bit for bit those of -O1 (x86-64 without -march has no fused multiply-add)
+HOT_CFLAGS = ("-O3", "-fno-math-errno")
 _ZIP_DATE = (1980, 1, 1, 0, 0, 0)
 
 
@@ -313,7 +319,8 @@ def _generate_casadi(spec: _Spec, workdir: Path) -> None:
 
     sources = generate_c(funs.values(), "plant_casadi",
                          {"with_header": True, "prefix": f"{spec.identifier}_casadi_"})
-    main, extra = sources["plant_casadi.c"], []
+    main, extra, hot = sources["plant_casadi.c"], [], []
+    stepping = {g.name() for g in _large_callees([funs["step"], funs["output"]])}
     for k, g in enumerate(_large_callees(funs.values()), 1):
         symbol = f"{spec.identifier}_part{k}_{g.name()}"
         h = _own_file(g, symbol)
@@ -324,10 +331,13 @@ def _generate_casadi(spec: _Spec, workdir: Path) -> None:
         sources[name + ".c"] = generate_c([h], name, {"with_header": False,
                                                        "prefix": f"{spec.identifier}_casadi{k}_"})[name + ".c"]
         main = new
+        if g.name() in stepping:
+            hot.append(len(extra))
         extra.append(name + ".c")
     sources["plant_casadi.c"] = main
     spec.extra_sources.update(sources)
     spec.extra_c = ("plant_casadi.c", *extra)
+    spec.hot_c = ("plant_casadi.c", *(extra[i] for i in hot))
 
 
 def _der_unit(unit: str) -> str:
@@ -370,7 +380,8 @@ def _gcc_version(cc: str = "gcc") -> str:
 
 
 def compile_sources(sources_dir: Path, identifier: str, c_files: Sequence[str],
-                    output: Path, platform: str = "x86_64-linux") -> Path:
+                    output: Path, platform: str = "x86_64-linux",
+                    hot: Sequence[str] = ()) -> Path:
     """Compile an FMU's ``sources/`` into a shared library for one platform.
 
     Parameters
@@ -385,6 +396,8 @@ def compile_sources(sources_dir: Path, identifier: str, c_files: Sequence[str],
         The shared library to write.
     platform : str
         A key of :data:`PLATFORMS` (its toolchain compiles).
+    hot : sequence of str
+        Of ``c_files``: compiled with :data:`HOT_CFLAGS` after :data:`CFLAGS`.
 
     Returns
     -------
@@ -400,7 +413,8 @@ def compile_sources(sources_dir: Path, identifier: str, c_files: Sequence[str],
         # their own), the largest first; then one link
         objs = {c: str(Path(objd) / f"{i}_{Path(c).stem}.o") for i, c in enumerate(c_files)}
         order = sorted(c_files, key=lambda c: -(sources_dir / c).stat().st_size)
-        cmds = [[plat.cc, *CFLAGS, *plat.flags, "-I", ".", "-c", c, "-o", objs[c]] for c in order]
+        cmds = [[plat.cc, *CFLAGS, *(HOT_CFLAGS if c in hot else ()), *plat.flags, "-I", ".",
+                 "-c", c, "-o", objs[c]] for c in order]
         link = [plat.cc, *CFLAGS, *plat.flags, "-o", str(output.resolve()),
                 *(objs[c] for c in c_files), "-lm"]
         with ThreadPoolExecutor(max(1, min(len(cmds), os.cpu_count() or 1))) as pool:
@@ -469,7 +483,7 @@ def _cache_key(spec: _Spec, fmi_version: int,
     from softpcc.native import compiler_id, source_fingerprint
 
     h = hashlib.sha256()
-    h.update(f"{BUILDER_VERSION}|{fmi_version}|{compiler_id('gcc')}|{CFLAGS}|"
+    h.update(f"{BUILDER_VERSION}|{fmi_version}|{compiler_id('gcc')}|{CFLAGS}|{HOT_CFLAGS}|"
              f"{ca.__version__}|{source_fingerprint(__name__)}|".encode())
     if tuple(platforms) != DEFAULT_PLATFORMS:
         for p in platforms:
@@ -547,7 +561,8 @@ def _build_uncached(spec: _Spec, fmu: Path, fmi_version: int, plats: tuple) -> N
             plat = PLATFORMS[p]
             folder = plat.folder2 if fmi_version == 2 else plat.folder3
             lib = tree / "binaries" / folder / f"{spec.identifier}{plat.suffix}"
-            compile_sources(src, spec.identifier, _source_files(spec, fmi_version), lib, p)
+            compile_sources(src, spec.identifier, _source_files(spec, fmi_version), lib, p,
+                            spec.hot_c)
         _write_zip(tree, fmu)
 
 

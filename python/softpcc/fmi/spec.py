@@ -50,6 +50,7 @@ class _Spec:
     initial_deps: dict[int, list[int]] = field(default_factory=dict)
     extra_sources: dict[str, str] = field(default_factory=dict)   # generated files
     extra_c: tuple[str, ...] = ()       # extra C files among extra_sources
+    hot_c: tuple[str, ...] = ()         # of extra_c: compiled with build.HOT_CFLAGS too
     resources: dict[str, bytes] = field(default_factory=dict)     # files for resources/
     stop_time: float = 1.0
     step_size: float = 1e-3

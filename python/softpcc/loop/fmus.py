@@ -98,7 +98,7 @@ def lookup_key(robot: Robot, out: Path, fmi_version: int, plant: tuple) -> str:
     from softpcc.native import compiler_id, source_fingerprint
 
     h = hashlib.sha256(repr((robot, str(Path(out).resolve()), fmi_version, plant,
-                             fb.BUILDER_VERSION, fb.CFLAGS, fb.DEFAULT_PLATFORMS,
+                             fb.BUILDER_VERSION, fb.CFLAGS, fb.HOT_CFLAGS, fb.DEFAULT_PLATFORMS,
                              fb.generation_date(), ca.__version__, compiler_id("gcc"),
                              source_fingerprint(__name__))).encode())
     for d in (fb.fmu_sources_dir(), fb.fmu_models_dir()):
