@@ -400,7 +400,7 @@ def test_directional_derivatives_are_casadis_jacobian(e1_fmus, version, me):
 @pytest.mark.parametrize("version", (2, 3))
 def test_derivatives_are_declared(e1_fmus, version):
     """The plant declares its directional (and, FMI 3, adjoint) derivatives, both
-    interfaces; the components, which have none, say so."""
+    interfaces; so do the components (tests/test_component_derivatives.py checks theirs)."""
     md = _md(e1_fmus[version]["plant"])
     attr = "providesDirectionalDerivative" if version == 2 else "providesDirectionalDerivatives"
     for kind in ("ModelExchange", "CoSimulation"):
@@ -409,7 +409,7 @@ def test_derivatives_are_declared(e1_fmus, version):
         assert el.get("canGetAndSetFMUstate" if version == 2 else "canGetAndSetFMUState") == "true"
         if version == 3:
             assert el.get("providesAdjointDerivatives") == "true"
-    assert _md(e1_fmus[version]["regulator"]).find("CoSimulation").get(attr) == "false"
+    assert _md(e1_fmus[version]["regulator"]).find("CoSimulation").get(attr) == "true"
 
 
 def test_unknown_derivative_variable_is_refused(e1_fmus):

@@ -610,3 +610,44 @@ Status deserializeState(ModelInstance *comp, const unsigned char bytes[], size_t
     *state = s;
     return ST_OK;
 }
+
+/* ---- directional derivatives from partial derivatives (the components) ---------- */
+
+Status refuseDerivative(ModelInstance *comp, const char *f, unsigned vr, const char *what) {
+    logError(comp, "%s: value reference %u (%s) is not %s.", f, vr,
+             vr < N_VARS ? VARS[vr].name : "unknown", what);
+    return ST_ERR;
+}
+
+Status productOfPartials(ModelInstance *comp, const char *f, bool adjoint,
+                         const unsigned unknowns[], size_t nUnknowns,
+                         const unsigned knowns[], size_t nKnowns,
+                         const double seed[], double sens[], PartialFn partial) {
+    const size_t nSeed = adjoint ? nUnknowns : nKnowns, nSens = adjoint ? nKnowns : nUnknowns;
+    if ((nUnknowns > 0 && !unknowns) || (nKnowns > 0 && !knowns) || (nSeed > 0 && !seed) ||
+        (nSens > 0 && !sens)) {
+        logError(comp, "%s: NULL argument.", f);
+        return ST_ERR;
+    }
+    for (size_t i = 0; i < nSeed; i++) {
+        if (!isfinite(seed[i])) { logError(comp, "%s: a seed is not finite.", f); return ST_ERR; }
+    }
+    logEvaluation(comp, adjoint ? "adjoint derivative" : "directional derivative");
+    /* every pair first: a refused one leaves sens untouched */
+    for (size_t i = 0; i < nUnknowns; i++) {
+        for (size_t j = 0; j < nKnowns; j++) {
+            double d;
+            if (partial(comp, f, unknowns[i], knowns[j], &d) != ST_OK) return ST_ERR;
+        }
+    }
+    for (size_t k = 0; k < nSens; k++) sens[k] = 0.0;
+    for (size_t i = 0; i < nUnknowns; i++) {
+        for (size_t j = 0; j < nKnowns; j++) {
+            double d = 0.0;
+            partial(comp, f, unknowns[i], knowns[j], &d);
+            if (adjoint) sens[j] += seed[i] * d;
+            else sens[i] += d * seed[j];
+        }
+    }
+    return ST_OK;
+}

@@ -231,6 +231,19 @@ Status model_directionalDerivative(ModelInstance *comp, const char *f, bool adjo
                                    const unsigned unknowns[], size_t nUnknowns,
                                    const unsigned knowns[], size_t nKnowns,
                                    const double seed[], double sens[]);
+/* The components' directional derivatives from their partial derivatives one at a
+ * time (common.c): partial(comp, unknown, known, &d) sets d = d unknown / d known at
+ * the current point, or logs (naming f) and returns ST_ERR for a pair it does not
+ * differentiate; the product (forward or adjoint) is then formed here, after the
+ * arguments are checked (NULL, non-finite seeds). */
+typedef Status (*PartialFn)(ModelInstance *comp, const char *f, unsigned unknown,
+                            unsigned known, double *d);
+Status productOfPartials(ModelInstance *comp, const char *f, bool adjoint,
+                         const unsigned unknowns[], size_t nUnknowns,
+                         const unsigned knowns[], size_t nKnowns,
+                         const double seed[], double sens[], PartialFn partial);
+/* the refusal of an unknown or known a model's partial does not differentiate */
+Status refuseDerivative(ModelInstance *comp, const char *f, unsigned vr, const char *what);
 #endif
 /* FMU state: write the model's data that a snapshot must restore (not what is
  * recomputed from comp->v or loaded at instantiation) through w; called once

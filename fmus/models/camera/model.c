@@ -225,3 +225,32 @@ Status model_restoreState(ModelInstance *comp, StateReader *r) {
     d->cap = (size_t)cap; d->head = (size_t)head; d->count = (size_t)count;
     return ST_OK;
 }
+
+/* ---- directional derivatives -------------------------------------------------
+ * After initialisation a delivered frame is held until the next: no output
+ * depends on the inputs at the current instant (a frame is captured once, when
+ * due, of the positions then, and delivered `latency` later), so every partial
+ * derivative is 0.  In initialisation each measured coordinate is its marker's
+ * position at t0 (with latency 0 plus the frame's noise, which does not depend
+ * on it): the identity on its own coordinate.  The visibility flag is a
+ * piecewise-constant function of the positions: 0 (where it exists). */
+static Status partial(ModelInstance *comp, const char *f, unsigned unknown, unsigned known,
+                      double *d) {
+    const bool meas = unknown >= VR_MEAS && unknown < VR_MEAS + 3 * N_MK;
+    if (!meas && !(unknown >= VR_VISIBLE && unknown < VR_VISIBLE + N_MK))
+        return refuseDerivative(comp, f, unknown, "an unknown (a measured position or a "
+                                "visibility)");
+    if (!(known >= VR_POS && known < VR_POS + 3 * N_MK))
+        return refuseDerivative(comp, f, known, "a known (an input seg<i>.end.x|y|z)");
+    const bool init = (comp->state & (ST_INSTANTIATED | ST_INIT)) != 0;
+    *d = init && meas && unknown - VR_MEAS == known - VR_POS ? 1.0 : 0.0;
+    return ST_OK;
+}
+
+Status model_directionalDerivative(ModelInstance *comp, const char *f, bool adjoint,
+                                   const unsigned unknowns[], size_t nUnknowns,
+                                   const unsigned knowns[], size_t nKnowns,
+                                   const double seed[], double sens[]) {
+    return productOfPartials(comp, f, adjoint, unknowns, nUnknowns, knowns, nKnowns, seed,
+                             sens, partial);
+}

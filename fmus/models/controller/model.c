@@ -59,6 +59,16 @@
 #define CAT(a, b) CAT_(a, b)
 
 #define NCOL (1 + 2 * N_Q + N_U)
+/* the law's Jacobian (CTRL_JAC, softpcc.export.controller_fmu._law_jacobian): rows
+ * u[, q_hat], columns the inputs [markers, visible, rpy,] q, qd */
+#ifdef CTRL_ESTIMATOR
+#define N_SENSOR_IN (VR_RPY + 3 - VR_MARKERS)
+#define CTRL_JAC_ROWS (N_U + N_Q)
+#else
+#define N_SENSOR_IN 0
+#define CTRL_JAC_ROWS N_U
+#endif
+#define CTRL_JAC_COLS (N_SENSOR_IN + 2 * N_Q)
 #define PATH_MAX_LEN 4096
 
 typedef struct {
@@ -69,6 +79,7 @@ typedef struct {
     double *res[CTRL_SZ_RES];
     casadi_int iw[CTRL_SZ_IW > 0 ? CTRL_SZ_IW : 1];
     double w[CTRL_SZ_W > 0 ? CTRL_SZ_W : 1];
+    double jac[CTRL_JAC_ROWS * CTRL_JAC_COLS];  /* d(u[, q_hat]) / d inputs, column-major */
 #ifdef CTRL_ESTIMATOR
     double xin[N_XF];           /* filter state entering sample kx */
     double xout[N_XF];          /* ... and leaving it */
@@ -222,6 +233,8 @@ static const double *rowAt(ModelInstance *comp, double t) {
     return d->tab + lo * NCOL;
 }
 
+static void lawArgs(ModelInstance *comp, const double *row);
+
 #ifdef CTRL_ESTIMATOR
 /* how many of the events j / rate + latency (j >= 0) have arrived by t */
 static double arrived(double t, double rate, double latency) {
@@ -241,12 +254,7 @@ static Status estimateAndControl(ModelInstance *comp, long k, const double *row)
     d->flags[0] = k == 0 || arrived(t, cr, cl) > arrived(tp, cr, cl);
     d->flags[1] = k == 0 || arrived(t, ir, 0.0) > arrived(tp, ir, 0.0);
     d->flags[2] = k == 0 ? 0.0 : 1.0 / V(VR_RATE);   /* no prediction before the first */
-    const double *args[16] = {d->xin, &comp->v[VR_MARKERS], &comp->v[VR_VISIBLE],
-                              &comp->v[VR_RPY], &d->flags[0], &d->flags[1], &comp->v[VR_R],
-                              &comp->v[VR_QN], &d->flags[2], &comp->v[VR_Q], &comp->v[VR_QD],
-                              &comp->v[VR_USE_TRUE], row + 1, &comp->v[VR_KP],
-                              &comp->v[VR_KV], &comp->v[VR_P0]};
-    for (int i = 0; i < 16; i++) d->arg[i] = args[i];
+    lawArgs(comp, row);
     d->res[0] = d->xout;
     d->res[1] = &comp->v[VR_U];
     d->res[2] = &comp->v[VR_QHAT];
@@ -258,13 +266,17 @@ static Status estimateAndControl(ModelInstance *comp, long k, const double *row)
 }
 #endif
 
-/* the command of sample k from the current inputs */
-static Status evaluate(ModelInstance *comp, int64_t k) {
+/* the law's arguments at the current inputs and sample (d->flags, d->xin of the
+ * sample being evaluated), shared by the law and its Jacobian */
+static void lawArgs(ModelInstance *comp, const double *row) {
     CtrlData *d = CD;
-    const double *row = rowAt(comp, sampleTime(comp, k));
 #ifdef CTRL_ESTIMATOR
-    Status st = estimateAndControl(comp, k, row);
-    if (st != ST_OK) return st;
+    const double *args[16] = {d->xin, &comp->v[VR_MARKERS], &comp->v[VR_VISIBLE],
+                              &comp->v[VR_RPY], &d->flags[0], &d->flags[1], &comp->v[VR_R],
+                              &comp->v[VR_QN], &d->flags[2], &comp->v[VR_Q], &comp->v[VR_QD],
+                              &comp->v[VR_USE_TRUE], row + 1, &comp->v[VR_KP],
+                              &comp->v[VR_KV], &comp->v[VR_P0]};
+    for (int i = 0; i < 16; i++) d->arg[i] = args[i];
 #else
     d->arg[0] = &comp->v[VR_Q];
     d->arg[1] = &comp->v[VR_QD];
@@ -274,6 +286,18 @@ static Status evaluate(ModelInstance *comp, int64_t k) {
     d->arg[5] = &comp->v[VR_KP];
     d->arg[6] = &comp->v[VR_KV];
     d->arg[7] = &comp->v[VR_P0];
+#endif
+}
+
+/* the command of sample k from the current inputs */
+static Status evaluate(ModelInstance *comp, int64_t k) {
+    CtrlData *d = CD;
+    const double *row = rowAt(comp, sampleTime(comp, k));
+#ifdef CTRL_ESTIMATOR
+    Status st = estimateAndControl(comp, k, row);
+    if (st != ST_OK) return st;
+#else
+    lawArgs(comp, row);
     d->res[0] = &comp->v[VR_U];
     d->res[1] = &comp->v[VR_TAU];
     if (CTRL_LAW(d->arg, d->res, d->iw, d->w, 0)) {
@@ -377,4 +401,69 @@ Status model_restoreState(ModelInstance *comp, StateReader *r) {
     memcpy(d->flags, flags, sizeof(flags));
 #endif
     return ST_OK;
+}
+
+/* ---- directional derivatives -------------------------------------------------
+ * The command is held between samples and follows the latest inputs at a sample
+ * instant (in initialisation, the sample at t0): there its partial derivatives
+ * are CasADi's Jacobian of the law (and estimator) w.r.t. the inputs, generated
+ * from the same function (CTRL_JAC); between samples they are 0.  The reference
+ * outputs q_d.* are a row of the table: 0. */
+static int jacColumn(unsigned vr) {
+#ifdef CTRL_ESTIMATOR
+    if (vr >= VR_MARKERS && vr < VR_MARKERS + N_SENSOR_IN) return (int)(vr - VR_MARKERS);
+#endif
+    if (vr >= VR_Q && vr < VR_Q + 2 * N_Q) return N_SENSOR_IN + (int)(vr - VR_Q);
+    return -1;
+}
+
+static int jacRow(unsigned vr) {
+    if (vr >= VR_U && vr < VR_U + N_U) return (int)(vr - VR_U);
+#ifdef CTRL_ESTIMATOR
+    if (vr >= VR_QHAT && vr < VR_QHAT + N_Q) return N_U + (int)(vr - VR_QHAT);
+#endif
+    return -1;
+}
+
+static bool atSample(ModelInstance *comp) {
+    return CD->k > 0 && fabs(TIME - sampleTime(comp, CD->k - 1)) <= EVENT_EPS;
+}
+
+static Status partial(ModelInstance *comp, const char *f, unsigned unknown, unsigned known,
+                      double *d) {
+    const int row = jacRow(unknown), col = jacColumn(known);
+    const bool ref = unknown >= VR_QREF && unknown < VR_QREF + N_Q;
+    if (row < 0 && !ref)
+        return refuseDerivative(comp, f, unknown, "an unknown (an output p_cmd"
+#ifdef CTRL_ESTIMATOR
+                                ", q_hat"
+#endif
+                                " or q_d)");
+    if (col < 0)
+        return refuseDerivative(comp, f, known, "a known (an input)");
+    *d = ref || !atSample(comp) ? 0.0 : CD->jac[col * CTRL_JAC_ROWS + row];
+    return ST_OK;
+}
+
+Status model_directionalDerivative(ModelInstance *comp, const char *f, bool adjoint,
+                                   const unsigned unknowns[], size_t nUnknowns,
+                                   const unsigned knowns[], size_t nKnowns,
+                                   const double seed[], double sens[]) {
+    CtrlData *d = CD;
+    /* the point the getters would show (in initialisation: the sample at t0 of the
+     * current inputs), then the law's Jacobian there */
+    if (!(comp->state & (ST_ERROR | ST_STEP_FAILED | ST_TERMINATED))) {
+        Status s = updateIfDirty(comp);
+        if (s != ST_OK) return s;
+    }
+    if (atSample(comp)) {
+        lawArgs(comp, rowAt(comp, sampleTime(comp, d->k - 1)));
+        d->res[0] = d->jac;
+        if (CTRL_JAC(d->arg, d->res, d->iw, d->w, 0)) {
+            logError(comp, "%s: evaluation of the law's Jacobian failed at t = %g.", f, TIME);
+            return ST_ERR;
+        }
+    }
+    return productOfPartials(comp, f, adjoint, unknowns, nUnknowns, knowns, nKnowns, seed,
+                             sens, partial);
 }

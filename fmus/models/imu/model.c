@@ -136,3 +136,41 @@ Status model_restoreState(ModelInstance *comp, StateReader *r) {
     *ID = d;
     return ST_OK;
 }
+
+/* ---- directional derivatives -------------------------------------------------
+ * A measurement is held between samples: after initialisation none depends on
+ * the inputs at the current instant (a sample is taken once, when it is due, of
+ * the inputs then), so every partial derivative is 0.  In initialisation the
+ * outputs are the sample at t0 of the current inputs: quantised (quant_step,
+ * rate_quant_step > 0, the default), a piecewise-constant function of them
+ * whose derivative is 0 (between the quantisation steps, where it exists);
+ * unquantised, the derivative through the Euler angles, which this model does
+ * not provide (refused). */
+static bool inBlock(unsigned vr, unsigned first, unsigned n) {
+    return vr >= first && vr < first + n;
+}
+
+static Status partial(ModelInstance *comp, const char *f, unsigned unknown, unsigned known,
+                      double *d) {
+    const bool angle = inBlock(unknown, VR_ANGLES, 3), rate = inBlock(unknown, VR_RATES, 3);
+    if (!angle && !rate)
+        return refuseDerivative(comp, f, unknown, "an unknown (a measured angle or rate)");
+    if (!inBlock(known, VR_R, 9) && !inBlock(known, VR_OMEGA, 3))
+        return refuseDerivative(comp, f, known, "a known (an input tip.R* or tip.w*)");
+    *d = 0.0;
+    if ((comp->state & (ST_INSTANTIATED | ST_INIT)) && !(V(angle ? VR_QUANT : VR_RATE_QUANT) > 0)) {
+        logError(comp, "%s: in initialisation the unquantised measurement %s (%s = 0) is the "
+                 "sample of the inputs at t0, whose derivative this IMU does not provide.", f,
+                 VARS[unknown].name, angle ? "quant_step" : "rate_quant_step");
+        return ST_ERR;
+    }
+    return ST_OK;
+}
+
+Status model_directionalDerivative(ModelInstance *comp, const char *f, bool adjoint,
+                                   const unsigned unknowns[], size_t nUnknowns,
+                                   const unsigned knowns[], size_t nKnowns,
+                                   const double seed[], double sens[]) {
+    return productOfPartials(comp, f, adjoint, unknowns, nUnknowns, knowns, nKnowns, seed,
+                             sens, partial);
+}

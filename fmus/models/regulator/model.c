@@ -43,18 +43,23 @@ void model_free(ModelInstance *comp) {
 
 static int order(ModelInstance *comp) { return V(VR_ORDER) > 1.5 ? 2 : 1; }
 
-Status model_calculateValues(ModelInstance *comp) {
+/* the lag's right-hand side: linear in (p, dp, r), so that the same expression
+ * evaluated on a seed (with r = 0) is its directional derivative */
+static void lag(ModelInstance *comp, double p, double dp, double r, double *der_p,
+                double *der_dp) {
     const double tau = V(VR_TAU), zeta = V(VR_ZETA);
-    for (int i = 0; i < N_CH; i++) {
-        const double p = V(VR_P + i), dp = V(VR_DP + i), r = RD->r[i];
-        if (order(comp) == 1) {
-            V(VR_DER_P + i) = (r - p) / tau;
-            V(VR_DER_DP + i) = -dp / tau;
-        } else {
-            V(VR_DER_P + i) = dp;
-            V(VR_DER_DP + i) = (r - p) / (tau * tau) - 2.0 * zeta * dp / tau;
-        }
+    if (order(comp) == 1) {
+        *der_p = (r - p) / tau;
+        *der_dp = -dp / tau;
+    } else {
+        *der_p = dp;
+        *der_dp = (r - p) / (tau * tau) - 2.0 * zeta * dp / tau;
     }
+}
+
+Status model_calculateValues(ModelInstance *comp) {
+    for (int i = 0; i < N_CH; i++)
+        lag(comp, V(VR_P + i), V(VR_DP + i), RD->r[i], &V(VR_DER_P + i), &V(VR_DER_DP + i));
     return ST_OK;
 }
 
@@ -225,4 +230,58 @@ Status model_restoreState(ModelInstance *comp, StateReader *r) {
     d->k = k;
     memcpy(d->r, rr, sizeof(rr));
     return ST_OK;
+}
+
+/* ---- directional derivatives -------------------------------------------------
+ * After initialisation the set point r is a discrete state, held between the
+ * delay line's samples: der(p), der(p_rate) depend on the states p, p_rate only
+ * (through the lag, linear: its own expression on the seed), the delivered p is
+ * the state itself, and nothing depends on the command p_cmd at this instant
+ * (it reaches r through the delay line, at a later sample).  In initialisation
+ * the delay line is being filled from p and p_cmd (saturation, rate limit), a
+ * piecewise-linear map this model does not differentiate: refused. */
+typedef enum { R_NONE, R_P, R_DP, R_DER_P, R_DER_DP, R_CMD } RegVar;
+
+static RegVar regVar(unsigned vr, int *ch) {
+    static const struct { unsigned first; RegVar kind; } blocks[] = {
+        {VR_P, R_P}, {VR_DP, R_DP}, {VR_DER_P, R_DER_P}, {VR_DER_DP, R_DER_DP}, {VR_P_CMD, R_CMD}};
+    for (size_t b = 0; b < sizeof(blocks) / sizeof(blocks[0]); b++) {
+        if (vr >= blocks[b].first && vr < blocks[b].first + N_CH) {
+            *ch = (int)(vr - blocks[b].first);
+            return blocks[b].kind;
+        }
+    }
+    return R_NONE;
+}
+
+static Status partial(ModelInstance *comp, const char *f, unsigned unknown, unsigned known,
+                      double *d) {
+    int i, j;
+    const RegVar u = regVar(unknown, &i), k = regVar(known, &j);
+    if (comp->state & (ST_INSTANTIATED | ST_INIT)) {
+        logError(comp, "%s: the regulator's derivatives are defined after initialisation "
+                 "(its delay line is filled from p and p_cmd when it ends).", f);
+        return ST_ERR;
+    }
+    if (u == R_NONE || u == R_CMD)
+        return refuseDerivative(comp, f, unknown, "an unknown (a pressure, its rate or "
+                                "their derivatives)");
+    if (k == R_NONE || k == R_DER_P || k == R_DER_DP)
+        return refuseDerivative(comp, f, known, "a known (a state p, p_rate or a command "
+                                "p_cmd)");
+    *d = 0.0;
+    if (k == R_CMD || i != j) return ST_OK;
+    const double sp = k == R_P ? 1.0 : 0.0, sdp = k == R_DP ? 1.0 : 0.0;
+    double der_p, der_dp;
+    lag(comp, sp, sdp, 0.0, &der_p, &der_dp);
+    *d = u == R_P ? sp : u == R_DP ? sdp : u == R_DER_P ? der_p : der_dp;
+    return ST_OK;
+}
+
+Status model_directionalDerivative(ModelInstance *comp, const char *f, bool adjoint,
+                                   const unsigned unknowns[], size_t nUnknowns,
+                                   const unsigned knowns[], size_t nKnowns,
+                                   const double seed[], double sens[]) {
+    return productOfPartials(comp, f, adjoint, unknowns, nUnknowns, knowns, nKnowns, seed,
+                             sens, partial);
 }

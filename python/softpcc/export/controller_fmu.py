@@ -297,20 +297,46 @@ def _controller_spec(robot, config, table: ReferenceTable, p, identifier: str,
         from softpcc.loop.master import loop_step_function
 
         fun = densified(loop_step_function(robot, dyn), f"{identifier}_law")
+    jac = _law_jacobian(fun, estimator is not None, f"{identifier}_jac")
     m["CTRL_LAW"] = f"{identifier}_law"                      # type: ignore[assignment]
-    m["CTRL_SZ_ARG"], m["CTRL_SZ_RES"] = fun.sz_arg(), fun.sz_res()
-    m["CTRL_SZ_IW"], m["CTRL_SZ_W"] = fun.sz_iw(), fun.sz_w()
-    s.extra_sources.update(generate_c([fun], "controller_casadi",
+    m["CTRL_JAC"] = f"{identifier}_jac"                      # type: ignore[assignment]
+    m["CTRL_SZ_ARG"] = max(fun.sz_arg(), jac.sz_arg())
+    m["CTRL_SZ_RES"] = max(fun.sz_res(), jac.sz_res())
+    m["CTRL_SZ_IW"], m["CTRL_SZ_W"] = max(fun.sz_iw(), jac.sz_iw()), max(fun.sz_w(), jac.sz_w())
+    s.directional_derivatives = True
+    s.extra_sources.update(generate_c([fun, jac], "controller_casadi",
                                       {"with_header": True, "prefix": f"{identifier}_casadi_"}))
     s.extra_c = ("controller_casadi.c",)
     s.resources["reference.csv"] = table.to_csv(snames[:n], unames)
     # the law by content; the code generating the spec (the law, the feedforward,
     # this module) by source, like the plant's generator in fmi.build
-    s.key_material = (fun.serialize().encode() + s.resources["reference.csv"]
+    s.key_material = (fun.serialize().encode() + jac.serialize().encode()
+                      + s.resources["reference.csv"]
                       + source_fingerprint(__name__).encode())
     s.stop_time = float(table.t[-1])
     s.step_size = 1.0 / config.rate_hz
     return s
+
+
+# the law's arguments that are FMU inputs and its results that are FMU outputs:
+# (q, qd) -> u of the law; (markers, visible, rpy, q_true, qd_true) -> (u, q_hat) of
+# the estimator and law (softpcc.loop.master.loop_step_function)
+_JAC_BLOCKS = {False: ((0, 1), (0,)), True: ((1, 2, 3, 9, 10), (1, 2))}
+
+
+def _law_jacobian(fun, estimator: bool, name: str):
+    """CasADi's Jacobian of the law's outputs w.r.t. its FMU inputs, for the FMU's
+    directional derivatives: the same arguments as ``fun``, one dense result with the
+    rows (u[, q_hat]) and the columns of the inputs in the order of the arguments
+    (``fmus/models/controller/model.c`` maps them to value references)."""
+    import casadi as ca
+
+    ins = [ca.MX.sym(fun.name_in(i), fun.size_in(i)) for i in range(fun.n_in())]
+    outs = fun.call(ins)
+    cols, rows = _JAC_BLOCKS[estimator]
+    y = ca.vertcat(*(outs[i] for i in rows))
+    z = ca.vertcat(*(ins[i] for i in cols))
+    return ca.Function(name, ins, [ca.densify(ca.jacobian(y, z))], fun.name_in(), ["jac"])
 
 
 def build_controller_fmu(robot, config, table: ReferenceTable, out_dir, fmi_version: int = 2,

@@ -86,6 +86,7 @@ def _regulator_spec(n: int, identifier: str) -> _Spec:
             s.initial_deps[d] = sorted([vp[i], vdp[i], vin[i], *params])
     # DefaultExperiment: a command step's whole response at the defaults (the delay,
     # then ten lag time constants); the delay line's 1 ms sample as the step
+    s.directional_derivatives = True     # model.c: the partials at the current instant
     s.stop_time = 0.125 + 10 * 0.02
     s.step_size = 1e-3
     return s
@@ -139,6 +140,7 @@ def _imu_spec(identifier: str) -> _Spec:
     for v in vrt:
         s.output_deps[v] = (vr_ + vw, "discrete")
         s.initial_deps[v] = sorted(vr_ + vw + rate_noise)
+    s.directional_derivatives = True     # model.c: the partials at the current instant
     s.stop_time, s.step_size = 0.5, 0.01      # 50 samples at the default 100 Hz
     return s
 
@@ -197,5 +199,6 @@ def _camera_spec(n: int, identifier: str) -> _Spec:
             s.initial_deps[vmeas[3 * i + j]] = sorted(own + params)
         s.output_deps[vvis[i]] = (own, "discrete")
         s.initial_deps[vvis[i]] = sorted(own + params)
+    s.directional_derivatives = True     # model.c: the partials at the current instant
     s.stop_time, s.step_size = 2.0, 1.0 / 30  # 60 frames at the default 30 Hz
     return s
