@@ -59,8 +59,8 @@
 #define CAT(a, b) CAT_(a, b)
 
 #define NCOL (1 + 2 * N_Q + N_U)
-/* the law's Jacobian (CTRL_JAC, softpcc.export.controller_fmu._law_jacobian): rows
- * u[, q_hat], columns the inputs [markers, visible, rpy,] q, qd */
+/* the law's Jacobian (by CTRL_JAC, softpcc.export.controller_fmu._law_jacobian, its
+ * product with a seed): rows u[, q_hat], columns the inputs [markers, visible, rpy,] q, qd */
 #ifdef CTRL_ESTIMATOR
 #define N_SENSOR_IN (VR_RPY + 3 - VR_MARKERS)
 #define CTRL_JAC_ROWS (N_U + N_Q)
@@ -406,8 +406,9 @@ Status model_restoreState(ModelInstance *comp, StateReader *r) {
 /* ---- directional derivatives -------------------------------------------------
  * The command is held between samples and follows the latest inputs at a sample
  * instant (in initialisation, the sample at t0): there its partial derivatives
- * are CasADi's Jacobian of the law (and estimator) w.r.t. the inputs, generated
- * from the same function (CTRL_JAC); between samples they are 0.  The reference
+ * are CasADi's Jacobian of the law (and estimator) w.r.t. the inputs, by its
+ * forward derivative generated from the same function (CTRL_JAC, one column per
+ * call); between samples they are 0.  The reference
  * outputs q_d.* are a row of the table: 0. */
 static int jacColumn(unsigned vr) {
 #ifdef CTRL_ESTIMATOR
@@ -456,12 +457,19 @@ Status model_directionalDerivative(ModelInstance *comp, const char *f, bool adjo
         Status s = updateIfDirty(comp);
         if (s != ST_OK) return s;
     }
-    if (atSample(comp)) {
-        lawArgs(comp, rowAt(comp, sampleTime(comp, d->k - 1)));
-        d->res[0] = d->jac;
-        if (CTRL_JAC(d->arg, d->res, d->iw, d->w, 0)) {
-            logError(comp, "%s: evaluation of the law's Jacobian failed at t = %g.", f, TIME);
-            return ST_ERR;
+    if (atSample(comp)) {           /* the Jacobian column by column (unit seeds) */
+        double seed[CTRL_JAC_COLS];
+        for (int c = 0; c < CTRL_JAC_COLS; c++) {
+            memset(seed, 0, sizeof(seed));
+            seed[c] = 1.0;
+            lawArgs(comp, rowAt(comp, sampleTime(comp, d->k - 1)));
+            d->arg[CTRL_N_ARGS] = seed;     /* after the law's own arguments */
+            d->res[0] = &d->jac[c * CTRL_JAC_ROWS];
+            if (CTRL_JAC(d->arg, d->res, d->iw, d->w, 0)) {
+                logError(comp, "%s: evaluation of the law's derivative failed at t = %g.", f,
+                         TIME);
+                return ST_ERR;
+            }
         }
     }
     return productOfPartials(comp, f, adjoint, unknowns, nUnknowns, knowns, nKnowns, seed,

@@ -256,7 +256,7 @@ static RegVar regVar(unsigned vr, int *ch) {
 
 static Status partial(ModelInstance *comp, const char *f, unsigned unknown, unsigned known,
                       double *d) {
-    int i, j;
+    int i = 0, j = 0;
     const RegVar u = regVar(unknown, &i), k = regVar(known, &j);
     if (comp->state & (ST_INSTANTIATED | ST_INIT)) {
         logError(comp, "%s: the regulator's derivatives are defined after initialisation "

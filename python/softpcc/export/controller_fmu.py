@@ -300,6 +300,7 @@ def _controller_spec(robot, config, table: ReferenceTable, p, identifier: str,
     jac = _law_jacobian(fun, estimator is not None, f"{identifier}_jac")
     m["CTRL_LAW"] = f"{identifier}_law"                      # type: ignore[assignment]
     m["CTRL_JAC"] = f"{identifier}_jac"                      # type: ignore[assignment]
+    m["CTRL_N_ARGS"] = fun.n_in()                  # CTRL_JAC: the seed after them
     m["CTRL_SZ_ARG"] = max(fun.sz_arg(), jac.sz_arg())
     m["CTRL_SZ_RES"] = max(fun.sz_res(), jac.sz_res())
     m["CTRL_SZ_IW"], m["CTRL_SZ_W"] = max(fun.sz_iw(), jac.sz_iw()), max(fun.sz_w(), jac.sz_w())
@@ -325,10 +326,12 @@ _JAC_BLOCKS = {False: ((0, 1), (0,)), True: ((1, 2, 3, 9, 10), (1, 2))}
 
 
 def _law_jacobian(fun, estimator: bool, name: str):
-    """CasADi's Jacobian of the law's outputs w.r.t. its FMU inputs, for the FMU's
-    directional derivatives: the same arguments as ``fun``, one dense result with the
-    rows (u[, q_hat]) and the columns of the inputs in the order of the arguments
-    (``fmus/models/controller/model.c`` maps them to value references)."""
+    """CasADi's forward derivative of the law's outputs w.r.t. its FMU inputs, for the
+    FMU's directional derivatives: the same arguments as ``fun`` and a seed on the inputs
+    (in the order of the arguments; ``fmus/models/controller/model.c`` maps them to value
+    references), one dense result ``J seed`` with the rows (u[, q_hat]).  ``jtimes`` of
+    the call uses the law's own forward function: C of the size of a few evaluations
+    (the whole Jacobian, symbolically, is 13 times the law's C)."""
     import casadi as ca
 
     ins = [ca.MX.sym(fun.name_in(i), fun.size_in(i)) for i in range(fun.n_in())]
@@ -336,7 +339,9 @@ def _law_jacobian(fun, estimator: bool, name: str):
     cols, rows = _JAC_BLOCKS[estimator]
     y = ca.vertcat(*(outs[i] for i in rows))
     z = ca.vertcat(*(ins[i] for i in cols))
-    return ca.Function(name, ins, [ca.densify(ca.jacobian(y, z))], fun.name_in(), ["jac"])
+    seed = ca.MX.sym("seed", z.shape[0])
+    return ca.Function(name, [*ins, seed], [ca.densify(ca.jtimes(y, z, seed))],
+                       [*fun.name_in(), "seed"], ["jac_seed"])
 
 
 def build_controller_fmu(robot, config, table: ReferenceTable, out_dir, fmi_version: int = 2,
