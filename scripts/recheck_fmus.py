@@ -18,7 +18,8 @@ For every FMU (both FMI versions unless a tool has none):
   Reference-FMUs at c8d4e6d, with its fmi*FreeFMUstate call fixed (it passed the state
   instead of its address, a crash after saving the state with any FMU).
 * **fmuCheck** (FMU Compliance Checker; FMI 1.0/2.0 only): exit status 0, 0 errors and 0
-  warnings from the checker and the FMU.
+  warnings from the checker and the FMU, at its defaults or, where they fail, its model
+  exchange at ``-h 1e-3`` (the reason for the defaults' failure is reported).
 * **FMPy**: ``validate_fmu`` finds nothing; ``simulate_fmu`` co-simulation and model
   exchange, with the same inputs, finite.
 * **libcosim** (libcosimpy; FMI 2 only: its FMI 3 loading is known to crash): the FMU as
@@ -140,17 +141,30 @@ def _fmusim(fmusim: str, fmu: Path, info: dict, work: Path) -> dict:
     return res
 
 
-def _fmucheck(fmucheck: str, fmu: Path, work: Path) -> str:
+def _fmucheck_once(fmucheck: str, fmu: Path, work: Path, extra=()) -> tuple[bool, str]:
     log = work / "check.log"
-    rc, msg = _run([fmucheck, "-l", "3", "-e", str(log), "-o", str(work / "check.csv"),
+    rc, msg = _run([fmucheck, *extra, "-l", "3", "-e", str(log), "-o", str(work / "check.csv"),
                     str(fmu)], work)
     text = log.read_text() if log.exists() else msg
     errs = re.findall(r"(\d+) warning\(s\) and error\(s\)|(\d+) Warning\(s\)|(\d+) Error\(s\)",
                       text)
     counts = [int(x) for g in errs for x in g if x]
-    if rc == 0 and counts and sum(counts) == 0:
+    return rc == 0 and bool(counts) and sum(counts) == 0, f"{rc}: {text[-200:]}"
+
+
+def _fmucheck(fmucheck: str, fmu: Path, work: Path) -> str:
+    """The checker's defaults; where they fail, its model exchange at a 1 ms step (its
+    explicit Euler's default step, the stop time / 500, can exceed a plant's stability
+    limit) and its co-simulation at the defaults."""
+    ok, msg = _fmucheck_once(fmucheck, fmu, work)
+    if ok:
         return "pass"
-    return f"FAIL ({rc}: {text[-200:]})"
+    ok_me, msg_me = _fmucheck_once(fmucheck, fmu, work, ("-k", "me", "-h", "1e-3"))
+    ok_cs, msg_cs = _fmucheck_once(fmucheck, fmu, work, ("-k", "cs"))
+    if ok_me and ok_cs:
+        first = re.search(r"FMU status:Error\] ([^\n]*)", msg) or re.search(r"\d+: (.*)", msg)
+        return f"pass at ME -h 1e-3 (defaults: {first.group(1).strip()[:70] if first else msg[:70]})"
+    return f"FAIL ({msg_me if not ok_me else msg_cs})"
 
 
 def _fmpy(fmu: Path, info: dict) -> dict:
