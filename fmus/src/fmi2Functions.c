@@ -204,7 +204,7 @@ fmi2Status fmi2DeSerializeFMUstate(fmi2Component c, const fmi2Byte b[], size_t n
     RET(deserializeState(C, (const unsigned char *)b, n, (void **)s));
 }
 /* FMI 2.0 2.1.9: dz = J dv for the unknowns z (outputs, derivatives) w.r.t. the
- * knowns v (states, inputs, parameters), from CasADi's AD of the model */
+ * knowns v (states, inputs, parameters), by the model (model_directionalDerivative) */
 fmi2Status fmi2GetDirectionalDerivative(fmi2Component c, const fmi2ValueReference z[],
                                         size_t nz, const fmi2ValueReference v[], size_t nv,
                                         const fmi2Real dv[], fmi2Real dz[]) {

@@ -294,8 +294,8 @@ fmi3Status fmi3DeserializeFMUState(fmi3Instance instance, const fmi3Byte b[], si
     RET(deserializeState(C, (const unsigned char *)b, size, (void **)s));
 }
 /* FMI 3.0 2.2.11: J seed (directional) and seed^T J (adjoint) for the unknowns
- * (outputs, derivatives) w.r.t. the knowns (states, inputs, parameters), from
- * CasADi's AD of the model; all variables are scalars, so nSeed = nKnowns
+ * (outputs, derivatives) w.r.t. the knowns (states, inputs, parameters), by the
+ * model (model_directionalDerivative); all variables are scalars, so nSeed = nKnowns
  * (directional) or nUnknowns (adjoint) */
 static fmi3Status derivative(fmi3Instance instance, const char *f, bool adjoint,
                              const fmi3ValueReference u[], size_t nu,

@@ -56,7 +56,9 @@ class _Spec:
     tolerance: float = 1e-6             # DefaultExperiment: a model-exchange solver's tolerance
     key_material: bytes = b""
     # fmi2GetDirectionalDerivative / fmi3GetDirectionalDerivative and GetAdjointDerivative
-    # (the model's C implements them: the plant, from CasADi's AD of its equations)
+    # (the model's C implements them: the plant and the controller from CasADi's AD of
+    # their generated functions, the regulator and sensors as their partials at the
+    # current instant, productOfPartials in fmus/src/common.c)
     directional_derivatives: bool = False
 
     def add(self, v: _V) -> int:
