@@ -209,7 +209,7 @@ def _me_fixed_grid(sample_events, stop=1.0, h=2.5e-4):
 
 
 def test_regulator_me_events_only_where_the_set_point_changes():
-    """sample_events = on_change (the default) gives the trajectory of a time event at
+    """sample_events = on_change gives the trajectory of a time event at
     every sample bit for bit -- the same importer, commands changing between samples,
     the rate limit and the saturation active -- with fewer events: only where the
     delayed set point moves (here ~650 of 1000 a second: the commands change at
@@ -235,7 +235,7 @@ def test_regulator_me_at_rest_has_one_event_per_delay():
     n = [0]
     enter = fmu.enterEventMode
     fmu.enterEventMode = lambda *a, **k: (n.__setitem__(0, n[0] + 1), enter(*a, **k))[1]
-    rest = {"seg1.p1": 2e4, "seg1.p1_cmd": 2e4}
+    rest = {"seg1.p1": 2e4, "seg1.p1_cmd": 2e4, "sample_events": 1}  # on_change
     r = simulate_fmu(d, model_description=md, fmu_instance=fmu, fmi_type="ModelExchange",
                      stop_time=1.0, output_interval=1e-2, start_values=rest, output=["seg1.p1"])
     fmu.freeInstance()

@@ -39,10 +39,10 @@ def _regulator_spec(n: int, identifier: str) -> _Spec:
     s = _new_spec("regulator", identifier,
                   f"Pressure regulators (Festo VEAB-like), {n} channels: saturation, "
                   "sampled transport delay, rate limit, 1st/2nd-order lag; model exchange "
-                  "has time events only where the delayed set point changes (and one per "
-                  "delay at rest): sample_events = on_change, for a command that changes "
-                  "at events or communication points; every_sample for a continuously "
-                  "varying command (a time event per sample, sample_rate 1 kHz)")
+                  "has a time event per sample (sample_rate 1 kHz; sample_events = "
+                  "every_sample, the default), or with sample_events = on_change only "
+                  "where the delayed set point changes (and one per delay at rest), for a "
+                  "command that changes at events or communication points")
     m = s.macros
     m["N_CH"] = n
     _constant(s, "n_channels", "Number of channels (bellows)", n, type="Integer")
@@ -62,7 +62,7 @@ def _regulator_spec(n: int, identifier: str) -> _Spec:
                         1000.0, 1.0, 1e6, tunable=False)
     m["VR_SAMPLE_EVENTS"] = _enum_param(
         s, "sample_events", "Model exchange: which delay-line samples are time events "
-        "(co-simulation takes every sample internally either way)", 1, "SampleEvents",
+        "(co-simulation takes every sample internally either way)", 0, "SampleEvents",
         (("every_sample", "every sample (exact for a continuously varying command)"),
          ("on_change", "only samples where the delayed set point changes, and at least one per "
           "delay: the command is held as last set (exact for a command that changes at events "
