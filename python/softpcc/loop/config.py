@@ -87,6 +87,10 @@ class LoopConfig:
     camera: dict = field(default_factory=dict)
     estimator: str = "kalman"
     process_noise: float = 50.0
+    prediction: str = "constant_velocity"
+    """The estimator's prediction: ``"constant_velocity"`` or ``"model"`` (the robot's dynamics
+    with the delivered pressures and the disturbance observer's force,
+    :func:`softpcc.loop.control.dob_model_acceleration_function`)."""
     camera_std: float = 2e-4
     imu_std: float = 0.0035
     fmi_version: int = 2
@@ -173,6 +177,7 @@ def loop_config(sc) -> LoopConfig:
                       program=program, repetitive=rep, feedforward_correction=learned,
                       regulator=regulator, imu=imu, camera=camera,
                       estimator=sc.estimator.kind, process_noise=50.0 * sc.estimator.process_noise,
+                      prediction=sc.estimator.prediction,
                       camera_std=cm.noise_std, imu_std=im.noise_std,
                       fmi_version=sc.simulation.fmi_version, interface=sc.simulation.interface,
                       plant_parameters=pars,

@@ -515,3 +515,58 @@ def disturbance_observer_function(robot: Robot, dyn, n_delay: int, n_lag: int = 
                        [out[:ns], out[ns:ns + nu], out[ns + nu:ns + 2 * nu], out[ns + 2 * nu:]],
                        ["s", "q", "qd", "u", "q_r", "par", "h", "p"],
                        ["s_next", "du", "g", "theta"])
+
+
+@lru_cache(maxsize=32)
+def dob_model_acceleration_function(robot: Robot, dyn, n_delay: int, n_lag: int = 0
+                                    ) -> ca.Function:
+    """The model's mean acceleration over the period ahead, for the estimator's prediction.
+
+    From the estimate ``q, qd`` at ``t_{k-1}``, the pressure delivered over
+    ``[t_{k-1}, t_k]`` as the observer's regulator model holds it (``y_{k-1}``,
+    the one :func:`disturbance_observer_function` balances that period against
+    when ``n_lag = 0``) and the observer's current estimate ``theta = (f, g)``,
+    the generalised force the model does not hold in its state::
+
+        F(q, qd) = H (y (1 - g)) + J(q)^T f - C(q, qd) qd - G(q) - K(q) - D qd
+
+    (all from :mod:`softpcc.model.dynamics`; ``f`` and ``g`` taken only from
+    ``k_on`` steps on, ``par`` as the observer's: a ``k_on`` never reached gives
+    the model with the delivered pressure alone), one step of the implicit
+    midpoint rule (the plant's), linearised about ``q, qd`` in the stiffness
+    ``K_q = d(G + K)/dq`` and the damping ``D_v = dD/dqd``::
+
+        (M + h/2 D_v + h^2/4 K_q) dqd = h (F(q, qd) - h/2 K_q qd)
+
+    returned as ``qdd = dqd / h`` (so ``qd + h qdd`` and ``q + h qd + h^2/2 qdd``
+    are the midpoint rule's ``qd_{k}`` and ``q_k``).  An explicit step is unstable at
+    the loop's rate: E1's bending damping makes a pole at -670 /s, ``h lambda`` = -2.7
+    at 250 Hz; the midpoint rule is A-stable.  With ``h = 0``: the forward dynamics.
+
+    Returns
+    -------
+    casadi.Function
+        ``(s, q, qd, par, h, p) -> qdd``; ``s`` the observer's state
+        (:func:`dob_state_size`).
+    """
+    n, nu = dyn.n, dyn.nu
+    m = dob_parameter_count(dyn)
+    s = ca.SX.sym("s", dob_state_size(dyn, n_delay, n_lag))
+    q, qd = ca.SX.sym("q", n), ca.SX.sym("qd", n)
+    par, h, p = ca.SX.sym("par", 4), ca.SX.sym("h"), ca.SX.sym("p", len(dyn.p0))
+    o = 2 * n
+    R, b = ca.reshape(s[o:o + m * m], m, m), s[o + m * m:o + m * m + m]
+    ys = s[o + m * m + m + (n_delay + 1) * nu:-1]  # y_k, y_{k-1}, ..
+    on = s[-1] >= par[2]
+    theta = ca.if_else(on, ca.solve(R, b), ca.SX.zeros(m))
+    y = ys[nu:2 * nu] * (1 - theta[3:])
+    kw = dict(q=q, qd=qd, p=p)
+    GK = call_named(dyn.G, **kw) + call_named(dyn.K, **kw)
+    D = call_named(dyn.D, **kw)
+    F = (ca.mtimes(call_named(dyn.H, **kw), y) + ca.mtimes(_tip_jacobian(dyn)(q, p).T, theta[:3])
+         - call_named(dyn.Cqd, **kw) - GK - D)
+    Kq, Dv = ca.jacobian(GK, q), ca.jacobian(D, qd)
+    A = call_named(dyn.M, **kw) + (h / 2) * Dv + (h * h / 4) * Kq
+    qdd = ca.solve(A, F - (h / 2) * ca.mtimes(Kq, qd))
+    return ca.Function("dob_qdd", [s, q, qd, par, h, p], [ca.cse(qdd)],
+                       ["s", "q", "qd", "par", "h", "p"], ["qdd"])

@@ -154,7 +154,7 @@ def rpy_matrix_sym(rpy):
 
 
 @lru_cache(maxsize=32)
-def filter_function(robot: Robot) -> ca.Function:
+def filter_function(robot: Robot, accel: bool = False) -> ca.Function:
     """One estimator period as a CasADi function (compiled for the loop).
 
     Inputs: ``x = (q, qd, P00, P01, P11)`` (5n), the camera frame
@@ -166,6 +166,18 @@ def filter_function(robot: Robot) -> ca.Function:
     Order: predict by ``dt``; camera update of every segment whose marker
     and all earlier markers are visible; IMU update of the tip segment's
     bending (its base frame from the camera frame).
+
+    ``accel``: one more input, ``qdd`` (n), the state's acceleration over the
+    period, by which the prediction moves (``q += dt qd + dt^2 qdd / 2``, ``qd +=
+    dt qdd``): the model-based prediction (``[estimator] prediction = "model"``,
+    the acceleration from :mod:`softpcc.model.dynamics` in
+    :func:`softpcc.loop.master.loop_step_dob_function`); with ``qdd = 0`` the
+    constant-velocity one.  With ``accel`` also ``age`` = (camera, IMU): how old
+    their samples are when they arrive [s] (the camera's latency); a sample is
+    compared with the estimate back-predicted to when it was taken (``q - a qd +
+    a^2 qdd / 2``), the correction applied now.  The covariance is propagated as for constant velocity
+    either way (the model's Jacobian left out: the gains stay those of the filter
+    the noise levels were chosen for).
     """
     N, k = robot.n_segments, robot.n_ik
     n = N * k
@@ -177,22 +189,30 @@ def filter_function(robot: Robot) -> ca.Function:
     r = ca.SX.sym("r", n + 1)
     Q = ca.SX.sym("Q", 3 * n)
     dt = ca.SX.sym("dt")
+    qdd, age = ca.SX.sym("qdd", n), ca.SX.sym("age", 2)
     q, qd, P00, P01, P11 = (x[i * n:(i + 1) * n] for i in range(5))
-    # predict (constant velocity)
-    q = q + dt * qd
+    # predict (constant velocity, or by the acceleration given)
+    if accel:
+        q, qd = q + dt * qd + (0.5 * dt * dt) * qdd, qd + dt * qdd
+    else:
+        q = q + dt * qd
     P00 = P00 + dt * (2 * P01 + dt * P11) + Q[:n]
     P01 = P01 + dt * P11 + Q[n:2 * n]
     P11 = P11 + Q[2 * n:]
     Rt = ca.vec(rpy_matrix_sym(rpy).T)  # row-major, as reconstruction_function expects
     q_cam, bend = reconstruction_function(robot)(markers, Rt)
 
-    def update(idx, z, rv, gate):
+    qdd_s = ca.vertsplit(qdd)
+
+    def update(idx, z, rv, gate, a=0.0):
         nonlocal q, qd, P00, P01, P11
         q, qd, P00, P01, P11 = (ca.vertsplit(v) for v in (q, qd, P00, P01, P11))
         for i, zi, ri, gi in zip(idx, z, rv, gate):
             S = P00[i] + ri
             k0, k1 = gi * P00[i] / S, gi * P01[i] / S
-            innov = ca.if_else(gi > 0.5, zi - q[i], 0.0)  # no NaN from an unused sample
+            # a sample ``a`` old is compared with the estimate back-predicted to when it was taken
+            seen = q[i] - a * qd[i] + (0.5 * a * a) * qdd_s[i] if accel else q[i]
+            innov = ca.if_else(gi > 0.5, zi - seen, 0.0)  # no NaN from an unused sample
             q[i] += k0 * innov
             qd[i] += k1 * innov
             P11[i] -= k1 * P01[i]
@@ -204,12 +224,13 @@ def filter_function(robot: Robot) -> ca.Function:
     for i in range(N):
         seen = seen * (visible[i] > 0.5)
         gates += [new_cam * seen] * k
-    update(range(n), ca.vertsplit(q_cam), ca.vertsplit(r[:n]), gates)
+    update(range(n), ca.vertsplit(q_cam), ca.vertsplit(r[:n]), gates, age[0])
     tip = range((N - 1) * k + 1, n)
-    update(tip, ca.vertsplit(bend), [r[n]] * (k - 1), [new_imu] * (k - 1))
+    update(tip, ca.vertsplit(bend), [r[n]] * (k - 1), [new_imu] * (k - 1), age[1])
     out = ca.vertcat(q, qd, P00, P01, P11)
-    return ca.Function("kalman", [x, markers, visible, rpy, new_cam, new_imu, r, Q, dt], [out],
-                       ["x", "markers", "visible", "rpy", "new_cam", "new_imu", "r", "Q", "dt"],
+    ins = [x, markers, visible, rpy, new_cam, new_imu, r, Q, dt] + ([qdd, age] if accel else [])
+    names = ["x", "markers", "visible", "rpy", "new_cam", "new_imu", "r", "Q", "dt"]
+    return ca.Function("kalman", ins, [out], names + (["qdd", "age"] if accel else []),
                        ["x_next"])
 
 

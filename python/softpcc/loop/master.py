@@ -48,7 +48,7 @@ from softpcc.outputs import progress as progress_mod
 
 
 @lru_cache(maxsize=32)
-def loop_step_function(robot: Robot, dyn) -> ca.Function:
+def loop_step_function(robot: Robot, dyn, accel: bool = False) -> ca.Function:
     """One control period of the master's Python side as one CasADi function.
 
     The estimator (:func:`softpcc.loop.estimation.filter_function`) followed by
@@ -62,9 +62,11 @@ def loop_step_function(robot: Robot, dyn) -> ca.Function:
         Inputs: those of the filter, then ``q_true, qd_true, use_true``,
         ``ref = (q_d, qd_d, u_ff)`` and the law's ``kp, kv, p``; outputs
         ``x_next`` (filter state),
-        ``u`` (commanded pressures) and ``q_hat``.
+        ``u`` (commanded pressures) and ``q_hat``.  ``accel``: the filter's
+        prediction input ``qdd`` (:func:`softpcc.loop.estimation.filter_function`)
+        follows the filter's inputs.
     """
-    F = filter_function(robot)
+    F = filter_function(robot, accel)
     C = control_function(robot, dyn)
     n = dyn.n
     # SX throughout: the filter and the law are inlined into one expression
@@ -88,7 +90,8 @@ def loop_step_function(robot: Robot, dyn) -> ca.Function:
 
 
 @lru_cache(maxsize=32)
-def loop_step_task_function(robot: Robot, dyn, model: str = "polygon") -> ca.Function:
+def loop_step_task_function(robot: Robot, dyn, model: str = "polygon",
+                            accel: bool = False) -> ca.Function:
     """:func:`loop_step_function` with the task-space outer loop before the law.
 
     :func:`softpcc.loop.control.task_space_function` corrects the reference
@@ -103,7 +106,7 @@ def loop_step_task_function(robot: Robot, dyn, model: str = "polygon") -> ca.Fun
     """
     from softpcc.loop.control import task_space_function
 
-    L = loop_step_function(robot, dyn)
+    L = loop_step_function(robot, dyn, accel)
     T = task_space_function(robot, dyn, model)
     n = dyn.n
     ins = [ca.SX.sym(L.name_in(i), L.size_in(i)) for i in range(L.n_in())]
@@ -131,7 +134,8 @@ def loop_step_task_function(robot: Robot, dyn, model: str = "polygon") -> ca.Fun
 
 @lru_cache(maxsize=32)
 def loop_step_dob_function(robot: Robot, dyn, n_delay: int, task: bool = False,
-                           model: str = "polygon", n_lag: int = 0) -> ca.Function:
+                           model: str = "polygon", n_lag: int = 0,
+                           prediction: str = "constant_velocity") -> ca.Function:
     """:func:`loop_step_function` (or, ``task``, :func:`loop_step_task_function`) with the
     joint-level disturbance observer (:func:`softpcc.loop.control.disturbance_observer_function`).
 
@@ -143,10 +147,18 @@ def loop_step_dob_function(robot: Robot, dyn, n_delay: int, task: bool = False,
     added to the row's feedforward pressures before the law; the state is then
     updated with this period's estimate (the true state when ``use_true``) and
     command.  Extra input ``dob`` = ``(alpha, a, k_on, f)``.
-    """
-    from softpcc.loop.control import disturbance_observer_function
 
-    L = loop_step_task_function(robot, dyn, model) if task else loop_step_function(robot, dyn)
+    ``prediction = "model"``: the estimator predicts with the model's acceleration
+    (:func:`softpcc.loop.control.dob_model_acceleration_function`: the pressure the
+    observer's regulator model delivers, the force it estimates) instead of constant
+    velocity.
+    """
+    from softpcc.loop.control import (disturbance_observer_function,
+                                      dob_model_acceleration_function)
+
+    accel = prediction == "model"
+    L = (loop_step_task_function(robot, dyn, model, accel) if task
+         else loop_step_function(robot, dyn, accel))
     B = disturbance_observer_function(robot, dyn, n_delay, n_lag)
     n, nu = dyn.n, dyn.nu
     nf = L.size_in(L.index_in("x"))[0]
@@ -154,15 +166,19 @@ def loop_step_dob_function(robot: Robot, dyn, n_delay: int, task: bool = False,
     nr = L.size_in(L.index_in("ref"))[0]
     grow = {"x": nf + ns, "ref": nr + n}
     ins = [ca.SX.sym(L.name_in(i), grow.get(L.name_in(i), L.size_in(i)))
-           for i in range(L.n_in())]
-    by = dict(zip(L.name_in(), ins))
+           for i in range(L.n_in()) if L.name_in(i) != "qdd"]
+    names = [nm for nm in L.name_in() if nm != "qdd"]
+    by = dict(zip(names, ins))
     par = ca.SX.sym("dob", 4)
     x, ref, p, dt = by["x"], by["ref"], by["p"], by["dt"]
     s, q_r = x[nf:], ref[nr:]
     _, du, g, _ = B(s, ca.SX.zeros(n), ca.SX.zeros(n), ca.SX.zeros(nu), q_r, par, 1.0, p)
     ref_c = ca.vertcat(ref[:2 * n], ref[2 * n:nr] + du)
     swap = {"x": x[:nf], "ref": ref_c}
-    outs = L(*[swap.get(nm, v) for nm, v in zip(L.name_in(), ins)])
+    if accel:
+        A = dob_model_acceleration_function(robot, dyn, n_delay, n_lag)
+        swap["qdd"] = A(s, x[:n], x[n:2 * n], par, dt, p)
+    outs = L(*[swap.get(nm, by.get(nm)) for nm in L.name_in()])
     # the command made up for what the bellows lose, within the regulators' range
     u = ca.vertcat(*[limit_pressures(outs[1][3 * i:3 * i + 3] / (1 - g[3 * i:3 * i + 3]),
                                      robot.p_min, robot.p_max)
@@ -175,7 +191,7 @@ def loop_step_dob_function(robot: Robot, dyn, n_delay: int, task: bool = False,
     # estimate and the command (its step count is then 0: no update)
     s_next = B(s, q_hat, qd_hat, u, q_r, par, ca.fmax(dt, 1e-300), p)[0]
     return ca.Function("loop_step_dob", ins + [par], [ca.vertcat(xf_next, s_next), u, *outs[2:]],
-                       list(L.name_in()) + ["dob"], list(L.name_out()))
+                       names + ["dob"], list(L.name_out()))
 
 
 def task_space_lead(cfg: LoopConfig) -> float:
@@ -193,8 +209,10 @@ def task_space_on(cfg: LoopConfig) -> bool:
 
 
 def dob_on(cfg: LoopConfig) -> bool:
-    """Whether the loop runs the joint-level disturbance observer (``cfg.dob_bandwidth > 0``)."""
-    return cfg.dob_bandwidth > 0.0
+    """Whether the loop runs the joint-level disturbance observer's state (``cfg.dob_bandwidth
+    > 0``, or the estimator's model-based prediction, which takes the delivered pressure from
+    the observer's regulator model: then, without a bandwidth, it never compensates)."""
+    return cfg.dob_bandwidth > 0.0 or cfg.prediction == "model"
 
 
 def dob_delay_steps(cfg: LoopConfig) -> int:
@@ -211,8 +229,11 @@ against 9.4 mN RMS sideways without, filtered at 2 rad/s)."""
 
 
 def dob_lag_steps(cfg: LoopConfig) -> int:
-    """:data:`DOB_ESTIMATE_LAG` in control periods; 0 when the law is fed the true state."""
-    return 0 if cfg.estimator == "true" else int(round(DOB_ESTIMATE_LAG / cfg.step))
+    """:data:`DOB_ESTIMATE_LAG` in control periods; 0 when the law is fed the true state or
+    the estimator predicts with the model (its estimate does not lag: BENCHMARKS.md)."""
+    if cfg.estimator == "true" or cfg.prediction == "model":
+        return 0
+    return int(round(DOB_ESTIMATE_LAG / cfg.step))
 
 
 def dob_reference_rows(reference: Reference, cfg: LoopConfig) -> np.ndarray:
@@ -229,8 +250,10 @@ def dob_parameters(cfg: LoopConfig) -> np.ndarray:
     delay's fraction of a period beyond :func:`dob_delay_steps`."""
     h, lag = cfg.step, cfg.dob_regulator[1]
     frac = min(max(cfg.dob_regulator[0] / h - dob_delay_steps(cfg), 0.0), 1.0)
+    # without a bandwidth (the model-based prediction alone) the observer never acts
+    k_on = math.ceil(cfg.transient / h - 1e-9) if cfg.dob_bandwidth > 0 else 1e300
     return np.array([-math.expm1(-cfg.dob_bandwidth * h), math.exp(-h / lag) if lag > 0 else 0.0,
-                     math.ceil(cfg.transient / h - 1e-9), frac])
+                     k_on, frac])
 
 
 def _capture_steps(cfg: LoopConfig, K: int) -> np.ndarray:
@@ -405,7 +428,7 @@ def _loop_step(robot: Robot, dyn, reference: Reference, cfg: LoopConfig, w: _Wir
     h = cfg.step
     if dob_on(cfg):
         fun = loop_step_dob_function(robot, dyn, dob_delay_steps(cfg), task_space_on(cfg),
-                                     cfg.ik_model, dob_lag_steps(cfg))
+                                     cfg.ik_model, dob_lag_steps(cfg), cfg.prediction)
     else:
         fun = (loop_step_task_function(robot, dyn, cfg.ik_model) if task_space_on(cfg)
                else loop_step_function(robot, dyn))
@@ -424,6 +447,10 @@ def _loop_step(robot: Robot, dyn, reference: Reference, cfg: LoopConfig, w: _Wir
         S["dob"][:] = dob_parameters(cfg)
         S["x"][len(init["x"]):] = dob_initial_state(robot, dyn, dob_delay_steps(cfg),
                                                     reference.q[0], dob_lag_steps(cfg))
+    if "age" in S:  # the model-based prediction: a camera frame is its latency old, an
+        # IMU sample one period (the FMU read after the step that sampled it; measured: 0 ms
+        # lag against 4 ms with 0)
+        S["age"][:] = (sensor_rates(cfg)[2], h)
     S["dt"][:] = 0.0  # no prediction before the first sample
     S["use_true"][:] = cfg.estimator == "true"
     S["kp"][:] = np.broadcast_to(cfg.controller.kp, (n,))

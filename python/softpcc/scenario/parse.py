@@ -660,9 +660,11 @@ def _parse_sensors(file: str, data: Any, units: Units, seed: int) -> SensorsSpec
 
 
 def _parse_estimator(file: str, data: Any) -> EstimatorSpec:
-    s = _Section(file, "[estimator]", data, ("kind", "process_noise"))
+    s = _Section(file, "[estimator]", data, ("kind", "process_noise", "prediction"))
     return EstimatorSpec(kind=s.string("kind", "kalman", ("kalman", "direct", "true")),
-                         process_noise=s.number("process_noise", 1.0, ge=0.0))
+                         process_noise=s.number("process_noise", 1.0, ge=0.0),
+                         prediction=s.string("prediction", "constant_velocity",
+                                             ("constant_velocity", "model")))
 
 
 def _parse_simulation(file: str, data: Any, rate_hz: float, n_q: int) -> SimulationSpec:

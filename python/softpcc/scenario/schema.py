@@ -142,7 +142,10 @@ top level ``robot_file``
 ``[estimator]``
     ``kind`` = "kalman" | "direct" | "true" ["kalman"; "direct": sensors
     inverted without filtering; "true": the plant's state, no sensors],
-    ``process_noise`` (>= 0) [1.0].
+    ``process_noise`` (>= 0) [1.0], ``prediction`` = "constant_velocity" |
+    "model" ["constant_velocity"; "model": the Kalman filter predicts with the
+    robot's dynamics, driven by the pressures the regulators' model delivers and
+    the disturbance observer's force, so it does not lag on the nominal plant].
 ``[simulation]``
     ``fmi_version`` = 2 | 3 [2], ``interface`` = "cs" | "me" ["cs"],
     ``step`` (s > 0) [1/rate_hz], ``seed`` (int >= 0) [0], ``q0`` (list of
@@ -461,6 +464,7 @@ class EstimatorSpec:
 
     kind: str = "kalman"
     process_noise: float = 1.0
+    prediction: str = "constant_velocity"
 
 
 @dataclass(frozen=True)
