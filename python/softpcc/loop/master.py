@@ -236,6 +236,20 @@ def dob_lag_steps(cfg: LoopConfig) -> int:
     return int(round(DOB_ESTIMATE_LAG / cfg.step))
 
 
+def sample_ages(cfg: LoopConfig) -> tuple[float, float]:
+    """[s] how old a camera frame and an IMU sample are, on average, when the estimator takes
+    them (the model-based prediction's ``age``, :func:`softpcc.loop.estimation.filter_function`).
+
+    A frame captured at ``c`` holds the plant's output at the start of the period holding
+    ``c`` (half a period earlier on average), arrives ``latency`` later and is read at the
+    next period's start (half a period later): ``latency + h``.  An IMU sample is read one
+    period after the step that sampled it: ``h``.  (Measured on E1, noise on: with the IMU's
+    age 0 the bending's estimate lags 4 ms, with ``h`` 0 ms; the camera's ``latency + h``
+    against ``latency`` halves the observer's nominal cost at 1 rad/s, BENCHMARKS.md.)
+    """
+    return sensor_rates(cfg)[2] + cfg.step, cfg.step
+
+
 def dob_reference_rows(reference: Reference, cfg: LoopConfig) -> np.ndarray:
     """Per step, the reference pose where that step's command acts: previewed by the
     regulators' delay and lag (:func:`task_space_lead`), the last row held."""
@@ -447,10 +461,8 @@ def _loop_step(robot: Robot, dyn, reference: Reference, cfg: LoopConfig, w: _Wir
         S["dob"][:] = dob_parameters(cfg)
         S["x"][len(init["x"]):] = dob_initial_state(robot, dyn, dob_delay_steps(cfg),
                                                     reference.q[0], dob_lag_steps(cfg))
-    if "age" in S:  # the model-based prediction: a camera frame is its latency old, an
-        # IMU sample one period (the FMU read after the step that sampled it; measured: 0 ms
-        # lag against 4 ms with 0)
-        S["age"][:] = (sensor_rates(cfg)[2], h)
+    if "age" in S:  # the model-based prediction: how old a sample is when the law takes it
+        S["age"][:] = sample_ages(cfg)
     S["dt"][:] = 0.0  # no prediction before the first sample
     S["use_true"][:] = cfg.estimator == "true"
     S["kp"][:] = np.broadcast_to(cfg.controller.kp, (n,))
