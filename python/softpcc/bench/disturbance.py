@@ -14,6 +14,9 @@ FMU (``[disturbance]``).  Per case, four controllers, each co-simulated once:
   chosen in co-simulation by :func:`softpcc.design.tuning.dob.design_dob` (the best RMS
   after the event with the nominal tracking within 10 %, else the best nominal);
   ``scenario+dob(true state)``: the same fed the plant's state (a perfect estimate);
+  ``scenario+dob(model estimate)``: the same on the Kalman filter that predicts with the
+  robot's dynamics (``[estimator] prediction = "model"``), and ``scenario(model
+  estimate)`` that filter alone;
 * ``scenario+task`` and ``tuned+task``: the same with the task-space outer
   loop, its integral gain designed by python-control for that joint loop
   (:func:`softpcc.design.tuning.linear.design_task_space`: phase margin
@@ -77,11 +80,12 @@ def task_design(sc, cfg, kp, kv) -> dict:
 
 
 
-def _run(sc, cfg, kp, kv, task=(0.0, 0.0), dob=0.0, estimator=None):
+def _run(sc, cfg, kp, kv, task=(0.0, 0.0), dob=0.0, estimator=None, prediction=None):
     from softpcc.loop.scenario_run import run_scenario
 
     c = dataclasses.replace(cfg, task_space=tuple(task), dob_bandwidth=float(dob),
                             estimator=estimator or cfg.estimator,
+                            prediction=prediction or cfg.prediction,
                             controller=dataclasses.replace(
         cfg.controller, kp=np.broadcast_to(np.asarray(kp, float), cfg.controller.kp.shape).copy(),
         kv=np.broadcast_to(np.asarray(kv, float), cfg.controller.kv.shape).copy()))
@@ -117,15 +121,22 @@ def run_case(name: str, gains=None, out: Path | None = None, tuned: bool = True)
         sets.append(("tuned", gains if gains is not None else _tuned_gains(sc)))
     t_start = sc.simulation.lead_in + sc.regulator.delay
     rows, curves = {}, {}
-    for lab, est in (("scenario+dob", None), ("scenario+dob(true state)", "true")):
-        design = design_dob(sc, cfg=dataclasses.replace(cfg, estimator=est or cfg.estimator))
-        w = design.bandwidth
-        res = _run(sc, cfg, kp0, kv0, dob=w, estimator=est)
+    for lab, est, pred in (("scenario+dob", None, None),
+                           ("scenario+dob(true state)", "true", None),
+                           ("scenario(model estimate)", None, "model"),
+                           ("scenario+dob(model estimate)", None, "model")):
+        c = dataclasses.replace(cfg, estimator=est or cfg.estimator,
+                                prediction=pred or cfg.prediction)
+        design = design_dob(sc, cfg=c) if "+dob" in lab else None
+        w = design.bandwidth if design is not None else 0.0
+        res = _run(sc, cfg, kp0, kv0, dob=w, estimator=est, prediction=pred)
         m = response_metrics(res.t, res["err"], t_event, t_start)
         rows[lab] = {**m, "failed": res.summary.get("failed"), "kp": np.asarray(kp0).tolist(),
                      "kv": np.asarray(kv0).tolist(), "task_ki": 0.0,
                      "dob_bandwidth": w, "estimator": est or cfg.estimator,
-                     "dob_design": design.to_dict()}
+                     "prediction": pred or cfg.prediction}
+        if design is not None:
+            rows[lab]["dob_design"] = design.to_dict()
         curves[lab] = (res.t, res["err"])
     for label, (kp, kv) in sets:
         design = task_design(sc, cfg, kp, kv)
@@ -160,7 +171,8 @@ def _figure(name, sc, t_event, curves, rows, out: Path) -> Path:
     ax = fig.subplots()
     styles = {"scenario": ("C0", "-"), "tuned": ("C1", "-"), "scenario+task": ("C0", "--"),
               "tuned+task": ("C1", "--"), "scenario+dob": ("C2", "-"),
-              "scenario+dob(true state)": ("C3", "-.")}
+              "scenario+dob(true state)": ("C3", "-."), "scenario(model estimate)": ("C4", ":"),
+              "scenario+dob(model estimate)": ("C5", "-")}
     same = "tuned" in rows and (rows["tuned"]["kp"] == rows["scenario"]["kp"]
                                 and rows["tuned"]["kv"] == rows["scenario"]["kv"])
     for lab, (t, e) in curves.items():
@@ -211,7 +223,7 @@ def redraw(result: dict, out) -> list[Path]:
         for lab, r in case["runs"].items():
             est = "true" if r.get("estimator") == "true" else None
             res = _run(sc, cfg, r["kp"], r["kv"], (0.0, r["task_ki"]), r.get("dob_bandwidth", 0.0),
-                       est)
+                       est, r.get("prediction"))
             curves[lab] = (res.t, res["err"])
         paths.append(_figure(name, sc, case["t_event"], curves, case["runs"], Path(out)))
     return paths

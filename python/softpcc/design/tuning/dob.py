@@ -14,6 +14,7 @@ level").
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -47,9 +48,12 @@ def response_metrics(t, err, t_event: float, t_start: float, window: float = WIN
         settle = None
     else:
         settle = float(t[rest][out_of_band[-1] + 1] - t_event)
-    return {"rms_after_m": float(np.sqrt(np.mean(e ** 2))),
-            "max_after_m": float(e.max()),
-            "nominal_rms_m": float(np.sqrt(np.mean(err[before] ** 2))),
+    def rms(x):  # a run that stopped (failed) before the window: infinitely bad
+        return float(np.sqrt(np.mean(x ** 2))) if x.size else math.inf
+
+    return {"rms_after_m": rms(e),
+            "max_after_m": float(e.max()) if e.size else math.inf,
+            "nominal_rms_m": rms(err[before]),
             "settle_s": settle}
 
 
