@@ -77,7 +77,8 @@ def test_compiled_loop_equals_python_master_on_every_scenario(name):
 @pytest.mark.parametrize("change", [
     {"estimator": "true"}, {"regulator_gain": 0.93}, {"multirate": False}, {"fmi_version": 3},
     {"estimator": "direct"}, {"dob_bandwidth": 10.0, "transient": 0.6},
-    {"dob_bandwidth": 10.0, "transient": 0.6, "estimator": "true"}])
+    {"dob_bandwidth": 10.0, "transient": 0.6, "estimator": "true"},
+    {"prediction": "model"}, {"prediction": "model", "dob_bandwidth": 2.0, "transient": 0.6}])
 def test_compiled_loop_equals_python_master_on_every_branch(change):
     sc, robot, cfg, ref = _setup("e1_circle.toml")
     cfg = dataclasses.replace(cfg, **change)
