@@ -245,7 +245,8 @@ def sample_ages(cfg: LoopConfig) -> tuple[float, float]:
     next period's start (half a period later): ``latency + h``.  An IMU sample is read one
     period after the step that sampled it: ``h``.  (Measured on E1, noise on: with the IMU's
     age 0 the bending's estimate lags 4 ms, with ``h`` 0 ms; the camera's ``latency + h``
-    against ``latency`` halves the observer's nominal cost at 1 rad/s, BENCHMARKS.md.)
+    against ``latency`` takes the observer's nominal cost at 2 rad/s from 1.6x to 1.17x,
+    BENCHMARKS.md.)
     """
     return sensor_rates(cfg)[2] + cfg.step, cfg.step
 
@@ -490,8 +491,9 @@ def _loop_step(robot: Robot, dyn, reference: Reference, cfg: LoopConfig, w: _Wir
             S["repetitive"] = _repetitive(robot, dyn, reference, cfg)
     elif cfg.program is not None or cfg.feedforward_correction is not None \
             or cfg.repetitive is not None or dob_on(cfg):
-        raise SoftPCCError("a pressure program, a learned feedforward, repetitive control "
-                           "or the disturbance observer needs the IK up front "
+        raise SoftPCCError("a pressure program, a learned feedforward, repetitive control, "
+                           "the disturbance observer or the model-based prediction "
+                           "([estimator] prediction = \"model\") needs the IK up front "
                            "([ik] online = false)")
     return step_fn, S
 
