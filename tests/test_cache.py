@@ -226,3 +226,29 @@ def test_fmus_found_again_without_building_the_plant_model_while_nothing_changed
     assert loop_fmus._looked_up(key) is not None
     first["imu"].write_bytes(first["imu"].read_bytes() + b"\0")
     assert loop_fmus._looked_up(key) is None
+
+
+def test_two_writes_of_one_fmu_at_once_leave_a_valid_fmu(tmp_path):
+    """Each writer zips into its own temporary file and renames it into place (a shared
+    ``.fmu.tmp`` let two runs' writes interleave into a corrupt FMU, which the cache kept).
+
+    The tree is large (incompressible 16 MB) so that the two writes overlap.
+    """
+    import os
+    import zipfile
+    from concurrent.futures import ThreadPoolExecutor
+
+    from softpcc.fmi.build import _write_zip
+
+    tree = tmp_path / "tree"
+    (tree / "binaries").mkdir(parents=True)
+    (tree / "modelDescription.xml").write_text("<fmiModelDescription/>")
+    (tree / "binaries" / "blob.so").write_bytes(os.urandom(16 << 20))
+    fmu = tmp_path / "out" / "x.fmu"
+    fmu.parent.mkdir()
+    with ThreadPoolExecutor(2) as pool:
+        list(pool.map(lambda _: _write_zip(tree, fmu), range(2)))
+    with zipfile.ZipFile(fmu) as z:
+        assert z.testzip() is None
+        assert sorted(z.namelist()) == ["binaries/blob.so", "modelDescription.xml"]
+    assert not list(fmu.parent.glob("*.tmp"))

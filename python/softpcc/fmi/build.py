@@ -35,6 +35,7 @@ import re
 import shutil
 import subprocess
 import tempfile
+import threading
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -499,9 +500,26 @@ def _cache_key(spec: _Spec, fmi_version: int,
     return h.hexdigest()[:32]
 
 
+def _private_tmp(path: Path) -> Path:
+    """A temporary name beside ``path`` that no other process or thread writes to.
+
+    Two runs building or copying the same FMU into one folder at once each write
+    their own file and rename it into place (``os.replace`` is atomic): with one
+    shared ``.tmp`` name their writes interleaved into a corrupt FMU, which the
+    cache then kept.
+    """
+    return path.with_name(f"{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")
+
+
+def _copy_atomic(src: Path, dst: Path) -> None:
+    tmp = _private_tmp(dst)
+    shutil.copyfile(src, tmp)
+    os.replace(tmp, dst)
+
+
 def _write_zip(tree: Path, fmu: Path) -> None:
     entries = sorted(p for p in tree.rglob("*") if p.is_file())
-    tmp = fmu.with_suffix(".fmu.tmp")
+    tmp = _private_tmp(fmu)
     with zipfile.ZipFile(tmp, "w", zipfile.ZIP_DEFLATED) as z:
         for p in entries:
             info = zipfile.ZipInfo(p.relative_to(tree).as_posix(), date_time=_ZIP_DATE)
@@ -524,15 +542,13 @@ def _build(spec: _Spec, out_dir: Path | str, fmi_version: int, cache: bool = Tru
     cached = _cache_dir() / f"{spec.identifier}-{key}.fmu"
     if cache and cached.is_file():
         if not (fmu.is_file() and fmu.read_bytes() == cached.read_bytes()):
-            shutil.copyfile(cached, fmu)
+            _copy_atomic(cached, fmu)
         return fmu
     with progress.step(f"building FMU {spec.identifier} (C code and gcc; cached for next time)"):
         _build_uncached(spec, fmu, fmi_version, plats)
     if cache:
         _cache_dir().mkdir(parents=True, exist_ok=True)
-        tmpc = cached.with_suffix(f".{os.getpid()}.tmp")
-        shutil.copyfile(fmu, tmpc)
-        os.replace(tmpc, cached)
+        _copy_atomic(fmu, cached)
     return fmu
 
 
