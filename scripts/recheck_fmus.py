@@ -55,6 +55,7 @@ def _describe(fmu: Path) -> dict:
         if sv.get("causality") == "input":
             unit = sv.get("unit") or next((c.get("unit") for c in sv if c.get("unit")), "")
             start = sv.get("start") or next((c.get("start") for c in sv if c.get("start")), "0")
+            start = {"true": "1", "false": "0"}.get(start, start)   # a Boolean's start
             inputs.append((sv.get("name"), unit or "", float(start)))
     return {"version": int(md.get("fmiVersion")[0]), "stop": float(de.get("stopTime")),
             "step": float(de.get("stepSize")), "inputs": inputs}

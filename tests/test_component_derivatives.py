@@ -237,8 +237,10 @@ def test_sensor_derivatives_are_zero_through_the_hold(e1_fmus, version, kind, me
 @pytest.mark.parametrize("version", (2, 3))
 def test_camera_in_initialisation_measures_its_inputs(e1_fmus, version):
     """In initialisation the camera's measured positions are the markers' positions at t0:
-    the identity, as the differences through the FMU show; the visibility (a
-    piecewise-constant flag) has derivative 0."""
+    the identity, as the differences through the FMU show; the visibility flags are
+    Booleans (no derivative: refused)."""
+    from fmpy.fmi1 import FMICallException
+
     inst = _Inst(e1_fmus[version]["camera"], version, False, init=False)
     inst._set({n: v for n, v in zip(_sensor_names(inst)[1], (0.01, -0.02, 0.06))})
     outs, ins = _sensor_names(inst)
@@ -250,6 +252,9 @@ def test_camera_in_initialisation_measures_its_inputs(e1_fmus, version):
     J_fd = inst.differences(meas, ins, lambda n: 1.0)
     np.testing.assert_allclose(J_fd, expect[:len(meas)], atol=1e-6)
     _check_adjoint(inst, outs, ins, J)
+    with pytest.raises(FMICallException):
+        inst.jacobian(["cam.seg1.visible"], ins[:1])
+    assert "cam.seg1.visible" in inst.log.errors()[-1]
 
 
 @pytest.mark.parametrize("version", (2, 3))
@@ -307,14 +312,16 @@ def _law_jacobian_at(fmu, inst: _Inst, q, qd) -> np.ndarray:
 def _controller_names(inst: _Inst, estimator: bool):
     outs = [v.name for v in inst.md.modelVariables if v.causality == "output"
             and (v.name.endswith("_cmd") or v.name.startswith("q_hat."))]
-    ins = [v.name for v in inst.md.modelVariables if v.causality == "input"]
+    ins = [v.name for v in inst.md.modelVariables if v.causality == "input"
+           and v.type in ("Real", "Float64")]     # not the Boolean cam.seg<i>.visible
     return outs, ins
 
 
 def _controller_point(inst: _Inst):
-    """Inputs near the start values, every one moved (q, qd; the estimator's sensors)."""
+    """Real inputs near the start values, every one moved (q, qd; the estimator's sensors)."""
     vals = {}
-    for i, v in enumerate(x for x in inst.md.modelVariables if x.causality == "input"):
+    for i, v in enumerate(x for x in inst.md.modelVariables if x.causality == "input"
+                          and x.type in ("Real", "Float64")):
         base = float(v.start or 0.0)
         if v.name.startswith("q."):
             base += (0.002 if v.name.endswith("eps") else 0.05) * np.sin(i + 1)
@@ -371,8 +378,11 @@ def test_controller_derivatives_are_the_laws_jacobian(plain_controllers, version
 @pytest.mark.parametrize("version", (2, 3))
 def test_estimator_controller_derivatives_match_differences(e1_fmus, version):
     """The controller with the Kalman estimator: at t0 d(p_cmd, q_hat) / d(markers,
-    visibility, rpy, q, qd) (CasADi's Jacobian of the estimator and law, generated) equals
-    the FMU's differences to 1e-6; the estimate moves with the sensors (not 0)."""
+    rpy, q, qd) (CasADi's Jacobian of the estimator and law, generated) equals
+    the FMU's differences to 1e-6; the estimate moves with the sensors (not 0).  The
+    Boolean visibility flags have no derivative: refused with the reason."""
+    from fmpy.fmi1 import FMICallException
+
     inst = _Inst(e1_fmus[version]["controller"], version, False)
     _controller_point(inst)
     outs, ins = _controller_names(inst, True)
@@ -383,6 +393,9 @@ def test_estimator_controller_derivatives_match_differences(e1_fmus, version):
     J_fd = inst.differences(outs, ins, lambda k: 100.0)
     assert _relative(J, J_fd) <= 1e-6
     _check_adjoint(inst, outs, ins, J)
+    with pytest.raises(FMICallException):
+        inst.jacobian(outs[:1], ["cam.seg1.visible"])
+    assert "cam.seg1.visible" in inst.log.errors()[-1]
 
 
 @pytest.mark.parametrize("version", (2, 3))

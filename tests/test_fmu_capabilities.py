@@ -168,6 +168,8 @@ def _inputs(md, k: int) -> dict:
     for i, v in enumerate(x for x in md.modelVariables if x.causality == "input"):
         if v.name.startswith("tip.R"):
             vals[v.name] = float(R[int(v.name[-2]) - 1, int(v.name[-1]) - 1])
+        elif v.type == "Boolean":       # a visibility flag: seen, and now and then lost
+            vals[v.name] = bool(np.sin(0.37 * k + i) > -0.5)
         else:
             amp = {"Pa": 2e4, "m": 0.03, "rad/s": 0.5}.get(v.unit, 0.1)
             vals[v.name] = amp * np.sin(0.37 * k + i) + (0.06 if v.name.endswith(".z") else 0)
@@ -214,8 +216,12 @@ class _Run:
             self._events()
 
     def _set(self, vals):
-        vrs = [self.vr[k] for k in vals]
-        (self.f.setReal if self.version == 2 else self.f.setFloat64)(vrs, list(vals.values()))
+        flags = {k: v for k, v in vals.items() if isinstance(v, bool)}
+        reals = {k: v for k, v in vals.items() if k not in flags}
+        vrs = [self.vr[k] for k in reals]
+        (self.f.setReal if self.version == 2 else self.f.setFloat64)(vrs, list(reals.values()))
+        if flags:
+            self.f.setBoolean([self.vr[k] for k in flags], list(flags.values()))
 
     def _get(self):
         return np.array((self.f.getReal if self.version == 2 else self.f.getFloat64)(self.reals))
@@ -537,7 +543,9 @@ def test_fmi2_log_names_fmi2_functions_and_states(e1_fmus):
 TYPED = {"plant": {"n_states": "Integer"},
          "regulator": {"n_channels": "Integer", "order": "Integer"},
          "imu": {"seed": "Integer", "omega_frame": "Enumeration"},
-         "camera": {"n_markers": "Integer", "seed": "Integer", "fov_type": "Enumeration"}}
+         "camera": {"n_markers": "Integer", "seed": "Integer", "fov_type": "Enumeration",
+                    "cam.seg1.visible": "Boolean"},
+         "controller": {"cam.seg1.visible": "Boolean"}}
 
 
 @pytest.mark.parametrize("version", (2, 3))
@@ -547,8 +555,9 @@ def test_whole_quantities_have_whole_types(e1_fmus, version):
     not Real."""
     from fmpy import read_model_description
 
-    as_type = {2: {"Integer": "Integer", "Enumeration": "Integer"},
-               3: {"Integer": "Int32", "Enumeration": "Enumeration"}}[version]
+    as_type = {2: {"Integer": "Integer", "Enumeration": "Integer", "Boolean": "Boolean"},
+               3: {"Integer": "Int32", "Enumeration": "Enumeration",
+                   "Boolean": "Boolean"}}[version]
     for kind, want in TYPED.items():
         md = read_model_description(str(e1_fmus[version][kind]))     # FMPy validates
         types = {v.name: v.type for v in md.modelVariables}
@@ -560,6 +569,65 @@ def test_whole_quantities_have_whole_types(e1_fmus, version):
         assert [i.name for i in fov.declaredType.items] == ["box", "cone"]
     else:
         assert "0 box, 1 cone" in fov.description and (str(fov.min), str(fov.max)) == ("0", "1")
+
+
+def _slave(fmu, version, name):
+    """An FMPy co-simulation instance of ``fmu`` (instantiated) and its log."""
+    from fmpy import extract, read_model_description
+    from fmpy.fmi2 import FMU2Slave
+    from fmpy.fmi3 import FMU3Slave
+    from toy_model import LogRecorder
+
+    md = read_model_description(str(fmu))
+    f = (FMU2Slave if version == 2 else FMU3Slave)(
+        guid=md.guid, unzipDirectory=extract(str(fmu)),
+        modelIdentifier=md.coSimulation.modelIdentifier, instanceName=name)
+    log = LogRecorder()
+    if version == 2:
+        f.instantiate(callbacks=log.fmi2_callbacks())
+    else:
+        f.instantiate(logMessage=log.fmi3_logger())
+    return f, {v.name: v for v in md.modelVariables}, log
+
+
+@pytest.mark.parametrize("version", (2, 3))
+def test_visibility_flags_are_booleans(e1_fmus, version):
+    """The camera's ``cam.seg<i>.visible`` and the estimator controller's input of that
+    name are Booleans (they were Reals): the FMUs refuse them through the Real getter and
+    setter, FMPy's simulation records the camera's as booleans (true: E1's marker is in
+    view), and the controller takes one set with the Boolean setter."""
+    from fmpy import simulate_fmu
+    from fmpy.fmi1 import FMICallException
+
+    get_real = "getReal" if version == 2 else "getFloat64"
+    set_real = "setReal" if version == 2 else "setFloat64"
+    cam, cv, clog = _slave(e1_fmus[version]["camera"], version, "cam")
+    vis = cv["cam.seg1.visible"]
+    assert (vis.causality, vis.variability, vis.type) == ("output", "discrete", "Boolean")
+    if version == 2:
+        cam.setupExperiment(startTime=0.0)
+        cam.enterInitializationMode()
+    else:
+        cam.enterInitializationMode(startTime=0.0)
+    cam.exitInitializationMode()
+    cam.doStep(0.0, 0.1)
+    with pytest.raises(FMICallException):
+        getattr(cam, get_real)([vis.valueReference])
+    assert "is of type Boolean" in clog.errors()[-1]
+    assert cam.getBoolean([vis.valueReference]) == [True]    # FMI 2: fmi2Boolean 1
+    cam.freeInstance()
+    res = simulate_fmu(str(e1_fmus[version]["camera"]), stop_time=0.2,
+                       output=["cam.seg1.visible", "cam.seg1.end.z"])
+    assert res["cam.seg1.visible"].dtype == np.bool_ and res["cam.seg1.visible"].all()
+    ctl, kv, _ = _slave(e1_fmus[version]["controller"], version, "ctl")
+    cin = kv["cam.seg1.visible"]
+    assert (cin.causality, cin.variability, cin.type, str(cin.start).lower()) == (
+        "input", "discrete", "Boolean", "true")
+    with pytest.raises(FMICallException):
+        getattr(ctl, set_real)([cin.valueReference], [0.0])
+    ctl.setBoolean([cin.valueReference], [False])
+    assert ctl.getBoolean([cin.valueReference]) == [False]
+    ctl.freeInstance()
 
 
 @pytest.mark.parametrize("version", (2, 3))

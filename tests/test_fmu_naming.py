@@ -56,6 +56,7 @@ def _check_connection(a, b, out_var, in_var):
     assert out_var.causality == "output", f"{a}: {out_var.name} is {out_var.causality}"
     assert in_var.causality == "input", f"{b}: {in_var.name} is {in_var.causality}"
     assert out_var.unit == in_var.unit, f"{out_var.name}: {out_var.unit} -> {in_var.unit}"
+    assert out_var.type == in_var.type, f"{out_var.name}: {out_var.type} -> {in_var.type}"
 
 
 def test_master_wiring_connects_equal_names(e1):
@@ -93,11 +94,19 @@ def test_ssp_connections_are_the_masters_and_connect_equal_names(e1, whole_loop)
     if whole_loop:
         assert found == wiring.loop_connections(e1["robot"])
     assert set(found) <= set(wiring.loop_connections(e1["robot"]))
+    # each component's connectors and their SSP types (Real; the visibility flags Boolean)
+    blocks = {m[1]: m[2] for m in re.finditer(r'<ssd:Component name="(\w+)"(.*?)</ssd:Component>',
+                                               ssd, re.S)}
+    ssp_type = {"Real": "Real", "Float64": "Real", "Boolean": "Boolean"}
     for a, ac, b, bc in found:
         assert ac == bc
         _check_connection(a, b, fv[a][ac], fv[b][bc])
         for comp, name, kind in ((a, ac, "output"), (b, bc, "input")):
             assert f'<ssd:Connector name="{name}" kind="{kind}">' in ssd, (comp, name)
+            t = re.search(f'<ssd:Connector name="{re.escape(name)}" kind="{kind}"><ssc:(\\w+)',
+                          blocks[comp])
+            assert t and t[1] == ssp_type[fv[comp][name].type], (comp, name, t and t[1])
+    assert any(ac.endswith(".visible") for _, ac, _, _ in found) == whole_loop
 
 
 def _vars_from_bytes(data: bytes, path: Path) -> dict:
@@ -159,11 +168,14 @@ def test_generation_date_is_set_and_reproducible(e1, tmp_path, monkeypatch):
 
 
 def test_descriptions_state_units(e1):
-    """Every signal of every FMU has a unit and a description naming it."""
+    """Every real signal of every FMU has a unit and a description naming it (a Boolean,
+    the camera's cam.seg<i>.visible, has no unit in FMI)."""
     for role, path in e1["fmus"].items():
         for v in _vars(path).values():
             assert v.description, (role, v.name)
-            if v.causality in ("input", "output"):
+            if v.causality in ("input", "output") and v.type not in ("Real", "Float64"):
+                assert v.type == "Boolean" and v.unit is None, (role, v.name, v.type)
+            elif v.causality in ("input", "output"):
                 assert v.unit, (role, v.name)
                 assert f"[{v.unit}]" in v.description, (role, v.name, v.description)
 

@@ -232,14 +232,13 @@ Status model_restoreState(ModelInstance *comp, StateReader *r) {
  * due, of the positions then, and delivered `latency` later), so every partial
  * derivative is 0.  In initialisation each measured coordinate is its marker's
  * position at t0 (with latency 0 plus the frame's noise, which does not depend
- * on it): the identity on its own coordinate.  The visibility flag is a
- * piecewise-constant function of the positions: 0 (where it exists). */
+ * on it): the identity on its own coordinate.  The visibility flags are Booleans:
+ * no derivative (FMI defines them for real variables only), refused. */
 static Status partial(ModelInstance *comp, const char *f, unsigned unknown, unsigned known,
                       double *d) {
     const bool meas = unknown >= VR_MEAS && unknown < VR_MEAS + 3 * N_MK;
-    if (!meas && !(unknown >= VR_VISIBLE && unknown < VR_VISIBLE + N_MK))
-        return refuseDerivative(comp, f, unknown, "an unknown (a measured position or a "
-                                "visibility)");
+    if (!meas)
+        return refuseDerivative(comp, f, unknown, "an unknown (a measured position)");
     if (!(known >= VR_POS && known < VR_POS + 3 * N_MK))
         return refuseDerivative(comp, f, known, "a known (an input seg<i>.end.x|y|z)");
     const bool init = (comp->state & (ST_INSTANTIATED | ST_INIT)) != 0;

@@ -412,6 +412,8 @@ Status model_restoreState(ModelInstance *comp, StateReader *r) {
  * outputs q_d.* are a row of the table: 0. */
 static int jacColumn(unsigned vr) {
 #ifdef CTRL_ESTIMATOR
+    /* the visibility flags are Booleans: no derivative w.r.t. them (real knowns only) */
+    if (vr >= VR_VISIBLE && vr < VR_RPY) return -1;
     if (vr >= VR_MARKERS && vr < VR_MARKERS + N_SENSOR_IN) return (int)(vr - VR_MARKERS);
 #endif
     if (vr >= VR_Q && vr < VR_Q + 2 * N_Q) return N_SENSOR_IN + (int)(vr - VR_Q);
@@ -441,7 +443,7 @@ static Status partial(ModelInstance *comp, const char *f, unsigned unknown, unsi
 #endif
                                 " or q_d)");
     if (col < 0)
-        return refuseDerivative(comp, f, known, "a known (an input)");
+        return refuseDerivative(comp, f, known, "a known (a real input)");
     *d = ref || !atSample(comp) ? 0.0 : CD->jac[col * CTRL_JAC_ROWS + row];
     return ST_OK;
 }

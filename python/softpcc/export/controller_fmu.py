@@ -199,8 +199,8 @@ def _estimator_variables(s: _Spec, robot, est: EstimatorSettings, snames, unit_o
     start = _measured_at(robot, est.x0[:n])
     vm = [s.add(_V(nm, "m", f"Measured marker position {nm[4:]} [m] (the camera's {nm})",
                    "input", "continuous", None, start[nm])) for nm in meas]
-    vv = [s.add(_V(nm, "1", f"Visibility of marker {i + 1} [1] (the camera's {nm})", "input",
-                   "continuous", None, 1.0)) for i, nm in enumerate(vis)]
+    vv = [s.add(_V(nm, "", f"Visibility of marker {i + 1} (the camera's {nm})", "input",
+                   "discrete", None, 1.0, type="Boolean")) for i, nm in enumerate(vis)]
     va = [s.add(_V(nm, "rad", f"Measured tip {nm[4:]} [rad] (the IMU's {nm})", "input",
                    "continuous", None, start[nm])) for nm in IMU_OUTPUTS[:3]]
     vh = [s.add(_V("q_hat." + snames[i], unit_of(snames[i], False), f"Estimated {snames[i]} "

@@ -364,7 +364,8 @@ def _ssd(sc, cfg, variables, params, connections, snames, n) -> str:
                    f'source="resources/{comp}.fmu" description={quoteattr(descr[comp])}>')
         out.append("        <ssd:Connectors>")
         for name, kind in conns[comp]:
-            out.append(_connector(name, kind, getattr(variables[comp][name], "unit", None)))
+            v = variables[comp][name]
+            out.append(_connector(name, kind, getattr(v, "unit", None), _ssp_type(v)))
         for name in params[comp]:
             v = variables[comp][name]
             if v.causality == "parameter":

@@ -193,8 +193,8 @@ def _camera_spec(n: int, identifier: str) -> _Spec:
     vmeas = [s.add(_V(nm, "m", f"Measured position of marker {k // 3 + 1}, world {nm[-1]} [m] "
                       "(held while lost)", "output", "discrete", "calculated"))
              for k, nm in enumerate(meas)]
-    vvis = [s.add(_V(nm, "1", f"1 if marker {i + 1} was seen in the last delivered frame, "
-                     "else 0 [1]", "output", "discrete", "calculated"))
+    vvis = [s.add(_V(nm, "", f"True if marker {i + 1} was seen in the last delivered frame",
+                     "output", "discrete", "calculated", type="Boolean"))
             for i, nm in enumerate(vis)]
     m.update(VR_POS=vpos[0], VR_MEAS=vmeas[0], VR_VISIBLE=vvis[0])
     # a coordinate is held while its marker is lost, so it depends on all
@@ -206,7 +206,8 @@ def _camera_spec(n: int, identifier: str) -> _Spec:
         for j in range(3):
             s.output_deps[vmeas[3 * i + j]] = (own, "discrete")
             s.initial_deps[vmeas[3 * i + j]] = sorted(own + params)
-        s.output_deps[vvis[i]] = (own, "discrete")
+        # FMI 2 allows the kinds constant/fixed/tunable/discrete for Real unknowns only
+        s.output_deps[vvis[i]] = (own, "")
         s.initial_deps[vvis[i]] = sorted(own + params)
     s.directional_derivatives = True     # model.c: the partials at the current instant
     s.stop_time, s.step_size = 2.0, 1.0 / 30  # 60 frames at the default 30 Hz

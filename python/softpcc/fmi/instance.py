@@ -153,6 +153,16 @@ class Signals:
         self.val_ptr = self.values.ctypes.data
 
 
+class BoolSignals(Signals):
+    """A group of Boolean variables read together: the FMU's own ``fmi2Boolean`` (int) or
+    ``fmi3Boolean`` (bool) values in ``raw``, as 0.0 / 1.0 in ``values`` after each read."""
+
+    def __init__(self, vrs, fmi_version: int, out: np.ndarray | None = None):
+        super().__init__(vrs, fmi_version, out)
+        self.raw = np.zeros(max(self.n, 1), np.int32 if fmi_version == 2 else np.uint8)
+        self.raw_ptr = self.raw.ctypes.data
+
+
 class Instance:
     """One FMU instance driven by the master.
 
@@ -269,6 +279,10 @@ class Instance:
         """A preallocated group of variables (values in ``out`` if given)."""
         return Signals([self.vr(n) for n in names], self.fmi_version, out)
 
+    def bool_signals(self, names, out: np.ndarray | None = None) -> BoolSignals:
+        """A preallocated group of Boolean variables, read as 0.0 / 1.0 (into ``out``)."""
+        return BoolSignals([self.vr(n) for n in names], self.fmi_version, out)
+
     def _typed(self, names) -> tuple[list, dict]:
         """The Real (FMI 3: Float64) names, and the others by their FMI type."""
         reals, other = [], {}
@@ -362,10 +376,26 @@ class Instance:
 
     def bind_read(self, sig: Signals):
         """A zero-argument callable that reads ``sig`` and returns the FMI status."""
+        if isinstance(sig, BoolSignals):
+            return self._bind_read_bool(sig)
         args = [c_void_p(self._h), c_void_p(sig.vr_ptr), c_size_t(sig.n), c_void_p(sig.val_ptr)]
         if self.fmi_version == 2:
             return functools.partial(self._bare("fmi2GetReal"), *args)
         return functools.partial(self._bare("fmi3GetFloat64"), *args, c_size_t(sig.n))
+
+    def _bind_read_bool(self, sig: BoolSignals):
+        args = [c_void_p(self._h), c_void_p(sig.vr_ptr), c_size_t(sig.n), c_void_p(sig.raw_ptr)]
+        if self.fmi_version == 2:
+            get = functools.partial(self._bare("fmi2GetBoolean"), *args)
+        else:
+            get = functools.partial(self._bare("fmi3GetBoolean"), *args, c_size_t(sig.n))
+        values, raw, n = sig.values, sig.raw, sig.n
+
+        def read():
+            st = get()
+            values[:n] = raw[:n]
+            return st
+        return read
 
     def bind_write(self, sig: Signals):
         """A zero-argument callable that writes ``sig`` and returns the FMI status."""

@@ -7,9 +7,10 @@ driver ``compiled_loop.c`` does, step for step, what the Python master's hot loo
 inputs, call the loop step (the CasADi function compiled by :mod:`softpcc.native`,
 through its pointer), record the frame into the preallocated record, write the
 inputs and ``doStep`` every FMU (the FMUs' own ``fmi2GetReal``/``fmi2SetReal``/
-``fmi2DoStep``, or their FMI 3 counterparts, called through the already loaded
-libraries' pointers).  It works on the very buffers the Python master uses, with the
-same floating-point operations in the same order, so both give the same results
+``fmi2DoStep``, the camera's Boolean flags by ``fmi2GetBoolean``, or their FMI 3
+counterparts, called through the already loaded libraries' pointers).  It works on the
+very buffers the Python master uses, with the same floating-point operations in the
+same order, so both give the same results
 bit for bit (``tests/test_compiled_loop.py``, every scenario in ``scenarios/``).
 
 Python keeps what is not a step: the run's bounds check (the master's own, on the
@@ -85,7 +86,8 @@ class _Loop(Structure):
                 + [("gain", c_double), ("h", c_double), ("t_imu", c_double), ("t_cam", c_double)]
                 + [(nm, c_longlong) for nm in ("read_imu", "read_cam", "k_done", "err", "err_k")]
                 + [("status", c_longlong * 4), ("times", c_double * len(PROFILE_SLOTS)),
-                   ("calls_imu", c_longlong), ("calls_cam", c_longlong)])
+                   ("calls_imu", c_longlong), ("calls_cam", c_longlong),
+                   ("get_bool", c_void_p), ("cam_vis", _Sig), ("vis_raw", c_void_p)])
 
 
 @functools.lru_cache(maxsize=1)
@@ -192,6 +194,10 @@ class CompiledLoop:
             L.rd[i] = _sig(sig)
         for i, sig in enumerate((w.u_sig, w.reg_in, w.imu_in, w.cam_in)):
             L.wr[i] = _sig(sig)
+        # the camera's visibility flags are Booleans: its own Boolean getter, its raw buffer
+        L.get_bool = w.cam.function_address("fmi2GetBoolean" if w.cam.fmi_version == 2
+                                            else "fmi3GetBoolean")
+        L.cam_vis, L.vis_raw = _sig(w.cam_vis), w.cam_vis.raw_ptr
         L.law, L.arg, L.res, L.iw, L.w = step_fn.raw_pointers()
         for nm in ("x", "markers", "visible", "rpy", "new_cam", "new_imu", "dt", "q_true",
                    "qd_true", "ref"):

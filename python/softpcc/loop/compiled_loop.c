@@ -19,6 +19,8 @@ typedef int (*casadi_fn)(const double **arg, double **res, long long *iw, double
 typedef int (*f2_getset)(void *c, const unsigned *vr, size_t nvr, double *value);
 typedef int (*f2_step)(void *c, double t, double h, int no_set_prior);
 typedef int (*f3_getset)(void *c, const unsigned *vr, size_t nvr, double *value, size_t nvalues);
+typedef int (*f2_getbool)(void *c, const unsigned *vr, size_t nvr, int *value);
+typedef int (*f3_getbool)(void *c, const unsigned *vr, size_t nvr, bool *value, size_t nvalues);
 typedef int (*f3_step)(void *c, double t, double h, bool no_set_prior, bool *event_needed,
                        bool *terminate, bool *early_return, double *last_time);
 
@@ -73,6 +75,11 @@ typedef struct {
     long long status[4];
     double times[N_PROFILE];
     long long calls_imu, calls_cam;
+    /* the camera's Boolean visibility flags: its fmi2GetBoolean (fmi2Boolean = int) or
+     * fmi3GetBoolean (bool) into vis_raw, then 0.0 / 1.0 into cam_vis.v (the frame) */
+    void *get_bool;
+    Sig cam_vis;
+    void *vis_raw;
 } Loop;
 
 static inline double now(void) {
@@ -84,6 +91,22 @@ static inline double now(void) {
 static inline int fmu_get(const Fmu *f, const Sig *s) {
     if (f->version == 2) return ((f2_getset)f->get)(f->inst, s->vr, (size_t)s->n, s->v);
     return ((f3_getset)f->get)(f->inst, s->vr, (size_t)s->n, s->v, (size_t)s->n);
+}
+
+static inline int cam_get_visible(const Loop *L) {
+    const Fmu *f = &L->fmu[CAM];
+    const Sig *s = &L->cam_vis;
+    int st;
+    if (f->version == 2) {
+        int *raw = (int *)L->vis_raw;
+        st = ((f2_getbool)L->get_bool)(f->inst, s->vr, (size_t)s->n, raw);
+        for (long long i = 0; i < s->n; i++) s->v[i] = raw[i] ? 1.0 : 0.0;
+    } else {
+        bool *raw = (bool *)L->vis_raw;
+        st = ((f3_getbool)L->get_bool)(f->inst, s->vr, (size_t)s->n, raw, (size_t)s->n);
+        for (long long i = 0; i < s->n; i++) s->v[i] = raw[i] ? 1.0 : 0.0;
+    }
+    return st;
 }
 
 static inline int fmu_set(const Fmu *f, const Sig *s) {
@@ -114,6 +137,7 @@ int spcc_loop_run(Loop *L, long long k0, long long k1) {
     const double h = L->h;
     const Fmu *plant = &L->fmu[PLANT], *reg = &L->fmu[REG], *imu = &L->fmu[IMU], *cam = &L->fmu[CAM];
     const double *y = L->rd[PLANT].v, *p_del = L->rd[REG].v, *ang = L->rd[IMU].v, *cm = L->rd[CAM].v;
+    const double *vis = L->cam_vis.v;
     double *reg_v = L->wr[REG].v, *u_v = L->wr[PLANT].v, *imu_v = L->wr[IMU].v, *cam_v = L->wr[CAM].v;
     const long long nu = L->nu, n_end = L->n_end, nq = L->nq;
     casadi_fn law = (casadi_fn)L->law;
@@ -127,11 +151,15 @@ int spcc_loop_run(Loop *L, long long k0, long long k1) {
         int s3 = L->read_imu ? fmu_get(imu, &L->rd[IMU]) : 0;
         TICK(P_GET_IMU);
         int s4 = L->read_cam ? fmu_get(cam, &L->rd[CAM]) : 0;
+        if (L->read_cam && s4 <= 1) {
+            const int s4b = cam_get_visible(L);
+            if (s4b > s4) s4 = s4b;
+        }
         TICK(P_GET_CAM);
         if (s1 > 1 || s2 > 1 || s3 > 1 || s4 > 1) return fail(L, ERR_GET, k, s1, s2, s3, s4);
         if (L->cam_new[k]) {
             memcpy(L->in_markers, cm, (size_t)(3 * n_end) * sizeof(double));
-            memcpy(L->in_visible, cm + 3 * n_end, (size_t)n_end * sizeof(double));
+            memcpy(L->in_visible, vis, (size_t)n_end * sizeof(double));
         }
         L->in_new_cam[0] = L->cam_new[k] ? 1.0 : 0.0;
         if (L->imu_new[k]) memcpy(L->in_rpy, ang, 3 * sizeof(double));

@@ -647,18 +647,23 @@ def _run_loop(w: _Wiring, step_fn, S: dict, sched: _Schedule, reference: Referen
     imu_new, cam_new, imu_due, cam_due = (x.tolist() for x in (sched.imu_new, sched.cam_new,
                                                                 sched.imu_due, sched.cam_due))
     rd_plant, rd_reg = plant.bind_read(w.y_sig), reg.bind_read(w.reg_out)
-    rd_imu, rd_cam = imu.bind_read(w.imu_out), cam.bind_read(w.cam_out)
+    rd_imu, rd_cam_m = imu.bind_read(w.imu_out), cam.bind_read(w.cam_out)
+    rd_cam_v = cam.bind_read(w.cam_vis)  # the Boolean flags: fmi*GetBoolean, as 0.0 / 1.0
+
+    def rd_cam():
+        s_m = rd_cam_m()
+        return s_m if s_m > 1 else max(s_m, rd_cam_v())
     wr_reg, wr_plant = reg.bind_write(w.reg_in), plant.bind_write(w.u_sig)
     wr_imu, wr_cam = imu.bind_write(w.imu_in), cam.bind_write(w.cam_in)
     st_plant, st_reg = plant.bind_step(), reg.bind_step()
     st_imu, st_cam = imu.bind_step(), cam.bind_step()
     # the whole plant block of the frame (w.y_sig may fill only its part after the states)
-    y, p_del, ang, cm = w.frame[w.at["y"]], w.reg_out.values, w.imu_out.values, w.cam_out.values
+    y, p_del, ang = w.frame[w.at["y"]], w.reg_out.values, w.imu_out.values
     reg_v, u_v, imu_v, cam_v = w.reg_in.values, w.u_sig.values, w.imu_in.values, w.cam_in.values
     o_q, o_R, o_w, o_end = 0, 2 * n + 3, 2 * n + 12, 2 * n + 15
     sl_R, sl_w, sl_e = slice(o_R, o_R + 9), slice(o_w, o_w + 3), slice(o_end, o_end + 3 * N)
     sl_q, sl_qd = slice(o_q, o_q + n), slice(o_q + n, o_q + 2 * n)
-    cam_m, cam_vis = cm[:3 * N], cm[3 * N:]
+    cam_m, cam_vis = w.cam_out.values, w.cam_vis.values
     in_x, in_markers, in_visible, in_rpy = S["x"], S["markers"], S["visible"], S["rpy"]
     in_new_cam, in_new_imu, in_dt = S["new_cam"], S["new_imu"], S["dt"]
     in_q_true, in_qd_true = S["q_true"], S["qd_true"]

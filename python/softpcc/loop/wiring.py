@@ -45,6 +45,9 @@ class _Wiring:
     imu_out: object
     cam_in: object
     cam_out: object
+    cam_vis: object
+    """The camera's Boolean ``cam.seg<i>.visible`` (read with fmi*GetBoolean, as 0.0 / 1.0
+    into the frame after ``cam_out``'s measured positions)."""
     snames: list
     unames: list
     end_names: list
@@ -242,6 +245,9 @@ def _open_fmus(robot: Robot, dyn, reference: Reference, cfg: LoopConfig, fmus: d
         o += size
     frame = np.full(o, np.nan)
     y0 = 0 if states else 2 * n  # without the states their slots stay NaN
+    cam_meas, cam_vis = fmi_build.camera_output_names(N)
+    if _outputs_of(conns, "camera", "controller") != cam_meas + cam_vis:
+        raise AssertionError("loop_connections: the camera gives its positions, then its flags")
     return _Wiring(
         plant, reg, imu, cam, frame, at,
         y_sig=plant.signals(theirs(y_names[y0:]), out=frame[at["y"]][y0:]),
@@ -251,5 +257,6 @@ def _open_fmus(robot: Robot, dyn, reference: Reference, cfg: LoopConfig, fmus: d
         imu_in=imu.signals(imu_in),
         imu_out=imu.signals(_outputs_of(conns, "imu", "controller"), out=frame[at["imu"]]),
         cam_in=cam.signals(cam_in),
-        cam_out=cam.signals(_outputs_of(conns, "camera", "controller"), out=frame[at["cam"]]),
+        cam_out=cam.signals(cam_meas, out=frame[at["cam"]][:3 * N]),
+        cam_vis=cam.bool_signals(cam_vis, out=frame[at["cam"]][3 * N:]),
         snames=snames, unames=unames, end_names=cam_in, fmu_info=fmu_info, plant_states=states)
