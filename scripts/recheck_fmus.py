@@ -71,8 +71,8 @@ def _input_table(info: dict) -> np.ndarray:
     for i, (name, unit, start) in enumerate(info["inputs"]):
         if name.startswith("tip.R"):
             cols[name] = R.get(name, np.full_like(t, start))
-        elif name.endswith("visible"):                  # a flag: seen throughout
-            cols[name] = np.ones_like(t)
+        elif name.endswith("visible"):                  # a Boolean flag: seen throughout
+            cols[name] = np.ones(len(t), dtype=np.int64)  # written 1: fmusim refuses 1.0
         else:
             cols[name] = start + AMPLITUDE.get(unit, 0.1 * max(abs(start), 1.0)) * np.sin(
                 3.0 * t + i)
@@ -84,7 +84,7 @@ def _write_csv(table, path: Path) -> None:
     with open(path, "w") as f:
         f.write(",".join(f'"{n}"' for n in names) + "\n")
         for row in table:
-            f.write(",".join(repr(float(x)) for x in row) + "\n")
+            f.write(",".join(repr(x.item()) for x in row) + "\n")  # ints as ints
 
 
 def _run(cmd, cwd) -> tuple[int, str]:
