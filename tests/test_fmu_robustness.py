@@ -639,7 +639,13 @@ def _case_vr_bounds(kind, n, version):
     n_vars = max(vrs.values()) + 1
     assert sorted(set(vrs.values()) | {0}) == list(range(n_vars))
     out = {}
-    out["last-get"] = _outcome(log, _get, fmu, version, [n_vars - 1])
+    # the last reference read with its own type's getter (the camera's last is a Boolean flag)
+    md = _UNZIPPED[(kind, version, n)][1]
+    last = next(v for v in md.modelVariables if v.valueReference == n_vars - 1)
+    get_last = _get if last.type in ("Real", "Float64") else (
+        lambda f, v, r: f.getBoolean(r)) if last.type == "Boolean" else (
+        lambda f, v, r: f.getInteger(r) if v == 2 else f.getInt32(r))
+    out["last-get"] = _outcome(log, get_last, fmu, version, [n_vars - 1])
     for label, vr in (("N_VARS", n_vars), ("N_VARS+1", n_vars + 1), ("-1", -1),
                       ("UINT_MAX", 0xFFFFFFFF), ("UINT_MAX-1", 0xFFFFFFFE)):
         out[f"get {label}"] = _outcome(log, _get, fmu, version, [vr])
