@@ -76,7 +76,7 @@ def crossings(robot, ref, cfg, fm) -> dict:
 
     from softpcc.fmi.instance import Instance
     from softpcc.loop import compiled
-    from softpcc.loop.master import loop_step_function
+    from softpcc.loop.step import loop_step_function
     from softpcc.model import dynamics as dyn_mod
     from softpcc.native import NativeFunction
 

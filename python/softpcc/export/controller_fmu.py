@@ -294,7 +294,7 @@ def _controller_spec(robot, config, table: ReferenceTable, p, identifier: str,
     if estimator is None:
         fun = densified(controller_law(robot, dyn, config), f"{identifier}_law")
     else:
-        from softpcc.loop.master import loop_step_function
+        from softpcc.loop.step import loop_step_function
 
         fun = densified(loop_step_function(robot, dyn), f"{identifier}_law")
     jac = _law_jacobian(fun, estimator is not None, f"{identifier}_jac")
@@ -321,7 +321,7 @@ def _controller_spec(robot, config, table: ReferenceTable, p, identifier: str,
 
 # the law's arguments that are FMU inputs and its results that are FMU outputs:
 # (q, qd) -> u of the law; (markers, visible, rpy, q_true, qd_true) -> (u, q_hat) of
-# the estimator and law (softpcc.loop.master.loop_step_function)
+# the estimator and law (softpcc.loop.step.loop_step_function)
 _JAC_BLOCKS = {False: ((0, 1), (0,)), True: ((1, 2, 3, 9, 10), (1, 2))}
 
 
@@ -369,7 +369,7 @@ def build_controller_fmu(robot, config, table: ReferenceTable, out_dir, fmi_vers
         the FMU then also takes the IMU's ``imu.roll|pitch|yaw`` and the camera's
         ``cam.seg<i>.end.x|y|z``, ``cam.seg<i>.visible`` (the sensor FMUs' output
         names) and outputs its estimate ``q_hat.<state>``; the generated function
-        is :func:`softpcc.loop.master.loop_step_function`, the master's own.
+        is :func:`softpcc.loop.step.loop_step_function`, the master's own.
 
     Returns
     -------

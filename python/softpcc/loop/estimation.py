@@ -171,7 +171,7 @@ def filter_function(robot: Robot, accel: bool = False) -> ca.Function:
     period, by which the prediction moves (``q += dt qd + dt^2 qdd / 2``, ``qd +=
     dt qdd``): the model-based prediction (``[estimator] prediction = "model"``,
     the acceleration from :mod:`softpcc.model.dynamics` in
-    :func:`softpcc.loop.master.loop_step_dob_function`); with ``qdd = 0`` the
+    :func:`softpcc.loop.step.loop_step_dob_function`); with ``qdd = 0`` the
     constant-velocity one.  With ``accel`` also ``age`` = (camera, IMU): how old
     their samples are when they arrive [s] (the camera's latency); a sample is
     compared with the estimate back-predicted to when it was taken (``q - a qd +

@@ -19,7 +19,8 @@ import numpy as np
 from softpcc.errors import SoftPCCError
 from softpcc.loop.config import LoopConfig, loop_config
 from softpcc.loop.fmus import _fmus_in_background
-from softpcc.loop.master import CosimResult, loop_step_function, simulate
+from softpcc.loop.master import CosimResult, simulate
+from softpcc.loop.step import loop_step_function
 from softpcc.loop.reference import Reference, build_reference
 from softpcc.loop.wiring import check_plant_interface, plant_has_states
 from softpcc.model import dynamics as dyn_mod
