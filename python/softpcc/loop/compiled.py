@@ -31,7 +31,7 @@ import functools
 import hashlib
 import os
 import time
-from ctypes import POINTER, Structure, c_double, c_longlong, c_ubyte, c_uint, c_void_p
+from ctypes import POINTER, Structure, c_double, c_longlong, c_void_p
 from pathlib import Path
 
 import numpy as np

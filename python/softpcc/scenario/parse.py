@@ -381,6 +381,18 @@ _PLANT_TRUE_KEYS = ("robot_file", "gravity")
 """``[plant]``'s keys for the true robot (besides ``seg<i>`` tables of FMU values)."""
 
 
+def _read_robot_file(s, base: Path) -> tuple[Path, dict]:
+    """The TOML file a section's ``robot_file`` names (relative to ``base``): its path and data."""
+    name = s.string("robot_file")
+    path = Path(name) if Path(name).is_absolute() else base / name
+    try:
+        return path, tomllib.loads(path.read_text(encoding="utf-8"))
+    except OSError as e:
+        raise s.error("robot_file", f"cannot read: {e.strerror or e}") from None
+    except tomllib.TOMLDecodeError as e:
+        raise s.error("robot_file", f"invalid TOML: {e}") from None
+
+
 def _plant_robot(file: str, s: _Section, base: Path, model: Robot | None) -> tuple:
     """``[plant] robot_file``'s robot and its path, or ``(None, None)``.
 
@@ -389,14 +401,7 @@ def _plant_robot(file: str, s: _Section, base: Path, model: Robot | None) -> tup
     """
     if not s.has("robot_file"):
         return None, None
-    name = s.string("robot_file")
-    path = Path(name) if Path(name).is_absolute() else base / name
-    try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except OSError as e:
-        raise s.error("robot_file", f"cannot read: {e.strerror or e}") from None
-    except tomllib.TOMLDecodeError as e:
-        raise s.error("robot_file", f"invalid TOML: {e}") from None
+    path, data = _read_robot_file(s, base)
     if "trajectory" in data:  # a scenario: its robot, wherever it comes from
         top = _Section(str(path), "", data, tuple(data))
         units = _parse_units(str(path), data.get("units", {}))
@@ -817,16 +822,9 @@ def _robot_source(file: str, top: _Section, units: Units, base: Path) -> tuple:
     """
     if not top.has("robot_file"):
         return file, top.data.get("robot", {}), units
-    name = top.string("robot_file")
     if top.has("robot"):
         raise top.error("robot_file", "a scenario with robot_file must not have a [robot] section")
-    path = Path(name) if Path(name).is_absolute() else base / name
-    try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except OSError as e:
-        raise top.error("robot_file", f"cannot read: {e.strerror or e}") from None
-    except tomllib.TOMLDecodeError as e:
-        raise top.error("robot_file", f"invalid TOML: {e}") from None
+    path, data = _read_robot_file(top, base)
     inc = _Section(str(path), "", data, ("units", "robot"))
     if not inc.has("robot"):
         raise ScenarioError(str(path), "[robot]", NO_VALUE, "missing (robot_file needs a [robot] section)")
